@@ -1,0 +1,226 @@
+//! Acceleration structures: the only module that names obvhs types.
+//!
+//! `SkinBvh` answers closest-point queries on the skin mesh (the short-hair source of N_O and
+//! h_O): a best-first descent of an obvhs `Bvh2`, pruning boxes farther than the best distance so
+//! far, with the point-triangle test of Ericson, *Real-Time Collision Detection* (2005), 5.1.5.
+
+use crate::skin::Mesh;
+use glam::{Vec3, Vec3A};
+use obvhs::{
+    BvhBuildParams, aabb::Aabb, bvh2::Bvh2, bvh2::builder::build_bvh2_from_tris, triangle::Triangle,
+};
+
+/// The nearest skin point to a query.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SkinPoint {
+    /// Triangle index in the mesh.
+    pub triangle: u32,
+    /// Barycentric weights of the triangle's three corners.
+    pub bary: Vec3,
+    /// The point itself.
+    pub point: Vec3,
+    /// Distance from the query, world units.
+    pub distance: f32,
+}
+
+/// A BVH over the skin triangles.
+pub struct SkinBvh {
+    bvh: Bvh2,
+    triangles: Vec<Triangle>,
+}
+
+impl SkinBvh {
+    pub fn new(mesh: &Mesh) -> Self {
+        let triangles: Vec<Triangle> = (0..mesh.triangles.len())
+            .map(|t| {
+                let [v0, v1, v2] = mesh.corners(t).map(Vec3A::from);
+                Triangle { v0, v1, v2 }
+            })
+            .collect();
+        let mut build_time = std::time::Duration::ZERO;
+        // `fast_build` does not pre-split, so each triangle sits in exactly one leaf.
+        let bvh = build_bvh2_from_tris(&triangles, BvhBuildParams::fast_build(), &mut build_time);
+        SkinBvh { bvh, triangles }
+    }
+
+    /// The nearest point of the skin to `p` within `max_distance` (use `f32::INFINITY` for no
+    /// bound), or `None` if nothing is that close. Ties go to the lower triangle index, so the
+    /// answer does not depend on traversal order.
+    pub fn closest_point(&self, p: Vec3, max_distance: f32) -> Option<SkinPoint> {
+        let nodes = &self.bvh.nodes;
+        if nodes.is_empty() || !p.is_finite() {
+            return None;
+        }
+        let q = Vec3A::from(p);
+        let mut best_d2 = if max_distance.is_finite() { max_distance * max_distance } else { f32::INFINITY };
+        let mut best: Option<(u32, Vec3)> = None;
+        let mut stack: Vec<(u32, f32)> = Vec::with_capacity(64);
+        stack.push((0, box_distance2(nodes[0].aabb(), q)));
+        while let Some((index, d2)) = stack.pop() {
+            if d2 > best_d2 {
+                continue;
+            }
+            let node = &nodes[index as usize];
+            if node.is_leaf() {
+                for k in 0..node.prim_count {
+                    let prim = self.bvh.primitive_indices[(node.first_index + k) as usize];
+                    let tri = &self.triangles[prim as usize];
+                    let bary = closest_on_triangle(q, tri);
+                    let point = tri.v0 * bary.x + tri.v1 * bary.y + tri.v2 * bary.z;
+                    let d2 = point.distance_squared(q);
+                    let better = match best {
+                        None => d2 <= best_d2,
+                        Some((bt, _)) => d2 < best_d2 || (d2 == best_d2 && prim < bt),
+                    };
+                    if better {
+                        best_d2 = d2;
+                        best = Some((prim, bary));
+                    }
+                }
+            } else {
+                let (l, r) = (node.first_index, node.first_index + 1);
+                let dl = box_distance2(nodes[l as usize].aabb(), q);
+                let dr = box_distance2(nodes[r as usize].aabb(), q);
+                // Push the farther child first so the nearer one is searched first.
+                let (near, far) = if dl <= dr { ((l, dl), (r, dr)) } else { ((r, dr), (l, dl)) };
+                if far.1 <= best_d2 {
+                    stack.push(far);
+                }
+                if near.1 <= best_d2 {
+                    stack.push(near);
+                }
+            }
+        }
+        best.map(|(triangle, bary)| {
+            let tri = &self.triangles[triangle as usize];
+            let point = Vec3::from(tri.v0 * bary.x + tri.v1 * bary.y + tri.v2 * bary.z);
+            SkinPoint { triangle, bary, point, distance: best_d2.sqrt() }
+        })
+    }
+}
+
+fn box_distance2(aabb: &Aabb, q: Vec3A) -> f32 {
+    let d = (aabb.min - q).max(q - aabb.max).max(Vec3A::ZERO);
+    d.length_squared()
+}
+
+/// Barycentric weights of the point of triangle `tri` nearest to `p` (Ericson 5.1.5), valid for
+/// degenerate triangles too (they reduce to their longest edge or a point).
+fn closest_on_triangle(p: Vec3A, tri: &Triangle) -> Vec3 {
+    let (a, b, c) = (tri.v0, tri.v1, tri.v2);
+    let (ab, ac, ap) = (b - a, c - a, p - a);
+    let (d1, d2) = (ab.dot(ap), ac.dot(ap));
+    if d1 <= 0.0 && d2 <= 0.0 {
+        return Vec3::X;
+    }
+    let bp = p - b;
+    let (d3, d4) = (ab.dot(bp), ac.dot(bp));
+    if d3 >= 0.0 && d4 <= d3 {
+        return Vec3::Y;
+    }
+    let vc = d1 * d4 - d3 * d2;
+    if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        let v = d1 / (d1 - d3);
+        return Vec3::new(1.0 - v, v, 0.0);
+    }
+    let cp = p - c;
+    let (d5, d6) = (ab.dot(cp), ac.dot(cp));
+    if d6 >= 0.0 && d5 <= d6 {
+        return Vec3::Z;
+    }
+    let vb = d5 * d2 - d1 * d6;
+    if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        let w = d2 / (d2 - d6);
+        return Vec3::new(1.0 - w, 0.0, w);
+    }
+    let va = d3 * d6 - d5 * d4;
+    if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        let w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+        return Vec3::new(0.0, 1.0 - w, w);
+    }
+    let denom = va + vb + vc;
+    if !(denom > 0.0) || !denom.is_finite() {
+        // Degenerate (zero-area) triangle that reached the face region: take the best edge.
+        return nearest_on_edges(p, a, b, c);
+    }
+    let (v, w) = (vb / denom, vc / denom);
+    Vec3::new(1.0 - v - w, v, w)
+}
+
+fn nearest_on_edges(p: Vec3A, a: Vec3A, b: Vec3A, c: Vec3A) -> Vec3 {
+    let on = |x: Vec3A, y: Vec3A| {
+        let e = y - x;
+        let len2 = e.length_squared();
+        let t = if len2 > 0.0 { ((p - x).dot(e) / len2).clamp(0.0, 1.0) } else { 0.0 };
+        (t, (x + e * t).distance_squared(p))
+    };
+    let (tab, dab) = on(a, b);
+    let (tbc, dbc) = on(b, c);
+    let (tca, dca) = on(c, a);
+    if dab <= dbc && dab <= dca {
+        Vec3::new(1.0 - tab, tab, 0.0)
+    } else if dbc <= dca {
+        Vec3::new(0.0, 1.0 - tbc, tbc)
+    } else {
+        Vec3::new(tca, 0.0, 1.0 - tca)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn brute_force(mesh: &Mesh, p: Vec3) -> f32 {
+        (0..mesh.triangles.len())
+            .map(|t| {
+                let [v0, v1, v2] = mesh.corners(t).map(Vec3A::from);
+                let tri = Triangle { v0, v1, v2 };
+                let b = closest_on_triangle(Vec3A::from(p), &tri);
+                Vec3::from(v0 * b.x + v1 * b.y + v2 * b.z).distance(p)
+            })
+            .fold(f32::INFINITY, f32::min)
+    }
+
+    #[test]
+    fn closest_point_matches_brute_force() {
+        let mesh = Mesh::torus(1.0, 0.35, 24, 12);
+        let bvh = SkinBvh::new(&mesh);
+        let mut seed = 12345u64;
+        for _ in 0..300 {
+            let mut next = || {
+                seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((seed >> 40) as f32 / (1u64 << 24) as f32) * 4.0 - 2.0
+            };
+            let p = Vec3::new(next(), next(), next() * 0.5);
+            let hit = bvh.closest_point(p, f32::INFINITY).unwrap();
+            let expect = brute_force(&mesh, p);
+            assert!((hit.distance - expect).abs() < 1e-5, "{p}: {} vs {expect}", hit.distance);
+            assert!((mesh.point(hit.triangle as usize, hit.bary).distance(p) - expect).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn bounded_query_finds_nothing_beyond_its_bound() {
+        let mesh = Mesh::sphere(1.0, 16, 8);
+        let bvh = SkinBvh::new(&mesh);
+        assert!(bvh.closest_point(Vec3::new(0.0, 0.0, 3.0), 1.5).is_none());
+        let hit = bvh.closest_point(Vec3::new(0.0, 0.0, 3.0), 2.5).unwrap();
+        assert!((hit.distance - 2.0).abs() < 1e-5);
+        assert!(bvh.closest_point(Vec3::NAN, 1.0).is_none());
+    }
+
+    #[test]
+    fn degenerate_triangles_give_finite_weights() {
+        let z = Vec3A::ZERO;
+        for tri in [
+            Triangle { v0: z, v1: z, v2: z },
+            Triangle { v0: z, v1: Vec3A::X, v2: Vec3A::X * 2.0 },
+            Triangle { v0: z, v1: Vec3A::X, v2: z },
+        ] {
+            for p in [Vec3A::new(0.5, 1.0, 0.0), Vec3A::new(3.0, 0.0, 0.0), Vec3A::new(-1.0, -1.0, 1.0)] {
+                let b = closest_on_triangle(p, &tri);
+                assert!(b.is_finite() && (b.x + b.y + b.z - 1.0).abs() < 1e-5, "{b}");
+            }
+        }
+    }
+}

@@ -1,0 +1,133 @@
+//! N_O and h_O from the nearest skin point (the seed's source for short hair).
+//!
+//! For a CP at `p` with nearest skin point `q` (a BVH closest-point query, valid for any mesh):
+//! - N_O is the smooth skin normal at `q`;
+//! - h_O = r + (1 - r) * clamp(d / T, 0, 1), with `d = |p - q|`, `r` the inner-sphere radius
+//!   ratio and `T` the thickness of the hair layer (by default the largest `d` of the groom).
+//!
+//! So h_O = r on the skin, where the inner sphere makes the skin a half-space blocker, and 1 at
+//! the outer surface of the layer, where the point sits on the virtual sphere. A CP behind the
+//! skin (`(p - q) . N < 0`, e.g. a root a rounding error inside a tessellated surface) is taken as
+//! on it: d = 0.
+//!
+//! Consecutive CPs of a strand are near each other, so each query is bounded by the distance to
+//! the previous CP's skin point, which prunes most of the BVH.
+
+use super::Attributes;
+use crate::accel::SkinBvh;
+use crate::skin::Mesh;
+use crate::strands::Hair;
+use glam::Vec3;
+use rayon::prelude::*;
+
+/// Parameters of the mapping from skin distance to h_O.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Params {
+    /// Inner-sphere radius ratio r in [0,1): h_O at the skin.
+    pub inner_radius: f32,
+    /// Hair layer thickness T, world units; `None` takes the largest CP distance.
+    pub layer_thickness: Option<f32>,
+}
+
+/// The attributes and the layer thickness that was used.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Output {
+    pub attributes: Attributes,
+    pub layer_thickness: f32,
+}
+
+/// Computes N_O and h_O for every CP of `hair` from the nearest point of `mesh`.
+pub fn compute(hair: &Hair, mesh: &Mesh, bvh: &SkinBvh, params: Params) -> Output {
+    let nearest: Vec<Vec<(Vec3, f32)>> = (0..hair.n_strands())
+        .into_par_iter()
+        .map(|s| {
+            let mut prev: Option<Vec3> = None;
+            hair.strand(s)
+                .iter()
+                .map(|&p| {
+                    // The previous CP's skin point bounds this CP's distance.
+                    let bound = prev.map_or(f32::INFINITY, |q| q.distance(p) * (1.0 + 1e-4) + 1e-6);
+                    let hit = bvh
+                        .closest_point(p, bound)
+                        .or_else(|| bvh.closest_point(p, f32::INFINITY));
+                    match hit {
+                        Some(hit) => {
+                            prev = Some(hit.point);
+                            let n = mesh.smooth_normal(hit.triangle as usize, hit.bary);
+                            let d = if (p - hit.point).dot(n) < 0.0 { 0.0 } else { hit.distance };
+                            (n, d)
+                        }
+                        // Only a non-finite CP has no nearest point; readers reject those.
+                        None => (Vec3::Z, 0.0),
+                    }
+                })
+                .collect()
+        })
+        .collect();
+    let flat: Vec<(Vec3, f32)> = nearest.into_iter().flatten().collect();
+    let layer_thickness = params
+        .layer_thickness
+        .unwrap_or_else(|| flat.iter().map(|&(_, d)| d).fold(0.0, f32::max));
+    let r = params.inner_radius.clamp(0.0, 1.0);
+    let h_of = |d: f32| {
+        if layer_thickness > 0.0 {
+            r + (1.0 - r) * (d / layer_thickness).clamp(0.0, 1.0)
+        } else {
+            r
+        }
+    };
+    Output {
+        attributes: Attributes {
+            n_o: flat.iter().map(|&(n, _)| n).collect(),
+            h_o: flat.iter().map(|&(_, d)| h_of(d)).collect(),
+        },
+        layer_thickness,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sphere_skin_gives_the_closed_form() {
+        // On a sphere of radius R the nearest point to p is R p/|p|, the normal p/|p| and the
+        // distance |p| - R; the tessellation error of the mesh bounds the tolerance.
+        let radius = 1.0;
+        let mesh = Mesh::sphere(radius, 128, 64);
+        let bvh = SkinBvh::new(&mesh);
+        let mut strands = Vec::new();
+        for i in 0..50 {
+            let a = i as f32 * 0.7;
+            let dir = Vec3::new(a.cos() * (a * 0.3).sin(), a.sin() * (a * 0.3).sin(), (a * 0.3).cos()).normalize();
+            strands.push((0..5).map(|j| dir * (radius + 0.05 * j as f32)).collect::<Vec<_>>());
+        }
+        let hair = Hair::from_strands(&strands, 0.01);
+        let r = 0.6;
+        let out = compute(&hair, &mesh, &bvh, Params { inner_radius: r, layer_thickness: Some(0.2) });
+        for (i, p) in hair.points.iter().enumerate() {
+            let n_expect = p.normalize();
+            let d_expect = (p.length() - radius).max(0.0);
+            let h_expect = r + (1.0 - r) * (d_expect / 0.2).min(1.0);
+            let n = out.attributes.n_o[i];
+            assert!(n.angle_between(n_expect) < 2e-3, "CP {i}: {n} vs {n_expect}");
+            assert!((out.attributes.h_o[i] - h_expect).abs() < 2e-3, "CP {i}: {} vs {h_expect}", out.attributes.h_o[i]);
+        }
+        // Default thickness is the largest distance: the outermost CP gets h = 1.
+        let out = compute(&hair, &mesh, &bvh, Params { inner_radius: r, layer_thickness: None });
+        assert!((out.layer_thickness - 0.2).abs() < 2e-3);
+        let h_max = out.attributes.h_o.iter().cloned().fold(0.0, f32::max);
+        assert_eq!(h_max, 1.0);
+    }
+
+    #[test]
+    fn points_inside_the_skin_sit_on_it() {
+        let mesh = Mesh::sphere(1.0, 32, 16);
+        let bvh = SkinBvh::new(&mesh);
+        let hair = Hair::from_strands(&[vec![Vec3::Z * 0.5, Vec3::Z * 0.5, Vec3::Z * 1.2]], 0.01);
+        let out = compute(&hair, &mesh, &bvh, Params { inner_radius: 0.3, layer_thickness: None });
+        assert_eq!(&out.attributes.h_o[..2], &[0.3, 0.3]);
+        assert_eq!(out.attributes.h_o[2], 1.0);
+        assert!(out.attributes.n_o.iter().all(|n| n.distance(Vec3::Z) < 1e-3));
+    }
+}

@@ -1,0 +1,130 @@
+//! The HDR environment: a latitude-longitude radiance map, loaded from OpenEXR or Radiance
+//! `.hdr` (`load`), or drawn by the built-in procedural sky (`sky`), and its prefiltered
+//! diffuse and specular versions (`prefilter`).
+//!
+//! Convention (world z up): row 0 is the zenith. Texel (x, y) of a W x H map is centred on
+//! `theta = pi (y + 1/2) / H` from +z and `phi = 2 pi (x + 1/2) / W - pi - rotation` around z, the
+//! direction `(sin theta cos phi, sin theta sin phi, cos theta)`; so the image's centre column
+//! faces +x when `rotation` is 0. Radiance is linear RGB in the file's units.
+
+pub mod load;
+pub mod prefilter;
+pub mod sky;
+
+use glam::Vec3;
+use std::f32::consts::{PI, TAU};
+
+/// A lat-long radiance map.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LatLong {
+    pub width: usize,
+    pub height: usize,
+    /// Row-major, row 0 at the zenith.
+    pub texels: Vec<Vec3>,
+    /// Rotation of the map about +z, radians (positive turns the lighting counter-clockwise).
+    pub rotation: f32,
+}
+
+impl LatLong {
+    /// A map filled with one radiance.
+    pub fn constant(width: usize, height: usize, radiance: Vec3) -> Self {
+        LatLong { width, height, texels: vec![radiance; width * height], rotation: 0.0 }
+    }
+
+    /// A map whose texels are `f(direction of the texel centre)`.
+    pub fn from_fn(width: usize, height: usize, f: impl Fn(Vec3) -> Vec3) -> Self {
+        let mut map = LatLong::constant(width, height, Vec3::ZERO);
+        for y in 0..height {
+            for x in 0..width {
+                map.texels[y * width + x] = f(map.texel_direction(x, y));
+            }
+        }
+        map
+    }
+
+    /// Unit direction at the centre of texel (x, y).
+    pub fn texel_direction(&self, x: usize, y: usize) -> Vec3 {
+        let theta = PI * (y as f32 + 0.5) / self.height as f32;
+        let phi = TAU * (x as f32 + 0.5) / self.width as f32 - PI - self.rotation;
+        let (st, ct) = theta.sin_cos();
+        Vec3::new(st * phi.cos(), st * phi.sin(), ct)
+    }
+
+    /// Solid angle of a texel in row y, steradians: `(2 pi / W) (cos theta_top - cos theta_bottom)`.
+    pub fn texel_solid_angle(&self, y: usize) -> f32 {
+        let t0 = PI * y as f32 / self.height as f32;
+        let t1 = PI * (y + 1) as f32 / self.height as f32;
+        TAU / self.width as f32 * (t0.cos() - t1.cos())
+    }
+
+    /// Bilinear radiance along `dir` (any non-zero vector; a zero vector looks up the zenith).
+    /// Wraps around in phi and clamps at the poles.
+    pub fn lookup(&self, dir: Vec3) -> Vec3 {
+        let d = dir.normalize_or(Vec3::Z);
+        let theta = d.z.clamp(-1.0, 1.0).acos();
+        let phi = d.y.atan2(d.x) + self.rotation;
+        let fx = (phi + PI) / TAU * self.width as f32 - 0.5;
+        let fy = (theta / PI * self.height as f32 - 0.5).clamp(0.0, (self.height - 1) as f32);
+        let (x0, y0) = (fx.floor(), fy.floor());
+        let (tx, ty) = (fx - x0, fy - y0);
+        let w = self.width as i64;
+        let xa = (x0 as i64).rem_euclid(w) as usize;
+        let xb = (xa + 1) % self.width;
+        let ya = y0 as usize;
+        let yb = (ya + 1).min(self.height - 1);
+        let t = |x: usize, y: usize| self.texels[y * self.width + x];
+        let top = t(xa, ya).lerp(t(xb, ya), tx);
+        let bottom = t(xa, yb).lerp(t(xb, yb), tx);
+        top.lerp(bottom, ty)
+    }
+
+    /// Mean radiance weighted by solid angle (the irradiance of a constant map with this value).
+    pub fn mean(&self) -> Vec3 {
+        let mut sum = glam::DVec3::ZERO;
+        let mut total = 0.0f64;
+        for y in 0..self.height {
+            let w = f64::from(self.texel_solid_angle(y));
+            for x in 0..self.width {
+                sum += self.texels[y * self.width + x].as_dvec3() * w;
+            }
+            total += w * self.width as f64;
+        }
+        (sum / total).as_vec3()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn texel_directions_round_trip_through_lookup() {
+        let mut map = LatLong::from_fn(16, 8, |d| d);
+        map.rotation = 0.0;
+        for y in 0..8 {
+            for x in 0..16 {
+                let d = map.texel_direction(x, y);
+                assert!(map.lookup(d).distance(map.texels[y * 16 + x]) < 1e-5, "{x} {y}");
+            }
+        }
+        map.rotation = 0.7;
+        let rotated = LatLong { rotation: 0.7, ..LatLong::from_fn(16, 8, |d| d) };
+        let d = rotated.texel_direction(3, 2);
+        assert!(rotated.lookup(d).distance(rotated.texels[2 * 16 + 3]) < 1e-5);
+    }
+
+    #[test]
+    fn solid_angles_cover_the_sphere() {
+        let map = LatLong::constant(32, 16, Vec3::ONE);
+        let total: f32 = (0..16).map(|y| map.texel_solid_angle(y) * 32.0).sum();
+        assert!((total - 4.0 * PI).abs() < 1e-4);
+        assert!(map.mean().distance(Vec3::ONE) < 1e-6);
+    }
+
+    #[test]
+    fn centre_column_faces_plus_x() {
+        let map = LatLong::constant(64, 32, Vec3::ONE);
+        let d = map.texel_direction(32, 16);
+        assert!(d.x > 0.99, "{d}");
+    }
+}

@@ -1,0 +1,207 @@
+//! Prefiltering the environment with the seed's pair of cosine kernels, so that a shading sample
+//! needs a few bilinear lookups and no cosine weighting.
+//!
+//! - Diffuse map: `D(n) = (1/pi) * integral L(w) max(0, n.w) dw`, the irradiance over pi (a
+//!   constant environment of radiance 1 gives D = 1). Kajiya-Kay's diffuse term is the integral of
+//!   a Lambertian cylinder over its normals orthogonal to the tangent T,
+//!   `sin(T, L) = (1/2) * integral_{normals n _|_ T} max(0, n.L) dphi`, so the diffuse response to
+//!   the whole environment is a sum of `D` over those normals (see `shading`).
+//! - Specular map: `S(r) = ((p + 1) / 2pi) * integral L(w) max(0, r.w)^p dw`, the environment
+//!   seen through a normalised Phong lobe of exponent `p` around `r` (again 1 for a constant
+//!   environment of radiance 1). Kajiya-Kay's specular term peaks on the cone of mirror directions
+//!   around T; `shading` sums `S` over directions on that cone.
+//!
+//! Both are brute-force sums over the texels of a working copy of the environment (area-weighted
+//! box downsampling of the input to a resolution the kernel needs), normalised by the discrete sum
+//! of the kernel so that a constant environment is reproduced exactly. The result is a pure
+//! function of the inputs, computed once per environment and reused for every frame.
+
+use super::LatLong;
+use glam::{DVec3, Vec3};
+use rayon::prelude::*;
+
+/// Resolutions and the specular exponent of a prefilter.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Params {
+    /// Diffuse map size (width = 2 x height).
+    pub diffuse_height: usize,
+    /// Specular map size (width = 2 x height).
+    pub specular_height: usize,
+    /// Phong exponent p of the specular kernel, > 0.
+    pub exponent: f32,
+}
+
+impl Default for Params {
+    fn default() -> Self {
+        Params { diffuse_height: 32, specular_height: 64, exponent: 60.0 }
+    }
+}
+
+/// The two prefiltered maps.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prefiltered {
+    pub diffuse: LatLong,
+    pub specular: LatLong,
+    pub params: Params,
+}
+
+impl Prefiltered {
+    /// `D(n)`: irradiance over pi around unit normal `n`.
+    pub fn diffuse(&self, n: Vec3) -> Vec3 {
+        self.diffuse.lookup(n)
+    }
+
+    /// `S(r)`: Phong-filtered radiance around unit direction `r`.
+    pub fn specular(&self, r: Vec3) -> Vec3 {
+        self.specular.lookup(r)
+    }
+}
+
+/// Prefilters `env` (see the module doc).
+pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
+    let p = params.exponent.max(1e-3);
+    // Working resolution: at least four texels across the half-width of the kernel.
+    let half_width_deg = if p <= 1.0 { 60.0 } else { 0.5f32.powf(1.0 / p).acos().to_degrees() };
+    let spec_w = ((1440.0 / half_width_deg).ceil() as usize).next_power_of_two().clamp(128, 1024);
+    let diffuse_src = downsample(env, 128.min(env.width));
+    let specular_src = downsample(env, spec_w.min(env.width));
+    let diffuse = convolve(&diffuse_src, params.diffuse_height.max(2), |c| c.max(0.0));
+    // Terms below 1e-7 of the peak are dropped: cos^p < 1e-7 <=> cos < 1e-7^(1/p).
+    let cutoff = (1e-7f64).powf(1.0 / f64::from(p));
+    let specular = convolve(&specular_src, params.specular_height.max(2), |c| {
+        if c > cutoff { c.powf(f64::from(p)) } else { 0.0 }
+    });
+    let rotation = env.rotation;
+    Prefiltered {
+        diffuse: LatLong { rotation, ..diffuse },
+        specular: LatLong { rotation, ..specular },
+        params,
+    }
+}
+
+/// Area-weighted box downsampling to `width` x `width/2` (a copy if already that size or smaller).
+pub fn downsample(env: &LatLong, width: usize) -> LatLong {
+    let width = width.max(2) & !1;
+    if width >= env.width {
+        return env.clone();
+    }
+    let height = width / 2;
+    let mut sum = vec![DVec3::ZERO; width * height];
+    let mut weight = vec![0.0f64; width * height];
+    for y in 0..env.height {
+        let w = f64::from(env.texel_solid_angle(y));
+        let oy = y * height / env.height;
+        for x in 0..env.width {
+            let o = oy * width + x * width / env.width;
+            sum[o] += env.texels[y * env.width + x].as_dvec3() * w;
+            weight[o] += w;
+        }
+    }
+    let texels = sum.iter().zip(&weight).map(|(s, &w)| if w > 0.0 { (*s / w).as_vec3() } else { Vec3::ZERO }).collect();
+    LatLong { width, height, texels, rotation: env.rotation }
+}
+
+/// Output texel = sum over source texels of `kernel(cos) L dw`, over the sum of `kernel(cos) dw`.
+fn convolve(src: &LatLong, height: usize, kernel: impl Fn(f64) -> f64 + Sync) -> LatLong {
+    let width = 2 * height;
+    // Source directions, radiance x solid angle, solid angle, all in the map's own frame
+    // (rotation 0: the output shares the source's rotation, so it cancels).
+    let frame = LatLong { rotation: 0.0, ..src.clone() };
+    let mut dirs = Vec::with_capacity(src.width * src.height);
+    let mut power = Vec::with_capacity(src.width * src.height);
+    let mut omega = Vec::with_capacity(src.width * src.height);
+    for y in 0..src.height {
+        let w = f64::from(src.texel_solid_angle(y));
+        for x in 0..src.width {
+            dirs.push(frame.texel_direction(x, y).as_dvec3());
+            power.push(src.texels[y * src.width + x].as_dvec3() * w);
+            omega.push(w);
+        }
+    }
+    let out_frame = LatLong::constant(width, height, Vec3::ZERO);
+    let texels: Vec<Vec3> = (0..width * height)
+        .into_par_iter()
+        .map(|i| {
+            let n = out_frame.texel_direction(i % width, i / width).as_dvec3();
+            let mut acc = DVec3::ZERO;
+            let mut norm = 0.0;
+            for ((d, l), w) in dirs.iter().zip(&power).zip(&omega) {
+                let k = kernel(n.dot(*d));
+                if k > 0.0 {
+                    acc += *l * k;
+                    norm += w * k;
+                }
+            }
+            if norm > 0.0 { (acc / norm).as_vec3() } else { Vec3::ZERO }
+        })
+        .collect();
+    LatLong { width, height, texels, rotation: 0.0 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constant_environment_is_reproduced_exactly() {
+        let env = LatLong::constant(64, 32, Vec3::new(0.5, 1.0, 2.0));
+        let pre = prefilter(&env, Params { diffuse_height: 8, specular_height: 16, exponent: 20.0 });
+        for t in pre.diffuse.texels.iter().chain(&pre.specular.texels) {
+            assert!(t.distance(Vec3::new(0.5, 1.0, 2.0)) < 1e-5, "{t}");
+        }
+    }
+
+    #[test]
+    fn diffuse_of_a_linear_sky_matches_the_closed_form() {
+        // For L(w) = 1 + w.z the irradiance over pi is 1 + (2/3) n.z (the cosine lobe's first
+        // moment), a closed form independent of the code under test.
+        let env = LatLong::from_fn(256, 128, |d| Vec3::splat(1.0 + d.z));
+        let pre = prefilter(&env, Params { diffuse_height: 16, specular_height: 16, exponent: 10.0 });
+        for y in 0..16 {
+            for x in 0..32 {
+                let n = pre.diffuse.texel_direction(x, y);
+                let expect = 1.0 + 2.0 / 3.0 * f64::from(n.z);
+                let got = f64::from(pre.diffuse.texels[y * 32 + x].x);
+                assert!((got - expect).abs() < 2e-3, "({x},{y}): {got} vs {expect}");
+            }
+        }
+    }
+
+    #[test]
+    fn specular_of_a_linear_sky_matches_the_closed_form() {
+        // Normalised Phong lobe of exponent p: E[w.r] = (p + 1) / (p + 2), so for L = 1 + w.z
+        // the filtered value is 1 + r.z (p + 1)/(p + 2) (where the lobe stays above the horizon
+        // of the clamp, i.e. everywhere, since max(0, .) is inside the kernel).
+        let p = 30.0;
+        let env = LatLong::from_fn(256, 128, |d| Vec3::splat(1.0 + d.z));
+        let pre = prefilter(&env, Params { diffuse_height: 8, specular_height: 16, exponent: p as f32 });
+        for y in 0..16 {
+            for x in (0..32).step_by(5) {
+                let r = pre.specular.texel_direction(x, y);
+                let expect = 1.0 + f64::from(r.z) * (p + 1.0) / (p + 2.0);
+                let got = f64::from(pre.specular.texels[y * 32 + x].x);
+                assert!((got - expect).abs() < 3e-3, "({x},{y}): {got} vs {expect}");
+            }
+        }
+    }
+
+    #[test]
+    fn downsampling_keeps_total_power() {
+        let env = LatLong::from_fn(256, 128, |d| Vec3::splat((3.0 * d.x).exp()));
+        let small = downsample(&env, 64);
+        assert_eq!((small.width, small.height), (64, 32));
+        assert!((small.mean().x - env.mean().x).abs() < 1e-4 * env.mean().x);
+    }
+
+    #[test]
+    fn rotation_is_carried_over() {
+        let mut env = LatLong::from_fn(64, 32, |d| Vec3::splat(1.0 + d.x));
+        env.rotation = 1.0;
+        let pre = prefilter(&env, Params { diffuse_height: 16, specular_height: 16, exponent: 10.0 });
+        // The brightest diffuse direction follows the rotated map.
+        let n = Vec3::new(1.0f32.cos(), -1.0f32.sin(), 0.0);
+        let m = Vec3::new(-(1.0f32.cos()), 1.0f32.sin(), 0.0);
+        assert!(pre.diffuse(n).x > pre.diffuse(m).x);
+        assert!((pre.diffuse(n).x - env.lookup(n).x).abs() < 0.5);
+    }
+}

@@ -1,0 +1,15 @@
+//! hairbake: quick image-based lighting of hair, after Neulander, "Quick Image-Based Lighting of
+//! Hair" (Rhythm & Hues). See `ARCHITECTURE.md` for the map of the modules.
+
+pub use glam;
+
+pub mod accel;
+pub mod bake;
+pub mod environment;
+pub mod occlusion;
+pub mod pipeline;
+pub mod render;
+pub mod scene;
+pub mod shading;
+pub mod skin;
+pub mod strands;

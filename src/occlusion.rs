@@ -1,0 +1,227 @@
+//! The virtual-sphere occlusion model (Neulander and van de Panne 1998, extended with an opaque
+//! inner sphere in Neulander's "Quick Image-Based Lighting of Hair").
+//!
+//! A shading point sits at height `h_o` along the occlusion normal `n_o` inside a unit sphere of
+//! homogeneous semitransparent material of density `rho` (per unit sphere radius). Its visibility
+//! along a unit direction `l` is `exp(-rho * t)`, with `t` the distance from the point
+//! `h_o * n_o` to the sphere along `l`. An optional opaque inner sphere of radius
+//! `inner_radius` (the skin) blocks rays that start inside it or head inward and pass closer than
+//! `inner_radius` to the centre.
+//!
+//! Everything here is a pure function of its arguments, total over f32: inputs are clamped to
+//! their domain (`h_o` to [0,1], `rho` to [0, f32::MAX], `inner_radius` to [0,1]; NaN is treated
+//! as 0) and vectors are normalised (a zero or non-finite vector counts as the zero vector), so the
+//! results are always finite and in [0,1].
+
+use glam::Vec3;
+
+/// The geometry of one query, after clamping: height, `b = h mu` and the distance `s = h sin` of
+/// the ray's line from the centre.
+#[derive(Clone, Copy, Debug)]
+struct Query {
+    h: f32,
+    b: f32,
+    s: f32,
+}
+
+#[inline]
+fn query(n_o: Vec3, h_o: f32, l: Vec3) -> Query {
+    let n = n_o.normalize_or_zero();
+    let l = l.normalize_or_zero();
+    // A zero occlusion normal leaves the point without a direction: it is taken at the centre.
+    // `max`/`min` (not `clamp`) so that NaN becomes 0.
+    let h = if n == Vec3::ZERO { 0.0 } else { h_o.max(0.0).min(1.0) };
+    let mu = n.dot(l).max(-1.0).min(1.0);
+    // |n x l| rather than sqrt(1 - mu^2): the latter has no correct digits when mu is near +-1,
+    // which is exactly where the inner-sphere silhouette test needs them.
+    let sin = n.cross(l).length().min(1.0);
+    Query { h, b: h * mu, s: h * sin }
+}
+
+#[inline]
+fn distance_to_unit_sphere(q: Query) -> f32 {
+    // t solves t^2 + 2 b t - (1 - h^2) = 0, t = -b + sqrt(b^2 + 1 - h^2).
+    // 1 - h^2 is formed as (1 - h)(1 + h), exact to an ulp even for h a hair below 1, and the
+    // square root's argument is a sum of two non-negative terms, so it never cancels.
+    let one_minus_h2 = (1.0 - q.h) * (1.0 + q.h);
+    let root = (q.b * q.b + one_minus_h2).sqrt();
+    if q.b <= 0.0 {
+        root - q.b
+    } else {
+        // -b + root cancels when b ~ root (h mu near 1); multiply through by (b + root) instead.
+        one_minus_h2 / (q.b + root)
+    }
+}
+
+/// Distance from the point `h_o * n_o` to the unit sphere along the direction `l`:
+/// `t = -h mu + sqrt(1 - h^2 (1 - mu^2))`, `mu = n_o . l`, computed without cancellation.
+///
+/// Units: radii of the virtual sphere. Domain: `h_o` in [0,1] (clamped), `n_o` and `l` any
+/// non-zero vectors (normalised here). Range: [0, 2].
+pub fn path_length(n_o: Vec3, h_o: f32, l: Vec3) -> f32 {
+    distance_to_unit_sphere(query(n_o, h_o, l))
+}
+
+#[inline]
+fn clamp_rho(rho: f32) -> f32 {
+    rho.max(0.0).min(f32::MAX)
+}
+
+#[inline]
+fn clamp_radius(r: f32) -> f32 {
+    r.max(0.0).min(1.0)
+}
+
+#[inline]
+fn blocked_by_inner_sphere(q: Query, r: f32) -> bool {
+    // Blocked when the ray starts inside the skin, or heads inward (b < 0) with its line passing
+    // closer than r to the centre. The seed's `h^2 (1 - mu^2) < r^2` alone is the line test: a ray
+    // pointing away from the skin never meets it.
+    r > 0.0 && (q.h < r || (q.b < 0.0 && q.s < r))
+}
+
+/// Fractional visibility along `l` of a point at height `h_o` on the occlusion normal `n_o`:
+/// `exp(-rho * path_length(n_o, h_o, l))`, or 0 when the ray meets the opaque inner sphere of
+/// radius `inner_radius` (0 means no inner sphere).
+///
+/// Units: `rho` is optical density per virtual-sphere radius; `inner_radius` is the ratio of the
+/// inner to the outer sphere. Domain: everything is clamped (see the module doc). Range: [0,1].
+pub fn visibility(n_o: Vec3, h_o: f32, l: Vec3, rho: f32, inner_radius: f32) -> f32 {
+    let q = query(n_o, h_o, l);
+    if blocked_by_inner_sphere(q, clamp_radius(inner_radius)) {
+        return 0.0;
+    }
+    // rho * t is at most f32::MAX * 2 = inf, never inf * 0 = NaN: t = 0 gives exactly 1.
+    (-clamp_rho(rho) * distance_to_unit_sphere(q)).exp()
+}
+
+/// The model's visibility averaged over the whole sphere of directions: the unoccluded fraction
+/// `(1/4pi) * integral over the sphere of visibility`, which by symmetry is
+/// `(1/2) * integral_{mu_min}^{1} exp(-rho t(mu)) dmu`, with `mu_min = -sqrt(1 - r^2/h^2)` the
+/// edge of the inner sphere's shadow (or -1 without one). 0 when `h_o < inner_radius`.
+///
+/// Computed in f64 by adaptive Simpson quadrature to an absolute error below 1e-9, with panel
+/// breaks where the integrand bends (mu = 0 and the width `sqrt(1 - h^2)` of the knee near the
+/// surface). Non-decreasing in `h_o` (a higher point has less material above it and, with a skin,
+/// a narrower shadow cone) and non-increasing in `rho`; the tests check both.
+pub fn mean_visibility(h_o: f32, rho: f32, inner_radius: f32) -> f32 {
+    let h = f64::from(h_o.max(0.0).min(1.0));
+    let rho = f64::from(clamp_rho(rho));
+    let r = f64::from(clamp_radius(inner_radius));
+    if r > 0.0 && h < r {
+        return 0.0;
+    }
+    let mu_min = if r > 0.0 {
+        let ratio = r / h;
+        -((1.0 - ratio) * (1.0 + ratio)).max(0.0).sqrt()
+    } else {
+        -1.0
+    };
+    let one_minus_h2 = (1.0 - h) * (1.0 + h);
+    let integrand = |mu: f64| -> f64 {
+        let b = h * mu;
+        let root = (b * b + one_minus_h2).sqrt();
+        let t = if b <= 0.0 { root - b } else { one_minus_h2 / (b + root) };
+        (-rho * t).exp()
+    };
+    let knee = one_minus_h2.sqrt();
+    let mut breaks = vec![mu_min, 1.0, 0.0];
+    for k in [1.0, 4.0, 16.0, 64.0] {
+        breaks.push(k * knee);
+        breaks.push(-k * knee);
+    }
+    breaks.retain(|&x| x >= mu_min && x <= 1.0);
+    breaks.sort_by(f64::total_cmp);
+    breaks.dedup();
+    let mut total = 0.0;
+    for pair in breaks.windows(2) {
+        total += adaptive_simpson(&integrand, pair[0], pair[1], 1e-10, 40);
+    }
+    (0.5 * total).clamp(0.0, 1.0) as f32
+}
+
+/// Adaptive Simpson quadrature of `f` over [a, b] to absolute tolerance `tol`.
+fn adaptive_simpson(f: &impl Fn(f64) -> f64, a: f64, b: f64, tol: f64, depth: u32) -> f64 {
+    if b <= a {
+        return 0.0;
+    }
+    // Start from eight panels so that a narrow feature cannot hide between the first samples.
+    let n = 8;
+    let width = (b - a) / n as f64;
+    (0..n)
+        .map(|i| {
+            let (x0, x1) = (a + width * i as f64, a + width * (i + 1) as f64);
+            let (f0, fm, f1) = (f(x0), f(0.5 * (x0 + x1)), f(x1));
+            let whole = (x1 - x0) / 6.0 * (f0 + 4.0 * fm + f1);
+            simpson_step(f, x0, x1, f0, fm, f1, whole, tol / n as f64, depth)
+        })
+        .sum()
+}
+
+#[allow(clippy::too_many_arguments)]
+fn simpson_step(
+    f: &impl Fn(f64) -> f64,
+    a: f64,
+    b: f64,
+    fa: f64,
+    fm: f64,
+    fb: f64,
+    whole: f64,
+    tol: f64,
+    depth: u32,
+) -> f64 {
+    let m = 0.5 * (a + b);
+    let (lm, rm) = (0.5 * (a + m), 0.5 * (m + b));
+    let (flm, frm) = (f(lm), f(rm));
+    let left = (m - a) / 6.0 * (fa + 4.0 * flm + fm);
+    let right = (b - m) / 6.0 * (fm + 4.0 * frm + fb);
+    let delta = left + right - whole;
+    if depth == 0 || delta.abs() <= 15.0 * tol {
+        return left + right + delta / 15.0;
+    }
+    simpson_step(f, a, m, fa, flm, fm, left, 0.5 * tol, depth - 1)
+        + simpson_step(f, m, b, fm, frm, fb, right, 0.5 * tol, depth - 1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn point_at_centre_is_one_radius_from_the_surface_in_every_direction() {
+        for l in [Vec3::X, Vec3::NEG_Y, Vec3::new(1.0, 2.0, 3.0)] {
+            assert_eq!(path_length(Vec3::Z, 0.0, l), 1.0);
+        }
+    }
+
+    #[test]
+    fn point_on_the_surface_looking_out_sees_no_material() {
+        assert_eq!(path_length(Vec3::Z, 1.0, Vec3::Z), 0.0);
+        assert_eq!(visibility(Vec3::Z, 1.0, Vec3::Z, f32::INFINITY, 0.0), 1.0);
+        assert_eq!(path_length(Vec3::Z, 1.0, Vec3::NEG_Z), 2.0);
+    }
+
+    #[test]
+    fn outward_ray_from_the_skin_is_not_blocked() {
+        // The regression the issue names: the line test alone would block this ray.
+        let v = visibility(Vec3::Z, 0.5, Vec3::new(0.1, 0.0, 1.0), 1.0, 0.4);
+        assert!(v > 0.0);
+        let v = visibility(Vec3::Z, 0.5, Vec3::new(0.1, 0.0, -1.0), 1.0, 0.4);
+        assert_eq!(v, 0.0);
+    }
+
+    #[test]
+    fn mean_visibility_closed_forms() {
+        // h = 0: every direction travels one radius.
+        let rho = 2.5f32;
+        assert!((mean_visibility(0.0, rho, 0.0) - (-rho).exp()).abs() < 1e-6);
+        // h = 1, no skin: half the sphere is free, the other half sees t = -2 mu.
+        let rho = 3.0f64;
+        let expect = 0.5 + (1.0 - (-2.0 * rho).exp()) / (4.0 * rho);
+        assert!((f64::from(mean_visibility(1.0, rho as f32, 0.0)) - expect).abs() < 1e-6);
+        // rho = 0 with a skin: the unshadowed fraction of the sphere, (1 + sqrt(1 - r^2/h^2)) / 2.
+        let (h, r) = (0.8f64, 0.5f64);
+        let expect = 0.5 * (1.0 + (1.0 - r * r / (h * h)).sqrt());
+        assert!((f64::from(mean_visibility(h as f32, 0.0, r as f32)) - expect).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,190 @@
+//! Drawing a frame: tessellate the strands, shade every tessellated point with Kajiya-Kay
+//! against the prefiltered environment, shade the skin, and rasterise both (`raster`).
+//!
+//! Each span between two CPs is split into `tessellation` pieces along the Catmull-Rom curve;
+//! N_O and h_O are interpolated linearly between the span's CPs (N_O renormalised). Shading is per
+//! tessellated point (Gouraud along the strand), the skin per vertex. A frame is a deterministic
+//! function of its inputs.
+
+pub mod camera;
+pub mod output;
+pub mod raster;
+
+use crate::bake::Attributes;
+use crate::environment::LatLong;
+use crate::environment::prefilter::Prefiltered;
+use crate::scene::Scene;
+use crate::shading::{self, HairPoint};
+use crate::strands;
+use glam::{Vec2, Vec3};
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+/// A rendered frame: linear RGBA, row-major from the top; A is hair and skin coverage.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    pub width: usize,
+    pub height: usize,
+    pub pixels: Vec<[f32; 4]>,
+}
+
+/// The stages that report progress.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage {
+    Shade,
+    Raster,
+}
+
+/// Where the time of a frame went, and how much was drawn.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RenderStats {
+    pub shade: Duration,
+    pub raster: Duration,
+    pub hair_vertices: u64,
+    pub hair_segments: u64,
+    pub hair_fragments: u64,
+    pub skin_pixels: u64,
+}
+
+/// What the background of the frame shows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Background {
+    Environment,
+    Black,
+}
+
+/// Renders `scene` with the per-CP `attributes` (one per CP of `scene.hair`) and the prefiltered
+/// environment. `progress(stage, done, total)` is called from worker threads.
+pub fn render(
+    scene: &Scene,
+    attributes: &Attributes,
+    env: &Prefiltered,
+    progress: &(dyn Fn(Stage, u64, u64) + Sync),
+) -> (Frame, RenderStats) {
+    assert_eq!(attributes.len(), scene.hair.n_points(), "one attribute per CP");
+    let proj = scene.camera.projection(scene.width, scene.height);
+    let mut stats = RenderStats::default();
+
+    let start = Instant::now();
+    let n_strands = scene.hair.n_strands();
+    let done = AtomicU64::new(0);
+    let per_strand: Vec<Vec<Option<raster::HairVertex>>> = (0..n_strands)
+        .into_par_iter()
+        .map(|s| {
+            let v = strand_vertices(scene, attributes, env, &proj, s);
+            let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+            if d % 1024 == 0 || d == n_strands as u64 {
+                progress(Stage::Shade, d, n_strands as u64);
+            }
+            v
+        })
+        .collect();
+    let mut hair = Vec::new();
+    let mut segments = Vec::new();
+    for strand in per_strand {
+        let mut prev: Option<u32> = None;
+        for v in strand {
+            match v {
+                Some(v) => {
+                    let i = hair.len() as u32;
+                    hair.push(v);
+                    if let Some(p) = prev {
+                        segments.push([p, i]);
+                    }
+                    prev = Some(i);
+                }
+                None => prev = None,
+            }
+        }
+    }
+    let skin: Vec<Option<raster::SkinVertex>> = scene
+        .skin
+        .positions
+        .par_iter()
+        .zip(&scene.skin.normals)
+        .map(|(&p, &n)| {
+            let (x, y, depth) = proj.project(p)?;
+            let colour = shading::shade_skin(env, scene.skin_colour, &scene.occlusion, n);
+            Some(raster::SkinVertex { xy: Vec2::new(x, y), depth, colour })
+        })
+        .collect();
+    let triangles: Vec<[u32; 3]> =
+        scene.skin.triangles.iter().copied().filter(|t| t.iter().all(|&i| skin[i as usize].is_some())).collect();
+    let skin: Vec<raster::SkinVertex> =
+        skin.into_iter().map(|v| v.unwrap_or(raster::SkinVertex { xy: Vec2::ZERO, depth: 0.0, colour: Vec3::ZERO })).collect();
+    stats.shade = start.elapsed();
+    stats.hair_vertices = hair.len() as u64;
+    stats.hair_segments = segments.len() as u64;
+
+    let start = Instant::now();
+    let input = raster::Input {
+        width: scene.width,
+        height: scene.height,
+        hair: &hair,
+        segments: &segments,
+        skin: &skin,
+        triangles: &triangles,
+    };
+    let environment: &LatLong = &scene.environment;
+    let background = |x: usize, y: usize| match scene.background {
+        Background::Environment => environment.lookup(proj.ray(x as f32 + 0.5, y as f32 + 0.5)),
+        Background::Black => Vec3::ZERO,
+    };
+    let (pixels, raster_stats) = raster::draw(&input, &background, &|d, t| progress(Stage::Raster, d, t));
+    stats.raster = start.elapsed();
+    stats.hair_fragments = raster_stats.hair_fragments;
+    stats.skin_pixels = raster_stats.skin_pixels;
+    (Frame { width: scene.width, height: scene.height, pixels }, stats)
+}
+
+/// Tessellated, projected and shaded vertices of strand `s`; `None` where a vertex is behind the
+/// near plane (which breaks the strand there).
+fn strand_vertices(
+    scene: &Scene,
+    attributes: &Attributes,
+    env: &Prefiltered,
+    proj: &camera::Projection,
+    s: usize,
+) -> Vec<Option<raster::HairVertex>> {
+    let range = scene.hair.range(s);
+    let cps = &scene.hair.points[range.clone()];
+    if cps.len() < 2 {
+        return Vec::new();
+    }
+    let widths = &scene.hair.widths[range.clone()];
+    let n_o = &attributes.n_o[range.clone()];
+    let h_o = &attributes.h_o[range];
+    let fallback = strands::fallback_directions(cps);
+    let steps = scene.tessellation.max(1);
+    let mut out = Vec::with_capacity((cps.len() - 1) * steps as usize + 1);
+    for i in 0..cps.len() - 1 {
+        let span = strands::span(cps, i);
+        let last = i + 2 == cps.len();
+        let n_steps = if last { steps + 1 } else { steps };
+        for j in 0..n_steps {
+            let t = j as f32 / steps as f32;
+            let p = strands::catmull_rom(&span, t);
+            let Some((x, y, depth)) = proj.project(p) else {
+                out.push(None);
+                continue;
+            };
+            let point = HairPoint {
+                tangent: strands::tangent(&span, t, fallback[i]),
+                view: (proj.eye - p).normalize_or(Vec3::Z),
+                n_o: strands::lerp_normal(n_o[i], n_o[i + 1], t),
+                h_o: h_o[i] + (h_o[i + 1] - h_o[i]) * t,
+            };
+            let colour = shading::shade_hair(env, &scene.material, &scene.occlusion, &point).total();
+            let width = widths[i] + (widths[i + 1] - widths[i]) * t;
+            out.push(Some(raster::HairVertex {
+                xy: Vec2::new(x, y),
+                depth,
+                width: width * proj.focal / depth,
+                colour,
+                opacity: scene.hair_opacity,
+            }));
+        }
+    }
+    out
+}

@@ -1,0 +1,116 @@
+//! Writing frames: linear OpenEXR (RGBA, f32) and an sRGB PNG preview (8-bit RGB, exposure
+//! applied, values clipped to [0,1]). Both are written to a temporary file and renamed, so an
+//! interrupted write never leaves a half image under the final name.
+
+use super::Frame;
+use std::path::{Path, PathBuf};
+
+/// Why a frame could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum OutputError {
+    #[error("cannot write {path}: {message}")]
+    Write { path: String, message: String },
+}
+
+fn temp_path(path: &Path) -> PathBuf {
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    path.with_file_name(format!(".{name}.tmp{}", std::process::id()))
+}
+
+fn finish(tmp: &Path, path: &Path, result: Result<(), String>) -> Result<(), OutputError> {
+    let fail = |message: String| {
+        let _ = std::fs::remove_file(tmp);
+        OutputError::Write { path: path.display().to_string(), message }
+    };
+    result.map_err(fail)?;
+    std::fs::rename(tmp, path).map_err(|e| fail(e.to_string()))
+}
+
+/// Writes the frame as a linear RGBA OpenEXR file.
+pub fn write_exr(frame: &Frame, path: &Path) -> Result<(), OutputError> {
+    let tmp = temp_path(path);
+    let result = exr::prelude::write_rgba_file(&tmp, frame.width, frame.height, |x, y| {
+        let p = frame.pixels[y * frame.width + x];
+        (p[0], p[1], p[2], p[3])
+    })
+    .map_err(|e| e.to_string());
+    finish(&tmp, path, result)
+}
+
+/// The sRGB transfer function (IEC 61966-2-1) of a linear value in [0,1].
+pub fn srgb_encode(linear: f32) -> f32 {
+    let v = linear.clamp(0.0, 1.0);
+    if v <= 0.003_130_8 { 12.92 * v } else { 1.055 * v.powf(1.0 / 2.4) - 0.055 }
+}
+
+/// The 8-bit sRGB preview of a frame, exposure in stops.
+pub fn to_srgb8(frame: &Frame, exposure: f32) -> Vec<u8> {
+    let scale = exposure.exp2();
+    frame
+        .pixels
+        .iter()
+        .flat_map(|p| [p[0], p[1], p[2]])
+        .map(|v| (srgb_encode(v * scale) * 255.0 + 0.5) as u8)
+        .collect()
+}
+
+/// Writes the sRGB PNG preview.
+pub fn write_png(frame: &Frame, path: &Path, exposure: f32) -> Result<(), OutputError> {
+    let tmp = temp_path(path);
+    let bytes = to_srgb8(frame, exposure);
+    let result = image::save_buffer_with_format(
+        &tmp,
+        &bytes,
+        frame.width as u32,
+        frame.height as u32,
+        image::ExtendedColorType::Rgb8,
+        image::ImageFormat::Png,
+    )
+    .map_err(|e| e.to_string());
+    finish(&tmp, path, result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exr_and_png_round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let frame = Frame {
+            width: 4,
+            height: 2,
+            pixels: (0..8).map(|i| [i as f32 * 0.1, 0.5, 2.0, 1.0 - i as f32 * 0.1]).collect(),
+        };
+        let exr_path = dir.path().join("f.exr");
+        write_exr(&frame, &exr_path).unwrap();
+        let back = exr::prelude::read_first_rgba_layer_from_file(
+            &exr_path,
+            |r, _| vec![[0f32; 4]; r.width() * r.height()],
+            |px: &mut Vec<[f32; 4]>, pos, (r, g, b, a): (f32, f32, f32, f32)| px[pos.y() * 4 + pos.x()] = [r, g, b, a],
+        )
+        .unwrap();
+        assert_eq!(back.layer_data.channel_data.pixels, frame.pixels);
+        let png_path = dir.path().join("f.png");
+        write_png(&frame, &png_path, 0.0).unwrap();
+        let img = image::open(&png_path).unwrap().into_rgb8();
+        assert_eq!(img.dimensions(), (4, 2));
+        assert_eq!(img.get_pixel(0, 0).0, [0, 188, 255]);
+        // No temporary files are left behind.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2);
+    }
+
+    #[test]
+    fn unwritable_path_is_an_error_naming_it() {
+        let frame = Frame { width: 1, height: 1, pixels: vec![[0.0; 4]] };
+        let e = write_png(&frame, Path::new("/nonexistent-dir/x.png"), 0.0).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent-dir/x.png"), "{e}");
+    }
+
+    #[test]
+    fn srgb_known_values() {
+        assert_eq!(srgb_encode(0.0), 0.0);
+        assert!((srgb_encode(1.0) - 1.0).abs() < 1e-6);
+        assert!((srgb_encode(0.5) - 0.735_357).abs() < 1e-5);
+    }
+}

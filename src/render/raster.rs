@@ -1,0 +1,366 @@
+//! Tile-based rasterisation of hair segments and skin triangles into per-pixel fragment lists,
+//! composited front to back (an A-buffer, Carpenter 1984, over screen tiles).
+//!
+//! - A hair segment covers the pixels whose centre projects inside it (parameter in [0,1), so
+//!   consecutive segments of a strand do not overlap at joints); its coverage is the overlap of
+//!   the strand's width with the pixel across the segment (a 1-pixel box filter), times opacity.
+//! - Skin triangles are drawn into a z-buffer with 4 sub-samples per pixel (rotated grid); the
+//!   nearest skin of a pixel becomes one fragment whose alpha is its sub-sample coverage.
+//! - Each pixel sorts its fragments by depth and composites them front to back over the
+//!   background, `C += T a c, T *= 1 - a`, stopping when T < 1e-4.
+//!
+//! Every step is deterministic: bins are filled in segment order, and the sort keys (pixel,
+//! depth, fragment order) are total.
+
+use glam::{Vec2, Vec3};
+use rayon::prelude::*;
+
+/// Tile side in pixels.
+pub const TILE: usize = 32;
+
+/// A projected hair vertex.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HairVertex {
+    /// Pixel coordinates.
+    pub xy: Vec2,
+    pub depth: f32,
+    /// Strand width in pixels.
+    pub width: f32,
+    /// Radiance.
+    pub colour: Vec3,
+    /// Opacity of the strand, [0,1].
+    pub opacity: f32,
+}
+
+/// A projected skin vertex.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SkinVertex {
+    pub xy: Vec2,
+    pub depth: f32,
+    pub colour: Vec3,
+}
+
+/// What to draw.
+pub struct Input<'a> {
+    pub width: usize,
+    pub height: usize,
+    pub hair: &'a [HairVertex],
+    /// Pairs of indices into `hair`.
+    pub segments: &'a [[u32; 2]],
+    pub skin: &'a [SkinVertex],
+    /// Triples of indices into `skin`, all vertices in front of the camera.
+    pub triangles: &'a [[u32; 3]],
+}
+
+/// Counts of the work done.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Stats {
+    pub hair_fragments: u64,
+    pub skin_pixels: u64,
+}
+
+const SUBSAMPLES: [(f32, f32); 4] = [(0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875)];
+
+struct Fragment {
+    /// Pixel index within the tile (high 32 bits) and depth bits (low 32; positive floats order
+    /// like their bits).
+    key: u64,
+    colour: Vec3,
+    alpha: f32,
+}
+
+/// Rasterises and composites `input`; `background(x, y)` is the radiance behind pixel (x, y).
+/// Returns RGBA per pixel, row-major: RGB the composite, A the coverage of hair and skin.
+pub fn draw(
+    input: &Input,
+    background: &(dyn Fn(usize, usize) -> Vec3 + Sync),
+    progress: &(dyn Fn(u64, u64) + Sync),
+) -> (Vec<[f32; 4]>, Stats) {
+    let tiles_x = input.width.div_ceil(TILE);
+    let tiles_y = input.height.div_ceil(TILE);
+    let n_tiles = tiles_x * tiles_y;
+    let tile_range = |lo: Vec2, hi: Vec2| -> Option<(usize, usize, usize, usize)> {
+        if hi.x < 0.0 || hi.y < 0.0 || lo.x >= input.width as f32 || lo.y >= input.height as f32 {
+            return None;
+        }
+        let x0 = (lo.x.max(0.0) as usize / TILE).min(tiles_x - 1);
+        let y0 = (lo.y.max(0.0) as usize / TILE).min(tiles_y - 1);
+        let x1 = (hi.x.min(input.width as f32 - 1.0) as usize / TILE).min(tiles_x - 1);
+        let y1 = (hi.y.min(input.height as f32 - 1.0) as usize / TILE).min(tiles_y - 1);
+        Some((x0, y0, x1, y1))
+    };
+    let segment_bounds = |s: &[u32; 2]| {
+        let (a, b) = (&input.hair[s[0] as usize], &input.hair[s[1] as usize]);
+        let pad = 0.5 * a.width.max(b.width) + 1.0;
+        tile_range(a.xy.min(b.xy) - pad, a.xy.max(b.xy) + pad)
+    };
+    let triangle_bounds = |t: &[u32; 3]| {
+        let [a, b, c] = t.map(|i| input.skin[i as usize].xy);
+        tile_range(a.min(b).min(c) - 1.0, a.max(b).max(c) + 1.0)
+    };
+    let segment_bins = bin(n_tiles, tiles_x, input.segments, segment_bounds);
+    let triangle_bins = bin(n_tiles, tiles_x, input.triangles, triangle_bounds);
+
+    let done = std::sync::atomic::AtomicU64::new(0);
+    let tiles: Vec<(Vec<[f32; 4]>, Stats)> = (0..n_tiles)
+        .into_par_iter()
+        .map(|tile| {
+            let out = draw_tile(input, tile % tiles_x, tile / tiles_x, &segment_bins[tile], &triangle_bins[tile], background);
+            let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            progress(d, n_tiles as u64);
+            out
+        })
+        .collect();
+
+    let mut image = vec![[0.0; 4]; input.width * input.height];
+    let mut stats = Stats::default();
+    for (tile, (pixels, s)) in tiles.into_iter().enumerate() {
+        stats.hair_fragments += s.hair_fragments;
+        stats.skin_pixels += s.skin_pixels;
+        let (tx, ty) = (tile % tiles_x * TILE, tile / tiles_x * TILE);
+        for ly in 0..TILE.min(input.height - ty) {
+            for lx in 0..TILE.min(input.width - tx) {
+                image[(ty + ly) * input.width + tx + lx] = pixels[ly * TILE + lx];
+            }
+        }
+    }
+    (image, stats)
+}
+
+/// Lists, per tile, the items whose bounds touch it, in item order (a counting sort).
+fn bin<T: Sync>(
+    n_tiles: usize,
+    tiles_x: usize,
+    items: &[T],
+    bounds: impl Fn(&T) -> Option<(usize, usize, usize, usize)> + Sync,
+) -> Vec<Vec<u32>> {
+    let ranges: Vec<Option<(usize, usize, usize, usize)>> = items.par_iter().map(&bounds).collect();
+    let mut counts = vec![0usize; n_tiles];
+    for (x0, y0, x1, y1) in ranges.iter().flatten() {
+        for ty in *y0..=*y1 {
+            for tx in *x0..=*x1 {
+                counts[ty * tiles_x + tx] += 1;
+            }
+        }
+    }
+    let mut bins: Vec<Vec<u32>> = counts.iter().map(|&c| Vec::with_capacity(c)).collect();
+    for (i, r) in ranges.iter().enumerate() {
+        if let Some((x0, y0, x1, y1)) = *r {
+            for ty in y0..=y1 {
+                for tx in x0..=x1 {
+                    bins[ty * tiles_x + tx].push(i as u32);
+                }
+            }
+        }
+    }
+    bins
+}
+
+#[inline]
+fn cross2(a: Vec2, b: Vec2) -> f32 {
+    a.x * b.y - a.y * b.x
+}
+
+fn draw_tile(
+    input: &Input,
+    tx: usize,
+    ty: usize,
+    segments: &[u32],
+    triangles: &[u32],
+    background: &(dyn Fn(usize, usize) -> Vec3 + Sync),
+) -> (Vec<[f32; 4]>, Stats) {
+    let (x0, y0) = (tx * TILE, ty * TILE);
+    let (w, h) = (TILE.min(input.width - x0), TILE.min(input.height - y0));
+    let mut stats = Stats::default();
+
+    // Skin: a 4-sample z-buffer.
+    let mut depth = vec![f32::INFINITY; TILE * TILE * 4];
+    let mut colour = vec![Vec3::ZERO; TILE * TILE * 4];
+    for &t in triangles {
+        let [a, b, c] = input.triangles[t as usize].map(|i| input.skin[i as usize]);
+        let area = cross2(b.xy - a.xy, c.xy - a.xy);
+        if !(area.abs() > 1e-12) {
+            continue;
+        }
+        let lo = a.xy.min(b.xy).min(c.xy);
+        let hi = a.xy.max(b.xy).max(c.xy);
+        let px0 = (lo.x.floor().max(x0 as f32) as usize).max(x0);
+        let py0 = (lo.y.floor().max(y0 as f32) as usize).max(y0);
+        let px1 = (hi.x.ceil() as isize).min((x0 + w) as isize - 1);
+        let py1 = (hi.y.ceil() as isize).min((y0 + h) as isize - 1);
+        if px1 < px0 as isize || py1 < py0 as isize {
+            continue;
+        }
+        for py in py0..=py1 as usize {
+            for px in px0..=px1 as usize {
+                for (s, (ox, oy)) in SUBSAMPLES.iter().enumerate() {
+                    let p = Vec2::new(px as f32 + ox, py as f32 + oy);
+                    let wa = cross2(b.xy - p, c.xy - p) / area;
+                    let wb = cross2(c.xy - p, a.xy - p) / area;
+                    let wc = 1.0 - wa - wb;
+                    if wa < 0.0 || wb < 0.0 || wc < 0.0 {
+                        continue;
+                    }
+                    let z = wa * a.depth + wb * b.depth + wc * c.depth;
+                    let i = ((py - y0) * TILE + (px - x0)) * 4 + s;
+                    if z < depth[i] {
+                        depth[i] = z;
+                        colour[i] = wa * a.colour + wb * b.colour + wc * c.colour;
+                    }
+                }
+            }
+        }
+    }
+
+    // Hair fragments.
+    let mut frags: Vec<Fragment> = Vec::new();
+    for &s in segments {
+        let [ia, ib] = input.segments[s as usize];
+        let (a, b) = (&input.hair[ia as usize], &input.hair[ib as usize]);
+        let e = b.xy - a.xy;
+        let len2 = e.length_squared();
+        if !(len2 > 1e-12) {
+            continue;
+        }
+        let inv_len = len2.sqrt().recip();
+        let pad = 0.5 * a.width.max(b.width) + 1.0;
+        let lo = a.xy.min(b.xy) - pad;
+        let hi = a.xy.max(b.xy) + pad;
+        let px0 = (lo.x.floor().max(x0 as f32)) as usize;
+        let py0 = (lo.y.floor().max(y0 as f32)) as usize;
+        let px1 = (hi.x.ceil() as isize).min((x0 + w) as isize - 1);
+        let py1 = (hi.y.ceil() as isize).min((y0 + h) as isize - 1);
+        if px1 < px0 as isize || py1 < py0 as isize {
+            continue;
+        }
+        for py in py0..=py1 as usize {
+            for px in px0..=px1 as usize {
+                let c = Vec2::new(px as f32 + 0.5, py as f32 + 0.5) - a.xy;
+                let t = c.dot(e) / len2;
+                if !(0.0..1.0).contains(&t) {
+                    continue;
+                }
+                let d = cross2(c, e).abs() * inv_len;
+                let half = 0.5 * (a.width + (b.width - a.width) * t);
+                let cover = ((d + half).min(0.5) - (d - half).max(-0.5)).max(0.0);
+                let alpha = (cover * (a.opacity + (b.opacity - a.opacity) * t)).min(1.0);
+                if alpha <= 0.0 {
+                    continue;
+                }
+                let z = a.depth + (b.depth - a.depth) * t;
+                let pixel = ((py - y0) * TILE + (px - x0)) as u64;
+                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), colour: a.colour.lerp(b.colour, t), alpha });
+            }
+        }
+    }
+    stats.hair_fragments = frags.len() as u64;
+
+    // Skin fragments: one per covered pixel.
+    for ly in 0..h {
+        for lx in 0..w {
+            let base = (ly * TILE + lx) * 4;
+            let mut n = 0;
+            let (mut z, mut c) = (0.0, Vec3::ZERO);
+            for s in 0..4 {
+                if depth[base + s].is_finite() {
+                    n += 1;
+                    z += depth[base + s];
+                    c += colour[base + s];
+                }
+            }
+            if n > 0 {
+                stats.skin_pixels += 1;
+                let pixel = (ly * TILE + lx) as u64;
+                let z = z / n as f32;
+                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), colour: c / n as f32, alpha: n as f32 / 4.0 });
+            }
+        }
+    }
+    // Stable sort: equal keys keep segment order, so the result is deterministic.
+    frags.sort_by_key(|f| f.key);
+
+    let mut out = vec![[0.0; 4]; TILE * TILE];
+    let mut k = 0;
+    for ly in 0..h {
+        for lx in 0..w {
+            let pixel = (ly * TILE + lx) as u64;
+            let (mut c, mut transmit) = (Vec3::ZERO, 1.0f32);
+            while k < frags.len() && frags[k].key >> 32 == pixel {
+                if transmit > 1e-4 {
+                    let f = &frags[k];
+                    c += transmit * f.alpha * f.colour;
+                    transmit *= 1.0 - f.alpha;
+                }
+                k += 1;
+            }
+            c += transmit * background(x0 + lx, y0 + ly);
+            out[ly * TILE + lx] = [c.x, c.y, c.z, 1.0 - transmit];
+        }
+    }
+    (out, stats)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn vertex(x: f32, y: f32, depth: f32, colour: Vec3) -> HairVertex {
+        HairVertex { xy: Vec2::new(x, y), depth, width: 1.0, colour, opacity: 1.0 }
+    }
+
+    #[test]
+    fn nearer_hair_covers_farther_hair() {
+        let red = Vec3::X;
+        let green = Vec3::Y;
+        let hair = [
+            vertex(0.0, 10.5, 2.0, red),
+            vertex(40.0, 10.5, 2.0, red),
+            vertex(10.5, 0.0, 1.0, green),
+            vertex(10.5, 40.0, 1.0, green),
+        ];
+        let input = Input { width: 40, height: 40, hair: &hair, segments: &[[0, 1], [2, 3]], skin: &[], triangles: &[] };
+        let (img, stats) = draw(&input, &|_, _| Vec3::ZERO, &|_, _| {});
+        // At the crossing, the nearer (green) strand wins completely.
+        assert_eq!(img[10 * 40 + 10], [0.0, 1.0, 0.0, 1.0]);
+        assert_eq!(img[10 * 40 + 30], [1.0, 0.0, 0.0, 1.0]);
+        assert_eq!(img[30 * 40 + 30], [0.0, 0.0, 0.0, 0.0]);
+        assert!(stats.hair_fragments >= 80);
+    }
+
+    #[test]
+    fn thin_hair_covers_in_proportion_to_width_and_joints_do_not_double() {
+        let mut hair = Vec::new();
+        for i in 0..=10 {
+            hair.push(HairVertex { width: 0.25, ..vertex(i as f32 * 4.0, 5.5, 1.0, Vec3::ONE) });
+        }
+        let segments: Vec<[u32; 2]> = (0..10).map(|i| [i, i + 1]).collect();
+        let input = Input { width: 40, height: 10, hair: &hair, segments: &segments, skin: &[], triangles: &[] };
+        let (img, _) = draw(&input, &|_, _| Vec3::ZERO, &|_, _| {});
+        for x in 0..40 {
+            let a = img[5 * 40 + x][3];
+            assert!((a - 0.25).abs() < 1e-6, "pixel {x}: {a}");
+        }
+    }
+
+    #[test]
+    fn skin_hides_hair_behind_it_and_shows_hair_in_front() {
+        let skin = [
+            SkinVertex { xy: Vec2::new(0.0, 0.0), depth: 1.5, colour: Vec3::Z },
+            SkinVertex { xy: Vec2::new(64.0, 0.0), depth: 1.5, colour: Vec3::Z },
+            SkinVertex { xy: Vec2::new(0.0, 64.0), depth: 1.5, colour: Vec3::Z },
+        ];
+        let hair = [
+            vertex(0.0, 5.5, 2.0, Vec3::X),
+            vertex(20.0, 5.5, 2.0, Vec3::X),
+            vertex(0.0, 8.5, 1.0, Vec3::Y),
+            vertex(20.0, 8.5, 1.0, Vec3::Y),
+        ];
+        let input = Input { width: 40, height: 40, hair: &hair, segments: &[[0, 1], [2, 3]], skin: &skin, triangles: &[[0, 1, 2]] };
+        let (img, stats) = draw(&input, &|_, _| Vec3::ONE, &|_, _| {});
+        assert_eq!(img[5 * 40 + 3], [0.0, 0.0, 1.0, 1.0]);
+        assert_eq!(img[8 * 40 + 3], [0.0, 1.0, 0.0, 1.0]);
+        // Outside the triangle, the background shows.
+        assert_eq!(img[39 * 40 + 39], [1.0, 1.0, 1.0, 0.0]);
+        assert!(stats.skin_pixels > 0);
+    }
+}

@@ -1,0 +1,175 @@
+//! Kajiya-Kay hair shading against the prefiltered environment, each lookup weighted by the
+//! virtual-sphere visibility (Neulander, "Quick Image-Based Lighting of Hair").
+//!
+//! Kajiya and Kay (1989) fold the Lambertian and Phong responses of a thin cylinder, summed over
+//! its normals orthogonal to the tangent T, into functions of T alone. With occlusion that varies
+//! with direction this folding is no longer possible, so the sum is kept explicit over K shading
+//! normals `n_k = cos(2 pi k / K) u + sin(2 pi k / K) w`, where `u` is the normal facing the
+//! viewer and `w = T x u`:
+//!
+//! - diffuse: `c_d (1/K) sum_k V(n_k) D(n_k)`. Without occlusion this is a K-point quadrature
+//!   of `(c_d / pi^2) * integral L(w) sin(T, w) dw`, Kajiya-Kay's diffuse term normalised so that
+//!   a white furnace returns `c_d` (averaging `D`, the cosine-filtered environment, over the circle
+//!   of normals integrates `max(0, n.w)` over the circle, which is `2 sin(T, w)`); it converges as
+//!   K grows and is exact for any K in a constant environment.
+//! - specular: `c_s (1/K) sum_k V(r_k) S(r_k)` over K directions `r_k` on Kajiya-Kay's cone of
+//!   mirror directions: `r_k = -(V.T) T + |V_perp| (cos(2 pi k/K) u + sin(2 pi k/K) w)`, the
+//!   reflections of the view vector V about the normals orthogonal to T. `S` is the
+//!   Phong-filtered environment, so this is the environment seen through the cone-shaped
+//!   Kajiya-Kay highlight, normalised so that a white furnace returns `c_s`.
+//!
+//! `V(d) = occlusion::visibility(N_O, h_O, d, rho, r)` is evaluated once per lookup, at the lobe's
+//! centre. Skin is Lambertian, `c_skin D(n) V(n)` with its own occlusion normal `n` at height `r`.
+
+use crate::environment::prefilter::Prefiltered;
+use crate::occlusion::visibility;
+use glam::Vec3;
+
+/// Hair reflectance and the number of shading normals.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Material {
+    /// Diffuse colour c_d (furnace albedo of the diffuse term).
+    pub diffuse: Vec3,
+    /// Specular colour c_s (furnace albedo of the specular term).
+    pub specular: Vec3,
+    /// K, the number of shading normals (and of specular lookups), >= 1.
+    pub normals: u32,
+}
+
+/// Parameters of the virtual-sphere occlusion model.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Occlusion {
+    /// Density rho, per virtual-sphere radius, >= 0.
+    pub rho: f32,
+    /// Inner (skin) sphere radius ratio r in [0,1); 0 for none.
+    pub inner_radius: f32,
+}
+
+/// One hair shading point.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct HairPoint {
+    /// Unit tangent of the strand.
+    pub tangent: Vec3,
+    /// Unit direction from the point towards the eye.
+    pub view: Vec3,
+    pub n_o: Vec3,
+    pub h_o: f32,
+}
+
+/// The two terms of a hair sample, linear RGB radiance.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub struct HairRadiance {
+    pub diffuse: Vec3,
+    pub specular: Vec3,
+}
+
+impl HairRadiance {
+    pub fn total(&self) -> Vec3 {
+        self.diffuse + self.specular
+    }
+}
+
+/// Shades one hair point (see the module doc for the formula).
+pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &Occlusion, p: &HairPoint) -> HairRadiance {
+    let t = p.tangent.normalize_or(Vec3::Z);
+    let v = p.view.normalize_or(Vec3::Z);
+    let v_t = v.dot(t);
+    let v_perp = v - v_t * t;
+    let v_perp_len = v_perp.length();
+    // u: the shading normal facing the viewer; any normal when looking along the strand.
+    let u = if v_perp_len > 1e-6 { v_perp / v_perp_len } else { t.any_orthonormal_vector() };
+    let w = t.cross(u);
+    let k = material.normals.max(1);
+    let step = std::f32::consts::TAU / k as f32;
+    let mut diffuse = Vec3::ZERO;
+    let mut specular = Vec3::ZERO;
+    for i in 0..k {
+        let (s, c) = (step * i as f32).sin_cos();
+        let n = c * u + s * w;
+        let vis = visibility(p.n_o, p.h_o, n, occlusion.rho, occlusion.inner_radius);
+        if vis > 0.0 {
+            diffuse += vis * env.diffuse(n);
+        }
+        let r = -v_t * t + v_perp_len * n;
+        let vis = visibility(p.n_o, p.h_o, r, occlusion.rho, occlusion.inner_radius);
+        if vis > 0.0 {
+            specular += vis * env.specular(r);
+        }
+    }
+    let inv_k = 1.0 / k as f32;
+    HairRadiance { diffuse: material.diffuse * diffuse * inv_k, specular: material.specular * specular * inv_k }
+}
+
+/// Shades the skin at a point with unit normal `n`: `albedo D(n) V(n)`, where V treats the point
+/// as sitting on the inner sphere (h_O = r) with N_O = n.
+pub fn shade_skin(env: &Prefiltered, albedo: Vec3, occlusion: &Occlusion, n: Vec3) -> Vec3 {
+    let vis = visibility(n, occlusion.inner_radius, n, occlusion.rho, occlusion.inner_radius);
+    albedo * env.diffuse(n) * vis
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::environment::LatLong;
+    use crate::environment::prefilter::{Params, prefilter};
+
+    fn white_furnace() -> Prefiltered {
+        prefilter(&LatLong::constant(32, 16, Vec3::ONE), Params { diffuse_height: 8, specular_height: 8, exponent: 20.0 })
+    }
+
+    #[test]
+    fn white_furnace_matches_the_analytic_kajiya_kay_integral() {
+        // The analytic integral of Kajiya-Kay's diffuse term sin(T, L) over the sphere is pi^2;
+        // computed here by brute force in f64, independently of the shading code.
+        let n = 2000;
+        let mut integral = 0.0f64;
+        for i in 0..n {
+            let theta = std::f64::consts::PI * (i as f64 + 0.5) / n as f64;
+            // sin(T, L) = sin(theta) for T = z; dw = sin(theta) dtheta dphi.
+            integral += theta.sin() * theta.sin() * std::f64::consts::PI / n as f64 * std::f64::consts::TAU;
+        }
+        assert!((integral - std::f64::consts::PI.powi(2)).abs() < 1e-5);
+        let env = white_furnace();
+        let albedo = Vec3::new(0.6, 0.4, 0.2);
+        let material = Material { diffuse: albedo, specular: Vec3::ZERO, normals: 8 };
+        let occlusion = Occlusion { rho: 0.0, inner_radius: 0.0 };
+        for (t, v) in [(Vec3::Z, Vec3::X), (Vec3::X, Vec3::new(0.3, 0.4, 0.5)), (Vec3::Y, Vec3::Y)] {
+            let p = HairPoint { tangent: t, view: v, n_o: Vec3::Z, h_o: 0.5 };
+            let got = shade_hair(&env, &material, &occlusion, &p).diffuse;
+            let expect = albedo.as_dvec3() * integral / std::f64::consts::PI.powi(2);
+            assert!((got.as_dvec3() - expect).length() < 1e-5, "{got} vs {expect}");
+        }
+    }
+
+    #[test]
+    fn white_furnace_specular_returns_its_colour_for_any_k() {
+        let env = white_furnace();
+        let occlusion = Occlusion { rho: 0.0, inner_radius: 0.0 };
+        for k in [1, 2, 3, 8, 16] {
+            let material = Material { diffuse: Vec3::ZERO, specular: Vec3::splat(0.3), normals: k };
+            let p = HairPoint { tangent: Vec3::X, view: Vec3::new(0.2, 0.5, 0.8), n_o: Vec3::Z, h_o: 0.1 };
+            let got = shade_hair(&env, &material, &occlusion, &p).specular;
+            assert!(got.distance(Vec3::splat(0.3)) < 1e-5, "K = {k}: {got}");
+        }
+    }
+
+    #[test]
+    fn occlusion_darkens_and_the_inner_sphere_darkens_more() {
+        let env = white_furnace();
+        let material = Material { diffuse: Vec3::ONE, specular: Vec3::ONE, normals: 8 };
+        let p = HairPoint { tangent: Vec3::X, view: Vec3::Y, n_o: Vec3::Z, h_o: 0.5 };
+        let open = shade_hair(&env, &material, &Occlusion { rho: 0.0, inner_radius: 0.0 }, &p).total();
+        let dense = shade_hair(&env, &material, &Occlusion { rho: 2.0, inner_radius: 0.0 }, &p).total();
+        let skin = shade_hair(&env, &material, &Occlusion { rho: 2.0, inner_radius: 0.4 }, &p).total();
+        assert!(open.x > dense.x && dense.x > skin.x && skin.x > 0.0, "{open} {dense} {skin}");
+    }
+
+    #[test]
+    fn looking_along_the_strand_stays_finite() {
+        let env = white_furnace();
+        let material = Material { diffuse: Vec3::ONE, specular: Vec3::ONE, normals: 4 };
+        let p = HairPoint { tangent: Vec3::Z, view: Vec3::Z, n_o: Vec3::ZERO, h_o: f32::NAN };
+        let c = shade_hair(&env, &material, &Occlusion { rho: 1.0, inner_radius: 0.2 }, &p).total();
+        assert!(c.is_finite(), "{c}");
+    }
+}

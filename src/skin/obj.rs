@@ -1,0 +1,85 @@
+//! Wavefront OBJ skin meshes: read with `tobj` (all objects merged, polygons triangulated; file
+//! normals are ignored and smooth normals recomputed, so the skin source sees one consistent
+//! normal field), written as plain `v`/`vn`/`f` text.
+
+use super::{Mesh, MeshError};
+use glam::Vec3;
+use std::io::Write;
+
+/// Why an OBJ could not become a skin.
+#[derive(Debug, thiserror::Error)]
+pub enum ObjError {
+    #[error("OBJ parse error: {0}")]
+    Parse(#[from] tobj::LoadError),
+    #[error("OBJ mesh: {0}")]
+    Mesh(#[from] MeshError),
+}
+
+/// Parses OBJ text into a skin mesh. Material libraries are not read.
+pub fn parse(text: &[u8]) -> Result<Mesh, ObjError> {
+    let options = tobj::LoadOptions { triangulate: true, single_index: false, ..Default::default() };
+    let (models, _) = tobj::load_obj_buf(&mut std::io::Cursor::new(text), &options, |_| {
+        Err(tobj::LoadError::GenericFailure)
+    })?;
+    let mut positions = Vec::new();
+    let mut triangles = Vec::new();
+    for model in models {
+        let m = model.mesh;
+        let base = positions.len() as u32;
+        positions.extend(m.positions.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])));
+        triangles.extend(m.indices.chunks_exact(3).map(|c| [c[0] + base, c[1] + base, c[2] + base]));
+    }
+    Ok(Mesh::new(positions, triangles)?)
+}
+
+/// Writes a mesh as OBJ with its vertex normals.
+pub fn write(mesh: &Mesh, mut out: impl Write) -> std::io::Result<()> {
+    writeln!(out, "# hairbake skin: {} vertices, {} triangles", mesh.positions.len(), mesh.triangles.len())?;
+    for p in &mesh.positions {
+        writeln!(out, "v {} {} {}", p.x, p.y, p.z)?;
+    }
+    for n in &mesh.normals {
+        writeln!(out, "vn {} {} {}", n.x, n.y, n.z)?;
+    }
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|i| i + 1);
+        writeln!(out, "f {a}//{a} {b}//{b} {c}//{c}")?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_keeps_geometry() {
+        let torus = Mesh::torus(1.0, 0.35, 12, 6);
+        let mut text = Vec::new();
+        write(&torus, &mut text).unwrap();
+        let back = parse(&text).unwrap();
+        assert_eq!(back.triangles, torus.triangles);
+        for (a, b) in back.positions.iter().zip(&torus.positions) {
+            assert!(a.distance(*b) < 1e-5);
+        }
+        // Recomputed normals are close to the analytic ones on a fine enough torus.
+        for (a, b) in back.normals.iter().zip(&torus.normals) {
+            assert!(a.dot(*b) > 0.9);
+        }
+    }
+
+    #[test]
+    fn quads_are_triangulated() {
+        let text = b"v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf 1 2 3 4\n";
+        let m = parse(text).unwrap();
+        assert_eq!(m.triangles.len(), 2);
+        assert!(m.normals.iter().all(|n| n.distance(Vec3::Z) < 1e-6));
+    }
+
+    #[test]
+    fn bad_obj_is_an_error() {
+        assert!(matches!(parse(b"v 0 0 0\nv 1 0 0\nf 1 2 7\n"), Err(ObjError::Parse(_)) | Err(ObjError::Mesh(_))));
+        assert!(matches!(parse(b"v 0 0 0\n"), Err(ObjError::Mesh(MeshError::Empty))));
+        assert!(parse(b"v 0 zero 0\nf 1 1 1\n").is_err());
+    }
+}
