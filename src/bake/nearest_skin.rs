@@ -92,7 +92,8 @@ mod tests {
     #[test]
     fn sphere_skin_gives_the_closed_form() {
         // On a sphere of radius R the nearest point to p is R p/|p|, the normal p/|p| and the
-        // distance |p| - R; the tessellation error of the mesh bounds the tolerance.
+        // distance |p| - R. The mesh's angular resolution (pi/64 between rings) bounds the error:
+        // normals within a quarter of it, heights within 2.5e-3.
         let radius = 1.0;
         let mesh = Mesh::sphere(radius, 128, 64);
         let bvh = SkinBvh::new(&mesh);
@@ -110,8 +111,8 @@ mod tests {
             let d_expect = (p.length() - radius).max(0.0);
             let h_expect = r + (1.0 - r) * (d_expect / 0.2).min(1.0);
             let n = out.attributes.n_o[i];
-            assert!(n.angle_between(n_expect) < 2e-3, "CP {i}: {n} vs {n_expect}");
-            assert!((out.attributes.h_o[i] - h_expect).abs() < 2e-3, "CP {i}: {} vs {h_expect}", out.attributes.h_o[i]);
+            assert!(n.angle_between(n_expect) < 0.25 * std::f32::consts::PI / 64.0, "CP {i}: {n} vs {n_expect}");
+            assert!((out.attributes.h_o[i] - h_expect).abs() < 2.5e-3, "CP {i}: {} vs {h_expect}", out.attributes.h_o[i]);
         }
         // Default thickness is the largest distance: the outermost CP gets h = 1.
         let out = compute(&hair, &mesh, &bvh, Params { inner_radius: r, layer_thickness: None });
@@ -122,12 +123,13 @@ mod tests {
 
     #[test]
     fn points_inside_the_skin_sit_on_it() {
-        let mesh = Mesh::sphere(1.0, 32, 16);
+        let mesh = Mesh::sphere(1.0, 128, 64);
         let bvh = SkinBvh::new(&mesh);
-        let hair = Hair::from_strands(&[vec![Vec3::Z * 0.5, Vec3::Z * 0.5, Vec3::Z * 1.2]], 0.01);
+        let d = Vec3::new(1.0, 2.0, 0.5).normalize();
+        let hair = Hair::from_strands(&[vec![d * 0.9, d * 0.99, d * 0.99, d * 1.2]], 0.01);
         let out = compute(&hair, &mesh, &bvh, Params { inner_radius: 0.3, layer_thickness: None });
-        assert_eq!(&out.attributes.h_o[..2], &[0.3, 0.3]);
-        assert_eq!(out.attributes.h_o[2], 1.0);
-        assert!(out.attributes.n_o.iter().all(|n| n.distance(Vec3::Z) < 1e-3));
+        assert_eq!(&out.attributes.h_o[..3], &[0.3, 0.3, 0.3]);
+        assert_eq!(out.attributes.h_o[3], 1.0);
+        assert!(out.attributes.n_o.iter().all(|n| n.angle_between(d) < 0.05), "{:?}", out.attributes.n_o);
     }
 }

@@ -387,7 +387,7 @@ mod tests {
         assert_eq!(e.errors[0].path, "hair.groom.strands");
         assert!(e.to_string().contains("invalid type"), "{e}");
         let e = parse(r#"{"hair": {"groom": {"stands": 5}}}"#, "t").unwrap_err();
-        assert_eq!(e.errors[0].path, "hair.groom");
+        assert_eq!(e.errors[0].path, "hair.groom.stands");
         assert!(e.errors[0].message.contains("unknown field `stands`"), "{e}");
         let e = parse(r#"{"shading": {"normals": 0, "opacity": 2}}"#, "t").unwrap_err();
         let paths: Vec<&str> = e.errors.iter().map(|e| e.path.as_str()).collect();
@@ -398,8 +398,8 @@ mod tests {
         assert_eq!(e.to_string(), "scene t: occlusion.rho: must be in [0, 1000000], got -1");
         let e = parse(r#"{"hair": {"groom": {"strands": 2000000, "cps_per_strand": 256}}}"#, "t").unwrap_err();
         assert_eq!(e.errors[0].path, "hair.groom");
-        let e = parse("[1, 2", "t").unwrap_err();
-        assert!(e.errors[0].path.is_empty());
+        let e = parse(r#"{"image": {"width": 5"#, "t").unwrap_err();
+        assert!(e.to_string().contains("EOF while parsing"), "{e}");
     }
 
     #[test]

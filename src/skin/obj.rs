@@ -58,13 +58,20 @@ mod tests {
         let mut text = Vec::new();
         write(&torus, &mut text).unwrap();
         let back = parse(&text).unwrap();
-        assert_eq!(back.triangles, torus.triangles);
-        for (a, b) in back.positions.iter().zip(&torus.positions) {
-            assert!(a.distance(*b) < 1e-5);
+        // tobj renumbers vertices in order of first use: compare triangles by their corners.
+        assert_eq!(back.triangles.len(), torus.triangles.len());
+        for t in 0..torus.triangles.len() {
+            for (a, b) in back.corners(t).iter().zip(torus.corners(t)) {
+                assert!(a.distance(b) < 1e-5, "triangle {t}");
+            }
         }
         // Recomputed normals are close to the analytic ones on a fine enough torus.
-        for (a, b) in back.normals.iter().zip(&torus.normals) {
-            assert!(a.dot(*b) > 0.9);
+        for t in 0..torus.triangles.len() {
+            for k in 0..3 {
+                let a = back.normals[back.triangles[t][k] as usize];
+                let b = torus.normals[torus.triangles[t][k] as usize];
+                assert!(a.dot(b) > 0.9, "triangle {t}");
+            }
         }
     }
 
