@@ -26,7 +26,9 @@ pub struct SkinPoint {
 /// A BVH over the skin triangles.
 pub struct SkinBvh {
     bvh: Bvh2,
-    triangles: Vec<Triangle>,
+    /// Triangles in BVH leaf order (`ordered[i]` is mesh triangle `bvh.primitive_indices[i]`), so a
+    /// leaf's triangles sit together in memory.
+    ordered: Vec<Triangle>,
 }
 
 impl SkinBvh {
@@ -38,9 +40,12 @@ impl SkinBvh {
             })
             .collect();
         let mut build_time = std::time::Duration::ZERO;
-        // `fast_build` does not pre-split, so each triangle sits in exactly one leaf.
-        let bvh = build_bvh2_from_tris(&triangles, BvhBuildParams::fast_build(), &mut build_time);
-        SkinBvh { bvh, triangles }
+        // `fast_build` does not pre-split, so each triangle sits in exactly one leaf; small leaves
+        // suit point queries, whose triangle test costs more than a box test.
+        let params = BvhBuildParams { max_prims_per_leaf: 2, collapse_traversal_cost: 1.0, ..BvhBuildParams::fast_build() };
+        let bvh = build_bvh2_from_tris(&triangles, params, &mut build_time);
+        let ordered = bvh.primitive_indices.iter().map(|&i| triangles[i as usize]).collect();
+        SkinBvh { bvh, ordered }
     }
 
     /// The nearest point of the skin to `p` within `max_distance` (use `f32::INFINITY` for no
@@ -53,8 +58,14 @@ impl SkinBvh {
         }
         let q = Vec3A::from(p);
         let mut best_d2 = if max_distance.is_finite() { max_distance * max_distance } else { f32::INFINITY };
-        let mut best: Option<(u32, Vec3)> = None;
-        let mut stack: Vec<(u32, f32)> = Vec::with_capacity(64);
+        // (mesh triangle, slot in `ordered`, barycentrics)
+        let mut best: Option<(u32, u32, Vec3)> = None;
+        thread_local! {
+            // One traversal stack per thread, reused: a query allocates nothing.
+            static STACK: std::cell::RefCell<Vec<(u32, f32)>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        let mut stack = STACK.with(|s| std::mem::take(&mut *s.borrow_mut()));
+        stack.clear();
         stack.push((0, box_distance2(nodes[0].aabb(), q)));
         while let Some((index, d2)) = stack.pop() {
             if d2 > best_d2 {
@@ -62,19 +73,19 @@ impl SkinBvh {
             }
             let node = &nodes[index as usize];
             if node.is_leaf() {
-                for k in 0..node.prim_count {
-                    let prim = self.bvh.primitive_indices[(node.first_index + k) as usize];
-                    let tri = &self.triangles[prim as usize];
+                for k in node.first_index..node.first_index + node.prim_count {
+                    let prim = self.bvh.primitive_indices[k as usize];
+                    let tri = &self.ordered[k as usize];
                     let bary = closest_on_triangle(q, tri);
                     let point = tri.v0 * bary.x + tri.v1 * bary.y + tri.v2 * bary.z;
                     let d2 = point.distance_squared(q);
                     let better = match best {
                         None => d2 <= best_d2,
-                        Some((bt, _)) => d2 < best_d2 || (d2 == best_d2 && prim < bt),
+                        Some((bt, _, _)) => d2 < best_d2 || (d2 == best_d2 && prim < bt),
                     };
                     if better {
                         best_d2 = d2;
-                        best = Some((prim, bary));
+                        best = Some((prim, k, bary));
                     }
                 }
             } else {
@@ -91,8 +102,10 @@ impl SkinBvh {
                 }
             }
         }
-        best.map(|(triangle, bary)| {
-            let tri = &self.triangles[triangle as usize];
+        STACK.with(|s| *s.borrow_mut() = stack);
+        best.map(|(_, slot, bary)| {
+            let tri = &self.ordered[slot as usize];
+            let triangle = self.bvh.primitive_indices[slot as usize];
             let point = Vec3::from(tri.v0 * bary.x + tri.v1 * bary.y + tri.v2 * bary.z);
             SkinPoint { triangle, bary, point, distance: best_d2.sqrt() }
         })

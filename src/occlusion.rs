@@ -11,7 +11,7 @@
 //! Everything here is a pure function of its arguments, total over f32: inputs are clamped to
 //! their domain (`h_o` to [0,1], `rho` to [0, f32::MAX], `inner_radius` to [0,1]; NaN is treated
 //! as 0) and vectors are normalised (a zero or non-finite vector counts as the zero vector), so the
-//! results are always finite and in [0,1].
+//! results are always finite and in [0,1]. A zero `l` is treated as perpendicular to N_O.
 
 use glam::Vec3;
 
@@ -24,18 +24,29 @@ struct Query {
     s: f32,
 }
 
+/// Normalised occlusion normal and clamped height: a zero occlusion normal leaves the point
+/// without a direction, so it is taken at the centre. `max`/`min` (not `clamp`) turn NaN into 0.
 #[inline]
-fn query(n_o: Vec3, h_o: f32, l: Vec3) -> Query {
+fn normal_and_height(n_o: Vec3, h_o: f32) -> (Vec3, f32) {
     let n = n_o.normalize_or_zero();
-    let l = l.normalize_or_zero();
-    // A zero occlusion normal leaves the point without a direction: it is taken at the centre.
-    // `max`/`min` (not `clamp`) so that NaN becomes 0.
     let h = if n == Vec3::ZERO { 0.0 } else { h_o.max(0.0).min(1.0) };
+    (n, h)
+}
+
+/// `n` unit or zero, `l` unit or zero, `h` in [0,1].
+#[inline]
+fn query_unit(n: Vec3, h: f32, l: Vec3) -> Query {
     let mu = n.dot(l).max(-1.0).min(1.0);
     // |n x l| rather than sqrt(1 - mu^2): the latter has no correct digits when mu is near +-1,
     // which is exactly where the inner-sphere silhouette test needs them.
     let sin = n.cross(l).length().min(1.0);
     Query { h, b: h * mu, s: h * sin }
+}
+
+#[inline]
+fn query(n_o: Vec3, h_o: f32, l: Vec3) -> Query {
+    let (n, h) = normal_and_height(n_o, h_o);
+    query_unit(n, h, l.normalize_or_zero())
 }
 
 #[inline]
@@ -80,6 +91,35 @@ fn blocked_by_inner_sphere(q: Query, r: f32) -> bool {
     r > 0.0 && (q.h < r || (q.b < 0.0 && q.s < r))
 }
 
+/// The occlusion model of one shading point, prepared for many directions: the clamping and
+/// normalisation of [`visibility`] done once. `Occluder::new(n, h, rho, r).visibility(l)` equals
+/// `visibility(n, h, l, rho, r)` for unit `l`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Occluder {
+    n: Vec3,
+    h: f32,
+    rho: f32,
+    inner_radius: f32,
+}
+
+impl Occluder {
+    pub fn new(n_o: Vec3, h_o: f32, rho: f32, inner_radius: f32) -> Self {
+        let (n, h) = normal_and_height(n_o, h_o);
+        Occluder { n, h, rho: clamp_rho(rho), inner_radius: clamp_radius(inner_radius) }
+    }
+
+    /// Visibility along `l`, which must be unit length (or zero: treated as perpendicular to N_O).
+    #[inline]
+    pub fn visibility(&self, l: Vec3) -> f32 {
+        let q = query_unit(self.n, self.h, l);
+        if blocked_by_inner_sphere(q, self.inner_radius) {
+            return 0.0;
+        }
+        // rho * t is at most f32::MAX * 2 = inf, never inf * 0 = NaN: t = 0 gives exactly 1.
+        (-self.rho * distance_to_unit_sphere(q)).exp()
+    }
+}
+
 /// Fractional visibility along `l` of a point at height `h_o` on the occlusion normal `n_o`:
 /// `exp(-rho * path_length(n_o, h_o, l))`, or 0 when the ray meets the opaque inner sphere of
 /// radius `inner_radius` (0 means no inner sphere).
@@ -87,12 +127,7 @@ fn blocked_by_inner_sphere(q: Query, r: f32) -> bool {
 /// Units: `rho` is optical density per virtual-sphere radius; `inner_radius` is the ratio of the
 /// inner to the outer sphere. Domain: everything is clamped (see the module doc). Range: [0,1].
 pub fn visibility(n_o: Vec3, h_o: f32, l: Vec3, rho: f32, inner_radius: f32) -> f32 {
-    let q = query(n_o, h_o, l);
-    if blocked_by_inner_sphere(q, clamp_radius(inner_radius)) {
-        return 0.0;
-    }
-    // rho * t is at most f32::MAX * 2 = inf, never inf * 0 = NaN: t = 0 gives exactly 1.
-    (-clamp_rho(rho) * distance_to_unit_sphere(q)).exp()
+    Occluder::new(n_o, h_o, rho, inner_radius).visibility(l.normalize_or_zero())
 }
 
 /// The model's visibility averaged over the whole sphere of directions: the unoccluded fraction

@@ -4,8 +4,10 @@
 //! Kajiya and Kay (1989) fold the Lambertian and Phong responses of a thin cylinder, summed over
 //! its normals orthogonal to the tangent T, into functions of T alone. With occlusion that varies
 //! with direction this folding is no longer possible, so the sum is kept explicit over K shading
-//! normals `n_k = cos(2 pi k / K) u + sin(2 pi k / K) w`, where `u` is the normal facing the
-//! viewer and `w = T x u`:
+//! normals `n_k = cos(a_k) u + sin(a_k) w`, `a_k = phase + 2 pi k / K`, where `u` is the normal
+//! facing the viewer, `w = T x u` and `phase` a per-strand rotation of the set (the renderer
+//! draws it from a hash of the strand index, so that a sharp highlight falling between two of
+//! the K directions shows on some strands instead of vanishing from all of them):
 //!
 //! - diffuse: `c_d (1/K) sum_k V(n_k) D(n_k)`. Without occlusion this is a K-point quadrature
 //!   of `(c_d / pi^2) * integral L(w) sin(T, w) dw`, Kajiya-Kay's diffuse term normalised so that
@@ -13,7 +15,7 @@
 //!   of normals integrates `max(0, n.w)` over the circle, which is `2 sin(T, w)`); it converges as
 //!   K grows and is exact for any K in a constant environment.
 //! - specular: `c_s (1/K) sum_k V(r_k) S(r_k)` over K directions `r_k` on Kajiya-Kay's cone of
-//!   mirror directions: `r_k = -(V.T) T + |V_perp| (cos(2 pi k/K) u + sin(2 pi k/K) w)`, the
+//!   mirror directions: `r_k = -(V.T) T + |V_perp| (cos(a_k) u + sin(a_k) w)`, the
 //!   reflections of the view vector V about the normals orthogonal to T. `S` is the
 //!   Phong-filtered environment, so this is the environment seen through the cone-shaped
 //!   Kajiya-Kay highlight, normalised so that a white furnace returns `c_s`.
@@ -22,7 +24,7 @@
 //! centre. Skin is Lambertian, `c_skin D(n) V(n)` with its own occlusion normal `n` at height `r`.
 
 use crate::environment::prefilter::Prefiltered;
-use crate::occlusion::visibility;
+use crate::occlusion::{Occluder, visibility};
 use glam::Vec3;
 
 /// Hair reflectance and the number of shading normals.
@@ -54,6 +56,8 @@ pub struct HairPoint {
     pub view: Vec3,
     pub n_o: Vec3,
     pub h_o: f32,
+    /// Rotation of the set of shading normals about the tangent, radians.
+    pub phase: f32,
 }
 
 /// The two terms of a hair sample, linear RGB radiance.
@@ -81,17 +85,19 @@ pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &Occlusion,
     let w = t.cross(u);
     let k = material.normals.max(1);
     let step = std::f32::consts::TAU / k as f32;
+    let occluder = Occluder::new(p.n_o, p.h_o, occlusion.rho, occlusion.inner_radius);
     let mut diffuse = Vec3::ZERO;
     let mut specular = Vec3::ZERO;
     for i in 0..k {
-        let (s, c) = (step * i as f32).sin_cos();
+        let (s, c) = (p.phase + step * i as f32).sin_cos();
         let n = c * u + s * w;
-        let vis = visibility(p.n_o, p.h_o, n, occlusion.rho, occlusion.inner_radius);
+        let vis = occluder.visibility(n);
         if vis > 0.0 {
             diffuse += vis * env.diffuse(n);
         }
+        // Unit: -v_t t and v_perp_len n are orthogonal with v_t^2 + v_perp_len^2 = 1.
         let r = -v_t * t + v_perp_len * n;
-        let vis = visibility(p.n_o, p.h_o, r, occlusion.rho, occlusion.inner_radius);
+        let vis = occluder.visibility(r);
         if vis > 0.0 {
             specular += vis * env.specular(r);
         }
@@ -134,7 +140,7 @@ mod tests {
         let material = Material { diffuse: albedo, specular: Vec3::ZERO, normals: 8 };
         let occlusion = Occlusion { rho: 0.0, inner_radius: 0.0 };
         for (t, v) in [(Vec3::Z, Vec3::X), (Vec3::X, Vec3::new(0.3, 0.4, 0.5)), (Vec3::Y, Vec3::Y)] {
-            let p = HairPoint { tangent: t, view: v, n_o: Vec3::Z, h_o: 0.5 };
+            let p = HairPoint { tangent: t, view: v, n_o: Vec3::Z, h_o: 0.5, phase: 0.3 };
             let got = shade_hair(&env, &material, &occlusion, &p).diffuse;
             let expect = albedo.as_dvec3() * integral / std::f64::consts::PI.powi(2);
             assert!((got.as_dvec3() - expect).length() < 1e-5, "{got} vs {expect}");
@@ -147,7 +153,7 @@ mod tests {
         let occlusion = Occlusion { rho: 0.0, inner_radius: 0.0 };
         for k in [1, 2, 3, 8, 16] {
             let material = Material { diffuse: Vec3::ZERO, specular: Vec3::splat(0.3), normals: k };
-            let p = HairPoint { tangent: Vec3::X, view: Vec3::new(0.2, 0.5, 0.8), n_o: Vec3::Z, h_o: 0.1 };
+            let p = HairPoint { tangent: Vec3::X, view: Vec3::new(0.2, 0.5, 0.8), n_o: Vec3::Z, h_o: 0.1, phase: 1.0 };
             let got = shade_hair(&env, &material, &occlusion, &p).specular;
             assert!(got.distance(Vec3::splat(0.3)) < 1e-5, "K = {k}: {got}");
         }
@@ -157,7 +163,7 @@ mod tests {
     fn occlusion_darkens_and_the_inner_sphere_darkens_more() {
         let env = white_furnace();
         let material = Material { diffuse: Vec3::ONE, specular: Vec3::ONE, normals: 8 };
-        let p = HairPoint { tangent: Vec3::X, view: Vec3::Y, n_o: Vec3::Z, h_o: 0.5 };
+        let p = HairPoint { tangent: Vec3::X, view: Vec3::Y, n_o: Vec3::Z, h_o: 0.5, phase: 0.3 };
         let open = shade_hair(&env, &material, &Occlusion { rho: 0.0, inner_radius: 0.0 }, &p).total();
         let dense = shade_hair(&env, &material, &Occlusion { rho: 2.0, inner_radius: 0.0 }, &p).total();
         let skin = shade_hair(&env, &material, &Occlusion { rho: 2.0, inner_radius: 0.4 }, &p).total();
@@ -168,7 +174,7 @@ mod tests {
     fn looking_along_the_strand_stays_finite() {
         let env = white_furnace();
         let material = Material { diffuse: Vec3::ONE, specular: Vec3::ONE, normals: 4 };
-        let p = HairPoint { tangent: Vec3::Z, view: Vec3::Z, n_o: Vec3::ZERO, h_o: f32::NAN };
+        let p = HairPoint { tangent: Vec3::Z, view: Vec3::Z, n_o: Vec3::ZERO, h_o: f32::NAN, phase: 0.0 };
         let c = shade_hair(&env, &material, &Occlusion { rho: 1.0, inner_radius: 0.2 }, &p).total();
         assert!(c.is_finite(), "{c}");
     }

@@ -58,18 +58,20 @@ impl LatLong {
     }
 
     /// Bilinear radiance along `dir` (any non-zero vector; a zero vector looks up the zenith).
-    /// Wraps around in phi and clamps at the poles.
+    /// Wraps around in phi and clamps at the poles. Angles come from [`fast_atan2`], whose error
+    /// (< 1e-5 rad) is far below a texel of any map we filter (> 1e-3 rad).
+    #[inline]
     pub fn lookup(&self, dir: Vec3) -> Vec3 {
-        let d = dir.normalize_or(Vec3::Z);
-        let theta = d.z.clamp(-1.0, 1.0).acos();
-        let phi = d.y.atan2(d.x) + self.rotation;
-        let fx = (phi + PI) / TAU * self.width as f32 - 0.5;
-        let fy = (theta / PI * self.height as f32 - 0.5).clamp(0.0, (self.height - 1) as f32);
+        let d = if dir == Vec3::ZERO || !dir.is_finite() { Vec3::Z } else { dir };
+        let theta = fast_atan2(d.x.hypot(d.y), d.z);
+        let phi = fast_atan2(d.y, d.x) + self.rotation;
+        let fx = (phi + PI) * (self.width as f32 / TAU) - 0.5;
+        let fy = (theta * (self.height as f32 / PI) - 0.5).clamp(0.0, (self.height - 1) as f32);
         let (x0, y0) = (fx.floor(), fy.floor());
         let (tx, ty) = (fx - x0, fy - y0);
         let w = self.width as i64;
         let xa = (x0 as i64).rem_euclid(w) as usize;
-        let xb = (xa + 1) % self.width;
+        let xb = if xa + 1 == self.width { 0 } else { xa + 1 };
         let ya = y0 as usize;
         let yb = (ya + 1).min(self.height - 1);
         let t = |x: usize, y: usize| self.texels[y * self.width + x];
@@ -93,9 +95,48 @@ impl LatLong {
     }
 }
 
+/// atan2(y, x) in (-pi, pi] by octant reduction and a degree-11 odd minimax polynomial for
+/// atan on [0,1]; absolute error below 1e-5 rad (tested against `f32::atan2`). 0 for (0, 0).
+#[inline]
+pub fn fast_atan2(y: f32, x: f32) -> f32 {
+    let (ax, ay) = (x.abs(), y.abs());
+    let (lo, hi) = (ax.min(ay), ax.max(ay));
+    let a = if hi > 0.0 { lo / hi } else { 0.0 };
+    let s = a * a;
+    let mut r = a
+        * (0.999_977_26
+            + s * (-0.332_623_47 + s * (0.193_543_46 + s * (-0.116_432_87 + s * (0.052_653_32 + s * -0.011_721_2)))));
+    if ay > ax {
+        r = std::f32::consts::FRAC_PI_2 - r;
+    }
+    if x < 0.0 {
+        r = PI - r;
+    }
+    if y < 0.0 { -r } else { r }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fast_atan2_is_within_1e5_of_atan2() {
+        let mut worst = 0.0f32;
+        for i in 0..2000 {
+            for j in 0..50 {
+                let a = std::f32::consts::TAU * i as f32 / 2000.0;
+                let r = 1e-3 + j as f32 * 0.5;
+                let (y, x) = (r * a.sin(), r * a.cos());
+                let e = (fast_atan2(y, x) - y.atan2(x)).abs();
+                // Across the branch cut both are right up to 2 pi.
+                let e = e.min((e - TAU).abs());
+                worst = worst.max(e);
+            }
+        }
+        assert!(worst < 1e-5, "worst error {worst}");
+        assert_eq!(fast_atan2(0.0, 0.0), 0.0);
+        assert!((fast_atan2(0.0, -1.0) - PI).abs() < 1e-6);
+    }
 
     #[test]
     fn texel_directions_round_trip_through_lookup() {

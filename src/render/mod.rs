@@ -138,6 +138,12 @@ pub fn render(
     (Frame { width: scene.width, height: scene.height, pixels }, stats)
 }
 
+/// A deterministic value in [0,1) per strand (a Weyl sequence of the golden ratio): the rotation
+/// of the strand's shading normals, as a fraction of their spacing.
+fn strand_phase(s: usize) -> f32 {
+    ((s as f64 + 1.0) * 0.618_033_988_749_894_9).fract() as f32
+}
+
 /// Tessellated, projected and shaded vertices of strand `s`; `None` where a vertex is behind the
 /// near plane (which breaks the strand there).
 fn strand_vertices(
@@ -157,6 +163,7 @@ fn strand_vertices(
     let h_o = &attributes.h_o[range];
     let fallback = strands::fallback_directions(cps);
     let steps = scene.tessellation.max(1);
+    let phase = strand_phase(s) * std::f32::consts::TAU / scene.material.normals.max(1) as f32;
     let mut out = Vec::with_capacity((cps.len() - 1) * steps as usize + 1);
     for i in 0..cps.len() - 1 {
         let span = strands::span(cps, i);
@@ -174,6 +181,7 @@ fn strand_vertices(
                 view: (proj.eye - p).normalize_or(Vec3::Z),
                 n_o: strands::lerp_normal(n_o[i], n_o[i + 1], t),
                 h_o: h_o[i] + (h_o[i + 1] - h_o[i]) * t,
+                phase,
             };
             let colour = shading::shade_hair(env, &scene.material, &scene.occlusion, &point).total();
             let width = widths[i] + (widths[i + 1] - widths[i]) * t;

@@ -176,11 +176,11 @@ impl Default for SkyDesc {
         SkyDesc {
             zenith: [0.12, 0.25, 0.6],
             horizon: [0.8, 0.85, 0.95],
-            ground: [0.12, 0.1, 0.08],
+            ground: [0.25, 0.2, 0.15],
             sun_elevation_deg: 35.0,
             sun_azimuth_deg: -120.0,
             sun_radius_deg: 2.5,
-            sun_radiance: [320.0, 290.0, 250.0],
+            sun_radiance: [450.0, 400.0, 330.0],
             height: 256,
         }
     }
@@ -215,7 +215,7 @@ pub struct CameraDesc {
 
 impl Default for CameraDesc {
     fn default() -> Self {
-        CameraDesc { eye: [0.0, -3.3, 2.0], target: [0.0, 0.0, -0.05], up: [0.0, 0.0, 1.0], fov_deg: 40.0 }
+        CameraDesc { eye: [0.0, -3.6, 1.5], target: [0.0, 0.0, -0.1], up: [0.0, 0.0, 1.0], fov_deg: 38.0 }
     }
 }
 
@@ -235,7 +235,7 @@ pub struct ImageDesc {
 
 impl Default for ImageDesc {
     fn default() -> Self {
-        ImageDesc { width: 1024, height: 768, exposure: 0.0, background: BackgroundDesc::Environment, tessellation: 2 }
+        ImageDesc { width: 1024, height: 768, exposure: 0.5, background: BackgroundDesc::Environment, tessellation: 2 }
     }
 }
 
@@ -260,7 +260,7 @@ pub struct OcclusionDesc {
 
 impl Default for OcclusionDesc {
     fn default() -> Self {
-        OcclusionDesc { rho: 2.5, inner_radius: 0.4, layer_thickness: None }
+        OcclusionDesc { rho: 2.0, inner_radius: 0.4, layer_thickness: None }
     }
 }
 
@@ -289,8 +289,8 @@ pub struct ShadingDesc {
 impl Default for ShadingDesc {
     fn default() -> Self {
         ShadingDesc {
-            diffuse: [0.55, 0.38, 0.22],
-            specular: [0.22, 0.2, 0.18],
+            diffuse: [0.75, 0.52, 0.3],
+            specular: [0.35, 0.33, 0.3],
             specular_exponent: 60.0,
             normals: 8,
             opacity: 0.85,
