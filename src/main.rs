@@ -66,6 +66,14 @@ struct ExportArgs {
     skin: Option<PathBuf>,
 }
 
+/// `println!` that ignores a closed stdout (`hairbake render | head` must not panic).
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
 fn main() {
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {e:#}");
@@ -78,7 +86,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Render(a) => render(a),
         Command::Export(a) => export(a),
         Command::Schema => {
-            print!("{}", scene::schema_json());
+            use std::io::Write;
+            let _ = std::io::stdout().write_all(scene::schema_json().as_bytes());
             Ok(())
         }
     }
@@ -128,7 +137,7 @@ fn render(a: RenderArgs) -> Result<()> {
     let t = Instant::now();
     let scene = scene::build(&desc, &base, &a.scene.scene)?;
     let build = t.elapsed();
-    println!(
+    say!(
         "scene {}: {} strands, {} control points, skin {} triangles, environment {}x{}, image {}x{}",
         a.scene.scene,
         scene.hair.n_strands(),
@@ -160,15 +169,15 @@ fn render(a: RenderArgs) -> Result<()> {
     output::write_png(&frame, &png, scene.exposure)?;
     let write = t.elapsed();
     let r = &timings.render;
-    println!("wrote {} and {}", exr.display(), png.display());
-    println!("  scene build (groom, skin, environment) {}", ms(build));
-    println!("  skin BVH build                         {}", ms(timings.skin_bvh));
-    println!("  N_O, h_O from the skin                 {}", ms(timings.skin_source));
-    println!("  environment prefilter                  {}", ms(timings.prefilter));
-    println!("  tessellate + shade ({} vertices)   {}", r.hair_vertices, ms(r.shade));
-    println!("  rasterise ({} fragments)          {}", r.hair_fragments, ms(r.raster));
-    println!("  write EXR + PNG                        {}", ms(write));
-    println!(
+    say!("wrote {} and {}", exr.display(), png.display());
+    say!("  scene build (groom, skin, environment) {}", ms(build));
+    say!("  skin BVH build                         {}", ms(timings.skin_bvh));
+    say!("  N_O, h_O from the skin                 {}", ms(timings.skin_source));
+    say!("  environment prefilter                  {}", ms(timings.prefilter));
+    say!("  tessellate + shade ({} vertices)   {}", r.hair_vertices, ms(r.shade));
+    say!("  rasterise ({} fragments)          {}", r.hair_fragments, ms(r.raster));
+    say!("  write EXR + PNG                        {}", ms(write));
+    say!(
         "  frame (shade + rasterise)              {}   total {}",
         ms(r.shade + r.raster),
         ms(total.elapsed())
@@ -194,11 +203,11 @@ fn export(a: ExportArgs) -> Result<()> {
     };
     let bytes = hairbake::strands::cyhair::encode(&file)?;
     std::fs::write(&a.hair, bytes).with_context(|| format!("writing {}", a.hair.display()))?;
-    println!("wrote {}: {} strands, {} points", a.hair.display(), scene.hair.n_strands(), scene.hair.n_points());
+    say!("wrote {}: {} strands, {} points", a.hair.display(), scene.hair.n_strands(), scene.hair.n_points());
     if let Some(path) = &a.skin {
         let f = std::fs::File::create(path).with_context(|| format!("writing {}", path.display()))?;
         hairbake::skin::obj::write(&scene.skin, std::io::BufWriter::new(f)).with_context(|| format!("writing {}", path.display()))?;
-        println!("wrote {}: {} triangles", path.display(), scene.skin.triangles.len());
+        say!("wrote {}: {} triangles", path.display(), scene.skin.triangles.len());
     }
     Ok(())
 }

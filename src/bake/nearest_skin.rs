@@ -70,7 +70,7 @@ pub fn compute(hair: &Hair, mesh: &Mesh, bvh: &SkinBvh, params: Params) -> Outpu
         .unwrap_or_else(|| flat.iter().map(|&(_, d)| d).fold(0.0, f32::max));
     let r = params.inner_radius.clamp(0.0, 1.0);
     let h_of = |d: f32| {
-        if layer_thickness > 0.0 {
+        if layer_thickness > 0.0 && layer_thickness.is_finite() {
             r + (1.0 - r) * (d / layer_thickness).clamp(0.0, 1.0)
         } else {
             r

@@ -9,6 +9,9 @@ use std::path::Path;
 /// The largest environment accepted, in texels per side.
 pub const MAX_SIDE: usize = 16384;
 
+/// The largest radiance accepted (sums of many lookups must stay finite in f32).
+pub const MAX_RADIANCE: f32 = 1e20;
+
 /// Why an environment could not be loaded.
 #[derive(Debug, thiserror::Error)]
 pub enum EnvironmentError {
@@ -22,7 +25,7 @@ pub enum EnvironmentError {
     UnknownFormat { path: String },
     #[error("{path}: {width}x{height} is not a lat-long map (need 2 <= height, width = 2 x height, sides <= {MAX_SIDE})")]
     BadSize { path: String, width: usize, height: usize },
-    #[error("{path}: texel ({x}, {y}) is not finite")]
+    #[error("{path}: texel ({x}, {y}) is not finite or exceeds {MAX_RADIANCE:e}")]
     NonFinite { path: String, x: usize, y: usize },
 }
 
@@ -46,7 +49,7 @@ fn check_size(path: &str, width: usize, height: usize) -> Result<(), Environment
 }
 
 fn finish(path: String, width: usize, height: usize, mut texels: Vec<Vec3>) -> Result<LatLong, EnvironmentError> {
-    if let Some(i) = texels.iter().position(|t| !t.is_finite()) {
+    if let Some(i) = texels.iter().position(|t| !(t.is_finite() && t.max_element() <= MAX_RADIANCE)) {
         return Err(EnvironmentError::NonFinite { path, x: i % width, y: i / width });
     }
     for t in &mut texels {
@@ -63,12 +66,17 @@ fn read_exr(path: &Path, name: &str) -> Result<Texels, EnvironmentError> {
         other => EnvironmentError::Exr { path: name.into(), message: other.to_string() },
     };
     let meta = exr::meta::MetaData::read_from_file(path, false).map_err(err)?;
-    let header = meta.headers.first().ok_or_else(|| EnvironmentError::Exr {
-        path: name.into(),
-        message: "no layers".into(),
-    })?;
-    let size = header.layer_size;
-    check_size(name, size.width(), size.height())?;
+    if meta.headers.is_empty() {
+        return Err(EnvironmentError::Exr { path: name.into(), message: "no layers".into() });
+    }
+    // The reader takes the first layer with RGB channels, which need not be the first header:
+    // bound them all before it allocates one of them.
+    for header in meta.headers.iter() {
+        let size = header.layer_size;
+        if size.width() > MAX_SIDE || size.height() > MAX_SIDE {
+            return Err(EnvironmentError::BadSize { path: name.into(), width: size.width(), height: size.height() });
+        }
+    }
     let image = exr::prelude::read_first_rgba_layer_from_file(
         path,
         |resolution, _| (resolution.width(), vec![Vec3::ZERO; resolution.width() * resolution.height()]),
@@ -78,7 +86,9 @@ fn read_exr(path: &Path, name: &str) -> Result<Texels, EnvironmentError> {
     )
     .map_err(err)?;
     let (w, texels) = image.layer_data.channel_data.pixels;
-    Ok((w, texels.len() / w.max(1), texels))
+    let h = texels.len() / w.max(1);
+    check_size(name, w, h)?;
+    Ok((w, h, texels))
 }
 
 fn read_hdr(path: &Path, name: &str) -> Result<Texels, EnvironmentError> {

@@ -63,12 +63,16 @@ pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
     // Working resolution: at least four texels across the half-width of the kernel.
     let half_width_deg = if p <= 1.0 { 60.0 } else { 0.5f32.powf(1.0 / p).acos().to_degrees() };
     let spec_w = ((1440.0 / half_width_deg).ceil() as usize).next_power_of_two().clamp(128, 1024);
-    let diffuse_src = downsample(env, 128.min(env.width));
+    // The diffuse working copy keeps four source texels per output texel: a coarser copy moves
+    // bright sources across the cosine kernel's horizon by a whole block (errors of 1-2 % on
+    // real probes at the output's texel centres).
+    let diffuse_w = (8 * params.diffuse_height.max(2)).clamp(128, 1024);
+    let diffuse_src = downsample(env, diffuse_w.min(env.width));
     let specular_src = downsample(env, spec_w.min(env.width));
-    let diffuse = convolve(&diffuse_src, params.diffuse_height.max(2), |c| c.max(0.0));
+    let diffuse = convolve(&diffuse_src, params.diffuse_height.max(2), std::f64::consts::FRAC_PI_2, |c| c.max(0.0));
     // Terms below 1e-7 of the peak are dropped: cos^p < 1e-7 <=> cos < 1e-7^(1/p).
     let cutoff = (1e-7f64).powf(1.0 / f64::from(p));
-    let specular = convolve(&specular_src, params.specular_height.max(2), |c| {
+    let specular = convolve(&specular_src, params.specular_height.max(2), cutoff.acos(), |c| {
         if c > cutoff { c.powf(f64::from(p)) } else { 0.0 }
     });
     let rotation = env.rotation;
@@ -102,7 +106,9 @@ pub fn downsample(env: &LatLong, width: usize) -> LatLong {
 }
 
 /// Output texel = sum over source texels of `kernel(cos) L dw`, over the sum of `kernel(cos) dw`.
-fn convolve(src: &LatLong, height: usize, kernel: impl Fn(f64) -> f64 + Sync) -> LatLong {
+/// `support` is the kernel's angular radius (it is 0 beyond): source rows farther than that in
+/// latitude from the output texel are skipped.
+fn convolve(src: &LatLong, height: usize, support: f64, kernel: impl Fn(f64) -> f64 + Sync) -> LatLong {
     let width = 2 * height;
     // Source directions, radiance x solid angle, solid angle, all in the map's own frame
     // (rotation 0: the output shares the source's rotation, so it cancels).
@@ -118,14 +124,21 @@ fn convolve(src: &LatLong, height: usize, kernel: impl Fn(f64) -> f64 + Sync) ->
             omega.push(w);
         }
     }
+    let row_step = std::f64::consts::PI / src.height as f64;
     let out_frame = LatLong::constant(width, height, Vec3::ZERO);
     let texels: Vec<Vec3> = (0..width * height)
         .into_par_iter()
         .map(|i| {
-            let n = out_frame.texel_direction(i % width, i / width).as_dvec3();
+            let (x, y) = (i % width, i / width);
+            let n = out_frame.texel_direction(x, y).as_dvec3();
+            let theta = std::f64::consts::PI * (y as f64 + 0.5) / height as f64;
+            // Rows whose latitude band is within the support (a half row of slack each side).
+            let lo = ((theta - support) / row_step - 1.0).floor().max(0.0) as usize;
+            let hi = (((theta + support) / row_step + 1.0).ceil() as usize).min(src.height);
+            let range = lo * src.width..hi * src.width;
             let mut acc = DVec3::ZERO;
             let mut norm = 0.0;
-            for ((d, l), w) in dirs.iter().zip(&power).zip(&omega) {
+            for ((d, l), w) in dirs[range.clone()].iter().zip(&power[range.clone()]).zip(&omega[range]) {
                 let k = kernel(n.dot(*d));
                 if k > 0.0 {
                     acc += *l * k;

@@ -185,10 +185,12 @@ fn strand_vertices(
             };
             let colour = shading::shade_hair(env, &scene.material, &scene.occlusion, &point).total();
             let width = widths[i] + (widths[i + 1] - widths[i]) * t;
+            // A strand just past the near plane can be wider than the image; no wider is drawn.
+            let max_width = (proj.width + proj.height) as f32;
             out.push(Some(raster::HairVertex {
                 xy: Vec2::new(x, y),
                 depth,
-                width: width * proj.focal / depth,
+                width: (width * proj.focal / depth).min(max_width),
                 colour,
                 opacity: scene.hair_opacity,
             }));

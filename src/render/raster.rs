@@ -5,7 +5,8 @@
 //!   consecutive segments of a strand do not overlap at joints); its coverage is the overlap of
 //!   the strand's width with the pixel across the segment (a 1-pixel box filter), times opacity.
 //! - Skin triangles are drawn into a z-buffer with 4 sub-samples per pixel (rotated grid); the
-//!   nearest skin of a pixel becomes one fragment whose alpha is its sub-sample coverage.
+//!   skin of a pixel becomes one fragment at its nearest sub-sample depth, whose alpha is its
+//!   sub-sample coverage. Depth is interpolated perspective-correctly (linearly in 1/z).
 //! - Each pixel sorts its fragments by depth and composites them front to back over the
 //!   background, `C += T a c, T *= 1 - a`, stopping when T < 1e-4.
 //!
@@ -80,7 +81,8 @@ pub fn draw(
     let tiles_y = input.height.div_ceil(TILE);
     let n_tiles = tiles_x * tiles_y;
     let tile_range = |lo: Vec2, hi: Vec2| -> Option<(usize, usize, usize, usize)> {
-        if hi.x < 0.0 || hi.y < 0.0 || lo.x >= input.width as f32 || lo.y >= input.height as f32 {
+        // Non-finite bounds (a vertex at infinity) would otherwise land in every tile.
+        if !(lo.is_finite() && hi.is_finite()) || hi.x < 0.0 || hi.y < 0.0 || lo.x >= input.width as f32 || lo.y >= input.height as f32 {
             return None;
         }
         let x0 = (lo.x.max(0.0) as usize / TILE).min(tiles_x - 1);
@@ -201,7 +203,7 @@ fn draw_tile(
                     if wa < 0.0 || wb < 0.0 || wc < 0.0 {
                         continue;
                     }
-                    let z = wa * a.depth + wb * b.depth + wc * c.depth;
+                    let z = 1.0 / (wa / a.depth + wb / b.depth + wc / c.depth);
                     let i = ((py - y0) * TILE + (px - x0)) * 4 + s;
                     if z < depth[i] {
                         depth[i] = z;
@@ -247,7 +249,8 @@ fn draw_tile(
                 if alpha <= 0.0 {
                     continue;
                 }
-                let z = a.depth + (b.depth - a.depth) * t;
+                // Depth is not linear in screen space; its reciprocal is.
+                let z = 1.0 / (1.0 / a.depth + (1.0 / b.depth - 1.0 / a.depth) * t);
                 let pixel = ((py - y0) * TILE + (px - x0)) as u64;
                 frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), colour: a.colour.lerp(b.colour, t), alpha });
             }
@@ -260,18 +263,19 @@ fn draw_tile(
         for lx in 0..w {
             let base = (ly * TILE + lx) * 4;
             let mut n = 0;
-            let (mut z, mut c) = (0.0, Vec3::ZERO);
+            let (mut z, mut c) = (f32::INFINITY, Vec3::ZERO);
             for s in 0..4 {
                 if depth[base + s].is_finite() {
                     n += 1;
-                    z += depth[base + s];
+                    // The nearest sub-sample: at a silhouette the samples may lie on two
+                    // surfaces, and their mean depth would lie on neither.
+                    z = z.min(depth[base + s]);
                     c += colour[base + s];
                 }
             }
             if n > 0 {
                 stats.skin_pixels += 1;
                 let pixel = (ly * TILE + lx) as u64;
-                let z = z / n as f32;
                 frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), colour: c / n as f32, alpha: n as f32 / 4.0 });
             }
         }
@@ -340,6 +344,20 @@ mod tests {
             let a = img[5 * 40 + x][3];
             assert!((a - 0.25).abs() < 1e-6, "pixel {x}: {a}");
         }
+    }
+
+    #[test]
+    fn vertices_at_infinity_are_skipped_not_binned_everywhere() {
+        let hair = [
+            vertex(f32::INFINITY, 5.0, 1.0, Vec3::ONE),
+            vertex(f32::NAN, 5.0, 1.0, Vec3::ONE),
+            HairVertex { width: f32::INFINITY, ..vertex(3.0, 3.0, 1.0, Vec3::ONE) },
+            vertex(6.0, 6.0, 1.0, Vec3::ONE),
+        ];
+        let input = Input { width: 64, height: 64, hair: &hair, segments: &[[0, 3], [1, 3], [2, 3]], skin: &[], triangles: &[] };
+        let (img, stats) = draw(&input, &|_, _| Vec3::ZERO, &|_, _| {});
+        assert_eq!(stats.hair_fragments, 0);
+        assert!(img.iter().flatten().all(|v| v.is_finite()));
     }
 
     #[test]

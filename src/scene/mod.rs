@@ -30,7 +30,12 @@ pub mod limits {
     pub const MAX_IMAGE_PIXELS: u64 = 64 * 1024 * 1024;
     pub const MAX_MESH_SEGMENTS: u32 = 4096;
     pub const MAX_SKY_HEIGHT: u32 = 4096;
-    pub const MAX_MAP_HEIGHT: u32 = 1024;
+    pub const MAX_DIFFUSE_MAP_HEIGHT: u32 = 128;
+    pub const MAX_SPECULAR_MAP_HEIGHT: u32 = 256;
+    /// Tessellated hair vertices (control points x tessellation).
+    pub const MAX_HAIR_VERTICES: u64 = 60_000_000;
+    /// Largest coordinate magnitude of skin and hair files.
+    pub const MAX_COORDINATE: f32 = 1e6;
     pub const MAX_FILE_BYTES: u64 = 2 * 1024 * 1024 * 1024;
 }
 
@@ -211,9 +216,7 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
     } else if !(view.normalize().cross(Vec3::from(cam.up).normalize_or_zero()).length() > 1e-4) {
         c.fail("camera.up", "must not be zero or parallel to the viewing direction".into());
     }
-    if !(cam.fov_deg > 0.0 && cam.fov_deg < 179.0) {
-        c.fail("camera.fov_deg", format!("must be in (0, 179), got {}", cam.fov_deg));
-    }
+    c.range("camera.fov_deg", cam.fov_deg, 0.1, 179.0);
     let img = &d.image;
     c.count("image.width", img.width, 1, limits::MAX_IMAGE_SIDE);
     c.count("image.height", img.height, 1, limits::MAX_IMAGE_SIDE);
@@ -237,8 +240,14 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
     c.range("shading.specular_exponent", s.specular_exponent, 1.0, 10_000.0);
     c.count("shading.normals", s.normals, 1, 256);
     c.positive("shading.opacity", s.opacity, 1.0);
-    c.count("shading.diffuse_map_height", s.diffuse_map_height, 4, limits::MAX_MAP_HEIGHT);
-    c.count("shading.specular_map_height", s.specular_map_height, 4, limits::MAX_MAP_HEIGHT);
+    c.count("shading.diffuse_map_height", s.diffuse_map_height, 4, limits::MAX_DIFFUSE_MAP_HEIGHT);
+    c.count("shading.specular_map_height", s.specular_map_height, 4, limits::MAX_SPECULAR_MAP_HEIGHT);
+    if let HairDesc::Groom(g) = &d.hair {
+        let vertices = u64::from(g.strands) * u64::from(g.cps_per_strand) * u64::from(img.tessellation);
+        if vertices > limits::MAX_HAIR_VERTICES {
+            c.fail("image.tessellation", format!("strands x cps_per_strand x tessellation must be at most {}, got {vertices}", limits::MAX_HAIR_VERTICES));
+        }
+    }
     if c.errors.is_empty() { Ok(()) } else { Err(c.errors) }
 }
 
@@ -276,7 +285,11 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         SkinDesc::Obj(f) => {
             let path = resolve(base, &f.path);
             let bytes = read_limited(&path).map_err(|m| fail("skin.obj.path", m))?;
-            crate::skin::obj::parse(&bytes).map_err(|e| fail("skin.obj.path", format!("{}: {e}", path.display())))?
+            let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail("skin.obj.path", format!("{}: {e}", path.display())))?;
+            if let Some(i) = mesh.positions.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
+                return Err(fail("skin.obj.path", format!("{}: vertex {i} is farther than {:e} from the origin", path.display(), limits::MAX_COORDINATE)));
+            }
+            mesh
         }
     };
     let hair = match &d.hair {
@@ -284,9 +297,13 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         HairDesc::File(f) => {
             let path = resolve(base, &f.path);
             let bytes = read_limited(&path).map_err(|m| fail("hair.file.path", m))?;
-            let file = cyhair::parse(&bytes, f.width).map_err(|e| fail("hair.file.path", format!("{}: {e}", path.display())))?;
-            if file.hair.n_points() as u64 > limits::MAX_CONTROL_POINTS {
-                return Err(fail("hair.file.path", format!("{} control points, more than the limit of {}", file.hair.n_points(), limits::MAX_CONTROL_POINTS)));
+            let max_points = (limits::MAX_CONTROL_POINTS).min(limits::MAX_HAIR_VERTICES / u64::from(d.image.tessellation));
+            let file = cyhair::parse(&bytes, f.width, max_points).map_err(|e| fail("hair.file.path", format!("{}: {e}", path.display())))?;
+            if let Some(i) = file.hair.points.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
+                return Err(fail("hair.file.path", format!("{}: point {i} is farther than {:e} from the origin", path.display(), limits::MAX_COORDINATE)));
+            }
+            if let Some(i) = file.hair.widths.iter().position(|&w| w > limits::MAX_COORDINATE) {
+                return Err(fail("hair.file.path", format!("{}: thickness of point {i} exceeds {:e}", path.display(), limits::MAX_COORDINATE)));
             }
             file.hair
         }
@@ -298,6 +315,9 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             let mut env = env_load::load(&path).map_err(|e| fail("environment.file.path", e.to_string()))?;
             for t in &mut env.texels {
                 *t *= f.intensity;
+            }
+            if env.texels.iter().any(|t| t.max_element() > env_load::MAX_RADIANCE) {
+                return Err(fail("environment.file.intensity", format!("scales radiance beyond {:e}", env_load::MAX_RADIANCE)));
             }
             env.rotation = f.rotation_deg.to_radians();
             env
@@ -398,6 +418,10 @@ mod tests {
         assert_eq!(e.to_string(), "scene t: occlusion.rho: must be in [0, 1000000], got -1");
         let e = parse(r#"{"hair": {"groom": {"strands": 2000000, "cps_per_strand": 256}}}"#, "t").unwrap_err();
         assert_eq!(e.errors[0].path, "hair.groom");
+        let e = parse(r#"{"camera": {"fov_deg": 1e-40}}"#, "t").unwrap_err();
+        assert_eq!(e.errors[0].path, "camera.fov_deg");
+        let e = parse(r#"{"image": {"tessellation": 16}, "hair": {"groom": {"strands": 2000000, "cps_per_strand": 10}}}"#, "t").unwrap_err();
+        assert_eq!(e.errors[0].path, "image.tessellation");
         let e = parse(r#"{"image": {"width": 5"#, "t").unwrap_err();
         assert!(e.to_string().contains("EOF while parsing"), "{e}");
     }

@@ -47,6 +47,8 @@ pub enum HairFileError {
     PointCountMismatch { implied: u64, points: u32 },
     #[error("point {index} of the file is not finite: {value:?}")]
     NonFinitePoint { index: usize, value: [f32; 3] },
+    #[error("header says {points} points, more than the limit of {limit}")]
+    TooManyPoints { points: u32, limit: u64 },
     #[error("thickness of point {index} is {value}, expected a finite value >= 0")]
     BadThickness { index: usize, value: f32 },
 }
@@ -72,8 +74,9 @@ fn f32_at(b: &[u8], at: usize) -> f32 {
 }
 
 /// Parses a `.hair` file held in memory. `default_width` applies when the file has neither a
-/// thickness array nor a positive default thickness.
-pub fn parse(bytes: &[u8], default_width: f32) -> Result<HairFile, HairFileError> {
+/// thickness array nor a positive default thickness; files of more than `max_points` points are
+/// rejected from the header, before anything is allocated.
+pub fn parse(bytes: &[u8], default_width: f32, max_points: u64) -> Result<HairFile, HairFileError> {
     if bytes.len() < HEADER_LEN {
         return Err(HairFileError::TruncatedHeader(bytes.len()));
     }
@@ -95,6 +98,9 @@ pub fn parse(bytes: &[u8], default_width: f32) -> Result<HairFile, HairFileError
     }
     if arrays & BIT_POINTS == 0 {
         return Err(HairFileError::NoPoints(arrays));
+    }
+    if u64::from(points) > max_points {
+        return Err(HairFileError::TooManyPoints { points, limit: max_points });
     }
     // The size check in u64 comes before any allocation.
     let (h, p) = (u64::from(hairs), u64::from(points));
@@ -274,11 +280,11 @@ mod tests {
         let f = sample();
         let bytes = encode(&f).unwrap();
         assert_eq!(bytes.len(), 128 + 2 * 2 + 5 * 12 + 5 * 4);
-        assert_eq!(parse(&bytes, 0.01).unwrap(), f);
+        assert_eq!(parse(&bytes, 0.01, u64::MAX).unwrap(), f);
         let mut g = sample();
         g.transparency = Some(vec![0.5; 5]);
         g.colors = Some(vec![[0.1, 0.2, 0.3]; 5]);
-        assert_eq!(parse(&encode(&g).unwrap(), 0.01).unwrap(), g);
+        assert_eq!(parse(&encode(&g).unwrap(), 0.01, u64::MAX).unwrap(), g);
     }
 
     #[test]
@@ -295,7 +301,7 @@ mod tests {
         for i in 0..18 {
             b.extend_from_slice(&(i as f32).to_le_bytes());
         }
-        let f = parse(&b, 0.01).unwrap();
+        let f = parse(&b, 0.01, u64::MAX).unwrap();
         assert_eq!(f.hair.starts, vec![0, 3, 6]);
         assert_eq!(f.hair.widths, vec![0.25; 6]);
         assert_eq!(f.hair.points[5], Vec3::new(15.0, 16.0, 17.0));
@@ -304,41 +310,42 @@ mod tests {
     #[test]
     fn rejects_bad_files_with_their_reason() {
         let good = encode(&sample()).unwrap();
-        assert_eq!(parse(&good[..100], 0.01), Err(HairFileError::TruncatedHeader(100)));
-        assert!(matches!(parse(&good[..good.len() - 1], 0.01), Err(HairFileError::SizeMismatch { .. })));
+        assert_eq!(parse(&good[..100], 0.01, u64::MAX), Err(HairFileError::TruncatedHeader(100)));
+        assert!(matches!(parse(&good[..good.len() - 1], 0.01, u64::MAX), Err(HairFileError::SizeMismatch { .. })));
         let mut bad = good.clone();
         bad[0] = b'X';
-        assert_eq!(parse(&bad, 0.01), Err(HairFileError::BadSignature(*b"XAIR")));
+        assert_eq!(parse(&bad, 0.01, u64::MAX), Err(HairFileError::BadSignature(*b"XAIR")));
         // A header claiming 2^32-1 points must fail on size, not try to allocate.
         let mut huge = good.clone();
         huge[8..12].copy_from_slice(&u32::MAX.to_le_bytes());
-        assert!(matches!(parse(&huge, 0.01), Err(HairFileError::SizeMismatch { .. })));
+        assert!(matches!(parse(&huge, 0.01, u64::MAX), Err(HairFileError::SizeMismatch { .. })));
         let mut huge = good.clone();
         huge[4..8].copy_from_slice(&u32::MAX.to_le_bytes());
-        assert!(matches!(parse(&huge, 0.01), Err(HairFileError::SizeMismatch { .. })));
+        assert!(matches!(parse(&huge, 0.01, u64::MAX), Err(HairFileError::SizeMismatch { .. })));
         // Segment counts that disagree with the point count.
         let mut seg = good.clone();
         seg[128..130].copy_from_slice(&3u16.to_le_bytes());
-        assert!(matches!(parse(&seg, 0.01), Err(HairFileError::PointCountMismatch { implied: 6, points: 5 })));
+        assert!(matches!(parse(&seg, 0.01, u64::MAX), Err(HairFileError::PointCountMismatch { implied: 6, points: 5 })));
         // A NaN coordinate.
         let mut nan = good.clone();
         nan[132 + 12..132 + 16].copy_from_slice(&f32::NAN.to_le_bytes());
-        assert!(matches!(parse(&nan, 0.01), Err(HairFileError::NonFinitePoint { index: 1, .. })));
+        assert!(matches!(parse(&nan, 0.01, u64::MAX), Err(HairFileError::NonFinitePoint { index: 1, .. })));
         let mut neg = good.clone();
         let at = 132 + 60;
         neg[at..at + 4].copy_from_slice(&(-1.0f32).to_le_bytes());
-        assert!(matches!(parse(&neg, 0.01), Err(HairFileError::BadThickness { index: 0, .. })));
+        assert!(matches!(parse(&neg, 0.01, u64::MAX), Err(HairFileError::BadThickness { index: 0, .. })));
         // No segments array and a hair count of 2^32-1 over zero points: rejected before allocating.
         let mut b = good[..128].to_vec();
         b[4..8].copy_from_slice(&u32::MAX.to_le_bytes());
         b[8..12].copy_from_slice(&0u32.to_le_bytes());
         b[12..16].copy_from_slice(&BIT_POINTS.to_le_bytes());
-        assert!(matches!(parse(&b, 0.01), Err(HairFileError::PointCountMismatch { .. })));
+        assert!(matches!(parse(&b, 0.01, u64::MAX), Err(HairFileError::PointCountMismatch { .. })));
+        assert_eq!(parse(&good, 0.01, 4), Err(HairFileError::TooManyPoints { points: 5, limit: 4 }));
         let mut nopts = good.clone();
         nopts[12..16].copy_from_slice(&BIT_SEGMENTS.to_le_bytes());
-        assert!(matches!(parse(&nopts, 0.01), Err(HairFileError::NoPoints(_))));
+        assert!(matches!(parse(&nopts, 0.01, u64::MAX), Err(HairFileError::NoPoints(_))));
         let mut unknown = good;
         unknown[12..16].copy_from_slice(&(0x40 | BIT_POINTS).to_le_bytes());
-        assert!(matches!(parse(&unknown, 0.01), Err(HairFileError::UnknownArrays(_))));
+        assert!(matches!(parse(&unknown, 0.01, u64::MAX), Err(HairFileError::UnknownArrays(_))));
     }
 }

@@ -1,0 +1,113 @@
+//! The `hairbake` binary end to end: small renders, exports, and bad input.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn hairbake(args: &[&str], dir: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).current_dir(dir).output().expect("runs")
+}
+
+fn read_exr(path: &Path) -> (usize, usize, Vec<[f32; 4]>) {
+    let img = exr::prelude::read_first_rgba_layer_from_file(
+        path,
+        |r, _| (r.width(), vec![[0f32; 4]; r.width() * r.height()]),
+        |(w, px): &mut (usize, Vec<[f32; 4]>), pos, (r, g, b, a): (f32, f32, f32, f32)| {
+            px[pos.y() * *w + pos.x()] = [r, g, b, a]
+        },
+    )
+    .unwrap();
+    let (w, px) = img.layer_data.channel_data.pixels;
+    (w, px.len() / w, px)
+}
+
+#[test]
+fn render_writes_a_deterministic_exr_and_png() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ["render", "--strands", "2000", "--width", "96", "--height", "72", "--out", "a/frame"];
+    let out = hairbake(&args, dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("2000 strands") && stdout.contains("rasterise"), "{stdout}");
+    let (w, h, px) = read_exr(&dir.path().join("a/frame.exr"));
+    assert_eq!((w, h), (96, 72));
+    assert!(px.iter().flatten().all(|v| v.is_finite()), "NaN or inf in the frame");
+    assert!(px.iter().all(|p| (0.0..=1.0).contains(&p[3])));
+    let covered = px.iter().filter(|p| p[3] > 0.5).count();
+    assert!(covered > w * h / 10, "the torus covers only {covered} pixels");
+    let png = image::open(dir.path().join("a/frame.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (96, 72));
+    // Same inputs, same frame.
+    let args2 = ["render", "--strands", "2000", "--width", "96", "--height", "72", "--out", "b/frame"];
+    assert!(hairbake(&args2, dir.path()).status.success());
+    assert_eq!(read_exr(&dir.path().join("b/frame.exr")).2, px);
+}
+
+#[test]
+fn export_round_trips_through_the_hair_and_obj_readers() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = hairbake(&["export", "--strands", "300", "--hair", "g.hair", "--skin", "s.obj"], dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(dir.path().join("g.hair")).unwrap();
+    let file = hairbake::strands::cyhair::parse(&bytes, 0.01, u64::MAX).unwrap();
+    let (desc, base) = hairbake::scene::load("furry-torus").unwrap();
+    let mut desc = desc;
+    if let hairbake::scene::desc::HairDesc::Groom(g) = &mut desc.hair {
+        g.strands = 300;
+    }
+    let scene = hairbake::scene::build(&desc, &base, "t").unwrap();
+    assert_eq!(file.hair, scene.hair);
+    let skin = hairbake::skin::obj::parse(&std::fs::read(dir.path().join("s.obj")).unwrap()).unwrap();
+    assert_eq!(skin.triangles.len(), scene.skin.triangles.len());
+    // The exported groom renders as a scene of its own.
+    std::fs::write(
+        dir.path().join("scene.json"),
+        r#"{"hair": {"file": {"path": "g.hair"}}, "skin": {"obj": {"path": "s.obj"}}, "image": {"width": 48, "height": 36}}"#,
+    )
+    .unwrap();
+    let out = hairbake(&["render", "--scene", "scene.json", "--out", "f"], dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+fn fails_with(args: &[&str], dir: &Path, needle: &str) {
+    let out = hairbake(args, dir);
+    assert!(!out.status.success(), "{args:?} succeeded");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains(needle), "{args:?}: stderr {stderr:?} lacks {needle:?}");
+    assert!(!stderr.contains("panicked"), "{args:?} panicked: {stderr}");
+}
+
+#[test]
+fn bad_input_gets_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    fails_with(&["render", "--scene", "missing.json"], d, "missing.json");
+    std::fs::write(d.join("typo.json"), r#"{"image": {"widht": 10}}"#).unwrap();
+    fails_with(&["render", "--scene", "typo.json"], d, "image.widht: unknown field");
+    std::fs::write(d.join("range.json"), r#"{"occlusion": {"inner_radius": 1.5}}"#).unwrap();
+    fails_with(&["render", "--scene", "range.json"], d, "occlusion.inner_radius: must be in [0, 1)");
+    fails_with(&["render", "--width", "0"], d, "image.width: must be in [1, 16384], got 0");
+    fails_with(&["render", "--strands", "4000000"], d, "hair.groom.strands");
+    fails_with(&["render", "--environment", "nope.hdr", "--strands", "10"], d, "nope.hdr");
+    std::fs::write(d.join("bad.hair"), b"HAIR but far too short").unwrap();
+    std::fs::write(d.join("h.json"), r#"{"hair": {"file": {"path": "bad.hair"}}}"#).unwrap();
+    fails_with(&["render", "--scene", "h.json"], d, "shorter than the 128-byte header");
+    fails_with(&["render", "--scene", "h.json", "--strands", "5"], d, "--strands applies to a built-in groom");
+    std::fs::write(d.join("o.json"), r#"{"skin": {"obj": {"path": "bad.obj"}}}"#).unwrap();
+    std::fs::write(d.join("bad.obj"), "v 0 0 0\nf 1 2 3\n").unwrap();
+    fails_with(&["render", "--scene", "o.json"], d, "skin.obj.path");
+    std::fs::write(d.join("e.json"), r#"{"environment": {"file": {"path": "e.exr"}}}"#).unwrap();
+    std::fs::write(d.join("e.exr"), b"garbage").unwrap();
+    fails_with(&["render", "--scene", "e.json"], d, "environment.file.path");
+    // An output directory that cannot be created (its parent is a file).
+    std::fs::write(d.join("blocker"), b"").unwrap();
+    fails_with(&["render", "--out", "blocker/x/frame", "--strands", "10", "--width", "8", "--height", "8"], d, "blocker/x");
+}
+
+#[test]
+fn schema_command_prints_the_committed_schema() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = hairbake(&["schema"], dir.path());
+    assert!(out.status.success());
+    let committed = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("proto/scene.schema.json")).unwrap();
+    assert_eq!(String::from_utf8(out.stdout).unwrap(), committed);
+}

@@ -1,0 +1,111 @@
+//! Whole-pipeline properties on the built-in scene and on a real light probe.
+
+use hairbake::environment::{LatLong, load, prefilter};
+use hairbake::glam::{DVec3, Vec3};
+use hairbake::scene::{self, desc::HairDesc};
+use hairbake::shading::{HairPoint, shade_hair};
+use std::path::Path;
+
+fn small_default(strands: u32) -> hairbake::scene::Scene {
+    let (mut desc, base) = scene::load(scene::DEFAULT_SCENE).unwrap();
+    if let HairDesc::Groom(g) = &mut desc.hair {
+        g.strands = strands;
+    }
+    desc.image.width = 64;
+    desc.image.height = 48;
+    scene::build(&desc, &base, "test").unwrap()
+}
+
+#[test]
+fn hair_is_darker_near_the_skin() {
+    let scene = small_default(500);
+    let (attributes, thickness, _, _) = hairbake::pipeline::skin_source(&scene);
+    assert!(thickness > 0.05 && thickness < 0.3, "layer thickness {thickness}");
+    let env = prefilter::prefilter(&LatLong::constant(32, 16, Vec3::ONE), scene.prefilter);
+    let (mut root_sum, mut tip_sum) = (0.0, 0.0);
+    for s in 0..scene.hair.n_strands() {
+        let r = scene.hair.range(s);
+        let (root, tip) = (r.start, r.end - 1);
+        // Roots sit on the skin: h_O = r there.
+        assert!((attributes.h_o[root] - scene.occlusion.inner_radius).abs() < 1e-3, "strand {s}");
+        let shade = |i: usize| {
+            let p = HairPoint { tangent: Vec3::X, view: Vec3::Y, n_o: attributes.n_o[i], h_o: attributes.h_o[i], phase: 0.0 };
+            shade_hair(&env, &scene.material, &scene.occlusion, &p).total().x
+        };
+        root_sum += shade(root);
+        tip_sum += shade(tip);
+    }
+    assert!(root_sum < 0.6 * tip_sum, "roots {root_sum} vs tips {tip_sum}");
+}
+
+#[test]
+fn every_attribute_is_finite_and_in_range() {
+    let scene = small_default(2000);
+    let (a, _, _, _) = hairbake::pipeline::skin_source(&scene);
+    assert_eq!(a.len(), scene.hair.n_points());
+    for (n, h) in a.n_o.iter().zip(&a.h_o) {
+        assert!((n.length() - 1.0).abs() < 1e-5 && (0.0..=1.0).contains(h));
+    }
+}
+
+/// Brute-force cosine-power integral of a full-resolution map around `d`, f64, normalised by the
+/// kernel's own discrete integral.
+fn brute_force(env: &LatLong, d: Vec3, power: f64) -> DVec3 {
+    let d = d.as_dvec3();
+    let (mut sum, mut norm) = (DVec3::ZERO, 0.0);
+    for y in 0..env.height {
+        let w = f64::from(env.texel_solid_angle(y));
+        for x in 0..env.width {
+            let c = env.texel_direction(x, y).as_dvec3().dot(d);
+            if c > 0.0 {
+                let k = c.powf(power) * w;
+                sum += env.texels[y * env.width + x].as_dvec3() * k;
+                norm += k;
+            }
+        }
+    }
+    sum / norm
+}
+
+/// Worst relative error of the prefiltered lookups against brute force, over 200 directions
+/// spread over the sphere (a Fibonacci lattice), and at the maps' own texel centres.
+fn prefilter_errors(env: &LatLong, params: prefilter::Params) -> [f64; 4] {
+    let pre = prefilter::prefilter(env, params);
+    let mut worst = [0.0f64; 4];
+    let rel = |got: Vec3, expect: DVec3| (got.as_dvec3() - expect).length() / expect.length().max(1e-6);
+    for i in 0..200 {
+        let z = 1.0 - 2.0 * (i as f64 + 0.5) / 200.0;
+        let a = i as f64 * 2.399_963_229_728_653;
+        let d = DVec3::new((1.0 - z * z).sqrt() * a.cos(), (1.0 - z * z).sqrt() * a.sin(), z).as_vec3();
+        worst[0] = worst[0].max(rel(pre.diffuse(d), brute_force(env, d, 1.0)));
+        worst[1] = worst[1].max(rel(pre.specular(d), brute_force(env, d, f64::from(params.exponent))));
+    }
+    for (k, map, power) in [(2, &pre.diffuse, 1.0), (3, &pre.specular, f64::from(params.exponent))] {
+        for y in (0..map.height).step_by(3) {
+            for x in (0..map.width).step_by(7) {
+                let d = map.texel_direction(x, y);
+                worst[k] = worst[k].max(rel(map.texels[y * map.width + x], brute_force(env, d, power)));
+            }
+        }
+    }
+    worst
+}
+
+#[test]
+fn prefiltered_real_probe_matches_brute_force_integration() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/probes/grace.hdr");
+    if !path.exists() {
+        eprintln!("skipping: {} is absent", path.display());
+        return;
+    }
+    let env = load::load(&path).unwrap();
+    let coarse = prefilter_errors(&env, prefilter::Params { diffuse_height: 32, specular_height: 64, exponent: 40.0 });
+    let fine = prefilter_errors(&env, prefilter::Params { diffuse_height: 64, specular_height: 128, exponent: 40.0 });
+    eprintln!("worst relative errors [diffuse lookup, specular lookup, diffuse texel, specular texel]: 32/64 rows {coarse:?}, 64/128 rows {fine:?}");
+    // At texel centres only the working-copy downsampling separates the maps from brute force.
+    assert!(coarse[2] < 0.005 && coarse[3] < 0.02, "{coarse:?}");
+    // Between texels bilinear interpolation adds error where a bright window crosses the
+    // kernel's horizon (a kink in the filtered field); it shrinks as the maps grow.
+    assert!(coarse[0] < 0.10 && coarse[1] < 0.15, "{coarse:?}");
+    assert!(fine[0] < coarse[0] && fine[1] < coarse[1], "{fine:?} vs {coarse:?}");
+}
