@@ -63,20 +63,32 @@ impl LatLong {
     #[inline]
     pub fn lookup(&self, dir: Vec3) -> Vec3 {
         let d = if dir == Vec3::ZERO || !dir.is_finite() { Vec3::Z } else { dir };
-        let theta = fast_atan2(d.x.hypot(d.y), d.z);
+        // sqrt, not hypot: the inputs are bounded, and libm's hypot costs as much as the rest.
+        let theta = fast_atan2((d.x * d.x + d.y * d.y).sqrt(), d.z);
         let phi = fast_atan2(d.y, d.x) + self.rotation;
-        let fx = (phi + PI) * (self.width as f32 / TAU) - 0.5;
-        let fy = (theta * (self.height as f32 / PI) - 0.5).clamp(0.0, (self.height - 1) as f32);
-        let (x0, y0) = (fx.floor(), fy.floor());
+        let (w, h) = (self.width as f32, self.height as f32);
+        // Everything below is made non-negative before truncating, so `as` (one instruction)
+        // acts as floor (a libm call on baseline x86-64).
+        let turns = (phi + PI) * (1.0 / TAU);
+        let mut turns = turns - (turns as i32) as f32;
+        if turns < 0.0 {
+            turns += 1.0;
+        }
+        let mut fx = turns * w - 0.5;
+        if fx < 0.0 {
+            fx += w;
+        }
+        let fy = (theta * (h / PI) - 0.5).clamp(0.0, h - 1.0);
+        let (x0, y0) = ((fx as usize) as f32, (fy as usize) as f32);
         let (tx, ty) = (fx - x0, fy - y0);
-        let w = self.width as i64;
-        let xa = (x0 as i64).rem_euclid(w) as usize;
-        let xb = if xa + 1 == self.width { 0 } else { xa + 1 };
+        let xa = (x0 as usize).min(self.width - 1);
+        let xb = if xa + 1 >= self.width { 0 } else { xa + 1 };
         let ya = y0 as usize;
         let yb = (ya + 1).min(self.height - 1);
-        let t = |x: usize, y: usize| self.texels[y * self.width + x];
-        let top = t(xa, ya).lerp(t(xb, ya), tx);
-        let bottom = t(xa, yb).lerp(t(xb, yb), tx);
+        let row_a = &self.texels[ya * self.width..(ya + 1) * self.width];
+        let row_b = &self.texels[yb * self.width..(yb + 1) * self.width];
+        let top = row_a[xa].lerp(row_a[xb], tx);
+        let bottom = row_b[xa].lerp(row_b[xb], tx);
         top.lerp(bottom, ty)
     }
 
