@@ -120,7 +120,7 @@ mod tests {
     use crate::environment::prefilter::{Params, prefilter};
 
     fn white_furnace() -> Prefiltered {
-        prefilter(&LatLong::constant(32, 16, Vec3::ONE), Params { diffuse_height: 8, specular_height: 8, exponent: 20.0 })
+        prefilter(&LatLong::constant(32, 16, Vec3::ONE), Params { diffuse_size: 4, specular_size: 4, exponent: 20.0 })
     }
 
     #[test]

@@ -81,10 +81,12 @@ fn prefilter_errors(env: &LatLong, params: prefilter::Params) -> [f64; 4] {
         worst[1] = worst[1].max(rel(pre.specular(d), brute_force(env, d, f64::from(params.exponent))));
     }
     for (k, map, power) in [(2, &pre.diffuse, 1.0), (3, &pre.specular, f64::from(params.exponent))] {
-        for y in (0..map.height).step_by(3) {
-            for x in (0..map.width).step_by(7) {
-                let d = map.texel_direction(x, y);
-                worst[k] = worst[k].max(rel(map.texels[y * map.width + x], brute_force(env, d, power)));
+        for face in 0..6 {
+            for j in (1..=map.size).step_by(3) {
+                for i in (1..=map.size).step_by(5) {
+                    let d = hairbake::environment::cube::CubeMap::texel_direction(map.size, face, i, j);
+                    worst[k] = worst[k].max(rel(map.texel(face, i, j), brute_force(env, d, power)));
+                }
             }
         }
     }
@@ -99,13 +101,13 @@ fn prefiltered_real_probe_matches_brute_force_integration() {
         return;
     }
     let env = load::load(&path).unwrap();
-    let coarse = prefilter_errors(&env, prefilter::Params { diffuse_height: 32, specular_height: 64, exponent: 40.0 });
-    let fine = prefilter_errors(&env, prefilter::Params { diffuse_height: 64, specular_height: 128, exponent: 40.0 });
-    eprintln!("worst relative errors [diffuse lookup, specular lookup, diffuse texel, specular texel]: 32/64 rows {coarse:?}, 64/128 rows {fine:?}");
+    let coarse = prefilter_errors(&env, prefilter::Params { diffuse_size: 16, specular_size: 32, exponent: 40.0 });
+    let fine = prefilter_errors(&env, prefilter::Params { diffuse_size: 32, specular_size: 64, exponent: 40.0 });
+    eprintln!("worst relative errors [diffuse lookup, specular lookup, diffuse texel, specular texel]: faces 16/32 {coarse:?}, 32/64 {fine:?}");
     // At texel centres only the working-copy downsampling separates the maps from brute force.
     assert!(coarse[2] < 0.005 && coarse[3] < 0.02, "{coarse:?}");
     // Between texels bilinear interpolation adds error where a bright window crosses the
     // kernel's horizon (a kink in the filtered field); it shrinks as the maps grow.
-    assert!(coarse[0] < 0.10 && coarse[1] < 0.15, "{coarse:?}");
+    assert!(coarse[0] < 0.12 && coarse[1] < 0.12, "{coarse:?}");
     assert!(fine[0] < coarse[0] && fine[1] < coarse[1], "{fine:?} vs {coarse:?}");
 }

@@ -1,12 +1,13 @@
 //! The HDR environment: a latitude-longitude radiance map, loaded from OpenEXR or Radiance
 //! `.hdr` (`load`), or drawn by the built-in procedural sky (`sky`), and its prefiltered
-//! diffuse and specular versions (`prefilter`).
+//! diffuse and specular versions (`prefilter`), stored as cube maps (`cube`).
 //!
 //! Convention (world z up): row 0 is the zenith. Texel (x, y) of a W x H map is centred on
 //! `theta = pi (y + 1/2) / H` from +z and `phi = 2 pi (x + 1/2) / W - pi - rotation` around z, the
 //! direction `(sin theta cos phi, sin theta sin phi, cos theta)`; so the image's centre column
 //! faces +x when `rotation` is 0. Radiance is linear RGB in the file's units.
 
+pub mod cube;
 pub mod load;
 pub mod prefilter;
 pub mod sky;

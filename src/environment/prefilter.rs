@@ -13,45 +13,50 @@
 //!
 //! Both are brute-force sums over the texels of a working copy of the environment (area-weighted
 //! box downsampling of the input to a resolution the kernel needs), normalised by the discrete sum
-//! of the kernel so that a constant environment is reproduced exactly. The result is a pure
-//! function of the inputs, computed once per environment and reused for every frame.
+//! of the kernel so that a constant environment is reproduced exactly, and only over the source
+//! rows within the kernel's support. They are stored as world-space cube maps (`cube`), whose
+//! lookups are cheap. The result is a pure function of the inputs, computed once per environment
+//! and reused for every frame.
 
 use super::LatLong;
+use super::cube::CubeMap;
 use glam::{DVec3, Vec3};
 use rayon::prelude::*;
 
 /// Resolutions and the specular exponent of a prefilter.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Params {
-    /// Diffuse map size (width = 2 x height).
-    pub diffuse_height: usize,
-    /// Specular map size (width = 2 x height).
-    pub specular_height: usize,
+    /// Diffuse cube map face size, texels (a face spans 90 degrees).
+    pub diffuse_size: usize,
+    /// Specular cube map face size, texels.
+    pub specular_size: usize,
     /// Phong exponent p of the specular kernel, > 0.
     pub exponent: f32,
 }
 
 impl Default for Params {
     fn default() -> Self {
-        Params { diffuse_height: 32, specular_height: 64, exponent: 60.0 }
+        Params { diffuse_size: 16, specular_size: 32, exponent: 60.0 }
     }
 }
 
 /// The two prefiltered maps.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Prefiltered {
-    pub diffuse: LatLong,
-    pub specular: LatLong,
+    pub diffuse: CubeMap,
+    pub specular: CubeMap,
     pub params: Params,
 }
 
 impl Prefiltered {
     /// `D(n)`: irradiance over pi around unit normal `n`.
+    #[inline]
     pub fn diffuse(&self, n: Vec3) -> Vec3 {
         self.diffuse.lookup(n)
     }
 
     /// `S(r)`: Phong-filtered radiance around unit direction `r`.
+    #[inline]
     pub fn specular(&self, r: Vec3) -> Vec3 {
         self.specular.lookup(r)
     }
@@ -60,27 +65,21 @@ impl Prefiltered {
 /// Prefilters `env` (see the module doc).
 pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
     let p = params.exponent.max(1e-3);
-    // Working resolution: at least four texels across the half-width of the kernel.
+    // Working resolutions: four source texels per output texel for the diffuse map (a coarser copy
+    // moves bright sources across the cosine kernel's horizon by a whole block, errors of 1-2 %
+    // on real probes), and four texels across the half-width of the specular kernel.
     let half_width_deg = if p <= 1.0 { 60.0 } else { 0.5f32.powf(1.0 / p).acos().to_degrees() };
     let spec_w = ((1440.0 / half_width_deg).ceil() as usize).next_power_of_two().clamp(128, 1024);
-    // The diffuse working copy keeps four source texels per output texel: a coarser copy moves
-    // bright sources across the cosine kernel's horizon by a whole block (errors of 1-2 % on
-    // real probes at the output's texel centres).
-    let diffuse_w = (8 * params.diffuse_height.max(2)).clamp(128, 1024);
+    let diffuse_w = (16 * params.diffuse_size.max(1)).clamp(128, 1024);
     let diffuse_src = downsample(env, diffuse_w.min(env.width));
     let specular_src = downsample(env, spec_w.min(env.width));
-    let diffuse = convolve(&diffuse_src, params.diffuse_height.max(2), std::f64::consts::FRAC_PI_2, |c| c.max(0.0));
+    let diffuse = convolve(&diffuse_src, params.diffuse_size.max(1), std::f64::consts::FRAC_PI_2, |c| c.max(0.0));
     // Terms below 1e-7 of the peak are dropped: cos^p < 1e-7 <=> cos < 1e-7^(1/p).
     let cutoff = (1e-7f64).powf(1.0 / f64::from(p));
-    let specular = convolve(&specular_src, params.specular_height.max(2), cutoff.acos(), |c| {
+    let specular = convolve(&specular_src, params.specular_size.max(1), cutoff.acos(), |c| {
         if c > cutoff { c.powf(f64::from(p)) } else { 0.0 }
     });
-    let rotation = env.rotation;
-    Prefiltered {
-        diffuse: LatLong { rotation, ..diffuse },
-        specular: LatLong { rotation, ..specular },
-        params,
-    }
+    Prefiltered { diffuse, specular, params }
 }
 
 /// Area-weighted box downsampling to `width` x `width/2` (a copy if already that size or smaller).
@@ -105,36 +104,34 @@ pub fn downsample(env: &LatLong, width: usize) -> LatLong {
     LatLong { width, height, texels, rotation: env.rotation }
 }
 
-/// Output texel = sum over source texels of `kernel(cos) L dw`, over the sum of `kernel(cos) dw`.
-/// `support` is the kernel's angular radius (it is 0 beyond): source rows farther than that in
-/// latitude from the output texel are skipped.
-fn convolve(src: &LatLong, height: usize, support: f64, kernel: impl Fn(f64) -> f64 + Sync) -> LatLong {
-    let width = 2 * height;
-    // Source directions, radiance x solid angle, solid angle, all in the map's own frame
-    // (rotation 0: the output shares the source's rotation, so it cancels).
-    let frame = LatLong { rotation: 0.0, ..src.clone() };
+/// Output texel = sum over source texels of `kernel(cos) L dw`, over the sum of `kernel(cos) dw`,
+/// for every texel of a cube map of face `size`. `support` is the kernel's angular radius (it is
+/// 0 beyond): source rows farther than that in latitude from the output direction are skipped.
+fn convolve(src: &LatLong, size: usize, support: f64, kernel: impl Fn(f64) -> f64 + Sync) -> CubeMap {
+    // Source directions in world space (the map's rotation applied), radiance x solid angle,
+    // and solid angle.
     let mut dirs = Vec::with_capacity(src.width * src.height);
     let mut power = Vec::with_capacity(src.width * src.height);
     let mut omega = Vec::with_capacity(src.width * src.height);
     for y in 0..src.height {
         let w = f64::from(src.texel_solid_angle(y));
         for x in 0..src.width {
-            dirs.push(frame.texel_direction(x, y).as_dvec3());
+            dirs.push(src.texel_direction(x, y).as_dvec3());
             power.push(src.texels[y * src.width + x].as_dvec3() * w);
             omega.push(w);
         }
     }
     let row_step = std::f64::consts::PI / src.height as f64;
-    let out_frame = LatLong::constant(width, height, Vec3::ZERO);
-    let texels: Vec<Vec3> = (0..width * height)
+    let stride = size + 2;
+    let texels: Vec<Vec3> = (0..6 * stride * stride)
         .into_par_iter()
-        .map(|i| {
-            let (x, y) = (i % width, i / width);
-            let n = out_frame.texel_direction(x, y).as_dvec3();
-            let theta = std::f64::consts::PI * (y as f64 + 0.5) / height as f64;
-            // Rows whose latitude band is within the support (a half row of slack each side).
+        .map(|k| {
+            let (face, j, i) = (k / (stride * stride), k / stride % stride, k % stride);
+            let n = CubeMap::texel_direction(size, face, i, j).as_dvec3();
+            let theta = n.z.clamp(-1.0, 1.0).acos();
+            // Rows whose latitude band is within the support (a row of slack each side).
             let lo = ((theta - support) / row_step - 1.0).floor().max(0.0) as usize;
-            let hi = (((theta + support) / row_step + 1.0).ceil() as usize).min(src.height);
+            let hi = (((theta + support) / row_step + 1.0).ceil().max(0.0) as usize).min(src.height);
             let range = lo * src.width..hi * src.width;
             let mut acc = DVec3::ZERO;
             let mut norm = 0.0;
@@ -148,18 +145,26 @@ fn convolve(src: &LatLong, height: usize, support: f64, kernel: impl Fn(f64) -> 
             if norm > 0.0 { (acc / norm).as_vec3() } else { Vec3::ZERO }
         })
         .collect();
-    LatLong { width, height, texels, rotation: 0.0 }
+    CubeMap { size, texels }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
+    fn all_texels(map: &CubeMap) -> impl Iterator<Item = (Vec3, Vec3)> + '_ {
+        let stride = map.stride();
+        (0..6 * stride * stride).map(move |k| {
+            let (face, j, i) = (k / (stride * stride), k / stride % stride, k % stride);
+            (CubeMap::texel_direction(map.size, face, i, j), map.texels[k])
+        })
+    }
+
     #[test]
     fn constant_environment_is_reproduced_exactly() {
         let env = LatLong::constant(64, 32, Vec3::new(0.5, 1.0, 2.0));
-        let pre = prefilter(&env, Params { diffuse_height: 8, specular_height: 16, exponent: 20.0 });
-        for t in pre.diffuse.texels.iter().chain(&pre.specular.texels) {
+        let pre = prefilter(&env, Params { diffuse_size: 4, specular_size: 8, exponent: 20.0 });
+        for (_, t) in all_texels(&pre.diffuse).chain(all_texels(&pre.specular)) {
             assert!(t.distance(Vec3::new(0.5, 1.0, 2.0)) < 1e-5, "{t}");
         }
     }
@@ -169,32 +174,23 @@ mod tests {
         // For L(w) = 1 + w.z the irradiance over pi is 1 + (2/3) n.z (the cosine lobe's first
         // moment), a closed form independent of the code under test.
         let env = LatLong::from_fn(256, 128, |d| Vec3::splat(1.0 + d.z));
-        let pre = prefilter(&env, Params { diffuse_height: 16, specular_height: 16, exponent: 10.0 });
-        for y in 0..16 {
-            for x in 0..32 {
-                let n = pre.diffuse.texel_direction(x, y);
-                let expect = 1.0 + 2.0 / 3.0 * f64::from(n.z);
-                let got = f64::from(pre.diffuse.texels[y * 32 + x].x);
-                assert!((got - expect).abs() < 2e-3, "({x},{y}): {got} vs {expect}");
-            }
+        let pre = prefilter(&env, Params { diffuse_size: 8, specular_size: 4, exponent: 10.0 });
+        for (n, got) in all_texels(&pre.diffuse) {
+            let expect = 1.0 + 2.0 / 3.0 * f64::from(n.z);
+            assert!((f64::from(got.x) - expect).abs() < 2e-3, "{n}: {got} vs {expect}");
         }
     }
 
     #[test]
     fn specular_of_a_linear_sky_matches_the_closed_form() {
-        // Normalised Phong lobe of exponent p: E[w.r] = (p + 1) / (p + 2), so for L = 1 + w.z
-        // the filtered value is 1 + r.z (p + 1)/(p + 2) (where the lobe stays above the horizon
-        // of the clamp, i.e. everywhere, since max(0, .) is inside the kernel).
+        // Normalised Phong lobe of exponent p: E[w.r] = (p + 1) / (p + 2), so for L = 1 + w.z the
+        // filtered value is 1 + r.z (p + 1)/(p + 2).
         let p = 30.0;
         let env = LatLong::from_fn(256, 128, |d| Vec3::splat(1.0 + d.z));
-        let pre = prefilter(&env, Params { diffuse_height: 8, specular_height: 16, exponent: p as f32 });
-        for y in 0..16 {
-            for x in (0..32).step_by(5) {
-                let r = pre.specular.texel_direction(x, y);
-                let expect = 1.0 + f64::from(r.z) * (p + 1.0) / (p + 2.0);
-                let got = f64::from(pre.specular.texels[y * 32 + x].x);
-                assert!((got - expect).abs() < 3e-3, "({x},{y}): {got} vs {expect}");
-            }
+        let pre = prefilter(&env, Params { diffuse_size: 4, specular_size: 8, exponent: p as f32 });
+        for (r, got) in all_texels(&pre.specular) {
+            let expect = 1.0 + f64::from(r.z) * (p + 1.0) / (p + 2.0);
+            assert!((f64::from(got.x) - expect).abs() < 3e-3, "{r}: {got} vs {expect}");
         }
     }
 
@@ -207,14 +203,13 @@ mod tests {
     }
 
     #[test]
-    fn rotation_is_carried_over() {
+    fn rotation_of_the_environment_rotates_the_maps() {
         let mut env = LatLong::from_fn(64, 32, |d| Vec3::splat(1.0 + d.x));
         env.rotation = 1.0;
-        let pre = prefilter(&env, Params { diffuse_height: 16, specular_height: 16, exponent: 10.0 });
-        // The brightest diffuse direction follows the rotated map.
+        let pre = prefilter(&env, Params { diffuse_size: 8, specular_size: 8, exponent: 10.0 });
+        // The texel that held +x now lies at azimuth -1 rad: the filtered maps follow it.
         let n = Vec3::new(1.0f32.cos(), -1.0f32.sin(), 0.0);
-        let m = Vec3::new(-(1.0f32.cos()), 1.0f32.sin(), 0.0);
-        assert!(pre.diffuse(n).x > pre.diffuse(m).x);
-        assert!((pre.diffuse(n).x - env.lookup(n).x).abs() < 0.5);
+        assert!((pre.diffuse(n).x - (1.0 + 2.0 / 3.0)).abs() < 0.02, "{}", pre.diffuse(n));
+        assert!((pre.diffuse(-n).x - (1.0 - 2.0 / 3.0)).abs() < 0.02, "{}", pre.diffuse(-n));
     }
 }

@@ -280,10 +280,10 @@ pub struct ShadingDesc {
     pub opacity: f32,
     /// Skin albedo, each in [0,1].
     pub skin: [f32; 3],
-    /// Height of the prefiltered diffuse map, texels.
-    pub diffuse_map_height: u32,
-    /// Height of the prefiltered specular map, texels.
-    pub specular_map_height: u32,
+    /// Face size of the prefiltered diffuse cube map, texels (a face spans 90 degrees).
+    pub diffuse_map_size: u32,
+    /// Face size of the prefiltered specular cube map, texels.
+    pub specular_map_size: u32,
 }
 
 impl Default for ShadingDesc {
@@ -295,8 +295,8 @@ impl Default for ShadingDesc {
             normals: 8,
             opacity: 0.85,
             skin: [0.45, 0.3, 0.25],
-            diffuse_map_height: 32,
-            specular_map_height: 64,
+            diffuse_map_size: 16,
+            specular_map_size: 32,
         }
     }
 }

@@ -30,8 +30,9 @@ pub mod limits {
     pub const MAX_IMAGE_PIXELS: u64 = 64 * 1024 * 1024;
     pub const MAX_MESH_SEGMENTS: u32 = 4096;
     pub const MAX_SKY_HEIGHT: u32 = 4096;
-    pub const MAX_DIFFUSE_MAP_HEIGHT: u32 = 128;
-    pub const MAX_SPECULAR_MAP_HEIGHT: u32 = 256;
+    /// Cube map face sizes of the prefiltered maps.
+    pub const MAX_DIFFUSE_MAP_SIZE: u32 = 64;
+    pub const MAX_SPECULAR_MAP_SIZE: u32 = 128;
     /// Tessellated hair vertices (control points x tessellation).
     pub const MAX_HAIR_VERTICES: u64 = 60_000_000;
     /// Largest coordinate magnitude of skin and hair files.
@@ -240,8 +241,8 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
     c.range("shading.specular_exponent", s.specular_exponent, 1.0, 10_000.0);
     c.count("shading.normals", s.normals, 1, 256);
     c.positive("shading.opacity", s.opacity, 1.0);
-    c.count("shading.diffuse_map_height", s.diffuse_map_height, 4, limits::MAX_DIFFUSE_MAP_HEIGHT);
-    c.count("shading.specular_map_height", s.specular_map_height, 4, limits::MAX_SPECULAR_MAP_HEIGHT);
+    c.count("shading.diffuse_map_size", s.diffuse_map_size, 2, limits::MAX_DIFFUSE_MAP_SIZE);
+    c.count("shading.specular_map_size", s.specular_map_size, 2, limits::MAX_SPECULAR_MAP_SIZE);
     if let HairDesc::Groom(g) = &d.hair {
         let vertices = u64::from(g.strands) * u64::from(g.cps_per_strand) * u64::from(img.tessellation);
         if vertices > limits::MAX_HAIR_VERTICES {
@@ -348,8 +349,8 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         material: Material { diffuse: s.diffuse.into(), specular: s.specular.into(), normals: s.normals },
         skin_colour: s.skin.into(),
         prefilter: prefilter::Params {
-            diffuse_height: s.diffuse_map_height as usize,
-            specular_height: s.specular_map_height as usize,
+            diffuse_size: s.diffuse_map_size as usize,
+            specular_size: s.specular_map_size as usize,
             exponent: s.specular_exponent,
         },
     })
