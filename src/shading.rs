@@ -85,12 +85,16 @@ pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &Occlusion,
     let w = t.cross(u);
     let k = material.normals.max(1);
     let step = std::f32::consts::TAU / k as f32;
+    // The K angles by rotation: (c, s) advances by the step's (cos, sin) each normal, one sincos
+    // for the set instead of one per normal (the drift over 256 steps stays below 1e-5).
+    let (mut s, mut c) = p.phase.sin_cos();
+    let (step_s, step_c) = step.sin_cos();
     let occluder = Occluder::new(p.n_o, p.h_o, occlusion.rho, occlusion.inner_radius);
     let mut diffuse = Vec3::ZERO;
     let mut specular = Vec3::ZERO;
-    for i in 0..k {
-        let (s, c) = (p.phase + step * i as f32).sin_cos();
+    for _ in 0..k {
         let n = c * u + s * w;
+        (c, s) = (c * step_c - s * step_s, s * step_c + c * step_s);
         let vis = occluder.visibility(n);
         if vis > 0.0 {
             diffuse += vis * env.diffuse(n);

@@ -10,8 +10,8 @@
 //! - Each pixel sorts its fragments by depth and composites them front to back over the
 //!   background, `C += T a c, T *= 1 - a`, stopping when T < 1e-4.
 //!
-//! Every step is deterministic: bins are filled in segment order, and the sort keys (pixel,
-//! depth, fragment order) are total.
+//! Every step is deterministic: bins are filled in segment order, fragments are pushed in bin
+//! order, and the per-tile sort by (pixel, depth) has no random state.
 
 use glam::{Vec2, Vec3};
 use rayon::prelude::*;
@@ -280,8 +280,9 @@ fn draw_tile(
             }
         }
     }
-    // Stable sort: equal keys keep segment order, so the result is deterministic.
-    frags.sort_by_key(|f| f.key);
+    // Fragments were pushed in a deterministic order and the unstable sort has no random state,
+    // so even fragments with equal keys (same pixel and depth) land in a deterministic order.
+    frags.sort_unstable_by_key(|f| f.key);
 
     let mut out = vec![[0.0; 4]; TILE * TILE];
     let mut k = 0;
