@@ -29,11 +29,14 @@ fn finish(tmp: &Path, path: &Path, result: Result<(), String>) -> Result<(), Out
 /// Writes the frame as a linear RGBA OpenEXR file.
 pub fn write_exr(frame: &Frame, path: &Path) -> Result<(), OutputError> {
     let tmp = temp_path(path);
-    let result = exr::prelude::write_rgba_file(&tmp, frame.width, frame.height, |x, y| {
+    use exr::prelude::*;
+    // PIZ: lossless and several times smaller than the default RLE on noisy HDR hair.
+    let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
         let p = frame.pixels[y * frame.width + x];
         (p[0], p[1], p[2], p[3])
-    })
-    .map_err(|e| e.to_string());
+    });
+    let layer = Layer::new((frame.width, frame.height), LayerAttributes::default(), Encoding::SMALL_FAST_LOSSLESS, channels);
+    let result = Image::from_layer(layer).write().to_file(&tmp).map_err(|e| e.to_string());
     finish(&tmp, path, result)
 }
 
