@@ -111,3 +111,27 @@ fn prefiltered_real_probe_matches_brute_force_integration() {
     assert!(coarse[0] < 0.12 && coarse[1] < 0.12, "{coarse:?}");
     assert!(fine[0] < coarse[0] && fine[1] < coarse[1], "{fine:?} vs {coarse:?}");
 }
+
+#[test]
+fn degenerate_strands_render_without_nan() {
+    // One-CP strands, coincident CPs, a strand along the view axis, a strand through the eye and
+    // a strand crossing the near plane: all drawn (or skipped) without NaN in the frame.
+    let mut scene = small_default(0);
+    let eye = scene.camera.eye;
+    let towards = (scene.camera.target - eye).normalize();
+    let strands = vec![
+        vec![Vec3::new(0.0, 0.0, 0.4)],
+        vec![Vec3::new(0.2, 0.0, 0.4); 5],
+        vec![Vec3::new(0.3, 0.0, 0.4), Vec3::new(0.3, 0.0, 0.4), Vec3::new(0.3, 0.0, 0.5), Vec3::new(0.3, 0.0, 0.5)],
+        vec![eye + towards * 2.0, eye + towards * 2.5, eye + towards * 3.0],
+        vec![eye - towards * 0.5, eye, eye + towards * 0.5, eye + towards * 1.0],
+        vec![eye + towards * 1e-4 + Vec3::X * 0.01, eye + towards * 1e-2, eye + towards + Vec3::Z * 0.1],
+        vec![],
+    ];
+    scene.hair = hairbake::strands::Hair::from_strands(&strands, 0.01);
+    let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
+    assert!(attributes.n_o.iter().all(|n| n.is_finite()) && attributes.h_o.iter().all(|h| h.is_finite()));
+    let env = hairbake::pipeline::prefilter(&scene);
+    let (frame, _) = hairbake::render::render(&scene, &attributes, &env, &|_, _, _| {});
+    assert!(frame.pixels.iter().flatten().all(|v| v.is_finite()), "NaN or inf in the frame");
+}
