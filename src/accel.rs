@@ -1,13 +1,20 @@
 //! Acceleration structures: the only module that names obvhs types.
 //!
-//! `SkinBvh` answers closest-point queries on the skin mesh (the short-hair source of N_O and
-//! h_O): a best-first descent of an obvhs `Bvh2`, pruning boxes farther than the best distance so
-//! far, with the point-triangle test of Ericson, *Real-Time Collision Detection* (2005), 5.1.5.
+//! - `SkinBvh` answers closest-point queries on the skin mesh (the short-hair source of N_O and
+//!   h_O): a best-first descent of an obvhs `Bvh2`, pruning boxes farther than the best distance
+//!   so far, with the point-triangle test of Ericson, *Real-Time Collision Detection* (2005),
+//!   5.1.5; and ray occlusion queries (Moller-Trumbore triangles) for the ray-traced bake.
+//! - `HairBvh` holds the hair as capsules around the straight chords between consecutive CPs
+//!   (radius half the larger of the two CP widths) in an 8-wide obvhs `CwBvh`, and visits *every*
+//!   capsule a ray crosses, because hair is semitransparent.
 
 use crate::skin::Mesh;
 use glam::{Vec3, Vec3A};
+use crate::strands::Hair;
+use glam::UVec2;
 use obvhs::{
-    BvhBuildParams, aabb::Aabb, bvh2::Bvh2, bvh2::builder::build_bvh2_from_tris, triangle::Triangle,
+    Boundable, BvhBuildParams, aabb::Aabb, bvh2::Bvh2, bvh2::builder::build_bvh2_from_tris, cwbvh::CwBvh,
+    cwbvh::builder::build_cwbvh, ray::Ray, triangle::Triangle,
 };
 
 /// The nearest skin point to a query.
@@ -109,6 +116,174 @@ impl SkinBvh {
             let point = Vec3::from(tri.v0 * bary.x + tri.v1 * bary.y + tri.v2 * bary.z);
             SkinPoint { triangle, bary, point, distance: best_d2.sqrt() }
         })
+    }
+}
+
+impl SkinBvh {
+    /// Whether the ray `origin + t dir`, t in [tmin, tmax], meets the skin (`dir` unit).
+    pub fn occluded(&self, origin: Vec3, dir: Vec3, tmin: f32, tmax: f32) -> bool {
+        if self.bvh.nodes.is_empty() {
+            return false;
+        }
+        let ray = Ray::new(origin.into(), dir.into(), tmin, tmax);
+        !self.bvh.ray_traverse_miss(ray, |ray, i| self.ordered[i].intersect(ray))
+    }
+
+    /// The nearest skin hit along the ray within [tmin, tmax]: its distance and the hit
+    /// triangle's unit geometric normal.
+    pub fn first_hit(&self, origin: Vec3, dir: Vec3, tmin: f32, tmax: f32) -> Option<(f32, Vec3)> {
+        if self.bvh.nodes.is_empty() {
+            return None;
+        }
+        let ray = Ray::new(origin.into(), dir.into(), tmin, tmax);
+        let mut hit = obvhs::ray::RayHit::none();
+        if !self.bvh.ray_traverse(ray, &mut hit, |ray, i| self.ordered[i].intersect(ray)) {
+            return None;
+        }
+        let tri = &self.ordered[hit.primitive_id as usize];
+        let n = Vec3::from((tri.v1 - tri.v0).cross(tri.v2 - tri.v0)).normalize_or(Vec3::Z);
+        Some((hit.t, n))
+    }
+
+    /// Whether a ray leaving `origin` along `dir` meets the skin at any distance, for an origin
+    /// that may lie on the skin itself (a root): a hit closer than `contact` counts only if the
+    /// ray heads into the surface there; otherwise the search resumes past it.
+    pub fn blocks_from(&self, origin: Vec3, dir: Vec3, contact: f32) -> bool {
+        match self.first_hit(origin, dir, 0.0, f32::INFINITY) {
+            None => false,
+            Some((t, _)) if t > contact => true,
+            Some((_, n)) if dir.dot(n) < 0.0 => true,
+            Some(_) => self.occluded(origin, dir, contact, f32::INFINITY),
+        }
+    }
+}
+
+/// One hair segment: the capsule around the chord from CP `index` to CP `index + 1`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Capsule {
+    pub a: Vec3A,
+    pub b: Vec3A,
+    pub radius: f32,
+    /// The strand the segment belongs to.
+    pub strand: u32,
+    /// Global index of the segment's first CP.
+    pub index: u32,
+    /// Whether this is the last segment of its strand (it owns its far end).
+    pub last: bool,
+}
+
+impl Boundable for Capsule {
+    fn aabb(&self) -> Aabb {
+        let r = Vec3A::splat(self.radius);
+        Aabb::new(self.a.min(self.b) - r, self.a.max(self.b) + r)
+    }
+}
+
+impl Capsule {
+    /// Ray parameter of the closest approach of the ray (unit `dir`, t in [tmin, tmax]) to the
+    /// segment, if it passes within the radius. A ray through a joint is counted once: the
+    /// segment owns closest points with segment parameter in [0, 1), the last one also 1.
+    #[inline]
+    pub fn crossing(&self, origin: Vec3A, dir: Vec3A, tmin: f32, tmax: f32) -> Option<f32> {
+        let e = self.b - self.a;
+        let w0 = origin - self.a;
+        let (b, c, d, ee) = (dir.dot(e), e.dot(e), dir.dot(w0), e.dot(w0));
+        let (t, s) = if c <= f32::MIN_POSITIVE {
+            // A point-like segment (coincident CPs): the closest approach to its point.
+            ((-d).clamp(tmin, tmax), 0.0)
+        } else {
+            let denom = c - b * b;
+            // Line-line closest points, then clamp s, then t, then s again (Ericson 5.1.9).
+            let s = if denom > 1e-7 * c { ((ee - d * b) / denom).clamp(0.0, 1.0) } else { 0.0 };
+            let t = (s * b - d).clamp(tmin, tmax);
+            (t, ((ee + t * b) / c).clamp(0.0, 1.0))
+        };
+        if s >= 1.0 && !self.last {
+            return None;
+        }
+        let gap = w0 + dir * t - e * s;
+        (gap.length_squared() <= self.radius * self.radius).then_some(t)
+    }
+}
+
+/// A BVH over every hair segment.
+pub struct HairBvh {
+    bvh: CwBvh,
+    /// Capsules in BVH order (`ordered[i]` is segment `bvh.primitive_indices[i]`).
+    ordered: Vec<Capsule>,
+}
+
+impl HairBvh {
+    pub fn new(hair: &Hair) -> Self {
+        let mut capsules = Vec::with_capacity(hair.n_points());
+        for s in 0..hair.n_strands() {
+            let range = hair.range(s);
+            for i in range.start..range.end.saturating_sub(1) {
+                capsules.push(Capsule {
+                    a: hair.points[i].into(),
+                    b: hair.points[i + 1].into(),
+                    radius: 0.5 * hair.widths[i].max(hair.widths[i + 1]),
+                    strand: s as u32,
+                    index: i as u32,
+                    last: i + 2 == range.end,
+                });
+            }
+        }
+        if capsules.is_empty() {
+            return HairBvh { bvh: CwBvh::default(), ordered: Vec::new() };
+        }
+        let mut build_time = std::time::Duration::ZERO;
+        let bvh = build_cwbvh(&capsules, BvhBuildParams::medium_build(), &mut build_time);
+        let ordered = bvh.primitive_indices.iter().map(|&i| capsules[i as usize]).collect();
+        HairBvh { bvh, ordered }
+    }
+
+    pub fn n_segments(&self) -> usize {
+        self.ordered.len()
+    }
+
+    /// Calls `visit(capsule, t)` for every segment the ray (unit `dir`, t in [tmin, tmax])
+    /// crosses, in no particular order, until `visit` returns false.
+    pub fn for_each_crossing(&self, origin: Vec3, dir: Vec3, tmin: f32, tmax: f32, mut visit: impl FnMut(&Capsule, f32) -> bool) {
+        if self.ordered.is_empty() {
+            return;
+        }
+        let (o, d) = (Vec3A::from(origin), Vec3A::from(dir));
+        let ray = Ray::new(o, d, tmin, tmax);
+        let bvh = &self.bvh;
+        let mut state = bvh.new_traversal(ray.direction);
+        let mut node;
+        // The traverse! macro's own loop ignores a plain `break`: leave through the label.
+        'traversal: {
+            obvhs::traverse!(bvh, node, state, node.intersect_ray(&ray, state.oct_inv4), {
+                let capsule = &self.ordered[state.primitive_id as usize];
+                if let Some(t) = capsule.crossing(o, d, tmin, tmax) {
+                    if !visit(capsule, t) {
+                        break 'traversal;
+                    }
+                }
+            });
+        }
+    }
+
+    /// The nearest crossing along the ray, skipping segments `skip` rejects: a plain closest-hit
+    /// traversal of the same BVH (for comparison with the all-crossings traversal).
+    pub fn first_crossing(&self, origin: Vec3, dir: Vec3, tmin: f32, tmax: f32, skip: impl Fn(&Capsule) -> bool) -> Option<f32> {
+        if self.ordered.is_empty() {
+            return None;
+        }
+        let (o, d) = (Vec3A::from(origin), Vec3A::from(dir));
+        let ray = Ray::new(o, d, tmin, tmax);
+        let mut hit = obvhs::ray::RayHit::none();
+        self.bvh
+            .ray_traverse(ray, &mut hit, |ray, i| {
+                let c = &self.ordered[i];
+                if skip(c) {
+                    return f32::INFINITY;
+                }
+                c.crossing(o, d, ray.tmin, ray.tmax).unwrap_or(f32::INFINITY)
+            })
+            .then_some(hit.t)
     }
 }
 
@@ -220,6 +395,61 @@ mod tests {
         let hit = bvh.closest_point(Vec3::new(0.0, 0.0, 3.0), 2.5).unwrap();
         assert!((hit.distance - 2.0).abs() < 1e-5);
         assert!(bvh.closest_point(Vec3::NAN, 1.0).is_none());
+    }
+
+    #[test]
+    fn skin_rays_hit_the_sphere_where_expected() {
+        let bvh = SkinBvh::new(&Mesh::sphere(1.0, 64, 32));
+        let (t, n) = bvh.first_hit(Vec3::new(0.0, 0.0, 3.0), Vec3::NEG_Z, 0.0, 10.0).unwrap();
+        assert!((t - 2.0).abs() < 1e-3 && n.z > 0.99, "{t} {n}");
+        // From a point on the surface: into the sphere is blocked, out of it is not.
+        let on = Vec3::new(0.0, 0.0, 1.0);
+        assert!(bvh.blocks_from(on, Vec3::new(0.3, 0.0, -1.0).normalize(), 1e-4));
+        assert!(!bvh.blocks_from(on, Vec3::new(0.3, 0.0, 1.0).normalize(), 1e-4));
+        assert!(bvh.occluded(Vec3::new(0.0, 0.0, 3.0), Vec3::NEG_Z, 0.0, 10.0));
+        assert!(!bvh.occluded(Vec3::new(0.0, 0.0, 3.0), Vec3::NEG_Z, 0.0, 1.5));
+        assert!(!bvh.occluded(Vec3::new(0.0, 0.0, 3.0), Vec3::Z, 0.0, 10.0));
+    }
+
+    #[test]
+    fn every_crossing_is_visited_once() {
+        // Ten parallel strands of 4 segments along x, spaced along y; a ray along y crosses each
+        // once, also through the joints at x = 1 (not twice).
+        let strands: Vec<Vec<Vec3>> = (0..10)
+            .map(|k| (0..5).map(|i| Vec3::new(i as f32 * 0.5, k as f32 * 0.1, 0.0)).collect())
+            .collect();
+        let hair = Hair::from_strands(&strands, 0.02);
+        let bvh = HairBvh::new(&hair);
+        assert_eq!(bvh.n_segments(), 40);
+        for x in [0.25f32, 1.0, 1.5] {
+            let mut hits = Vec::new();
+            bvh.for_each_crossing(Vec3::new(x, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |c, t| {
+                hits.push((c.strand, t));
+                true
+            });
+            hits.sort_by(|a, b| a.0.cmp(&b.0));
+            assert_eq!(hits.iter().map(|h| h.0).collect::<Vec<_>>(), (0..10).collect::<Vec<u32>>(), "x = {x}");
+            for (k, t) in hits {
+                assert!((t - (1.0 + 0.1 * k as f32)).abs() < 1e-4);
+            }
+        }
+        // Stopping early visits fewer.
+        let mut n = 0;
+        bvh.for_each_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |_, _| {
+            n += 1;
+            n < 3
+        });
+        assert_eq!(n, 3);
+        // A ray range that stops short, and one that misses.
+        let mut n = 0;
+        bvh.for_each_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 1.25, |_, _| {
+            n += 1;
+            true
+        });
+        assert_eq!(n, 3);
+        let first = bvh.first_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |c| c.strand == 0).unwrap();
+        assert!((first - 1.1).abs() < 1e-4, "{first}");
+        assert!(bvh.first_crossing(Vec3::new(0.25, -1.0, 0.5), Vec3::Y, 0.0, 10.0, |_| false).is_none());
     }
 
     #[test]

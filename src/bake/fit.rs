@@ -1,0 +1,147 @@
+//! Fitting h_O to a measured unoccluded fraction: find h with
+//! `occlusion::mean_visibility(h, rho, r) = fraction`.
+//!
+//! `mean_visibility` is non-decreasing in h, so the root is bracketed. It is tabulated once per
+//! (rho, r) on a grid of h (dense near 1 and just above r), and each CP's root is found by bisection of
+//! the table for its bracket and linear interpolation inside it. What the model cannot express
+//! is clamped and reported as a residual:
+//! - a fraction above `mean_visibility(1)` (more open than a point on the sphere's surface) gives
+//!   h = 1;
+//! - a fraction below `mean_visibility(0)` (darker than the centre; only without an inner sphere,
+//!   whose model reaches 0 below r) gives h = 0;
+//! - with an inner sphere the model jumps from 0 (h < r, inside the skin) to
+//!   `mean_visibility(r)` (on it): a fraction in between gives h = r.
+
+use crate::occlusion::mean_visibility;
+
+/// The tabulated model for one (rho, r).
+#[derive(Clone, Debug)]
+pub struct HeightFit {
+    heights: Vec<f32>,
+    values: Vec<f32>,
+    inner_radius: f32,
+    /// Largest |mean_visibility(fitted h_O) - fraction| over fractions the model can express,
+    /// measured at the midpoints of the grid (away from the jump at r).
+    pub table_error: f32,
+}
+
+/// A fitted height and how far the model at that height is from the measured fraction.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Fit {
+    pub h_o: f32,
+    pub residual: f32,
+}
+
+impl HeightFit {
+    /// Tabulates the model at `3 (n + 1)` heights: `n` uniform steps, steps dense near h = 1
+    /// (`1 - (1 - i/n)^2`, where the model's knee narrows as sqrt(1 - h^2)), and steps dense just
+    /// above r (`r + (1 - r)(i/n)^2`, where the skin's shadow cone `sqrt(1 - r^2/h^2)` opens with
+    /// infinite slope).
+    pub fn new(rho: f32, inner_radius: f32, n: usize) -> Self {
+        let r = inner_radius.clamp(0.0, 1.0);
+        let mut heights = Vec::with_capacity(3 * (n + 1));
+        for i in 0..=n {
+            let u = i as f32 / n as f32;
+            heights.extend([u, 1.0 - (1.0 - u).powi(2), r + (1.0 - r) * u * u]);
+        }
+        heights.sort_by(f32::total_cmp);
+        heights.dedup();
+        let mut values: Vec<f32> = heights.iter().map(|&h| mean_visibility(h, rho, r)).collect();
+        // Keep the table monotone against quadrature rounding (~1e-9).
+        for i in 1..values.len() {
+            values[i] = values[i].max(values[i - 1]);
+        }
+        let mut fit = HeightFit { heights, values, inner_radius: r, table_error: 0.0 };
+        // Fit the model's exact value at the midpoint of every grid step and measure how far the
+        // model at the fitted height is from it: how well a fitted h_O reproduces a fraction.
+        // (Errors in h_O itself are unbounded where the model is flat, and harmless there.)
+        let mut table_error = 0.0f32;
+        for i in 0..fit.heights.len() - 1 {
+            let (h0, h1) = (fit.heights[i], fit.heights[i + 1]);
+            if r > 0.0 && h0 < r && h1 >= r {
+                continue;
+            }
+            let mid = 0.5 * (h0 + h1);
+            let f = mean_visibility(mid, rho, r);
+            table_error = table_error.max((mean_visibility(fit.solve(f).h_o, rho, r) - f).abs());
+        }
+        fit.table_error = table_error;
+        fit
+    }
+
+    /// The model's fraction at the ends of its range: (h = 0, h = 1).
+    pub fn range(&self) -> (f32, f32) {
+        (self.values[0], *self.values.last().unwrap())
+    }
+
+    /// h_O for a measured unoccluded fraction in [0,1] (NaN counts as 0).
+    pub fn solve(&self, fraction: f32) -> Fit {
+        let f = fraction.max(0.0).min(1.0);
+        let (lo, hi) = self.range();
+        if f <= lo {
+            return Fit { h_o: 0.0, residual: lo - f };
+        }
+        if f >= hi {
+            return Fit { h_o: 1.0, residual: f - hi };
+        }
+        // Bisection for the bracket values[i] < f <= values[i + 1].
+        let (mut a, mut b) = (0usize, self.values.len() - 1);
+        while b - a > 1 {
+            let m = (a + b) / 2;
+            if self.values[m] < f { a = m } else { b = m }
+        }
+        let (h0, h1) = (self.heights[a], self.heights[b]);
+        let r = self.inner_radius;
+        if r > 0.0 && h0 < r && h1 >= r {
+            // Across the model's jump at the skin: the nearest expressible value is at h = r.
+            return Fit { h_o: r, residual: self.values[b] - f };
+        }
+        let (v0, v1) = (self.values[a], self.values[b]);
+        let t = if v1 > v0 { (f - v0) / (v1 - v0) } else { 0.0 };
+        Fit { h_o: h0 + (h1 - h0) * t, residual: 0.0 }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn solves_the_model_back_to_its_height() {
+        for (rho, r) in [(2.0f32, 0.0f32), (2.0, 0.4), (0.5, 0.2), (10.0, 0.0)] {
+            let fit = HeightFit::new(rho, r, 256);
+            assert!(fit.table_error < 1e-3, "table error {}", fit.table_error);
+            for h in [0.0f32, 0.1, 0.3, 0.45, 0.6, 0.8, 0.95, 1.0] {
+                if r > 0.0 && h < r {
+                    continue;
+                }
+                let f = mean_visibility(h, rho, r);
+                let got = fit.solve(f);
+                let reproduced = mean_visibility(got.h_o, rho, r);
+                assert!((reproduced - f).abs() <= fit.table_error.max(1e-6), "rho {rho} r {r} h {h}: {got:?}");
+                assert!(got.residual <= 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn out_of_range_fractions_are_clamped_and_reported() {
+        let fit = HeightFit::new(2.0, 0.0, 128);
+        let (lo, hi) = fit.range();
+        assert!((lo - (-2.0f32).exp()).abs() < 1e-5);
+        let above = fit.solve(0.99);
+        assert_eq!(above.h_o, 1.0);
+        assert!((above.residual - (0.99 - hi)).abs() < 1e-6);
+        let below = fit.solve(0.0);
+        assert_eq!(below, Fit { h_o: 0.0, residual: lo });
+        assert_eq!(fit.solve(f32::NAN).h_o, 0.0);
+        // With a skin: fractions between 0 and the value on the skin map to the skin.
+        let fit = HeightFit::new(2.0, 0.4, 128);
+        assert_eq!(fit.range().0, 0.0);
+        let on_skin = mean_visibility(0.4, 2.0, 0.4);
+        let got = fit.solve(0.5 * on_skin);
+        assert_eq!(got.h_o, 0.4);
+        assert!((got.residual - 0.5 * on_skin).abs() < 1e-6);
+        assert_eq!(fit.solve(0.0).h_o, 0.0);
+    }
+}

@@ -1,0 +1,222 @@
+//! The seed's long-hair source: "a ray tracer computes volumetric ambient occlusion with bent
+//! normals (over a full sphere of directions) at each control point".
+//!
+//! For every CP, K rays leave the CP in a spherical Fibonacci set (Gonzalez 2010) turned by a
+//! rotation drawn from a hash of the CP's index, so results are deterministic while neighbouring
+//! CPs sample different directions. A ray
+//! - starts at the CP with `tmin` twice the strand's radius, so it leaves its own capsule, and
+//!   skips the two segments of its own strand that meet at the CP;
+//! - has visibility 0 if it meets the skin at any distance (the skin is opaque); a root on the
+//!   skin is blocked by it for rays heading into the surface, not for rays leaving it;
+//! - otherwise has transmittance `prod (1 - alpha)` over the hair segments it crosses within the
+//!   AO radius, with `alpha` the strand opacity (the fraction of light one crossing of a strand
+//!   stops; the strand's width enters through the capsule the ray must pass through). The
+//!   traversal stops once the transmittance falls below `min_transmittance`, and the ray then
+//!   counts as 0.
+//!
+//! From the K visibilities V_k along d_k: the unoccluded fraction `f = mean V_k`, the bent normal
+//! `N_O = normalize(sum V_k d_k)`, and h_O fitted so that the model's mean visibility equals f
+//! (`fit`). Where every ray is blocked or the visible directions cancel (a zero bent vector) N_O
+//! falls back to the smooth skin normal nearest the CP, or +z without skin; h_O is still the fit
+//! of f. Everything stays finite: a CP inside the skin sees the skin along every ray (f = 0).
+
+use super::Attributes;
+use super::fit::HeightFit;
+use crate::accel::{HairBvh, SkinBvh};
+use crate::skin::Mesh;
+use crate::strands::Hair;
+use glam::{Quat, Vec3};
+use rayon::prelude::*;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+/// Distance within which a skin hit is the CP's own contact with the skin (a root), world units.
+const SKIN_CONTACT: f32 = 1e-4;
+
+/// Parameters of the ray-traced bake.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Params {
+    /// K, rays per CP, >= 1.
+    pub rays: u32,
+    /// Longest distance a ray looks for hair, world units (`f32::INFINITY` for no limit). The skin
+    /// is tested at any distance.
+    pub ao_radius: f32,
+    /// Opacity of one strand crossing, (0, 1].
+    pub opacity: f32,
+    /// Transmittance below which a ray stops and counts as blocked.
+    pub min_transmittance: f32,
+    /// The occlusion model's density and inner-sphere radius, for the h_O fit.
+    pub rho: f32,
+    pub inner_radius: f32,
+}
+
+/// What the bake measured besides the attributes.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Output {
+    pub attributes: Attributes,
+    /// Unoccluded fraction per CP.
+    pub fraction: Vec<f32>,
+    /// |model - fraction| per CP after the h_O fit (0 where the model can express the fraction).
+    pub residual: Vec<f32>,
+    /// Accuracy of the fit's table.
+    pub table_error: f32,
+    pub rays: u64,
+    pub hair_crossings: u64,
+    pub skin_blocked: u64,
+    /// CPs whose bent vector vanished (N_O from the skin fallback).
+    pub fallback_normals: u64,
+}
+
+/// The bake was cancelled through its flag.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[error("bake cancelled")]
+pub struct Cancelled;
+
+/// K directions of a spherical Fibonacci set: `z = 1 - (2k + 1)/K`, azimuth `k` golden angles.
+pub fn fibonacci_directions(k: u32) -> Vec<Vec3> {
+    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    (0..k)
+        .map(|i| {
+            let z = 1.0 - (2.0 * i as f32 + 1.0) / k as f32;
+            let s = (1.0 - z * z).max(0.0).sqrt();
+            let a = golden * i as f32;
+            Vec3::new(s * a.cos(), s * a.sin(), z)
+        })
+        .collect()
+}
+
+fn splitmix(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// A uniformly distributed rotation drawn from `index` (Shoemake 1992, from three uniforms).
+pub fn rotation_for(index: u64) -> Quat {
+    let h = splitmix(index ^ 0xA076_1D64_78BD_642F);
+    let u = |k: u32| ((h >> (k * 21)) & 0x1F_FFFF) as f32 / (1u32 << 21) as f32;
+    let (u1, u2, u3) = (u(0), u(1), u(2));
+    let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
+    let (t2, t3) = (std::f32::consts::TAU * u2, std::f32::consts::TAU * u3);
+    Quat::from_xyzw(a * t2.sin(), a * t2.cos(), b * t3.sin(), b * t3.cos()).normalize()
+}
+
+/// Bakes N_O and h_O for every CP of `hair`. `progress(done, total)` is called from worker
+/// threads; setting `cancel` stops the bake within a few CPs per thread.
+pub fn bake(
+    hair: &Hair,
+    skin: &Mesh,
+    skin_bvh: &SkinBvh,
+    hair_bvh: &HairBvh,
+    params: &Params,
+    progress: &(dyn Fn(u64, u64) + Sync),
+    cancel: &AtomicBool,
+) -> Result<Output, Cancelled> {
+    let directions = fibonacci_directions(params.rays.max(1));
+    let fit = HeightFit::new(params.rho, params.inner_radius, 512);
+    let owner = hair.strand_of_points();
+    let total = hair.n_points() as u64;
+    let done = AtomicU64::new(0);
+    let alpha = params.opacity.clamp(0.0, 1.0);
+    let tmax = if params.ao_radius > 0.0 { params.ao_radius } else { f32::INFINITY };
+    struct Cp {
+        n_o: Vec3,
+        h_o: f32,
+        fraction: f32,
+        residual: f32,
+        crossings: u64,
+        skin_blocked: u64,
+        fallback: bool,
+    }
+    let results: Vec<Option<Cp>> = (0..hair.n_points())
+        .into_par_iter()
+        .with_min_len(64)
+        .map(|i| {
+            if cancel.load(Ordering::Relaxed) {
+                return None;
+            }
+            let p = hair.points[i];
+            let own = owner[i];
+            let tmin = hair.widths[i].max(1e-6);
+            let rotation = rotation_for(i as u64);
+            let (mut bent, mut sum) = (Vec3::ZERO, 0.0f32);
+            let (mut crossings, mut skin_blocked) = (0u64, 0u64);
+            for &d0 in &directions {
+                let d = rotation * d0;
+                if skin_bvh.blocks_from(p, d, SKIN_CONTACT) {
+                    skin_blocked += 1;
+                    continue;
+                }
+                let mut transmit = 1.0f32;
+                hair_bvh.for_each_crossing(p, d, tmin, tmax, |c, _| {
+                    // The two segments of its own strand that meet at the CP.
+                    if c.strand == own && (c.index as usize == i || c.index as usize + 1 == i) {
+                        return true;
+                    }
+                    crossings += 1;
+                    transmit *= 1.0 - alpha;
+                    transmit >= params.min_transmittance
+                });
+                if transmit >= params.min_transmittance {
+                    bent += transmit * d;
+                    sum += transmit;
+                }
+            }
+            let fraction = sum / directions.len() as f32;
+            let solved = fit.solve(fraction);
+            let (n_o, fallback) = match bent.try_normalize() {
+                Some(n) if bent.length() > 1e-6 * sum.max(1e-30) => (n, false),
+                _ => {
+                    let n = skin_bvh
+                        .closest_point(p, f32::INFINITY)
+                        .map(|hit| skin.smooth_normal(hit.triangle as usize, hit.bary))
+                        .unwrap_or(Vec3::Z);
+                    (n, true)
+                }
+            };
+            let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+            if d % 4096 == 0 || d == total {
+                progress(d, total);
+            }
+            Some(Cp { n_o, h_o: solved.h_o, fraction, residual: solved.residual, crossings, skin_blocked, fallback })
+        })
+        .collect();
+    if cancel.load(Ordering::Relaxed) || results.iter().any(Option::is_none) {
+        return Err(Cancelled);
+    }
+    let mut out = Output { table_error: fit.table_error, rays: total * directions.len() as u64, ..Default::default() };
+    for cp in results.into_iter().flatten() {
+        out.attributes.n_o.push(cp.n_o);
+        out.attributes.h_o.push(cp.h_o);
+        out.fraction.push(cp.fraction);
+        out.residual.push(cp.residual);
+        out.hair_crossings += cp.crossings;
+        out.skin_blocked += cp.skin_blocked;
+        out.fallback_normals += u64::from(cp.fallback);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fibonacci_set_is_balanced() {
+        for k in [8u32, 64, 256] {
+            let d = fibonacci_directions(k);
+            let mean: Vec3 = d.iter().copied().sum::<Vec3>() / k as f32;
+            assert!(mean.length() < 2.0 / k as f32, "K = {k}: {mean}");
+            assert!(d.iter().all(|v| (v.length() - 1.0).abs() < 1e-5));
+        }
+    }
+
+    #[test]
+    fn rotations_are_unit_and_differ_by_index() {
+        let a = rotation_for(1);
+        let b = rotation_for(2);
+        assert!((a.length() - 1.0).abs() < 1e-5 && (b.length() - 1.0).abs() < 1e-5);
+        assert!(a.dot(b).abs() < 0.999);
+        assert_eq!(rotation_for(7), rotation_for(7));
+    }
+}
