@@ -6,6 +6,7 @@ pub use glam;
 pub mod accel;
 pub mod bake;
 pub mod environment;
+pub mod fsutil;
 pub mod occlusion;
 pub mod pipeline;
 pub mod render;

@@ -20,6 +20,10 @@ struct Cli {
 enum Command {
     /// Render a frame to PREFIX.exr (linear RGBA) and PREFIX.png (sRGB preview).
     Render(RenderArgs),
+    /// Compute N_O and h_O for every control point and write them as a bake file.
+    Bake(BakeArgs),
+    /// Summarise a bake file (or dump it as JSON).
+    Inspect(InspectArgs),
     /// Write the scene's groom as a Cem Yuksel .hair file (and its skin as OBJ).
     Export(ExportArgs),
     /// Print the JSON Schema of scene files (the content of proto/scene.schema.json).
@@ -52,6 +56,47 @@ struct RenderArgs {
     /// Output prefix: writes PREFIX.exr and PREFIX.png (directories are created).
     #[arg(long, default_value = "out/frame")]
     out: PathBuf,
+    /// Shade with the N_O and h_O of this bake file (made by `hairbake bake` for this scene)
+    /// instead of computing them from the skin.
+    #[arg(long)]
+    bake: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum SourceArg {
+    /// Nearest skin point (short hair).
+    Skin,
+    /// Ray-traced bent-normal volumetric occlusion (long hair).
+    Raytrace,
+    /// Skin for short hair, ray tracing for long hair (see the README for the rule).
+    Auto,
+}
+
+#[derive(Args)]
+struct BakeArgs {
+    #[command(flatten)]
+    scene: SceneArgs,
+    /// Rays per control point for the ray-traced source.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    rays: u32,
+    /// Where N_O and h_O come from.
+    #[arg(long, value_enum, default_value = "auto")]
+    source: SourceArg,
+    /// Longest distance a ray looks for hair, world units (default: no limit).
+    #[arg(long)]
+    ao_radius: Option<f32>,
+    /// The bake file to write.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct InspectArgs {
+    /// A bake file.
+    file: PathBuf,
+    /// Print every control point as JSON.
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -84,6 +129,8 @@ fn main() {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Render(a) => render(a),
+        Command::Bake(a) => bake(a),
+        Command::Inspect(a) => inspect(a),
         Command::Export(a) => export(a),
         Command::Schema => {
             use std::io::Write;
@@ -155,7 +202,15 @@ fn render(a: RenderArgs) -> Result<()> {
         pb.set_length(len);
         pb.set_position(done);
     };
-    let (frame, timings) = hairbake::pipeline::frame(&scene, &progress);
+    let (frame, timings) = match &a.bake {
+        None => hairbake::pipeline::frame(&scene, &progress),
+        Some(path) => {
+            let bytes = std::fs::read(path).with_context(|| format!("reading bake {}", path.display()))?;
+            let bake = hairbake::pipeline::bake_for_scene(&bytes, &scene).with_context(|| format!("bake {}", path.display()))?;
+            say!("using bake {} ({:?} source)", path.display(), bake.info.source);
+            hairbake::pipeline::frame_with(&scene, &bake.attributes, &progress)
+        }
+    };
     shade_bar.finish_and_clear();
     raster_bar.finish_and_clear();
 
@@ -171,8 +226,10 @@ fn render(a: RenderArgs) -> Result<()> {
     let r = &timings.render;
     say!("wrote {} and {}", exr.display(), png.display());
     say!("  scene build (groom, skin, environment) {}", ms(build));
-    say!("  skin BVH build                         {}", ms(timings.skin_bvh));
-    say!("  N_O, h_O from the skin                 {}", ms(timings.skin_source));
+    if a.bake.is_none() {
+        say!("  skin BVH build                         {}", ms(timings.skin_bvh));
+        say!("  N_O, h_O from the skin                 {}", ms(timings.skin_source));
+    }
     say!("  environment prefilter                  {}", ms(timings.prefilter));
     say!("  tessellate + shade ({} vertices)   {}", r.hair_vertices, ms(r.shade));
     say!("  rasterise ({} fragments)          {}", r.hair_fragments, ms(r.raster));
@@ -182,6 +239,101 @@ fn render(a: RenderArgs) -> Result<()> {
         ms(r.shade + r.raster),
         ms(total.elapsed())
     );
+    Ok(())
+}
+
+fn bake(a: BakeArgs) -> Result<()> {
+    let total = Instant::now();
+    if let Some(r) = a.ao_radius {
+        if !(r > 0.0) {
+            bail!("--ao-radius must be a positive distance, got {r}");
+        }
+    }
+    let (desc, base) = scene_desc(&a.scene, None, None)?;
+    let scene = scene::build(&desc, &base, &a.scene.scene)?;
+    let options = hairbake::pipeline::BakeOptions {
+        source: match a.source {
+            SourceArg::Skin => hairbake::bake::Source::Skin,
+            SourceArg::Raytrace => hairbake::bake::Source::Raytrace,
+            SourceArg::Auto => hairbake::bake::Source::Auto,
+        },
+        rays: a.rays,
+        ao_radius: a.ao_radius.unwrap_or(f32::INFINITY),
+    };
+    let pb = bar(scene.hair.n_points() as u64, "bake");
+    let cancel = std::sync::atomic::AtomicBool::new(false);
+    let (bake, report) = hairbake::pipeline::bake(&scene, &options, &|d, t| {
+        pb.set_length(t);
+        pb.set_position(d);
+    }, &cancel)?;
+    pb.finish_and_clear();
+    let bytes = hairbake::bake::file::encode(&bake);
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    hairbake::fsutil::write_atomic(&a.out, &bytes).map_err(|e| anyhow::anyhow!("writing {}: {e}", a.out.display()))?;
+    let secs = report.trace.as_secs_f64();
+    say!("wrote {} ({} bytes)", a.out.display(), bytes.len());
+    say!("  source      {:?}: {}", bake.info.source, report.choice.reason);
+    say!("  CPs         {} in {} strands", scene.hair.n_points(), scene.hair.n_strands());
+    if report.rays > 0 {
+        say!("  rays        {} ({} per CP), {:.2} M rays/s", report.rays, bake.info.rays, report.rays as f64 / secs.max(1e-9) / 1e6);
+        say!("  crossings   {} hair, {} rays blocked by skin", report.hair_crossings, report.skin_blocked);
+        say!("  h_O fit     mean residual {:.4}, max {:.4} (table accuracy {:.1e}); {} CPs with a fallback N_O",
+            bake.info.mean_residual, bake.info.max_residual, report.table_error, report.fallback_normals);
+    } else {
+        say!("  layer       thickness {:.4}", bake.info.layer_thickness);
+    }
+    say!("  time        BVH build {}, {} {}, total {}", ms(report.build), if report.rays > 0 { "trace" } else { "queries" }, ms(report.trace), ms(total.elapsed()));
+    Ok(())
+}
+
+fn inspect(a: InspectArgs) -> Result<()> {
+    let bytes = std::fs::read(&a.file).with_context(|| format!("reading {}", a.file.display()))?;
+    let bake = hairbake::bake::file::decode(&bytes, None).with_context(|| format!("bake {}", a.file.display()))?;
+    let i = &bake.info;
+    let hash = hairbake::bake::file::hex(&i.scene_hash);
+    if a.json {
+        use std::io::Write;
+        let mut out = std::io::BufWriter::new(std::io::stdout().lock());
+        let write = |out: &mut std::io::BufWriter<std::io::StdoutLock>| -> std::io::Result<()> {
+            write!(out, "{{\"scene_hash\": \"{hash}\", \"source\": \"{}\", \"rays\": {}, \"control_points\": [",
+                if i.source == hairbake::bake::file::SourceKind::Skin { "skin" } else { "raytrace" }, i.rays)?;
+            let mut first = true;
+            for s in 0..bake.starts.len().saturating_sub(1) {
+                for (j, k) in (bake.starts[s] as usize..bake.starts[s + 1] as usize).enumerate() {
+                    let (p, n) = (bake.positions[k], bake.attributes.n_o[k]);
+                    let h = bake.attributes.h_o[k];
+                    write!(
+                        out,
+                        "{}{{\"strand\": {s}, \"index\": {j}, \"position\": [{}, {}, {}], \"n_o\": [{}, {}, {}], \"h_o\": {h}}}",
+                        if first { "" } else { ", " },
+                        p.x, p.y, p.z, n.x, n.y, n.z
+                    )?;
+                    first = false;
+                }
+            }
+            writeln!(out, "]}}")?;
+            out.flush()
+        };
+        let _ = write(&mut out);
+        return Ok(());
+    }
+    let n = bake.positions.len();
+    let mean_h = bake.attributes.h_o.iter().map(|&h| f64::from(h)).sum::<f64>() / n.max(1) as f64;
+    say!("{}: hairbake bake, format version {}", a.file.display(), hairbake::bake::file::VERSION);
+    say!("  source        {:?}{}", i.source, if i.rays > 0 { format!(", {} rays per CP", i.rays) } else { String::new() });
+    say!("  scene hash    {hash}");
+    say!("  strands       {}", bake.starts.len().saturating_sub(1));
+    say!("  CPs           {n}");
+    say!("  occlusion     rho {}, inner radius {}", i.rho, i.inner_radius);
+    if i.source == hairbake::bake::file::SourceKind::Raytrace {
+        say!("  AO radius     {}", if i.ao_radius.is_finite() { format!("{}", i.ao_radius) } else { "none".into() });
+        say!("  h_O fit       mean residual {:.4}, max {:.4}", i.mean_residual, i.max_residual);
+    } else {
+        say!("  layer         thickness {:.4}", i.layer_thickness);
+    }
+    say!("  mean h_O      {mean_h:.4}");
     Ok(())
 }
 

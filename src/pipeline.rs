@@ -48,3 +48,141 @@ pub fn frame(scene: &Scene, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Fra
     let (frame, render) = render::render(scene, &attributes, &env, progress);
     (frame, Timings { skin_bvh, skin_source, prefilter, render })
 }
+
+/// How to bake.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BakeOptions {
+    pub source: crate::bake::Source,
+    /// K rays per CP for the ray-traced source.
+    pub rays: u32,
+    /// AO radius of the ray-traced source, world units (`f32::INFINITY` for none).
+    pub ao_radius: f32,
+}
+
+impl Default for BakeOptions {
+    fn default() -> Self {
+        BakeOptions { source: crate::bake::Source::Auto, rays: 64, ao_radius: f32::INFINITY }
+    }
+}
+
+/// What a bake did, for its summary.
+#[derive(Clone, Debug)]
+pub struct BakeReport {
+    pub choice: crate::bake::Choice,
+    pub build: Duration,
+    pub trace: Duration,
+    /// Rays cast (0 for the skin source).
+    pub rays: u64,
+    pub hair_crossings: u64,
+    pub skin_blocked: u64,
+    pub fallback_normals: u64,
+    pub table_error: f32,
+}
+
+/// Computes the attributes with the chosen source and packs them as a bake of this scene.
+pub fn bake(
+    scene: &Scene,
+    options: &BakeOptions,
+    progress: &(dyn Fn(u64, u64) + Sync),
+    cancel: &std::sync::atomic::AtomicBool,
+) -> Result<(crate::bake::file::Bake, BakeReport), crate::bake::raytrace::Cancelled> {
+    use crate::bake::file::{Bake, BakeInfo, SourceKind};
+    let choice = crate::bake::choose(options.source, &scene.hair, &scene.skin);
+    let mut info = BakeInfo {
+        source: choice.source,
+        scene_hash: scene.bake_hash,
+        rays: 0,
+        rho: scene.occlusion.rho,
+        inner_radius: scene.occlusion.inner_radius,
+        ao_radius: 0.0,
+        opacity: scene.hair_opacity,
+        layer_thickness: 0.0,
+        mean_residual: 0.0,
+        max_residual: 0.0,
+    };
+    let t = Instant::now();
+    let (attributes, report) = match choice.source {
+        SourceKind::Skin => {
+            let (attributes, thickness, build, query) = skin_source(scene);
+            info.layer_thickness = thickness;
+            progress(scene.hair.n_points() as u64, scene.hair.n_points() as u64);
+            let report = BakeReport {
+                choice: choice.clone(),
+                build,
+                trace: query,
+                rays: 0,
+                hair_crossings: 0,
+                skin_blocked: 0,
+                fallback_normals: 0,
+                table_error: 0.0,
+            };
+            (attributes, report)
+        }
+        SourceKind::Raytrace => {
+            let skin_bvh = SkinBvh::new(&scene.skin);
+            let hair_bvh = crate::accel::HairBvh::new(&scene.hair);
+            let build = t.elapsed();
+            let t = Instant::now();
+            let params = crate::bake::raytrace::Params {
+                rays: options.rays.max(1),
+                ao_radius: options.ao_radius,
+                opacity: scene.hair_opacity,
+                min_transmittance: 1e-3,
+                rho: scene.occlusion.rho,
+                inner_radius: scene.occlusion.inner_radius,
+                direction_frame: glam::Quat::IDENTITY,
+            };
+            let out = crate::bake::raytrace::bake(&scene.hair, &scene.skin, &skin_bvh, &hair_bvh, &params, progress, cancel)?;
+            info.rays = params.rays;
+            info.ao_radius = params.ao_radius;
+            let n = out.residual.len().max(1) as f64;
+            info.mean_residual = (out.residual.iter().map(|&r| f64::from(r)).sum::<f64>() / n) as f32;
+            info.max_residual = out.residual.iter().cloned().fold(0.0, f32::max);
+            let report = BakeReport {
+                choice: choice.clone(),
+                build,
+                trace: t.elapsed(),
+                rays: out.rays,
+                hair_crossings: out.hair_crossings,
+                skin_blocked: out.skin_blocked,
+                fallback_normals: out.fallback_normals,
+                table_error: out.table_error,
+            };
+            (out.attributes, report)
+        }
+    };
+    let bake = Bake { info, starts: scene.hair.starts.clone(), positions: scene.hair.points.clone(), attributes };
+    Ok((bake, report))
+}
+
+/// Why a bake cannot be used with a scene.
+#[derive(Debug, thiserror::Error)]
+pub enum BakeMismatch {
+    #[error(transparent)]
+    File(#[from] crate::bake::file::BakeFileError),
+    #[error("the bake has {bake} strands / {bake_points} control points but the scene has {scene} / {scene_points}: re-bake")]
+    Layout { bake: usize, bake_points: usize, scene: usize, scene_points: usize },
+}
+
+/// Decodes a bake file's bytes for `scene`: checks the file, the scene hash and the strand layout.
+pub fn bake_for_scene(bytes: &[u8], scene: &Scene) -> Result<crate::bake::file::Bake, BakeMismatch> {
+    let bake = crate::bake::file::decode(bytes, Some(&scene.bake_hash))?;
+    if bake.starts != scene.hair.starts {
+        return Err(BakeMismatch::Layout {
+            bake: bake.starts.len().saturating_sub(1),
+            bake_points: bake.positions.len(),
+            scene: scene.hair.n_strands(),
+            scene_points: scene.hair.n_points(),
+        });
+    }
+    Ok(bake)
+}
+
+/// Prefilter and render of one frame with attributes already computed (a loaded bake).
+pub fn frame_with(scene: &Scene, attributes: &Attributes, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, Timings) {
+    let t = Instant::now();
+    let env = prefilter(scene);
+    let prefilter = t.elapsed();
+    let (frame, render) = render::render(scene, attributes, &env, progress);
+    (frame, Timings { prefilter, render, ..Default::default() })
+}

@@ -111,3 +111,43 @@ fn schema_command_prints_the_committed_schema() {
     let committed = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("proto/scene.schema.json")).unwrap();
     assert_eq!(String::from_utf8(out.stdout).unwrap(), committed);
 }
+
+#[test]
+fn bake_inspect_and_render_with_the_bake() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = hairbake(&["bake", "--strands", "300", "--rays", "16", "--source", "raytrace", "--out", "b/fur.hbake"], d);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("48000 (16 per CP)") && stdout.contains("M rays/s"), "{stdout}");
+
+    let out = hairbake(&["inspect", "b/fur.hbake"], d);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && stdout.contains("Raytrace, 16 rays per CP") && stdout.contains("CPs           3000"), "{stdout}");
+    let out = hairbake(&["inspect", "b/fur.hbake", "--json"], d);
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).expect("inspect --json prints JSON");
+    assert_eq!(json["rays"], 16);
+    assert_eq!(json["scene_hash"].as_str().unwrap().len(), 64);
+    let cps = json["control_points"].as_array().unwrap();
+    assert_eq!(cps.len(), 3000);
+    assert_eq!(cps[11]["strand"], 1);
+    assert_eq!(cps[11]["index"], 1);
+    let n: Vec<f64> = cps[11]["n_o"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!((n.iter().map(|c| c * c).sum::<f64>() - 1.0).abs() < 1e-4);
+
+    let out = hairbake(&["render", "--strands", "300", "--width", "64", "--height", "48", "--bake", "b/fur.hbake", "--out", "f"], d);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("using bake"));
+    // A bake of another groom is refused.
+    fails_with(&["render", "--strands", "301", "--bake", "b/fur.hbake"], d, "re-bake");
+    // Corruptions are refused, each with its reason.
+    let good = std::fs::read(d.join("b/fur.hbake")).unwrap();
+    let mut flipped = good.clone();
+    flipped[1000] ^= 1;
+    std::fs::write(d.join("flipped.hbake"), &flipped).unwrap();
+    fails_with(&["render", "--strands", "300", "--bake", "flipped.hbake"], d, "checksum mismatch");
+    std::fs::write(d.join("short.hbake"), &good[..good.len() / 2]).unwrap();
+    fails_with(&["inspect", "short.hbake"], d, "truncated");
+    fails_with(&["bake", "--rays", "0", "--out", "x.hbake"], d, "--rays");
+    fails_with(&["bake", "--ao-radius=-1", "--out", "x.hbake", "--strands", "10"], d, "--ao-radius must be a positive distance");
+}

@@ -8,6 +8,7 @@
 //! Invariant: every source returns one finite unit N_O and one h_O in [0,1] per CP, whatever the
 //! geometry (CPs inside the skin, coincident CPs, empty grooms).
 
+pub mod file;
 pub mod fit;
 pub mod nearest_skin;
 pub mod raytrace;
@@ -28,5 +29,86 @@ impl Attributes {
 
     pub fn is_empty(&self) -> bool {
         self.h_o.is_empty()
+    }
+}
+
+use crate::skin::Mesh;
+use crate::strands::Hair;
+
+/// Which source of N_O and h_O to use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Source {
+    /// The nearest skin point (short hair).
+    Skin,
+    /// Ray-traced bent-normal volumetric occlusion (long hair).
+    Raytrace,
+    /// Skin for short hair, ray tracing for long hair, by [`AUTO_SHORT_HAIR`].
+    Auto,
+}
+
+/// `auto` takes the skin source when the mean strand length is at most this fraction of the
+/// skin's equivalent radius `sqrt(area / 4 pi)` (the radius of a sphere of the same area): then
+/// the fur is a thin layer that follows the skin, and the nearest skin point describes its
+/// occlusion. Longer hair leaves the skin's neighbourhood and needs ray tracing.
+pub const AUTO_SHORT_HAIR: f32 = 0.25;
+
+/// The source a request resolves to, and why.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Choice {
+    pub source: file::SourceKind,
+    pub reason: String,
+}
+
+/// Mean chord length of the strands (0 for no strands).
+pub fn mean_strand_length(hair: &Hair) -> f32 {
+    if hair.n_strands() == 0 {
+        return 0.0;
+    }
+    let total: f64 = (0..hair.n_strands())
+        .map(|s| hair.strand(s).windows(2).map(|w| f64::from(w[0].distance(w[1]))).sum::<f64>())
+        .sum();
+    (total / hair.n_strands() as f64) as f32
+}
+
+/// Resolves `source` for this groom and skin.
+pub fn choose(source: Source, hair: &Hair, skin: &Mesh) -> Choice {
+    match source {
+        Source::Skin => Choice { source: file::SourceKind::Skin, reason: "requested".into() },
+        Source::Raytrace => Choice { source: file::SourceKind::Raytrace, reason: "requested".into() },
+        Source::Auto => {
+            let area: f64 = (0..skin.triangles.len()).map(|t| f64::from(skin.area(t))).sum();
+            let radius = (area / (4.0 * std::f64::consts::PI)).sqrt() as f32;
+            let length = mean_strand_length(hair);
+            let ratio = if radius > 0.0 { length / radius } else { f32::INFINITY };
+            let short = ratio <= AUTO_SHORT_HAIR;
+            Choice {
+                source: if short { file::SourceKind::Skin } else { file::SourceKind::Raytrace },
+                reason: format!(
+                    "mean strand length {length:.3} is {:.0} % of the skin's equivalent radius {radius:.3}; \
+                     up to {:.0} % is short hair: {}",
+                    100.0 * ratio,
+                    100.0 * AUTO_SHORT_HAIR,
+                    if short { "nearest skin point" } else { "ray tracing" }
+                ),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+
+    #[test]
+    fn auto_picks_skin_for_short_fur_and_ray_tracing_for_long_hair() {
+        let skin = Mesh::sphere(1.0, 32, 16);
+        let short = Hair::from_strands(&[vec![Vec3::Z, Vec3::Z * 1.1]], 0.01);
+        let long = Hair::from_strands(&[vec![Vec3::Z, Vec3::Z * 1.5, Vec3::Z * 2.0]], 0.01);
+        assert_eq!(choose(Source::Auto, &short, &skin).source, file::SourceKind::Skin);
+        let c = choose(Source::Auto, &long, &skin);
+        assert_eq!(c.source, file::SourceKind::Raytrace);
+        assert!(c.reason.contains("ray tracing"), "{}", c.reason);
+        assert_eq!(choose(Source::Skin, &long, &skin).source, file::SourceKind::Skin);
     }
 }

@@ -47,6 +47,9 @@ pub struct Params {
     /// The occlusion model's density and inner-sphere radius, for the h_O fit.
     pub rho: f32,
     pub inner_radius: f32,
+    /// A rotation applied to every CP's direction set (identity for a normal bake). Rotating a
+    /// scene and its direction frame together rotates the result exactly.
+    pub direction_frame: Quat,
 }
 
 /// What the bake measured besides the attributes.
@@ -138,7 +141,7 @@ pub fn bake(
             let p = hair.points[i];
             let own = owner[i];
             let tmin = hair.widths[i].max(1e-6);
-            let rotation = rotation_for(i as u64);
+            let rotation = params.direction_frame * rotation_for(i as u64);
             let (mut bent, mut sum) = (Vec3::ZERO, 0.0f32);
             let (mut crossings, mut skin_blocked) = (0u64, 0u64);
             for &d0 in &directions {

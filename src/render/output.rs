@@ -1,9 +1,9 @@
-//! Writing frames: linear OpenEXR (RGBA, f32) and an sRGB PNG preview (8-bit RGB, exposure
-//! applied, values clipped to [0,1]). Both are written to a temporary file and renamed, so an
-//! interrupted write never leaves a half image under the final name.
+//! Writing frames: linear OpenEXR (RGBA, f32, PIZ) and an sRGB PNG preview (8-bit RGB, exposure
+//! applied, values clipped to [0,1]). Both are written atomically (`fsutil`), so an interrupted
+//! write never leaves a half image under the final name.
 
 use super::Frame;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// Why a frame could not be written.
 #[derive(Debug, thiserror::Error)]
@@ -12,23 +12,12 @@ pub enum OutputError {
     Write { path: String, message: String },
 }
 
-fn temp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp{}", std::process::id()))
-}
-
-fn finish(tmp: &Path, path: &Path, result: Result<(), String>) -> Result<(), OutputError> {
-    let fail = |message: String| {
-        let _ = std::fs::remove_file(tmp);
-        OutputError::Write { path: path.display().to_string(), message }
-    };
-    result.map_err(fail)?;
-    std::fs::rename(tmp, path).map_err(|e| fail(e.to_string()))
+fn finish(path: &Path, result: Result<(), String>) -> Result<(), OutputError> {
+    result.map_err(|message| OutputError::Write { path: path.display().to_string(), message })
 }
 
 /// Writes the frame as a linear RGBA OpenEXR file.
 pub fn write_exr(frame: &Frame, path: &Path) -> Result<(), OutputError> {
-    let tmp = temp_path(path);
     use exr::prelude::*;
     // PIZ: lossless and several times smaller than the default RLE on noisy HDR hair.
     let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
@@ -36,8 +25,8 @@ pub fn write_exr(frame: &Frame, path: &Path) -> Result<(), OutputError> {
         (p[0], p[1], p[2], p[3])
     });
     let layer = Layer::new((frame.width, frame.height), LayerAttributes::default(), Encoding::SMALL_FAST_LOSSLESS, channels);
-    let result = Image::from_layer(layer).write().to_file(&tmp).map_err(|e| e.to_string());
-    finish(&tmp, path, result)
+    let image = Image::from_layer(layer);
+    finish(path, crate::fsutil::replace_with(path, |tmp| image.write().to_file(tmp).map_err(|e| e.to_string())))
 }
 
 /// The sRGB transfer function (IEC 61966-2-1) of a linear value in [0,1].
@@ -59,18 +48,19 @@ pub fn to_srgb8(frame: &Frame, exposure: f32) -> Vec<u8> {
 
 /// Writes the sRGB PNG preview.
 pub fn write_png(frame: &Frame, path: &Path, exposure: f32) -> Result<(), OutputError> {
-    let tmp = temp_path(path);
     let bytes = to_srgb8(frame, exposure);
-    let result = image::save_buffer_with_format(
-        &tmp,
-        &bytes,
-        frame.width as u32,
-        frame.height as u32,
-        image::ExtendedColorType::Rgb8,
-        image::ImageFormat::Png,
-    )
-    .map_err(|e| e.to_string());
-    finish(&tmp, path, result)
+    let result = crate::fsutil::replace_with(path, |tmp| {
+        image::save_buffer_with_format(
+            tmp,
+            &bytes,
+            frame.width as u32,
+            frame.height as u32,
+            image::ExtendedColorType::Rgb8,
+            image::ImageFormat::Png,
+        )
+        .map_err(|e| e.to_string())
+    });
+    finish(path, result)
 }
 
 #[cfg(test)]

@@ -270,6 +270,9 @@ pub struct Scene {
     pub material: Material,
     pub skin_colour: Vec3,
     pub prefilter: prefilter::Params,
+    /// blake3 of the bake's inputs: the skin, hair and occlusion sections and the files they
+    /// name (`proto/bake-format.md`). A bake made for another value does not fit this scene.
+    pub bake_hash: [u8; 32],
 }
 
 fn resolve(base: &Path, p: &str) -> PathBuf {
@@ -281,11 +284,26 @@ fn resolve(base: &Path, p: &str) -> PathBuf {
 pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, SceneError> {
     validate(d).map_err(|errors| SceneError { source_name: source_name.into(), errors })?;
     let fail = |path: &str, m: String| error(source_name, path, m);
+    let mut hasher = blake3::Hasher::new();
+    hasher.update(b"hairbake bake inputs v1\n");
+    for part in [
+        serde_json::to_vec(&d.skin).expect("serialises"),
+        serde_json::to_vec(&d.hair).expect("serialises"),
+        serde_json::to_vec(&d.occlusion).expect("serialises"),
+    ] {
+        hasher.update(&part);
+        hasher.update(b"\n");
+    }
+    let mut hash_file = |bytes: &[u8]| {
+        hasher.update(&(bytes.len() as u64).to_le_bytes());
+        hasher.update(bytes);
+    };
     let skin = match &d.skin {
         SkinDesc::Torus(t) => Mesh::torus(t.major_radius, t.minor_radius, t.segments_u, t.segments_v),
         SkinDesc::Obj(f) => {
             let path = resolve(base, &f.path);
             let bytes = read_limited(&path).map_err(|m| fail("skin.obj.path", m))?;
+            hash_file(&bytes);
             let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail("skin.obj.path", format!("{}: {e}", path.display())))?;
             if let Some(i) = mesh.positions.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
                 return Err(fail("skin.obj.path", format!("{}: vertex {i} is farther than {:e} from the origin", path.display(), limits::MAX_COORDINATE)));
@@ -298,6 +316,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         HairDesc::File(f) => {
             let path = resolve(base, &f.path);
             let bytes = read_limited(&path).map_err(|m| fail("hair.file.path", m))?;
+            hash_file(&bytes);
             let max_points = (limits::MAX_CONTROL_POINTS).min(limits::MAX_HAIR_VERTICES / u64::from(d.image.tessellation));
             let file = cyhair::parse(&bytes, f.width, max_points).map_err(|e| fail("hair.file.path", format!("{}: {e}", path.display())))?;
             if let Some(i) = file.hair.points.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
@@ -309,6 +328,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             file.hair
         }
     };
+    let bake_hash = *hasher.finalize().as_bytes();
     let environment = match &d.environment {
         EnvironmentDesc::Sky(s) => sky(s).render(2 * s.height as usize, s.height as usize),
         EnvironmentDesc::File(f) => {
@@ -353,6 +373,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             specular_size: s.specular_map_size as usize,
             exponent: s.specular_exponent,
         },
+        bake_hash,
     })
 }
 

@@ -1,0 +1,266 @@
+//! The bake file (`.hbake`): per-CP N_O and h_O with everything needed to check that they belong
+//! to the scene being rendered. The layout is documented in `proto/bake-format.md`; this module
+//! encodes and decodes bytes (no I/O) and checks every field on the way in.
+
+use super::Attributes;
+use glam::Vec3;
+
+pub const MAGIC: &[u8; 8] = b"HAIRBAKE";
+pub const VERSION: u32 = 1;
+pub const HEADER_LEN: usize = 128;
+const CHECKSUM_LEN: usize = 32;
+const CP_LEN: usize = 28;
+
+/// Which source produced the attributes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SourceKind {
+    Skin,
+    Raytrace,
+}
+
+/// The header fields of a bake.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BakeInfo {
+    pub source: SourceKind,
+    /// blake3 of the bake's inputs (skin, hair, occlusion parameters and the files they name).
+    pub scene_hash: [u8; 32],
+    /// K rays per CP (0 for the skin source).
+    pub rays: u32,
+    pub rho: f32,
+    pub inner_radius: f32,
+    /// AO radius of the ray-traced source (infinite for none, 0 for the skin source).
+    pub ao_radius: f32,
+    pub opacity: f32,
+    /// Layer thickness of the skin source (0 for the ray-traced source).
+    pub layer_thickness: f32,
+    pub mean_residual: f32,
+    pub max_residual: f32,
+}
+
+/// A whole bake: header, strand layout, CP positions and attributes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Bake {
+    pub info: BakeInfo,
+    /// Strand offsets, as `Hair::starts`.
+    pub starts: Vec<u32>,
+    pub positions: Vec<Vec3>,
+    pub attributes: Attributes,
+}
+
+/// Everything a bake file can get wrong, each with its own message.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum BakeFileError {
+    #[error("truncated: {0} bytes, shorter than the {min} bytes of header and checksum", min = HEADER_LEN + CHECKSUM_LEN)]
+    TooShort(usize),
+    #[error("not a hairbake bake file (bad magic)")]
+    BadMagic,
+    #[error("bake format version {found}, this hairbake reads version {VERSION}")]
+    WrongVersion { found: u32 },
+    #[error("unknown source code {0}")]
+    BadSource(u32),
+    #[error("truncated or padded: header says {strands} strands and {points} points, so {expected} bytes, but the file has {actual}")]
+    WrongLength { strands: u64, points: u64, expected: u64, actual: u64 },
+    #[error("checksum mismatch: the file is corrupted")]
+    BadChecksum,
+    #[error("strand offsets are not increasing from 0 to the point count")]
+    BadStarts,
+    #[error("control point {0} has a non-finite or out-of-range value")]
+    BadValue(usize),
+    #[error("baked from a different scene (scene hash {found}, the scene's is {expected}): re-bake")]
+    SceneMismatch { found: String, expected: String },
+}
+
+pub fn hex(hash: &[u8; 32]) -> String {
+    hash.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Encodes a bake.
+pub fn encode(bake: &Bake) -> Vec<u8> {
+    let n_points = bake.positions.len();
+    let n_strands = bake.starts.len().saturating_sub(1);
+    let mut out = Vec::with_capacity(HEADER_LEN + 4 * bake.starts.len() + CP_LEN * n_points + CHECKSUM_LEN);
+    let i = &bake.info;
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&VERSION.to_le_bytes());
+    out.extend_from_slice(&(match i.source { SourceKind::Skin => 0u32, SourceKind::Raytrace => 1 }).to_le_bytes());
+    out.extend_from_slice(&(n_strands as u64).to_le_bytes());
+    out.extend_from_slice(&(n_points as u64).to_le_bytes());
+    out.extend_from_slice(&i.scene_hash);
+    out.extend_from_slice(&i.rays.to_le_bytes());
+    for v in [i.rho, i.inner_radius, i.ao_radius, i.opacity, i.layer_thickness, i.mean_residual, i.max_residual] {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out.resize(HEADER_LEN, 0);
+    for s in &bake.starts {
+        out.extend_from_slice(&s.to_le_bytes());
+    }
+    for k in 0..n_points {
+        let (p, n) = (bake.positions[k], bake.attributes.n_o[k]);
+        for v in [p.x, p.y, p.z, n.x, n.y, n.z, bake.attributes.h_o[k]] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    let sum = blake3::hash(&out);
+    out.extend_from_slice(sum.as_bytes());
+    out
+}
+
+fn u32_at(b: &[u8], at: usize) -> u32 {
+    u32::from_le_bytes(b[at..at + 4].try_into().unwrap())
+}
+fn u64_at(b: &[u8], at: usize) -> u64 {
+    u64::from_le_bytes(b[at..at + 8].try_into().unwrap())
+}
+fn f32_at(b: &[u8], at: usize) -> f32 {
+    f32::from_le_bytes(b[at..at + 4].try_into().unwrap())
+}
+
+/// Decodes and checks a bake; with `expected_scene`, also that it was baked from that scene.
+/// Checks, in order: length, magic, version, source, the length the counts imply, the
+/// checksum, the strand offsets, every value, and the scene hash.
+pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, BakeFileError> {
+    if bytes.len() < HEADER_LEN + CHECKSUM_LEN {
+        return Err(BakeFileError::TooShort(bytes.len()));
+    }
+    if &bytes[0..8] != MAGIC {
+        return Err(BakeFileError::BadMagic);
+    }
+    let version = u32_at(bytes, 8);
+    if version != VERSION {
+        return Err(BakeFileError::WrongVersion { found: version });
+    }
+    let source = match u32_at(bytes, 12) {
+        0 => SourceKind::Skin,
+        1 => SourceKind::Raytrace,
+        other => return Err(BakeFileError::BadSource(other)),
+    };
+    let (strands, points) = (u64_at(bytes, 16), u64_at(bytes, 24));
+    // In u128, so absurd counts cannot overflow; compared before anything is allocated.
+    let expected = HEADER_LEN as u128 + 4 * (u128::from(strands) + 1) + CP_LEN as u128 * u128::from(points) + CHECKSUM_LEN as u128;
+    if expected != bytes.len() as u128 {
+        return Err(BakeFileError::WrongLength {
+            strands,
+            points,
+            expected: expected.min(u128::from(u64::MAX)) as u64,
+            actual: bytes.len() as u64,
+        });
+    }
+    let body_end = bytes.len() - CHECKSUM_LEN;
+    if blake3::hash(&bytes[..body_end]).as_bytes() != &bytes[body_end..] {
+        return Err(BakeFileError::BadChecksum);
+    }
+    let mut scene_hash = [0u8; 32];
+    scene_hash.copy_from_slice(&bytes[32..64]);
+    let info = BakeInfo {
+        source,
+        scene_hash,
+        rays: u32_at(bytes, 64),
+        rho: f32_at(bytes, 68),
+        inner_radius: f32_at(bytes, 72),
+        ao_radius: f32_at(bytes, 76),
+        opacity: f32_at(bytes, 80),
+        layer_thickness: f32_at(bytes, 84),
+        mean_residual: f32_at(bytes, 88),
+        max_residual: f32_at(bytes, 92),
+    };
+    let (n_strands, n_points) = (strands as usize, points as usize);
+    let mut at = HEADER_LEN;
+    let starts: Vec<u32> = (0..=n_strands).map(|k| u32_at(bytes, at + 4 * k)).collect();
+    at += 4 * (n_strands + 1);
+    if starts[0] != 0 || starts.windows(2).any(|w| w[1] < w[0]) || starts[n_strands] as u64 != points {
+        return Err(BakeFileError::BadStarts);
+    }
+    let mut bake = Bake {
+        info,
+        starts,
+        positions: Vec::with_capacity(n_points),
+        attributes: Attributes { n_o: Vec::with_capacity(n_points), h_o: Vec::with_capacity(n_points) },
+    };
+    for k in 0..n_points {
+        let v: [f32; 7] = std::array::from_fn(|j| f32_at(bytes, at + 4 * j));
+        at += CP_LEN;
+        let (p, n, h) = (Vec3::new(v[0], v[1], v[2]), Vec3::new(v[3], v[4], v[5]), v[6]);
+        if !(p.is_finite() && n.is_finite() && (n.length() - 1.0).abs() < 1e-3 && (0.0..=1.0).contains(&h)) {
+            return Err(BakeFileError::BadValue(k));
+        }
+        bake.positions.push(p);
+        bake.attributes.n_o.push(n);
+        bake.attributes.h_o.push(h);
+    }
+    if let Some(expected) = expected_scene {
+        if expected != &bake.info.scene_hash {
+            return Err(BakeFileError::SceneMismatch { found: hex(&bake.info.scene_hash), expected: hex(expected) });
+        }
+    }
+    Ok(bake)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample() -> Bake {
+        Bake {
+            info: BakeInfo {
+                source: SourceKind::Raytrace,
+                scene_hash: [7; 32],
+                rays: 64,
+                rho: 2.0,
+                inner_radius: 0.4,
+                ao_radius: f32::INFINITY,
+                opacity: 0.85,
+                layer_thickness: 0.0,
+                mean_residual: 0.01,
+                max_residual: 0.2,
+            },
+            starts: vec![0, 2, 3],
+            positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
+            attributes: Attributes { n_o: vec![Vec3::Z, Vec3::X, Vec3::NEG_Y], h_o: vec![0.4, 0.7, 1.0] },
+        }
+    }
+
+    #[test]
+    fn round_trip() {
+        let b = sample();
+        let bytes = encode(&b);
+        assert_eq!(bytes.len(), 128 + 12 + 3 * 28 + 32);
+        assert_eq!(decode(&bytes, Some(&[7; 32])).unwrap(), b);
+        assert_eq!(decode(&bytes, None).unwrap(), b);
+    }
+
+    #[test]
+    fn every_corruption_has_its_own_message() {
+        let good = encode(&sample());
+        assert_eq!(decode(&good[..100], None), Err(BakeFileError::TooShort(100)));
+        assert!(matches!(decode(&good[..good.len() - 1], None), Err(BakeFileError::WrongLength { .. })));
+        let mut b = good.clone();
+        b[0] = b'X';
+        assert_eq!(decode(&b, None), Err(BakeFileError::BadMagic));
+        let mut b = good.clone();
+        b[8..12].copy_from_slice(&2u32.to_le_bytes());
+        assert_eq!(decode(&b, None), Err(BakeFileError::WrongVersion { found: 2 }));
+        let mut b = good.clone();
+        b[12..16].copy_from_slice(&9u32.to_le_bytes());
+        assert_eq!(decode(&b, None), Err(BakeFileError::BadSource(9)));
+        // Any flipped byte in header fields or body.
+        for at in [70, 130, 200, good.len() - 40, good.len() - 1] {
+            let mut b = good.clone();
+            b[at] ^= 0x10;
+            assert_eq!(decode(&b, None), Err(BakeFileError::BadChecksum), "byte {at}");
+        }
+        // A huge point count is a length error, not an allocation.
+        let mut b = good.clone();
+        b[24..32].copy_from_slice(&u64::MAX.to_le_bytes());
+        assert!(matches!(decode(&b, None), Err(BakeFileError::WrongLength { .. })));
+        let e = decode(&good, Some(&[8; 32])).unwrap_err();
+        assert!(matches!(e, BakeFileError::SceneMismatch { .. }));
+        assert!(e.to_string().contains("re-bake"), "{e}");
+        // Values that pass the checksum but not the checks (a writer's bug).
+        let mut bad = sample();
+        bad.attributes.h_o[1] = 1.5;
+        assert_eq!(decode(&encode(&bad), None), Err(BakeFileError::BadValue(1)));
+        let mut bad = sample();
+        bad.starts = vec![0, 3, 2];
+        assert_eq!(decode(&encode(&bad), None), Err(BakeFileError::BadStarts));
+    }
+}
