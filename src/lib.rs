@@ -5,6 +5,7 @@ pub use glam;
 
 pub mod accel;
 pub mod bake;
+pub mod bench;
 pub mod environment;
 pub mod fsutil;
 pub mod occlusion;

@@ -28,6 +28,27 @@ enum Command {
     Export(ExportArgs),
     /// Print the JSON Schema of scene files (the content of proto/scene.schema.json).
     Schema,
+    /// Measure what accuracy costs in time (prints Markdown tables).
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// The ray-traced bake: K, AO radius, traversal rays/s, threads, and the skin source.
+    Bake(BenchBakeArgs),
+}
+
+#[derive(Args)]
+struct BenchBakeArgs {
+    #[command(flatten)]
+    scene: SceneArgs,
+    /// About this many CPs are sampled for the errors and times.
+    #[arg(long, default_value_t = 2000)]
+    sample: usize,
+    /// Rays per CP of the reference.
+    #[arg(long, default_value_t = 4096)]
+    reference_rays: u32,
 }
 
 #[derive(Args)]
@@ -57,9 +78,23 @@ struct RenderArgs {
     #[arg(long, default_value = "out/frame")]
     out: PathBuf,
     /// Shade with the N_O and h_O of this bake file (made by `hairbake bake` for this scene)
-    /// instead of computing them from the skin.
-    #[arg(long)]
+    /// instead of computing them.
+    #[arg(long, conflicts_with = "source")]
     bake: Option<PathBuf>,
+    /// Where N_O and h_O come from when there is no --bake.
+    #[arg(long, value_enum)]
+    source: Option<SourceArg>,
+    /// Rays per control point when the source is ray tracing.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    rays: u32,
+}
+
+fn source_of(arg: Option<SourceArg>) -> hairbake::bake::Source {
+    match arg.unwrap_or(SourceArg::Auto) {
+        SourceArg::Skin => hairbake::bake::Source::Skin,
+        SourceArg::Raytrace => hairbake::bake::Source::Raytrace,
+        SourceArg::Auto => hairbake::bake::Source::Auto,
+    }
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -85,6 +120,9 @@ struct BakeArgs {
     /// Longest distance a ray looks for hair, world units (default: no limit).
     #[arg(long)]
     ao_radius: Option<f32>,
+    /// Trace every N-th control point of each strand (and its tip) and interpolate the rest.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    stride: u32,
     /// The bake file to write.
     #[arg(long)]
     out: PathBuf,
@@ -132,6 +170,13 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bake(a) => bake(a),
         Command::Inspect(a) => inspect(a),
         Command::Export(a) => export(a),
+        Command::Bench(BenchCommand::Bake(a)) => {
+            let (desc, base) = scene_desc(&a.scene, None, None)?;
+            let scene = scene::build(&desc, &base, &a.scene.scene)?;
+            let report = hairbake::bench::bake_ladder(&scene, a.sample, a.reference_rays, &|line| eprintln!("{line}"));
+            say!("{report}");
+            Ok(())
+        }
         Command::Schema => {
             use std::io::Write;
             let _ = std::io::stdout().write_all(scene::schema_json().as_bytes());
@@ -202,15 +247,34 @@ fn render(a: RenderArgs) -> Result<()> {
         pb.set_length(len);
         pb.set_position(done);
     };
-    let (frame, timings) = match &a.bake {
-        None => hairbake::pipeline::frame(&scene, &progress),
+    let (attributes, source_line) = match &a.bake {
         Some(path) => {
             let bytes = std::fs::read(path).with_context(|| format!("reading bake {}", path.display()))?;
             let bake = hairbake::pipeline::bake_for_scene(&bytes, &scene).with_context(|| format!("bake {}", path.display()))?;
-            say!("using bake {} ({:?} source)", path.display(), bake.info.source);
-            hairbake::pipeline::frame_with(&scene, &bake.attributes, &progress)
+            let line = format!("  N_O, h_O from bake {} ({:?} source)", path.display(), bake.info.source);
+            (bake.attributes, line)
+        }
+        None => {
+            let options = hairbake::pipeline::BakeOptions { source: source_of(a.source), rays: a.rays, ..Default::default() };
+            let bake_bar = bar(scene.hair.n_points() as u64, "N_O, h_O");
+            let cancel = std::sync::atomic::AtomicBool::new(false);
+            let (bake, report) = hairbake::pipeline::bake(&scene, &options, &|d, t| {
+                bake_bar.set_length(t);
+                bake_bar.set_position(d);
+            }, &cancel)?;
+            bake_bar.finish_and_clear();
+            let line = format!(
+                "  N_O, h_O: {:?} source ({})\n    BVH build {}, {} {}",
+                bake.info.source,
+                report.choice.reason,
+                ms(report.build),
+                if report.rays > 0 { "trace" } else { "closest-point queries" },
+                ms(report.trace)
+            );
+            (bake.attributes, line)
         }
     };
+    let (frame, timings) = hairbake::pipeline::frame_with(&scene, &attributes, &progress);
     shade_bar.finish_and_clear();
     raster_bar.finish_and_clear();
 
@@ -226,10 +290,7 @@ fn render(a: RenderArgs) -> Result<()> {
     let r = &timings.render;
     say!("wrote {} and {}", exr.display(), png.display());
     say!("  scene build (groom, skin, environment) {}", ms(build));
-    if a.bake.is_none() {
-        say!("  skin BVH build                         {}", ms(timings.skin_bvh));
-        say!("  N_O, h_O from the skin                 {}", ms(timings.skin_source));
-    }
+    say!("{source_line}");
     say!("  environment prefilter                  {}", ms(timings.prefilter));
     say!("  tessellate + shade ({} vertices)   {}", r.hair_vertices, ms(r.shade));
     say!("  rasterise ({} fragments)          {}", r.hair_fragments, ms(r.raster));
@@ -252,13 +313,10 @@ fn bake(a: BakeArgs) -> Result<()> {
     let (desc, base) = scene_desc(&a.scene, None, None)?;
     let scene = scene::build(&desc, &base, &a.scene.scene)?;
     let options = hairbake::pipeline::BakeOptions {
-        source: match a.source {
-            SourceArg::Skin => hairbake::bake::Source::Skin,
-            SourceArg::Raytrace => hairbake::bake::Source::Raytrace,
-            SourceArg::Auto => hairbake::bake::Source::Auto,
-        },
+        source: source_of(Some(a.source)),
         rays: a.rays,
         ao_radius: a.ao_radius.unwrap_or(f32::INFINITY),
+        stride: a.stride,
     };
     let pb = bar(scene.hair.n_points() as u64, "bake");
     let cancel = std::sync::atomic::AtomicBool::new(false);

@@ -57,11 +57,13 @@ pub struct BakeOptions {
     pub rays: u32,
     /// AO radius of the ray-traced source, world units (`f32::INFINITY` for none).
     pub ao_radius: f32,
+    /// Trace every `stride`-th CP of a strand and interpolate the rest (1: trace all).
+    pub stride: u32,
 }
 
 impl Default for BakeOptions {
     fn default() -> Self {
-        BakeOptions { source: crate::bake::Source::Auto, rays: 64, ao_radius: f32::INFINITY }
+        BakeOptions { source: crate::bake::Source::Auto, rays: 64, ao_radius: f32::INFINITY, stride: 1 }
     }
 }
 
@@ -132,7 +134,16 @@ pub fn bake(
                 inner_radius: scene.occlusion.inner_radius,
                 direction_frame: glam::Quat::IDENTITY,
             };
-            let out = crate::bake::raytrace::bake(&scene.hair, &scene.skin, &skin_bvh, &hair_bvh, &params, progress, cancel)?;
+            let out = crate::bake::raytrace::bake_strided(
+                &scene.hair,
+                &scene.skin,
+                &skin_bvh,
+                &hair_bvh,
+                &params,
+                options.stride.max(1) as usize,
+                progress,
+                cancel,
+            )?;
             info.rays = params.rays;
             info.ao_radius = params.ao_radius;
             let n = out.residual.len().max(1) as f64;

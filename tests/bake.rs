@@ -183,6 +183,25 @@ fn skin_and_ray_traced_sources_agree_on_short_dense_fur() {
 }
 
 #[test]
+fn strided_bake_equals_the_full_bake_where_it_traces() {
+    let scene = small_torus_fur(200);
+    let p = Params { inner_radius: scene.occlusion.inner_radius, rho: scene.occlusion.rho, ..params(16) };
+    let (sb, hb) = (SkinBvh::new(&scene.skin), HairBvh::new(&scene.hair));
+    let never = AtomicBool::new(false);
+    let full = bake(&scene.hair, &scene.skin, &sb, &hb, &p, &|_, _| {}, &never).unwrap();
+    let strided = hairbake::bake::raytrace::bake_strided(&scene.hair, &scene.skin, &sb, &hb, &p, 3, &|_, _| {}, &never).unwrap();
+    let traced = hairbake::bake::raytrace::strided_points(&scene.hair, 3);
+    assert!(traced.len() < scene.hair.n_points() / 2);
+    for &i in &traced {
+        let i = i as usize;
+        assert_eq!(strided.attributes.n_o[i], full.attributes.n_o[i]);
+        assert_eq!(strided.attributes.h_o[i], full.attributes.h_o[i]);
+    }
+    assert!(strided.attributes.n_o.iter().all(|n| (n.length() - 1.0).abs() < 1e-4));
+    assert_eq!(strided.rays, traced.len() as u64 * 16);
+}
+
+#[test]
 fn cancelling_stops_the_bake() {
     let hair = slab();
     let skin = no_skin();

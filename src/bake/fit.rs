@@ -33,6 +33,22 @@ pub struct Fit {
 }
 
 impl HeightFit {
+    /// The table for (rho, r) with 512 steps, built once per process and shared (building it
+    /// costs tens of milliseconds, more than baking a small sample of CPs).
+    pub fn shared(rho: f32, inner_radius: f32) -> std::sync::Arc<HeightFit> {
+        use std::collections::HashMap;
+        use std::sync::{Arc, Mutex, OnceLock};
+        static CACHE: OnceLock<Mutex<HashMap<(u32, u32), Arc<HeightFit>>>> = OnceLock::new();
+        let key = (rho.to_bits(), inner_radius.to_bits());
+        let cache = CACHE.get_or_init(Default::default);
+        if let Some(fit) = cache.lock().unwrap_or_else(|e| e.into_inner()).get(&key) {
+            return fit.clone();
+        }
+        let fit = Arc::new(HeightFit::new(rho, inner_radius, 512));
+        cache.lock().unwrap_or_else(|e| e.into_inner()).insert(key, fit.clone());
+        fit
+    }
+
     /// Tabulates the model at `3 (n + 1)` heights: `n` uniform steps, steps dense near h = 1
     /// (`1 - (1 - i/n)^2`, where the model's knee narrows as sqrt(1 - h^2)), and steps dense just
     /// above r (`r + (1 - r)(i/n)^2`, where the skin's shadow cone `sqrt(1 - r^2/h^2)` opens with

@@ -115,10 +115,27 @@ pub fn bake(
     progress: &(dyn Fn(u64, u64) + Sync),
     cancel: &AtomicBool,
 ) -> Result<Output, Cancelled> {
+    let all: Vec<u32> = (0..hair.n_points() as u32).collect();
+    bake_points(hair, skin, skin_bvh, hair_bvh, params, &all, progress, cancel)
+}
+
+/// Bakes the CPs listed in `points` (global indices; the output follows their order), with all
+/// of `hair` as occluders. A CP's result does not depend on which others are baked with it.
+#[allow(clippy::too_many_arguments)]
+pub fn bake_points(
+    hair: &Hair,
+    skin: &Mesh,
+    skin_bvh: &SkinBvh,
+    hair_bvh: &HairBvh,
+    params: &Params,
+    points: &[u32],
+    progress: &(dyn Fn(u64, u64) + Sync),
+    cancel: &AtomicBool,
+) -> Result<Output, Cancelled> {
     let directions = fibonacci_directions(params.rays.max(1));
-    let fit = HeightFit::new(params.rho, params.inner_radius, 512);
+    let fit = HeightFit::shared(params.rho, params.inner_radius);
     let owner = hair.strand_of_points();
-    let total = hair.n_points() as u64;
+    let total = points.len() as u64;
     let done = AtomicU64::new(0);
     let alpha = params.opacity.clamp(0.0, 1.0);
     let tmax = if params.ao_radius > 0.0 { params.ao_radius } else { f32::INFINITY };
@@ -131,10 +148,11 @@ pub fn bake(
         skin_blocked: u64,
         fallback: bool,
     }
-    let results: Vec<Option<Cp>> = (0..hair.n_points())
-        .into_par_iter()
+    let results: Vec<Option<Cp>> = points
+        .par_iter()
         .with_min_len(64)
-        .map(|i| {
+        .map(|&i| {
+            let i = i as usize;
             if cancel.load(Ordering::Relaxed) {
                 return None;
             }
@@ -200,6 +218,75 @@ pub fn bake(
     Ok(out)
 }
 
+/// The CPs a strided bake traces: every `stride`-th CP of each strand, and always its last.
+pub fn strided_points(hair: &Hair, stride: usize) -> Vec<u32> {
+    let stride = stride.max(1);
+    let mut points = Vec::new();
+    for s in 0..hair.n_strands() {
+        let r = hair.range(s);
+        for i in r.clone() {
+            if (i - r.start) % stride == 0 || i + 1 == r.end {
+                points.push(i as u32);
+            }
+        }
+    }
+    points
+}
+
+/// Reuses work along each strand: traces only [`strided_points`] and interpolates the CPs in
+/// between from their traced neighbours on the strand (N_O renormalised, h_O, fraction and
+/// residual linearly, by CP index). `stride` 1 is the full bake.
+#[allow(clippy::too_many_arguments)]
+pub fn bake_strided(
+    hair: &Hair,
+    skin: &Mesh,
+    skin_bvh: &SkinBvh,
+    hair_bvh: &HairBvh,
+    params: &Params,
+    stride: usize,
+    progress: &(dyn Fn(u64, u64) + Sync),
+    cancel: &AtomicBool,
+) -> Result<Output, Cancelled> {
+    if stride <= 1 {
+        return bake(hair, skin, skin_bvh, hair_bvh, params, progress, cancel);
+    }
+    let points = strided_points(hair, stride);
+    let traced = bake_points(hair, skin, skin_bvh, hair_bvh, params, &points, progress, cancel)?;
+    let n = hair.n_points();
+    let mut out = Output {
+        attributes: Attributes { n_o: vec![Vec3::Z; n], h_o: vec![0.0; n] },
+        fraction: vec![0.0; n],
+        residual: vec![0.0; n],
+        table_error: traced.table_error,
+        rays: traced.rays,
+        hair_crossings: traced.hair_crossings,
+        skin_blocked: traced.skin_blocked,
+        fallback_normals: traced.fallback_normals,
+    };
+    for (k, &i) in points.iter().enumerate() {
+        let i = i as usize;
+        out.attributes.n_o[i] = traced.attributes.n_o[k];
+        out.attributes.h_o[i] = traced.attributes.h_o[k];
+        out.fraction[i] = traced.fraction[k];
+        out.residual[i] = traced.residual[k];
+    }
+    // Fill the gaps between consecutive traced CPs of the same strand.
+    for w in points.windows(2) {
+        let (a, b) = (w[0] as usize, w[1] as usize);
+        if b <= a + 1 || hair.strand_of_points_at(a) != hair.strand_of_points_at(b) {
+            continue;
+        }
+        for i in a + 1..b {
+            let t = (i - a) as f32 / (b - a) as f32;
+            out.attributes.n_o[i] = crate::strands::lerp_normal(out.attributes.n_o[a], out.attributes.n_o[b], t);
+            out.attributes.h_o[i] = out.attributes.h_o[a] + (out.attributes.h_o[b] - out.attributes.h_o[a]) * t;
+            out.fraction[i] = out.fraction[a] + (out.fraction[b] - out.fraction[a]) * t;
+            out.residual[i] = out.residual[a] + (out.residual[b] - out.residual[a]) * t;
+        }
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -212,6 +299,13 @@ mod tests {
             assert!(mean.length() < 2.0 / k as f32, "K = {k}: {mean}");
             assert!(d.iter().all(|v| (v.length() - 1.0).abs() < 1e-5));
         }
+    }
+
+    #[test]
+    fn strided_points_keep_ends() {
+        let hair = Hair::from_strands(&[vec![Vec3::ZERO; 6], vec![Vec3::ONE], vec![Vec3::X; 3]], 0.01);
+        assert_eq!(strided_points(&hair, 2), vec![0, 2, 4, 5, 6, 7, 9]);
+        assert_eq!(strided_points(&hair, 1).len(), 10);
     }
 
     #[test]

@@ -64,6 +64,11 @@ impl Hair {
         owner
     }
 
+    /// The strand that owns CP `i` (a binary search of `starts`).
+    pub fn strand_of_points_at(&self, i: usize) -> usize {
+        self.starts.partition_point(|&s| s as usize <= i) - 1
+    }
+
     /// Axis-aligned bounds of all CPs (`None` for an empty groom).
     pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
         let first = *self.points.first()?;
