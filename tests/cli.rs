@@ -137,7 +137,7 @@ fn bake_inspect_and_render_with_the_bake() {
 
     let out = hairbake(&["render", "--strands", "300", "--width", "64", "--height", "48", "--bake", "b/fur.hbake", "--out", "f"], d);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stdout).contains("using bake"));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("N_O, h_O from bake b/fur.hbake (Raytrace source)"));
     // A bake of another groom is refused.
     fails_with(&["render", "--strands", "301", "--bake", "b/fur.hbake"], d, "re-bake");
     // Corruptions are refused, each with its reason.
