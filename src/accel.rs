@@ -181,15 +181,24 @@ impl Boundable for Capsule {
 
 impl Capsule {
     /// Ray parameter of the closest approach of the ray (unit `dir`, t in [tmin, tmax]) to the
-    /// segment, if it passes within the radius. A ray through a joint is counted once: the
-    /// segment owns closest points with segment parameter in [0, 1), the last one also 1.
+    /// segment, if it passes within the radius. A ray through the joint of a straight strand is
+    /// counted once: the segment owns closest points with segment parameter in [0, 1), the last
+    /// one also 1. (At a bent joint a ray inside the bend can count both segments: a known
+    /// over-count of at most one crossing per joint.)
     #[inline]
     pub fn crossing(&self, origin: Vec3A, dir: Vec3A, tmin: f32, tmax: f32) -> Option<f32> {
+        if !(tmin <= tmax) {
+            return None;
+        }
         let e = self.b - self.a;
         let w0 = origin - self.a;
         let (b, c, d, ee) = (dir.dot(e), e.dot(e), dir.dot(w0), e.dot(w0));
         let (t, s) = if c <= f32::MIN_POSITIVE {
-            // A point-like segment (coincident CPs): the closest approach to its point.
+            // A point-like segment (coincident CPs) is covered by its neighbour's end, unless it is
+            // the strand's last: then the closest approach to its point.
+            if !self.last {
+                return None;
+            }
             ((-d).clamp(tmin, tmax), 0.0)
         } else {
             let denom = c - b * b;

@@ -173,9 +173,14 @@ pub enum BakeMismatch {
     File(#[from] crate::bake::file::BakeFileError),
     #[error("the bake has {bake} strands / {bake_points} control points but the scene has {scene} / {scene_points}: re-bake")]
     Layout { bake: usize, bake_points: usize, scene: usize, scene_points: usize },
+    #[error("the bake's control point {0} is not where the scene's is (the groom changed): re-bake")]
+    Moved(usize),
+    #[error("the bake traced strands of opacity {bake}, the scene's are {scene}: re-bake")]
+    Opacity { bake: f32, scene: f32 },
 }
 
-/// Decodes a bake file's bytes for `scene`: checks the file, the scene hash and the strand layout.
+/// Decodes a bake file's bytes for `scene`: checks the file, the scene hash, the strand layout,
+/// the CP positions and (for a ray-traced bake) the strand opacity it traced.
 pub fn bake_for_scene(bytes: &[u8], scene: &Scene) -> Result<crate::bake::file::Bake, BakeMismatch> {
     let bake = crate::bake::file::decode(bytes, Some(&scene.bake_hash))?;
     if bake.starts != scene.hair.starts {
@@ -185,6 +190,12 @@ pub fn bake_for_scene(bytes: &[u8], scene: &Scene) -> Result<crate::bake::file::
             scene: scene.hair.n_strands(),
             scene_points: scene.hair.n_points(),
         });
+    }
+    if let Some(i) = (0..bake.positions.len()).find(|&i| bake.positions[i] != scene.hair.points[i]) {
+        return Err(BakeMismatch::Moved(i));
+    }
+    if bake.info.source == crate::bake::file::SourceKind::Raytrace && bake.info.opacity != scene.hair_opacity {
+        return Err(BakeMismatch::Opacity { bake: bake.info.opacity, scene: scene.hair_opacity });
     }
     Ok(bake)
 }

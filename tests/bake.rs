@@ -88,6 +88,12 @@ fn centre_of_a_dense_ball_is_dark_and_an_isolated_strand_is_open() {
     let lone = hair.range(hair.n_strands() - 3).start + 1;
     assert!(out.fraction[lone] > 0.99, "isolated strand {}", out.fraction[lone]);
     assert_eq!(out.attributes.h_o[lone], 1.0);
+    // Open all round: no preferred direction, so N_O falls back to the (far) skin's normal
+    // rather than the direction set's leftover imbalance.
+    assert!(out.fallback_normals >= 1);
+    // An AO radius inside the strand's width sees no hair at all (and must not panic).
+    let tiny = run(&hair, &no_skin(), &Params { ao_radius: 1e-4, ..params(16) });
+    assert!(tiny.fraction.iter().all(|&f| f == 1.0));
     for i in 0..hair.n_points() {
         assert!(out.attributes.n_o[i].is_finite() && (out.attributes.n_o[i].length() - 1.0).abs() < 1e-4);
         assert!((0.0..=1.0).contains(&out.attributes.h_o[i]));
@@ -176,7 +182,7 @@ fn skin_and_ray_traced_sources_agree_on_short_dense_fur() {
     let rising = (0..scene.hair.n_strands())
         .filter(|&s| {
             let r = scene.hair.range(s);
-            rt.attributes.h_o[r.end - 1] >= rt.attributes.h_o[r.start]
+            rt.attributes.h_o[r.end - 1] > rt.attributes.h_o[r.start]
         })
         .count();
     assert!(rising as f32 >= 0.9 * scene.hair.n_strands() as f32, "{rising} of {} strands", scene.hair.n_strands());
@@ -199,13 +205,34 @@ fn strided_bake_equals_the_full_bake_where_it_traces() {
     }
     assert!(strided.attributes.n_o.iter().all(|n| (n.length() - 1.0).abs() < 1e-4));
     assert_eq!(strided.rays, traced.len() as u64 * 16);
+    // Between traced CPs of a strand: the interpolation of the two.
+    for w in traced.windows(2) {
+        let (a, b) = (w[0] as usize, w[1] as usize);
+        if scene.hair.strand_of_points_at(a) != scene.hair.strand_of_points_at(b) {
+            continue;
+        }
+        for i in a + 1..b {
+            let t = (i - a) as f32 / (b - a) as f32;
+            let h = full.attributes.h_o[a] + (full.attributes.h_o[b] - full.attributes.h_o[a]) * t;
+            assert!((strided.attributes.h_o[i] - h).abs() < 1e-6, "CP {i}");
+            let n = (full.attributes.n_o[a].lerp(full.attributes.n_o[b], t)).normalize();
+            assert!(strided.attributes.n_o[i].angle_between(n) < 1e-3, "CP {i}");
+        }
+    }
 }
 
 #[test]
 fn cancelling_stops_the_bake() {
+    // The flag is raised from the progress callback, in the middle of the bake.
     let hair = slab();
     let skin = no_skin();
-    let cancel = AtomicBool::new(true);
-    let r = bake(&hair, &skin, &SkinBvh::new(&skin), &HairBvh::new(&hair), &params(8), &|_, _| {}, &cancel);
+    let cancel = AtomicBool::new(false);
+    let calls = std::sync::atomic::AtomicU32::new(0);
+    let r = bake(&hair, &skin, &SkinBvh::new(&skin), &HairBvh::new(&hair), &params(8), &|done, total| {
+        calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        assert!(done < total, "the bake ran to the end");
+        cancel.store(true, std::sync::atomic::Ordering::Relaxed);
+    }, &cancel);
     assert_eq!(r.unwrap_err(), hairbake::bake::raytrace::Cancelled);
+    assert!(calls.load(std::sync::atomic::Ordering::Relaxed) >= 1);
 }

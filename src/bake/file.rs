@@ -76,8 +76,14 @@ pub fn hex(hash: &[u8; 32]) -> String {
 
 /// Encodes a bake.
 pub fn encode(bake: &Bake) -> Vec<u8> {
+    assert!(
+        bake.attributes.n_o.len() == bake.positions.len() && bake.attributes.h_o.len() == bake.positions.len(),
+        "one N_O and h_O per position"
+    );
     let n_points = bake.positions.len();
     let n_strands = bake.starts.len().saturating_sub(1);
+    // An empty groom may come with no offsets at all; the file always holds S + 1 of them.
+    let starts: &[u32] = if bake.starts.is_empty() { &[0] } else { &bake.starts };
     let mut out = Vec::with_capacity(HEADER_LEN + 4 * bake.starts.len() + CP_LEN * n_points + CHECKSUM_LEN);
     let i = &bake.info;
     out.extend_from_slice(MAGIC);
@@ -91,7 +97,7 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
         out.extend_from_slice(&v.to_le_bytes());
     }
     out.resize(HEADER_LEN, 0);
-    for s in &bake.starts {
+    for s in starts {
         out.extend_from_slice(&s.to_le_bytes());
     }
     for k in 0..n_points {

@@ -15,10 +15,12 @@
 //!   counts as 0.
 //!
 //! From the K visibilities V_k along d_k: the unoccluded fraction `f = mean V_k`, the bent normal
-//! `N_O = normalize(sum V_k d_k)`, and h_O fitted so that the model's mean visibility equals f
-//! (`fit`). Where every ray is blocked or the visible directions cancel (a zero bent vector) N_O
-//! falls back to the smooth skin normal nearest the CP, or +z without skin; h_O is still the fit
-//! of f. Everything stays finite: a CP inside the skin sees the skin along every ray (f = 0).
+//! `N_O = normalize(sum (V_k - f) d_k)` (the visibility-weighted mean direction, less the direction
+//! set's own small imbalance `f sum d_k`), and h_O fitted so that the model's mean visibility
+//! equals f (`fit`). Where the bent vector vanishes (every ray blocked, every ray open, or
+//! occlusion without a preferred direction: `|bent| <= 1e-4 K`) N_O falls back to the smooth skin
+//! normal nearest the CP, or +z without skin; h_O is still the fit of f. Everything stays finite:
+//! a CP inside the skin sees the skin along every ray (f = 0).
 
 use super::Attributes;
 use super::fit::HeightFit;
@@ -28,9 +30,6 @@ use crate::strands::Hair;
 use glam::{Quat, Vec3};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-
-/// Distance within which a skin hit is the CP's own contact with the skin (a root), world units.
-const SKIN_CONTACT: f32 = 1e-4;
 
 /// Parameters of the ray-traced bake.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -161,14 +160,22 @@ pub fn bake_points(
             let tmin = hair.widths[i].max(1e-6);
             let rotation = params.direction_frame * rotation_for(i as u64);
             let (mut bent, mut sum) = (Vec3::ZERO, 0.0f32);
+            let set_sum: Vec3 = directions.iter().map(|&d0| rotation * d0).sum();
             let (mut crossings, mut skin_blocked) = (0u64, 0u64);
             for &d0 in &directions {
                 let d = rotation * d0;
-                if skin_bvh.blocks_from(p, d, SKIN_CONTACT) {
+                // A skin hit closer than the strand's width is the CP's own contact (a root).
+                if skin_bvh.blocks_from(p, d, tmin) {
                     skin_blocked += 1;
                     continue;
                 }
                 let mut transmit = 1.0f32;
+                if tmin >= tmax {
+                    // An AO radius inside the strand's own width: no hair to see.
+                    bent += d;
+                    sum += 1.0;
+                    continue;
+                }
                 hair_bvh.for_each_crossing(p, d, tmin, tmax, |c, _| {
                     // The two segments of its own strand that meet at the CP.
                     if c.strand == own && (c.index as usize == i || c.index as usize + 1 == i) {
@@ -185,8 +192,11 @@ pub fn bake_points(
             }
             let fraction = sum / directions.len() as f32;
             let solved = fit.solve(fraction);
+            // sum (V_k - f) d_k: the visibility-weighted direction without the direction set's own
+            // small imbalance, which would otherwise give a fully open CP an arbitrary N_O.
+            let bent = bent - fraction * set_sum;
             let (n_o, fallback) = match bent.try_normalize() {
-                Some(n) if bent.length() > 1e-6 * sum.max(1e-30) => (n, false),
+                Some(n) if bent.length() > 1e-4 * directions.len() as f32 => (n, false),
                 _ => {
                     let n = skin_bvh
                         .closest_point(p, f32::INFINITY)
