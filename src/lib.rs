@@ -4,6 +4,7 @@
 pub use glam;
 
 pub mod accel;
+pub mod animation;
 pub mod bake;
 pub mod bench;
 pub mod environment;

@@ -87,6 +87,55 @@ struct RenderArgs {
     /// Rays per control point when the source is ray tracing.
     #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=65536))]
     rays: u32,
+    /// Animate the skin with a built-in deformer: twist, bend or wave, optionally with an
+    /// amplitude (radians for twist and bend, world units for wave), e.g. `twist:0.8`.
+    #[arg(long, value_name = "NAME[:AMPLITUDE]")]
+    animation: Option<String>,
+    /// Render frames A to B inclusive of the animation, to PREFIX.NNNN.exr and .png.
+    #[arg(long, value_name = "A..B")]
+    frames: Option<String>,
+    /// The frame whose N_O and h_O are computed and then rotated to every other frame
+    /// (default: the rest pose). Not with --bake, which holds the rest pose.
+    #[arg(long, conflicts_with = "bake")]
+    bake_frame: Option<u32>,
+}
+
+/// Parses `A..B` (inclusive).
+fn parse_frames(s: &str) -> Result<(u32, u32)> {
+    let (a, b) = s.split_once("..").with_context(|| format!("--frames {s}: expected A..B, e.g. 0..23"))?;
+    let a: u32 = a.trim().parse().with_context(|| format!("--frames {s}: {a:?} is not a frame number"))?;
+    let b: u32 = b.trim().parse().with_context(|| format!("--frames {s}: {b:?} is not a frame number"))?;
+    if b < a {
+        bail!("--frames {s}: the range ends before it starts");
+    }
+    Ok((a, b))
+}
+
+/// Applies `--animation NAME[:AMPLITUDE]` to a description.
+fn apply_animation(desc: &mut SceneDesc, arg: &str) -> Result<()> {
+    let (name, amplitude) = match arg.split_once(':') {
+        Some((n, a)) => (n, Some(a.parse::<f32>().with_context(|| format!("--animation {arg}: {a:?} is not an amplitude"))?)),
+        None => (arg, None),
+    };
+    let deformer = match name {
+        "twist" => DeformerDesc::Twist,
+        "bend" => DeformerDesc::Bend,
+        "wave" => DeformerDesc::Wave,
+        other => bail!("--animation {arg}: unknown deformer {other:?} (twist, bend or wave)"),
+    };
+    let mut d = match &desc.animation {
+        Some(AnimationDesc::Deform(d)) => d.clone(),
+        _ => DeformDesc::default(),
+    };
+    d.deformer = deformer;
+    if name == "wave" && amplitude.is_none() && !matches!(&desc.animation, Some(AnimationDesc::Deform(_))) {
+        d.amplitude = 0.05;
+    }
+    if let Some(a) = amplitude {
+        d.amplitude = a;
+    }
+    desc.animation = Some(AnimationDesc::Deform(d));
+    Ok(())
 }
 
 fn source_of(arg: Option<SourceArg>) -> hairbake::bake::Source {
@@ -225,7 +274,14 @@ fn ms(d: Duration) -> String {
 
 fn render(a: RenderArgs) -> Result<()> {
     let total = Instant::now();
-    let (desc, base) = scene_desc(&a.scene, a.width, a.height)?;
+    let (mut desc, base) = scene_desc(&a.scene, a.width, a.height)?;
+    if let Some(arg) = &a.animation {
+        apply_animation(&mut desc, arg)?;
+        scene::validate(&desc).map_err(|errors| scene::SceneError { source_name: a.scene.scene.clone(), errors })?;
+    }
+    if a.frames.is_some() || a.bake_frame.is_some() {
+        return render_sequence(a, desc, base, total);
+    }
     let t = Instant::now();
     let scene = scene::build(&desc, &base, &a.scene.scene)?;
     let build = t.elapsed();
@@ -300,6 +356,69 @@ fn render(a: RenderArgs) -> Result<()> {
         ms(r.shade + r.raster),
         ms(total.elapsed())
     );
+    Ok(())
+}
+
+/// `render --frames A..B`: N_O and h_O once, at the bake frame, then every frame re-posed.
+fn render_sequence(a: RenderArgs, desc: SceneDesc, base: PathBuf, total: Instant) -> Result<()> {
+    let scene = scene::build(&desc, &base, &a.scene.scene)?;
+    let Some(motion) = &scene.motion else {
+        bail!("--frames and --bake-frame need an animation: give --animation NAME[:AMPLITUDE] or an \"animation\" in the scene");
+    };
+    let n = motion.n_frames();
+    let (first, last) = match &a.frames {
+        Some(f) => parse_frames(f)?,
+        None => (a.bake_frame.unwrap_or(0), a.bake_frame.unwrap_or(0)),
+    };
+    for f in [Some(last), a.bake_frame].into_iter().flatten() {
+        if f >= n {
+            bail!("frame {f} is beyond the animation's {n} frames (0..{})", n - 1);
+        }
+    }
+    let t = Instant::now();
+    let attributes = match &a.bake {
+        Some(path) => {
+            let bytes = std::fs::read(path).with_context(|| format!("reading bake {}", path.display()))?;
+            hairbake::pipeline::bake_for_scene(&bytes, &scene).with_context(|| format!("bake {}", path.display()))?.attributes
+        }
+        None => {
+            // Bake the scene posed at the bake frame.
+            let posed = hairbake::pipeline::Shot::posed_scene(&scene, a.bake_frame);
+            let options = hairbake::pipeline::BakeOptions { source: source_of(a.source), rays: a.rays, ..Default::default() };
+            let cancel = std::sync::atomic::AtomicBool::new(false);
+            let (bake, report) = hairbake::pipeline::bake(&posed, &options, &|_, _| {}, &cancel)?;
+            say!("N_O, h_O at {}: {:?} source ({})", a.bake_frame.map_or("the rest pose".to_string(), |f| format!("frame {f}")), bake.info.source, report.choice.reason);
+            bake.attributes
+        }
+    };
+    let bake_time = t.elapsed();
+    let env = hairbake::pipeline::prefilter(&scene);
+    let shot = hairbake::pipeline::Shot::new(&scene, &attributes, a.bake_frame);
+    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    say!("bake {} ; then per frame: deform, rotate, shade, rasterise, write", ms(bake_time));
+    let pb = bar(u64::from(last - first + 1), "frames");
+    for f in first..=last {
+        let (frame, timings) = shot.render(Some(f), &env, &|_, _, _| {});
+        let t = Instant::now();
+        let prefix = PathBuf::from(format!("{}.{f:04}", a.out.display()));
+        output::write_exr(&frame, &with_extension(&prefix, "exr"))?;
+        output::write_png(&frame, &with_extension(&prefix, "png"), scene.exposure)?;
+        pb.inc(1);
+        pb.suspend(|| {
+            say!(
+                "  frame {f:04}: deform {}, rotate {}, shade {}, rasterise {}, write {}",
+                ms(timings.deform),
+                ms(timings.rotate),
+                ms(timings.render.shade),
+                ms(timings.render.raster),
+                ms(t.elapsed())
+            )
+        });
+    }
+    pb.finish_and_clear();
+    say!("wrote {}.{first:04}..{last:04}.exr/png in {}", a.out.display(), ms(total.elapsed()));
     Ok(())
 }
 

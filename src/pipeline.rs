@@ -208,3 +208,73 @@ pub fn frame_with(scene: &Scene, attributes: &Attributes, progress: &(dyn Fn(Sta
     let (frame, render) = render::render(scene, attributes, &env, progress);
     (frame, Timings { prefilter, render, ..Default::default() })
 }
+
+/// A shot: attributes baked at one frame, re-posed for every other frame by the seed's rule
+/// (h_O kept, N_O rotated with the skin). Never modifies the bake.
+pub struct Shot<'a> {
+    scene: &'a Scene,
+    binding: crate::animation::Binding,
+    bake_mesh: crate::skin::Mesh,
+    bake_hair: crate::strands::Hair,
+    attributes: &'a Attributes,
+}
+
+/// Where a frame's time went.
+#[derive(Clone, Debug, Default)]
+pub struct FrameTimings {
+    /// Posing the skin and computing each strand's rotation.
+    pub deform: Duration,
+    /// Moving the strands and rotating N_O.
+    pub rotate: Duration,
+    pub render: RenderStats,
+}
+
+impl<'a> Shot<'a> {
+    /// `attributes` were baked at `bake_frame` (`None`: the rest pose) of the scene's motion.
+    pub fn new(scene: &'a Scene, attributes: &'a Attributes, bake_frame: Option<u32>) -> Self {
+        let bvh = SkinBvh::new(&scene.skin);
+        let binding = crate::animation::bind(&scene.hair, &bvh);
+        let bake_mesh = Self::pose(scene, bake_frame);
+        let bake_hair = crate::animation::StrandMotion::between(&binding, &scene.skin, &bake_mesh).move_hair(&scene.hair);
+        Shot { scene, binding, bake_mesh, bake_hair, attributes }
+    }
+
+    /// The scene with its skin and hair posed at `frame` (to bake at that frame).
+    pub fn posed_scene(scene: &Scene, frame: Option<u32>) -> Scene {
+        let bvh = SkinBvh::new(&scene.skin);
+        let binding = crate::animation::bind(&scene.hair, &bvh);
+        let mesh = Self::pose(scene, frame);
+        let hair = crate::animation::StrandMotion::between(&binding, &scene.skin, &mesh).move_hair(&scene.hair);
+        Scene { skin: mesh, hair, ..scene.clone() }
+    }
+
+    /// The skin at `frame` (`None`: the rest pose).
+    pub fn pose(scene: &Scene, frame: Option<u32>) -> crate::skin::Mesh {
+        match (&scene.motion, frame) {
+            (Some(m), Some(f)) => m.mesh_at(&scene.skin, f),
+            _ => scene.skin.clone(),
+        }
+    }
+
+    /// The scene posed at `frame`, with the hair's attributes rotated to it.
+    pub fn frame(&self, frame: Option<u32>) -> (Scene, Attributes, FrameTimings) {
+        let t = Instant::now();
+        let mesh = Self::pose(self.scene, frame);
+        let motion = crate::animation::StrandMotion::between(&self.binding, &self.bake_mesh, &mesh);
+        let deform = t.elapsed();
+        let t = Instant::now();
+        let hair = motion.move_hair(&self.bake_hair);
+        let attributes = motion.rotate(&self.bake_hair, self.attributes);
+        let rotate = t.elapsed();
+        let scene = Scene { skin: mesh, hair, ..self.scene.clone() };
+        (scene, attributes, FrameTimings { deform, rotate, ..Default::default() })
+    }
+
+    /// Renders `frame` with a prefiltered environment (shared by every frame).
+    pub fn render(&self, frame: Option<u32>, env: &Prefiltered, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, FrameTimings) {
+        let (scene, attributes, mut timings) = self.frame(frame);
+        let (image, stats) = render::render(&scene, &attributes, env, progress);
+        timings.render = stats;
+        (image, timings)
+    }
+}

@@ -17,6 +17,48 @@ pub struct SceneDesc {
     pub image: ImageDesc,
     pub occlusion: OcclusionDesc,
     pub shading: ShadingDesc,
+    /// How the skin moves over the shot (none: a still).
+    pub animation: Option<AnimationDesc>,
+}
+
+/// Skin animation: a built-in deformer of the skin, or one OBJ per frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case", deny_unknown_fields)]
+pub enum AnimationDesc {
+    Deform(DeformDesc),
+    /// One OBJ per frame, each with the skin's vertex count and face list.
+    ObjSequence(ObjSequenceDesc),
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(default, deny_unknown_fields)]
+pub struct DeformDesc {
+    pub deformer: DeformerDesc,
+    /// Radians for twist and bend, world units for wave.
+    pub amplitude: f32,
+    /// Frames in the shot (0 to frames - 1).
+    pub frames: u32,
+}
+
+impl Default for DeformDesc {
+    fn default() -> Self {
+        DeformDesc { deformer: DeformerDesc::Twist, amplitude: 0.5, frames: 24 }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DeformerDesc {
+    Twist,
+    Bend,
+    Wave,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ObjSequenceDesc {
+    /// Frame files in order, relative to the scene file.
+    pub paths: Vec<String>,
 }
 
 /// The skin under the hair.

@@ -35,6 +35,8 @@ pub mod limits {
     pub const MAX_SPECULAR_MAP_SIZE: u32 = 128;
     /// Tessellated hair vertices (control points x tessellation).
     pub const MAX_HAIR_VERTICES: u64 = 60_000_000;
+    /// Frames of an animation.
+    pub const MAX_FRAMES: u32 = 100_000;
     /// Largest coordinate magnitude of skin and hair files.
     pub const MAX_COORDINATE: f32 = 1e6;
     pub const MAX_FILE_BYTES: u64 = 2 * 1024 * 1024 * 1024;
@@ -241,6 +243,21 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
     c.range("shading.specular_exponent", s.specular_exponent, 1.0, 10_000.0);
     c.count("shading.normals", s.normals, 1, 256);
     c.positive("shading.opacity", s.opacity, 1.0);
+    match &d.animation {
+        None => {}
+        Some(AnimationDesc::Deform(a)) => {
+            c.range("animation.deform.amplitude", a.amplitude, -100.0, 100.0);
+            c.count("animation.deform.frames", a.frames, 1, limits::MAX_FRAMES);
+        }
+        Some(AnimationDesc::ObjSequence(q)) => {
+            if q.paths.is_empty() || q.paths.len() > limits::MAX_FRAMES as usize {
+                c.fail("animation.obj_sequence.paths", format!("must list 1 to {} files, got {}", limits::MAX_FRAMES, q.paths.len()));
+            }
+            if !matches!(d.skin, SkinDesc::Obj(_)) {
+                c.fail("animation.obj_sequence", "animates an OBJ skin; this scene's skin is the built-in torus".into());
+            }
+        }
+    }
     c.count("shading.diffuse_map_size", s.diffuse_map_size, 2, limits::MAX_DIFFUSE_MAP_SIZE);
     c.count("shading.specular_map_size", s.specular_map_size, 2, limits::MAX_SPECULAR_MAP_SIZE);
     if let HairDesc::Groom(g) = &d.hair {
@@ -273,6 +290,8 @@ pub struct Scene {
     /// blake3 of the bake's inputs: the skin, hair and occlusion sections and the files they
     /// name (`proto/bake-format.md`). A bake made for another value does not fit this scene.
     pub bake_hash: [u8; 32],
+    /// How the skin moves, if the scene is animated.
+    pub motion: Option<crate::skin::deform::SkinMotion>,
 }
 
 fn resolve(base: &Path, p: &str) -> PathBuf {
@@ -329,6 +348,42 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         }
     };
     let bake_hash = *hasher.finalize().as_bytes();
+    let motion = match &d.animation {
+        None => None,
+        Some(AnimationDesc::Deform(a)) => Some(crate::skin::deform::SkinMotion::Deform {
+            deformer: match a.deformer {
+                DeformerDesc::Twist => crate::skin::deform::Deformer::Twist,
+                DeformerDesc::Bend => crate::skin::deform::Deformer::Bend,
+                DeformerDesc::Wave => crate::skin::deform::Deformer::Wave,
+            },
+            amplitude: a.amplitude,
+            frames: a.frames,
+        }),
+        Some(AnimationDesc::ObjSequence(q)) => {
+            let mut frames = Vec::with_capacity(q.paths.len());
+            for (k, p) in q.paths.iter().enumerate() {
+                let field = format!("animation.obj_sequence.paths[{k}]");
+                let path = resolve(base, p);
+                let bytes = read_limited(&path).map_err(|m| fail(&field, m))?;
+                let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail(&field, format!("{}: {e}", path.display())))?;
+                if mesh.positions.len() != skin.positions.len() || mesh.triangles != skin.triangles {
+                    return Err(fail(
+                        &field,
+                        format!(
+                            "frame file {} has {} vertices and {} faces, the skin {} and {}: a sequence must keep the skin's topology",
+                            path.display(),
+                            mesh.positions.len(),
+                            mesh.triangles.len(),
+                            skin.positions.len(),
+                            skin.triangles.len()
+                        ),
+                    ));
+                }
+                frames.push(mesh);
+            }
+            Some(crate::skin::deform::SkinMotion::Sequence(frames))
+        }
+    };
     let environment = match &d.environment {
         EnvironmentDesc::Sky(s) => sky(s).render(2 * s.height as usize, s.height as usize),
         EnvironmentDesc::File(f) => {
@@ -374,6 +429,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             exponent: s.specular_exponent,
         },
         bake_hash,
+        motion,
     })
 }
 

@@ -5,6 +5,7 @@
 //! range and every position is finite; constructors check this, so the rest of the code can rely
 //! on it.
 
+pub mod deform;
 pub mod obj;
 
 use glam::Vec3;

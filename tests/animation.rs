@@ -1,0 +1,116 @@
+//! The seed's animation rule: h_O kept, N_O rotated with the skin.
+
+use hairbake::glam::{Quat, Vec3};
+use hairbake::pipeline::Shot;
+use hairbake::scene::{self, desc::*};
+use hairbake::skin::Mesh;
+use hairbake::skin::deform::SkinMotion;
+
+fn scene_with(strands: u32, animation: Option<AnimationDesc>) -> scene::Scene {
+    let (mut desc, base) = scene::load(scene::DEFAULT_SCENE).unwrap();
+    if let HairDesc::Groom(g) = &mut desc.hair {
+        g.strands = strands;
+    }
+    desc.image.width = 64;
+    desc.image.height = 48;
+    desc.animation = animation;
+    scene::build(&desc, &base, "test").unwrap()
+}
+
+fn deform(deformer: DeformerDesc, amplitude: f32, frames: u32) -> Option<AnimationDesc> {
+    Some(AnimationDesc::Deform(DeformDesc { deformer, amplitude, frames }))
+}
+
+#[test]
+fn the_identity_deformation_leaves_n_o_exactly_unchanged() {
+    let scene = scene_with(500, deform(DeformerDesc::Twist, 0.0, 10));
+    let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
+    let shot = Shot::new(&scene, &attributes, None);
+    for f in [0, 5, 9] {
+        let (posed, rotated, _) = shot.frame(Some(f));
+        assert!(rotated == attributes, "frame {f}: N_O or h_O changed");
+        assert!(posed.hair == scene.hair, "frame {f}: strands moved");
+    }
+}
+
+#[test]
+fn a_rigid_rotation_of_the_skin_matches_a_re_bake() {
+    // The skin turns rigidly: the rotated N_O must equal the skin source re-run on the turned
+    // scene (which is exact for the skin source, so the tolerance is rounding: 0.05 degrees).
+    let mut scene = scene_with(800, None);
+    let q = Quat::from_euler(hairbake::glam::EulerRot::XYZ, 0.4, -0.3, 1.1);
+    let turned = Mesh {
+        positions: scene.skin.positions.iter().map(|&p| q * p).collect(),
+        normals: scene.skin.normals.iter().map(|&n| q * n).collect(),
+        triangles: scene.skin.triangles.clone(),
+    };
+    scene.motion = Some(SkinMotion::Sequence(vec![turned]));
+    let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
+    let shot = Shot::new(&scene, &attributes, None);
+    let (posed, rotated, _) = shot.frame(Some(0));
+    for (p, r) in posed.hair.points.iter().zip(&scene.hair.points) {
+        assert!(p.distance(q * *r) < 1e-4, "strands move rigidly with the skin");
+    }
+    let (rebaked, _, _, _) = hairbake::pipeline::skin_source(&posed);
+    let n = rotated.len() as f32;
+    let mean = (0..rotated.len()).map(|i| rotated.n_o[i].angle_between(rebaked.n_o[i])).sum::<f32>() / n;
+    assert!(mean.to_degrees() < 0.05, "mean angle {} degrees", mean.to_degrees());
+    assert!(rotated.h_o == attributes.h_o, "h_O changed");
+}
+
+#[test]
+fn rotated_n_o_stays_unit_over_a_long_sequence() {
+    let scene = scene_with(300, deform(DeformerDesc::Wave, 0.1, 500));
+    let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
+    let shot = Shot::new(&scene, &attributes, Some(250));
+    for f in [0, 1, 123, 250, 377, 499] {
+        let (_, rotated, _) = shot.frame(Some(f));
+        for n in &rotated.n_o {
+            assert!(n.is_finite() && (n.length() - 1.0).abs() < 1e-5, "frame {f}: {n}");
+        }
+        assert!(rotated.h_o == attributes.h_o, "frame {f}: h_O changed");
+    }
+}
+
+#[test]
+fn degenerate_skin_triangles_do_not_produce_nan() {
+    // A frame that collapses the whole skin to a line and then to a point.
+    let mut scene = scene_with(200, None);
+    let line = Mesh::new(scene.skin.positions.iter().map(|p| Vec3::new(p.x, 0.0, 0.0)).collect(), scene.skin.triangles.clone()).unwrap();
+    let point = Mesh::new(vec![Vec3::ZERO; scene.skin.positions.len()], scene.skin.triangles.clone()).unwrap();
+    scene.motion = Some(SkinMotion::Sequence(vec![line, point]));
+    let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
+    let shot = Shot::new(&scene, &attributes, None);
+    let env = hairbake::pipeline::prefilter(&scene);
+    for f in 0..2 {
+        let (posed, rotated, _) = shot.frame(Some(f));
+        assert!(rotated.n_o.iter().all(|n| n.is_finite() && (n.length() - 1.0).abs() < 1e-4), "frame {f}");
+        assert!(posed.hair.points.iter().all(|p| p.is_finite()));
+        let (image, _) = shot.render(Some(f), &env, &|_, _, _| {});
+        assert!(image.pixels.iter().flatten().all(|v| v.is_finite()), "frame {f}");
+    }
+}
+
+#[test]
+fn an_obj_sequence_with_other_topology_is_rejected_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let write = |name: &str, mesh: &Mesh| {
+        let mut text = Vec::new();
+        hairbake::skin::obj::write(mesh, &mut text).unwrap();
+        std::fs::write(dir.path().join(name), text).unwrap();
+    };
+    write("skin.obj", &Mesh::torus(1.0, 0.35, 16, 8));
+    write("f0.obj", &Mesh::torus(1.0, 0.3, 16, 8));
+    write("f1.obj", &Mesh::torus(1.0, 0.35, 17, 8));
+    let text = r#"{"skin": {"obj": {"path": "skin.obj"}}, "hair": {"groom": {"strands": 10}},
+        "animation": {"obj_sequence": {"paths": ["f0.obj", "f1.obj"]}}}"#;
+    let desc = scene::parse(text, "seq.json").unwrap();
+    let e = scene::build(&desc, dir.path(), "seq.json").unwrap_err();
+    assert_eq!(e.errors[0].path, "animation.obj_sequence.paths[1]");
+    assert!(e.to_string().contains("f1.obj") && e.to_string().contains("topology"), "{e}");
+    // The same sequence without the bad frame builds and animates.
+    let text = r#"{"skin": {"obj": {"path": "skin.obj"}}, "hair": {"groom": {"strands": 10}},
+        "animation": {"obj_sequence": {"paths": ["f0.obj"]}}}"#;
+    let scene = scene::build(&scene::parse(text, "seq.json").unwrap(), dir.path(), "seq.json").unwrap();
+    assert_eq!(scene.motion.unwrap().n_frames(), 1);
+}
