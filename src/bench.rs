@@ -236,3 +236,90 @@ pub fn bake_ladder(scene: &Scene, sample: usize, reference_k: u32, log: &dyn Fn(
     );
     md
 }
+
+/// Mean N_O angle (degrees) and mean |dh_O| between two attribute sets.
+fn attribute_errors(a: &crate::bake::Attributes, b: &crate::bake::Attributes) -> (f64, f64) {
+    let n = a.len().max(1) as f64;
+    let angle = (0..a.len()).map(|i| f64::from(a.n_o[i].angle_between(b.n_o[i]))).sum::<f64>() / n;
+    let dh = (0..a.len()).map(|i| f64::from((a.h_o[i] - b.h_o[i]).abs())).sum::<f64>() / n;
+    (angle.to_degrees(), dh)
+}
+
+/// RMSE of the luminance of two frames over the pixels either covers with hair or skin, relative
+/// to the mean luminance there.
+fn image_error(a: &crate::render::Frame, b: &crate::render::Frame) -> f64 {
+    let lum = |p: &[f32; 4]| 0.2126 * f64::from(p[0]) + 0.7152 * f64::from(p[1]) + 0.0722 * f64::from(p[2]);
+    let (mut sq, mut sum, mut n) = (0.0, 0.0, 0usize);
+    for (p, q) in a.pixels.iter().zip(&b.pixels) {
+        if p[3] > 0.5 || q[3] > 0.5 {
+            sq += (lum(p) - lum(q)).powi(2);
+            sum += lum(q);
+            n += 1;
+        }
+    }
+    if n == 0 || sum == 0.0 { 0.0 } else { (sq / n as f64).sqrt() / (sum / n as f64) }
+}
+
+/// `hairbake bench animation`: for each built-in deformer at growing amplitude, the last frame of
+/// a 24-frame shot made by the seed's rule (bake at rest, rotate N_O, keep h_O) against a full
+/// re-bake of that frame: attribute errors, image error, and the time of each way.
+pub fn animation_ladder(scene: &Scene, options: &crate::pipeline::BakeOptions, log: &dyn Fn(&str)) -> String {
+    use crate::pipeline::{Shot, bake, prefilter};
+    use crate::skin::deform::{Deformer, SkinMotion};
+    let mut md = String::new();
+    let never = AtomicBool::new(false);
+    let t = Instant::now();
+    let (rest_bake, report) = bake(scene, options, &|_, _| {}, &never).expect("not cancelled");
+    let rest_time = t.elapsed().as_secs_f64();
+    let env = prefilter(scene);
+    let _ = writeln!(
+        md,
+        "Scene: {} strands, {} CPs, {}x{}; source {:?} ({}); bake at rest {:.2} s.\n",
+        scene.hair.n_strands(),
+        scene.hair.n_points(),
+        scene.width,
+        scene.height,
+        rest_bake.info.source,
+        report.choice.reason,
+        rest_time
+    );
+    let _ = writeln!(
+        md,
+        "| deformer | amplitude | N_O error (rotated vs re-baked) | h_O error (kept vs re-baked) | image error (relative RMSE) | rotate + shade | re-bake + shade | speed-up |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
+    let cases = [
+        (Deformer::Twist, [0.25f32, 0.5, 1.0, 2.0]),
+        (Deformer::Bend, [0.25, 0.5, 1.0, 2.0]),
+        (Deformer::Wave, [0.02, 0.05, 0.1, 0.2]),
+    ];
+    for (deformer, amplitudes) in cases {
+        for amplitude in amplitudes {
+            log(&format!("{} {amplitude}", deformer.name()));
+            let animated = Scene { motion: Some(SkinMotion::Deform { deformer, amplitude, frames: 24 }), ..scene.clone() };
+            let frame = Some(23);
+            // The seed's rule.
+            let t = Instant::now();
+            let shot = Shot::new(&animated, &rest_bake.attributes, None);
+            let (posed, rotated, _) = shot.frame(frame);
+            let (image_rotated, _) = crate::render::render(&posed, &rotated, &env, &|_, _, _| {});
+            let rotate_time = t.elapsed().as_secs_f64();
+            // A full re-bake of the frame.
+            let t = Instant::now();
+            let (rebaked, _) = bake(&posed, options, &|_, _| {}, &never).expect("not cancelled");
+            let (image_rebaked, _) = crate::render::render(&posed, &rebaked.attributes, &env, &|_, _, _| {});
+            let rebake_time = t.elapsed().as_secs_f64();
+            let (angle, dh) = attribute_errors(&rotated, &rebaked.attributes);
+            let _ = writeln!(
+                md,
+                "| {} | {amplitude} | {angle:.2} deg | {dh:.4} | {:.2} % | {:.2} s | {:.2} s | {:.1}x |",
+                deformer.name(),
+                100.0 * image_error(&image_rotated, &image_rebaked),
+                rotate_time,
+                rebake_time,
+                rebake_time / rotate_time
+            );
+        }
+    }
+    md
+}

@@ -37,6 +37,25 @@ enum Command {
 enum BenchCommand {
     /// The ray-traced bake: K, AO radius, traversal rays/s, threads, and the skin source.
     Bake(BenchBakeArgs),
+    /// Animation: rotated N_O against a re-bake of the frame, per deformer and amplitude.
+    Animation(BenchAnimationArgs),
+}
+
+#[derive(Args)]
+struct BenchAnimationArgs {
+    #[command(flatten)]
+    scene: SceneArgs,
+    /// Where N_O and h_O come from, for the rest bake and the re-bakes.
+    #[arg(long, value_enum, default_value = "auto")]
+    source: SourceArg,
+    /// Rays per control point when the source is ray tracing.
+    #[arg(long, default_value_t = 32)]
+    rays: u32,
+    /// Image size of the compared frames.
+    #[arg(long, default_value_t = 512)]
+    width: u32,
+    #[arg(long, default_value_t = 384)]
+    height: u32,
 }
 
 #[derive(Args)]
@@ -223,6 +242,14 @@ fn run(cli: Cli) -> Result<()> {
             let (desc, base) = scene_desc(&a.scene, None, None)?;
             let scene = scene::build(&desc, &base, &a.scene.scene)?;
             let report = hairbake::bench::bake_ladder(&scene, a.sample, a.reference_rays, &|line| eprintln!("{line}"));
+            say!("{report}");
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Animation(a)) => {
+            let (desc, base) = scene_desc(&a.scene, Some(a.width), Some(a.height))?;
+            let scene = scene::build(&desc, &base, &a.scene.scene)?;
+            let options = hairbake::pipeline::BakeOptions { source: source_of(Some(a.source)), rays: a.rays, ..Default::default() };
+            let report = hairbake::bench::animation_ladder(&scene, &options, &|line| eprintln!("{line}"));
             say!("{report}");
             Ok(())
         }
