@@ -12,6 +12,7 @@ pub mod fsutil;
 pub mod occlusion;
 pub mod pipeline;
 pub mod render;
+pub mod rng;
 pub mod scene;
 pub mod shading;
 pub mod skin;

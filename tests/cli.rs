@@ -151,3 +151,29 @@ fn bake_inspect_and_render_with_the_bake() {
     fails_with(&["bake", "--rays", "0", "--out", "x.hbake"], d, "--rays");
     fails_with(&["bake", "--ao-radius=-1", "--out", "x.hbake", "--strands", "10"], d, "--ao-radius must be a positive distance");
 }
+
+#[test]
+fn a_sequence_renders_every_frame_from_one_bake() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = hairbake(&["bake", "--strands", "200", "--source", "skin", "--out", "fur.hbake"], d);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let args = ["render", "--strands", "200", "--width", "48", "--height", "36", "--bake", "fur.hbake",
+        "--animation", "bend:0.5", "--frames", "2..4", "--out", "seq/shot"];
+    let out = hairbake(&args, d);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("frame 0003: deform") && stdout.contains("rotate") && stdout.contains("rasterise"), "{stdout}");
+    for f in 2..=4 {
+        assert!(d.join(format!("seq/shot.{f:04}.exr")).exists() && d.join(format!("seq/shot.{f:04}.png")).exists(), "frame {f}");
+    }
+    assert!(!d.join("seq/shot.0001.exr").exists() && !d.join("seq/shot.0005.exr").exists());
+    // Frames of a bent torus differ from each other.
+    let a = std::fs::read(d.join("seq/shot.0002.png")).unwrap();
+    let b = std::fs::read(d.join("seq/shot.0004.png")).unwrap();
+    assert_ne!(a, b);
+    fails_with(&["render", "--strands", "10", "--frames", "0..1"], d, "need an animation");
+    fails_with(&["render", "--strands", "10", "--animation", "twist", "--frames", "0..99"], d, "beyond the animation's 24 frames");
+    fails_with(&["render", "--strands", "10", "--animation", "twist", "--frames=-3..1"], d, "is not a frame number");
+    fails_with(&["render", "--strands", "10", "--animation", "spin"], d, "unknown deformer");
+}

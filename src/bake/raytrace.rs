@@ -27,6 +27,7 @@ use super::fit::HeightFit;
 use crate::accel::{HairBvh, SkinBvh};
 use crate::skin::Mesh;
 use crate::strands::Hair;
+use crate::rng::splitmix;
 use glam::{Quat, Vec3};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -86,12 +87,6 @@ pub fn fibonacci_directions(k: u32) -> Vec<Vec3> {
         .collect()
 }
 
-fn splitmix(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
-}
 
 /// A uniformly distributed rotation drawn from `index` (Shoemake 1992, from three uniforms).
 pub fn rotation_for(index: u64) -> Quat {

@@ -158,6 +158,18 @@ fn bin<T: Sync>(
     bins
 }
 
+/// The pixels of the tile at (x0, y0), size w x h, whose area meets the box [lo, hi].
+fn pixel_span(lo: Vec2, hi: Vec2, x0: usize, y0: usize, w: usize, h: usize) -> Option<(std::ops::RangeInclusive<usize>, std::ops::RangeInclusive<usize>)> {
+    let px0 = lo.x.floor().max(x0 as f32) as usize;
+    let py0 = lo.y.floor().max(y0 as f32) as usize;
+    let px1 = (hi.x.ceil() as isize).min((x0 + w) as isize - 1);
+    let py1 = (hi.y.ceil() as isize).min((y0 + h) as isize - 1);
+    if px1 < px0 as isize || py1 < py0 as isize {
+        return None;
+    }
+    Some((px0..=px1 as usize, py0..=py1 as usize))
+}
+
 #[inline]
 fn cross2(a: Vec2, b: Vec2) -> f32 {
     a.x * b.y - a.y * b.x
@@ -184,17 +196,11 @@ fn draw_tile(
         if !(area.abs() > 1e-12) {
             continue;
         }
-        let lo = a.xy.min(b.xy).min(c.xy);
-        let hi = a.xy.max(b.xy).max(c.xy);
-        let px0 = (lo.x.floor().max(x0 as f32) as usize).max(x0);
-        let py0 = (lo.y.floor().max(y0 as f32) as usize).max(y0);
-        let px1 = (hi.x.ceil() as isize).min((x0 + w) as isize - 1);
-        let py1 = (hi.y.ceil() as isize).min((y0 + h) as isize - 1);
-        if px1 < px0 as isize || py1 < py0 as isize {
+        let Some((xs, ys)) = pixel_span(a.xy.min(b.xy).min(c.xy), a.xy.max(b.xy).max(c.xy), x0, y0, w, h) else {
             continue;
-        }
-        for py in py0..=py1 as usize {
-            for px in px0..=px1 as usize {
+        };
+        for py in ys {
+            for px in xs.clone() {
                 for (s, (ox, oy)) in SUBSAMPLES.iter().enumerate() {
                     let p = Vec2::new(px as f32 + ox, py as f32 + oy);
                     let wa = cross2(b.xy - p, c.xy - p) / area;
@@ -226,17 +232,11 @@ fn draw_tile(
         }
         let inv_len = len2.sqrt().recip();
         let pad = 0.5 * a.width.max(b.width) + 1.0;
-        let lo = a.xy.min(b.xy) - pad;
-        let hi = a.xy.max(b.xy) + pad;
-        let px0 = (lo.x.floor().max(x0 as f32)) as usize;
-        let py0 = (lo.y.floor().max(y0 as f32)) as usize;
-        let px1 = (hi.x.ceil() as isize).min((x0 + w) as isize - 1);
-        let py1 = (hi.y.ceil() as isize).min((y0 + h) as isize - 1);
-        if px1 < px0 as isize || py1 < py0 as isize {
+        let Some((xs, ys)) = pixel_span(a.xy.min(b.xy) - pad, a.xy.max(b.xy) + pad, x0, y0, w, h) else {
             continue;
-        }
-        for py in py0..=py1 as usize {
-            for px in px0..=px1 as usize {
+        };
+        for py in ys {
+            for px in xs.clone() {
                 let c = Vec2::new(px as f32 + 0.5, py as f32 + 0.5) - a.xy;
                 let t = c.dot(e) / len2;
                 if !(0.0..1.0).contains(&t) {

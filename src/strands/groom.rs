@@ -13,6 +13,7 @@
 
 use super::Hair;
 use crate::skin::Mesh;
+use crate::rng::splitmix;
 use glam::Vec3;
 
 /// Parameters of the built-in groom.
@@ -41,13 +42,6 @@ pub struct GroomParams {
     pub seed: u64,
 }
 
-/// SplitMix64: a well-mixed 64-bit hash of a counter (Steele, Lea and Flood 2014).
-fn splitmix(mut x: u64) -> u64 {
-    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    x ^ (x >> 31)
-}
 
 /// Uniform in [0,1) from (seed, stream, index).
 fn uniform(seed: u64, stream: u64, index: u64) -> f32 {
