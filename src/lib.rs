@@ -14,6 +14,7 @@ pub mod pipeline;
 pub mod render;
 pub mod rng;
 pub mod scene;
+pub mod service;
 pub mod shading;
 pub mod skin;
 pub mod strands;

@@ -28,9 +28,21 @@ enum Command {
     Export(ExportArgs),
     /// Print the JSON Schema of scene files (the content of proto/scene.schema.json).
     Schema,
+    /// Serve the bake API over HTTP (queues bakes, serves shaded frames).
+    Serve(ServeArgs),
     /// Measure what accuracy costs in time (prints Markdown tables).
     #[command(subcommand)]
     Bench(BenchCommand),
+}
+
+#[derive(Args)]
+struct ServeArgs {
+    /// Address to listen on. Only loopback addresses: authentication is not built yet.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    addr: std::net::SocketAddr,
+    /// Directory of the database, bakes and cached frames (created if needed).
+    #[arg(long, default_value = "hairbake-data")]
+    data: PathBuf,
 }
 
 #[derive(Subcommand)]
@@ -244,6 +256,29 @@ fn run(cli: Cli) -> Result<()> {
             let report = hairbake::bench::bake_ladder(&scene, a.sample, a.reference_rays, &|line| eprintln!("{line}"));
             say!("{report}");
             Ok(())
+        }
+        Command::Serve(a) => {
+            if !a.addr.ip().is_loopback() {
+                bail!("--addr {}: serving beyond loopback needs bearer-token authentication, which this version does not have", a.addr);
+            }
+            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+            runtime.block_on(async {
+                let listener = tokio::net::TcpListener::bind(a.addr).await.with_context(|| format!("binding {}", a.addr))?;
+                say!("hairbake serving on http://{} (data in {})", listener.local_addr()?, a.data.display());
+                let shutdown = async {
+                    let ctrl_c = tokio::signal::ctrl_c();
+                    #[cfg(unix)]
+                    {
+                        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).expect("SIGTERM handler");
+                        tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} }
+                    }
+                    #[cfg(not(unix))]
+                    let _ = ctrl_c.await;
+                };
+                hairbake::service::run(listener, hairbake::service::Config::new(a.data.clone()), shutdown)
+                    .await
+                    .map_err(|e| anyhow::anyhow!(e))
+            })
         }
         Command::Bench(BenchCommand::Animation(a)) => {
             let (desc, base) = scene_desc(&a.scene, Some(a.width), Some(a.height))?;

@@ -16,8 +16,8 @@ fn finish(path: &Path, result: Result<(), String>) -> Result<(), OutputError> {
     result.map_err(|message| OutputError::Write { path: path.display().to_string(), message })
 }
 
-/// Writes the frame as a linear RGBA OpenEXR file.
-pub fn write_exr(frame: &Frame, path: &Path) -> Result<(), OutputError> {
+/// The frame as the bytes of a linear RGBA OpenEXR file.
+pub fn encode_exr(frame: &Frame) -> Result<Vec<u8>, String> {
     use exr::prelude::*;
     // PIZ: lossless and several times smaller than the default RLE on noisy HDR hair.
     let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
@@ -25,8 +25,26 @@ pub fn write_exr(frame: &Frame, path: &Path) -> Result<(), OutputError> {
         (p[0], p[1], p[2], p[3])
     });
     let layer = Layer::new((frame.width, frame.height), LayerAttributes::default(), Encoding::SMALL_FAST_LOSSLESS, channels);
-    let image = Image::from_layer(layer);
-    finish(path, crate::fsutil::replace_with(path, |tmp| image.write().to_file(tmp).map_err(|e| e.to_string())))
+    let mut out = std::io::Cursor::new(Vec::new());
+    // Non-parallel: the exr crate would otherwise take the global rayon pool from the renderer.
+    Image::from_layer(layer).write().non_parallel().to_buffered(&mut out).map_err(|e| e.to_string())?;
+    Ok(out.into_inner())
+}
+
+/// The frame as the bytes of its sRGB PNG preview.
+pub fn encode_png(frame: &Frame, exposure: f32) -> Result<Vec<u8>, String> {
+    use image::ImageEncoder;
+    let mut out = Vec::new();
+    image::codecs::png::PngEncoder::new(&mut out)
+        .write_image(&to_srgb8(frame, exposure), frame.width as u32, frame.height as u32, image::ExtendedColorType::Rgb8)
+        .map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+/// Writes the frame as a linear RGBA OpenEXR file.
+pub fn write_exr(frame: &Frame, path: &Path) -> Result<(), OutputError> {
+    let bytes = encode_exr(frame).map_err(|message| OutputError::Write { path: path.display().to_string(), message })?;
+    finish(path, crate::fsutil::write_atomic(path, &bytes))
 }
 
 /// The sRGB transfer function (IEC 61966-2-1) of a linear value in [0,1].
@@ -48,19 +66,8 @@ pub fn to_srgb8(frame: &Frame, exposure: f32) -> Vec<u8> {
 
 /// Writes the sRGB PNG preview.
 pub fn write_png(frame: &Frame, path: &Path, exposure: f32) -> Result<(), OutputError> {
-    let bytes = to_srgb8(frame, exposure);
-    let result = crate::fsutil::replace_with(path, |tmp| {
-        image::save_buffer_with_format(
-            tmp,
-            &bytes,
-            frame.width as u32,
-            frame.height as u32,
-            image::ExtendedColorType::Rgb8,
-            image::ImageFormat::Png,
-        )
-        .map_err(|e| e.to_string())
-    });
-    finish(path, result)
+    let bytes = encode_png(frame, exposure).map_err(|message| OutputError::Write { path: path.display().to_string(), message })?;
+    finish(path, crate::fsutil::write_atomic(path, &bytes))
 }
 
 #[cfg(test)]

@@ -1,0 +1,308 @@
+//! The HTTP routes of the bake service, versioned under `/v1`, JSON in and out; every error is an
+//! RFC 9457 `application/problem+json` document naming what was wrong.
+//!
+//! - `POST /v1/bakes` `{"scene": <scene object> | "<built-in name>", "strands"?, "rays"?, "source"?}`
+//!   -> 202 with `Location` (200 if that exact bake is already done);
+//! - `GET /v1/bakes/{id}` -> `{"id", "state", "progress", "error", "seconds"}`;
+//! - `DELETE /v1/bakes/{id}` -> cancels a queued or running bake;
+//! - `GET /v1/bakes/{id}/frames/{n}?format=png|exr&width=&height=` -> a shaded frame rendered from
+//!   the stored bake (rotation and shading, no ray tracing), cached, with `ETag`;
+//! - `GET /healthz`, `GET /readyz`.
+
+use super::store::State;
+use super::{BakeJob, Shared};
+use crate::scene::desc::SceneDesc;
+use axum::Router;
+use axum::body::Bytes;
+use axum::extract::{DefaultBodyLimit, Path, Query, State as AxState};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use serde::Deserialize;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+
+/// The router, testable without a socket.
+pub fn app(shared: Arc<Shared>) -> Router {
+    let limit = shared.config.max_body;
+    Router::new()
+        .route("/healthz", get(|| async { "ok\n" }))
+        .route("/readyz", get(readyz))
+        .route("/v1/bakes", axum::routing::post(submit))
+        .route("/v1/bakes/{id}", get(status).delete(cancel))
+        .route("/v1/bakes/{id}/frames/{n}", get(frame))
+        .fallback(|| async { problem(StatusCode::NOT_FOUND, "not found", "no such route".into()) })
+        .layer(DefaultBodyLimit::max(limit))
+        .with_state(shared)
+}
+
+/// An RFC 9457 problem document.
+pub fn problem(status: StatusCode, title: &str, detail: String) -> Response {
+    let body = serde_json::json!({ "type": "about:blank", "title": title, "status": status.as_u16(), "detail": detail });
+    (status, [(header::CONTENT_TYPE, "application/problem+json")], body.to_string()).into_response()
+}
+
+fn internal(e: impl std::fmt::Display) -> Response {
+    problem(StatusCode::INTERNAL_SERVER_ERROR, "internal error", e.to_string())
+}
+
+async fn readyz(AxState(s): AxState<Arc<Shared>>) -> Response {
+    match s.store.get("") {
+        Ok(_) => "ready\n".into_response(),
+        Err(e) => problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e),
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum SceneArg {
+    Name(String),
+    Scene(Box<SceneDesc>),
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BakeRequest {
+    scene: SceneArg,
+    strands: Option<u32>,
+    rays: Option<u32>,
+    source: Option<String>,
+}
+
+/// Parses and normalises a bake request; errors are (status, detail).
+fn normalise(body: &[u8], shared: &Shared) -> Result<BakeJob, (StatusCode, String)> {
+    let value: serde_json::Value =
+        serde_json::from_slice(body).map_err(|e| (StatusCode::BAD_REQUEST, format!("malformed JSON: {e}")))?;
+    let req: BakeRequest = serde_path_to_error::deserialize(value).map_err(|e| {
+        let path = e.path().to_string();
+        (StatusCode::UNPROCESSABLE_ENTITY, format!("{path}: {}", e.into_inner()))
+    })?;
+    let unprocessable = |m: String| (StatusCode::UNPROCESSABLE_ENTITY, m);
+    let mut scene = match req.scene {
+        SceneArg::Name(name) if name == crate::scene::DEFAULT_SCENE => SceneDesc::default(),
+        SceneArg::Name(name) => return Err(unprocessable(format!("scene: unknown built-in scene {name:?} (try \"furry-torus\")"))),
+        SceneArg::Scene(s) => *s,
+    };
+    // This server reads no files on a client's behalf.
+    use crate::scene::desc::{AnimationDesc, EnvironmentDesc, HairDesc, SkinDesc};
+    if matches!(scene.skin, SkinDesc::Obj(_))
+        || matches!(scene.hair, HairDesc::File(_))
+        || matches!(scene.environment, EnvironmentDesc::File(_))
+        || matches!(scene.animation, Some(AnimationDesc::ObjSequence(_)))
+    {
+        return Err(unprocessable("scene: file references are not accepted by this server (use built-in skin, groom, sky and deformers)".into()));
+    }
+    if let Some(n) = req.strands {
+        match &mut scene.hair {
+            HairDesc::Groom(g) => g.strands = n,
+            HairDesc::File(_) => unreachable!("rejected above"),
+        }
+    }
+    if let HairDesc::Groom(g) = &scene.hair {
+        if g.strands > shared.config.max_strands {
+            return Err(unprocessable(format!("strands: at most {} on this server, got {}", shared.config.max_strands, g.strands)));
+        }
+    }
+    crate::scene::validate(&scene).map_err(|errors| {
+        unprocessable(errors.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
+    })?;
+    let rays = req.rays.unwrap_or(64);
+    if !(1..=4096).contains(&rays) {
+        return Err(unprocessable(format!("rays: must be in [1, 4096], got {rays}")));
+    }
+    let source = req.source.unwrap_or_else(|| "auto".into());
+    if !["auto", "skin", "raytrace"].contains(&source.as_str()) {
+        return Err(unprocessable(format!("source: must be auto, skin or raytrace, got {source:?}")));
+    }
+    Ok(BakeJob { scene, rays, source })
+}
+
+fn bake_json(id: &str, state: State, shared: &Shared, error: Option<&str>, seconds: Option<f64>) -> serde_json::Value {
+    let progress = match state {
+        State::Succeeded => 1.0,
+        State::Running => shared.progress(id).map_or(0.0, |p| {
+            let total = p.total.load(Ordering::Relaxed);
+            if total == 0 { 0.0 } else { p.done.load(Ordering::Relaxed) as f64 / total as f64 }
+        }),
+        _ => 0.0,
+    };
+    serde_json::json!({ "id": id, "state": state.as_str(), "progress": progress, "error": error, "seconds": seconds })
+}
+
+async fn submit(AxState(s): AxState<Arc<Shared>>, body: Result<Bytes, axum::extract::rejection::BytesRejection>) -> Response {
+    let body = match body {
+        Ok(b) => b,
+        Err(e) => return problem(e.status(), "unreadable body", format!("{e} (limit {} bytes)", s.config.max_body)),
+    };
+    let job = match normalise(&body, &s) {
+        Ok(job) => job,
+        Err((status, detail)) => return problem(status, "invalid bake request", detail),
+    };
+    let id = job.id();
+    let request = serde_json::to_string(&job).expect("serialises");
+    let (record, inserted) = match s.store.insert_queued(&id, &request) {
+        Ok(r) => r,
+        Err(e) => return internal(e),
+    };
+    if inserted && !s.enqueue(&id, false) {
+        let _ = s.store.forget(&id);
+        let mut r = problem(StatusCode::TOO_MANY_REQUESTS, "queue full", format!("{} bakes are waiting", s.queue_depth()));
+        r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("30"));
+        return r;
+    }
+    // A failed or canceled bake asked for again is retried.
+    if !inserted && matches!(record.state, State::Failed | State::Canceled) {
+        if s.store.set_state(&id, State::Queued, None, None).is_err() || !s.enqueue(&id, false) {
+            return problem(StatusCode::TOO_MANY_REQUESTS, "queue full", "try again later".into());
+        }
+    }
+    let record = s.store.get(&id).ok().flatten().unwrap_or(record);
+    let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
+    let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds);
+    let location = format!("/v1/bakes/{id}");
+    (status, [(header::LOCATION, location), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response()
+}
+
+fn valid_id(id: &str) -> bool {
+    id.len() == 64 && id.bytes().all(|b| b.is_ascii_hexdigit())
+}
+
+fn unknown(id: &str) -> Response {
+    problem(StatusCode::NOT_FOUND, "unknown bake", format!("no bake {id}"))
+}
+
+async fn status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
+    if !valid_id(&id) {
+        return unknown(&id);
+    }
+    match s.store.get(&id) {
+        Ok(Some(r)) => axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds)).into_response(),
+        Ok(None) => unknown(&id),
+        Err(e) => internal(e),
+    }
+}
+
+async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
+    if !valid_id(&id) {
+        return unknown(&id);
+    }
+    match s.store.get(&id) {
+        Ok(Some(r)) => {
+            match r.state {
+                State::Queued => {
+                    let _ = s.store.set_state(&id, State::Canceled, None, None);
+                }
+                State::Running => {
+                    if let Some(p) = s.progress(&id) {
+                        p.cancel.store(true, Ordering::SeqCst);
+                    }
+                }
+                _ => {}
+            }
+            let r = s.store.get(&id).ok().flatten().unwrap_or(r);
+            (StatusCode::ACCEPTED, axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds))).into_response()
+        }
+        Ok(None) => unknown(&id),
+        Err(e) => internal(e),
+    }
+}
+
+const RECOMPUTING: &str = "the stored bake was unreadable and is being recomputed";
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FrameQuery {
+    format: Option<String>,
+    width: Option<u32>,
+    height: Option<u32>,
+}
+
+async fn frame(
+    AxState(s): AxState<Arc<Shared>>,
+    Path((id, n)): Path<(String, String)>,
+    query: Result<Query<FrameQuery>, axum::extract::rejection::QueryRejection>,
+    headers: HeaderMap,
+) -> Response {
+    let Ok(Query(q)) = query else {
+        return problem(StatusCode::BAD_REQUEST, "invalid query", "expected format=png|exr, width=, height=".into());
+    };
+    let Ok(n) = n.parse::<u32>() else {
+        return problem(StatusCode::BAD_REQUEST, "invalid frame", format!("frame {n:?} is not a frame number (0 or more)"));
+    };
+    if !valid_id(&id) {
+        return unknown(&id);
+    }
+    let format = q.format.unwrap_or_else(|| "png".into());
+    if format != "png" && format != "exr" {
+        return problem(StatusCode::BAD_REQUEST, "invalid format", format!("format must be png or exr, got {format:?}"));
+    }
+    let record = match s.store.get(&id) {
+        Ok(Some(r)) => r,
+        Ok(None) => return unknown(&id),
+        Err(e) => return internal(e),
+    };
+    if record.state != State::Succeeded {
+        return problem(StatusCode::CONFLICT, "bake not ready", format!("bake {id} is {}", record.state.as_str()));
+    }
+    let job: BakeJob = match serde_json::from_str(&record.request) {
+        Ok(j) => j,
+        Err(e) => return internal(e),
+    };
+    let frames = match &job.scene.animation {
+        Some(crate::scene::desc::AnimationDesc::Deform(d)) => d.frames,
+        _ => 1,
+    };
+    if n >= frames {
+        return problem(StatusCode::NOT_FOUND, "no such frame", format!("frame {n}: the shot has {frames} frame(s), 0..{}", frames - 1));
+    }
+    let max = s.config.max_frame_side;
+    let (w, h) = (q.width.unwrap_or(job.scene.image.width), q.height.unwrap_or(job.scene.image.height));
+    if !(1..=max).contains(&w) || !(1..=max).contains(&h) {
+        return problem(StatusCode::BAD_REQUEST, "invalid size", format!("width and height must be in [1, {max}], got {w}x{h}"));
+    }
+    let key = crate::bake::file::hex(blake3::hash(format!("{id}/{n}/{format}/{w}x{h}").as_bytes()).as_bytes());
+    let etag = format!("\"{}\"", &key[..32]);
+    if headers.get(header::IF_NONE_MATCH).and_then(|v| v.to_str().ok()) == Some(etag.as_str()) {
+        return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
+    }
+    let content_type = if format == "png" { "image/png" } else { "image/x-exr" };
+    let shared = s.clone();
+    let rendered = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, String> {
+        if let Some(bytes) = shared.store.frame(&key, &format) {
+            return Ok(bytes);
+        }
+        let mut desc = job.scene.clone();
+        desc.image.width = w;
+        desc.image.height = h;
+        let scene = crate::scene::build(&desc, std::path::Path::new("."), &id).map_err(|e| e.to_string())?;
+        let stored = std::fs::read(shared.store.bake_path(&id)).map_err(|e| e.to_string());
+        let bake = match stored.and_then(|b| crate::pipeline::bake_for_scene(&b, &scene).map_err(|e| e.to_string())) {
+            Ok(b) => b,
+            Err(e) => {
+                // A missing or corrupt bake is recomputed, never served.
+                let _ = shared.store.set_state(&id, State::Queued, None, None);
+                shared.enqueue(&id, true);
+                return Err(format!("{RECOMPUTING}: {e}"));
+            }
+        };
+        let env = crate::pipeline::prefilter(&scene);
+        let frame = match scene.motion {
+            Some(_) => crate::pipeline::Shot::new(&scene, &bake.attributes, None).render(Some(n), &env, &|_, _, _| {}).0,
+            None => crate::render::render(&scene, &bake.attributes, &env, &|_, _, _| {}).0,
+        };
+        let out = if format == "png" {
+            crate::render::output::encode_png(&frame, scene.exposure)?
+        } else {
+            crate::render::output::encode_exr(&frame)?
+        };
+        shared.store.put_frame(&key, &format, &out)?;
+        Ok(out)
+    })
+    .await;
+    match rendered {
+        Ok(Ok(bytes)) => (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response(),
+        Ok(Err(e)) if e.starts_with(RECOMPUTING) => problem(StatusCode::CONFLICT, "bake not ready", e),
+        Ok(Err(e)) => internal(e),
+        Err(e) => internal(e),
+    }
+}

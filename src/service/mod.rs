@@ -1,0 +1,189 @@
+//! The bake service: a small HTTP endpoint that queues bakes and serves shaded frames from them.
+//! The only place that knows HTTP and async.
+//!
+//! - `api`: the routes (`/v1/bakes`, frames, health) and their RFC 9457 problem documents.
+//! - `store`: SQLite records and the content-addressed files.
+//!
+//! CPU work never runs on the async workers: bakes run one at a time on a dedicated worker
+//! thread (each bake is itself parallel over rayon), frames on tokio's blocking pool. A bake's id
+//! is the blake3 of its normalised request, so identical requests share one bake. Accepted bakes
+//! are in the database before the response is sent; after a crash, `run` puts bakes that were
+//! running back on the queue, so an accepted bake is never lost and a finished one never redone.
+
+pub mod api;
+pub mod store;
+
+use crate::pipeline::{self, BakeOptions};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use store::{State, Store};
+
+/// Limits and places of a server.
+#[derive(Clone, Debug)]
+pub struct Config {
+    /// Directory of the database and the store.
+    pub data: PathBuf,
+    /// Bakes waiting at most; more are refused with 429.
+    pub queue_capacity: usize,
+    /// Largest request body, bytes.
+    pub max_body: usize,
+    /// Largest strand count a request may ask for.
+    pub max_strands: u32,
+    /// Largest frame side a request may ask for, pixels.
+    pub max_frame_side: u32,
+}
+
+impl Config {
+    pub fn new(data: PathBuf) -> Self {
+        Config { data, queue_capacity: 64, max_body: 1 << 20, max_strands: 500_000, max_frame_side: 4096 }
+    }
+}
+
+/// Progress of the running bake.
+#[derive(Default)]
+pub struct Progress {
+    pub done: AtomicU64,
+    pub total: AtomicU64,
+    pub cancel: AtomicBool,
+}
+
+/// Shared state of a server.
+pub struct Shared {
+    pub config: Config,
+    pub store: Store,
+    queue: std::sync::mpsc::Sender<String>,
+    depth: AtomicUsize,
+    running: Mutex<HashMap<String, Arc<Progress>>>,
+    stopping: AtomicBool,
+}
+
+impl Shared {
+    /// Queues a recorded bake; false if the queue is full (`force` ignores the cap).
+    pub(crate) fn enqueue(&self, id: &str, force: bool) -> bool {
+        if !force && self.depth.load(Ordering::SeqCst) >= self.config.queue_capacity {
+            return false;
+        }
+        self.depth.fetch_add(1, Ordering::SeqCst);
+        self.queue.send(id.to_string()).is_ok()
+    }
+
+    pub fn queue_depth(&self) -> usize {
+        self.depth.load(Ordering::SeqCst)
+    }
+
+    pub fn progress(&self, id: &str) -> Option<Arc<Progress>> {
+        self.running.lock().unwrap_or_else(|e| e.into_inner()).get(id).cloned()
+    }
+}
+
+/// The normalised request a bake id is the hash of.
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+pub struct BakeJob {
+    pub scene: crate::scene::desc::SceneDesc,
+    pub rays: u32,
+    pub source: String,
+}
+
+impl BakeJob {
+    pub fn id(&self) -> String {
+        let json = serde_json::to_vec(self).expect("serialises");
+        crate::bake::file::hex(blake3::hash(&json).as_bytes())
+    }
+
+    pub fn options(&self) -> BakeOptions {
+        let source = match self.source.as_str() {
+            "skin" => crate::bake::Source::Skin,
+            "raytrace" => crate::bake::Source::Raytrace,
+            _ => crate::bake::Source::Auto,
+        };
+        BakeOptions { source, rays: self.rays, ..Default::default() }
+    }
+}
+
+/// Runs queued bakes until the sender side closes or the server stops.
+fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
+    while let Ok(id) = jobs.recv() {
+        // Checked first: the wake-up sent at shutdown was never counted in the depth.
+        if shared.stopping.load(Ordering::SeqCst) {
+            break;
+        }
+        shared.depth.fetch_sub(1, Ordering::SeqCst);
+        let Ok(Some(record)) = shared.store.get(&id) else { continue };
+        // Canceled while queued, or already done (queued twice): nothing to do.
+        if record.state != State::Queued {
+            continue;
+        }
+        let progress = Arc::new(Progress::default());
+        shared.running.lock().unwrap_or_else(|e| e.into_inner()).insert(id.clone(), progress.clone());
+        let _ = shared.store.set_state(&id, State::Running, None, None);
+        let start = std::time::Instant::now();
+        let result = run_bake(&shared, &id, &record.request, &progress);
+        let seconds = Some(start.elapsed().as_secs_f64());
+        shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
+        let _ = match result {
+            Ok(()) => shared.store.set_state(&id, State::Succeeded, None, seconds),
+            // Stopped by shutdown: back to the queue, resumed by the next start.
+            Err(_) if shared.stopping.load(Ordering::SeqCst) => shared.store.set_state(&id, State::Queued, None, None),
+            Err(None) => shared.store.set_state(&id, State::Canceled, None, seconds),
+            Err(Some(e)) => shared.store.set_state(&id, State::Failed, Some(&e), seconds),
+        };
+    }
+}
+
+/// Err(None): canceled; Err(Some(message)): failed.
+fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Result<(), Option<String>> {
+    let job: BakeJob = serde_json::from_str(request).map_err(|e| Some(format!("stored request unreadable: {e}")))?;
+    let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| Some(e.to_string()))?;
+    let (bake, _) = pipeline::bake(
+        &scene,
+        &job.options(),
+        &|done, total| {
+            progress.done.store(done, Ordering::Relaxed);
+            progress.total.store(total, Ordering::Relaxed);
+        },
+        &progress.cancel,
+    )
+    .map_err(|_| None)?;
+    let bytes = crate::bake::file::encode(&bake);
+    crate::fsutil::write_atomic(&shared.store.bake_path(id), &bytes).map_err(|e| Some(format!("storing the bake: {e}")))
+}
+
+/// Serves on `listener` until `shutdown` resolves; then stops the worker, leaving an unfinished
+/// bake queued for the next start.
+pub async fn run(
+    listener: tokio::net::TcpListener,
+    config: Config,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), String> {
+    let store = Store::open(&config.data)?;
+    let recovered = store.recover()?;
+    let (tx, rx) = std::sync::mpsc::channel();
+    let shared = Arc::new(Shared {
+        config,
+        store,
+        queue: tx,
+        depth: AtomicUsize::new(0),
+        running: Mutex::new(HashMap::new()),
+        stopping: AtomicBool::new(false),
+    });
+    for id in &recovered {
+        shared.enqueue(id, true);
+    }
+    let worker_shared = shared.clone();
+    let worker_thread = std::thread::Builder::new()
+        .name("hairbake-bake".into())
+        .spawn(move || worker(worker_shared, rx))
+        .map_err(|e| e.to_string())?;
+    let app = api::app(shared.clone());
+    let served = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
+    // Stop the running bake (it goes back to the queue) and let the worker leave.
+    shared.stopping.store(true, Ordering::SeqCst);
+    for p in shared.running.lock().unwrap_or_else(|e| e.into_inner()).values() {
+        p.cancel.store(true, Ordering::SeqCst);
+    }
+    let _ = shared.queue.send(String::new());
+    let _ = tokio::task::spawn_blocking(move || worker_thread.join()).await;
+    served.map_err(|e| e.to_string())
+}

@@ -1,0 +1,231 @@
+//! The bake service over real HTTP on loopback (port 0), with a minimal HTTP/1.1 client.
+
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+struct Server {
+    addr: SocketAddr,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Server {
+    fn start(data: &Path) -> Server {
+        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let config = hairbake::service::Config::new(data.to_path_buf());
+        let thread = std::thread::spawn(move || {
+            let rt = tokio::runtime::Runtime::new().unwrap();
+            rt.block_on(async move {
+                let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+                addr_tx.send(listener.local_addr().unwrap()).unwrap();
+                hairbake::service::run(listener, config, async {
+                    let _ = stop_rx.await;
+                })
+                .await
+                .unwrap();
+            });
+        });
+        Server { addr: addr_rx.recv().unwrap(), stop: Some(stop_tx), thread: Some(thread) }
+    }
+
+    fn stop(mut self) {
+        let _ = self.stop.take().unwrap().send(());
+        self.thread.take().unwrap().join().unwrap();
+    }
+
+    fn request(&self, method: &str, path: &str, headers: &[(&str, &str)], body: &[u8]) -> Response {
+        let mut stream = TcpStream::connect(self.addr).unwrap();
+        stream.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
+        let mut req = format!("{method} {path} HTTP/1.1\r\nHost: test\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
+        for (k, v) in headers {
+            req.push_str(&format!("{k}: {v}\r\n"));
+        }
+        req.push_str("\r\n");
+        stream.write_all(req.as_bytes()).unwrap();
+        stream.write_all(body).unwrap();
+        let mut raw = Vec::new();
+        stream.read_to_end(&mut raw).unwrap();
+        Response::parse(&raw)
+    }
+
+    fn post_json(&self, path: &str, body: &str) -> Response {
+        self.request("POST", path, &[("Content-Type", "application/json")], body.as_bytes())
+    }
+
+    fn get(&self, path: &str) -> Response {
+        self.request("GET", path, &[], b"")
+    }
+
+    /// Polls a bake until it leaves queued/running.
+    fn wait(&self, id: &str) -> serde_json::Value {
+        let start = Instant::now();
+        loop {
+            let r = self.get(&format!("/v1/bakes/{id}"));
+            let v = r.json();
+            let state = v["state"].as_str().unwrap().to_string();
+            assert!((0.0..=1.0).contains(&v["progress"].as_f64().unwrap()));
+            if state != "queued" && state != "running" {
+                return v;
+            }
+            assert!(start.elapsed() < Duration::from_secs(120), "bake {id} did not finish");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+struct Response {
+    status: u16,
+    headers: Vec<(String, String)>,
+    body: Vec<u8>,
+}
+
+impl Response {
+    fn parse(raw: &[u8]) -> Response {
+        let end = raw.windows(4).position(|w| w == b"\r\n\r\n").expect("header end");
+        let head = String::from_utf8_lossy(&raw[..end]).to_string();
+        let mut lines = head.split("\r\n");
+        let status = lines.next().unwrap().split(' ').nth(1).unwrap().parse().unwrap();
+        let headers: Vec<(String, String)> = lines
+            .filter_map(|l| l.split_once(':').map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string())))
+            .collect();
+        let mut body = raw[end + 4..].to_vec();
+        if headers.iter().any(|(k, v)| k == "transfer-encoding" && v == "chunked") {
+            body = dechunk(&body);
+        }
+        Response { status, headers, body }
+    }
+
+    fn header(&self, name: &str) -> Option<&str> {
+        self.headers.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str())
+    }
+
+    fn json(&self) -> serde_json::Value {
+        serde_json::from_slice(&self.body).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.body)))
+    }
+
+    /// A problem document with this status.
+    fn problem(&self, status: u16) -> String {
+        assert_eq!(self.status, status, "{}", String::from_utf8_lossy(&self.body));
+        assert_eq!(self.header("content-type"), Some("application/problem+json"));
+        let v = self.json();
+        assert_eq!(v["status"], status);
+        v["detail"].as_str().unwrap().to_string()
+    }
+}
+
+fn dechunk(mut b: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    loop {
+        let line_end = b.windows(2).position(|w| w == b"\r\n").unwrap();
+        let size = usize::from_str_radix(std::str::from_utf8(&b[..line_end]).unwrap().trim(), 16).unwrap();
+        b = &b[line_end + 2..];
+        if size == 0 {
+            return out;
+        }
+        out.extend_from_slice(&b[..size]);
+        b = &b[size + 2..];
+    }
+}
+
+const SMALL: &str = r#"{"scene": "furry-torus", "strands": 300, "source": "skin"}"#;
+
+#[test]
+fn submit_poll_and_fetch_frames_with_etags() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    assert_eq!(server.get("/healthz").status, 200);
+    assert_eq!(server.get("/readyz").status, 200);
+
+    let r = server.post_json("/v1/bakes", SMALL);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    assert_eq!(r.header("location"), Some(format!("/v1/bakes/{id}").as_str()));
+    let done = server.wait(&id);
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert_eq!(done["progress"], 1.0);
+
+    // The same request again is the same, finished bake.
+    let again = server.post_json("/v1/bakes", SMALL);
+    assert_eq!(again.status, 200);
+    assert_eq!(again.json()["id"], id.as_str());
+
+    let png = server.get(&format!("/v1/bakes/{id}/frames/0?format=png&width=64&height=48"));
+    assert_eq!(png.status, 200);
+    assert_eq!(png.header("content-type"), Some("image/png"));
+    assert_eq!(&png.body[..8], b"\x89PNG\r\n\x1a\n");
+    let img = image::load_from_memory(&png.body).unwrap();
+    assert_eq!((img.width(), img.height()), (64, 48));
+    let etag = png.header("etag").unwrap().to_string();
+    let cached = server.request("GET", &format!("/v1/bakes/{id}/frames/0?format=png&width=64&height=48"), &[("If-None-Match", &etag)], b"");
+    assert_eq!(cached.status, 304);
+    let exr = server.get(&format!("/v1/bakes/{id}/frames/0?format=exr&width=32&height=24"));
+    assert_eq!(exr.status, 200);
+    assert_eq!(&exr.body[..4], &[0x76, 0x2f, 0x31, 0x01]);
+    // The frame cache serves the same bytes.
+    let png2 = server.get(&format!("/v1/bakes/{id}/frames/0?format=png&width=64&height=48"));
+    assert_eq!(png2.body, png.body);
+    server.stop();
+}
+
+#[test]
+fn hostile_input_gets_the_right_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    assert!(server.post_json("/v1/bakes", "{not json").problem(400).contains("malformed JSON"));
+    assert!(server.post_json("/v1/bakes", r#"{"scene": "furry-torus", "strands": "many"}"#).problem(422).contains("strands"));
+    assert!(server.post_json("/v1/bakes", r#"{"scene": "furry-torus", "colour": 1}"#).problem(422).contains("unknown field"));
+    assert!(server.post_json("/v1/bakes", r#"{"scene": "elsewhere"}"#).problem(422).contains("unknown built-in scene"));
+    assert!(server.post_json("/v1/bakes", r#"{"scene": "furry-torus", "strands": 4000000000}"#).problem(422).contains("strands"));
+    assert!(server.post_json("/v1/bakes", r#"{"scene": "furry-torus", "rays": 0}"#).problem(422).contains("rays"));
+    let traversal = r#"{"scene": {"environment": {"file": {"path": "../../etc/passwd"}}}}"#;
+    assert!(server.post_json("/v1/bakes", traversal).problem(422).contains("file references"));
+    let bad_scene = r#"{"scene": {"occlusion": {"inner_radius": 2}}}"#;
+    assert!(server.post_json("/v1/bakes", bad_scene).problem(422).contains("occlusion.inner_radius"));
+    let huge = vec![b' '; 2 << 20];
+    assert!(server.request("POST", "/v1/bakes", &[("Content-Type", "application/json")], &huge).problem(413).contains("limit"));
+    let unknown = "0".repeat(64);
+    server.get(&format!("/v1/bakes/{unknown}")).problem(404);
+    server.get("/v1/bakes/not-an-id").problem(404);
+    server.request("DELETE", &format!("/v1/bakes/{unknown}"), &[], b"").problem(404);
+    server.get(&format!("/v1/bakes/{unknown}/frames/0")).problem(404);
+    server.get("/v1/nothing-here").problem(404);
+
+    // Frames of a real bake: negative, huge, out-of-range numbers and bad formats.
+    let id = server.post_json("/v1/bakes", SMALL).json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    assert!(server.get(&format!("/v1/bakes/{id}/frames/-1")).problem(400).contains("not a frame number"));
+    assert!(server.get(&format!("/v1/bakes/{id}/frames/99999999999")).problem(400).contains("not a frame number"));
+    assert!(server.get(&format!("/v1/bakes/{id}/frames/1")).problem(404).contains("1 frame"));
+    assert!(server.get(&format!("/v1/bakes/{id}/frames/0?format=gif")).problem(400).contains("png or exr"));
+    assert!(server.get(&format!("/v1/bakes/{id}/frames/0?width=100000")).problem(400).contains("width and height"));
+    // The server is still up and still serves.
+    assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=16&height=12")).status, 200);
+    server.stop();
+}
+
+#[test]
+fn a_bake_accepted_before_a_restart_finishes_after_it() {
+    let dir = tempfile::tempdir().unwrap();
+    // A ray-traced bake long enough to be running when the server stops.
+    let slow = r#"{"scene": "furry-torus", "strands": 20000, "rays": 256, "source": "raytrace"}"#;
+    let server = Server::start(dir.path());
+    let r = server.post_json("/v1/bakes", slow);
+    assert_eq!(r.status, 202);
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    let queued_too = server.post_json("/v1/bakes", SMALL).json()["id"].as_str().unwrap().to_string();
+    std::thread::sleep(Duration::from_millis(300));
+    server.stop();
+    // Both are still recorded and unfinished, nothing half-written is in the store.
+    let server = Server::start(dir.path());
+    let state = server.get(&format!("/v1/bakes/{id}")).json()["state"].as_str().unwrap().to_string();
+    assert!(state == "queued" || state == "running", "{state}");
+    // Cancel the slow one to keep the test short; the small one must finish.
+    assert_eq!(server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"").status, 202);
+    assert_eq!(server.wait(&id)["state"], "canceled");
+    assert_eq!(server.wait(&queued_too)["state"], "succeeded");
+    assert!(!dir.path().join(format!("bakes/{id}.hbake")).exists());
+    server.stop();
+}
