@@ -138,6 +138,9 @@ fn submit_poll_and_fetch_frames_with_etags() {
     let server = Server::start(dir.path());
     assert_eq!(server.get("/healthz").status, 200);
     assert_eq!(server.get("/readyz").status, 200);
+    let doc = server.get("/openapi.yaml");
+    assert_eq!(doc.status, 200);
+    assert!(String::from_utf8_lossy(&doc.body).starts_with("openapi: 3.1.0"));
 
     let r = server.post_json("/v1/bakes", SMALL);
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
@@ -168,6 +171,47 @@ fn submit_poll_and_fetch_frames_with_etags() {
     let png2 = server.get(&format!("/v1/bakes/{id}/frames/0?format=png&width=64&height=48"));
     assert_eq!(png2.body, png.body);
     server.stop();
+}
+
+#[test]
+fn every_documented_route_is_served_and_only_with_its_methods() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    for (path, methods) in hairbake::service::api::ROUTES {
+        let concrete = path.replace("{id}", &"0".repeat(64)).replace("{n}", "0");
+        for method in ["GET", "POST", "DELETE", "PUT"] {
+            let r = server.request(method, &concrete, &[("Content-Type", "application/json")], b"{}");
+            let listed = methods.contains(&method.to_ascii_lowercase().as_str());
+            let routed = r.status != 405 && !String::from_utf8_lossy(&r.body).contains("no such route");
+            assert_eq!(routed, listed, "{method} {path}: {}", r.status);
+        }
+    }
+    server.stop();
+}
+
+#[test]
+fn identical_concurrent_submissions_share_one_bake() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = std::sync::Arc::new(Server::start(dir.path()));
+    let body = r#"{"scene": "furry-torus", "strands": 500, "source": "skin"}"#;
+    let ids: Vec<String> = (0..64)
+        .map(|_| {
+            let s = server.clone();
+            std::thread::spawn(move || {
+                let r = s.post_json("/v1/bakes", body);
+                assert!(r.status == 202 || r.status == 200, "{}", r.status);
+                r.json()["id"].as_str().unwrap().to_string()
+            })
+        })
+        .collect::<Vec<_>>()
+        .into_iter()
+        .map(|t| t.join().unwrap())
+        .collect();
+    assert!(ids.iter().all(|i| i == &ids[0]));
+    assert_eq!(server.wait(&ids[0])["state"], "succeeded");
+    // One record, one bake file.
+    assert_eq!(std::fs::read_dir(dir.path().join("bakes")).unwrap().count(), 1);
+    std::sync::Arc::try_unwrap(server).ok().unwrap().stop();
 }
 
 #[test]

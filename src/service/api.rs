@@ -22,11 +22,25 @@ use serde::Deserialize;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 
+/// The OpenAPI document of these routes (`proto/openapi.yaml`).
+pub const OPENAPI: &str = include_str!("../../proto/openapi.yaml");
+
+/// Every route and its methods, as `app` registers them; a test checks `OPENAPI` lists the same.
+pub const ROUTES: &[(&str, &[&str])] = &[
+    ("/healthz", &["get"]),
+    ("/readyz", &["get"]),
+    ("/openapi.yaml", &["get"]),
+    ("/v1/bakes", &["post"]),
+    ("/v1/bakes/{id}", &["get", "delete"]),
+    ("/v1/bakes/{id}/frames/{n}", &["get"]),
+];
+
 /// The router, testable without a socket.
 pub fn app(shared: Arc<Shared>) -> Router {
     let limit = shared.config.max_body;
     Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
+        .route("/openapi.yaml", get(|| async { ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI) }))
         .route("/readyz", get(readyz))
         .route("/v1/bakes", axum::routing::post(submit))
         .route("/v1/bakes/{id}", get(status).delete(cancel))
@@ -50,6 +64,41 @@ async fn readyz(AxState(s): AxState<Arc<Shared>>) -> Response {
     match s.store.get("") {
         Ok(_) => "ready\n".into_response(),
         Err(e) => problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// Paths and their methods as the OpenAPI document lists them (a two-level indentation
+    /// reader: the document is ours and keeps that layout).
+    fn documented() -> Vec<(String, Vec<String>)> {
+        let mut out: Vec<(String, Vec<String>)> = Vec::new();
+        let mut in_paths = false;
+        for line in super::OPENAPI.lines() {
+            if line == "paths:" {
+                in_paths = true;
+                continue;
+            }
+            if in_paths && !line.starts_with(' ') {
+                break;
+            }
+            if let Some(path) = line.strip_prefix("  /").and_then(|l| l.strip_suffix(':')) {
+                out.push((format!("/{path}"), Vec::new()));
+            } else if let Some(method) = line.strip_prefix("    ").and_then(|l| l.strip_suffix(':')) {
+                if ["get", "post", "put", "delete", "patch"].contains(&method) {
+                    out.last_mut().unwrap().1.push(method.to_string());
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn routes_and_the_openapi_document_agree() {
+        let doc = documented();
+        let routes: Vec<(String, Vec<String>)> =
+            super::ROUTES.iter().map(|(p, m)| (p.to_string(), m.iter().map(|s| s.to_string()).collect())).collect();
+        assert_eq!(doc, routes);
     }
 }
 

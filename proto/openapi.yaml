@@ -1,0 +1,100 @@
+openapi: 3.1.0
+info:
+  title: hairbake bake service
+  version: 0.1.0
+  description: >
+    Queues bakes of the occlusion attributes (N_O, h_O) of a hair scene and serves frames shaded
+    from them. Every error is an RFC 9457 problem document (application/problem+json).
+paths:
+  /healthz:
+    get:
+      summary: Liveness.
+      responses:
+        "200": {description: The process answers.}
+  /readyz:
+    get:
+      summary: Readiness (the database answers).
+      responses:
+        "200": {description: Ready.}
+        "503": {$ref: "#/components/responses/Problem"}
+  /openapi.yaml:
+    get:
+      summary: This document.
+      responses:
+        "200": {description: The OpenAPI document, application/yaml.}
+  /v1/bakes:
+    post:
+      summary: Queue a bake. The id is a content hash of the normalised request, so an identical request returns the same bake.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema: {$ref: "#/components/schemas/BakeRequest"}
+      responses:
+        "200": {description: That exact bake is already done., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
+        "202": {description: Accepted; Location names the bake., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
+        "400": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+  /v1/bakes/{id}:
+    parameters:
+      - {name: id, in: path, required: true, schema: {type: string, pattern: "^[0-9a-f]{64}$"}}
+    get:
+      summary: State and progress of a bake.
+      responses:
+        "200": {description: The bake., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
+        "404": {$ref: "#/components/responses/Problem"}
+    delete:
+      summary: Cancel a queued or running bake.
+      responses:
+        "202": {description: Cancellation requested., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
+        "404": {$ref: "#/components/responses/Problem"}
+  /v1/bakes/{id}/frames/{n}:
+    parameters:
+      - {name: id, in: path, required: true, schema: {type: string}}
+      - {name: n, in: path, required: true, schema: {type: integer, minimum: 0}}
+      - {name: format, in: query, schema: {type: string, enum: [png, exr], default: png}}
+      - {name: width, in: query, schema: {type: integer, minimum: 1, maximum: 4096}}
+      - {name: height, in: query, schema: {type: integer, minimum: 1, maximum: 4096}}
+    get:
+      summary: A frame shaded from the stored bake (N_O rotated with the skin for animated scenes, no ray tracing), cached.
+      responses:
+        "200": {description: "image/png (sRGB preview) or image/x-exr (linear RGBA); with ETag."}
+        "304": {description: Not modified (If-None-Match matched the ETag).}
+        "400": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+components:
+  responses:
+    Problem:
+      description: An RFC 9457 problem document.
+      content:
+        application/problem+json:
+          schema:
+            type: object
+            properties:
+              type: {type: string}
+              title: {type: string}
+              status: {type: integer}
+              detail: {type: string}
+  schemas:
+    BakeRequest:
+      type: object
+      additionalProperties: false
+      required: [scene]
+      properties:
+        scene:
+          description: A built-in scene name ("furry-torus") or a scene object (proto/scene.schema.json) without file references.
+          oneOf: [{type: string}, {type: object}]
+        strands: {type: integer, minimum: 0, description: Overrides the strand count of the built-in groom.}
+        rays: {type: integer, minimum: 1, maximum: 4096, default: 64}
+        source: {type: string, enum: [auto, skin, raytrace], default: auto}
+    Bake:
+      type: object
+      properties:
+        id: {type: string}
+        state: {type: string, enum: [queued, running, succeeded, failed, canceled]}
+        progress: {type: number, minimum: 0, maximum: 1}
+        error: {type: [string, "null"]}
+        seconds: {type: [number, "null"]}
