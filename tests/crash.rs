@@ -1,0 +1,81 @@
+//! `kill -9` of a real `hairbake serve` in the middle of a bake: after a restart every accepted
+//! bake finishes, and the result is the same as an uninterrupted bake's.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn serve(data: &std::path::Path) -> (Child, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_hairbake"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--data"])
+        .arg(data)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let addr = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).expect("address line").to_string();
+    (child, addr)
+}
+
+fn http(addr: &str, method: &str, path: &str, body: &str) -> (u16, String) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    write!(s, "{method} {path} HTTP/1.1\r\nHost: t\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len()).unwrap();
+    let mut raw = String::new();
+    s.read_to_string(&mut raw).unwrap();
+    let status = raw.split(' ').nth(1).unwrap().parse().unwrap();
+    let body = raw.split("\r\n\r\n").nth(1).unwrap_or("").to_string();
+    (status, body)
+}
+
+fn state(addr: &str, id: &str) -> String {
+    let (_, body) = http(addr, "GET", &format!("/v1/bakes/{id}"), "");
+    serde_json::from_str::<serde_json::Value>(&body).unwrap()["state"].as_str().unwrap().to_string()
+}
+
+#[test]
+fn kill_9_mid_bake_then_restart_finishes_it_identically() {
+    let dir = tempfile::tempdir().unwrap();
+    let request = r#"{"scene": "furry-torus", "strands": 3000, "rays": 128, "source": "raytrace"}"#;
+    let (mut child, addr) = serve(dir.path());
+    let (status, body) = http(&addr, "POST", "/v1/bakes", request);
+    assert_eq!(status, 202, "{body}");
+    let id = serde_json::from_str::<serde_json::Value>(&body).unwrap()["id"].as_str().unwrap().to_string();
+    // Wait until it runs, then kill the server without warning.
+    let start = Instant::now();
+    while state(&addr, &id) != "running" {
+        assert!(start.elapsed() < Duration::from_secs(30));
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!dir.path().join(format!("bakes/{id}.hbake")).exists(), "a half bake was left in place");
+
+    let (mut child, addr) = serve(dir.path());
+    let start = Instant::now();
+    loop {
+        match state(&addr, &id).as_str() {
+            "succeeded" => break,
+            "queued" | "running" => {}
+            other => panic!("bake ended {other}"),
+        }
+        assert!(start.elapsed() < Duration::from_secs(120), "not resumed");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let resumed = std::fs::read(dir.path().join(format!("bakes/{id}.hbake"))).unwrap();
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    // The same bake, uninterrupted, through the library.
+    let (mut desc, base) = hairbake::scene::load("furry-torus").unwrap();
+    if let hairbake::scene::desc::HairDesc::Groom(g) = &mut desc.hair {
+        g.strands = 3000;
+    }
+    let scene = hairbake::scene::build(&desc, &base, "t").unwrap();
+    let options = hairbake::pipeline::BakeOptions { source: hairbake::bake::Source::Raytrace, rays: 128, ..Default::default() };
+    let (bake, _) = hairbake::pipeline::bake(&scene, &options, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+    assert!(resumed == hairbake::bake::file::encode(&bake), "the resumed bake differs from an uninterrupted one");
+}
