@@ -17,6 +17,11 @@ paths:
       responses:
         "200": {description: Ready.}
         "503": {$ref: "#/components/responses/Problem"}
+  /metrics:
+    get:
+      summary: Prometheus counters (bakes by state, queue depth, bake and frame durations, frame cache hits and misses, bytes stored).
+      responses:
+        "200": {description: "text/plain; version=0.0.4"}
   /openapi.yaml:
     get:
       summary: This document.

@@ -170,6 +170,10 @@ fn submit_poll_and_fetch_frames_with_etags() {
     // The frame cache serves the same bytes.
     let png2 = server.get(&format!("/v1/bakes/{id}/frames/0?format=png&width=64&height=48"));
     assert_eq!(png2.body, png.body);
+    let metrics = String::from_utf8(server.get("/metrics").body).unwrap();
+    for line in ["hairbake_bakes{state=\"succeeded\"} 1", "hairbake_frame_cache_total{outcome=\"hit\"} 1", "hairbake_frame_cache_total{outcome=\"miss\"} 2", "hairbake_bake_seconds_count 1", "hairbake_queue_depth 0"] {
+        assert!(metrics.contains(line), "{line} missing from\n{metrics}");
+    }
     server.stop();
 }
 

@@ -29,6 +29,7 @@ pub const OPENAPI: &str = include_str!("../../proto/openapi.yaml");
 pub const ROUTES: &[(&str, &[&str])] = &[
     ("/healthz", &["get"]),
     ("/readyz", &["get"]),
+    ("/metrics", &["get"]),
     ("/openapi.yaml", &["get"]),
     ("/v1/bakes", &["post"]),
     ("/v1/bakes/{id}", &["get", "delete"]),
@@ -42,6 +43,7 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/openapi.yaml", get(|| async { ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI) }))
         .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
         .route("/v1/bakes", axum::routing::post(submit))
         .route("/v1/bakes/{id}", get(status).delete(cancel))
         .route("/v1/bakes/{id}/frames/{n}", get(frame))
@@ -58,6 +60,36 @@ pub fn problem(status: StatusCode, title: &str, detail: String) -> Response {
 
 fn internal(e: impl std::fmt::Display) -> Response {
     problem(StatusCode::INTERNAL_SERVER_ERROR, "internal error", e.to_string())
+}
+
+/// Prometheus text exposition of the service's counters.
+async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
+    let m = &s.metrics;
+    let mut out = String::new();
+    out.push_str("# HELP hairbake_bakes Bakes by state.\n# TYPE hairbake_bakes gauge\n");
+    for (state, n) in s.store.counts().unwrap_or_default() {
+        out.push_str(&format!("hairbake_bakes{{state=\"{state}\"}} {n}\n"));
+    }
+    let load = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+    out.push_str(&format!(
+        "# HELP hairbake_queue_depth Bakes waiting.\n# TYPE hairbake_queue_depth gauge\nhairbake_queue_depth {}\n\
+         # HELP hairbake_frame_cache_total Frame requests by cache outcome.\n# TYPE hairbake_frame_cache_total counter\n\
+         hairbake_frame_cache_total{{outcome=\"hit\"}} {}\nhairbake_frame_cache_total{{outcome=\"miss\"}} {}\n\
+         # HELP hairbake_bake_seconds Time spent baking.\n# TYPE hairbake_bake_seconds summary\n\
+         hairbake_bake_seconds_sum {}\nhairbake_bake_seconds_count {}\n\
+         # HELP hairbake_frame_seconds Time spent rendering frames (cache misses).\n# TYPE hairbake_frame_seconds summary\n\
+         hairbake_frame_seconds_sum {}\nhairbake_frame_seconds_count {}\n\
+         # HELP hairbake_stored_bytes Bytes of bakes and frames on disk.\n# TYPE hairbake_stored_bytes gauge\nhairbake_stored_bytes {}\n",
+        s.queue_depth(),
+        load(&m.frame_cache_hits),
+        load(&m.frame_cache_misses),
+        load(&m.bake_micros) as f64 / 1e6,
+        load(&m.bakes_timed),
+        load(&m.frame_micros) as f64 / 1e6,
+        load(&m.frames_timed),
+        s.store.bytes_stored()
+    ));
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }
 
 async fn readyz(AxState(s): AxState<Arc<Shared>>) -> Response {
@@ -318,8 +350,11 @@ async fn frame(
     let shared = s.clone();
     let rendered = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, String> {
         if let Some(bytes) = shared.store.frame(&key, &format) {
+            shared.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
             return Ok(bytes);
         }
+        shared.metrics.frame_cache_misses.fetch_add(1, Ordering::Relaxed);
+        let started = std::time::Instant::now();
         let mut desc = job.scene.clone();
         desc.image.width = w;
         desc.image.height = h;
@@ -345,6 +380,8 @@ async fn frame(
             crate::render::output::encode_exr(&frame)?
         };
         shared.store.put_frame(&key, &format, &out)?;
+        shared.metrics.frame_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
+        shared.metrics.frames_timed.fetch_add(1, Ordering::Relaxed);
         Ok(out)
     })
     .await;

@@ -57,6 +57,19 @@ pub struct Shared {
     depth: AtomicUsize,
     running: Mutex<HashMap<String, Arc<Progress>>>,
     stopping: AtomicBool,
+    pub metrics: Metrics,
+}
+
+/// Counters for `/metrics`.
+#[derive(Default)]
+pub struct Metrics {
+    pub frame_cache_hits: AtomicU64,
+    pub frame_cache_misses: AtomicU64,
+    /// Sum and count of bake and frame durations, microseconds.
+    pub bake_micros: AtomicU64,
+    pub bakes_timed: AtomicU64,
+    pub frame_micros: AtomicU64,
+    pub frames_timed: AtomicU64,
 }
 
 impl Shared {
@@ -121,6 +134,8 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
         let start = std::time::Instant::now();
         let result = run_bake(&shared, &id, &record.request, &progress);
         let seconds = Some(start.elapsed().as_secs_f64());
+        shared.metrics.bake_micros.fetch_add(start.elapsed().as_micros() as u64, Ordering::Relaxed);
+        shared.metrics.bakes_timed.fetch_add(1, Ordering::Relaxed);
         shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
         let _ = match result {
             Ok(()) => shared.store.set_state(&id, State::Succeeded, None, seconds),
@@ -167,6 +182,7 @@ pub async fn run(
         depth: AtomicUsize::new(0),
         running: Mutex::new(HashMap::new()),
         stopping: AtomicBool::new(false),
+        metrics: Metrics::default(),
     });
     for id in &recovered {
         shared.enqueue(id, true);

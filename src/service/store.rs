@@ -138,6 +138,25 @@ impl Store {
         ids.map_err(|e| e.to_string())
     }
 
+    /// Number of bakes in each state.
+    pub fn counts(&self) -> Result<Vec<(String, u64)>, String> {
+        let db = self.db();
+        let mut stmt = db.prepare("SELECT state, COUNT(*) FROM bakes GROUP BY state").map_err(|e| e.to_string())?;
+        let rows = stmt.query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)? as u64))).map_err(|e| e.to_string())?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| e.to_string())
+    }
+
+    /// Bytes of bakes and frames stored.
+    pub fn bytes_stored(&self) -> u64 {
+        let mut total = 0;
+        for dir in ["bakes", "frames"] {
+            if let Ok(entries) = std::fs::read_dir(self.root.join(dir)) {
+                total += entries.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum::<u64>();
+            }
+        }
+        total
+    }
+
     pub fn bake_path(&self, id: &str) -> PathBuf {
         self.root.join("bakes").join(format!("{id}.hbake"))
     }
