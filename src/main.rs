@@ -9,6 +9,14 @@ use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+/// `println!` that ignores a closed stdout (`hairbake render | head` must not panic).
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write;
+        let _ = writeln!(std::io::stdout(), $($arg)*);
+    }};
+}
+
 #[derive(Parser)]
 #[command(name = "hairbake", version, about = "Quick image-based lighting of hair: occlusion bake, Kajiya-Kay shading, frames")]
 struct Cli {
@@ -30,6 +38,12 @@ enum Command {
     Schema,
     /// Serve the bake API over HTTP (queues bakes, serves shaded frames).
     Serve(ServeArgs),
+    /// Submit a bake to a server and print its id (for render-farm scripts).
+    Submit(SubmitArgs),
+    /// Print a bake's state on a server as JSON.
+    Status(StatusArgs),
+    /// Fetch a shaded frame of a finished bake from a server.
+    Fetch(FetchArgs),
     /// Measure what accuracy costs in time (prints Markdown tables).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -43,6 +57,120 @@ struct ServeArgs {
     /// Directory of the database, bakes and cached frames (created if needed).
     #[arg(long, default_value = "hairbake-data")]
     data: PathBuf,
+}
+
+#[derive(Args)]
+struct ServerArg {
+    /// The server, as http://host:port.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    server: String,
+}
+
+#[derive(Args)]
+struct SubmitArgs {
+    #[command(flatten)]
+    server: ServerArg,
+    /// A scene JSON file (without file references), or the built-in `furry-torus`.
+    #[arg(long, default_value = DEFAULT_SCENE)]
+    scene: String,
+    #[arg(long)]
+    strands: Option<u32>,
+    #[arg(long)]
+    rays: Option<u32>,
+    #[arg(long, value_enum)]
+    source: Option<SourceArg>,
+    /// Wait until the bake has finished (prints its final state).
+    #[arg(long)]
+    wait: bool,
+}
+
+#[derive(Args)]
+struct StatusArgs {
+    #[command(flatten)]
+    server: ServerArg,
+    /// The bake's id.
+    id: String,
+}
+
+#[derive(Args)]
+struct FetchArgs {
+    #[command(flatten)]
+    server: ServerArg,
+    /// The bake's id.
+    id: String,
+    /// Frame number.
+    frame: u32,
+    #[arg(long, default_value = "png", value_parser = ["png", "exr"])]
+    format: String,
+    #[arg(long)]
+    width: Option<u32>,
+    #[arg(long)]
+    height: Option<u32>,
+    /// Where to write the image.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn submit(a: SubmitArgs) -> Result<()> {
+    use hairbake::service::client;
+    let authority = client::authority(&a.server.server).map_err(anyhow::Error::msg)?;
+    let scene: serde_json::Value = if a.scene == DEFAULT_SCENE {
+        serde_json::Value::String(a.scene.clone())
+    } else {
+        let text = std::fs::read_to_string(&a.scene).with_context(|| format!("reading {}", a.scene))?;
+        serde_json::from_str(&text).with_context(|| format!("{} is not JSON", a.scene))?
+    };
+    let mut body = serde_json::json!({ "scene": scene });
+    if let Some(n) = a.strands {
+        body["strands"] = n.into();
+    }
+    if let Some(k) = a.rays {
+        body["rays"] = k.into();
+    }
+    if let Some(s) = a.source {
+        body["source"] = match s { SourceArg::Skin => "skin", SourceArg::Raytrace => "raytrace", SourceArg::Auto => "auto" }.into();
+    }
+    let r = client::request(&authority, "POST", "/v1/bakes", &[("Content-Type", "application/json")], body.to_string().as_bytes())
+        .map_err(anyhow::Error::msg)?;
+    let mut v = r.json().map_err(anyhow::Error::msg)?;
+    let id = v["id"].as_str().unwrap_or_default().to_string();
+    while a.wait && matches!(v["state"].as_str(), Some("queued" | "running")) {
+        std::thread::sleep(Duration::from_millis(200));
+        v = client::request(&authority, "GET", &format!("/v1/bakes/{id}"), &[], b"").map_err(anyhow::Error::msg)?.json().map_err(anyhow::Error::msg)?;
+    }
+    say!("{v}");
+    if a.wait && v["state"] != "succeeded" {
+        bail!("bake {id} ended {}", v["state"]);
+    }
+    Ok(())
+}
+
+fn status(a: StatusArgs) -> Result<()> {
+    use hairbake::service::client;
+    let authority = client::authority(&a.server.server).map_err(anyhow::Error::msg)?;
+    let v = client::request(&authority, "GET", &format!("/v1/bakes/{}", a.id), &[], b"").map_err(anyhow::Error::msg)?.json().map_err(anyhow::Error::msg)?;
+    say!("{v}");
+    Ok(())
+}
+
+fn fetch(a: FetchArgs) -> Result<()> {
+    use hairbake::service::client;
+    let authority = client::authority(&a.server.server).map_err(anyhow::Error::msg)?;
+    let mut path = format!("/v1/bakes/{}/frames/{}?format={}", a.id, a.frame, a.format);
+    if let Some(w) = a.width {
+        path.push_str(&format!("&width={w}"));
+    }
+    if let Some(h) = a.height {
+        path.push_str(&format!("&height={h}"));
+    }
+    let r = client::request(&authority, "GET", &path, &[], b"").map_err(anyhow::Error::msg)?;
+    if r.status != 200 {
+        r.json().map_err(anyhow::Error::msg)?;
+        bail!("HTTP {}", r.status);
+    }
+    hairbake::fsutil::write_atomic(&a.out, &r.body).map_err(|e| anyhow::anyhow!("writing {}: {e}", a.out.display()))?;
+    say!("wrote {} ({} bytes)", a.out.display(), r.body.len());
+    Ok(())
 }
 
 #[derive(Subcommand)]
@@ -229,14 +357,6 @@ struct ExportArgs {
     skin: Option<PathBuf>,
 }
 
-/// `println!` that ignores a closed stdout (`hairbake render | head` must not panic).
-macro_rules! say {
-    ($($arg:tt)*) => {{
-        use std::io::Write;
-        let _ = writeln!(std::io::stdout(), $($arg)*);
-    }};
-}
-
 fn main() {
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {e:#}");
@@ -257,6 +377,9 @@ fn run(cli: Cli) -> Result<()> {
             say!("{report}");
             Ok(())
         }
+        Command::Submit(a) => submit(a),
+        Command::Status(a) => status(a),
+        Command::Fetch(a) => fetch(a),
         Command::Serve(a) => {
             if !a.addr.ip().is_loopback() {
                 bail!("--addr {}: serving beyond loopback needs bearer-token authentication, which this version does not have", a.addr);

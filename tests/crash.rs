@@ -79,3 +79,31 @@ fn kill_9_mid_bake_then_restart_finishes_it_identically() {
     let (bake, _) = hairbake::pipeline::bake(&scene, &options, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
     assert!(resumed == hairbake::bake::file::encode(&bake), "the resumed bake differs from an uninterrupted one");
 }
+
+#[test]
+fn submit_status_and_fetch_speak_to_a_server() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut child, addr) = serve(dir.path());
+    let url = format!("http://{addr}");
+    let run = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).current_dir(dir.path()).output().unwrap();
+    let out = run(&["submit", "--server", &url, "--strands", "200", "--source", "skin", "--wait"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["state"], "succeeded");
+    let id = v["id"].as_str().unwrap();
+    let out = run(&["status", "--server", &url, id]);
+    assert!(out.status.success());
+    assert_eq!(serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()["id"], id);
+    let out = run(&["fetch", "--server", &url, id, "0", "--width", "40", "--height", "30", "--out", "f.png"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(image::open(dir.path().join("f.png")).unwrap().width(), 40);
+    // Errors from the server reach the user as its problem detail.
+    let out = run(&["fetch", "--server", &url, id, "7", "--out", "g.png"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("the shot has 1 frame"));
+    let out = run(&["status", "--server", &url, &"0".repeat(64)]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("HTTP 404"));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let out = run(&["status", "--server", &url, id]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("connecting to"));
+}

@@ -11,6 +11,7 @@
 //! running back on the queue, so an accepted bake is never lost and a finished one never redone.
 
 pub mod api;
+pub mod client;
 pub mod store;
 
 use crate::pipeline::{self, BakeOptions};
