@@ -179,6 +179,15 @@ enum BenchCommand {
     Bake(BenchBakeArgs),
     /// Animation: rotated N_O against a re-bake of the frame, per deformer and amplitude.
     Animation(BenchAnimationArgs),
+    /// The service: cold, warm-bake and cached frames; throughput and latency under load.
+    Service(BenchServiceArgs),
+}
+
+#[derive(Args)]
+struct BenchServiceArgs {
+    /// Strands of the built-in groom.
+    #[arg(long, default_value_t = 20_000)]
+    strands: u32,
 }
 
 #[derive(Args)]
@@ -402,6 +411,11 @@ fn run(cli: Cli) -> Result<()> {
                     .await
                     .map_err(|e| anyhow::anyhow!(e))
             })
+        }
+        Command::Bench(BenchCommand::Service(a)) => {
+            let report = hairbake::bench::service_ladder(a.strands, &|line| eprintln!("{line}")).map_err(anyhow::Error::msg)?;
+            say!("{report}");
+            Ok(())
         }
         Command::Bench(BenchCommand::Animation(a)) => {
             let (desc, base) = scene_desc(&a.scene, Some(a.width), Some(a.height))?;

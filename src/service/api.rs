@@ -355,24 +355,30 @@ async fn frame(
         }
         shared.metrics.frame_cache_misses.fetch_add(1, Ordering::Relaxed);
         let started = std::time::Instant::now();
-        let mut desc = job.scene.clone();
-        desc.image.width = w;
-        desc.image.height = h;
-        let scene = crate::scene::build(&desc, std::path::Path::new("."), &id).map_err(|e| e.to_string())?;
-        let stored = std::fs::read(shared.store.bake_path(&id)).map_err(|e| e.to_string());
-        let bake = match stored.and_then(|b| crate::pipeline::bake_for_scene(&b, &scene).map_err(|e| e.to_string())) {
-            Ok(b) => b,
-            Err(e) => {
-                // A missing or corrupt bake is recomputed, never served.
-                let _ = shared.store.set_state(&id, State::Queued, None, None);
-                shared.enqueue(&id, true);
-                return Err(format!("{RECOMPUTING}: {e}"));
+        let warm = match shared.warm(&id) {
+            Some(w) => w,
+            None => {
+                let scene = crate::scene::build(&job.scene, std::path::Path::new("."), &id).map_err(|e| e.to_string())?;
+                let stored = std::fs::read(shared.store.bake_path(&id)).map_err(|e| e.to_string());
+                let bake = match stored.and_then(|b| crate::pipeline::bake_for_scene(&b, &scene).map_err(|e| e.to_string())) {
+                    Ok(b) => b,
+                    Err(e) => {
+                        // A missing or corrupt bake is recomputed, never served.
+                        let _ = shared.store.set_state(&id, State::Queued, None, None);
+                        shared.enqueue(&id, true);
+                        return Err(format!("{RECOMPUTING}: {e}"));
+                    }
+                };
+                let env = crate::pipeline::prefilter(&scene);
+                let warm = std::sync::Arc::new(super::Warm { scene, bake, env });
+                shared.keep_warm(&id, warm.clone());
+                warm
             }
         };
-        let env = crate::pipeline::prefilter(&scene);
+        let scene = crate::scene::Scene { width: w as usize, height: h as usize, ..warm.scene.clone() };
         let frame = match scene.motion {
-            Some(_) => crate::pipeline::Shot::new(&scene, &bake.attributes, None).render(Some(n), &env, &|_, _, _| {}).0,
-            None => crate::render::render(&scene, &bake.attributes, &env, &|_, _, _| {}).0,
+            Some(_) => crate::pipeline::Shot::new(&scene, &warm.bake.attributes, None).render(Some(n), &warm.env, &|_, _, _| {}).0,
+            None => crate::render::render(&scene, &warm.bake.attributes, &warm.env, &|_, _, _| {}).0,
         };
         let out = if format == "png" {
             crate::render::output::encode_png(&frame, scene.exposure)?

@@ -59,6 +59,33 @@ pub struct Shared {
     running: Mutex<HashMap<String, Arc<Progress>>>,
     stopping: AtomicBool,
     pub metrics: Metrics,
+    /// Recently used scenes with their bakes and prefiltered environments, by bake id: a
+    /// re-shade then costs only the shading (bounded; cleared when full).
+    pub(crate) warm: Mutex<HashMap<String, Arc<Warm>>>,
+}
+
+/// What every frame of one bake shares.
+pub(crate) struct Warm {
+    pub scene: crate::scene::Scene,
+    pub bake: crate::bake::file::Bake,
+    pub env: crate::environment::prefilter::Prefiltered,
+}
+
+/// Warm entries kept at most.
+const WARM_CAPACITY: usize = 16;
+
+impl Shared {
+    pub(crate) fn warm(&self, id: &str) -> Option<Arc<Warm>> {
+        self.warm.lock().unwrap_or_else(|e| e.into_inner()).get(id).cloned()
+    }
+
+    pub(crate) fn keep_warm(&self, id: &str, warm: Arc<Warm>) {
+        let mut map = self.warm.lock().unwrap_or_else(|e| e.into_inner());
+        if map.len() >= WARM_CAPACITY {
+            map.clear();
+        }
+        map.insert(id.to_string(), warm);
+    }
 }
 
 /// Counters for `/metrics`.
@@ -184,6 +211,7 @@ pub async fn run(
         running: Mutex::new(HashMap::new()),
         stopping: AtomicBool::new(false),
         metrics: Metrics::default(),
+        warm: Mutex::new(HashMap::new()),
     });
     for id in &recovered {
         shared.enqueue(id, true);
