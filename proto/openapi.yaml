@@ -70,7 +70,15 @@ paths:
         "400": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+security:
+  - {}
+  - bearer: []
 components:
+  securitySchemes:
+    bearer:
+      type: http
+      scheme: bearer
+      description: Required for POST and DELETE when the server has a token (always beyond loopback).
   responses:
     Problem:
       description: An RFC 9457 problem document.

@@ -51,9 +51,13 @@ enum Command {
 
 #[derive(Args)]
 struct ServeArgs {
-    /// Address to listen on. Only loopback addresses: authentication is not built yet.
+    /// Address to listen on. Beyond loopback a token is required.
     #[arg(long, default_value = "127.0.0.1:8080")]
     addr: std::net::SocketAddr,
+    /// File whose first line is the bearer token that POST and DELETE requests must carry
+    /// (also read from $HAIRBAKE_TOKEN). Required to listen beyond loopback.
+    #[arg(long)]
+    token_file: Option<PathBuf>,
     /// Directory of the database, bakes and cached frames (created if needed).
     #[arg(long, default_value = "hairbake-data")]
     data: PathBuf,
@@ -390,8 +394,18 @@ fn run(cli: Cli) -> Result<()> {
         Command::Status(a) => status(a),
         Command::Fetch(a) => fetch(a),
         Command::Serve(a) => {
-            if !a.addr.ip().is_loopback() {
-                bail!("--addr {}: serving beyond loopback needs bearer-token authentication, which this version does not have", a.addr);
+            let token = match &a.token_file {
+                Some(path) => {
+                    let text = std::fs::read_to_string(path).with_context(|| format!("reading --token-file {}", path.display()))?;
+                    Some(text.lines().next().unwrap_or("").trim().to_string())
+                }
+                None => std::env::var("HAIRBAKE_TOKEN").ok().map(|t| t.trim().to_string()),
+            };
+            if token.as_ref().is_some_and(|t| t.len() < 16) {
+                bail!("the bearer token must be at least 16 characters");
+            }
+            if !a.addr.ip().is_loopback() && token.is_none() {
+                bail!("--addr {}: serving beyond loopback needs a bearer token (--token-file or $HAIRBAKE_TOKEN)", a.addr);
             }
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(async {
@@ -407,7 +421,9 @@ fn run(cli: Cli) -> Result<()> {
                     #[cfg(not(unix))]
                     let _ = ctrl_c.await;
                 };
-                hairbake::service::run(listener, hairbake::service::Config::new(a.data.clone()), shutdown)
+                let config = hairbake::service::Config { token, ..hairbake::service::Config::new(a.data.clone()) };
+                say!("mutating requests {}", if config.token.is_some() { "need the bearer token" } else { "are open (loopback only)" });
+                hairbake::service::run(listener, config, shutdown)
                     .await
                     .map_err(|e| anyhow::anyhow!(e))
             })

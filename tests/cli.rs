@@ -177,3 +177,12 @@ fn a_sequence_renders_every_frame_from_one_bake() {
     fails_with(&["render", "--strands", "10", "--animation", "twist", "--frames=-3..1"], d, "is not a frame number");
     fails_with(&["render", "--strands", "10", "--animation", "spin"], d, "unknown deformer");
 }
+
+#[test]
+fn serve_refuses_to_listen_beyond_loopback_without_a_token() {
+    let dir = tempfile::tempdir().unwrap();
+    fails_with(&["serve", "--addr", "0.0.0.0:0", "--data", "d"], dir.path(), "needs a bearer token");
+    std::fs::write(dir.path().join("short"), "abc\n").unwrap();
+    fails_with(&["serve", "--token-file", "short", "--data", "d"], dir.path(), "at least 16 characters");
+    fails_with(&["serve", "--token-file", "missing", "--data", "d"], dir.path(), "reading --token-file missing");
+}

@@ -13,9 +13,12 @@ struct Server {
 
 impl Server {
     fn start(data: &Path) -> Server {
+        Self::start_with(hairbake::service::Config::new(data.to_path_buf()))
+    }
+
+    fn start_with(config: hairbake::service::Config) -> Server {
         let (addr_tx, addr_rx) = std::sync::mpsc::channel();
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let config = hairbake::service::Config::new(data.to_path_buf());
         let thread = std::thread::spawn(move || {
             let rt = tokio::runtime::Runtime::new().unwrap();
             rt.block_on(async move {
@@ -190,6 +193,27 @@ fn every_documented_route_is_served_and_only_with_its_methods() {
             assert_eq!(routed, listed, "{method} {path}: {}", r.status);
         }
     }
+    server.stop();
+}
+
+#[test]
+fn with_a_token_changes_need_it_and_reads_do_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = "correct-horse-battery-staple";
+    let server = Server::start_with(hairbake::service::Config { token: Some(token.into()), ..hairbake::service::Config::new(dir.path().to_path_buf()) });
+    let json = ("Content-Type", "application/json");
+    let r = server.request("POST", "/v1/bakes", &[json], SMALL.as_bytes());
+    assert!(r.problem(401).contains("bearer token"));
+    assert_eq!(r.header("www-authenticate"), Some("Bearer"));
+    server.request("POST", "/v1/bakes", &[json, ("Authorization", "Bearer wrong-token-wrong-token!")], SMALL.as_bytes()).problem(401);
+    server.request("POST", "/v1/bakes", &[json, ("Authorization", token)], SMALL.as_bytes()).problem(401);
+    let bearer = format!("Bearer {token}");
+    let r = server.request("POST", "/v1/bakes", &[json, ("Authorization", &bearer)], SMALL.as_bytes());
+    assert_eq!(r.status, 202);
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.get(&format!("/v1/bakes/{id}")).status, 200);
+    server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"").problem(401);
+    assert_eq!(server.wait(&id)["state"], "succeeded");
     server.stop();
 }
 

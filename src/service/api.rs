@@ -49,7 +49,32 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .route("/v1/bakes/{id}/frames/{n}", get(frame))
         .fallback(|| async { problem(StatusCode::NOT_FOUND, "not found", "no such route".into()) })
         .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::from_fn_with_state(shared.clone(), authenticate))
         .with_state(shared)
+}
+
+/// Equality of two byte strings in time that depends only on their lengths.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// With a token configured, every request that changes something must carry
+/// `Authorization: Bearer <token>`; reads stay open.
+async fn authenticate(
+    AxState(s): AxState<Arc<Shared>>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let mutating = !matches!(*request.method(), axum::http::Method::GET | axum::http::Method::HEAD);
+    if let (true, Some(token)) = (mutating, &s.config.token) {
+        let given = request.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+        if !given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
+            let mut r = problem(StatusCode::UNAUTHORIZED, "unauthorized", "this request needs a valid bearer token".into());
+            r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            return r;
+        }
+    }
+    next.run(request).await
 }
 
 /// An RFC 9457 problem document.
@@ -123,6 +148,14 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn constant_time_comparison_is_equality() {
+        assert!(super::constant_time_eq(b"secret", b"secret"));
+        assert!(!super::constant_time_eq(b"secret", b"secreT"));
+        assert!(!super::constant_time_eq(b"secret", b"secret!"));
+        assert!(super::constant_time_eq(b"", b""));
     }
 
     #[test]

@@ -34,11 +34,13 @@ pub struct Config {
     pub max_strands: u32,
     /// Largest frame side a request may ask for, pixels.
     pub max_frame_side: u32,
+    /// Bearer token every mutating request (POST, DELETE) must carry, if set. Never logged.
+    pub token: Option<String>,
 }
 
 impl Config {
     pub fn new(data: PathBuf) -> Self {
-        Config { data, queue_capacity: 64, max_body: 1 << 20, max_strands: 500_000, max_frame_side: 4096 }
+        Config { data, queue_capacity: 64, max_body: 1 << 20, max_strands: 500_000, max_frame_side: 4096, token: None }
     }
 }
 
