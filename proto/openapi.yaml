@@ -55,6 +55,14 @@ paths:
       responses:
         "202": {description: Cancellation requested., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
         "404": {$ref: "#/components/responses/Problem"}
+  /v1/bakes/{id}/events:
+    parameters:
+      - {name: id, in: path, required: true, schema: {type: string}}
+    get:
+      summary: Progress as Server-Sent Events (event "progress", data a Bake), ending with the final state.
+      responses:
+        "200": {description: text/event-stream}
+        "404": {$ref: "#/components/responses/Problem"}
   /v1/bakes/{id}/frames/{n}:
     parameters:
       - {name: id, in: path, required: true, schema: {type: string}}

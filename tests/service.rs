@@ -149,6 +149,17 @@ fn submit_poll_and_fetch_frames_with_etags() {
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
     let id = r.json()["id"].as_str().unwrap().to_string();
     assert_eq!(r.header("location"), Some(format!("/v1/bakes/{id}").as_str()));
+    // Progress as Server-Sent Events, to the end of the bake.
+    let events = server.get(&format!("/v1/bakes/{id}/events"));
+    assert_eq!(events.status, 200);
+    assert_eq!(events.header("content-type"), Some("text/event-stream"));
+    let text = String::from_utf8(events.body).unwrap();
+    let data: Vec<serde_json::Value> =
+        text.lines().filter_map(|l| l.strip_prefix("data: ")).map(|d| serde_json::from_str(d).unwrap()).collect();
+    assert!(text.contains("event: progress"));
+    assert_eq!(data.last().unwrap()["state"], "succeeded");
+    assert!(data.windows(2).all(|w| w[0]["progress"].as_f64() <= w[1]["progress"].as_f64()));
+    server.get(&format!("/v1/bakes/{}/events", "0".repeat(64))).problem(404);
     let done = server.wait(&id);
     assert_eq!(done["state"], "succeeded", "{done}");
     assert_eq!(done["progress"], 1.0);

@@ -33,6 +33,7 @@ pub const ROUTES: &[(&str, &[&str])] = &[
     ("/openapi.yaml", &["get"]),
     ("/v1/bakes", &["post"]),
     ("/v1/bakes/{id}", &["get", "delete"]),
+    ("/v1/bakes/{id}/events", &["get"]),
     ("/v1/bakes/{id}/frames/{n}", &["get"]),
 ];
 
@@ -46,6 +47,7 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .route("/metrics", get(metrics))
         .route("/v1/bakes", axum::routing::post(submit))
         .route("/v1/bakes/{id}", get(status).delete(cancel))
+        .route("/v1/bakes/{id}/events", get(events))
         .route("/v1/bakes/{id}/frames/{n}", get(frame))
         .fallback(|| async { problem(StatusCode::NOT_FOUND, "not found", "no such route".into()) })
         .layer(DefaultBodyLimit::max(limit))
@@ -294,6 +296,37 @@ async fn status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
         Ok(None) => unknown(&id),
         Err(e) => internal(e),
     }
+}
+
+/// Progress as Server-Sent Events: a `progress` event whenever the state or progress changes
+/// (polled every 100 ms), ending with the final state.
+async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
+    use axum::response::sse::{Event, KeepAlive, Sse};
+    if !valid_id(&id) {
+        return unknown(&id);
+    }
+    match s.store.get(&id) {
+        Ok(Some(_)) => {}
+        Ok(None) => return unknown(&id),
+        Err(e) => return internal(e),
+    }
+    // (shared, id, last event sent, finished)
+    let stream = futures_util::stream::unfold((s, id, String::new(), false), |(s, id, last, finished)| async move {
+        if finished {
+            return None;
+        }
+        loop {
+            let record = s.store.get(&id).ok().flatten()?;
+            let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds).to_string();
+            let terminal = !matches!(record.state, State::Queued | State::Running);
+            if body != last || terminal {
+                let event = Event::default().event("progress").data(body.clone());
+                return Some((Ok::<_, std::convert::Infallible>(event), (s, id, body, terminal)));
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+        }
+    });
+    Sse::new(stream).keep_alive(KeepAlive::default()).into_response()
 }
 
 async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
