@@ -30,6 +30,8 @@ paths:
   /v1/bakes:
     post:
       summary: Queue a bake. The id is a content hash of the normalised request, so an identical request returns the same bake.
+      parameters:
+        - {name: Idempotency-Key, in: header, required: false, schema: {type: string, maxLength: 255}, description: "Binds to the first request made with it; a different request with the same key is refused (422)."}
       requestBody:
         required: true
         content:

@@ -164,6 +164,12 @@ fn submit_poll_and_fetch_frames_with_etags() {
     assert_eq!(done["state"], "succeeded", "{done}");
     assert_eq!(done["progress"], 1.0);
 
+    // An Idempotency-Key binds to one request.
+    let json = ("Content-Type", "application/json");
+    let keyed = server.request("POST", "/v1/bakes", &[json, ("Idempotency-Key", "k-1")], SMALL.as_bytes());
+    assert_eq!(keyed.json()["id"], id.as_str());
+    let other = r#"{"scene": "furry-torus", "strands": 301, "source": "skin"}"#;
+    assert!(server.request("POST", "/v1/bakes", &[json, ("Idempotency-Key", "k-1")], other.as_bytes()).problem(422).contains("another request"));
     // The same request again is the same, finished bake.
     let again = server.post_json("/v1/bakes", SMALL);
     assert_eq!(again.status, 200);

@@ -245,7 +245,11 @@ fn bake_json(id: &str, state: State, shared: &Shared, error: Option<&str>, secon
     serde_json::json!({ "id": id, "state": state.as_str(), "progress": progress, "error": error, "seconds": seconds })
 }
 
-async fn submit(AxState(s): AxState<Arc<Shared>>, body: Result<Bytes, axum::extract::rejection::BytesRejection>) -> Response {
+async fn submit(
+    AxState(s): AxState<Arc<Shared>>,
+    headers: HeaderMap,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Response {
     let body = match body {
         Ok(b) => b,
         Err(e) => return problem(e.status(), "unreadable body", format!("{e} (limit {} bytes)", s.config.max_body)),
@@ -255,6 +259,20 @@ async fn submit(AxState(s): AxState<Arc<Shared>>, body: Result<Bytes, axum::extr
         Err((status, detail)) => return problem(status, "invalid bake request", detail),
     };
     let id = job.id();
+    // The id already makes identical requests idempotent; a key additionally guards against
+    // a client reusing it for a different request.
+    if let Some(key) = headers.get("idempotency-key") {
+        let Some(key) = key.to_str().ok().filter(|k| !k.is_empty() && k.len() <= 255) else {
+            return problem(StatusCode::BAD_REQUEST, "invalid Idempotency-Key", "must be 1 to 255 visible ASCII characters".into());
+        };
+        match s.store.idempotent(key, &id) {
+            Ok(bound) if bound != id => {
+                return problem(StatusCode::UNPROCESSABLE_ENTITY, "Idempotency-Key reused", format!("key {key:?} was used for another request (bake {bound})"));
+            }
+            Ok(_) => {}
+            Err(e) => return internal(e),
+        }
+    }
     let request = serde_json::to_string(&job).expect("serialises");
     let (record, inserted) = match s.store.insert_queued(&id, &request) {
         Ok(r) => r,

@@ -76,6 +76,10 @@ impl Store {
                  error TEXT,
                  seconds REAL,
                  created INTEGER NOT NULL
+             );
+             CREATE TABLE IF NOT EXISTS idempotency (
+                 key TEXT PRIMARY KEY,
+                 id TEXT NOT NULL
              );",
         )
         .map_err(|e| format!("preparing the database: {e}"))?;
@@ -121,6 +125,13 @@ impl Store {
             .execute("UPDATE bakes SET state = ?2, error = ?3, seconds = ?4 WHERE id = ?1", params![id, state.as_str(), error, seconds])
             .map(|_| ())
             .map_err(|e| e.to_string())
+    }
+
+    /// Binds an Idempotency-Key to a bake id, or returns the id it is already bound to.
+    pub fn idempotent(&self, key: &str, id: &str) -> Result<String, String> {
+        let db = self.db();
+        db.execute("INSERT OR IGNORE INTO idempotency (key, id) VALUES (?1, ?2)", params![key, id]).map_err(|e| e.to_string())?;
+        db.query_row("SELECT id FROM idempotency WHERE key = ?1", params![key], |r| r.get(0)).map_err(|e| e.to_string())
     }
 
     /// Deletes a record (a request refused after it was recorded, e.g. by a full queue).
