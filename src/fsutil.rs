@@ -4,10 +4,13 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// The temporary name used while `path` is being written.
+/// A temporary name for writing `path`: unique per process and per call, so concurrent writers
+/// of the same target never share one.
 pub fn temp_path(path: &Path) -> PathBuf {
+    static COUNTER: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = COUNTER.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp{}", std::process::id()))
+    path.with_file_name(format!(".{name}.tmp{}.{n}", std::process::id()))
 }
 
 /// Replaces `path` with what `write` produces into a temporary file, atomically. On any error

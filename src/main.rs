@@ -68,6 +68,20 @@ struct ServerArg {
     /// The server, as http://host:port.
     #[arg(long, default_value = "http://127.0.0.1:8080")]
     server: String,
+    /// File whose first line is the server's bearer token (also read from $HAIRBAKE_TOKEN).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
+}
+
+impl ServerArg {
+    /// The Authorization header value, if a token is configured.
+    fn bearer(&self) -> Result<Option<String>> {
+        let token = match &self.token_file {
+            Some(p) => Some(std::fs::read_to_string(p).with_context(|| format!("reading --token-file {}", p.display()))?.lines().next().unwrap_or("").trim().to_string()),
+            None => std::env::var("HAIRBAKE_TOKEN").ok().map(|t| t.trim().to_string()),
+        };
+        Ok(token.map(|t| format!("Bearer {t}")))
+    }
 }
 
 #[derive(Args)]
@@ -134,8 +148,12 @@ fn submit(a: SubmitArgs) -> Result<()> {
     if let Some(s) = a.source {
         body["source"] = match s { SourceArg::Skin => "skin", SourceArg::Raytrace => "raytrace", SourceArg::Auto => "auto" }.into();
     }
-    let r = client::request(&authority, "POST", "/v1/bakes", &[("Content-Type", "application/json")], body.to_string().as_bytes())
-        .map_err(anyhow::Error::msg)?;
+    let bearer = a.server.bearer()?;
+    let mut headers = vec![("Content-Type", "application/json")];
+    if let Some(b) = &bearer {
+        headers.push(("Authorization", b.as_str()));
+    }
+    let r = client::request(&authority, "POST", "/v1/bakes", &headers, body.to_string().as_bytes()).map_err(anyhow::Error::msg)?;
     let mut v = r.json().map_err(anyhow::Error::msg)?;
     let id = v["id"].as_str().unwrap_or_default().to_string();
     while a.wait && matches!(v["state"].as_str(), Some("queued" | "running")) {

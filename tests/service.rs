@@ -192,7 +192,7 @@ fn submit_poll_and_fetch_frames_with_etags() {
     assert_eq!(png2.body, png.body);
     let metrics = String::from_utf8(server.get("/metrics").body).unwrap();
     for line in ["hairbake_bakes{state=\"succeeded\"} 1", "hairbake_frame_cache_total{outcome=\"hit\"} 1", "hairbake_frame_cache_total{outcome=\"miss\"} 2", "hairbake_bake_seconds_count 1", "hairbake_queue_depth 0"] {
-        assert!(metrics.contains(line), "{line} missing from\n{metrics}");
+        assert!(metrics.lines().any(|l| l == line), "{line} missing from\n{metrics}");
     }
     server.stop();
 }
@@ -254,8 +254,10 @@ fn identical_concurrent_submissions_share_one_bake() {
         .collect();
     assert!(ids.iter().all(|i| i == &ids[0]));
     assert_eq!(server.wait(&ids[0])["state"], "succeeded");
-    // One record, one bake file.
+    // One record, one bake file, and the bake ran once.
     assert_eq!(std::fs::read_dir(dir.path().join("bakes")).unwrap().count(), 1);
+    let metrics = String::from_utf8(server.get("/metrics").body).unwrap();
+    assert!(metrics.lines().any(|l| l == "hairbake_bake_seconds_count 1"), "{metrics}");
     std::sync::Arc::try_unwrap(server).ok().unwrap().stop();
 }
 
@@ -307,7 +309,9 @@ fn a_bake_accepted_before_a_restart_finishes_after_it() {
     let queued_too = server.post_json("/v1/bakes", SMALL).json()["id"].as_str().unwrap().to_string();
     std::thread::sleep(Duration::from_millis(300));
     server.stop();
-    // Both are still recorded and unfinished, nothing half-written is in the store.
+    // Nothing half-written is in the store: no bake file, no temporary file.
+    assert_eq!(std::fs::read_dir(dir.path().join("bakes")).unwrap().count(), 0);
+    // Both are still recorded and unfinished.
     let server = Server::start(dir.path());
     let state = server.get(&format!("/v1/bakes/{id}")).json()["state"].as_str().unwrap().to_string();
     assert!(state == "queued" || state == "running", "{state}");

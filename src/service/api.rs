@@ -274,21 +274,29 @@ async fn submit(
         }
     }
     let request = serde_json::to_string(&job).expect("serialises");
+    let queue_full = |s: &Shared| {
+        let mut r = problem(StatusCode::TOO_MANY_REQUESTS, "queue full", format!("{} bakes are waiting", s.queue_depth()));
+        r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("30"));
+        r
+    };
+    let existing = match s.store.get(&id) {
+        Ok(r) => r,
+        Err(e) => return internal(e),
+    };
+    let needs_queue = existing.as_ref().is_none_or(|r| matches!(r.state, State::Failed | State::Canceled));
+    // Room is checked before anything is recorded, so a refused request leaves nothing behind.
+    if needs_queue && !s.has_room() {
+        return queue_full(&s);
+    }
     let (record, inserted) = match s.store.insert_queued(&id, &request) {
         Ok(r) => r,
         Err(e) => return internal(e),
     };
-    if inserted && !s.enqueue(&id, false) {
-        let _ = s.store.forget(&id);
-        let mut r = problem(StatusCode::TOO_MANY_REQUESTS, "queue full", format!("{} bakes are waiting", s.queue_depth()));
-        r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("30"));
-        return r;
-    }
-    // A failed or canceled bake asked for again is retried.
-    if !inserted && matches!(record.state, State::Failed | State::Canceled) {
-        if s.store.set_state(&id, State::Queued, None, None).is_err() || !s.enqueue(&id, false) {
-            return problem(StatusCode::TOO_MANY_REQUESTS, "queue full", "try again later".into());
-        }
+    if inserted {
+        s.enqueue(&id);
+    } else if s.store.transition(&id, &[State::Failed, State::Canceled], State::Queued) == Ok(true) {
+        // A failed or canceled bake asked for again is retried.
+        s.enqueue(&id);
     }
     let record = s.store.get(&id).ok().flatten().unwrap_or(record);
     let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
@@ -330,7 +338,7 @@ async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
     }
     // (shared, id, last event sent, finished)
     let stream = futures_util::stream::unfold((s, id, String::new(), false), |(s, id, last, finished)| async move {
-        if finished {
+        if finished || s.stopping() {
             return None;
         }
         loop {
@@ -340,6 +348,9 @@ async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
             if body != last || terminal {
                 let event = Event::default().event("progress").data(body.clone());
                 return Some((Ok::<_, std::convert::Infallible>(event), (s, id, body, terminal)));
+            }
+            if s.stopping() {
+                return None;
             }
             tokio::time::sleep(std::time::Duration::from_millis(100)).await;
         }
@@ -353,16 +364,13 @@ async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
     }
     match s.store.get(&id) {
         Ok(Some(r)) => {
-            match r.state {
-                State::Queued => {
-                    let _ = s.store.set_state(&id, State::Canceled, None, None);
+            // Queued: cancel it before the worker claims it; if the worker got there first, it
+            // is running, and its bake is stopped instead.
+            if s.store.transition(&id, &[State::Queued], State::Canceled) != Ok(true) {
+                if let Some(p) = s.progress(&id) {
+                    p.user_cancel.store(true, Ordering::SeqCst);
+                    p.cancel.store(true, Ordering::SeqCst);
                 }
-                State::Running => {
-                    if let Some(p) = s.progress(&id) {
-                        p.cancel.store(true, Ordering::SeqCst);
-                    }
-                }
-                _ => {}
             }
             let r = s.store.get(&id).ok().flatten().unwrap_or(r);
             (StatusCode::ACCEPTED, axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds))).into_response()
@@ -431,6 +439,11 @@ async fn frame(
         return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
     }
     let content_type = if format == "png" { "image/png" } else { "image/x-exr" };
+    // Two renders at a time at most (the machine's cores); others wait their turn.
+    static RENDERS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(2);
+    let Ok(_permit) = RENDERS.acquire().await else {
+        return internal("render limiter closed");
+    };
     let shared = s.clone();
     let rendered = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, String> {
         if let Some(bytes) = shared.store.frame(&key, &format) {
@@ -447,9 +460,11 @@ async fn frame(
                 let bake = match stored.and_then(|b| crate::pipeline::bake_for_scene(&b, &scene).map_err(|e| e.to_string())) {
                     Ok(b) => b,
                     Err(e) => {
-                        // A missing or corrupt bake is recomputed, never served.
-                        let _ = shared.store.set_state(&id, State::Queued, None, None);
-                        shared.enqueue(&id, true);
+                        // A missing or corrupt bake is recomputed, never served (once: only the
+                        // request that moves it from succeeded re-queues it).
+                        if shared.store.transition(&id, &[State::Succeeded], State::Queued) == Ok(true) {
+                            shared.enqueue(&id);
+                        }
                         return Err(format!("{RECOMPUTING}: {e}"));
                     }
                 };

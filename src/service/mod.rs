@@ -22,7 +22,7 @@ use std::sync::{Arc, Mutex};
 use store::{State, Store};
 
 /// Limits and places of a server.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Config {
     /// Directory of the database and the store.
     pub data: PathBuf,
@@ -38,6 +38,20 @@ pub struct Config {
     pub token: Option<String>,
 }
 
+impl std::fmt::Debug for Config {
+    fn fmt(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.debug_struct("Config")
+            .field("data", &self.data)
+            .field("queue_capacity", &self.queue_capacity)
+            .field("max_body", &self.max_body)
+            .field("max_strands", &self.max_strands)
+            .field("max_frame_side", &self.max_frame_side)
+            // The token itself is never printed.
+            .field("token", &self.token.as_ref().map(|_| "<redacted>"))
+            .finish()
+    }
+}
+
 impl Config {
     pub fn new(data: PathBuf) -> Self {
         Config { data, queue_capacity: 64, max_body: 1 << 20, max_strands: 500_000, max_frame_side: 4096, token: None }
@@ -49,7 +63,10 @@ impl Config {
 pub struct Progress {
     pub done: AtomicU64,
     pub total: AtomicU64,
+    /// Stops the bake (a user's DELETE, or shutdown).
     pub cancel: AtomicBool,
+    /// Set with `cancel` by a user's DELETE: the bake ends canceled, not queued again.
+    pub user_cancel: AtomicBool,
 }
 
 /// Shared state of a server.
@@ -103,13 +120,28 @@ pub struct Metrics {
 }
 
 impl Shared {
-    /// Queues a recorded bake; false if the queue is full (`force` ignores the cap).
-    pub(crate) fn enqueue(&self, id: &str, force: bool) -> bool {
-        if !force && self.depth.load(Ordering::SeqCst) >= self.config.queue_capacity {
-            return false;
-        }
+    /// Whether the queue has room for one more bake.
+    pub(crate) fn has_room(&self) -> bool {
+        self.depth.load(Ordering::SeqCst) < self.config.queue_capacity
+    }
+
+    /// Queues a recorded bake (callers check `has_room` first).
+    pub(crate) fn enqueue(&self, id: &str) {
         self.depth.fetch_add(1, Ordering::SeqCst);
-        self.queue.send(id.to_string()).is_ok()
+        let _ = self.queue.send(id.to_string());
+    }
+
+    pub fn stopping(&self) -> bool {
+        self.stopping.load(Ordering::SeqCst)
+    }
+
+    /// Stops taking work: the running bake is cancelled (and queued again), the worker leaves.
+    fn stop(&self) {
+        self.stopping.store(true, Ordering::SeqCst);
+        for p in self.running.lock().unwrap_or_else(|e| e.into_inner()).values() {
+            p.cancel.store(true, Ordering::SeqCst);
+        }
+        let _ = self.queue.send(String::new());
     }
 
     pub fn queue_depth(&self) -> usize {
@@ -154,24 +186,32 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
         }
         shared.depth.fetch_sub(1, Ordering::SeqCst);
         let Ok(Some(record)) = shared.store.get(&id) else { continue };
-        // Canceled while queued, or already done (queued twice): nothing to do.
-        if record.state != State::Queued {
-            continue;
-        }
         let progress = Arc::new(Progress::default());
         shared.running.lock().unwrap_or_else(|e| e.into_inner()).insert(id.clone(), progress.clone());
-        let _ = shared.store.set_state(&id, State::Running, None, None);
+        // Registered first, then checked: a shutdown either sees this bake or stops it here.
+        if shared.stopping() {
+            shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
+            break;
+        }
+        // Claim it: only a queued bake runs (a DELETE may have canceled it, or it was queued
+        // twice and is already done).
+        if shared.store.transition(&id, &[State::Queued], State::Running) != Ok(true) {
+            shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
+            continue;
+        }
         let start = std::time::Instant::now();
-        let result = run_bake(&shared, &id, &record.request, &progress);
+        // A panic in a bake fails that bake, not the worker.
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_bake(&shared, &id, &record.request, &progress)))
+            .unwrap_or_else(|_| Err(Some("the bake panicked (a bug: please report it)".into())));
         let seconds = Some(start.elapsed().as_secs_f64());
         shared.metrics.bake_micros.fetch_add(start.elapsed().as_micros() as u64, Ordering::Relaxed);
         shared.metrics.bakes_timed.fetch_add(1, Ordering::Relaxed);
         shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
         let _ = match result {
             Ok(()) => shared.store.set_state(&id, State::Succeeded, None, seconds),
+            Err(None) if progress.user_cancel.load(Ordering::SeqCst) => shared.store.set_state(&id, State::Canceled, None, seconds),
             // Stopped by shutdown: back to the queue, resumed by the next start.
-            Err(_) if shared.stopping.load(Ordering::SeqCst) => shared.store.set_state(&id, State::Queued, None, None),
-            Err(None) => shared.store.set_state(&id, State::Canceled, None, seconds),
+            Err(None) => shared.store.set_state(&id, State::Queued, None, None),
             Err(Some(e)) => shared.store.set_state(&id, State::Failed, Some(&e), seconds),
         };
     }
@@ -216,7 +256,7 @@ pub async fn run(
         warm: Mutex::new(HashMap::new()),
     });
     for id in &recovered {
-        shared.enqueue(id, true);
+        shared.enqueue(id);
     }
     let worker_shared = shared.clone();
     let worker_thread = std::thread::Builder::new()
@@ -224,13 +264,15 @@ pub async fn run(
         .spawn(move || worker(worker_shared, rx))
         .map_err(|e| e.to_string())?;
     let app = api::app(shared.clone());
-    let served = axum::serve(listener, app).with_graceful_shutdown(shutdown).await;
-    // Stop the running bake (it goes back to the queue) and let the worker leave.
-    shared.stopping.store(true, Ordering::SeqCst);
-    for p in shared.running.lock().unwrap_or_else(|e| e.into_inner()).values() {
-        p.cancel.store(true, Ordering::SeqCst);
-    }
-    let _ = shared.queue.send(String::new());
+    // On the signal, stop the worker at once (event streams end with it), then let open
+    // requests finish.
+    let stopper = shared.clone();
+    let signal = async move {
+        shutdown.await;
+        stopper.stop();
+    };
+    let served = axum::serve(listener, app).with_graceful_shutdown(signal).await;
+    shared.stop();
     let _ = tokio::task::spawn_blocking(move || worker_thread.join()).await;
     served.map_err(|e| e.to_string())
 }

@@ -134,9 +134,19 @@ impl Store {
         db.query_row("SELECT id FROM idempotency WHERE key = ?1", params![key], |r| r.get(0)).map_err(|e| e.to_string())
     }
 
-    /// Deletes a record (a request refused after it was recorded, e.g. by a full queue).
-    pub fn forget(&self, id: &str) -> Result<(), String> {
-        self.db().execute("DELETE FROM bakes WHERE id = ?1 AND state = 'queued'", params![id]).map(|_| ()).map_err(|e| e.to_string())
+    /// Moves a bake from one of `from` to `to` atomically; false if it was in no state of `from`
+    /// (someone else moved it first).
+    pub fn transition(&self, id: &str, from: &[State], to: State) -> Result<bool, String> {
+        let db = self.db();
+        for f in from {
+            let n = db
+                .execute("UPDATE bakes SET state = ?3, error = NULL WHERE id = ?1 AND state = ?2", params![id, f.as_str(), to.as_str()])
+                .map_err(|e| e.to_string())?;
+            if n == 1 {
+                return Ok(true);
+            }
+        }
+        Ok(false)
     }
 
     /// After a restart: bakes that were running go back to the queue; returns every queued id in
