@@ -239,7 +239,7 @@ fn identical_concurrent_submissions_share_one_bake() {
     let dir = tempfile::tempdir().unwrap();
     let server = std::sync::Arc::new(Server::start(dir.path()));
     let body = r#"{"scene": "furry-torus", "strands": 500, "source": "skin"}"#;
-    let ids: Vec<String> = (0..64)
+    let ids: Vec<String> = (0..200)
         .map(|_| {
             let s = server.clone();
             std::thread::spawn(move || {
@@ -259,6 +259,28 @@ fn identical_concurrent_submissions_share_one_bake() {
     let metrics = String::from_utf8(server.get("/metrics").body).unwrap();
     assert!(metrics.lines().any(|l| l == "hairbake_bake_seconds_count 1"), "{metrics}");
     std::sync::Arc::try_unwrap(server).ok().unwrap().stop();
+}
+
+#[test]
+fn the_frame_cache_keeps_to_its_cap_least_recently_used_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = hairbake::service::Config { frame_cache_bytes: 6_000, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
+    let server = Server::start_with(config);
+    let id = server.post_json("/v1/bakes", SMALL).json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let frame = |w: u32| format!("/v1/bakes/{id}/frames/0?width={w}&height=24");
+    for w in [30, 31, 32, 33, 34, 35] {
+        assert_eq!(server.get(&frame(w)).status, 200);
+        let bytes: u64 = std::fs::read_dir(dir.path().join("frames")).unwrap().flatten().map(|e| e.metadata().unwrap().len()).sum();
+        assert!(bytes <= 6_000, "frames take {bytes} bytes");
+    }
+    // Evicted frames are rendered again, identically.
+    let again = server.get(&frame(30));
+    assert_eq!(again.status, 200);
+    assert_eq!(image::load_from_memory(&again.body).unwrap().width(), 30);
+    // The bake itself is never evicted.
+    assert!(dir.path().join(format!("bakes/{id}.hbake")).exists());
+    server.stop();
 }
 
 #[test]

@@ -36,6 +36,8 @@ pub struct Config {
     pub max_frame_side: u32,
     /// Bearer token every mutating request (POST, DELETE) must carry, if set. Never logged.
     pub token: Option<String>,
+    /// Cached frames are evicted, least recently used first, beyond this many bytes.
+    pub frame_cache_bytes: u64,
 }
 
 impl std::fmt::Debug for Config {
@@ -46,6 +48,7 @@ impl std::fmt::Debug for Config {
             .field("max_body", &self.max_body)
             .field("max_strands", &self.max_strands)
             .field("max_frame_side", &self.max_frame_side)
+            .field("frame_cache_bytes", &self.frame_cache_bytes)
             // The token itself is never printed.
             .field("token", &self.token.as_ref().map(|_| "<redacted>"))
             .finish()
@@ -54,7 +57,7 @@ impl std::fmt::Debug for Config {
 
 impl Config {
     pub fn new(data: PathBuf) -> Self {
-        Config { data, queue_capacity: 64, max_body: 1 << 20, max_strands: 500_000, max_frame_side: 4096, token: None }
+        Config { data, queue_capacity: 64, max_body: 1 << 20, max_strands: 500_000, max_frame_side: 4096, token: None, frame_cache_bytes: 2 << 30 }
     }
 }
 
@@ -232,7 +235,7 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
     )
     .map_err(|_| None)?;
     let bytes = crate::bake::file::encode(&bake);
-    crate::fsutil::write_atomic(&shared.store.bake_path(id), &bytes).map_err(|e| Some(format!("storing the bake: {e}")))
+    shared.store.put_bake(id, &bytes).map_err(|e| Some(format!("storing the bake: {e}")))
 }
 
 /// Serves on `listener` until `shutdown` resolves; then stops the worker, leaving an unfinished
@@ -242,7 +245,7 @@ pub async fn run(
     config: Config,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), String> {
-    let store = Store::open(&config.data)?;
+    let store = Store::open(&config.data, config.frame_cache_bytes)?;
     let recovered = store.recover()?;
     let (tx, rx) = std::sync::mpsc::channel();
     let shared = Arc::new(Shared {

@@ -57,11 +57,19 @@ pub struct Record {
 pub struct Store {
     db: Mutex<Connection>,
     root: PathBuf,
+    /// Bytes of bakes and frames on disk (kept as files come and go).
+    bytes: std::sync::atomic::AtomicU64,
+    /// Frames are evicted, least recently used first, beyond this many bytes. Bakes never are.
+    frame_cap: u64,
+}
+
+fn dir_bytes(dir: &Path) -> u64 {
+    std::fs::read_dir(dir).map_or(0, |entries| entries.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum())
 }
 
 impl Store {
-    /// Opens (creating if needed) the store in `root`.
-    pub fn open(root: &Path) -> Result<Store, String> {
+    /// Opens (creating if needed) the store in `root`, keeping frames to `frame_cap` bytes.
+    pub fn open(root: &Path, frame_cap: u64) -> Result<Store, String> {
         for dir in [root.to_path_buf(), root.join("bakes"), root.join("frames")] {
             std::fs::create_dir_all(&dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
         }
@@ -83,7 +91,8 @@ impl Store {
              );",
         )
         .map_err(|e| format!("preparing the database: {e}"))?;
-        Ok(Store { db: Mutex::new(db), root: root.to_path_buf() })
+        let bytes = dir_bytes(&root.join("bakes")) + dir_bytes(&root.join("frames"));
+        Ok(Store { db: Mutex::new(db), root: root.to_path_buf(), bytes: bytes.into(), frame_cap })
     }
 
     fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
@@ -169,13 +178,46 @@ impl Store {
 
     /// Bytes of bakes and frames stored.
     pub fn bytes_stored(&self) -> u64 {
-        let mut total = 0;
-        for dir in ["bakes", "frames"] {
-            if let Ok(entries) = std::fs::read_dir(self.root.join(dir)) {
-                total += entries.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum::<u64>();
+        self.bytes.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Writes a bake file atomically and counts it.
+    pub fn put_bake(&self, id: &str, bytes: &[u8]) -> Result<(), String> {
+        let path = self.bake_path(id);
+        let old = std::fs::metadata(&path).map_or(0, |m| m.len());
+        crate::fsutil::write_atomic(&path, bytes)?;
+        self.bytes.fetch_add(bytes.len() as u64, std::sync::atomic::Ordering::Relaxed);
+        self.bytes.fetch_sub(old.min(self.bytes_stored()), std::sync::atomic::Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// Evicts the least recently used frames until the frames fit the cap.
+    fn evict_frames(&self) {
+        let dir = self.root.join("frames");
+        let mut frames: Vec<(std::time::SystemTime, PathBuf, u64)> = std::fs::read_dir(&dir)
+            .map(|e| {
+                e.flatten()
+                    .filter_map(|e| {
+                        let m = e.metadata().ok()?;
+                        Some((m.modified().ok()?, e.path(), m.len()))
+                    })
+                    .collect()
+            })
+            .unwrap_or_default();
+        let mut total: u64 = frames.iter().map(|f| f.2).sum();
+        if total <= self.frame_cap {
+            return;
+        }
+        frames.sort();
+        for (_, path, len) in frames {
+            if total <= self.frame_cap {
+                break;
+            }
+            if std::fs::remove_file(&path).is_ok() {
+                total -= len;
+                self.bytes.fetch_sub(len.min(self.bytes_stored()), std::sync::atomic::Ordering::Relaxed);
             }
         }
-        total
     }
 
     pub fn bake_path(&self, id: &str) -> PathBuf {
@@ -188,6 +230,10 @@ impl Store {
         let bytes = std::fs::read(&path).ok()?;
         let sum = std::fs::read(path.with_extension(format!("{ext}.b3"))).ok()?;
         if blake3::hash(&bytes).as_bytes()[..] == sum[..] {
+            // Used: move it to the back of the eviction order.
+            if let Ok(f) = std::fs::File::options().append(true).open(&path) {
+                let _ = f.set_modified(std::time::SystemTime::now());
+            }
             Some(bytes)
         } else {
             None
@@ -199,6 +245,9 @@ impl Store {
     pub fn put_frame(&self, key: &str, ext: &str, bytes: &[u8]) -> Result<(), String> {
         let path = self.root.join("frames").join(format!("{key}.{ext}"));
         crate::fsutil::write_atomic(&path.with_extension(format!("{ext}.b3")), blake3::hash(bytes).as_bytes())?;
-        crate::fsutil::write_atomic(&path, bytes)
+        crate::fsutil::write_atomic(&path, bytes)?;
+        self.bytes.fetch_add(bytes.len() as u64 + 32, std::sync::atomic::Ordering::Relaxed);
+        self.evict_frames();
+        Ok(())
     }
 }
