@@ -380,6 +380,63 @@ async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
     }
 }
 
+/// The bytes of frame `n` of bake `id` (succeeded) as `format` at `w` x `h`: from the frame
+/// cache, or rendered from the stored bake and cached. Blocking; CPU-heavy on a miss.
+pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, format: &str, w: u32, h: u32) -> Result<Vec<u8>, String> {
+    let key = frame_key(id, n, format, w, h);
+    if let Some(bytes) = shared.store.frame(&key, format) {
+        shared.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
+        return Ok(bytes);
+    }
+    shared.metrics.frame_cache_misses.fetch_add(1, Ordering::Relaxed);
+    let started = std::time::Instant::now();
+    let warm = match shared.warm(id) {
+        Some(w) => w,
+        None => {
+            let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| e.to_string())?;
+            let stored = std::fs::read(shared.store.bake_path(id)).map_err(|e| e.to_string());
+            let bake = match stored.and_then(|b| crate::pipeline::bake_for_scene(&b, &scene).map_err(|e| e.to_string())) {
+                Ok(b) => b,
+                Err(e) => {
+                    // A missing or corrupt bake is recomputed, never served (once: only the
+                    // request that moves it from succeeded re-queues it).
+                    if shared.store.transition(id, &[State::Succeeded], State::Queued) == Ok(true) {
+                        shared.enqueue(id);
+                    }
+                    return Err(format!("{RECOMPUTING}: {e}"));
+                }
+            };
+            let env = crate::pipeline::prefilter(&scene);
+            let warm = std::sync::Arc::new(super::Warm { scene, bake, env });
+            shared.keep_warm(id, warm.clone());
+            warm
+        }
+    };
+    let scene = crate::scene::Scene { width: w as usize, height: h as usize, ..warm.scene.clone() };
+    let frame = match scene.motion {
+        Some(_) => crate::pipeline::Shot::new(&scene, &warm.bake.attributes, None).render(Some(n), &warm.env, &|_, _, _| {}).0,
+        None => crate::render::render(&scene, &warm.bake.attributes, &warm.env, &|_, _, _| {}).0,
+    };
+    let out = if format == "png" { crate::render::output::encode_png(&frame, scene.exposure)? } else { crate::render::output::encode_exr(&frame)? };
+    shared.store.put_frame(&key, format, &out)?;
+    shared.metrics.frame_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
+    shared.metrics.frames_timed.fetch_add(1, Ordering::Relaxed);
+    Ok(out)
+}
+
+/// The cache key of a frame.
+fn frame_key(id: &str, n: u32, format: &str, w: u32, h: u32) -> String {
+    crate::bake::file::hex(blake3::hash(format!("{id}/{n}/{format}/{w}x{h}").as_bytes()).as_bytes())
+}
+
+/// Frames in the shot of a bake request.
+pub(crate) fn shot_frames(job: &BakeJob) -> u32 {
+    match &job.scene.animation {
+        Some(crate::scene::desc::AnimationDesc::Deform(d)) => d.frames,
+        _ => 1,
+    }
+}
+
 const RECOMPUTING: &str = "the stored bake was unreadable and is being recomputed";
 
 #[derive(Deserialize)]
@@ -421,10 +478,7 @@ async fn frame(
         Ok(j) => j,
         Err(e) => return internal(e),
     };
-    let frames = match &job.scene.animation {
-        Some(crate::scene::desc::AnimationDesc::Deform(d)) => d.frames,
-        _ => 1,
-    };
+    let frames = shot_frames(&job);
     if n >= frames {
         return problem(StatusCode::NOT_FOUND, "no such frame", format!("frame {n}: the shot has {frames} frame(s), 0..{}", frames - 1));
     }
@@ -433,7 +487,7 @@ async fn frame(
     if !(1..=max).contains(&w) || !(1..=max).contains(&h) {
         return problem(StatusCode::BAD_REQUEST, "invalid size", format!("width and height must be in [1, {max}], got {w}x{h}"));
     }
-    let key = crate::bake::file::hex(blake3::hash(format!("{id}/{n}/{format}/{w}x{h}").as_bytes()).as_bytes());
+    let key = frame_key(&id, n, &format, w, h);
     let etag = format!("\"{}\"", &key[..32]);
     if headers.get(header::IF_NONE_MATCH).and_then(|v| v.to_str().ok()) == Some(etag.as_str()) {
         return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
@@ -445,51 +499,7 @@ async fn frame(
         return internal("render limiter closed");
     };
     let shared = s.clone();
-    let rendered = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, String> {
-        if let Some(bytes) = shared.store.frame(&key, &format) {
-            shared.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
-            return Ok(bytes);
-        }
-        shared.metrics.frame_cache_misses.fetch_add(1, Ordering::Relaxed);
-        let started = std::time::Instant::now();
-        let warm = match shared.warm(&id) {
-            Some(w) => w,
-            None => {
-                let scene = crate::scene::build(&job.scene, std::path::Path::new("."), &id).map_err(|e| e.to_string())?;
-                let stored = std::fs::read(shared.store.bake_path(&id)).map_err(|e| e.to_string());
-                let bake = match stored.and_then(|b| crate::pipeline::bake_for_scene(&b, &scene).map_err(|e| e.to_string())) {
-                    Ok(b) => b,
-                    Err(e) => {
-                        // A missing or corrupt bake is recomputed, never served (once: only the
-                        // request that moves it from succeeded re-queues it).
-                        if shared.store.transition(&id, &[State::Succeeded], State::Queued) == Ok(true) {
-                            shared.enqueue(&id);
-                        }
-                        return Err(format!("{RECOMPUTING}: {e}"));
-                    }
-                };
-                let env = crate::pipeline::prefilter(&scene);
-                let warm = std::sync::Arc::new(super::Warm { scene, bake, env });
-                shared.keep_warm(&id, warm.clone());
-                warm
-            }
-        };
-        let scene = crate::scene::Scene { width: w as usize, height: h as usize, ..warm.scene.clone() };
-        let frame = match scene.motion {
-            Some(_) => crate::pipeline::Shot::new(&scene, &warm.bake.attributes, None).render(Some(n), &warm.env, &|_, _, _| {}).0,
-            None => crate::render::render(&scene, &warm.bake.attributes, &warm.env, &|_, _, _| {}).0,
-        };
-        let out = if format == "png" {
-            crate::render::output::encode_png(&frame, scene.exposure)?
-        } else {
-            crate::render::output::encode_exr(&frame)?
-        };
-        shared.store.put_frame(&key, &format, &out)?;
-        shared.metrics.frame_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
-        shared.metrics.frames_timed.fetch_add(1, Ordering::Relaxed);
-        Ok(out)
-    })
-    .await;
+    let rendered = tokio::task::spawn_blocking(move || frame_bytes(&shared, &id, &job, n, &format, w, h)).await;
     match rendered {
         Ok(Ok(bytes)) => (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response(),
         Ok(Err(e)) if e.starts_with(RECOMPUTING) => problem(StatusCode::CONFLICT, "bake not ready", e),
