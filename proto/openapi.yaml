@@ -80,6 +80,46 @@ paths:
         "400": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+  /v1/jobs:
+    get:
+      summary: Jobs in the order they were accepted, a page at a time.
+      parameters:
+        - {name: limit, in: query, schema: {type: integer, minimum: 1, maximum: 100, default: 20}}
+        - {name: after, in: query, schema: {type: string}, description: The last job id of the previous page (its `next`).}
+      responses:
+        "200": {description: "{\"jobs\": [{id, bake, state, priority}], \"next\": id | null}"}
+        "400": {$ref: "#/components/responses/Problem"}
+    post:
+      summary: A render-farm job, one bake (queued if needed) and a frame range rendered from it as it finishes, highest priority first.
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              required: [bake, first, last]
+              properties:
+                bake: {$ref: "#/components/schemas/BakeRequest"}
+                first: {type: integer, minimum: 0}
+                last: {type: integer, minimum: 0}
+                priority: {type: integer, default: 0}
+                format: {type: string, enum: [png, exr], default: png}
+                width: {type: integer, minimum: 1, maximum: 4096}
+                height: {type: integer, minimum: 1, maximum: 4096}
+      responses:
+        "202": {description: Accepted; Location names the job., content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
+        "400": {$ref: "#/components/responses/Problem"}
+        "422": {$ref: "#/components/responses/Problem"}
+        "429": {$ref: "#/components/responses/Problem"}
+  /v1/jobs/{id}:
+    parameters:
+      - {name: id, in: path, required: true, schema: {type: string}}
+    get:
+      summary: A job and the state of each of its frames.
+      responses:
+        "200": {description: The job., content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
+        "404": {$ref: "#/components/responses/Problem"}
 security:
   - {}
   - bearer: []
@@ -113,6 +153,23 @@ components:
         strands: {type: integer, minimum: 0, description: Overrides the strand count of the built-in groom.}
         rays: {type: integer, minimum: 1, maximum: 4096, default: 64}
         source: {type: string, enum: [auto, skin, raytrace], default: auto}
+    Job:
+      type: object
+      properties:
+        id: {type: string}
+        bake: {type: string}
+        bake_state: {type: string}
+        state: {type: string, enum: [queued, running, succeeded, failed]}
+        priority: {type: integer}
+        frames:
+          type: array
+          items:
+            type: object
+            properties:
+              frame: {type: integer}
+              state: {type: string, enum: [pending, running, done, failed]}
+              error: {type: [string, "null"]}
+              url: {type: string, description: Where the rendered frame is served (from the cache).}
     Bake:
       type: object
       properties:

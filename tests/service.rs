@@ -344,3 +344,78 @@ fn a_bake_accepted_before_a_restart_finishes_after_it() {
     assert!(!dir.path().join(format!("bakes/{id}.hbake")).exists());
     server.stop();
 }
+
+#[test]
+fn a_job_renders_its_frames_after_its_bake_and_pages_list_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let bake = r#"{"scene": {"hair": {"groom": {"strands": 300}}, "animation": {"deform": {"deformer": "bend", "amplitude": 0.5, "frames": 6}}}, "source": "skin"}"#;
+    let body = format!(r#"{{"bake": {bake}, "first": 1, "last": 3, "priority": 5, "width": 40, "height": 30}}"#);
+    let r = server.post_json("/v1/jobs", &body);
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    assert_eq!(r.header("location"), Some(format!("/v1/jobs/{id}").as_str()));
+    let start = Instant::now();
+    let job = loop {
+        let v = server.get(&format!("/v1/jobs/{id}")).json();
+        if v["state"] == "succeeded" || v["state"] == "failed" {
+            break v;
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "{v}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let frames = job["frames"].as_array().unwrap();
+    assert_eq!(frames.iter().map(|f| f["frame"].as_u64().unwrap()).collect::<Vec<_>>(), vec![1, 2, 3]);
+    // Each frame is served from the cache the job filled.
+    let before = String::from_utf8(server.get("/metrics").body).unwrap();
+    for f in frames {
+        let png = server.get(f["url"].as_str().unwrap());
+        assert_eq!(png.status, 200);
+        assert_eq!(image::load_from_memory(&png.body).unwrap().width(), 40);
+    }
+    let after = String::from_utf8(server.get("/metrics").body).unwrap();
+    let misses = |m: &str| m.lines().find(|l| l.starts_with("hairbake_frame_cache_total{outcome=\"miss\"}")).unwrap().to_string();
+    assert_eq!(misses(&before), misses(&after), "serving a job's frames rendered nothing new");
+    // The same job again is the same job; a second job pages after it.
+    assert_eq!(server.post_json("/v1/jobs", &body).json()["id"], id.as_str());
+    let other = format!(r#"{{"bake": {bake}, "first": 0, "last": 0}}"#);
+    let other_id = server.post_json("/v1/jobs", &other).json()["id"].as_str().unwrap().to_string();
+    let page = server.get("/v1/jobs?limit=1").json();
+    assert_eq!(page["jobs"][0]["id"], id.as_str());
+    let next = page["next"].as_str().unwrap();
+    let page2 = server.get(&format!("/v1/jobs?limit=1&after={next}")).json();
+    assert_eq!(page2["jobs"][0]["id"], other_id.as_str());
+    // Bad jobs.
+    let beyond = format!(r#"{{"bake": {bake}, "first": 2, "last": 6}}"#);
+    assert!(server.post_json("/v1/jobs", &beyond).problem(422).contains("the shot's frames"));
+    assert!(server.post_json("/v1/jobs", r#"{"bake": {"scene": "furry-torus"}, "first": 0}"#).problem(422).contains("last"));
+    assert!(server.post_json("/v1/jobs", r#"{"bake": {"scene": "nowhere"}, "first": 0, "last": 0}"#).problem(422).contains("bake.scene"));
+    server.get(&format!("/v1/jobs/{}", "0".repeat(64))).problem(404);
+    server.get("/v1/jobs?limit=0").problem(400);
+    server.get("/v1/jobs?after=nope").problem(400);
+    server.stop();
+}
+
+#[test]
+fn an_accepted_job_survives_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let body = r#"{"bake": {"scene": "furry-torus", "strands": 2000, "source": "raytrace", "rays": 64}, "first": 0, "last": 0, "width": 24, "height": 18}"#;
+    let server = Server::start(dir.path());
+    let r = server.post_json("/v1/jobs", body);
+    assert_eq!(r.status, 202);
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    server.stop();
+    let server = Server::start(dir.path());
+    let start = Instant::now();
+    loop {
+        let v = server.get(&format!("/v1/jobs/{id}")).json();
+        if v["state"] == "succeeded" {
+            break;
+        }
+        assert!(v["state"] != "failed", "{v}");
+        assert!(start.elapsed() < Duration::from_secs(120), "{v}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    server.stop();
+}

@@ -35,6 +35,8 @@ pub const ROUTES: &[(&str, &[&str])] = &[
     ("/v1/bakes/{id}", &["get", "delete"]),
     ("/v1/bakes/{id}/events", &["get"]),
     ("/v1/bakes/{id}/frames/{n}", &["get"]),
+    ("/v1/jobs", &["get", "post"]),
+    ("/v1/jobs/{id}", &["get"]),
 ];
 
 /// The router, testable without a socket.
@@ -49,6 +51,8 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .route("/v1/bakes/{id}", get(status).delete(cancel))
         .route("/v1/bakes/{id}/events", get(events))
         .route("/v1/bakes/{id}/frames/{n}", get(frame))
+        .route("/v1/jobs", get(list_jobs).post(submit_job))
+        .route("/v1/jobs/{id}", get(job_status))
         .fallback(|| async { problem(StatusCode::NOT_FOUND, "not found", "no such route".into()) })
         .layer(DefaultBodyLimit::max(limit))
         .layer(axum::middleware::from_fn_with_state(shared.clone(), authenticate))
@@ -273,36 +277,184 @@ async fn submit(
             Err(e) => return internal(e),
         }
     }
-    let request = serde_json::to_string(&job).expect("serialises");
+    match accept(&s, &job, &id) {
+        Ok(record) => {
+            let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
+            let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds);
+            let location = format!("/v1/bakes/{id}");
+            (status, [(header::LOCATION, location), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response()
+        }
+        Err(r) => r,
+    }
+}
+
+/// Records and queues a bake unless it exists (re-queues a failed or canceled one).
+fn accept(s: &Shared, job: &BakeJob, id: &str) -> Result<super::store::Record, Response> {
+    let request = serde_json::to_string(job).expect("serialises");
     let queue_full = |s: &Shared| {
         let mut r = problem(StatusCode::TOO_MANY_REQUESTS, "queue full", format!("{} bakes are waiting", s.queue_depth()));
         r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("30"));
         r
     };
-    let existing = match s.store.get(&id) {
-        Ok(r) => r,
-        Err(e) => return internal(e),
-    };
+    let existing = s.store.get(id).map_err(internal)?;
     let needs_queue = existing.as_ref().is_none_or(|r| matches!(r.state, State::Failed | State::Canceled));
     // Room is checked before anything is recorded, so a refused request leaves nothing behind.
     if needs_queue && !s.has_room() {
-        return queue_full(&s);
+        return Err(queue_full(s));
     }
-    let (record, inserted) = match s.store.insert_queued(&id, &request) {
+    let (record, inserted) = s.store.insert_queued(id, &request).map_err(internal)?;
+    if inserted {
+        s.enqueue(id);
+    } else if s.store.transition(id, &[State::Failed, State::Canceled], State::Queued) == Ok(true) {
+        // A failed or canceled bake asked for again is retried.
+        s.enqueue(id);
+    }
+    Ok(s.store.get(id).ok().flatten().unwrap_or(record))
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JobRequest {
+    /// A bake request, as for POST /v1/bakes.
+    bake: serde_json::Value,
+    first: u32,
+    last: u32,
+    #[serde(default)]
+    priority: i64,
+    format: Option<String>,
+    width: Option<u32>,
+    height: Option<u32>,
+}
+
+/// The largest frame range one job may ask for.
+const MAX_JOB_FRAMES: u32 = 10_000;
+
+async fn submit_job(AxState(s): AxState<Arc<Shared>>, body: Result<Bytes, axum::extract::rejection::BytesRejection>) -> Response {
+    let body = match body {
+        Ok(b) => b,
+        Err(e) => return problem(e.status(), "unreadable body", format!("{e} (limit {} bytes)", s.config.max_body)),
+    };
+    let value: serde_json::Value = match serde_json::from_slice(&body) {
+        Ok(v) => v,
+        Err(e) => return problem(StatusCode::BAD_REQUEST, "invalid job", format!("malformed JSON: {e}")),
+    };
+    let req: JobRequest = match serde_path_to_error::deserialize(value) {
         Ok(r) => r,
+        Err(e) => {
+            let path = e.path().to_string();
+            return problem(StatusCode::UNPROCESSABLE_ENTITY, "invalid job", format!("{path}: {}", e.into_inner()));
+        }
+    };
+    let bake = match normalise(&serde_json::to_vec(&req.bake).expect("serialises"), &s) {
+        Ok(b) => b,
+        Err((status, detail)) => return problem(status, "invalid job", format!("bake.{detail}")),
+    };
+    let frames = shot_frames(&bake);
+    if req.first > req.last || req.last >= frames || req.last - req.first >= MAX_JOB_FRAMES {
+        return problem(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid job",
+            format!("frames {}..{}: need first <= last < {frames} (the shot's frames) and at most {MAX_JOB_FRAMES} frames", req.first, req.last),
+        );
+    }
+    let format = req.format.unwrap_or_else(|| "png".into());
+    if format != "png" && format != "exr" {
+        return problem(StatusCode::UNPROCESSABLE_ENTITY, "invalid job", format!("format must be png or exr, got {format:?}"));
+    }
+    let max = s.config.max_frame_side;
+    let (w, h) = (req.width.unwrap_or(bake.scene.image.width), req.height.unwrap_or(bake.scene.image.height));
+    if !(1..=max).contains(&w) || !(1..=max).contains(&h) {
+        return problem(StatusCode::UNPROCESSABLE_ENTITY, "invalid job", format!("width and height must be in [1, {max}], got {w}x{h}"));
+    }
+    let bake_id = bake.id();
+    if let Err(r) = accept(&s, &bake, &bake_id) {
+        return r;
+    }
+    let id = crate::bake::file::hex(blake3::hash(format!("job/{bake_id}/{}..{}/{format}/{w}x{h}", req.first, req.last).as_bytes()).as_bytes());
+    let job = super::store::Job { id: id.clone(), bake: bake_id, priority: req.priority, format, width: w, height: h };
+    if let Err(e) = s.store.insert_job(&job, req.first..=req.last) {
+        return internal(e);
+    }
+    match job_json(&s, &id) {
+        Ok(Some(body)) => {
+            (StatusCode::ACCEPTED, [(header::LOCATION, format!("/v1/jobs/{id}")), (header::CONTENT_TYPE, "application/json".into())], body.to_string())
+                .into_response()
+        }
+        Ok(None) => internal("job vanished"),
+        Err(e) => internal(e),
+    }
+}
+
+/// A job with its per-frame states; the job's state is derived from them and its bake's.
+fn job_json(s: &Shared, id: &str) -> Result<Option<serde_json::Value>, String> {
+    let Some(job) = s.store.job(id)? else { return Ok(None) };
+    let frames = s.store.job_frames(id)?;
+    let bake_state = s.store.get(&job.bake)?.map_or(State::Failed, |r| r.state);
+    let count = |st: &str| frames.iter().filter(|f| f.1 == st).count();
+    let state = if count("done") == frames.len() {
+        "succeeded"
+    } else if count("failed") > 0 {
+        "failed"
+    } else if count("done") > 0 || count("running") > 0 || bake_state == State::Running {
+        "running"
+    } else {
+        "queued"
+    };
+    let list: Vec<serde_json::Value> = frames
+        .iter()
+        .map(|(n, st, err)| {
+            serde_json::json!({
+                "frame": n, "state": st, "error": err,
+                "url": format!("/v1/bakes/{}/frames/{n}?format={}&width={}&height={}", job.bake, job.format, job.width, job.height)
+            })
+        })
+        .collect();
+    Ok(Some(serde_json::json!({
+        "id": id, "bake": job.bake, "bake_state": bake_state.as_str(), "state": state, "priority": job.priority, "frames": list
+    })))
+}
+
+async fn job_status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
+    if !valid_id(&id) {
+        return problem(StatusCode::NOT_FOUND, "unknown job", format!("no job {id}"));
+    }
+    match job_json(&s, &id) {
+        Ok(Some(v)) => axum::Json(v).into_response(),
+        Ok(None) => problem(StatusCode::NOT_FOUND, "unknown job", format!("no job {id}")),
+        Err(e) => internal(e),
+    }
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct PageQuery {
+    limit: Option<u32>,
+    after: Option<String>,
+}
+
+async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQuery>, axum::extract::rejection::QueryRejection>) -> Response {
+    let Ok(Query(q)) = query else {
+        return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100) and after= (a job id)".into());
+    };
+    let limit = q.limit.unwrap_or(20);
+    if !(1..=100).contains(&limit) {
+        return problem(StatusCode::BAD_REQUEST, "invalid query", format!("limit must be in [1, 100], got {limit}"));
+    }
+    let page = match s.store.jobs_page(q.after.as_deref(), limit) {
+        Ok(p) => p,
+        Err(e) if e.starts_with("after:") => return problem(StatusCode::BAD_REQUEST, "invalid query", e),
         Err(e) => return internal(e),
     };
-    if inserted {
-        s.enqueue(&id);
-    } else if s.store.transition(&id, &[State::Failed, State::Canceled], State::Queued) == Ok(true) {
-        // A failed or canceled bake asked for again is retried.
-        s.enqueue(&id);
+    let mut jobs = Vec::new();
+    for j in &page {
+        match job_json(&s, &j.id) {
+            Ok(Some(v)) => jobs.push(serde_json::json!({ "id": v["id"], "bake": v["bake"], "state": v["state"], "priority": v["priority"] })),
+            Ok(None) => {}
+            Err(e) => return internal(e),
+        }
     }
-    let record = s.store.get(&id).ok().flatten().unwrap_or(record);
-    let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
-    let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds);
-    let location = format!("/v1/bakes/{id}");
-    (status, [(header::LOCATION, location), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response()
+    let next = if page.len() == limit as usize { page.last().map(|j| j.id.clone()) } else { None };
+    axum::Json(serde_json::json!({ "jobs": jobs, "next": next })).into_response()
 }
 
 fn valid_id(id: &str) -> bool {
@@ -437,7 +589,7 @@ pub(crate) fn shot_frames(job: &BakeJob) -> u32 {
     }
 }
 
-const RECOMPUTING: &str = "the stored bake was unreadable and is being recomputed";
+pub(crate) const RECOMPUTING: &str = "the stored bake was unreadable and is being recomputed";
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -220,6 +220,32 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
     }
 }
 
+/// Renders the pending frames of jobs, highest priority first, as their bakes finish.
+fn job_worker(shared: Arc<Shared>) {
+    while !shared.stopping() {
+        let Ok(Some((job, n))) = shared.store.next_job_frame() else {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            continue;
+        };
+        let _ = shared.store.set_job_frame(&job.id, n, "running", None);
+        let request = shared.store.get(&job.bake).ok().flatten().map(|r| r.request);
+        let Some(bake_job) = request.and_then(|r| serde_json::from_str::<BakeJob>(&r).ok()) else {
+            let _ = shared.store.set_job_frame(&job.id, n, "failed", Some("the bake's request is unreadable"));
+            continue;
+        };
+        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            api::frame_bytes(&shared, &job.bake, &bake_job, n, &job.format, job.width, job.height)
+        }))
+        .unwrap_or_else(|_| Err("rendering panicked (a bug: please report it)".into()));
+        let _ = match result {
+            Ok(_) => shared.store.set_job_frame(&job.id, n, "done", None),
+            // The bake was unreadable and is being recomputed: the frame waits for it.
+            Err(e) if e.starts_with(api::RECOMPUTING) => shared.store.set_job_frame(&job.id, n, "pending", None),
+            Err(e) => shared.store.set_job_frame(&job.id, n, "failed", Some(&e)),
+        };
+    }
+}
+
 /// Err(None): canceled; Err(Some(message)): failed.
 fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Result<(), Option<String>> {
     let job: BakeJob = serde_json::from_str(request).map_err(|e| Some(format!("stored request unreadable: {e}")))?;
@@ -266,6 +292,11 @@ pub async fn run(
         .name("hairbake-bake".into())
         .spawn(move || worker(worker_shared, rx))
         .map_err(|e| e.to_string())?;
+    let jobs_shared = shared.clone();
+    let jobs_thread = std::thread::Builder::new()
+        .name("hairbake-jobs".into())
+        .spawn(move || job_worker(jobs_shared))
+        .map_err(|e| e.to_string())?;
     let app = api::app(shared.clone());
     // On the signal, stop the worker at once (event streams end with it), then let open
     // requests finish.
@@ -276,6 +307,6 @@ pub async fn run(
     };
     let served = axum::serve(listener, app).with_graceful_shutdown(signal).await;
     shared.stop();
-    let _ = tokio::task::spawn_blocking(move || worker_thread.join()).await;
+    let _ = tokio::task::spawn_blocking(move || (worker_thread.join(), jobs_thread.join())).await;
     served.map_err(|e| e.to_string())
 }

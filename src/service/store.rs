@@ -8,6 +8,21 @@ use rusqlite::{Connection, OptionalExtension, params};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
+/// A render-farm job: frames of one bake in one format and size.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Job {
+    pub id: String,
+    pub bake: String,
+    pub priority: i64,
+    pub format: String,
+    pub width: u32,
+    pub height: u32,
+}
+
+fn job_row(r: &rusqlite::Row) -> rusqlite::Result<Job> {
+    Ok(Job { id: r.get(0)?, bake: r.get(1)?, priority: r.get(2)?, format: r.get(3)?, width: r.get(4)?, height: r.get(5)? })
+}
+
 /// The state of a bake.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum State {
@@ -85,6 +100,22 @@ impl Store {
                  seconds REAL,
                  created INTEGER NOT NULL
              );
+             CREATE TABLE IF NOT EXISTS jobs (
+                 id TEXT PRIMARY KEY,
+                 bake TEXT NOT NULL,
+                 priority INTEGER NOT NULL,
+                 format TEXT NOT NULL,
+                 width INTEGER NOT NULL,
+                 height INTEGER NOT NULL,
+                 created INTEGER NOT NULL
+             );
+             CREATE TABLE IF NOT EXISTS job_frames (
+                 job TEXT NOT NULL,
+                 frame INTEGER NOT NULL,
+                 state TEXT NOT NULL,
+                 error TEXT,
+                 PRIMARY KEY (job, frame)
+             );
              CREATE TABLE IF NOT EXISTS idempotency (
                  key TEXT PRIMARY KEY,
                  id TEXT NOT NULL
@@ -136,6 +167,90 @@ impl Store {
             .map_err(|e| e.to_string())
     }
 
+    /// Records a render-farm job and its frames (pending) unless it exists; true if new.
+    pub fn insert_job(&self, job: &Job, frames: std::ops::RangeInclusive<u32>) -> Result<bool, String> {
+        let mut db = self.db();
+        let tx = db.transaction().map_err(|e| e.to_string())?;
+        let created = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
+        let n = tx
+            .execute(
+                "INSERT OR IGNORE INTO jobs (id, bake, priority, format, width, height, created) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+                params![job.id, job.bake, job.priority, job.format, job.width, job.height, created],
+            )
+            .map_err(|e| e.to_string())?;
+        if n == 1 {
+            for f in frames {
+                tx.execute("INSERT INTO job_frames (job, frame, state) VALUES (?1, ?2, 'pending')", params![job.id, f])
+                    .map_err(|e| e.to_string())?;
+            }
+        }
+        tx.commit().map_err(|e| e.to_string())?;
+        Ok(n == 1)
+    }
+
+    pub fn job(&self, id: &str) -> Result<Option<Job>, String> {
+        self.db()
+            .query_row("SELECT id, bake, priority, format, width, height FROM jobs WHERE id = ?1", params![id], job_row)
+            .optional()
+            .map_err(|e| e.to_string())
+    }
+
+    /// The frames of a job with their states and errors, in order.
+    pub fn job_frames(&self, id: &str) -> Result<Vec<(u32, String, Option<String>)>, String> {
+        let db = self.db();
+        let mut stmt = db.prepare("SELECT frame, state, error FROM job_frames WHERE job = ?1 ORDER BY frame").map_err(|e| e.to_string())?;
+        let rows = stmt.query_map(params![id], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?))).map_err(|e| e.to_string())?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| e.to_string())
+    }
+
+    /// Jobs in the order they were accepted, `limit` of them after `after` (an id).
+    pub fn jobs_page(&self, after: Option<&str>, limit: u32) -> Result<Vec<Job>, String> {
+        let db = self.db();
+        let start: i64 = match after {
+            Some(a) => db
+                .query_row("SELECT created FROM jobs WHERE id = ?1", params![a], |r| r.get(0))
+                .optional()
+                .map_err(|e| e.to_string())?
+                .ok_or_else(|| format!("after: no job {a}"))?,
+            None => i64::MIN,
+        };
+        let mut stmt = db
+            .prepare("SELECT id, bake, priority, format, width, height FROM jobs WHERE created > ?1 ORDER BY created, id LIMIT ?2")
+            .map_err(|e| e.to_string())?;
+        let rows = stmt.query_map(params![start, limit], job_row).map_err(|e| e.to_string())?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(|e| e.to_string())
+    }
+
+    /// The next pending frame whose bake is done, highest priority first, then oldest job, then
+    /// frame order; also fails the pending frames of jobs whose bake failed or was canceled.
+    pub fn next_job_frame(&self) -> Result<Option<(Job, u32)>, String> {
+        let db = self.db();
+        db.execute(
+            "UPDATE job_frames SET state = 'failed', error = 'the bake did not succeed'
+             WHERE state = 'pending' AND job IN
+               (SELECT j.id FROM jobs j JOIN bakes b ON b.id = j.bake WHERE b.state IN ('failed', 'canceled'))",
+            [],
+        )
+        .map_err(|e| e.to_string())?;
+        db.query_row(
+            "SELECT j.id, j.bake, j.priority, j.format, j.width, j.height, f.frame
+             FROM job_frames f JOIN jobs j ON j.id = f.job JOIN bakes b ON b.id = j.bake
+             WHERE f.state = 'pending' AND b.state = 'succeeded'
+             ORDER BY j.priority DESC, j.created, f.frame LIMIT 1",
+            [],
+            |r| Ok((job_row(r)?, r.get(6)?)),
+        )
+        .optional()
+        .map_err(|e| e.to_string())
+    }
+
+    pub fn set_job_frame(&self, job: &str, frame: u32, state: &str, error: Option<&str>) -> Result<(), String> {
+        self.db()
+            .execute("UPDATE job_frames SET state = ?3, error = ?4 WHERE job = ?1 AND frame = ?2", params![job, frame, state, error])
+            .map(|_| ())
+            .map_err(|e| e.to_string())
+    }
+
     /// Binds an Idempotency-Key to a bake id, or returns the id it is already bound to.
     pub fn idempotent(&self, key: &str, id: &str) -> Result<String, String> {
         let db = self.db();
@@ -163,6 +278,7 @@ impl Store {
     pub fn recover(&self) -> Result<Vec<String>, String> {
         let db = self.db();
         db.execute("UPDATE bakes SET state = 'queued' WHERE state = 'running'", []).map_err(|e| e.to_string())?;
+        db.execute("UPDATE job_frames SET state = 'pending' WHERE state = 'running'", []).map_err(|e| e.to_string())?;
         let mut stmt = db.prepare("SELECT id FROM bakes WHERE state = 'queued' ORDER BY created").map_err(|e| e.to_string())?;
         let ids = stmt.query_map([], |r| r.get(0)).map_err(|e| e.to_string())?.collect::<Result<Vec<String>, _>>();
         ids.map_err(|e| e.to_string())
