@@ -538,20 +538,13 @@ fn render(a: RenderArgs) -> Result<()> {
     };
     let (attributes, source_line) = match &a.bake {
         Some(path) => {
-            let bytes = std::fs::read(path).with_context(|| format!("reading bake {}", path.display()))?;
-            let bake = hairbake::pipeline::bake_for_scene(&bytes, &scene).with_context(|| format!("bake {}", path.display()))?;
+            let bake = load_bake(path, &scene)?;
             let line = format!("  N_O, h_O from bake {} ({:?} source)", path.display(), bake.info.source);
             (bake.attributes, line)
         }
         None => {
             let options = hairbake::pipeline::BakeOptions { source: source_of(a.source), rays: a.rays, ..Default::default() };
-            let bake_bar = bar(scene.hair.n_points() as u64, "N_O, h_O");
-            let cancel = std::sync::atomic::AtomicBool::new(false);
-            let (bake, report) = hairbake::pipeline::bake(&scene, &options, &|d, t| {
-                bake_bar.set_length(t);
-                bake_bar.set_position(d);
-            }, &cancel)?;
-            bake_bar.finish_and_clear();
+            let (bake, report) = bake_with_bar(&scene, &options, "N_O, h_O")?;
             let line = format!(
                 "  N_O, h_O: {:?} source ({})\n    BVH build {}, {} {}",
                 bake.info.source,
@@ -568,9 +561,7 @@ fn render(a: RenderArgs) -> Result<()> {
     raster_bar.finish_and_clear();
 
     let t = Instant::now();
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    ensure_parent(&a.out)?;
     let exr = with_extension(&a.out, "exr");
     let png = with_extension(&a.out, "png");
     output::write_exr(&frame, &exr)?;
@@ -610,10 +601,7 @@ fn render_sequence(a: RenderArgs, desc: SceneDesc, base: PathBuf, total: Instant
     }
     let t = Instant::now();
     let attributes = match &a.bake {
-        Some(path) => {
-            let bytes = std::fs::read(path).with_context(|| format!("reading bake {}", path.display()))?;
-            hairbake::pipeline::bake_for_scene(&bytes, &scene).with_context(|| format!("bake {}", path.display()))?.attributes
-        }
+        Some(path) => load_bake(path, &scene)?.attributes,
         None => {
             // Bake the scene posed at the bake frame.
             let posed = hairbake::pipeline::Shot::posed_scene(&scene, a.bake_frame);
@@ -627,9 +615,7 @@ fn render_sequence(a: RenderArgs, desc: SceneDesc, base: PathBuf, total: Instant
     let bake_time = t.elapsed();
     let env = hairbake::pipeline::prefilter(&scene);
     let shot = hairbake::pipeline::Shot::new(&scene, &attributes, a.bake_frame);
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    ensure_parent(&a.out)?;
     say!("bake {} ; then per frame: deform, rotate, shade, rasterise, write", ms(bake_time));
     let pb = bar(u64::from(last - first + 1), "frames");
     for f in first..=last {
@@ -670,17 +656,9 @@ fn bake(a: BakeArgs) -> Result<()> {
         ao_radius: a.ao_radius.unwrap_or(f32::INFINITY),
         stride: a.stride,
     };
-    let pb = bar(scene.hair.n_points() as u64, "bake");
-    let cancel = std::sync::atomic::AtomicBool::new(false);
-    let (bake, report) = hairbake::pipeline::bake(&scene, &options, &|d, t| {
-        pb.set_length(t);
-        pb.set_position(d);
-    }, &cancel)?;
-    pb.finish_and_clear();
+    let (bake, report) = bake_with_bar(&scene, &options, "bake")?;
     let bytes = hairbake::bake::file::encode(&bake);
-    if let Some(dir) = a.out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
+    ensure_parent(&a.out)?;
     hairbake::fsutil::write_atomic(&a.out, &bytes).map_err(|e| anyhow::anyhow!("writing {}: {e}", a.out.display()))?;
     let secs = report.trace.as_secs_f64();
     say!("wrote {} ({} bytes)", a.out.display(), bytes.len());
@@ -744,6 +722,36 @@ fn inspect(a: InspectArgs) -> Result<()> {
         say!("  layer         thickness {:.4}", i.layer_thickness);
     }
     say!("  mean h_O      {mean_h:.4}");
+    Ok(())
+}
+
+/// Bakes with a progress bar on the terminal.
+fn bake_with_bar(
+    scene: &scene::Scene,
+    options: &hairbake::pipeline::BakeOptions,
+    label: &str,
+) -> Result<(hairbake::bake::file::Bake, hairbake::pipeline::BakeReport)> {
+    let pb = bar(scene.hair.n_points() as u64, label);
+    let cancel = std::sync::atomic::AtomicBool::new(false);
+    let out = hairbake::pipeline::bake(scene, options, &|d, t| {
+        pb.set_length(t);
+        pb.set_position(d);
+    }, &cancel)?;
+    pb.finish_and_clear();
+    Ok(out)
+}
+
+/// Reads a bake file and checks it belongs to `scene`.
+fn load_bake(path: &Path, scene: &scene::Scene) -> Result<hairbake::bake::file::Bake> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading bake {}", path.display()))?;
+    Ok(hairbake::pipeline::bake_for_scene(&bytes, scene).with_context(|| format!("bake {}", path.display()))?)
+}
+
+/// Creates the directory an output file goes into.
+fn ensure_parent(path: &Path) -> Result<()> {
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
     Ok(())
 }
 
