@@ -232,8 +232,17 @@ pub struct FrameTimings {
 impl<'a> Shot<'a> {
     /// `attributes` were baked at `bake_frame` (`None`: the rest pose) of the scene's motion.
     pub fn new(scene: &'a Scene, attributes: &'a Attributes, bake_frame: Option<u32>) -> Self {
-        let bvh = SkinBvh::new(&scene.skin);
-        let binding = crate::animation::bind(&scene.hair, &bvh);
+        Self::with_binding(scene, attributes, bake_frame, Self::bind(scene))
+    }
+
+    /// Each strand's root on the rest skin (what `new` computes; keep it to make many shots of
+    /// one scene).
+    pub fn bind(scene: &Scene) -> crate::animation::Binding {
+        crate::animation::bind(&scene.hair, &SkinBvh::new(&scene.skin))
+    }
+
+    /// As `new`, with the binding of `Shot::bind(scene)`.
+    pub fn with_binding(scene: &'a Scene, attributes: &'a Attributes, bake_frame: Option<u32>, binding: crate::animation::Binding) -> Self {
         let bake_mesh = Self::pose(scene, bake_frame);
         let bake_hair = crate::animation::StrandMotion::between(&binding, &scene.skin, &bake_mesh).move_hair(&scene.hair);
         Shot { scene, binding, bake_mesh, bake_hair, attributes }

@@ -559,14 +559,17 @@ pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, form
                 }
             };
             let env = crate::pipeline::prefilter(&scene);
-            let warm = std::sync::Arc::new(super::Warm { scene, bake, env });
+            let binding = scene.motion.as_ref().map(|_| crate::pipeline::Shot::bind(&scene));
+            let warm = std::sync::Arc::new(super::Warm { scene, bake, env, binding });
             shared.keep_warm(id, warm.clone());
             warm
         }
     };
     let scene = crate::scene::Scene { width: w as usize, height: h as usize, ..warm.scene.clone() };
-    let frame = match scene.motion {
-        Some(_) => crate::pipeline::Shot::new(&scene, &warm.bake.attributes, None).render(Some(n), &warm.env, &|_, _, _| {}).0,
+    let frame = match &warm.binding {
+        Some(binding) => crate::pipeline::Shot::with_binding(&scene, &warm.bake.attributes, None, binding.clone())
+            .render(Some(n), &warm.env, &|_, _, _| {})
+            .0,
         None => crate::render::render(&scene, &warm.bake.attributes, &warm.env, &|_, _, _| {}).0,
     };
     let out = if format == "png" { crate::render::output::encode_png(&frame, scene.exposure)? } else { crate::render::output::encode_exr(&frame)? };

@@ -91,6 +91,8 @@ pub(crate) struct Warm {
     pub scene: crate::scene::Scene,
     pub bake: crate::bake::file::Bake,
     pub env: crate::environment::prefilter::Prefiltered,
+    /// Strand roots on the rest skin, for animated scenes.
+    pub binding: Option<crate::animation::Binding>,
 }
 
 /// Warm entries kept at most.
