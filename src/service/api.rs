@@ -89,45 +89,57 @@ pub fn problem(status: StatusCode, title: &str, detail: String) -> Response {
     (status, [(header::CONTENT_TYPE, "application/problem+json")], body.to_string()).into_response()
 }
 
+/// Runs a handler's body on the blocking pool: the bodies talk to SQLite and the file store,
+/// which must not stall the async workers.
+async fn off_runtime(f: impl FnOnce() -> Response + Send + 'static) -> Response {
+    tokio::task::spawn_blocking(f).await.unwrap_or_else(internal)
+}
+
 fn internal(e: impl std::fmt::Display) -> Response {
     problem(StatusCode::INTERNAL_SERVER_ERROR, "internal error", e.to_string())
 }
 
 /// Prometheus text exposition of the service's counters.
 async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
-    let m = &s.metrics;
-    let mut out = String::new();
-    out.push_str("# HELP hairbake_bakes Bakes by state.\n# TYPE hairbake_bakes gauge\n");
-    for (state, n) in s.store.counts().unwrap_or_default() {
-        out.push_str(&format!("hairbake_bakes{{state=\"{state}\"}} {n}\n"));
-    }
-    let load = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
-    out.push_str(&format!(
-        "# HELP hairbake_queue_depth Bakes waiting.\n# TYPE hairbake_queue_depth gauge\nhairbake_queue_depth {}\n\
-         # HELP hairbake_frame_cache_total Frame requests by cache outcome.\n# TYPE hairbake_frame_cache_total counter\n\
-         hairbake_frame_cache_total{{outcome=\"hit\"}} {}\nhairbake_frame_cache_total{{outcome=\"miss\"}} {}\n\
-         # HELP hairbake_bake_seconds Time spent baking.\n# TYPE hairbake_bake_seconds summary\n\
-         hairbake_bake_seconds_sum {}\nhairbake_bake_seconds_count {}\n\
-         # HELP hairbake_frame_seconds Time spent rendering frames (cache misses).\n# TYPE hairbake_frame_seconds summary\n\
-         hairbake_frame_seconds_sum {}\nhairbake_frame_seconds_count {}\n\
-         # HELP hairbake_stored_bytes Bytes of bakes and frames on disk.\n# TYPE hairbake_stored_bytes gauge\nhairbake_stored_bytes {}\n",
-        s.queue_depth(),
-        load(&m.frame_cache_hits),
-        load(&m.frame_cache_misses),
-        load(&m.bake_micros) as f64 / 1e6,
-        load(&m.bakes_timed),
-        load(&m.frame_micros) as f64 / 1e6,
-        load(&m.frames_timed),
-        s.store.bytes_stored()
-    ));
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
+    off_runtime(move || {
+        let m = &s.metrics;
+        let mut out = String::new();
+        out.push_str("# HELP hairbake_bakes Bakes by state.\n# TYPE hairbake_bakes gauge\n");
+        for (state, n) in s.store.counts().unwrap_or_default() {
+            out.push_str(&format!("hairbake_bakes{{state=\"{state}\"}} {n}\n"));
+        }
+        let load = |a: &std::sync::atomic::AtomicU64| a.load(Ordering::Relaxed);
+        out.push_str(&format!(
+            "# HELP hairbake_queue_depth Bakes waiting.\n# TYPE hairbake_queue_depth gauge\nhairbake_queue_depth {}\n\
+             # HELP hairbake_frame_cache_total Frame requests by cache outcome.\n# TYPE hairbake_frame_cache_total counter\n\
+             hairbake_frame_cache_total{{outcome=\"hit\"}} {}\nhairbake_frame_cache_total{{outcome=\"miss\"}} {}\n\
+             # HELP hairbake_bake_seconds Time spent baking.\n# TYPE hairbake_bake_seconds summary\n\
+             hairbake_bake_seconds_sum {}\nhairbake_bake_seconds_count {}\n\
+             # HELP hairbake_frame_seconds Time spent rendering frames (cache misses).\n# TYPE hairbake_frame_seconds summary\n\
+             hairbake_frame_seconds_sum {}\nhairbake_frame_seconds_count {}\n\
+             # HELP hairbake_stored_bytes Bytes of bakes and frames on disk.\n# TYPE hairbake_stored_bytes gauge\nhairbake_stored_bytes {}\n",
+            s.queue_depth(),
+            load(&m.frame_cache_hits),
+            load(&m.frame_cache_misses),
+            load(&m.bake_micros) as f64 / 1e6,
+            load(&m.bakes_timed),
+            load(&m.frame_micros) as f64 / 1e6,
+            load(&m.frames_timed),
+            s.store.bytes_stored()
+        ));
+        ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
+    })
+    .await
 }
 
 async fn readyz(AxState(s): AxState<Arc<Shared>>) -> Response {
-    match s.store.get("") {
-        Ok(_) => "ready\n".into_response(),
-        Err(e) => problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e),
-    }
+    off_runtime(move || {
+        match s.store.get("") {
+            Ok(_) => "ready\n".into_response(),
+            Err(e) => problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e),
+        }
+    })
+    .await
 }
 
 #[cfg(test)]
@@ -254,38 +266,41 @@ async fn submit(
     headers: HeaderMap,
     body: Result<Bytes, axum::extract::rejection::BytesRejection>,
 ) -> Response {
-    let body = match body {
-        Ok(b) => b,
-        Err(e) => return problem(e.status(), "unreadable body", format!("{e} (limit {} bytes)", s.config.max_body)),
-    };
-    let job = match normalise(&body, &s) {
-        Ok(job) => job,
-        Err((status, detail)) => return problem(status, "invalid bake request", detail),
-    };
-    let id = job.id();
-    // The id already makes identical requests idempotent; a key additionally guards against
-    // a client reusing it for a different request.
-    if let Some(key) = headers.get("idempotency-key") {
-        let Some(key) = key.to_str().ok().filter(|k| !k.is_empty() && k.len() <= 255) else {
-            return problem(StatusCode::BAD_REQUEST, "invalid Idempotency-Key", "must be 1 to 255 visible ASCII characters".into());
+    off_runtime(move || {
+        let body = match body {
+            Ok(b) => b,
+            Err(e) => return problem(e.status(), "unreadable body", format!("{e} (limit {} bytes)", s.config.max_body)),
         };
-        match s.store.idempotent(key, &id) {
-            Ok(bound) if bound != id => {
-                return problem(StatusCode::UNPROCESSABLE_ENTITY, "Idempotency-Key reused", format!("key {key:?} was used for another request (bake {bound})"));
+        let job = match normalise(&body, &s) {
+            Ok(job) => job,
+            Err((status, detail)) => return problem(status, "invalid bake request", detail),
+        };
+        let id = job.id();
+        // The id already makes identical requests idempotent; a key additionally guards against
+        // a client reusing it for a different request.
+        if let Some(key) = headers.get("idempotency-key") {
+            let Some(key) = key.to_str().ok().filter(|k| !k.is_empty() && k.len() <= 255) else {
+                return problem(StatusCode::BAD_REQUEST, "invalid Idempotency-Key", "must be 1 to 255 visible ASCII characters".into());
+            };
+            match s.store.idempotent(key, &id) {
+                Ok(bound) if bound != id => {
+                    return problem(StatusCode::UNPROCESSABLE_ENTITY, "Idempotency-Key reused", format!("key {key:?} was used for another request (bake {bound})"));
+                }
+                Ok(_) => {}
+                Err(e) => return internal(e),
             }
-            Ok(_) => {}
-            Err(e) => return internal(e),
         }
-    }
-    match accept(&s, &job, &id) {
-        Ok(record) => {
-            let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
-            let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds);
-            let location = format!("/v1/bakes/{id}");
-            (status, [(header::LOCATION, location), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response()
+        match accept(&s, &job, &id) {
+            Ok(record) => {
+                let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
+                let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds);
+                let location = format!("/v1/bakes/{id}");
+                (status, [(header::LOCATION, location), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response()
+            }
+            Err(r) => r,
         }
-        Err(r) => r,
-    }
+    })
+    .await
 }
 
 /// Records and queues a bake unless it exists (re-queues a failed or canceled one).
@@ -330,59 +345,62 @@ struct JobRequest {
 const MAX_JOB_FRAMES: u32 = 10_000;
 
 async fn submit_job(AxState(s): AxState<Arc<Shared>>, body: Result<Bytes, axum::extract::rejection::BytesRejection>) -> Response {
-    let body = match body {
-        Ok(b) => b,
-        Err(e) => return problem(e.status(), "unreadable body", format!("{e} (limit {} bytes)", s.config.max_body)),
-    };
-    let value: serde_json::Value = match serde_json::from_slice(&body) {
-        Ok(v) => v,
-        Err(e) => return problem(StatusCode::BAD_REQUEST, "invalid job", format!("malformed JSON: {e}")),
-    };
-    let req: JobRequest = match serde_path_to_error::deserialize(value) {
-        Ok(r) => r,
-        Err(e) => {
-            let path = e.path().to_string();
-            return problem(StatusCode::UNPROCESSABLE_ENTITY, "invalid job", format!("{path}: {}", e.into_inner()));
+    off_runtime(move || {
+        let body = match body {
+            Ok(b) => b,
+            Err(e) => return problem(e.status(), "unreadable body", format!("{e} (limit {} bytes)", s.config.max_body)),
+        };
+        let value: serde_json::Value = match serde_json::from_slice(&body) {
+            Ok(v) => v,
+            Err(e) => return problem(StatusCode::BAD_REQUEST, "invalid job", format!("malformed JSON: {e}")),
+        };
+        let req: JobRequest = match serde_path_to_error::deserialize(value) {
+            Ok(r) => r,
+            Err(e) => {
+                let path = e.path().to_string();
+                return problem(StatusCode::UNPROCESSABLE_ENTITY, "invalid job", format!("{path}: {}", e.into_inner()));
+            }
+        };
+        let bake = match normalise(&serde_json::to_vec(&req.bake).expect("serialises"), &s) {
+            Ok(b) => b,
+            Err((status, detail)) => return problem(status, "invalid job", format!("bake.{detail}")),
+        };
+        let frames = shot_frames(&bake);
+        if req.first > req.last || req.last >= frames || req.last - req.first >= MAX_JOB_FRAMES {
+            return problem(
+                StatusCode::UNPROCESSABLE_ENTITY,
+                "invalid job",
+                format!("frames {}..{}: need first <= last < {frames} (the shot's frames) and at most {MAX_JOB_FRAMES} frames", req.first, req.last),
+            );
         }
-    };
-    let bake = match normalise(&serde_json::to_vec(&req.bake).expect("serialises"), &s) {
-        Ok(b) => b,
-        Err((status, detail)) => return problem(status, "invalid job", format!("bake.{detail}")),
-    };
-    let frames = shot_frames(&bake);
-    if req.first > req.last || req.last >= frames || req.last - req.first >= MAX_JOB_FRAMES {
-        return problem(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "invalid job",
-            format!("frames {}..{}: need first <= last < {frames} (the shot's frames) and at most {MAX_JOB_FRAMES} frames", req.first, req.last),
-        );
-    }
-    let format = req.format.unwrap_or_else(|| "png".into());
-    if format != "png" && format != "exr" {
-        return problem(StatusCode::UNPROCESSABLE_ENTITY, "invalid job", format!("format must be png or exr, got {format:?}"));
-    }
-    let max = s.config.max_frame_side;
-    let (w, h) = (req.width.unwrap_or(bake.scene.image.width), req.height.unwrap_or(bake.scene.image.height));
-    if !(1..=max).contains(&w) || !(1..=max).contains(&h) {
-        return problem(StatusCode::UNPROCESSABLE_ENTITY, "invalid job", format!("width and height must be in [1, {max}], got {w}x{h}"));
-    }
-    let bake_id = bake.id();
-    if let Err(r) = accept(&s, &bake, &bake_id) {
-        return r;
-    }
-    let id = crate::bake::file::hex(blake3::hash(format!("job/{bake_id}/{}..{}/{format}/{w}x{h}", req.first, req.last).as_bytes()).as_bytes());
-    let job = super::store::Job { id: id.clone(), bake: bake_id, priority: req.priority, format, width: w, height: h };
-    if let Err(e) = s.store.insert_job(&job, req.first..=req.last) {
-        return internal(e);
-    }
-    match job_json(&s, &id) {
-        Ok(Some(body)) => {
-            (StatusCode::ACCEPTED, [(header::LOCATION, format!("/v1/jobs/{id}")), (header::CONTENT_TYPE, "application/json".into())], body.to_string())
-                .into_response()
+        let format = req.format.unwrap_or_else(|| "png".into());
+        if format != "png" && format != "exr" {
+            return problem(StatusCode::UNPROCESSABLE_ENTITY, "invalid job", format!("format must be png or exr, got {format:?}"));
         }
-        Ok(None) => internal("job vanished"),
-        Err(e) => internal(e),
-    }
+        let max = s.config.max_frame_side;
+        let (w, h) = (req.width.unwrap_or(bake.scene.image.width), req.height.unwrap_or(bake.scene.image.height));
+        if !(1..=max).contains(&w) || !(1..=max).contains(&h) {
+            return problem(StatusCode::UNPROCESSABLE_ENTITY, "invalid job", format!("width and height must be in [1, {max}], got {w}x{h}"));
+        }
+        let bake_id = bake.id();
+        if let Err(r) = accept(&s, &bake, &bake_id) {
+            return r;
+        }
+        let id = crate::bake::file::hex(blake3::hash(format!("job/{bake_id}/{}..{}/{format}/{w}x{h}", req.first, req.last).as_bytes()).as_bytes());
+        let job = super::store::Job { id: id.clone(), bake: bake_id, priority: req.priority, format, width: w, height: h };
+        if let Err(e) = s.store.insert_job(&job, req.first..=req.last) {
+            return internal(e);
+        }
+        match job_json(&s, &id) {
+            Ok(Some(body)) => {
+                (StatusCode::ACCEPTED, [(header::LOCATION, format!("/v1/jobs/{id}")), (header::CONTENT_TYPE, "application/json".into())], body.to_string())
+                    .into_response()
+            }
+            Ok(None) => internal("job vanished"),
+            Err(e) => internal(e),
+        }
+    })
+    .await
 }
 
 /// A job with its per-frame states; the job's state is derived from them and its bake's.
@@ -415,14 +433,17 @@ fn job_json(s: &Shared, id: &str) -> Result<Option<serde_json::Value>, String> {
 }
 
 async fn job_status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
-    if !valid_id(&id) {
-        return problem(StatusCode::NOT_FOUND, "unknown job", format!("no job {id}"));
-    }
-    match job_json(&s, &id) {
-        Ok(Some(v)) => axum::Json(v).into_response(),
-        Ok(None) => problem(StatusCode::NOT_FOUND, "unknown job", format!("no job {id}")),
-        Err(e) => internal(e),
-    }
+    off_runtime(move || {
+        if !valid_id(&id) {
+            return problem(StatusCode::NOT_FOUND, "unknown job", format!("no job {id}"));
+        }
+        match job_json(&s, &id) {
+            Ok(Some(v)) => axum::Json(v).into_response(),
+            Ok(None) => problem(StatusCode::NOT_FOUND, "unknown job", format!("no job {id}")),
+            Err(e) => internal(e),
+        }
+    })
+    .await
 }
 
 #[derive(Deserialize)]
@@ -433,28 +454,31 @@ struct PageQuery {
 }
 
 async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQuery>, axum::extract::rejection::QueryRejection>) -> Response {
-    let Ok(Query(q)) = query else {
-        return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100) and after= (a job id)".into());
-    };
-    let limit = q.limit.unwrap_or(20);
-    if !(1..=100).contains(&limit) {
-        return problem(StatusCode::BAD_REQUEST, "invalid query", format!("limit must be in [1, 100], got {limit}"));
-    }
-    let page = match s.store.jobs_page(q.after.as_deref(), limit) {
-        Ok(p) => p,
-        Err(e) if e.starts_with("after:") => return problem(StatusCode::BAD_REQUEST, "invalid query", e),
-        Err(e) => return internal(e),
-    };
-    let mut jobs = Vec::new();
-    for j in &page {
-        match job_json(&s, &j.id) {
-            Ok(Some(v)) => jobs.push(serde_json::json!({ "id": v["id"], "bake": v["bake"], "state": v["state"], "priority": v["priority"] })),
-            Ok(None) => {}
-            Err(e) => return internal(e),
+    off_runtime(move || {
+        let Ok(Query(q)) = query else {
+            return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100) and after= (a job id)".into());
+        };
+        let limit = q.limit.unwrap_or(20);
+        if !(1..=100).contains(&limit) {
+            return problem(StatusCode::BAD_REQUEST, "invalid query", format!("limit must be in [1, 100], got {limit}"));
         }
-    }
-    let next = if page.len() == limit as usize { page.last().map(|j| j.id.clone()) } else { None };
-    axum::Json(serde_json::json!({ "jobs": jobs, "next": next })).into_response()
+        let page = match s.store.jobs_page(q.after.as_deref(), limit) {
+            Ok(p) => p,
+            Err(e) if e.starts_with("after:") => return problem(StatusCode::BAD_REQUEST, "invalid query", e),
+            Err(e) => return internal(e),
+        };
+        let mut jobs = Vec::new();
+        for j in &page {
+            match job_json(&s, &j.id) {
+                Ok(Some(v)) => jobs.push(serde_json::json!({ "id": v["id"], "bake": v["bake"], "state": v["state"], "priority": v["priority"] })),
+                Ok(None) => {}
+                Err(e) => return internal(e),
+            }
+        }
+        let next = if page.len() == limit as usize { page.last().map(|j| j.id.clone()) } else { None };
+        axum::Json(serde_json::json!({ "jobs": jobs, "next": next })).into_response()
+    })
+    .await
 }
 
 fn valid_id(id: &str) -> bool {
@@ -466,14 +490,17 @@ fn unknown(id: &str) -> Response {
 }
 
 async fn status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
-    if !valid_id(&id) {
-        return unknown(&id);
-    }
-    match s.store.get(&id) {
-        Ok(Some(r)) => axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds)).into_response(),
-        Ok(None) => unknown(&id),
-        Err(e) => internal(e),
-    }
+    off_runtime(move || {
+        if !valid_id(&id) {
+            return unknown(&id);
+        }
+        match s.store.get(&id) {
+            Ok(Some(r)) => axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds)).into_response(),
+            Ok(None) => unknown(&id),
+            Err(e) => internal(e),
+        }
+    })
+    .await
 }
 
 /// Progress as Server-Sent Events: a `progress` event whenever the state or progress changes
@@ -483,9 +510,11 @@ async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
     if !valid_id(&id) {
         return unknown(&id);
     }
-    match s.store.get(&id) {
-        Ok(Some(_)) => {}
-        Ok(None) => return unknown(&id),
+    let (s2, id2) = (s.clone(), id.clone());
+    match tokio::task::spawn_blocking(move || s2.store.get(&id2)).await {
+        Ok(Ok(Some(_))) => {}
+        Ok(Ok(None)) => return unknown(&id),
+        Ok(Err(e)) => return internal(e),
         Err(e) => return internal(e),
     }
     // (shared, id, last event sent, finished)
@@ -494,7 +523,8 @@ async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
             return None;
         }
         loop {
-            let record = s.store.get(&id).ok().flatten()?;
+            let (s2, id2) = (s.clone(), id.clone());
+            let record = tokio::task::spawn_blocking(move || s2.store.get(&id2)).await.ok()?.ok().flatten()?;
             let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds).to_string();
             let terminal = !matches!(record.state, State::Queued | State::Running);
             if body != last || terminal {
@@ -511,25 +541,28 @@ async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
 }
 
 async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
-    if !valid_id(&id) {
-        return unknown(&id);
-    }
-    match s.store.get(&id) {
-        Ok(Some(r)) => {
-            // Queued: cancel it before the worker claims it; if the worker got there first, it
-            // is running, and its bake is stopped instead.
-            if s.store.transition(&id, &[State::Queued], State::Canceled) != Ok(true) {
-                if let Some(p) = s.progress(&id) {
-                    p.user_cancel.store(true, Ordering::SeqCst);
-                    p.cancel.store(true, Ordering::SeqCst);
-                }
-            }
-            let r = s.store.get(&id).ok().flatten().unwrap_or(r);
-            (StatusCode::ACCEPTED, axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds))).into_response()
+    off_runtime(move || {
+        if !valid_id(&id) {
+            return unknown(&id);
         }
-        Ok(None) => unknown(&id),
-        Err(e) => internal(e),
-    }
+        match s.store.get(&id) {
+            Ok(Some(r)) => {
+                // Queued: cancel it before the worker claims it; if the worker got there first, it
+                // is running, and its bake is stopped instead.
+                if s.store.transition(&id, &[State::Queued], State::Canceled) != Ok(true) {
+                    if let Some(p) = s.progress(&id) {
+                        p.user_cancel.store(true, Ordering::SeqCst);
+                        p.cancel.store(true, Ordering::SeqCst);
+                    }
+                }
+                let r = s.store.get(&id).ok().flatten().unwrap_or(r);
+                (StatusCode::ACCEPTED, axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds))).into_response()
+            }
+            Ok(None) => unknown(&id),
+            Err(e) => internal(e),
+        }
+    })
+    .await
 }
 
 /// The bytes of frame `n` of bake `id` (succeeded) as `format` at `w` x `h`: from the frame
