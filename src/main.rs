@@ -600,11 +600,13 @@ fn render_sequence(a: RenderArgs, desc: SceneDesc, base: PathBuf, total: Instant
         }
     }
     let t = Instant::now();
+    // One binding of the strands to the rest skin serves the bake frame and every other frame.
+    let binding = hairbake::pipeline::Shot::bind(&scene);
     let attributes = match &a.bake {
         Some(path) => load_bake(path, &scene)?.attributes,
         None => {
             // Bake the scene posed at the bake frame.
-            let posed = hairbake::pipeline::Shot::posed_scene(&scene, a.bake_frame);
+            let posed = hairbake::pipeline::Shot::posed_scene(&scene, &binding, a.bake_frame);
             let options = hairbake::pipeline::BakeOptions { source: source_of(a.source), rays: a.rays, ..Default::default() };
             let cancel = std::sync::atomic::AtomicBool::new(false);
             let (bake, report) = hairbake::pipeline::bake(&posed, &options, &|_, _| {}, &cancel)?;
@@ -614,7 +616,7 @@ fn render_sequence(a: RenderArgs, desc: SceneDesc, base: PathBuf, total: Instant
     };
     let bake_time = t.elapsed();
     let env = hairbake::pipeline::prefilter(&scene);
-    let shot = hairbake::pipeline::Shot::new(&scene, &attributes, a.bake_frame);
+    let shot = hairbake::pipeline::Shot::with_binding(&scene, &attributes, a.bake_frame, binding);
     ensure_parent(&a.out)?;
     say!("bake {} ; then per frame: deform, rotate, shade, rasterise, write", ms(bake_time));
     let pb = bar(u64::from(last - first + 1), "frames");

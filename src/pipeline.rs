@@ -42,11 +42,8 @@ pub fn prefilter(scene: &Scene) -> Prefiltered {
 /// Skin source, prefilter and render of one frame.
 pub fn frame(scene: &Scene, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, Timings) {
     let (attributes, _, skin_bvh, skin_source) = skin_source(scene);
-    let t = Instant::now();
-    let env = prefilter(scene);
-    let prefilter = t.elapsed();
-    let (frame, render) = render::render(scene, &attributes, &env, progress);
-    (frame, Timings { skin_bvh, skin_source, prefilter, render })
+    let (frame, timings) = frame_with(scene, &attributes, progress);
+    (frame, Timings { skin_bvh, skin_source, ..timings })
 }
 
 /// How to bake.
@@ -248,12 +245,11 @@ impl<'a> Shot<'a> {
         Shot { scene, binding, bake_mesh, bake_hair, attributes }
     }
 
-    /// The scene with its skin and hair posed at `frame` (to bake at that frame).
-    pub fn posed_scene(scene: &Scene, frame: Option<u32>) -> Scene {
-        let bvh = SkinBvh::new(&scene.skin);
-        let binding = crate::animation::bind(&scene.hair, &bvh);
+    /// The scene with its skin and hair posed at `frame` (to bake at that frame), for the
+    /// binding of `Shot::bind(scene)`.
+    pub fn posed_scene(scene: &Scene, binding: &crate::animation::Binding, frame: Option<u32>) -> Scene {
         let mesh = Self::pose(scene, frame);
-        let hair = crate::animation::StrandMotion::between(&binding, &scene.skin, &mesh).move_hair(&scene.hair);
+        let hair = crate::animation::StrandMotion::between(binding, &scene.skin, &mesh).move_hair(&scene.hair);
         Scene { skin: mesh, hair, ..scene.clone() }
     }
 
