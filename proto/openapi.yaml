@@ -65,6 +65,7 @@ paths:
       responses:
         "200": {description: text/event-stream}
         "404": {$ref: "#/components/responses/Problem"}
+        "503": {description: "Too many open event streams (problem document, with Retry-After); poll GET /v1/bakes/{id} instead."}
   /v1/bakes/{id}/frames/{n}:
     parameters:
       - {name: id, in: path, required: true, schema: {type: string}}
@@ -148,7 +149,7 @@ components:
       required: [scene]
       properties:
         scene:
-          description: A built-in scene name ("furry-torus") or a scene object (proto/scene.schema.json) without file references.
+          description: A built-in scene name ("furry-torus") or a scene object (proto/scene.schema.json). File references are accepted only when the server runs with --files DIR and must resolve inside DIR (no "..", no absolute path or symlink leading out); the files' content hashes are part of the bake id.
           oneOf: [{type: string}, {type: object}]
         strands: {type: integer, minimum: 0, description: Overrides the strand count of the built-in groom.}
         rays: {type: integer, minimum: 1, maximum: 4096, default: 64}

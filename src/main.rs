@@ -61,6 +61,10 @@ struct ServeArgs {
     /// Directory of the database, bakes and cached frames (created if needed).
     #[arg(long, default_value = "hairbake-data")]
     data: PathBuf,
+    /// Directory whose files requested scenes may reference (skin OBJ, cyHair, environment
+    /// maps, OBJ sequences); nothing outside it is read. Without it, file references are refused.
+    #[arg(long)]
+    files: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -439,7 +443,10 @@ fn run(cli: Cli) -> Result<()> {
                     #[cfg(not(unix))]
                     let _ = ctrl_c.await;
                 };
-                let config = hairbake::service::Config { token, ..hairbake::service::Config::new(a.data.clone()) };
+                if let Some(f) = a.files.as_ref().filter(|f| !f.is_dir()) {
+                    bail!("--files {}: not a directory", f.display());
+                }
+                let config = hairbake::service::Config { token, files: a.files.clone(), ..hairbake::service::Config::new(a.data.clone()) };
                 say!("mutating requests {}", if config.token.is_some() { "need the bearer token" } else { "are open (loopback only)" });
                 hairbake::service::run(listener, config, shutdown)
                     .await

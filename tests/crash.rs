@@ -107,3 +107,96 @@ fn submit_status_and_fetch_speak_to_a_server() {
     let out = run(&["status", "--server", &url, id]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("connecting to"));
 }
+
+fn job_state(addr: &str, id: &str) -> serde_json::Value {
+    let (_, body) = http(addr, "GET", &format!("/v1/jobs/{id}"), "");
+    serde_json::from_str(&body).unwrap()
+}
+
+fn get_bytes(addr: &str, path: &str) -> (u16, Vec<u8>) {
+    let mut s = TcpStream::connect(addr).unwrap();
+    write!(s, "GET {path} HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n").unwrap();
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).unwrap();
+    let end = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
+    let status = String::from_utf8_lossy(&raw[..end]).split(' ').nth(1).unwrap().parse().unwrap();
+    (status, raw[end + 4..].to_vec())
+}
+
+/// Polls a job until every frame is done.
+fn finish_job(addr: &str, id: &str) -> serde_json::Value {
+    let start = Instant::now();
+    loop {
+        let v = job_state(addr, id);
+        match v["state"].as_str().unwrap() {
+            "succeeded" => return v,
+            "failed" => panic!("job failed: {v}"),
+            _ => {}
+        }
+        assert!(start.elapsed() < Duration::from_secs(120), "job not finished: {v}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+#[test]
+fn kill_9_mid_job_then_restart_serves_every_frame_intact() {
+    let bake = r#"{"scene": {"hair": {"groom": {"strands": 3000}}, "animation": {"deform": {"deformer": "twist", "amplitude": 1.0, "frames": 16}}}, "source": "skin"}"#;
+    let job = format!(r#"{{"bake": {bake}, "first": 0, "last": 15, "format": "exr", "width": 160, "height": 120}}"#);
+    let dir = tempfile::tempdir().unwrap();
+    let (mut child, addr) = serve(dir.path());
+    let (status, body) = http(&addr, "POST", "/v1/jobs", &job);
+    assert_eq!(status, 202, "{body}");
+    let id = serde_json::from_str::<serde_json::Value>(&body).unwrap()["id"].as_str().unwrap().to_string();
+    // Kill it while frames are being written: some done, some not.
+    let start = Instant::now();
+    loop {
+        let v = job_state(&addr, &id);
+        let done = v["frames"].as_array().unwrap().iter().filter(|f| f["state"] == "done").count();
+        if done >= 2 {
+            assert!(done < 16, "the job finished before the kill; make it longer");
+            break;
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "{v}");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    // Damage what a crash at the worst moment could leave: a torn temporary file, and a frame
+    // whose bytes no longer match their checksum.
+    let frames_dir = dir.path().join("frames");
+    std::fs::write(frames_dir.join(".torn.exr.tmp1.0"), b"half a frame").unwrap();
+    let damaged = std::fs::read_dir(&frames_dir).unwrap().flatten().map(|e| e.path()).find(|p| p.extension().is_some_and(|e| e == "exr")).unwrap();
+    let mut bytes = std::fs::read(&damaged).unwrap();
+    let mid = bytes.len() / 2;
+    bytes[mid] ^= 0xff;
+    std::fs::write(&damaged, &bytes).unwrap();
+
+    let (mut child, addr) = serve(dir.path());
+    let done = finish_job(&addr, &id);
+    let resumed: Vec<Vec<u8>> = done["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| {
+            let (status, body) = get_bytes(&addr, f["url"].as_str().unwrap());
+            assert_eq!(status, 200);
+            body
+        })
+        .collect();
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!frames_dir.join(".torn.exr.tmp1.0").exists(), "the torn temporary file was kept");
+
+    // The same job on a fresh server, uninterrupted.
+    let fresh = tempfile::tempdir().unwrap();
+    let (mut child, addr) = serve(fresh.path());
+    let (status, _) = http(&addr, "POST", "/v1/jobs", &job);
+    assert_eq!(status, 202);
+    let done = finish_job(&addr, &id);
+    for (f, resumed) in done["frames"].as_array().unwrap().iter().zip(&resumed) {
+        let (_, body) = get_bytes(&addr, f["url"].as_str().unwrap());
+        assert!(&body == resumed, "frame {} differs from an uninterrupted run", f["frame"]);
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+}

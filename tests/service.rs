@@ -294,6 +294,13 @@ fn hostile_input_gets_the_right_problem() {
     assert!(server.post_json("/v1/bakes", r#"{"scene": "furry-torus", "strands": 4000000000}"#).problem(422).contains("strands"));
     assert!(server.post_json("/v1/bakes", r#"{"scene": "furry-torus", "rays": 0}"#).problem(422).contains("rays"));
     let traversal = r#"{"scene": {"environment": {"file": {"path": "../../etc/passwd"}}}}"#;
+    assert!(server.post_json("/v1/bakes", traversal).problem(422).contains("environment.file.path"));
+    let cps = r#"{"scene": {"hair": {"groom": {"strands": 400000, "cps_per_strand": 200}}}}"#;
+    assert!(server.post_json("/v1/bakes", cps).problem(422).contains("strands x cps_per_strand"));
+    let wide = r#"{"scene": {"image": {"width": 8000, "height": 10}}}"#;
+    assert!(server.post_json("/v1/bakes", wide).problem(422).contains("image: width and height at most 4096"));
+    let frames = r#"{"scene": {"animation": {"deform": {"frames": 1000000}}}}"#;
+    assert!(server.post_json("/v1/bakes", frames).problem(422).contains("animation.deform.frames"));
     assert!(server.post_json("/v1/bakes", traversal).problem(422).contains("file references"));
     let bad_scene = r#"{"scene": {"occlusion": {"inner_radius": 2}}}"#;
     assert!(server.post_json("/v1/bakes", bad_scene).problem(422).contains("occlusion.inner_radius"));
@@ -417,5 +424,90 @@ fn an_accepted_job_survives_a_restart() {
         assert!(start.elapsed() < Duration::from_secs(120), "{v}");
         std::thread::sleep(Duration::from_millis(50));
     }
+    server.stop();
+}
+
+/// A unit cube as OBJ text, `size` on a side.
+fn cube_obj(size: f32) -> String {
+    let h = size / 2.0;
+    let mut s = String::new();
+    for i in 0..8 {
+        let c = |b: usize| if i & b != 0 { h } else { -h };
+        s.push_str(&format!("v {} {} {}\n", c(1), c(2), c(4)));
+    }
+    // Outward-facing quads as triangle pairs (1-based).
+    for f in [[1, 3, 4, 2], [5, 6, 8, 7], [1, 2, 6, 5], [3, 7, 8, 4], [1, 5, 7, 3], [2, 4, 8, 6]] {
+        s.push_str(&format!("f {} {} {}\nf {} {} {}\n", f[0], f[1], f[2], f[0], f[2], f[3]));
+    }
+    s
+}
+
+#[test]
+fn file_references_stay_inside_the_files_directory() {
+    let dir = tempfile::tempdir().unwrap();
+    let files = tempfile::tempdir().unwrap();
+    let outside = tempfile::tempdir().unwrap();
+    std::fs::write(files.path().join("cube.obj"), cube_obj(1.2)).unwrap();
+    std::fs::create_dir(files.path().join("sub")).unwrap();
+    std::fs::write(files.path().join("sub/cube.obj"), cube_obj(1.2)).unwrap();
+    std::fs::write(outside.path().join("secret.obj"), cube_obj(1.0)).unwrap();
+    std::os::unix::fs::symlink(outside.path().join("secret.obj"), files.path().join("link.obj")).unwrap();
+    let config = hairbake::service::Config { files: Some(files.path().to_path_buf()), ..hairbake::service::Config::new(dir.path().to_path_buf()) };
+    let server = Server::start_with(config);
+    let request = |path: &str| {
+        let path = serde_json::to_string(path).unwrap();
+        format!(r#"{{"scene": {{"skin": {{"obj": {{"path": {path}}}}}, "hair": {{"groom": {{"strands": 300}}}}}}, "source": "skin"}}"#)
+    };
+    // Inside: accepted, baked from the file, and rendered.
+    let r = server.post_json("/v1/bakes", &request("cube.obj"));
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30")).status, 200);
+    // The same file by another name inside is the same bake; the same name with other content
+    // is a new one.
+    let abs = files.path().join("cube.obj").to_string_lossy().into_owned();
+    assert_eq!(server.post_json("/v1/bakes", &request(&abs)).json()["id"], id.as_str());
+    let copy = server.post_json("/v1/bakes", &request("sub/cube.obj")).json()["id"].as_str().unwrap().to_string();
+    assert_ne!(copy, id, "another path is another scene description");
+    std::fs::write(files.path().join("cube.obj"), cube_obj(1.3)).unwrap();
+    assert_ne!(server.post_json("/v1/bakes", &request("cube.obj")).json()["id"], id.as_str(), "changed content, same id");
+    // Outside, by every route: refused with the field named.
+    let detail = server.post_json("/v1/bakes", &request("../x/secret.obj")).problem(422);
+    assert!(detail.contains("skin.obj.path") && detail.contains(".."), "{detail}");
+    let secret = outside.path().join("secret.obj").to_string_lossy().into_owned();
+    assert!(server.post_json("/v1/bakes", &request(&secret)).problem(422).contains("outside the server's files directory"));
+    assert!(server.post_json("/v1/bakes", &request("link.obj")).problem(422).contains("outside the server's files directory"));
+    assert!(server.post_json("/v1/bakes", &request("missing.obj")).problem(422).contains("no such file"));
+    assert!(server.post_json("/v1/bakes", &request("sub")).problem(422).contains("not a regular file"));
+    server.stop();
+}
+
+#[test]
+fn event_streams_are_capped_and_free_their_place_when_done() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = hairbake::service::Config { max_streams: 1, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
+    let server = Server::start_with(config);
+    // Long enough to still run while the second stream is asked for; canceled after.
+    let id = server.post_json("/v1/bakes", r#"{"scene": "furry-torus", "strands": 20000, "rays": 512, "source": "raytrace"}"#).json()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    let mut first = TcpStream::connect(server.addr).unwrap();
+    write!(first, "GET /v1/bakes/{id}/events HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n").unwrap();
+    let mut head = [0u8; 12];
+    first.read_exact(&mut head).unwrap();
+    assert_eq!(&head, b"HTTP/1.1 200");
+    let refused = server.get(&format!("/v1/bakes/{id}/events"));
+    assert!(refused.problem(503).contains("event streams are open"));
+    assert!(refused.header("retry-after").is_some());
+    // Canceling ends the first stream with the final state, and frees its place.
+    assert_eq!(server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"").status, 202);
+    let mut rest = Vec::new();
+    first.read_to_end(&mut rest).unwrap();
+    assert!(String::from_utf8_lossy(&rest).contains(r#""state":"canceled""#));
+    let again = server.get(&format!("/v1/bakes/{id}/events"));
+    assert_eq!(again.status, 200);
+    assert!(String::from_utf8(again.body).unwrap().contains(r#""state":"canceled""#));
     server.stop();
 }

@@ -9,7 +9,7 @@
 //!   the stored bake (rotation and shading, no ray tracing), cached, with `ETag`;
 //! - `GET /healthz`, `GET /readyz`.
 
-use super::store::State;
+use super::store::{State, frame_key};
 use super::{BakeJob, Shared};
 use crate::scene::desc::SceneDesc;
 use axum::Router;
@@ -215,29 +215,42 @@ fn normalise(body: &[u8], shared: &Shared) -> Result<BakeJob, (StatusCode, Strin
         SceneArg::Name(name) => return Err(unprocessable(format!("scene: unknown built-in scene {name:?} (try \"furry-torus\")"))),
         SceneArg::Scene(s) => *s,
     };
-    // This server reads no files on a client's behalf.
-    use crate::scene::desc::{AnimationDesc, EnvironmentDesc, HairDesc, SkinDesc};
-    if matches!(scene.skin, SkinDesc::Obj(_))
-        || matches!(scene.hair, HairDesc::File(_))
-        || matches!(scene.environment, EnvironmentDesc::File(_))
-        || matches!(scene.animation, Some(AnimationDesc::ObjSequence(_)))
-    {
-        return Err(unprocessable("scene: file references are not accepted by this server (use built-in skin, groom, sky and deformers)".into()));
+    use crate::scene::desc::HairDesc;
+    match (&mut scene.hair, req.strands) {
+        (HairDesc::Groom(g), Some(n)) => g.strands = n,
+        (HairDesc::File(_), Some(_)) => return Err(unprocessable("strands: overrides a groom; this scene's hair is a file".into())),
+        _ => {}
     }
-    if let Some(n) = req.strands {
-        match &mut scene.hair {
-            HairDesc::Groom(g) => g.strands = n,
-            HairDesc::File(_) => unreachable!("rejected above"),
-        }
-    }
+    let c = &shared.config;
     if let HairDesc::Groom(g) = &scene.hair {
-        if g.strands > shared.config.max_strands {
-            return Err(unprocessable(format!("strands: at most {} on this server, got {}", shared.config.max_strands, g.strands)));
+        if g.strands > c.max_strands {
+            return Err(unprocessable(format!("strands: at most {} on this server, got {}", c.max_strands, g.strands)));
         }
+        let cps = u64::from(g.strands) * u64::from(g.cps_per_strand);
+        if cps > c.max_control_points {
+            return Err(unprocessable(format!("hair.groom: strands x cps_per_strand at most {} on this server, got {cps}", c.max_control_points)));
+        }
+    }
+    let (w, h) = (scene.image.width, scene.image.height);
+    if w > c.max_frame_side || h > c.max_frame_side {
+        return Err(unprocessable(format!("image: width and height at most {} on this server, got {w}x{h}", c.max_frame_side)));
     }
     crate::scene::validate(&scene).map_err(|errors| {
         unprocessable(errors.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
     })?;
+    // Every file reference is confined to the configured directory and replaced by its
+    // canonical path; the files' hashes join the bake's id.
+    let mut inputs = Vec::new();
+    for (field, path) in file_refs(&mut scene) {
+        let Some(root) = &c.files else {
+            return Err(unprocessable(format!(
+                "{field}: file references are not accepted by this server (it was started without --files DIR; use built-in skin, groom, sky and deformers)"
+            )));
+        };
+        let (canonical, hash) = confine(root, path, c.max_file_bytes).map_err(|e| unprocessable(format!("{field}: {e}")))?;
+        *path = canonical.to_string_lossy().into_owned();
+        inputs.push(hash);
+    }
     let rays = req.rays.unwrap_or(64);
     if !(1..=4096).contains(&rays) {
         return Err(unprocessable(format!("rays: must be in [1, 4096], got {rays}")));
@@ -246,7 +259,55 @@ fn normalise(body: &[u8], shared: &Shared) -> Result<BakeJob, (StatusCode, Strin
     if !["auto", "skin", "raytrace"].contains(&source.as_str()) {
         return Err(unprocessable(format!("source: must be auto, skin or raytrace, got {source:?}")));
     }
-    Ok(BakeJob { scene, rays, source })
+    Ok(BakeJob { scene, rays, source, inputs })
+}
+
+/// The file references of a scene, with the field each sits in.
+pub(crate) fn file_refs(scene: &mut SceneDesc) -> Vec<(String, &mut String)> {
+    use crate::scene::desc::{AnimationDesc, EnvironmentDesc, HairDesc, SkinDesc};
+    let mut out = Vec::new();
+    if let SkinDesc::Obj(f) = &mut scene.skin {
+        out.push(("skin.obj.path".to_string(), &mut f.path));
+    }
+    if let HairDesc::File(f) = &mut scene.hair {
+        out.push(("hair.file.path".to_string(), &mut f.path));
+    }
+    if let EnvironmentDesc::File(f) = &mut scene.environment {
+        out.push(("environment.file.path".to_string(), &mut f.path));
+    }
+    if let Some(AnimationDesc::ObjSequence(q)) = &mut scene.animation {
+        for (i, p) in q.paths.iter_mut().enumerate() {
+            out.push((format!("animation.obj_sequence.paths[{i}]"), p));
+        }
+    }
+    out
+}
+
+/// Resolves `path` inside `root`: relative paths start at `root`; `..` is refused outright; the
+/// canonical path (symlinks followed) must lie inside `root`'s canonical path and be a regular
+/// file of at most `max_bytes`. Returns it with the blake3 of its content.
+pub(crate) fn confine(root: &std::path::Path, path: &str, max_bytes: u64) -> Result<(std::path::PathBuf, String), String> {
+    use std::path::{Component, Path};
+    let given = Path::new(path);
+    if given.components().any(|c| c == Component::ParentDir) {
+        return Err(format!("{path:?} must not contain \"..\""));
+    }
+    let root = root.canonicalize().map_err(|e| format!("the server's files directory is unavailable: {e}"))?;
+    let canonical = root.join(given).canonicalize().map_err(|_| format!("{path:?}: no such file in the server's files directory"))?;
+    if !canonical.starts_with(&root) {
+        return Err(format!("{path:?} resolves outside the server's files directory"));
+    }
+    let meta = std::fs::metadata(&canonical).map_err(|e| format!("{path:?}: {e}"))?;
+    if !meta.is_file() {
+        return Err(format!("{path:?} is not a regular file"));
+    }
+    if meta.len() > max_bytes {
+        return Err(format!("{path:?} is {} bytes; at most {max_bytes} on this server", meta.len()));
+    }
+    let mut hasher = blake3::Hasher::new();
+    let mut file = std::fs::File::open(&canonical).map_err(|e| format!("{path:?}: {e}"))?;
+    std::io::copy(&mut file, &mut hasher).map_err(|e| format!("{path:?}: {e}"))?;
+    Ok((canonical, hasher.finalize().to_hex().to_string()))
 }
 
 fn bake_json(id: &str, state: State, shared: &Shared, error: Option<&str>, seconds: Option<f64>) -> serde_json::Value {
@@ -504,7 +565,8 @@ async fn status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
 }
 
 /// Progress as Server-Sent Events: a `progress` event whenever the state or progress changes
-/// (polled every 100 ms), ending with the final state.
+/// (woken by the store's change counter, at most once per percent of a bake), ending with the
+/// final state. At most `Config::max_streams` streams are open at once.
 async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
     use axum::response::sse::{Event, KeepAlive, Sse};
     if !valid_id(&id) {
@@ -517,27 +579,57 @@ async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
         Ok(Err(e)) => return internal(e),
         Err(e) => return internal(e),
     }
-    // (shared, id, last event sent, finished)
-    let stream = futures_util::stream::unfold((s, id, String::new(), false), |(s, id, last, finished)| async move {
+    let Some(slot) = StreamSlot::take(&s) else {
+        let mut r = problem(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "too many event streams",
+            format!("{} event streams are open; poll GET /v1/bakes/{id} or retry later", s.config.max_streams),
+        );
+        r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+        return r;
+    };
+    let changes = s.store.changes.subscribe();
+    // (slot, change receiver, id, last event sent, finished)
+    let stream = futures_util::stream::unfold((slot, changes, id, String::new(), false), |(slot, mut changes, id, last, finished)| async move {
+        let s = slot.0.clone();
         if finished || s.stopping() {
             return None;
         }
         loop {
+            changes.borrow_and_update();
             let (s2, id2) = (s.clone(), id.clone());
             let record = tokio::task::spawn_blocking(move || s2.store.get(&id2)).await.ok()?.ok().flatten()?;
             let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds).to_string();
             let terminal = !matches!(record.state, State::Queued | State::Running);
             if body != last || terminal {
                 let event = Event::default().event("progress").data(body.clone());
-                return Some((Ok::<_, std::convert::Infallible>(event), (s, id, body, terminal)));
+                return Some((Ok::<_, std::convert::Infallible>(event), (slot, changes, id, body, terminal)));
             }
             if s.stopping() {
                 return None;
             }
-            tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+            // Any write or percent of progress wakes this; the timeout bounds a missed wake-up.
+            let _ = tokio::time::timeout(std::time::Duration::from_secs(5), changes.changed()).await;
         }
     });
     Sse::new(stream).keep_alive(KeepAlive::default()).into_response()
+}
+
+/// One of the `Config::max_streams` places for an open event stream, given back on drop.
+struct StreamSlot(Arc<Shared>);
+
+impl StreamSlot {
+    fn take(s: &Arc<Shared>) -> Option<StreamSlot> {
+        let open = s.streams.fetch_add(1, Ordering::SeqCst);
+        let slot = StreamSlot(s.clone());
+        (open < s.config.max_streams).then_some(slot)
+    }
+}
+
+impl Drop for StreamSlot {
+    fn drop(&mut self) {
+        self.0.streams.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Response {
@@ -612,10 +704,6 @@ pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, form
     Ok(out)
 }
 
-/// The cache key of a frame.
-fn frame_key(id: &str, n: u32, format: &str, w: u32, h: u32) -> String {
-    crate::bake::file::hex(blake3::hash(format!("{id}/{n}/{format}/{w}x{h}").as_bytes()).as_bytes())
-}
 
 /// Frames in the shot of a bake request.
 pub(crate) fn shot_frames(job: &BakeJob) -> u32 {
@@ -654,9 +742,11 @@ async fn frame(
     if format != "png" && format != "exr" {
         return problem(StatusCode::BAD_REQUEST, "invalid format", format!("format must be png or exr, got {format:?}"));
     }
-    let record = match s.store.get(&id) {
-        Ok(Some(r)) => r,
-        Ok(None) => return unknown(&id),
+    let (s2, id2) = (s.clone(), id.clone());
+    let record = match tokio::task::spawn_blocking(move || s2.store.get(&id2)).await {
+        Ok(Ok(Some(r))) => r,
+        Ok(Ok(None)) => return unknown(&id),
+        Ok(Err(e)) => return internal(e),
         Err(e) => return internal(e),
     };
     if record.state != State::Succeeded {
@@ -681,6 +771,12 @@ async fn frame(
         return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
     }
     let content_type = if format == "png" { "image/png" } else { "image/x-exr" };
+    // A cached frame needs no render slot.
+    let (s2, key2, format2) = (s.clone(), key.clone(), format.clone());
+    if let Ok(Some(bytes)) = tokio::task::spawn_blocking(move || s2.store.frame(&key2, &format2)).await {
+        s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
+        return (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response();
+    }
     // Two renders at a time at most (the machine's cores); others wait their turn.
     static RENDERS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(2);
     let Ok(_permit) = RENDERS.acquire().await else {

@@ -38,6 +38,15 @@ pub struct Config {
     pub token: Option<String>,
     /// Cached frames are evicted, least recently used first, beyond this many bytes.
     pub frame_cache_bytes: u64,
+    /// Directory that file references in requested scenes must stay inside (relative paths
+    /// start there; no `..`, no absolute path or symlink leading out). None: files refused.
+    pub files: Option<PathBuf>,
+    /// Largest file a scene may reference, bytes.
+    pub max_file_bytes: u64,
+    /// Largest strands x control points per strand a request may ask for.
+    pub max_control_points: u64,
+    /// Event streams open at most; more are refused with 503 and `Retry-After`.
+    pub max_streams: usize,
 }
 
 impl std::fmt::Debug for Config {
@@ -49,6 +58,10 @@ impl std::fmt::Debug for Config {
             .field("max_strands", &self.max_strands)
             .field("max_frame_side", &self.max_frame_side)
             .field("frame_cache_bytes", &self.frame_cache_bytes)
+            .field("files", &self.files)
+            .field("max_file_bytes", &self.max_file_bytes)
+            .field("max_control_points", &self.max_control_points)
+            .field("max_streams", &self.max_streams)
             // The token itself is never printed.
             .field("token", &self.token.as_ref().map(|_| "<redacted>"))
             .finish()
@@ -57,7 +70,19 @@ impl std::fmt::Debug for Config {
 
 impl Config {
     pub fn new(data: PathBuf) -> Self {
-        Config { data, queue_capacity: 64, max_body: 1 << 20, max_strands: 500_000, max_frame_side: 4096, token: None, frame_cache_bytes: 2 << 30 }
+        Config {
+            data,
+            queue_capacity: 64,
+            max_body: 1 << 20,
+            max_strands: 500_000,
+            max_frame_side: 4096,
+            token: None,
+            frame_cache_bytes: 2 << 30,
+            files: None,
+            max_file_bytes: 1 << 30,
+            max_control_points: 10_000_000,
+            max_streams: 256,
+        }
     }
 }
 
@@ -84,6 +109,8 @@ pub struct Shared {
     /// Recently used scenes with their bakes and prefiltered environments, by bake id: a
     /// re-shade then costs only the shading (bounded; cleared when full).
     pub(crate) warm: Mutex<HashMap<String, Arc<Warm>>>,
+    /// Open event streams (capped at `Config::max_streams`).
+    pub(crate) streams: AtomicUsize,
 }
 
 /// What every frame of one bake shares.
@@ -147,6 +174,8 @@ impl Shared {
             p.cancel.store(true, Ordering::SeqCst);
         }
         let _ = self.queue.send(String::new());
+        // Wakes the job worker and the event streams.
+        self.store.changes.bump();
     }
 
     pub fn queue_depth(&self) -> usize {
@@ -164,6 +193,10 @@ pub struct BakeJob {
     pub scene: crate::scene::desc::SceneDesc,
     pub rays: u32,
     pub source: String,
+    /// blake3 of every file the scene names, in the order `api::file_refs` lists them: a file
+    /// changed on disk makes a new bake id, never a stale bake or frame.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub inputs: Vec<String>,
 }
 
 impl BakeJob {
@@ -225,8 +258,12 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
 /// Renders the pending frames of jobs, highest priority first, as their bakes finish.
 fn job_worker(shared: Arc<Shared>) {
     while !shared.stopping() {
+        // Read before looking, so a change made after the look still wakes the wait.
+        let seen = shared.store.changes.current();
         let Ok(Some((job, n))) = shared.store.next_job_frame() else {
-            std::thread::sleep(std::time::Duration::from_millis(50));
+            // Woken by any write (a finished bake, a new job, shutdown); the timeout only
+            // bounds the damage of a missed wake-up.
+            shared.store.changes.wait_past(seen, std::time::Duration::from_secs(5));
             continue;
         };
         let _ = shared.store.set_job_frame(&job.id, n, "running", None);
@@ -256,8 +293,12 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
         &scene,
         &job.options(),
         &|done, total| {
-            progress.done.store(done, Ordering::Relaxed);
+            let before = progress.done.swap(done, Ordering::Relaxed);
             progress.total.store(total, Ordering::Relaxed);
+            // Event streams wake once per percent, not per callback.
+            if total > 0 && before * 100 / total != done * 100 / total {
+                shared.store.changes.bump();
+            }
         },
         &progress.cancel,
     )
@@ -285,6 +326,7 @@ pub async fn run(
         stopping: AtomicBool::new(false),
         metrics: Metrics::default(),
         warm: Mutex::new(HashMap::new()),
+        streams: AtomicUsize::new(0),
     });
     for id in &recovered {
         shared.enqueue(id);

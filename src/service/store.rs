@@ -6,7 +6,50 @@
 
 use rusqlite::{Connection, OptionalExtension, params};
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::{Condvar, Mutex};
+
+/// A counter bumped on every write to the store (and on bake progress), so that waiters wake on
+/// change instead of polling: the job worker blocks on the condition variable, event streams on
+/// the `watch` channel.
+pub struct Changes {
+    seq: Mutex<u64>,
+    cv: Condvar,
+    tx: tokio::sync::watch::Sender<u64>,
+}
+
+impl Default for Changes {
+    fn default() -> Self {
+        Changes { seq: Mutex::new(0), cv: Condvar::new(), tx: tokio::sync::watch::Sender::new(0) }
+    }
+}
+
+impl Changes {
+    pub fn bump(&self) {
+        let mut seq = self.seq.lock().unwrap_or_else(|e| e.into_inner());
+        *seq += 1;
+        self.tx.send_replace(*seq);
+        self.cv.notify_all();
+    }
+
+    pub fn current(&self) -> u64 {
+        *self.seq.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// Blocks until the counter passes `seen` or `timeout` elapses.
+    pub fn wait_past(&self, seen: u64, timeout: std::time::Duration) {
+        let seq = self.seq.lock().unwrap_or_else(|e| e.into_inner());
+        let _ = self.cv.wait_timeout_while(seq, timeout, |s| *s <= seen);
+    }
+
+    pub fn subscribe(&self) -> tokio::sync::watch::Receiver<u64> {
+        self.tx.subscribe()
+    }
+}
+
+/// The cache key of frame `n` of bake `id` as `format` at `w` x `h`.
+pub fn frame_key(id: &str, n: u32, format: &str, w: u32, h: u32) -> String {
+    crate::bake::file::hex(blake3::hash(format!("{id}/{n}/{format}/{w}x{h}").as_bytes()).as_bytes())
+}
 
 /// A render-farm job: frames of one bake in one format and size.
 #[derive(Clone, Debug, PartialEq)]
@@ -76,6 +119,8 @@ pub struct Store {
     bytes: std::sync::atomic::AtomicU64,
     /// Frames are evicted, least recently used first, beyond this many bytes. Bakes never are.
     frame_cap: u64,
+    /// Bumped on every write.
+    pub changes: Changes,
 }
 
 fn dir_bytes(dir: &Path) -> u64 {
@@ -122,8 +167,16 @@ impl Store {
              );",
         )
         .map_err(|e| format!("preparing the database: {e}"))?;
+        // Temporary files of writes a crash interrupted are never under a final name: drop them.
+        for dir in [root.join("bakes"), root.join("frames")] {
+            for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
+                if entry.file_name().to_string_lossy().starts_with('.') {
+                    let _ = std::fs::remove_file(entry.path());
+                }
+            }
+        }
         let bytes = dir_bytes(&root.join("bakes")) + dir_bytes(&root.join("frames"));
-        Ok(Store { db: Mutex::new(db), root: root.to_path_buf(), bytes: bytes.into(), frame_cap })
+        Ok(Store { db: Mutex::new(db), root: root.to_path_buf(), bytes: bytes.into(), frame_cap, changes: Changes::default() })
     }
 
     fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
@@ -156,6 +209,7 @@ impl Store {
             )
             .map_err(|e| e.to_string())?;
         drop(db);
+        self.changes.bump();
         let record = self.get(id)?.ok_or("record vanished")?;
         Ok((record, inserted == 1))
     }
@@ -163,7 +217,7 @@ impl Store {
     pub fn set_state(&self, id: &str, state: State, error: Option<&str>, seconds: Option<f64>) -> Result<(), String> {
         self.db()
             .execute("UPDATE bakes SET state = ?2, error = ?3, seconds = ?4 WHERE id = ?1", params![id, state.as_str(), error, seconds])
-            .map(|_| ())
+            .map(|_| self.changes.bump())
             .map_err(|e| e.to_string())
     }
 
@@ -185,6 +239,7 @@ impl Store {
             }
         }
         tx.commit().map_err(|e| e.to_string())?;
+        self.changes.bump();
         Ok(n == 1)
     }
 
@@ -225,13 +280,16 @@ impl Store {
     /// frame order; also fails the pending frames of jobs whose bake failed or was canceled.
     pub fn next_job_frame(&self) -> Result<Option<(Job, u32)>, String> {
         let db = self.db();
-        db.execute(
+        let failed = db.execute(
             "UPDATE job_frames SET state = 'failed', error = 'the bake did not succeed'
              WHERE state = 'pending' AND job IN
                (SELECT j.id FROM jobs j JOIN bakes b ON b.id = j.bake WHERE b.state IN ('failed', 'canceled'))",
             [],
         )
         .map_err(|e| e.to_string())?;
+        if failed > 0 {
+            self.changes.bump();
+        }
         db.query_row(
             "SELECT j.id, j.bake, j.priority, j.format, j.width, j.height, f.frame
              FROM job_frames f JOIN jobs j ON j.id = f.job JOIN bakes b ON b.id = j.bake
@@ -247,7 +305,7 @@ impl Store {
     pub fn set_job_frame(&self, job: &str, frame: u32, state: &str, error: Option<&str>) -> Result<(), String> {
         self.db()
             .execute("UPDATE job_frames SET state = ?3, error = ?4 WHERE job = ?1 AND frame = ?2", params![job, frame, state, error])
-            .map(|_| ())
+            .map(|_| self.changes.bump())
             .map_err(|e| e.to_string())
     }
 
@@ -267,6 +325,8 @@ impl Store {
                 .execute("UPDATE bakes SET state = ?3, error = NULL WHERE id = ?1 AND state = ?2", params![id, f.as_str(), to.as_str()])
                 .map_err(|e| e.to_string())?;
             if n == 1 {
+                drop(db);
+                self.changes.bump();
                 return Ok(true);
             }
         }
@@ -324,16 +384,41 @@ impl Store {
         if total <= self.frame_cap {
             return;
         }
+        let pinned = self.pinned_frames().unwrap_or_default();
         frames.sort();
         for (_, path, len) in frames {
             if total <= self.frame_cap {
                 break;
+            }
+            let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            if pinned.contains(name.split('.').next().unwrap_or("")) {
+                continue;
             }
             if std::fs::remove_file(&path).is_ok() {
                 total -= len;
                 self.bytes.fetch_sub(len.min(self.bytes_stored()), std::sync::atomic::Ordering::Relaxed);
             }
         }
+    }
+
+    /// Keys of the rendered frames of unfinished jobs (some frame still pending or running):
+    /// the job still needs them, so eviction leaves them. Once every frame of a job is done or
+    /// failed, its frames are ordinary cache entries again.
+    fn pinned_frames(&self) -> Result<std::collections::HashSet<String>, String> {
+        let db = self.db();
+        let mut stmt = db
+            .prepare(
+                "SELECT j.bake, j.format, j.width, j.height, f.frame FROM jobs j JOIN job_frames f ON f.job = j.id
+                 WHERE f.state = 'done' AND EXISTS
+                   (SELECT 1 FROM job_frames g WHERE g.job = j.id AND g.state IN ('pending', 'running'))",
+            )
+            .map_err(|e| e.to_string())?;
+        let rows = stmt
+            .query_map([], |r| {
+                Ok(frame_key(&r.get::<_, String>(0)?, r.get(4)?, &r.get::<_, String>(1)?, r.get(2)?, r.get(3)?))
+            })
+            .map_err(|e| e.to_string())?;
+        rows.collect::<Result<_, _>>().map_err(|e| e.to_string())
     }
 
     pub fn bake_path(&self, id: &str) -> PathBuf {
@@ -365,5 +450,65 @@ impl Store {
         self.bytes.fetch_add(bytes.len() as u64 + 32, std::sync::atomic::Ordering::Relaxed);
         self.evict_frames();
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eviction_spares_the_frames_of_an_unfinished_job() {
+        let dir = tempfile::tempdir().unwrap();
+        // Room for about two 1000-byte frames (each also keeps a 32-byte checksum).
+        let store = Store::open(dir.path(), 2_100).unwrap();
+        store.insert_queued("b", "{}").unwrap();
+        store.set_state("b", State::Succeeded, None, None).unwrap();
+        let job = Job { id: "j".into(), bake: "b".into(), priority: 0, format: "png".into(), width: 8, height: 8 };
+        store.insert_job(&job, 0..=2).unwrap();
+        let key = |n| frame_key("b", n, "png", 8, 8);
+        for n in 0..2 {
+            store.put_frame(&key(n), "png", &[n as u8; 1000]).unwrap();
+            store.set_job_frame("j", n, "done", None).unwrap();
+        }
+        // Other frames come and go; the job's two stay although they are the oldest.
+        for other in 0..4u8 {
+            store.put_frame(&format!("other{other}"), "png", &[other; 1000]).unwrap();
+            assert_eq!(store.frame(&key(0), "png"), Some(vec![0; 1000]), "after other frame {other}");
+            assert_eq!(store.frame(&key(1), "png"), Some(vec![1; 1000]));
+        }
+        // Finished, the job's frames are ordinary entries again and the oldest go first.
+        store.put_frame(&key(2), "png", &[2; 1000]).unwrap();
+        store.set_job_frame("j", 2, "done", None).unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        store.put_frame("late", "png", &[9; 1000]).unwrap();
+        let kept = (0..3).filter(|&n| store.frame(&key(n), "png").is_some()).count();
+        assert!(kept < 3, "nothing of the finished job was evicted");
+        assert!(store.frame("late", "png").is_some());
+    }
+
+    #[test]
+    fn opening_drops_the_temporary_files_of_interrupted_writes() {
+        let dir = tempfile::tempdir().unwrap();
+        drop(Store::open(dir.path(), 1 << 20).unwrap());
+        std::fs::write(dir.path().join("frames/.abc.png.tmp123.0"), b"half").unwrap();
+        std::fs::write(dir.path().join("bakes/.x.hbake.tmp9.1"), b"half").unwrap();
+        let store = Store::open(dir.path(), 1 << 20).unwrap();
+        assert_eq!(std::fs::read_dir(dir.path().join("frames")).unwrap().count(), 0);
+        assert_eq!(std::fs::read_dir(dir.path().join("bakes")).unwrap().count(), 0);
+        assert_eq!(store.bytes_stored(), 0);
+    }
+
+    #[test]
+    fn a_change_wakes_a_waiter() {
+        let store = std::sync::Arc::new(Store::open(tempfile::tempdir().unwrap().path(), 1 << 20).unwrap());
+        let seen = store.changes.current();
+        let s2 = store.clone();
+        let t = std::thread::spawn(move || {
+            s2.changes.wait_past(seen, std::time::Duration::from_secs(60));
+            s2.changes.current()
+        });
+        store.insert_queued("b", "{}").unwrap();
+        assert!(t.join().unwrap() > seen);
     }
 }
