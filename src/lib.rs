@@ -4,6 +4,7 @@
 pub use glam;
 
 pub mod accel;
+pub mod accuracy;
 pub mod animation;
 pub mod bake;
 pub mod bench;
@@ -11,6 +12,8 @@ pub mod environment;
 pub mod fsutil;
 pub mod occlusion;
 pub mod pipeline;
+pub mod plot;
+pub mod reference;
 pub mod render;
 pub mod rng;
 pub mod scene;

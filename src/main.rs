@@ -207,6 +207,33 @@ enum BenchCommand {
     Animation(BenchAnimationArgs),
     /// The service: cold, warm-bake and cached frames; throughput and latency under load.
     Service(BenchServiceArgs),
+    /// What accuracy costs in time: the ladder from the reference renderer to the seed's method,
+    /// each rung timed and compared with the reference (Markdown table, plots, heat maps).
+    Accuracy(BenchAccuracyArgs),
+}
+
+#[derive(Args)]
+struct BenchAccuracyArgs {
+    /// The scene (the built-in one at 20000 strands unless --strands says otherwise).
+    #[command(flatten)]
+    scene: SceneArgs,
+    /// Image size of the compared frames.
+    #[arg(long, default_value_t = 320)]
+    width: u32,
+    #[arg(long, default_value_t = 240)]
+    height: u32,
+    /// Tessellated points per span (the reference's cost grows with it).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=16))]
+    tessellation: u32,
+    /// Samples per point of the reference every rung is compared with.
+    #[arg(long, default_value_t = 128, value_parser = clap::value_parser!(u32).range(16..=65536))]
+    truth_samples: u32,
+    /// Skip the animated-frame rungs (and their second reference render).
+    #[arg(long)]
+    no_animation: bool,
+    /// Directory for accuracy.md, the plots (PNG and SVG), the images and the heat maps.
+    #[arg(long, default_value = "out/accuracy")]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -292,6 +319,17 @@ struct RenderArgs {
     /// (default: the rest pose). Not with --bake, which holds the rest pose.
     #[arg(long, conflicts_with = "bake")]
     bake_frame: Option<u32>,
+    /// Render the reference instead: Monte Carlo integration of Kajiya-Kay against the full
+    /// environment with visibility ray-traced through the hair and skin (slow; the measuring
+    /// stick of `bench accuracy`).
+    #[arg(long, conflicts_with_all = ["bake", "source", "frames", "bake_frame"])]
+    reference: bool,
+    /// Samples per shading point of --reference (three rays each).
+    #[arg(long, default_value_t = 64, requires = "reference", value_parser = clap::value_parser!(u32).range(1..=65536))]
+    samples: u32,
+    /// Seed of --reference's random numbers (the image is a function of it).
+    #[arg(long, default_value_t = 1, requires = "reference")]
+    seed: u64,
 }
 
 /// Parses `A..B` (inclusive).
@@ -453,6 +491,7 @@ fn run(cli: Cli) -> Result<()> {
                     .map_err(|e| anyhow::anyhow!(e))
             })
         }
+        Command::Bench(BenchCommand::Accuracy(a)) => bench_accuracy(a),
         Command::Bench(BenchCommand::Service(a)) => {
             let report = hairbake::bench::service_ladder(a.strands, &|line| eprintln!("{line}")).map_err(anyhow::Error::msg)?;
             say!("{report}");
@@ -472,6 +511,67 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
     }
+}
+
+/// `bench accuracy`: runs the ladder, prints the table, writes plots, images and heat maps.
+fn bench_accuracy(mut a: BenchAccuracyArgs) -> Result<()> {
+    if a.scene.strands.is_none() && a.scene.scene == DEFAULT_SCENE {
+        a.scene.strands = Some(20_000);
+    }
+    let (mut desc, base) = scene_desc(&a.scene, Some(a.width), Some(a.height))?;
+    desc.image.tessellation = a.tessellation;
+    scene::validate(&desc).map_err(|errors| scene::SceneError { source_name: a.scene.scene.clone(), errors })?;
+    let scene = scene::build(&desc, &base, &a.scene.scene)?;
+    let config = hairbake::accuracy::Config {
+        truth_samples: a.truth_samples,
+        reference_samples: [4, 16, 32].into_iter().filter(|&n| n < a.truth_samples).collect(),
+        twist: if a.no_animation { None } else { Some(1.0) },
+        ..Default::default()
+    };
+    let started = Instant::now();
+    let ladder = hairbake::accuracy::ladder(&scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()));
+    let heat = a.out.join("heat");
+    std::fs::create_dir_all(&heat).with_context(|| format!("creating {}", heat.display()))?;
+    let write = |path: PathBuf, bytes: &[u8]| -> Result<()> {
+        hairbake::fsutil::write_atomic(&path, bytes).map_err(|e| anyhow::anyhow!("writing {}: {e}", path.display()))
+    };
+    // Heat maps at a fixed scale (50 % of the mean hair radiance is white), so rungs compare.
+    for r in &ladder.rungs {
+        let (reference, _) = &ladder.references[r.against];
+        let rgb = hairbake::accuracy::heat_map(&r.image, reference, &ladder.masks[r.against], 0.5);
+        let png = hairbake::plot::encode_rgb_png(&rgb, r.image.width as u32, r.image.height as u32).map_err(anyhow::Error::msg)?;
+        write(heat.join(format!("{}.png", r.name)), &png)?;
+        write(a.out.join(format!("{}.png", r.name)), &output::encode_png(&r.image, scene.exposure).map_err(anyhow::Error::msg)?)?;
+    }
+    for (i, (reference, _)) in ladder.references.iter().enumerate() {
+        let name = if i == 0 { "reference.png" } else { "reference-animated.png" };
+        write(a.out.join(name), &output::encode_png(reference, scene.exposure).map_err(anyhow::Error::msg)?)?;
+    }
+    let caption = format!("{} strands, {}x{}", scene.hair.n_strands(), scene.width, scene.height);
+    for (i, title) in ["still frame", "animated frame (twist 1.0, frame 23)"].iter().enumerate().take(ladder.references.len()) {
+        let series = hairbake::plot::Series { title, rungs: &ladder.rungs, against: i };
+        let (svg, png) = hairbake::plot::error_vs_time(&caption, &series, 1000, 700).map_err(anyhow::Error::msg)?;
+        let stem = if i == 0 { "accuracy-still" } else { "accuracy-animated" };
+        write(a.out.join(format!("{stem}.svg")), svg.as_bytes())?;
+        write(a.out.join(format!("{stem}.png")), &png)?;
+    }
+    let md = format!(
+        "Scene {}: {} strands, {} CPs, tessellation {}, {}x{}; environment {}x{}. Reference {} samples per point.\n\n{}",
+        a.scene.scene,
+        scene.hair.n_strands(),
+        scene.hair.n_points(),
+        scene.tessellation,
+        scene.width,
+        scene.height,
+        scene.environment.width,
+        scene.environment.height,
+        a.truth_samples,
+        hairbake::accuracy::table(&ladder)
+    );
+    write(a.out.join("accuracy.md"), md.as_bytes())?;
+    say!("{md}");
+    say!("wrote {}/accuracy.md, accuracy-*.png|svg, the rung images and heat/*.png", a.out.display());
+    Ok(())
 }
 
 /// Loads the scene description and applies the command-line overrides, re-validating after.
@@ -543,6 +643,24 @@ fn render(a: RenderArgs) -> Result<()> {
         pb.set_length(len);
         pb.set_position(done);
     };
+    if a.reference {
+        let options = hairbake::reference::Options { samples: a.samples, seed: a.seed, visibility: hairbake::reference::Visibility::Traced };
+        let (frame, stats) = hairbake::reference::render(&scene, None, &options, &progress);
+        shade_bar.finish_and_clear();
+        raster_bar.finish_and_clear();
+        let (exr, png) = write_frame(&frame, &a.out, scene.exposure)?;
+        say!("wrote {} and {}", exr.display(), png.display());
+        say!(
+            "  reference: {} samples per point, seed {}, {} vertices, shade {}, rasterise {}, total {}",
+            a.samples,
+            a.seed,
+            stats.hair_vertices,
+            ms(stats.shade),
+            ms(stats.raster),
+            ms(total.elapsed())
+        );
+        return Ok(());
+    }
     let (attributes, source_line) = match &a.bake {
         Some(path) => {
             let bake = load_bake(path, &scene)?;
@@ -568,11 +686,7 @@ fn render(a: RenderArgs) -> Result<()> {
     raster_bar.finish_and_clear();
 
     let t = Instant::now();
-    ensure_parent(&a.out)?;
-    let exr = with_extension(&a.out, "exr");
-    let png = with_extension(&a.out, "png");
-    output::write_exr(&frame, &exr)?;
-    output::write_png(&frame, &png, scene.exposure)?;
+    let (exr, png) = write_frame(&frame, &a.out, scene.exposure)?;
     let write = t.elapsed();
     let r = &timings.render;
     say!("wrote {} and {}", exr.display(), png.display());
@@ -588,6 +702,16 @@ fn render(a: RenderArgs) -> Result<()> {
         ms(total.elapsed())
     );
     Ok(())
+}
+
+/// Writes PREFIX.exr and PREFIX.png (creating directories); returns their paths.
+fn write_frame(frame: &hairbake::render::Frame, prefix: &Path, exposure: f32) -> Result<(PathBuf, PathBuf)> {
+    ensure_parent(prefix)?;
+    let exr = with_extension(prefix, "exr");
+    let png = with_extension(prefix, "png");
+    output::write_exr(frame, &exr)?;
+    output::write_png(frame, &png, exposure)?;
+    Ok((exr, png))
 }
 
 /// `render --frames A..B`: N_O and h_O once, at the bake frame, then every frame re-posed.

@@ -54,12 +54,64 @@ pub enum Background {
     Black,
 }
 
+/// A tessellated hair point to shade, with where it sits on its strand.
+#[derive(Clone, Copy, Debug)]
+pub struct HairSample {
+    pub position: Vec3,
+    pub point: HairPoint,
+    /// The strand, and the global index of the CP that starts the point's span.
+    pub strand: usize,
+    pub span_start: usize,
+    /// Index of the tessellated point along its strand (a seed for stochastic shaders).
+    pub vertex: usize,
+    /// Strand width at the point, world units.
+    pub width: f32,
+}
+
+/// What colours hair points and skin vertices: the seed's prefiltered method (`Prefiltered`), or
+/// a reference integrator (`reference`). Called from worker threads.
+pub trait Shader: Sync {
+    fn hair(&self, sample: &HairSample) -> Vec3;
+    /// Skin vertex `index` at `position` with unit normal `normal`.
+    fn skin(&self, index: usize, position: Vec3, normal: Vec3) -> Vec3;
+}
+
+/// The seed's method: Kajiya-Kay over K normals against the prefiltered maps, each lookup
+/// weighted by the virtual-sphere visibility (`shading`).
+pub struct Prefiltering<'a> {
+    pub env: &'a Prefiltered,
+    pub material: crate::shading::Material,
+    pub occlusion: crate::shading::Occlusion,
+    pub skin_colour: Vec3,
+}
+
+impl Shader for Prefiltering<'_> {
+    fn hair(&self, s: &HairSample) -> Vec3 {
+        shading::shade_hair(self.env, &self.material, &self.occlusion, &s.point).total()
+    }
+
+    fn skin(&self, _: usize, _: Vec3, n: Vec3) -> Vec3 {
+        shading::shade_skin(self.env, self.skin_colour, &self.occlusion, n)
+    }
+}
+
 /// Renders `scene` with the per-CP `attributes` (one per CP of `scene.hair`) and the prefiltered
 /// environment. `progress(stage, done, total)` is called from worker threads.
 pub fn render(
     scene: &Scene,
     attributes: &Attributes,
     env: &Prefiltered,
+    progress: &(dyn Fn(Stage, u64, u64) + Sync),
+) -> (Frame, RenderStats) {
+    let shader = Prefiltering { env, material: scene.material, occlusion: scene.occlusion, skin_colour: scene.skin_colour };
+    render_with(scene, attributes, &shader, progress)
+}
+
+/// Renders `scene` with any shader (same tessellation, camera and rasteriser as `render`).
+pub fn render_with(
+    scene: &Scene,
+    attributes: &Attributes,
+    shader: &dyn Shader,
     progress: &(dyn Fn(Stage, u64, u64) + Sync),
 ) -> (Frame, RenderStats) {
     assert_eq!(attributes.len(), scene.hair.n_points(), "one attribute per CP");
@@ -72,7 +124,7 @@ pub fn render(
     let per_strand: Vec<Vec<Option<raster::HairVertex>>> = (0..n_strands)
         .into_par_iter()
         .map(|s| {
-            let v = strand_vertices(scene, attributes, env, &proj, s);
+            let v = strand_vertices(scene, attributes, shader, &proj, s);
             let d = done.fetch_add(1, Ordering::Relaxed) + 1;
             if d % 1024 == 0 || d == n_strands as u64 {
                 progress(Stage::Shade, d, n_strands as u64);
@@ -103,9 +155,10 @@ pub fn render(
         .positions
         .par_iter()
         .zip(&scene.skin.normals)
-        .map(|(&p, &n)| {
+        .enumerate()
+        .map(|(i, (&p, &n))| {
             let (x, y, depth) = proj.project(p)?;
-            let colour = shading::shade_skin(env, scene.skin_colour, &scene.occlusion, n);
+            let colour = shader.skin(i, p, n);
             Some(raster::SkinVertex { xy: Vec2::new(x, y), depth, colour })
         })
         .collect();
@@ -149,11 +202,12 @@ fn strand_phase(s: usize) -> f32 {
 fn strand_vertices(
     scene: &Scene,
     attributes: &Attributes,
-    env: &Prefiltered,
+    shader: &dyn Shader,
     proj: &camera::Projection,
     s: usize,
 ) -> Vec<Option<raster::HairVertex>> {
     let range = scene.hair.range(s);
+    let first = range.start;
     let cps = &scene.hair.points[range.clone()];
     if cps.len() < 2 {
         return Vec::new();
@@ -183,8 +237,9 @@ fn strand_vertices(
                 h_o: h_o[i] + (h_o[i + 1] - h_o[i]) * t,
                 phase,
             };
-            let colour = shading::shade_hair(env, &scene.material, &scene.occlusion, &point).total();
             let width = widths[i] + (widths[i + 1] - widths[i]) * t;
+            let sample = HairSample { position: p, point, strand: s, span_start: first + i, vertex: out.len(), width };
+            let colour = shader.hair(&sample);
             // A strand just past the near plane can be wider than the image; no wider is drawn.
             let max_width = (proj.width + proj.height) as f32;
             out.push(Some(raster::HairVertex {

@@ -1,0 +1,408 @@
+//! What accuracy costs in time: the ladder of approximations between the reference renderer and
+//! the seed's method, each rung timed and compared with the reference on the same image.
+//!
+//! Errors are over hair pixels (where visible hair covers at least half the pixel), per pixel
+//! `e = sqrt(mean over RGB of (x - x_ref)^2)`, and relative to `M`, the mean reference luminance
+//! over those pixels:
+//! - relative RMSE `sqrt(mean e^2) / M`;
+//! - relative mean error `(mean lum(x) - mean lum(x_ref)) / M` (signed: negative is too dark);
+//! - PSNR `20 log10(peak / sqrt(mean e^2))`, `peak` the largest reference channel value there;
+//! - worst 1 %: the 99th percentile of `e / M`.
+//!
+//! The reference is itself a Monte Carlo estimate; its noise is estimated from the convergence
+//! rungs (error^2 of N samples = sigma_N^2 + sigma_ref^2 with sigma^2 proportional to 1/N).
+
+use crate::bake::Attributes;
+use crate::environment::prefilter::{self, Params};
+use crate::pipeline::{self, BakeOptions, Shot};
+use crate::reference::{self, Visibility};
+use crate::render::{self, Frame, HairSample, Shader};
+use crate::scene::Scene;
+use glam::Vec3;
+use std::sync::atomic::AtomicBool;
+use std::time::Instant;
+
+/// Errors of an image against the reference over the hair pixels.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ErrorStats {
+    pub rmse: f64,
+    pub mean: f64,
+    pub psnr_db: f64,
+    pub worst_1pct: f64,
+    pub pixels: usize,
+}
+
+fn luminance(c: [f32; 4]) -> f64 {
+    0.2126 * f64::from(c[0]) + 0.7152 * f64::from(c[1]) + 0.0722 * f64::from(c[2])
+}
+
+/// Per-pixel RGB error `e` (see the module doc).
+fn pixel_error(a: [f32; 4], b: [f32; 4]) -> f64 {
+    ((0..3).map(|c| (f64::from(a[c]) - f64::from(b[c])).powi(2)).sum::<f64>() / 3.0).sqrt()
+}
+
+/// Compares `image` with `reference` over the pixels `mask` marks (see the module doc).
+pub fn compare(image: &Frame, reference: &Frame, mask: &[bool]) -> ErrorStats {
+    assert_eq!(image.pixels.len(), reference.pixels.len(), "same size");
+    let idx: Vec<usize> = (0..mask.len()).filter(|&i| mask[i]).collect();
+    if idx.is_empty() {
+        return ErrorStats::default();
+    }
+    let n = idx.len() as f64;
+    let m = idx.iter().map(|&i| luminance(reference.pixels[i])).sum::<f64>() / n;
+    let m = m.max(1e-12);
+    let mut errors: Vec<f64> = idx.iter().map(|&i| pixel_error(image.pixels[i], reference.pixels[i])).collect();
+    let mse = errors.iter().map(|e| e * e).sum::<f64>() / n;
+    let mean = (idx.iter().map(|&i| luminance(image.pixels[i])).sum::<f64>() / n - m) / m;
+    let peak = idx.iter().map(|&i| reference.pixels[i][..3].iter().fold(0.0f32, |a, &b| a.max(b))).fold(0.0f32, f32::max);
+    errors.sort_by(f64::total_cmp);
+    let p99 = errors[((errors.len() - 1) as f64 * 0.99).round() as usize];
+    ErrorStats {
+        rmse: mse.sqrt() / m,
+        mean,
+        psnr_db: if mse > 0.0 { 20.0 * (f64::from(peak) / mse.sqrt()).log10() } else { f64::INFINITY },
+        worst_1pct: p99 / m,
+        pixels: idx.len(),
+    }
+}
+
+/// Paints hair white and skin black, for the mask.
+struct Coverage;
+
+impl Shader for Coverage {
+    fn hair(&self, _: &HairSample) -> Vec3 {
+        Vec3::ONE
+    }
+
+    fn skin(&self, _: usize, _: Vec3, _: Vec3) -> Vec3 {
+        Vec3::ZERO
+    }
+}
+
+/// Pixels where visible hair (in front of the skin) covers at least half the pixel.
+pub fn hair_mask(scene: &Scene) -> Vec<bool> {
+    let scene = Scene { background: render::Background::Black, ..scene.clone() };
+    let n = scene.hair.n_points();
+    let attributes = Attributes { n_o: vec![Vec3::Z; n], h_o: vec![0.0; n] };
+    let (frame, _) = render::render_with(&scene, &attributes, &Coverage, &|_, _, _| {});
+    frame.pixels.iter().map(|p| p[0] >= 0.5).collect()
+}
+
+/// A heat map of `e / M` (0 black, through red and yellow, to white at `full_scale`); pixels
+/// outside the mask are dark grey. RGB8, row-major.
+pub fn heat_map(image: &Frame, reference: &Frame, mask: &[bool], full_scale: f64) -> Vec<u8> {
+    let idx = (0..mask.len()).filter(|&i| mask[i]);
+    let n = mask.iter().filter(|&&m| m).count().max(1) as f64;
+    let m = (idx.map(|i| luminance(reference.pixels[i])).sum::<f64>() / n).max(1e-12);
+    let mut out = Vec::with_capacity(mask.len() * 3);
+    for i in 0..mask.len() {
+        if !mask[i] {
+            out.extend_from_slice(&[40, 40, 40]);
+            continue;
+        }
+        let x = (pixel_error(image.pixels[i], reference.pixels[i]) / m / full_scale).clamp(0.0, 1.0);
+        // Black -> red -> yellow -> white in thirds.
+        let (r, g, b) = ((3.0 * x).min(1.0), (3.0 * x - 1.0).clamp(0.0, 1.0), (3.0 * x - 2.0).clamp(0.0, 1.0));
+        out.extend_from_slice(&[(r * 255.0) as u8, (g * 255.0) as u8, (b * 255.0) as u8]);
+    }
+    out
+}
+
+/// One rung of the ladder.
+#[derive(Clone, Debug)]
+pub struct Rung {
+    /// Short name (also the file name of its images).
+    pub name: String,
+    pub method: String,
+    pub parameters: String,
+    /// Seconds to the image from the built scene: bake, prefilter and frame, as this rung needs.
+    pub seconds: f64,
+    pub error: ErrorStats,
+    pub image: Frame,
+    /// Which reference it is compared with (0: the still, 1: the animated frame).
+    pub against: usize,
+}
+
+/// The ladder's configuration.
+#[derive(Clone, Debug)]
+pub struct Config {
+    /// Samples per point of the reference the rungs are compared with.
+    pub truth_samples: u32,
+    /// Sample counts of the reference's own convergence rungs.
+    pub reference_samples: Vec<u32>,
+    /// Samples of the exact-environment rung (virtual-sphere visibility).
+    pub exact_samples: u32,
+    /// Rays of the ray-traced bakes.
+    pub bake_rays: Vec<u32>,
+    /// K of the seed's method at the default prefilter, and prefilter sizes at the scene's K.
+    pub normals: Vec<u32>,
+    pub map_sizes: Vec<(usize, usize)>,
+    /// The animated frame: twist of this amplitude, frame 23 of 24 (none: no animation rungs).
+    pub twist: Option<f32>,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            truth_samples: 128,
+            reference_samples: vec![4, 16, 32],
+            exact_samples: 64,
+            bake_rays: vec![64, 256],
+            normals: vec![2, 4, 8, 16, 32],
+            map_sizes: vec![(8, 16), (16, 32), (32, 64), (64, 128)],
+            twist: Some(1.0),
+        }
+    }
+}
+
+/// The ladder's result: the rungs and the reference images they are compared with.
+pub struct Ladder {
+    pub rungs: Vec<Rung>,
+    /// The still's reference, and the animated frame's if any.
+    pub references: Vec<(Frame, f64)>,
+    pub masks: Vec<Vec<bool>>,
+    /// Estimated relative RMSE of the reference itself.
+    pub reference_noise: f64,
+}
+
+/// Runs the ladder on `scene` (see `Config`); `log` receives a line per step.
+pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Ladder {
+    let never = AtomicBool::new(false);
+    let quiet = |_: render::Stage, _: u64, _: u64| {};
+    let mut rungs = Vec::new();
+    let traced = |scene: &Scene, samples: u32, seed: u64| {
+        let t = Instant::now();
+        let options = reference::Options { samples, seed, visibility: Visibility::Traced };
+        let (frame, _) = reference::render(scene, None, &options, &quiet);
+        (frame, t.elapsed().as_secs_f64())
+    };
+    log(&format!("reference, {} samples per point", config.truth_samples));
+    let truth = traced(scene, config.truth_samples, 1);
+    let mask = hair_mask(scene);
+    for &n in &config.reference_samples {
+        log(&format!("reference, {n} samples"));
+        let (image, seconds) = traced(scene, n, 2);
+        rungs.push(Rung {
+            name: format!("reference-{n}"),
+            method: "reference (ray-traced visibility per sample)".into(),
+            parameters: format!("{n} samples"),
+            seconds,
+            error: compare(&image, &truth.0, &mask),
+            image,
+            against: 0,
+        });
+    }
+    // Noise of the truth from the highest-N convergence rung: err^2 = s^2 (1/N + 1/N_truth).
+    let reference_noise = rungs
+        .iter()
+        .filter(|r| r.name.starts_with("reference-"))
+        .next_back()
+        .and_then(|r| r.parameters.split(' ').next()?.parse::<f64>().ok().map(|n| (r, n)))
+        .map_or(0.0, |(r, n)| {
+            let nt = f64::from(config.truth_samples);
+            r.error.rmse / (1.0 + nt / n).sqrt()
+        });
+
+    // Bakes: ray-traced at each K, and the skin source.
+    let mut bakes: Vec<(String, Attributes, f64)> = Vec::new();
+    for &k in &config.bake_rays {
+        log(&format!("ray-traced bake, K = {k}"));
+        let t = Instant::now();
+        let options = BakeOptions { source: crate::bake::Source::Raytrace, rays: k, ..Default::default() };
+        let (bake, _) = pipeline::bake(scene, &options, &|_, _| {}, &never).expect("not cancelled");
+        bakes.push((format!("ray-traced bake K={k}"), bake.attributes, t.elapsed().as_secs_f64()));
+    }
+    log("skin-source bake");
+    let t = Instant::now();
+    let (skin_bake, _) = pipeline::bake(scene, &BakeOptions { source: crate::bake::Source::Skin, ..Default::default() }, &|_, _| {}, &never)
+        .expect("not cancelled");
+    let skin_time = t.elapsed().as_secs_f64();
+
+    for (bake_name, attributes, bake_time) in &bakes {
+        log(&format!("exact environment, {bake_name}"));
+        let t = Instant::now();
+        let options = reference::Options { samples: config.exact_samples, seed: 3, visibility: Visibility::Model };
+        let (image, _) = reference::render(scene, Some(attributes), &options, &quiet);
+        let k = bake_name.rsplit('=').next().unwrap_or("");
+        rungs.push(Rung {
+            name: format!("exact-env-bake{k}"),
+            method: "baked N_O/h_O, virtual sphere, exact environment".into(),
+            parameters: format!("{bake_name}, {} samples", config.exact_samples),
+            seconds: bake_time + t.elapsed().as_secs_f64(),
+            error: compare(&image, &truth.0, &mask),
+            image,
+            against: 0,
+        });
+    }
+    // The seed's method on the first ray-traced bake.
+    let (bake_name, attributes, bake_time) = &bakes[0];
+    let default_params = scene.prefilter;
+    let seed_rung = |rungs: &mut Vec<Rung>, name: String, scene_k: &Scene, params: Params, attributes: &Attributes, bake: (&str, f64), method: &str| {
+        let t = Instant::now();
+        let env = prefilter::prefilter(&scene_k.environment, params);
+        let (image, _) = render::render(scene_k, attributes, &env, &quiet);
+        rungs.push(Rung {
+            name,
+            method: method.into(),
+            parameters: format!("{}, K={}, maps {}/{}", bake.0, scene_k.material.normals, params.diffuse_size, params.specular_size),
+            seconds: bake.1 + t.elapsed().as_secs_f64(),
+            error: compare(&image, &truth.0, &mask),
+            image,
+            against: 0,
+        });
+    };
+    for &k in &config.normals {
+        log(&format!("seed's method, K = {k}"));
+        let mut s = scene.clone();
+        s.material.normals = k;
+        seed_rung(&mut rungs, format!("seed-k{k}"), &s, default_params, attributes, (bake_name, *bake_time), "seed: prefiltered, K normals");
+    }
+    for &(d, sp) in &config.map_sizes {
+        if (d, sp) == (default_params.diffuse_size, default_params.specular_size) {
+            continue;
+        }
+        log(&format!("seed's method, maps {d}/{sp}"));
+        let params = Params { diffuse_size: d, specular_size: sp, ..default_params };
+        seed_rung(&mut rungs, format!("seed-maps{d}-{sp}"), scene, params, attributes, (bake_name, *bake_time), "seed: prefiltered, K normals");
+    }
+    log("seed's method on the skin source");
+    seed_rung(&mut rungs, "seed-skin-source".into(), scene, default_params, &skin_bake.attributes, ("skin source", skin_time), "seed on the skin source");
+
+    let mut references = vec![truth];
+    let mut masks = vec![mask];
+    if let Some(amplitude) = config.twist {
+        use crate::skin::deform::{Deformer, SkinMotion};
+        let animated = Scene { motion: Some(SkinMotion::Deform { deformer: Deformer::Twist, amplitude, frames: 24 }), ..scene.clone() };
+        let frame = Some(23);
+        let binding = Shot::bind(&animated);
+        let posed = Shot::posed_scene(&animated, &binding, frame);
+        log(&format!("reference of the animated frame (twist {amplitude}), {} samples", config.truth_samples));
+        let truth = traced(&posed, config.truth_samples, 1);
+        let mask = hair_mask(&posed);
+        let env = pipeline::prefilter(scene);
+        for (rung_name, rest_attributes, rest_name) in [("rotated-raytrace", attributes, bake_name.as_str()), ("rotated-skin", &skin_bake.attributes, "skin source")] {
+            log(&format!("animated frame: rotated N_O ({rest_name})"));
+            let t = Instant::now();
+            let shot = Shot::with_binding(&animated, rest_attributes, None, binding.clone());
+            let (image, _) = shot.render(frame, &env, &quiet);
+            rungs.push(Rung {
+                name: rung_name.into(),
+                method: "animated frame: N_O rotated from the rest bake".into(),
+                parameters: format!("{rest_name} at rest, twist {amplitude}, frame 23"),
+                seconds: t.elapsed().as_secs_f64(),
+                error: compare(&image, &truth.0, &mask),
+                image,
+                against: 1,
+            });
+        }
+        for (rung_name, source, label) in [("rebaked-raytrace", crate::bake::Source::Raytrace, bake_name.as_str()), ("rebaked-skin", crate::bake::Source::Skin, "skin source")] {
+            log(&format!("animated frame: re-bake ({label})"));
+            let t = Instant::now();
+            let rays = config.bake_rays[0];
+            let (bake, _) = pipeline::bake(&posed, &BakeOptions { source, rays, ..Default::default() }, &|_, _| {}, &never).expect("not cancelled");
+            let (image, _) = render::render(&posed, &bake.attributes, &env, &quiet);
+            rungs.push(Rung {
+                name: rung_name.into(),
+                method: "animated frame: re-baked at the frame".into(),
+                parameters: format!("{label} at frame 23, twist {amplitude}"),
+                seconds: t.elapsed().as_secs_f64(),
+                error: compare(&image, &truth.0, &mask),
+                image,
+                against: 1,
+            });
+        }
+        references.push(truth);
+        masks.push(mask);
+    }
+    Ladder { rungs, references, masks, reference_noise }
+}
+
+/// Indices of the rungs on the Pareto front of (seconds, relative RMSE) among those compared
+/// with reference `against`: no other rung is both faster and more accurate. Sorted by time.
+pub fn pareto_front(rungs: &[Rung], against: usize) -> Vec<usize> {
+    let mut idx: Vec<usize> = (0..rungs.len()).filter(|&i| rungs[i].against == against).collect();
+    idx.sort_by(|&a, &b| rungs[a].seconds.total_cmp(&rungs[b].seconds).then(rungs[a].error.rmse.total_cmp(&rungs[b].error.rmse)));
+    let mut best = f64::INFINITY;
+    idx.into_iter()
+        .filter(|&i| {
+            let keep = rungs[i].error.rmse < best;
+            if keep {
+                best = rungs[i].error.rmse;
+            }
+            keep
+        })
+        .collect()
+}
+
+/// The ladder as a Markdown table.
+pub fn table(ladder: &Ladder) -> String {
+    use std::fmt::Write;
+    let mut md = String::new();
+    for (against, (_, ref_seconds)) in ladder.references.iter().enumerate() {
+        let front = pareto_front(&ladder.rungs, against);
+        let _ = writeln!(
+            md,
+            "{}\n\n| rung | method | parameters | time | speed-up vs reference | rel. RMSE | rel. mean | PSNR | worst 1 % |\n|---|---|---|---|---|---|---|---|---|",
+            if against == 0 { "Still frame:" } else { "Animated frame:" }
+        );
+        for (i, r) in ladder.rungs.iter().enumerate().filter(|(_, r)| r.against == against) {
+            let _ = writeln!(
+                md,
+                "| {}{} | {} | {} | {:.2} s | {:.0}x | {:.2} % | {:+.2} % | {:.1} dB | {:.1} % |",
+                r.name,
+                if front.contains(&i) { " *" } else { "" },
+                r.method,
+                r.parameters,
+                r.seconds,
+                ref_seconds / r.seconds.max(1e-9),
+                100.0 * r.error.rmse,
+                100.0 * r.error.mean,
+                r.error.psnr_db,
+                100.0 * r.error.worst_1pct
+            );
+        }
+        let pixels = ladder.masks[against].iter().filter(|&&m| m).count();
+        let _ = writeln!(md, "\nReference: {ref_seconds:.1} s; {pixels} hair pixels. `*`: on the Pareto front of time and RMSE.\n");
+    }
+    let _ = writeln!(md, "Estimated noise of the reference itself: {:.2} % relative RMSE.", 100.0 * ladder.reference_noise);
+    md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frame(values: &[f32]) -> Frame {
+        Frame { width: values.len(), height: 1, pixels: values.iter().map(|&v| [v, v, v, 1.0]).collect() }
+    }
+
+    #[test]
+    fn error_statistics_match_hand_computed_values() {
+        let reference = frame(&[1.0, 2.0, 3.0, 100.0]);
+        let image = frame(&[1.0, 2.5, 2.0, 0.0]);
+        let mask = [true, true, true, false];
+        let e = compare(&image, &reference, &mask);
+        // M = 2; errors 0, 0.5, 1; mean lum of image 5.5/3 against 2.
+        assert!((e.rmse - ((0.25f64 + 1.0) / 3.0).sqrt() / 2.0).abs() < 1e-9);
+        assert!((e.mean - (5.5 / 3.0 - 2.0) / 2.0).abs() < 1e-9);
+        assert!((e.psnr_db - 20.0 * (3.0 / ((1.25f64) / 3.0).sqrt()).log10()).abs() < 1e-9);
+        assert!((e.worst_1pct - 0.5).abs() < 1e-9);
+        assert_eq!(e.pixels, 3);
+        assert_eq!(compare(&reference, &reference, &mask).rmse, 0.0);
+    }
+
+    #[test]
+    fn the_pareto_front_keeps_only_undominated_rungs() {
+        let rung = |name: &str, seconds: f64, rmse: f64| Rung {
+            name: name.into(),
+            method: String::new(),
+            parameters: String::new(),
+            seconds,
+            error: ErrorStats { rmse, ..Default::default() },
+            image: frame(&[0.0]),
+            against: 0,
+        };
+        let rungs = vec![rung("slow-good", 10.0, 0.01), rung("fast-bad", 0.1, 0.2), rung("dominated", 5.0, 0.3), rung("middle", 1.0, 0.05)];
+        assert_eq!(pareto_front(&rungs, 0), vec![1, 3, 0]);
+    }
+}
