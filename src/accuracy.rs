@@ -1,7 +1,7 @@
 //! What accuracy costs in time: the ladder of approximations between the reference renderer and
 //! the seed's method, each rung timed and compared with the reference on the same image.
 //!
-//! Errors are over hair pixels (where visible hair covers at least half the pixel), per pixel
+//! Errors are over hair pixels (where visible hair covers at least a quarter of the pixel), per pixel
 //! `e = sqrt(mean over RGB of (x - x_ref)^2)`, and relative to `M`, the mean reference luminance
 //! over those pixels:
 //! - relative RMSE `sqrt(mean e^2) / M`;
@@ -79,13 +79,13 @@ impl Shader for Coverage {
     }
 }
 
-/// Pixels where visible hair (in front of the skin) covers at least half the pixel.
+/// Pixels where visible hair (in front of the skin) covers at least a quarter of the pixel.
 pub fn hair_mask(scene: &Scene) -> Vec<bool> {
     let scene = Scene { background: render::Background::Black, ..scene.clone() };
     let n = scene.hair.n_points();
     let attributes = Attributes { n_o: vec![Vec3::Z; n], h_o: vec![0.0; n] };
     let (frame, _) = render::render_with(&scene, &attributes, &Coverage, &|_, _, _| {});
-    frame.pixels.iter().map(|p| p[0] >= 0.5).collect()
+    frame.pixels.iter().map(|p| p[0] >= 0.25).collect()
 }
 
 /// A heat map of `e / M` (0 black, through red and yellow, to white at `full_scale`); pixels

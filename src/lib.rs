@@ -12,6 +12,7 @@ pub mod environment;
 pub mod fsutil;
 pub mod occlusion;
 pub mod pipeline;
+pub mod plan;
 pub mod plot;
 pub mod reference;
 pub mod render;

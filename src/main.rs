@@ -36,6 +36,9 @@ enum Command {
     Export(ExportArgs),
     /// Print the JSON Schema of scene files (the content of proto/scene.schema.json).
     Schema,
+    /// Decide which effects the scene calls for and which it can skip, with reasons, estimated
+    /// costs and claimed errors (what `render` and `bake` then do).
+    Plan(PlanCmdArgs),
     /// Serve the bake API over HTTP (queues bakes, serves shaded frames).
     Serve(ServeArgs),
     /// Submit a bake to a server and print its id (for render-farm scripts).
@@ -272,6 +275,78 @@ struct BenchBakeArgs {
     reference_rays: u32,
 }
 
+/// How the planner is asked, and what overrides it (shared by `plan` and `render`).
+#[derive(Args)]
+struct PlanArgs {
+    /// Largest relative RMS error of the prefilter and shading-normal discretisation the plan
+    /// may cost (against the converged method, measured on probes of the environment).
+    #[arg(long, default_value_t = hairbake::plan::DEFAULT_TARGET_ERROR)]
+    target_error: f64,
+    /// K shading normals, overriding the plan (and the scene).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
+    normals: Option<u32>,
+    /// Prefilter face sizes DIFFUSE/SPECULAR, e.g. 16/32, overriding the plan (and the scene).
+    #[arg(long, value_name = "D/S")]
+    maps: Option<String>,
+    /// Use the scene's settings as written (defaults where it has none): no planning.
+    #[arg(long)]
+    no_plan: bool,
+}
+
+impl PlanArgs {
+    /// Applies --normals and --maps to a scene as fixed settings.
+    fn overrides(&self, scene: &mut scene::Scene) -> Result<()> {
+        if let Some(k) = self.normals {
+            scene.material.normals = k;
+            scene.fixed.normals = true;
+        }
+        if let Some(m) = &self.maps {
+            let parse = |v: &str, max: u32| -> Result<usize> {
+                let n: u32 = v.trim().parse().with_context(|| format!("--maps {m}: {v:?} is not a face size"))?;
+                if !(2..=max).contains(&n) {
+                    bail!("--maps {m}: face sizes must be in [2, {max}], got {n}");
+                }
+                Ok(n as usize)
+            };
+            let (d, sp) = m.split_once('/').with_context(|| format!("--maps {m}: expected DIFFUSE/SPECULAR, e.g. 16/32"))?;
+            scene.prefilter.diffuse_size = parse(d, scene::limits::MAX_DIFFUSE_MAP_SIZE)?;
+            scene.prefilter.specular_size = parse(sp, scene::limits::MAX_SPECULAR_MAP_SIZE)?;
+            scene.fixed.maps = true;
+        }
+        if !(self.target_error > 0.0 && self.target_error < 10.0) {
+            bail!("--target-error must be in (0, 10), got {}", self.target_error);
+        }
+        Ok(())
+    }
+
+    /// Plans the scene unless --no-plan, applies the plan, and returns it with the prefiltered
+    /// environment (computed once either way).
+    fn plan(&self, scene: &mut scene::Scene, reference: bool) -> Result<(Option<hairbake::plan::Plan>, hairbake::environment::prefilter::Prefiltered)> {
+        self.overrides(scene)?;
+        if self.no_plan {
+            return Ok((None, hairbake::pipeline::prefilter(scene)));
+        }
+        let request = hairbake::plan::Request { target_error: self.target_error, reference, ..Default::default() };
+        let (plan, env) = hairbake::plan::plan(scene, &request);
+        plan.apply(scene);
+        Ok((Some(plan), env))
+    }
+}
+
+#[derive(Args)]
+struct PlanCmdArgs {
+    #[command(flatten)]
+    scene: SceneArgs,
+    #[command(flatten)]
+    plan: PlanArgs,
+    /// Plan for the reference renderer as well.
+    #[arg(long)]
+    reference: bool,
+    /// Print the plan as JSON instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
 #[derive(Args)]
 struct SceneArgs {
     /// A scene JSON file, or the built-in `furry-torus`.
@@ -289,6 +364,8 @@ struct SceneArgs {
 struct RenderArgs {
     #[command(flatten)]
     scene: SceneArgs,
+    #[command(flatten)]
+    plan: PlanArgs,
     /// Image width in pixels (overrides the scene).
     #[arg(long)]
     width: Option<u32>,
@@ -505,6 +582,18 @@ fn run(cli: Cli) -> Result<()> {
             say!("{report}");
             Ok(())
         }
+        Command::Plan(a) => {
+            let (desc, base) = scene_desc(&a.scene, None, None)?;
+            let mut scene = scene::build(&desc, &base, &a.scene.scene)?;
+            let (plan, _) = a.plan.plan(&mut scene, a.reference)?;
+            let Some(plan) = plan else { bail!("--no-plan: nothing to show") };
+            if a.json {
+                say!("{}", serde_json::to_string_pretty(&plan)?);
+            } else {
+                say!("Plan for {} (target error {:.1} %):\n\n{}", a.scene.scene, 100.0 * plan.target_error, plan.table());
+            }
+            Ok(())
+        }
         Command::Schema => {
             use std::io::Write;
             let _ = std::io::stdout().write_all(scene::schema_json().as_bytes());
@@ -623,8 +712,14 @@ fn render(a: RenderArgs) -> Result<()> {
         return render_sequence(a, desc, base, total);
     }
     let t = Instant::now();
-    let scene = scene::build(&desc, &base, &a.scene.scene)?;
+    let mut scene = scene::build(&desc, &base, &a.scene.scene)?;
     let build = t.elapsed();
+    let t = Instant::now();
+    let (plan, env) = a.plan.plan(&mut scene, a.reference)?;
+    let planning = t.elapsed();
+    if let Some(plan) = &plan {
+        say!("plan ({}, target {:.1} %): {}", ms(planning), 100.0 * plan.target_error, plan_line(plan));
+    }
     say!(
         "scene {}: {} strands, {} control points, skin {} triangles, environment {}x{}, image {}x{}",
         a.scene.scene,
@@ -668,12 +763,16 @@ fn render(a: RenderArgs) -> Result<()> {
             (bake.attributes, line)
         }
         None => {
-            let options = hairbake::pipeline::BakeOptions { source: source_of(a.source), rays: a.rays, ..Default::default() };
+            let source = match (a.source, &plan) {
+                (None, Some(plan)) => plan.bake_source(),
+                (s, _) => source_of(s),
+            };
+            let options = hairbake::pipeline::BakeOptions { source, rays: a.rays, ..Default::default() };
             let (bake, report) = bake_with_bar(&scene, &options, "N_O, h_O")?;
             let line = format!(
                 "  N_O, h_O: {:?} source ({})\n    BVH build {}, {} {}",
                 bake.info.source,
-                report.choice.reason,
+                if a.source.is_none() && plan.is_some() { "as planned" } else { report.choice.reason.as_str() },
                 ms(report.build),
                 if report.rays > 0 { "trace" } else { "closest-point queries" },
                 ms(report.trace)
@@ -681,7 +780,8 @@ fn render(a: RenderArgs) -> Result<()> {
             (bake.attributes, line)
         }
     };
-    let (frame, timings) = hairbake::pipeline::frame_with(&scene, &attributes, &progress);
+    let (frame, render_stats) = hairbake::render::render(&scene, &attributes, &env, &progress);
+    let timings = hairbake::pipeline::Timings { prefilter: planning, render: render_stats, ..Default::default() };
     shade_bar.finish_and_clear();
     raster_bar.finish_and_clear();
 
@@ -692,7 +792,7 @@ fn render(a: RenderArgs) -> Result<()> {
     say!("wrote {} and {}", exr.display(), png.display());
     say!("  scene build (groom, skin, environment) {}", ms(build));
     say!("{source_line}");
-    say!("  environment prefilter                  {}", ms(timings.prefilter));
+    say!("  plan + environment prefilter           {}", ms(timings.prefilter));
     say!("  tessellate + shade ({} vertices)   {}", r.hair_vertices, ms(r.shade));
     say!("  rasterise ({} fragments)          {}", r.hair_fragments, ms(r.raster));
     say!("  write EXR + PNG                        {}", ms(write));
@@ -702,6 +802,11 @@ fn render(a: RenderArgs) -> Result<()> {
         ms(total.elapsed())
     );
     Ok(())
+}
+
+/// The plan's decisions on one line.
+fn plan_line(plan: &hairbake::plan::Plan) -> String {
+    plan.choices.iter().map(|c| format!("{} {}", c.effect, c.decision)).collect::<Vec<_>>().join("; ")
 }
 
 /// Writes PREFIX.exr and PREFIX.png (creating directories); returns their paths.
@@ -716,7 +821,11 @@ fn write_frame(frame: &hairbake::render::Frame, prefix: &Path, exposure: f32) ->
 
 /// `render --frames A..B`: N_O and h_O once, at the bake frame, then every frame re-posed.
 fn render_sequence(a: RenderArgs, desc: SceneDesc, base: PathBuf, total: Instant) -> Result<()> {
-    let scene = scene::build(&desc, &base, &a.scene.scene)?;
+    let mut scene = scene::build(&desc, &base, &a.scene.scene)?;
+    let (plan, env) = a.plan.plan(&mut scene, false)?;
+    if let Some(plan) = &plan {
+        say!("plan (target {:.1} %): {}", 100.0 * plan.target_error, plan_line(plan));
+    }
     let Some(motion) = &scene.motion else {
         bail!("--frames and --bake-frame need an animation: give --animation NAME[:AMPLITUDE] or an \"animation\" in the scene");
     };
@@ -738,7 +847,11 @@ fn render_sequence(a: RenderArgs, desc: SceneDesc, base: PathBuf, total: Instant
         None => {
             // Bake the scene posed at the bake frame.
             let posed = hairbake::pipeline::Shot::posed_scene(&scene, &binding, a.bake_frame);
-            let options = hairbake::pipeline::BakeOptions { source: source_of(a.source), rays: a.rays, ..Default::default() };
+            let source = match (a.source, &plan) {
+                (None, Some(plan)) => plan.bake_source(),
+                (s, _) => source_of(s),
+            };
+            let options = hairbake::pipeline::BakeOptions { source, rays: a.rays, ..Default::default() };
             let cancel = std::sync::atomic::AtomicBool::new(false);
             let (bake, report) = hairbake::pipeline::bake(&posed, &options, &|_, _| {}, &cancel)?;
             say!("N_O, h_O at {}: {:?} source ({})", a.bake_frame.map_or("the rest pose".to_string(), |f| format!("frame {f}")), bake.info.source, report.choice.reason);
@@ -746,7 +859,6 @@ fn render_sequence(a: RenderArgs, desc: SceneDesc, base: PathBuf, total: Instant
         }
     };
     let bake_time = t.elapsed();
-    let env = hairbake::pipeline::prefilter(&scene);
     let shot = hairbake::pipeline::Shot::with_binding(&scene, &attributes, a.bake_frame, binding);
     ensure_parent(&a.out)?;
     say!("bake {} ; then per frame: deform, rotate, shade, rasterise, write", ms(bake_time));
@@ -782,9 +894,12 @@ fn bake(a: BakeArgs) -> Result<()> {
         }
     }
     let (desc, base) = scene_desc(&a.scene, None, None)?;
-    let scene = scene::build(&desc, &base, &a.scene.scene)?;
+    let mut scene = scene::build(&desc, &base, &a.scene.scene)?;
+    // The occlusion half of the plan: the source (for auto) and the inner sphere.
+    let occlusion = hairbake::plan::occlusion(&scene);
+    scene.occlusion.inner_radius = occlusion.inner_radius;
     let options = hairbake::pipeline::BakeOptions {
-        source: source_of(Some(a.source)),
+        source: if matches!(a.source, SourceArg::Auto) { occlusion.bake_source() } else { source_of(Some(a.source)) },
         rays: a.rays,
         ao_radius: a.ao_radius.unwrap_or(f32::INFINITY),
         stride: a.stride,

@@ -92,6 +92,8 @@ pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &Occlusion,
     let occluder = Occluder::new(p.n_o, p.h_o, occlusion.rho, occlusion.inner_radius);
     let mut diffuse = Vec3::ZERO;
     let mut specular = Vec3::ZERO;
+    // A zero specular colour (or one the planner turned off) skips the specular lookups.
+    let want_specular = material.specular != Vec3::ZERO;
     for _ in 0..k {
         let n = c * u + s * w;
         (c, s) = (c * step_c - s * step_s, s * step_c + c * step_s);
@@ -99,11 +101,13 @@ pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &Occlusion,
         if vis > 0.0 {
             diffuse += vis * env.diffuse(n);
         }
-        // Unit: -v_t t and v_perp_len n are orthogonal with v_t^2 + v_perp_len^2 = 1.
-        let r = -v_t * t + v_perp_len * n;
-        let vis = occluder.visibility(r);
-        if vis > 0.0 {
-            specular += vis * env.specular(r);
+        if want_specular {
+            // Unit: -v_t t and v_perp_len n are orthogonal with v_t^2 + v_perp_len^2 = 1.
+            let r = -v_t * t + v_perp_len * n;
+            let vis = occluder.visibility(r);
+            if vis > 0.0 {
+                specular += vis * env.specular(r);
+            }
         }
     }
     let inv_k = 1.0 / k as f32;

@@ -316,16 +316,17 @@ pub struct ShadingDesc {
     pub specular: [f32; 3],
     /// Phong exponent of the specular kernel.
     pub specular_exponent: f32,
-    /// K, the number of shading normals per sample.
-    pub normals: u32,
+    /// K, the number of shading normals per sample. Absent: the planner chooses (`plan`).
+    pub normals: Option<u32>,
     /// Strand opacity in (0,1].
     pub opacity: f32,
     /// Skin albedo, each in [0,1].
     pub skin: [f32; 3],
     /// Face size of the prefiltered diffuse cube map, texels (a face spans 90 degrees).
-    pub diffuse_map_size: u32,
+    /// Absent (with `specular_map_size`): the planner chooses both.
+    pub diffuse_map_size: Option<u32>,
     /// Face size of the prefiltered specular cube map, texels.
-    pub specular_map_size: u32,
+    pub specular_map_size: Option<u32>,
 }
 
 impl Default for ShadingDesc {
@@ -334,11 +335,11 @@ impl Default for ShadingDesc {
             diffuse: [0.75, 0.52, 0.3],
             specular: [0.35, 0.33, 0.3],
             specular_exponent: 60.0,
-            normals: 8,
+            normals: None,
             opacity: 0.85,
             skin: [0.45, 0.3, 0.25],
-            diffuse_map_size: 16,
-            specular_map_size: 32,
+            diffuse_map_size: None,
+            specular_map_size: None,
         }
     }
 }

@@ -241,7 +241,9 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
     c.colour("shading.specular", s.specular, 1.0);
     c.colour("shading.skin", s.skin, 1.0);
     c.range("shading.specular_exponent", s.specular_exponent, 1.0, 10_000.0);
-    c.count("shading.normals", s.normals, 1, 256);
+    if let Some(k) = s.normals {
+        c.count("shading.normals", k, 1, 256);
+    }
     c.positive("shading.opacity", s.opacity, 1.0);
     match &d.animation {
         None => {}
@@ -258,8 +260,12 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
             }
         }
     }
-    c.count("shading.diffuse_map_size", s.diffuse_map_size, 2, limits::MAX_DIFFUSE_MAP_SIZE);
-    c.count("shading.specular_map_size", s.specular_map_size, 2, limits::MAX_SPECULAR_MAP_SIZE);
+    if let Some(n) = s.diffuse_map_size {
+        c.count("shading.diffuse_map_size", n, 2, limits::MAX_DIFFUSE_MAP_SIZE);
+    }
+    if let Some(n) = s.specular_map_size {
+        c.count("shading.specular_map_size", n, 2, limits::MAX_SPECULAR_MAP_SIZE);
+    }
     if let HairDesc::Groom(g) = &d.hair {
         let vertices = u64::from(g.strands) * u64::from(g.cps_per_strand) * u64::from(img.tessellation);
         if vertices > limits::MAX_HAIR_VERTICES {
@@ -267,6 +273,17 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
         }
     }
     if c.errors.is_empty() { Ok(()) } else { Err(c.errors) }
+}
+
+/// K and the prefilter sizes of a scene that leaves them to the planner, until it plans.
+pub const DEFAULT_NORMALS: u32 = 8;
+pub const DEFAULT_MAP_SIZES: (u32, u32) = (16, 32);
+
+/// Which of the planner's settings the scene fixes itself.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Fixed {
+    pub normals: bool,
+    pub maps: bool,
 }
 
 /// A built scene: everything the renderer and the bake need, in memory.
@@ -292,6 +309,8 @@ pub struct Scene {
     pub bake_hash: [u8; 32],
     /// How the skin moves, if the scene is animated.
     pub motion: Option<crate::skin::deform::SkinMotion>,
+    /// Settings the scene fixes (the planner leaves them as they are).
+    pub fixed: Fixed,
 }
 
 fn resolve(base: &Path, p: &str) -> PathBuf {
@@ -421,13 +440,14 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         tessellation: d.image.tessellation,
         occlusion: Occlusion { rho: d.occlusion.rho, inner_radius: d.occlusion.inner_radius },
         layer_thickness: d.occlusion.layer_thickness,
-        material: Material { diffuse: s.diffuse.into(), specular: s.specular.into(), normals: s.normals },
+        material: Material { diffuse: s.diffuse.into(), specular: s.specular.into(), normals: s.normals.unwrap_or(DEFAULT_NORMALS) },
         skin_colour: s.skin.into(),
         prefilter: prefilter::Params {
-            diffuse_size: s.diffuse_map_size as usize,
-            specular_size: s.specular_map_size as usize,
+            diffuse_size: s.diffuse_map_size.unwrap_or(DEFAULT_MAP_SIZES.0) as usize,
+            specular_size: s.specular_map_size.unwrap_or(DEFAULT_MAP_SIZES.1) as usize,
             exponent: s.specular_exponent,
         },
+        fixed: Fixed { normals: s.normals.is_some(), maps: s.diffuse_map_size.is_some() || s.specular_map_size.is_some() },
         bake_hash,
         motion,
     })

@@ -670,7 +670,7 @@ pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, form
     let warm = match shared.warm(id) {
         Some(w) => w,
         None => {
-            let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| e.to_string())?;
+            let mut scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| e.to_string())?;
             let stored = std::fs::read(shared.store.bake_path(id)).map_err(|e| e.to_string());
             let bake = match stored.and_then(|b| crate::pipeline::bake_for_scene(&b, &scene).map_err(|e| e.to_string())) {
                 Ok(b) => b,
@@ -683,7 +683,9 @@ pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, form
                     return Err(format!("{RECOMPUTING}: {e}"));
                 }
             };
-            let env = crate::pipeline::prefilter(&scene);
+            // Frames follow the plan, as the CLI's render does.
+            let (plan, env) = crate::plan::plan(&scene, &crate::plan::Request::default());
+            plan.apply(&mut scene);
             let binding = scene.motion.as_ref().map(|_| crate::pipeline::Shot::bind(&scene));
             let warm = std::sync::Arc::new(super::Warm { scene, bake, env, binding });
             shared.keep_warm(id, warm.clone());

@@ -288,10 +288,17 @@ fn job_worker(shared: Arc<Shared>) {
 /// Err(None): canceled; Err(Some(message)): failed.
 fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Result<(), Option<String>> {
     let job: BakeJob = serde_json::from_str(request).map_err(|e| Some(format!("stored request unreadable: {e}")))?;
-    let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| Some(e.to_string()))?;
+    let mut scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| Some(e.to_string()))?;
+    // The occlusion half of the plan, as the CLI's bake: the inner sphere, and the source for auto.
+    let occlusion = crate::plan::occlusion(&scene);
+    scene.occlusion.inner_radius = occlusion.inner_radius;
+    let mut options = job.options();
+    if options.source == crate::bake::Source::Auto {
+        options.source = occlusion.bake_source();
+    }
     let (bake, _) = pipeline::bake(
         &scene,
-        &job.options(),
+        &options,
         &|done, total| {
             let before = progress.done.swap(done, Ordering::Relaxed);
             progress.total.store(total, Ordering::Relaxed);

@@ -1,0 +1,515 @@
+//! The effect planner: decides from a built scene which effects it calls for and which it can
+//! skip, each with a reason, an estimated cost and, for approximations, the error it claims.
+//!
+//! - **Occlusion source**: the nearest skin point for short fur, ray tracing for long hair
+//!   (`bake::choose`), and ray tracing whenever the hair does not grow from the skin (the skin
+//!   distance then says nothing about occlusion).
+//! - **Inner sphere**: only where there is skin under the hair: kept when at least half of the
+//!   strand roots lie on the skin (within 1 % of its equivalent radius), else r = 0. This skip is
+//!   a correction, not an approximation: the sphere would model skin that is not there.
+//! - **Specular**: off when its colour is zero (exact), or when its share of the radiance on the
+//!   probes below is under a tenth of the target (the share is then the claimed error).
+//! - **Rotation step**: only for animated scenes.
+//! - **Prefilter resolution and K**: measured on the environment itself. 64 probe shading points
+//!   (tangents and views spread over the sphere, occlusion normals and heights drawn like those
+//!   of a groom, the scene's rho, r and material) are shaded by the seed's method for each
+//!   candidate and compared with the method's own limit: 128 shading normals and both kernels
+//!   summed exactly over the texels of a 256 x 128 (diffuse) and 192 x 96 (specular) copy of the
+//!   environment instead of looked up in cube maps. The error is the relative
+//!   RMS over the probes. The cheapest candidate (prefilter time plus `frames` x the shading
+//!   cost of K) within the target wins; its claimed image tolerance against the finest setting
+//!   is twice its probe error (the finest setting's own error is smaller, so the two differ by
+//!   less than the sum of both). The target is about this discretisation only: the
+//!   virtual-sphere model's own error against the ray-traced reference is what
+//!   `bench accuracy` measures.
+//! - **Reference**: only when asked.
+//!
+//! Costs are estimates from per-unit times measured on the development machine (2 cores, see
+//! the README); the prefilter times are measured while planning.
+
+use crate::accel::SkinBvh;
+use crate::bake::file::SourceKind;
+use crate::environment::LatLong;
+use crate::environment::prefilter::{self, Params, Prefiltered};
+use crate::occlusion::Occluder;
+use crate::rng::splitmix;
+use crate::scene::Scene;
+use crate::shading::{self, HairPoint, Material};
+use glam::Vec3;
+use rayon::prelude::*;
+use serde::Serialize;
+use std::time::Instant;
+
+/// Seconds per unit on the development machine (2 cores, all threads busy).
+pub mod cost {
+    /// Skin source, per CP (0.62 s for the default 600k CPs).
+    pub const SKIN_SOURCE_PER_CP: f64 = 1.0e-6;
+    /// Ray-traced bake, per ray (43 s for 600k CPs x 64 rays).
+    pub const BAKE_PER_RAY: f64 = 1.1e-6;
+    /// Shading, per tessellated vertex and shading normal (diffuse and specular lookups).
+    pub const SHADE_PER_VERTEX_K: f64 = 65e-9;
+    /// The same with the specular lookups skipped.
+    pub const SHADE_PER_VERTEX_K_DIFFUSE: f64 = 35e-9;
+    /// Rotating N_O and moving the CPs, per CP and frame.
+    pub const ROTATE_PER_CP: f64 = 40e-9;
+    /// Reference, per sample of a tessellated vertex (three rays through the hair).
+    pub const REFERENCE_PER_SAMPLE: f64 = 3.4e-6;
+}
+
+/// The default target: a per-point relative RMS of 25 % on the probes. Image differences are
+/// smaller, since pixels mix strands and skin (on the default scene K = 8 is 19 % on the probes
+/// and adds about 10 % to the image's error against the reference; `bench accuracy`).
+pub const DEFAULT_TARGET_ERROR: f64 = 0.25;
+
+/// What the planner is asked for.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Request {
+    /// Largest relative RMS error of the prefilter and K discretisation, > 0.
+    pub target_error: f64,
+    /// Whether the reference renderer is wanted.
+    pub reference: bool,
+    /// Samples per point of the reference.
+    pub reference_samples: u32,
+}
+
+impl Default for Request {
+    fn default() -> Self {
+        Request { target_error: DEFAULT_TARGET_ERROR, reference: false, reference_samples: 64 }
+    }
+}
+
+/// One decision of a plan.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Choice {
+    pub effect: String,
+    pub decision: String,
+    pub reason: String,
+    /// Estimated seconds the decision costs (for the whole shot).
+    pub cost_seconds: f64,
+    /// For an approximation or a skip of something present: the largest relative RMS change of
+    /// the image it claims against the effect fully on (None: exact, or a correction).
+    pub tolerance: Option<f64>,
+}
+
+/// A plan: the decisions, and the settings that carry them out.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Plan {
+    pub choices: Vec<Choice>,
+    #[serde(skip)]
+    pub source: SourceKind,
+    pub inner_radius: f32,
+    pub specular: bool,
+    pub rotation: bool,
+    pub normals: u32,
+    pub diffuse_map_size: usize,
+    pub specular_map_size: usize,
+    pub reference: bool,
+    pub target_error: f64,
+    /// The probe error of the chosen prefilter and K.
+    pub estimated_error: f64,
+}
+
+impl Plan {
+    /// Applies the plan's settings to a scene (what `render` and `bake` then use).
+    pub fn apply(&self, scene: &mut Scene) {
+        scene.occlusion.inner_radius = self.inner_radius;
+        if !self.specular {
+            scene.material.specular = Vec3::ZERO;
+        }
+        scene.material.normals = self.normals;
+        scene.prefilter.diffuse_size = self.diffuse_map_size;
+        scene.prefilter.specular_size = self.specular_map_size;
+    }
+
+    /// The source as a bake request.
+    pub fn bake_source(&self) -> crate::bake::Source {
+        match self.source {
+            SourceKind::Skin => crate::bake::Source::Skin,
+            SourceKind::Raytrace => crate::bake::Source::Raytrace,
+        }
+    }
+
+    /// The plan as a Markdown table.
+    pub fn table(&self) -> String {
+        let mut out = String::from("| effect | decision | reason | est. cost | claimed error |\n|---|---|---|---|---|\n");
+        for c in &self.choices {
+            let tol = c.tolerance.map_or("exact".to_string(), |t| format!("{:.2} %", 100.0 * t));
+            out.push_str(&format!("| {} | {} | {} | {} | {} |\n", c.effect, c.decision, c.reason, seconds(c.cost_seconds), tol));
+        }
+        out
+    }
+}
+
+fn seconds(s: f64) -> String {
+    if s < 1e-3 { "< 1 ms".into() } else if s < 1.0 { format!("{:.0} ms", s * 1e3) } else { format!("{s:.1} s") }
+}
+
+/// A shading point of the probe set.
+struct Probe {
+    point: HairPoint,
+}
+
+/// 64 probes: tangents on a Fibonacci sphere, views and occluders from hashes; heights in
+/// [0.2, 0.95] (inside the fur layer), occlusion normals within 60 degrees of the view's
+/// hemisphere side (fur seen from outside).
+fn probes() -> Vec<Probe> {
+    let n = 64;
+    let dirs = crate::bake::raytrace::fibonacci_directions(n);
+    (0..n as usize)
+        .map(|i| {
+            let h = |k: u64| (splitmix(i as u64 * 7919 + k) >> 11) as f32 / (1u64 << 53) as f32;
+            let unit = |a: f32, b: f32| {
+                let z = 1.0 - 2.0 * a;
+                let r = (1.0 - z * z).max(0.0).sqrt();
+                let phi = std::f32::consts::TAU * b;
+                Vec3::new(r * phi.cos(), r * phi.sin(), z)
+            };
+            let view = unit(h(1), h(2));
+            let n_o = (view + 0.8 * unit(h(3), h(4))).normalize_or(view);
+            Probe { point: HairPoint { tangent: dirs[i], view, n_o, h_o: 0.2 + 0.75 * h(5), phase: std::f32::consts::TAU * h(6) } }
+        })
+        .collect()
+}
+
+/// Directions and radiance x solid angle of every texel of `env`.
+fn texels(env: &LatLong) -> Vec<(Vec3, Vec3)> {
+    (0..env.height)
+        .flat_map(|y| (0..env.width).map(move |x| (x, y)))
+        .map(|(x, y)| (env.texel_direction(x, y), env.texels[y * env.width + x] * env.texel_solid_angle(y)))
+        .collect()
+}
+
+/// Shading normals of the converged method.
+const CONVERGED_NORMALS: usize = 128;
+
+/// The seed's method in its limit at each probe (diffuse and specular apart): `CONVERGED_NORMALS`
+/// shading normals, visibility at each lobe centre as in `shading`, and the two kernels summed
+/// exactly over the texels of `diffuse_env` and `specular_env` (normalised by the discrete
+/// kernel sum, as the prefilter is) instead of looked up in cube maps.
+fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material, occlusion: &shading::Occlusion, exponent: f32, probes: &[Probe]) -> Vec<(Vec3, Vec3)> {
+    let dt = texels(diffuse_env);
+    let st = texels(specular_env);
+    let cutoff = 1e-7f32.powf(1.0 / exponent.max(1e-3));
+    let d_omega: Vec<f32> = (0..diffuse_env.height).flat_map(|y| std::iter::repeat_n(diffuse_env.texel_solid_angle(y), diffuse_env.width)).collect();
+    let s_omega: Vec<f32> = (0..specular_env.height).flat_map(|y| std::iter::repeat_n(specular_env.texel_solid_angle(y), specular_env.width)).collect();
+    let want_specular = material.specular != Vec3::ZERO;
+    probes
+        .par_iter()
+        .map(|p| {
+            let t = p.point.tangent.normalize_or(Vec3::Z);
+            let v = p.point.view.normalize_or(Vec3::Z);
+            let v_t = v.dot(t);
+            let v_perp = v - v_t * t;
+            let v_perp_len = v_perp.length();
+            let u = if v_perp_len > 1e-6 { v_perp / v_perp_len } else { t.any_orthonormal_vector() };
+            let w = t.cross(u);
+            let o = Occluder::new(p.point.n_o, p.point.h_o, occlusion.rho, occlusion.inner_radius);
+            let (mut diffuse, mut specular) = (Vec3::ZERO, Vec3::ZERO);
+            for k in 0..CONVERGED_NORMALS {
+                let a = std::f32::consts::TAU * k as f32 / CONVERGED_NORMALS as f32;
+                let n = a.cos() * u + a.sin() * w;
+                let vis = o.visibility(n);
+                if vis > 0.0 {
+                    let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
+                    for (i, &(d, l)) in dt.iter().enumerate() {
+                        let c = n.dot(d);
+                        if c > 0.0 {
+                            sum += l * c;
+                            weight += d_omega[i] * c;
+                        }
+                    }
+                    if weight > 0.0 {
+                        diffuse += vis * sum / weight;
+                    }
+                }
+                if want_specular {
+                    let r = -v_t * t + v_perp_len * n;
+                    let vis = o.visibility(r);
+                    if vis > 0.0 {
+                        let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
+                        for (i, &(d, l)) in st.iter().enumerate() {
+                            let c = r.dot(d);
+                            if c > cutoff {
+                                let kern = c.powf(exponent);
+                                sum += l * kern;
+                                weight += s_omega[i] * kern;
+                            }
+                        }
+                        if weight > 0.0 {
+                            specular += vis * sum / weight;
+                        }
+                    }
+                }
+            }
+            let inv = 1.0 / CONVERGED_NORMALS as f32;
+            (material.diffuse * diffuse * inv, material.specular * specular * inv)
+        })
+        .collect()
+}
+
+fn luminance(c: Vec3) -> f64 {
+    f64::from(0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z)
+}
+
+/// Relative RMS of `values` against `exact` totals (luminance).
+fn relative_rms(values: &[Vec3], exact: &[Vec3]) -> f64 {
+    let n = exact.len().max(1) as f64;
+    let mean = exact.iter().map(|&e| luminance(e)).sum::<f64>() / n;
+    let mse = values.iter().zip(exact).map(|(&v, &e)| (luminance(v) - luminance(e)).powi(2)).sum::<f64>() / n;
+    if mean > 0.0 { mse.sqrt() / mean } else { 0.0 }
+}
+
+/// Candidate shading normal counts and prefilter sizes, cheapest first.
+const KS: [u32; 7] = [1, 2, 4, 8, 16, 32, 64];
+const SIZES: [(usize, usize); 4] = [(8, 16), (16, 32), (32, 64), (64, 128)];
+
+/// The occlusion half of a plan (all a bake needs): the source and the inner sphere.
+pub struct OcclusionPlan {
+    pub source: SourceKind,
+    pub inner_radius: f32,
+    pub choices: Vec<Choice>,
+}
+
+impl OcclusionPlan {
+    pub fn bake_source(&self) -> crate::bake::Source {
+        match self.source {
+            SourceKind::Skin => crate::bake::Source::Skin,
+            SourceKind::Raytrace => crate::bake::Source::Raytrace,
+        }
+    }
+}
+
+/// Plans the occlusion source and the inner sphere of `scene` (cheap: one closest-point query
+/// per strand root).
+pub fn occlusion(scene: &Scene) -> OcclusionPlan {
+    let mut choices = Vec::new();
+    let n_cp = scene.hair.n_points() as f64;
+    // Skin under the hair: roots within 1 % of the skin's equivalent radius.
+    let area: f64 = (0..scene.skin.triangles.len()).map(|t| f64::from(scene.skin.area(t))).sum();
+    let radius = (area / (4.0 * std::f64::consts::PI)).sqrt() as f32;
+    let bvh = SkinBvh::new(&scene.skin);
+    let n_strands = scene.hair.n_strands();
+    let on_skin = (0..n_strands)
+        .into_par_iter()
+        .filter(|&s| {
+            let root = scene.hair.strand(s)[0];
+            bvh.closest_point(root, 0.01 * radius.max(1e-6)).is_some()
+        })
+        .count();
+    let rooted = n_strands > 0 && on_skin * 2 >= n_strands;
+    let rooted_pct = if n_strands > 0 { 100.0 * on_skin as f64 / n_strands as f64 } else { 0.0 };
+    let auto = crate::bake::choose(crate::bake::Source::Auto, &scene.hair, &scene.skin);
+    let (source, reason) = if rooted {
+        (auto.source, auto.reason)
+    } else {
+        (SourceKind::Raytrace, format!("only {rooted_pct:.0} % of the roots are on the skin: the distance to it says nothing about occlusion"))
+    };
+    let rays = 64.0;
+    choices.push(Choice {
+        effect: "occlusion source".into(),
+        decision: match source {
+            SourceKind::Skin => "nearest skin point".into(),
+            SourceKind::Raytrace => "ray-traced (64 rays per CP)".into(),
+        },
+        reason,
+        cost_seconds: match source {
+            SourceKind::Skin => n_cp * cost::SKIN_SOURCE_PER_CP,
+            SourceKind::Raytrace => n_cp * rays * cost::BAKE_PER_RAY,
+        },
+        tolerance: None,
+    });
+    let r_scene = scene.occlusion.inner_radius;
+    let inner_radius = if rooted { r_scene } else { 0.0 };
+    choices.push(Choice {
+        effect: "inner sphere (skin)".into(),
+        decision: if inner_radius > 0.0 { format!("on, r = {inner_radius}") } else { "off".into() },
+        reason: if r_scene == 0.0 {
+            "the scene sets r = 0".into()
+        } else if rooted {
+            format!("{rooted_pct:.0} % of the roots are on the skin")
+        } else {
+            format!("only {rooted_pct:.0} % of the roots are on the skin: no skin under the hair to model")
+        },
+        cost_seconds: 0.0,
+        tolerance: None,
+    });
+    OcclusionPlan { source, inner_radius, choices }
+}
+
+/// Plans `scene`. Returns the plan and the prefiltered environment it chose (reuse it: it is
+/// what `pipeline::prefilter` would compute for the planned scene).
+pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
+    let mut choices = Vec::new();
+    let n_cp = scene.hair.n_points() as f64;
+    let vertices = (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.tessellation as usize + scene.hair.n_strands()) as f64;
+    let frames = scene.motion.as_ref().map_or(1, |m| m.n_frames()) as f64;
+
+    let occ = occlusion(scene);
+    let (source, inner_radius) = (occ.source, occ.inner_radius);
+    choices.extend(occ.choices);
+
+    // The environment: probes against the exact model integral.
+    let t = Instant::now();
+    let probes = probes();
+    let exponent = scene.prefilter.exponent;
+    let rho = scene.occlusion.rho;
+    let occlusion = shading::Occlusion { rho, inner_radius };
+    let diffuse_env = prefilter::downsample(&scene.environment, 256);
+    let specular_env = prefilter::downsample(&scene.environment, 192);
+    let exact = converged(&diffuse_env, &specular_env, &scene.material, &occlusion, exponent, &probes);
+    let exact_total: Vec<Vec3> = exact.iter().map(|(d, s)| *d + *s).collect();
+    let probe_time = t.elapsed().as_secs_f64();
+
+    // Specular.
+    let has_specular = scene.material.specular != Vec3::ZERO;
+    let spec_share = {
+        let total: f64 = exact_total.iter().map(|&e| luminance(e)).sum();
+        let spec: f64 = exact.iter().map(|(_, s)| luminance(*s)).sum();
+        if total > 0.0 { spec / total } else { 0.0 }
+    };
+    let specular = has_specular && spec_share >= 0.1 * request.target_error;
+    let material = Material { specular: if specular { scene.material.specular } else { Vec3::ZERO }, ..scene.material };
+    let exact_planned: Vec<Vec3> = exact.iter().map(|(d, s)| if specular { *d + *s } else { *d }).collect();
+
+    // Prefilter sizes and K, cheapest total first.
+    let per_k = if specular { cost::SHADE_PER_VERTEX_K } else { cost::SHADE_PER_VERTEX_K_DIFFUSE };
+    struct Candidate {
+        k: u32,
+        sizes: (usize, usize),
+        error: f64,
+        total: f64,
+        prefilter: f64,
+    }
+    let mut best: Option<(Candidate, Prefiltered)> = None;
+    let mut evaluated = Vec::new();
+    let scene_sizes = [(scene.prefilter.diffuse_size, scene.prefilter.specular_size)];
+    let scene_k = [scene.material.normals];
+    let sizes_list: &[(usize, usize)] = if scene.fixed.maps { &scene_sizes } else { &SIZES };
+    let ks: &[u32] = if scene.fixed.normals { &scene_k } else { &KS };
+    for &sizes in sizes_list {
+        let t = Instant::now();
+        let params = Params { diffuse_size: sizes.0, specular_size: sizes.1, exponent };
+        let env = prefilter::prefilter(&scene.environment, params);
+        let prefilter_time = t.elapsed().as_secs_f64();
+        let mut found = None;
+        for &k in ks {
+            let m = Material { normals: k, ..material };
+            let values: Vec<Vec3> = probes.iter().map(|p| shading::shade_hair(&env, &m, &occlusion, &p.point).total()).collect();
+            let error = relative_rms(&values, &exact_planned);
+            evaluated.push((k, sizes, error));
+            if error <= request.target_error {
+                found = Some(Candidate { k, sizes, error, total: prefilter_time + frames * vertices * f64::from(k) * per_k, prefilter: prefilter_time });
+                break;
+            }
+        }
+        let better = match (&found, &best) {
+            (Some(c), Some((b, _))) => c.total < b.total,
+            (Some(_), None) => true,
+            _ => false,
+        };
+        if better {
+            best = found.map(|c| (c, env));
+        } else if best.is_none() && sizes == sizes_list[sizes_list.len() - 1] {
+            // Nothing meets the target: the finest setting evaluated.
+            let error = evaluated.last().map_or(f64::INFINITY, |e| e.2);
+            let k = ks[ks.len() - 1];
+            best = Some((Candidate { k, sizes, error, total: prefilter_time + frames * vertices * f64::from(k) * per_k, prefilter: prefilter_time }, env));
+        }
+        // A lower bound on the next size's total: its prefilter (about 5x this one's: four
+        // times the texels, a wider working copy) and the smallest K that came within 1.5x of
+        // the target here (finer maps shave the error a little; they do not replace normals).
+        // Stop when even that costs more than the best plan so far.
+        if let Some((b, _)) = &best {
+            let k_lo = evaluated
+                .iter()
+                .filter(|e| e.1 == sizes && e.2 <= 1.5 * request.target_error)
+                .map(|e| e.0)
+                .min()
+                .unwrap_or(ks[ks.len() - 1]);
+            if prefilter_time * 5.0 + frames * vertices * f64::from(k_lo) * per_k >= b.total {
+                break;
+            }
+        }
+    }
+    let (chosen, env) = best.expect("the finest candidate is always evaluated or something met the target");
+    let met = chosen.error <= request.target_error;
+    let shade_cost = frames * vertices * f64::from(chosen.k) * per_k;
+    choices.push(Choice {
+        effect: "specular".into(),
+        decision: if specular { "on".into() } else { "off".into() },
+        reason: if !has_specular {
+            "its colour is zero".into()
+        } else if specular {
+            format!("{:.1} % of the radiance on the probes", 100.0 * spec_share)
+        } else {
+            format!("only {:.2} % of the radiance on the probes (under a tenth of the target)", 100.0 * spec_share)
+        },
+        cost_seconds: if specular { frames * vertices * f64::from(chosen.k) * (cost::SHADE_PER_VERTEX_K - cost::SHADE_PER_VERTEX_K_DIFFUSE) } else { 0.0 },
+        tolerance: if has_specular && !specular { Some(spec_share) } else { None },
+    });
+    choices.push(Choice {
+        effect: "environment prefilter".into(),
+        decision: format!("maps {}/{}", chosen.sizes.0, chosen.sizes.1),
+        reason: format!(
+            "{} the target {:.1} % with K = {} on 64 probes (error {:.2} %; probes took {})",
+            if scene.fixed.maps { "set by the scene;" } else if met { "cheapest setting within" } else { "the finest setting tried; does not meet" },
+            100.0 * request.target_error,
+            chosen.k,
+            100.0 * chosen.error,
+            seconds(probe_time)
+        ),
+        cost_seconds: chosen.prefilter,
+        tolerance: Some(2.0 * chosen.error),
+    });
+    choices.push(Choice {
+        effect: "shading normals".into(),
+        decision: format!("K = {}", chosen.k),
+        reason: {
+            let coarser: Vec<String> = evaluated
+                .iter()
+                .filter(|e| e.1 == chosen.sizes && e.0 < chosen.k)
+                .map(|e| format!("K = {}: {:.1} %", e.0, 100.0 * e.2))
+                .collect();
+            if scene.fixed.normals {
+                format!("set by the scene (error {:.2} %)", 100.0 * chosen.error)
+            } else if coarser.is_empty() {
+                format!("the fewest that meet the target ({:.2} %)", 100.0 * chosen.error)
+            } else {
+                format!("fewer miss the target ({})", coarser.join(", "))
+            }
+        },
+        cost_seconds: shade_cost,
+        tolerance: Some(2.0 * chosen.error),
+    });
+
+    // Rotation.
+    let rotation = scene.motion.is_some();
+    choices.push(Choice {
+        effect: "rotation step".into(),
+        decision: if rotation { "on".into() } else { "off".into() },
+        reason: if rotation { format!("the skin moves over {frames} frames: N_O is rotated with it, h_O kept") } else { "a still: nothing moves".into() },
+        cost_seconds: if rotation { frames * n_cp * cost::ROTATE_PER_CP } else { 0.0 },
+        tolerance: None,
+    });
+    choices.push(Choice {
+        effect: "reference".into(),
+        decision: if request.reference { format!("on, {} samples per point", request.reference_samples) } else { "off".into() },
+        reason: if request.reference { "asked for".into() } else { "not asked for (it is the measuring stick, not the method)".into() },
+        cost_seconds: if request.reference { frames * vertices * f64::from(request.reference_samples) * cost::REFERENCE_PER_SAMPLE } else { 0.0 },
+        tolerance: None,
+    });
+    let plan = Plan {
+        choices,
+        source,
+        inner_radius,
+        specular,
+        rotation,
+        normals: chosen.k,
+        diffuse_map_size: chosen.sizes.0,
+        specular_map_size: chosen.sizes.1,
+        reference: request.reference,
+        target_error: request.target_error,
+        estimated_error: chosen.error,
+    };
+    (plan, env)
+}

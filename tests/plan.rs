@@ -1,0 +1,149 @@
+//! The effect planner: for each effect, a scene that needs it and one that does not, with the
+//! expected plan; and for every approximating skip, the image with the effect forced on differs
+//! from the planned image by less than the tolerance the planner claims.
+
+use hairbake::accuracy::{compare, hair_mask};
+use hairbake::glam::Vec3;
+use hairbake::plan::{Plan, Request, plan};
+use hairbake::scene::{self, Scene, desc::SceneDesc};
+
+fn scene_from(json: &str) -> Scene {
+    let desc: SceneDesc = scene::parse(json, "test").unwrap();
+    scene::build(&desc, std::path::Path::new("."), "test").unwrap()
+}
+
+/// A small furry torus with `extra` merged into the scene JSON's top level.
+fn small(extra: &str) -> Scene {
+    let sep = if extra.is_empty() { "" } else { "," };
+    scene_from(&format!(r#"{{"hair": {{"groom": {{"strands": 6000}}}}, "image": {{"width": 160, "height": 120}}{sep}{extra}}}"#))
+}
+
+fn choice<'a>(p: &'a Plan, effect: &str) -> &'a hairbake::plan::Choice {
+    p.choices.iter().find(|c| c.effect == effect).unwrap_or_else(|| panic!("no choice for {effect}"))
+}
+
+/// The planned image and the same with `force` applied to the planned scene.
+fn planned_and_forced(scene: &Scene, request: &Request, force: impl Fn(&mut Scene)) -> (f64, Plan) {
+    let (p, env) = plan(scene, request);
+    let mut planned = scene.clone();
+    p.apply(&mut planned);
+    let (attributes, _, _, _) = hairbake::pipeline::skin_source(&planned);
+    let (a, _) = hairbake::render::render(&planned, &attributes, &env, &|_, _, _| {});
+    let mut forced = planned.clone();
+    force(&mut forced);
+    let env_forced = hairbake::pipeline::prefilter(&forced);
+    let (b, _) = hairbake::render::render(&forced, &attributes, &env_forced, &|_, _, _| {});
+    let mask = hair_mask(&planned);
+    let errors = compare(&a, &b, &mask);
+    assert!(errors.pixels > 200, "only {} hair pixels to compare", errors.pixels);
+    (errors.rmse, p)
+}
+
+#[test]
+fn the_occlusion_source_follows_the_hair() {
+    // Short fur grown on the skin: the nearest skin point.
+    let p = hairbake::plan::occlusion(&small(""));
+    assert_eq!(p.source, hairbake::bake::file::SourceKind::Skin);
+    assert!(p.inner_radius > 0.0);
+    // Long hair: ray tracing.
+    let long = scene_from(r#"{"hair": {"groom": {"strands": 500, "length": 1.0}}, "image": {"width": 160, "height": 120}}"#);
+    assert_eq!(hairbake::plan::occlusion(&long).source, hairbake::bake::file::SourceKind::Raytrace);
+}
+
+#[test]
+fn the_inner_sphere_only_where_there_is_skin_under_the_hair() {
+    let rooted = small("");
+    let p = hairbake::plan::occlusion(&rooted);
+    assert_eq!(p.inner_radius, rooted.occlusion.inner_radius);
+    assert!(p.choices[1].reason.contains("100 % of the roots"), "{}", p.choices[1].reason);
+    // The same fur lifted off the skin (a floating hair piece): no inner sphere, and ray tracing,
+    // since the distance to the skin says nothing about its occlusion.
+    let mut floating = rooted.clone();
+    for q in &mut floating.hair.points {
+        *q += Vec3::new(0.0, 0.0, 1.0);
+    }
+    let p = hairbake::plan::occlusion(&floating);
+    assert_eq!(p.inner_radius, 0.0);
+    assert_eq!(p.source, hairbake::bake::file::SourceKind::Raytrace);
+    assert!(p.choices[1].reason.contains("no skin under the hair"), "{}", p.choices[1].reason);
+    // A scene that sets r = 0 keeps it, saying so.
+    let none = small(r#""occlusion": {"inner_radius": 0}"#);
+    assert_eq!(hairbake::plan::occlusion(&none).choices[1].reason, "the scene sets r = 0");
+}
+
+#[test]
+fn specular_only_where_its_weight_is_not_zero() {
+    let request = Request::default();
+    // Present: on.
+    let (p, _) = plan(&small(""), &request);
+    assert!(p.specular);
+    assert_eq!(choice(&p, "specular").decision, "on");
+    // Zero colour: off, exactly (the forced-on image is the same image).
+    let zero = small(r#""shading": {"specular": [0, 0, 0]}"#);
+    let (diff, p) = planned_and_forced(&zero, &request, |s| s.material.specular = Vec3::ZERO);
+    assert!(!p.specular && choice(&p, "specular").tolerance.is_none());
+    assert_eq!(diff, 0.0);
+    // A trace of specular: skipped, within the share it claims.
+    let faint = small(r#""shading": {"specular": [0.0004, 0.0004, 0.0004]}"#);
+    let (diff, p) = planned_and_forced(&faint, &request, |s| s.material.specular = Vec3::splat(0.0004));
+    let claimed = choice(&p, "specular").tolerance.expect("an approximation claims a tolerance");
+    assert!(!p.specular, "{}", p.table());
+    assert!(diff > 0.0 && diff < claimed, "forcing specular on changed the image by {diff}, claimed {claimed}");
+}
+
+#[test]
+fn the_rotation_step_only_for_animated_scenes() {
+    let (p, _) = plan(&small(""), &Request::default());
+    assert!(!p.rotation);
+    let animated = small(r#""animation": {"deform": {"deformer": "twist", "frames": 4}}"#);
+    let (p, _) = plan(&animated, &Request::default());
+    assert!(p.rotation);
+    assert!(choice(&p, "rotation step").reason.contains("4 frames"));
+}
+
+#[test]
+fn the_reference_only_when_asked() {
+    let scene = small("");
+    let (p, _) = plan(&scene, &Request::default());
+    assert!(!p.reference && choice(&p, "reference").decision == "off");
+    let (p, _) = plan(&scene, &Request { reference: true, ..Default::default() });
+    assert!(p.reference && choice(&p, "reference").cost_seconds > 0.0);
+}
+
+const CONSTANT_SKY: &str = r#""environment": {"sky": {"zenith": [0.5, 0.5, 0.5], "horizon": [0.5, 0.5, 0.5], "ground": [0.5, 0.5, 0.5], "sun_radius_deg": 0}}"#;
+const SMALL_SUN: &str = r#""environment": {"sky": {"sun_radius_deg": 1.0, "sun_radiance": [4000, 3600, 3000]}}"#;
+
+#[test]
+fn a_constant_sky_needs_little_and_a_small_bright_sun_more() {
+    let request = Request::default();
+    let (flat, _) = plan(&small(CONSTANT_SKY), &request);
+    let (sun, _) = plan(&small(SMALL_SUN), &request);
+    assert!(flat.estimated_error <= request.target_error && sun.estimated_error <= request.target_error, "{}\n{}", flat.table(), sun.table());
+    assert_eq!((flat.diffuse_map_size, flat.specular_map_size), (8, 16), "{}", flat.table());
+    let cost = |p: &Plan| p.normals as usize * 1000 + p.specular_map_size;
+    assert!(cost(&sun) > cost(&flat), "the sun needs more than the flat sky:\n{}\n{}", flat.table(), sun.table());
+}
+
+#[test]
+fn the_planned_environment_settings_stay_within_their_claimed_tolerance() {
+    let request = Request::default();
+    for sky in [CONSTANT_SKY, SMALL_SUN] {
+        let scene = small(sky);
+        // The finest setting: K = 32 and the largest maps the planner tries cheaply.
+        let (diff, p) = planned_and_forced(&scene, &request, |s| {
+            s.material.normals = 32;
+            s.prefilter.diffuse_size = 32;
+            s.prefilter.specular_size = 64;
+        });
+        let claimed = choice(&p, "shading normals").tolerance.unwrap();
+        assert!(diff < claimed, "{sky}: forcing the finest setting changed the image by {diff}, claimed {claimed}\n{}", p.table());
+    }
+}
+
+#[test]
+fn settings_the_scene_fixes_are_kept() {
+    let fixed = small(r#""shading": {"normals": 3, "diffuse_map_size": 12, "specular_map_size": 24}"#);
+    let (p, _) = plan(&fixed, &Request::default());
+    assert_eq!((p.normals, p.diffuse_map_size, p.specular_map_size), (3, 12, 24));
+    assert!(choice(&p, "shading normals").reason.contains("set by the scene"));
+}
