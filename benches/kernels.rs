@@ -4,6 +4,8 @@
 //! - `lookup`: one bilinear lookup in a prefiltered map;
 //! - `shade_hair`: one Kajiya-Kay hair sample for K = 4, 8, 16 shading normals;
 //! - `prefilter`: the kernels for a 256x128 and a 2048x1024 environment;
+//! - `hair_rays`: rays/s of the all-crossings traversal through a 10k-strand groom;
+//! - `reference_sample`: one Monte Carlo sample of the reference (without its rays);
 //! - `skin_source` and `frame`: the default scene at a reduced strand count (the full frame is
 //!   measured by `hairbake render`, which prints each stage).
 //!
@@ -105,4 +107,40 @@ fn frame_10k_strands_1024x768(b: Bencher) {
     let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
     let env = hairbake::pipeline::prefilter(&scene);
     b.bench(|| hairbake::render::render(&scene, &attributes, &env, &|_, _, _| {}));
+}
+
+/// Hair rays: all-crossings traversal from CPs of a 10k-strand groom (transmittance as in the
+/// bake); the counter is rays, so divan reports rays/s.
+#[divan::bench(sample_count = 5)]
+fn hair_rays_10k_strands(b: Bencher) {
+    let scene = small_scene(10_000);
+    let bvh = hairbake::accel::HairBvh::new(&scene.hair);
+    let dirs = directions(64);
+    let origins: Vec<Vec3> = (0..256).map(|i| scene.hair.points[(i * 7919) % scene.hair.n_points()]).collect();
+    b.counter(origins.len() * dirs.len()).bench(|| {
+        let mut sum = 0.0f32;
+        for &o in &origins {
+            for &d in &dirs {
+                let mut t = 1.0f32;
+                black_box(&bvh).for_each_crossing(o, d, 0.01, f32::INFINITY, |_, _| {
+                    t *= 0.15;
+                    t >= 1e-3
+                });
+                sum += t;
+            }
+        }
+        sum
+    });
+}
+
+/// One reference sample of a hair point: the Monte Carlo estimator with a constant visibility
+/// (the ray-traced cost is `hair_rays` x 3 on top).
+#[divan::bench]
+fn reference_sample(b: Bencher) {
+    let env = sky_env(256);
+    let sampler = hairbake::reference::EnvSampler::new(&env);
+    let light = hairbake::reference::Lighting { env: &env, sampler: &sampler, exponent: 60.0 };
+    let material = Material { diffuse: Vec3::splat(0.7), specular: Vec3::splat(0.3), normals: 8 };
+    let p = HairPoint { tangent: Vec3::X, view: Vec3::new(0.2, 0.9, 0.4).normalize(), n_o: Vec3::Z, h_o: 0.5, phase: 0.0 };
+    b.counter(64u32).bench(|| hairbake::reference::integrate_hair(&light, &material, black_box(&p), 64, 7, |_| 1.0));
 }

@@ -165,8 +165,17 @@ pub struct Ladder {
     pub reference_noise: f64,
 }
 
-/// Runs the ladder on `scene` (see `Config`); `log` receives a line per step.
-pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Ladder {
+/// Runs the ladder on `scene` (see `Config`); `log` receives a line per step. Fails, before any
+/// work, when the image has no hair pixels to compare.
+pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladder, String> {
+    let mask = hair_mask(scene);
+    let pixels = mask.iter().filter(|&&m| m).count();
+    if pixels == 0 {
+        return Err(format!(
+            "the {}x{} image has no hair pixels (visible hair covering a quarter of a pixel): use more strands or a larger image",
+            scene.width, scene.height
+        ));
+    }
     let never = AtomicBool::new(false);
     let quiet = |_: render::Stage, _: u64, _: u64| {};
     let mut rungs = Vec::new();
@@ -178,7 +187,6 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Ladder {
     };
     log(&format!("reference, {} samples per point", config.truth_samples));
     let truth = traced(scene, config.truth_samples, 1);
-    let mask = hair_mask(scene);
     for &n in &config.reference_samples {
         log(&format!("reference, {n} samples"));
         let (image, seconds) = traced(scene, n, 2);
@@ -314,7 +322,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Ladder {
         references.push(truth);
         masks.push(mask);
     }
-    Ladder { rungs, references, masks, reference_noise }
+    Ok(Ladder { rungs, references, masks, reference_noise })
 }
 
 /// Indices of the rungs on the Pareto front of (seconds, relative RMSE) among those compared

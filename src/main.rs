@@ -234,6 +234,10 @@ struct BenchAccuracyArgs {
     /// Skip the animated-frame rungs (and their second reference render).
     #[arg(long)]
     no_animation: bool,
+    /// A short ladder (K 2 and 8, maps 8/16 and 16/32, one bake of 16 rays): a smoke test of
+    /// the command, not a measurement.
+    #[arg(long)]
+    quick: bool,
     /// Directory for accuracy.md, the plots (PNG and SVG), the images and the heat maps.
     #[arg(long, default_value = "out/accuracy")]
     out: PathBuf,
@@ -617,8 +621,14 @@ fn bench_accuracy(mut a: BenchAccuracyArgs) -> Result<()> {
         twist: if a.no_animation { None } else { Some(1.0) },
         ..Default::default()
     };
+    let config = if a.quick {
+        hairbake::accuracy::Config { bake_rays: vec![16], normals: vec![2, 8], map_sizes: vec![(8, 16), (16, 32)], exact_samples: 16, ..config }
+    } else {
+        config
+    };
     let started = Instant::now();
-    let ladder = hairbake::accuracy::ladder(&scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()));
+    let ladder = hairbake::accuracy::ladder(&scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))
+        .map_err(anyhow::Error::msg)?;
     let heat = a.out.join("heat");
     std::fs::create_dir_all(&heat).with_context(|| format!("creating {}", heat.display()))?;
     let write = |path: PathBuf, bytes: &[u8]| -> Result<()> {

@@ -186,3 +186,53 @@ fn serve_refuses_to_listen_beyond_loopback_without_a_token() {
     fails_with(&["serve", "--token-file", "short", "--data", "d"], dir.path(), "at least 16 characters");
     fails_with(&["serve", "--token-file", "missing", "--data", "d"], dir.path(), "reading --token-file missing");
 }
+
+#[test]
+fn plan_prints_a_table_and_json_and_render_follows_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = hairbake(&["plan", "--strands", "500"], dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8_lossy(&out.stdout);
+    for effect in ["occlusion source", "inner sphere (skin)", "specular", "environment prefilter", "shading normals", "rotation step", "reference"] {
+        assert!(table.contains(&format!("| {effect} |")), "{effect} missing:\n{table}");
+    }
+    let out = hairbake(&["plan", "--strands", "500", "--json"], dir.path());
+    let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let k = plan["normals"].as_u64().unwrap();
+    assert_eq!(plan["choices"].as_array().unwrap().len(), 7);
+    // render follows the plan and says so; --normals overrides it; --no-plan plans nothing.
+    let out = hairbake(&["render", "--strands", "500", "--width", "64", "--height", "48", "--out", "f"], dir.path());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && text.contains(&format!("shading normals K = {k}")), "{text}");
+    let out = hairbake(&["render", "--strands", "500", "--width", "64", "--height", "48", "--normals", "3", "--maps", "12/24", "--out", "f"], dir.path());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("shading normals K = 3") && text.contains("maps 12/24"), "{text}");
+    let out = hairbake(&["render", "--strands", "500", "--width", "64", "--height", "48", "--no-plan", "--out", "f"], dir.path());
+    assert!(out.status.success() && !String::from_utf8_lossy(&out.stdout).contains("plan ("));
+    fails_with(&["plan", "--maps", "16"], dir.path(), "expected DIFFUSE/SPECULAR");
+    fails_with(&["plan", "--maps", "16/1000"], dir.path(), "face sizes must be in [2, 128]");
+    fails_with(&["plan", "--target-error", "0"], dir.path(), "--target-error must be in (0, 10)");
+}
+
+#[test]
+fn the_reference_render_and_the_accuracy_bench_write_their_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = hairbake(&["render", "--reference", "--samples", "4", "--strands", "300", "--width", "48", "--height", "36", "--out", "r"], dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (w, h, px) = read_exr(&dir.path().join("r.exr"));
+    assert_eq!((w, h), (48, 36));
+    assert!(px.iter().all(|p| p.iter().all(|c| c.is_finite())));
+    fails_with(&["render", "--reference", "--source", "skin"], dir.path(), "cannot be used with");
+    fails_with(&["bench", "accuracy", "--quick", "--strands", "10", "--width", "16", "--height", "12"], dir.path(), "no hair pixels");
+    let args = ["bench", "accuracy", "--quick", "--no-animation", "--strands", "3000", "--width", "64", "--height", "48", "--truth-samples", "16", "--out", "acc"];
+    let out = hairbake(&args, dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let md = std::fs::read_to_string(dir.path().join("acc/accuracy.md")).unwrap();
+    for rung in ["reference-4", "exact-env-bake16", "seed-k2", "seed-k8", "seed-maps8-16", "seed-skin-source"] {
+        assert!(md.contains(&format!("| {rung}")), "{rung} missing:\n{md}");
+        assert!(dir.path().join(format!("acc/heat/{rung}.png")).exists(), "no heat map for {rung}");
+    }
+    let svg = std::fs::read_to_string(dir.path().join("acc/accuracy-still.svg")).unwrap();
+    assert!(svg.contains("<svg") && svg.contains("Pareto front"));
+    assert!(image::open(dir.path().join("acc/accuracy-still.png")).unwrap().width() == 1000);
+}
