@@ -179,3 +179,7 @@ components:
         progress: {type: number, minimum: 0, maximum: 1}
         error: {type: [string, "null"]}
         seconds: {type: [number, "null"]}
+        plan:
+          type: [array, "null"]
+          description: The occlusion plan the bake followed (source and inner sphere), once it ran; each item {effect, decision, reason, cost_seconds, tolerance}.
+          items: {type: object}

@@ -117,6 +117,9 @@ pub struct Rung {
     pub parameters: String,
     /// Seconds to the image from the built scene: bake, prefilter and frame, as this rung needs.
     pub seconds: f64,
+    /// Of which the frame itself (prefilter, shading and rasterising; the rotation for an
+    /// animated frame): what every further frame of a shot costs.
+    pub frame_seconds: f64,
     pub error: ErrorStats,
     pub image: Frame,
     /// Which reference it is compared with (0: the still, 1: the animated frame).
@@ -195,6 +198,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             method: "reference (ray-traced visibility per sample)".into(),
             parameters: format!("{n} samples"),
             seconds,
+            frame_seconds: seconds,
             error: compare(&image, &truth.0, &mask),
             image,
             against: 0,
@@ -237,6 +241,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             method: "baked N_O/h_O, virtual sphere, exact environment".into(),
             parameters: format!("{bake_name}, {} samples", config.exact_samples),
             seconds: bake_time + t.elapsed().as_secs_f64(),
+            frame_seconds: t.elapsed().as_secs_f64(),
             error: compare(&image, &truth.0, &mask),
             image,
             against: 0,
@@ -254,6 +259,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             method: method.into(),
             parameters: format!("{}, K={}, maps {}/{}", bake.0, scene_k.material.normals, params.diffuse_size, params.specular_size),
             seconds: bake.1 + t.elapsed().as_secs_f64(),
+            frame_seconds: t.elapsed().as_secs_f64(),
             error: compare(&image, &truth.0, &mask),
             image,
             against: 0,
@@ -273,6 +279,12 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         let params = Params { diffuse_size: d, specular_size: sp, ..default_params };
         seed_rung(&mut rungs, format!("seed-maps{d}-{sp}"), scene, params, attributes, (bake_name, *bake_time), "seed: prefiltered, K normals");
     }
+    log("seed's method as planned");
+    let (plan, _) = crate::plan::plan(scene, &crate::plan::Request::default());
+    let mut planned = scene.clone();
+    plan.apply(&mut planned);
+    let planned_params = planned.prefilter;
+    seed_rung(&mut rungs, "seed-planned".into(), &planned, planned_params, attributes, (bake_name, *bake_time), "seed as the planner sets it");
     log("seed's method on the skin source");
     seed_rung(&mut rungs, "seed-skin-source".into(), scene, default_params, &skin_bake.attributes, ("skin source", skin_time), "seed on the skin source");
 
@@ -298,6 +310,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
                 method: "animated frame: N_O rotated from the rest bake".into(),
                 parameters: format!("{rest_name} at rest, twist {amplitude}, frame 23"),
                 seconds: t.elapsed().as_secs_f64(),
+                frame_seconds: t.elapsed().as_secs_f64(),
                 error: compare(&image, &truth.0, &mask),
                 image,
                 against: 1,
@@ -308,12 +321,15 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             let t = Instant::now();
             let rays = config.bake_rays[0];
             let (bake, _) = pipeline::bake(&posed, &BakeOptions { source, rays, ..Default::default() }, &|_, _| {}, &never).expect("not cancelled");
+            let t_frame = Instant::now();
             let (image, _) = render::render(&posed, &bake.attributes, &env, &quiet);
+            let frame_seconds = t_frame.elapsed().as_secs_f64();
             rungs.push(Rung {
                 name: rung_name.into(),
                 method: "animated frame: re-baked at the frame".into(),
                 parameters: format!("{label} at frame 23, twist {amplitude}"),
                 seconds: t.elapsed().as_secs_f64(),
+                frame_seconds,
                 error: compare(&image, &truth.0, &mask),
                 image,
                 against: 1,
@@ -350,18 +366,19 @@ pub fn table(ladder: &Ladder) -> String {
         let front = pareto_front(&ladder.rungs, against);
         let _ = writeln!(
             md,
-            "{}\n\n| rung | method | parameters | time | speed-up vs reference | rel. RMSE | rel. mean | PSNR | worst 1 % |\n|---|---|---|---|---|---|---|---|---|",
+            "{}\n\n| rung | method | parameters | time | of which frame | speed-up vs reference | rel. RMSE | rel. mean | PSNR | worst 1 % |\n|---|---|---|---|---|---|---|---|---|---|",
             if against == 0 { "Still frame:" } else { "Animated frame:" }
         );
         for (i, r) in ladder.rungs.iter().enumerate().filter(|(_, r)| r.against == against) {
             let _ = writeln!(
                 md,
-                "| {}{} | {} | {} | {:.2} s | {:.0}x | {:.2} % | {:+.2} % | {:.1} dB | {:.1} % |",
+                "| {}{} | {} | {} | {:.2} s | {:.2} s | {:.0}x | {:.2} % | {:+.2} % | {:.1} dB | {:.1} % |",
                 r.name,
                 if front.contains(&i) { " *" } else { "" },
                 r.method,
                 r.parameters,
                 r.seconds,
+                r.frame_seconds,
                 ref_seconds / r.seconds.max(1e-9),
                 100.0 * r.error.rmse,
                 100.0 * r.error.mean,
@@ -406,6 +423,7 @@ mod tests {
             method: String::new(),
             parameters: String::new(),
             seconds,
+            frame_seconds: seconds,
             error: ErrorStats { rmse, ..Default::default() },
             image: frame(&[0.0]),
             against: 0,

@@ -120,6 +120,7 @@ mod tests {
             method: String::new(),
             parameters: String::new(),
             seconds,
+            frame_seconds: seconds,
             error: ErrorStats { rmse, ..Default::default() },
             image: Frame { width: 1, height: 1, pixels: vec![[0.0; 4]] },
             against: 0,

@@ -151,6 +151,11 @@ fn submit_poll_and_fetch_frames_with_etags() {
     assert_eq!(r.header("location"), Some(format!("/v1/bakes/{id}").as_str()));
     // Progress as Server-Sent Events, to the end of the bake.
     let events = server.get(&format!("/v1/bakes/{id}/events"));
+    // The bake records the plan it followed.
+    let status = server.wait(&id);
+    let plan = status["plan"].as_array().unwrap_or_else(|| panic!("no plan in {status}"));
+    assert_eq!(plan[0]["effect"], "occlusion source");
+    assert_eq!(plan[0]["decision"], "nearest skin point");
     assert_eq!(events.status, 200);
     assert_eq!(events.header("content-type"), Some("text/event-stream"));
     let text = String::from_utf8(events.body).unwrap();

@@ -310,7 +310,9 @@ pub(crate) fn confine(root: &std::path::Path, path: &str, max_bytes: u64) -> Res
     Ok((canonical, hasher.finalize().to_hex().to_string()))
 }
 
-fn bake_json(id: &str, state: State, shared: &Shared, error: Option<&str>, seconds: Option<f64>) -> serde_json::Value {
+fn bake_json(id: &str, state: State, shared: &Shared, error: Option<&str>, seconds: Option<f64>, plan: Option<&str>) -> serde_json::Value {
+    // The occlusion plan the bake followed, recorded when it ran.
+    let plan = plan.and_then(|p| serde_json::from_str::<serde_json::Value>(p).ok());
     let progress = match state {
         State::Succeeded => 1.0,
         State::Running => shared.progress(id).map_or(0.0, |p| {
@@ -319,7 +321,7 @@ fn bake_json(id: &str, state: State, shared: &Shared, error: Option<&str>, secon
         }),
         _ => 0.0,
     };
-    serde_json::json!({ "id": id, "state": state.as_str(), "progress": progress, "error": error, "seconds": seconds })
+    serde_json::json!({ "id": id, "state": state.as_str(), "progress": progress, "error": error, "seconds": seconds, "plan": plan })
 }
 
 async fn submit(
@@ -354,7 +356,7 @@ async fn submit(
         match accept(&s, &job, &id) {
             Ok(record) => {
                 let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
-                let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds);
+                let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds, record.plan.as_deref());
                 let location = format!("/v1/bakes/{id}");
                 (status, [(header::LOCATION, location), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response()
             }
@@ -556,7 +558,7 @@ async fn status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
             return unknown(&id);
         }
         match s.store.get(&id) {
-            Ok(Some(r)) => axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds)).into_response(),
+            Ok(Some(r)) => axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds, r.plan.as_deref())).into_response(),
             Ok(None) => unknown(&id),
             Err(e) => internal(e),
         }
@@ -599,7 +601,7 @@ async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
             changes.borrow_and_update();
             let (s2, id2) = (s.clone(), id.clone());
             let record = tokio::task::spawn_blocking(move || s2.store.get(&id2)).await.ok()?.ok().flatten()?;
-            let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds).to_string();
+            let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds, record.plan.as_deref()).to_string();
             let terminal = !matches!(record.state, State::Queued | State::Running);
             if body != last || terminal {
                 let event = Event::default().event("progress").data(body.clone());
@@ -648,7 +650,7 @@ async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
                     }
                 }
                 let r = s.store.get(&id).ok().flatten().unwrap_or(r);
-                (StatusCode::ACCEPTED, axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds))).into_response()
+                (StatusCode::ACCEPTED, axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds, r.plan.as_deref()))).into_response()
             }
             Ok(None) => unknown(&id),
             Err(e) => internal(e),

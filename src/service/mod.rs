@@ -296,6 +296,8 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
     if options.source == crate::bake::Source::Auto {
         options.source = occlusion.bake_source();
     }
+    let plan = serde_json::to_string(&occlusion.choices).expect("serialises");
+    shared.store.set_plan(id, &plan).map_err(|e| Some(format!("recording the plan: {e}")))?;
     let (bake, _) = pipeline::bake(
         &scene,
         &options,

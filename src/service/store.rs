@@ -108,6 +108,8 @@ pub struct Record {
     pub error: Option<String>,
     /// Seconds the bake took, once finished.
     pub seconds: Option<f64>,
+    /// The occlusion plan the bake followed (JSON), once it ran.
+    pub plan: Option<String>,
 }
 
 /// The database and the file store. The connection sits behind a std `Mutex`: every statement
@@ -167,6 +169,14 @@ impl Store {
              );",
         )
         .map_err(|e| format!("preparing the database: {e}"))?;
+        // Databases made before the plan column: add it (an existing column is not an error).
+        let has_plan: bool = db
+            .prepare("SELECT 1 FROM pragma_table_info('bakes') WHERE name = 'plan'")
+            .and_then(|mut st| st.exists([]))
+            .map_err(|e| format!("reading the database schema: {e}"))?;
+        if !has_plan {
+            db.execute_batch("ALTER TABLE bakes ADD COLUMN plan TEXT").map_err(|e| format!("upgrading the database: {e}"))?;
+        }
         // Temporary files of writes a crash interrupted are never under a final name: drop them.
         for dir in [root.join("bakes"), root.join("frames")] {
             for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
@@ -185,13 +195,14 @@ impl Store {
 
     pub fn get(&self, id: &str) -> Result<Option<Record>, String> {
         self.db()
-            .query_row("SELECT id, request, state, error, seconds FROM bakes WHERE id = ?1", params![id], |r| {
+            .query_row("SELECT id, request, state, error, seconds, plan FROM bakes WHERE id = ?1", params![id], |r| {
                 Ok(Record {
                     id: r.get(0)?,
                     request: r.get(1)?,
                     state: State::parse(&r.get::<_, String>(2)?),
                     error: r.get(3)?,
                     seconds: r.get(4)?,
+                    plan: r.get(5)?,
                 })
             })
             .optional()
@@ -219,6 +230,11 @@ impl Store {
             .execute("UPDATE bakes SET state = ?2, error = ?3, seconds = ?4 WHERE id = ?1", params![id, state.as_str(), error, seconds])
             .map(|_| self.changes.bump())
             .map_err(|e| e.to_string())
+    }
+
+    /// Records the plan a bake followed.
+    pub fn set_plan(&self, id: &str, plan: &str) -> Result<(), String> {
+        self.db().execute("UPDATE bakes SET plan = ?2 WHERE id = ?1", params![id, plan]).map(|_| ()).map_err(|e| e.to_string())
     }
 
     /// Records a render-farm job and its frames (pending) unless it exists; true if new.
