@@ -82,8 +82,7 @@ impl Shader for Coverage {
 /// Pixels where visible hair (in front of the skin) covers at least a quarter of the pixel.
 pub fn hair_mask(scene: &Scene) -> Vec<bool> {
     let scene = Scene { background: render::Background::Black, ..scene.clone() };
-    let n = scene.hair.n_points();
-    let attributes = Attributes { n_o: vec![Vec3::Z; n], h_o: vec![0.0; n] };
+    let attributes = Attributes::placeholder(scene.hair.n_points());
     let (frame, _) = render::render_with(&scene, &attributes, &Coverage, &|_, _, _| {});
     frame.pixels.iter().map(|p| p[0] >= 0.25).collect()
 }
@@ -205,15 +204,9 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         });
     }
     // Noise of the truth from the highest-N convergence rung: err^2 = s^2 (1/N + 1/N_truth).
-    let reference_noise = rungs
-        .iter()
-        .filter(|r| r.name.starts_with("reference-"))
-        .next_back()
-        .and_then(|r| r.parameters.split(' ').next()?.parse::<f64>().ok().map(|n| (r, n)))
-        .map_or(0.0, |(r, n)| {
-            let nt = f64::from(config.truth_samples);
-            r.error.rmse / (1.0 + nt / n).sqrt()
-        });
+    let reference_noise = config.reference_samples.last().zip(rungs.last()).map_or(0.0, |(&n, r)| {
+        r.error.rmse / (1.0 + f64::from(config.truth_samples) / f64::from(n)).sqrt()
+    });
 
     // Bakes: ray-traced at each K, and the skin source.
     let mut bakes: Vec<(String, Attributes, f64)> = Vec::new();
@@ -358,6 +351,21 @@ pub fn pareto_front(rungs: &[Rung], against: usize) -> Vec<usize> {
         .collect()
 }
 
+/// A rung with only a name, a time and an RMSE (for tests of what is drawn from them).
+#[cfg(test)]
+pub(crate) fn test_rung(name: &str, seconds: f64, rmse: f64) -> Rung {
+    Rung {
+        name: name.into(),
+        method: String::new(),
+        parameters: String::new(),
+        seconds,
+        frame_seconds: seconds,
+        error: ErrorStats { rmse, ..Default::default() },
+        image: Frame { width: 1, height: 1, pixels: vec![[0.0; 4]] },
+        against: 0,
+    }
+}
+
 /// The ladder as a Markdown table.
 pub fn table(ladder: &Ladder) -> String {
     use std::fmt::Write;
@@ -418,16 +426,7 @@ mod tests {
 
     #[test]
     fn the_pareto_front_keeps_only_undominated_rungs() {
-        let rung = |name: &str, seconds: f64, rmse: f64| Rung {
-            name: name.into(),
-            method: String::new(),
-            parameters: String::new(),
-            seconds,
-            frame_seconds: seconds,
-            error: ErrorStats { rmse, ..Default::default() },
-            image: frame(&[0.0]),
-            against: 0,
-        };
+        let rung = test_rung;
         let rungs = vec![rung("slow-good", 10.0, 0.01), rung("fast-bad", 0.1, 0.2), rung("dominated", 5.0, 0.3), rung("middle", 1.0, 0.05)];
         assert_eq!(pareto_front(&rungs, 0), vec![1, 3, 0]);
     }

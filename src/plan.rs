@@ -123,10 +123,7 @@ impl Plan {
 
     /// The source as a bake request.
     pub fn bake_source(&self) -> crate::bake::Source {
-        match self.source {
-            SourceKind::Skin => crate::bake::Source::Skin,
-            SourceKind::Raytrace => crate::bake::Source::Raytrace,
-        }
+        self.source.into()
     }
 
     /// The plan as a Markdown table.
@@ -171,12 +168,36 @@ fn probes() -> Vec<Probe> {
         .collect()
 }
 
-/// Directions and radiance x solid angle of every texel of `env`.
-fn texels(env: &LatLong) -> Vec<(Vec3, Vec3)> {
+/// A texel of a quadrature copy of the environment.
+struct Texel {
+    dir: Vec3,
+    /// Radiance times solid angle.
+    radiance: Vec3,
+    solid_angle: f32,
+}
+
+fn texels(env: &LatLong) -> Vec<Texel> {
     (0..env.height)
         .flat_map(|y| (0..env.width).map(move |x| (x, y)))
-        .map(|(x, y)| (env.texel_direction(x, y), env.texels[y * env.width + x] * env.texel_solid_angle(y)))
+        .map(|(x, y)| {
+            let solid_angle = env.texel_solid_angle(y);
+            Texel { dir: env.texel_direction(x, y), radiance: env.texels[y * env.width + x] * solid_angle, solid_angle }
+        })
         .collect()
+}
+
+/// `sum L k(r.w) dw / sum k(r.w) dw` over `texels`: the environment seen through the kernel `k`
+/// around `r`, normalised by the discrete kernel sum as the prefilter is (0 where `k` is 0).
+fn kernel_mean(texels: &[Texel], r: Vec3, kernel: impl Fn(f32) -> f32) -> Vec3 {
+    let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
+    for t in texels {
+        let k = kernel(r.dot(t.dir));
+        if k > 0.0 {
+            sum += t.radiance * k;
+            weight += t.solid_angle * k;
+        }
+    }
+    if weight > 0.0 { sum / weight } else { Vec3::ZERO }
 }
 
 /// Shading normals of the converged method.
@@ -190,8 +211,6 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
     let dt = texels(diffuse_env);
     let st = texels(specular_env);
     let cutoff = 1e-7f32.powf(1.0 / exponent.max(1e-3));
-    let d_omega: Vec<f32> = (0..diffuse_env.height).flat_map(|y| std::iter::repeat_n(diffuse_env.texel_solid_angle(y), diffuse_env.width)).collect();
-    let s_omega: Vec<f32> = (0..specular_env.height).flat_map(|y| std::iter::repeat_n(specular_env.texel_solid_angle(y), specular_env.width)).collect();
     let want_specular = material.specular != Vec3::ZERO;
     probes
         .par_iter()
@@ -210,34 +229,13 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
                 let n = a.cos() * u + a.sin() * w;
                 let vis = o.visibility(n);
                 if vis > 0.0 {
-                    let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
-                    for (i, &(d, l)) in dt.iter().enumerate() {
-                        let c = n.dot(d);
-                        if c > 0.0 {
-                            sum += l * c;
-                            weight += d_omega[i] * c;
-                        }
-                    }
-                    if weight > 0.0 {
-                        diffuse += vis * sum / weight;
-                    }
+                    diffuse += vis * kernel_mean(&dt, n, |c| c.max(0.0));
                 }
                 if want_specular {
                     let r = -v_t * t + v_perp_len * n;
                     let vis = o.visibility(r);
                     if vis > 0.0 {
-                        let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
-                        for (i, &(d, l)) in st.iter().enumerate() {
-                            let c = r.dot(d);
-                            if c > cutoff {
-                                let kern = c.powf(exponent);
-                                sum += l * kern;
-                                weight += s_omega[i] * kern;
-                            }
-                        }
-                        if weight > 0.0 {
-                            specular += vis * sum / weight;
-                        }
+                        specular += vis * kernel_mean(&st, r, |c| if c > cutoff { c.powf(exponent) } else { 0.0 });
                     }
                 }
             }
@@ -248,7 +246,7 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
 }
 
 fn luminance(c: Vec3) -> f64 {
-    f64::from(0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z)
+    f64::from(crate::environment::luminance(c))
 }
 
 /// Relative RMS of `values` against `exact` totals (luminance).
@@ -272,10 +270,7 @@ pub struct OcclusionPlan {
 
 impl OcclusionPlan {
     pub fn bake_source(&self) -> crate::bake::Source {
-        match self.source {
-            SourceKind::Skin => crate::bake::Source::Skin,
-            SourceKind::Raytrace => crate::bake::Source::Raytrace,
-        }
+        self.source.into()
     }
 }
 

@@ -110,21 +110,10 @@ use image::ImageEncoder;
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::accuracy::ErrorStats;
-    use crate::render::Frame;
 
     #[test]
     fn the_plot_has_text_and_a_point_per_rung() {
-        let rung = |name: &str, seconds: f64, rmse: f64| Rung {
-            name: name.into(),
-            method: String::new(),
-            parameters: String::new(),
-            seconds,
-            frame_seconds: seconds,
-            error: ErrorStats { rmse, ..Default::default() },
-            image: Frame { width: 1, height: 1, pixels: vec![[0.0; 4]] },
-            against: 0,
-        };
+        let rung = crate::accuracy::test_rung;
         let rungs = vec![rung("a", 0.1, 0.2), rung("b", 1.0, 0.05), rung("c", 10.0, 0.1)];
         let (svg, png) = error_vs_time("test", &Series { title: "still", rungs: &rungs, against: 0 }, 640, 480).unwrap();
         for name in ["a", "b", "c", "Pareto front", "relative RMSE"] {

@@ -28,7 +28,7 @@
 
 use crate::accel::{HairBvh, SkinBvh};
 use crate::bake::Attributes;
-use crate::environment::LatLong;
+use crate::environment::{LatLong, luminance};
 use crate::occlusion::{Occluder, visibility};
 use crate::render::{self, Frame, HairSample, RenderStats, Shader, Stage};
 use crate::rng::splitmix;
@@ -47,12 +47,9 @@ pub struct EnvSampler {
     /// Cumulative probabilities of the rows, and of the texels within each row.
     row_cdf: Vec<f32>,
     col_cdf: Vec<f32>,
-    /// Probability of each texel.
+    /// Probability of each texel, and the solid angle of a texel in each row.
     prob: Vec<f32>,
-}
-
-fn luminance(c: Vec3) -> f32 {
-    0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+    row_omega: Vec<f32>,
 }
 
 impl EnvSampler {
@@ -85,13 +82,8 @@ impl EnvSampler {
             row_cdf.push((acc / total) as f32);
         }
         let prob = weights.iter().map(|&v| (v / total) as f32).collect();
-        EnvSampler { width: w, height: h, rotation: env.rotation, row_cdf, col_cdf, prob }
-    }
-
-    fn texel_solid_angle(&self, y: usize) -> f32 {
-        let t0 = PI * y as f32 / self.height as f32;
-        let t1 = PI * (y + 1) as f32 / self.height as f32;
-        TAU / self.width as f32 * (t0.cos() - t1.cos())
+        let row_omega = (0..h).map(|y| env.texel_solid_angle(y)).collect();
+        EnvSampler { width: w, height: h, rotation: env.rotation, row_cdf, col_cdf, prob, row_omega }
     }
 
     /// A direction from four uniforms in [0,1), and its density per steradian.
@@ -104,7 +96,7 @@ impl EnvSampler {
         let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
         let phi = TAU * (x as f32 + u[3]) / self.width as f32 - PI - self.rotation;
         let dir = Vec3::new(sin_t * phi.cos(), sin_t * phi.sin(), cos_t);
-        (dir, self.prob[y * self.width + x] / self.texel_solid_angle(y))
+        (dir, self.prob[y * self.width + x] / self.row_omega[y])
     }
 
     /// The density `sample` draws unit `dir` with, per steradian.
@@ -113,7 +105,7 @@ impl EnvSampler {
         let y = ((theta / PI * self.height as f32) as usize).min(self.height - 1);
         let turns = ((dir.y.atan2(dir.x) + PI + self.rotation) / TAU).rem_euclid(1.0);
         let x = ((turns * self.width as f32) as usize).min(self.width - 1);
-        self.prob[y * self.width + x] / self.texel_solid_angle(y)
+        self.prob[y * self.width + x] / self.row_omega[y]
     }
 }
 
@@ -452,8 +444,7 @@ pub fn render(
     let attributes = match attributes {
         Some(a) => a,
         None => {
-            let n = scene.hair.n_points();
-            placeholder = Attributes { n_o: vec![Vec3::Z; n], h_o: vec![0.0; n] };
+            placeholder = Attributes::placeholder(scene.hair.n_points());
             &placeholder
         }
     };
@@ -463,6 +454,21 @@ pub fn render(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Midpoint quadrature over the sphere on an `nt` x `np` grid in (theta, phi), in f64:
+    /// the sum of `f(direction, solid angle of the cell)`.
+    fn sphere_sum(nt: usize, np: usize, mut f: impl FnMut(glam::DVec3, f64) -> f64) -> f64 {
+        let mut sum = 0.0f64;
+        for i in 0..nt {
+            let theta = std::f64::consts::PI * (i as f64 + 0.5) / nt as f64;
+            for j in 0..np {
+                let phi = std::f64::consts::TAU * (j as f64 + 0.5) / np as f64;
+                let d = glam::DVec3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos());
+                sum += f(d, theta.sin() * (std::f64::consts::PI / nt as f64) * (std::f64::consts::TAU / np as f64));
+            }
+        }
+        sum
+    }
 
     fn sky(w: usize, h: usize) -> LatLong {
         // A bright spot and a gradient: far from constant, so importance sampling matters.
@@ -479,16 +485,7 @@ mod tests {
         // Integral of the density over the sphere by a fine quadrature in f64.
         // Cells aligned with the texels, so the piecewise-constant density is integrated exactly
         // up to the midpoint rule in theta.
-        let (nt, np) = (320, 640);
-        let mut total = 0.0f64;
-        for i in 0..nt {
-            let theta = std::f64::consts::PI * (i as f64 + 0.5) / nt as f64;
-            for j in 0..np {
-                let phi = std::f64::consts::TAU * (j as f64 + 0.5) / np as f64;
-                let d = Vec3::new((theta.sin() * phi.cos()) as f32, (theta.sin() * phi.sin()) as f32, theta.cos() as f32);
-                total += f64::from(s.pdf(d)) * theta.sin() * (std::f64::consts::PI / nt as f64) * (std::f64::consts::TAU / np as f64);
-            }
-        }
+        let total = sphere_sum(320, 640, |d, dw| f64::from(s.pdf(d.as_vec3())) * dw);
         assert!((total - 1.0).abs() < 1e-4, "density integrates to {total}");
         // The density a sample reports is the density at its direction.
         for k in 0..200u32 {
@@ -516,18 +513,11 @@ mod tests {
     /// `(1/pi^2) integral L(w) sin(T, w) dw` by a fine quadrature over the map's own texels in
     /// f64, independently of the sampler.
     fn diffuse_by_quadrature(env: &LatLong, t: Vec3, visible: impl Fn(Vec3) -> f64) -> f64 {
-        let (nt, np) = (720, 1440);
-        let mut sum = 0.0f64;
-        for i in 0..nt {
-            let theta = std::f64::consts::PI * (i as f64 + 0.5) / nt as f64;
-            for j in 0..np {
-                let phi = std::f64::consts::TAU * (j as f64 + 0.5) / np as f64;
-                let d = Vec3::new((theta.sin() * phi.cos()) as f32, (theta.sin() * phi.sin()) as f32, theta.cos() as f32);
-                let sin_tw = (1.0 - f64::from(d.dot(t)).powi(2)).max(0.0).sqrt();
-                let dw = theta.sin() * (std::f64::consts::PI / nt as f64) * (std::f64::consts::TAU / np as f64);
-                sum += f64::from(luminance(env.lookup(d))) * visible(d) * sin_tw * dw;
-            }
-        }
+        let sum = sphere_sum(720, 1440, |d, dw| {
+            let d = d.as_vec3();
+            let sin_tw = (1.0 - f64::from(d.dot(t)).powi(2)).max(0.0).sqrt();
+            f64::from(luminance(env.lookup(d))) * visible(d) * sin_tw * dw
+        });
         sum / std::f64::consts::PI.powi(2)
     }
 
@@ -571,19 +561,11 @@ mod tests {
                 -v_t * t + v_perp.length() * (a.cos() * u + a.sin() * w)
             })
             .collect();
-        let mut expect = 0.0f64;
-        for i in 0..nt {
-            let theta = std::f64::consts::PI * (i as f64 + 0.5) / nt as f64;
-            for j in 0..np {
-                let phi = std::f64::consts::TAU * (j as f64 + 0.5) / np as f64;
-                let d = glam::DVec3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos());
-                let q: f64 = cone.iter().map(|r| r.dot(d).max(0.0).powf(exponent)).sum::<f64>() / nc as f64
-                    * (exponent + 1.0)
-                    / std::f64::consts::TAU;
-                let dw = theta.sin() * (std::f64::consts::PI / nt as f64) * (std::f64::consts::TAU / np as f64);
-                expect += f64::from(luminance(env.lookup(d.as_vec3()))) * q * dw;
-            }
-        }
+        let expect = sphere_sum(nt, np, |d, dw| {
+            let q: f64 = cone.iter().map(|r| r.dot(d).max(0.0).powf(exponent)).sum::<f64>() / nc as f64 * (exponent + 1.0)
+                / std::f64::consts::TAU;
+            f64::from(luminance(env.lookup(d.as_vec3()))) * q * dw
+        });
         assert!((got - expect).abs() < 0.01 * expect, "{got} vs {expect}");
     }
 
@@ -624,16 +606,7 @@ mod tests {
                 assert!((got - expect).abs() <= 2e-4 * expect.max(1e-3), "p {p} v {v} dir {d}: {got} vs {expect}");
             }
             // Over the sphere: a density.
-            let (nt, np) = (600, 1200);
-            let mut total = 0.0f64;
-            for i in 0..nt {
-                let theta = std::f64::consts::PI * (i as f64 + 0.5) / nt as f64;
-                for j in 0..np {
-                    let phi = std::f64::consts::TAU * (j as f64 + 0.5) / np as f64;
-                    let d = Vec3::new((theta.sin() * phi.cos()) as f32, (theta.sin() * phi.sin()) as f32, theta.cos() as f32);
-                    total += f64::from(cone_phong(t, v, d, p)) * theta.sin() * (std::f64::consts::PI / nt as f64) * (std::f64::consts::TAU / np as f64);
-                }
-            }
+            let total = sphere_sum(600, 1200, |d, dw| f64::from(cone_phong(t, v, d.as_vec3(), p)) * dw);
             if p <= 60.0 {
                 assert!((total - 1.0).abs() < 2e-3, "p {p}: integrates to {total}");
             }

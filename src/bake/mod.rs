@@ -30,6 +30,11 @@ impl Attributes {
     pub fn is_empty(&self) -> bool {
         self.h_o.is_empty()
     }
+
+    /// N_O = +z and h_O = 0 for `n` CPs: for shaders that ignore the attributes.
+    pub fn placeholder(n: usize) -> Self {
+        Attributes { n_o: vec![glam::Vec3::Z; n], h_o: vec![0.0; n] }
+    }
 }
 
 use crate::skin::Mesh;
@@ -44,6 +49,16 @@ pub enum Source {
     Raytrace,
     /// Skin for short hair, ray tracing for long hair, by [`AUTO_SHORT_HAIR`].
     Auto,
+}
+
+impl From<file::SourceKind> for Source {
+    /// A resolved source as a request for exactly that source.
+    fn from(kind: file::SourceKind) -> Self {
+        match kind {
+            file::SourceKind::Skin => Source::Skin,
+            file::SourceKind::Raytrace => Source::Raytrace,
+        }
+    }
 }
 
 /// `auto` takes the skin source when the mean strand length is at most this fraction of the

@@ -108,6 +108,11 @@ impl LatLong {
     }
 }
 
+/// Rec. 709 luminance of linear RGB radiance.
+pub fn luminance(c: Vec3) -> f32 {
+    0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+}
+
 /// atan2(y, x) in (-pi, pi] by octant reduction and a degree-11 odd minimax polynomial for
 /// atan on [0,1]; absolute error below 1e-5 rad (tested against `f32::atan2`). 0 for (0, 0).
 #[inline]
