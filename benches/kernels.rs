@@ -17,21 +17,15 @@ use hairbake::environment::prefilter::{self, Params, Prefiltered};
 use hairbake::glam::Vec3;
 use hairbake::occlusion::{Occluder, visibility};
 use hairbake::scene;
-use hairbake::shading::{HairPoint, Material, Occlusion, shade_hair};
+use hairbake::shading::{HairPoint, Material, shade_hair};
 
 fn main() {
     divan::main();
 }
 
-/// A deterministic spread of unit directions.
-fn directions(n: usize) -> Vec<Vec3> {
-    (0..n)
-        .map(|i| {
-            let z = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
-            let a = i as f32 * 2.399_963;
-            Vec3::new((1.0 - z * z).sqrt() * a.cos(), (1.0 - z * z).sqrt() * a.sin(), z)
-        })
-        .collect()
+/// A deterministic spread of unit directions (a spherical Fibonacci set).
+fn directions(n: u32) -> Vec<Vec3> {
+    hairbake::sampling::fibonacci_directions(n)
 }
 
 fn sky_env(height: usize) -> LatLong {
@@ -69,7 +63,7 @@ fn lookup(b: Bencher) {
 fn shade_hair_sample(b: Bencher, k: u32) {
     let pre = prefiltered();
     let material = Material { diffuse: Vec3::splat(0.6), specular: Vec3::splat(0.3), normals: k };
-    let occlusion = Occlusion { rho: 2.0, inner_radius: 0.4 };
+    let occlusion = hairbake::occlusion::Params { rho: 2.0, inner_radius: 0.4 };
     let dirs = directions(256);
     b.counter(dirs.len()).bench(|| {
         dirs.iter()
@@ -105,8 +99,11 @@ fn skin_source_10k_strands(b: Bencher) {
 fn frame_10k_strands_1024x768(b: Bencher) {
     let scene = small_scene(10_000);
     let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
-    let env = hairbake::pipeline::prefilter(&scene);
-    b.bench(|| hairbake::render::render(&scene, &attributes, &env, &|_, _, _| {}));
+    let mut session = hairbake::pipeline::Session::new(scene, &hairbake::pipeline::Planning::AsWritten);
+    session.use_bake(attributes, None);
+    session.environment();
+    let view = session.view();
+    b.bench(|| session.frame(None, &view, &|_, _, _| {}));
 }
 
 /// Hair rays: all-crossings traversal from CPs of a 10k-strand groom (transmittance as in the
@@ -121,12 +118,7 @@ fn hair_rays_10k_strands(b: Bencher) {
         let mut sum = 0.0f32;
         for &o in &origins {
             for &d in &dirs {
-                let mut t = 1.0f32;
-                black_box(&bvh).for_each_crossing(o, d, 0.01, f32::INFINITY, |_, _| {
-                    t *= 0.15;
-                    t >= 1e-3
-                });
-                sum += t;
+                sum += hairbake::bake::transmittance::through_hair(black_box(&bvh), o, d, 0.01, f32::INFINITY, 0.85, |_, _| false).0;
             }
         }
         sum
@@ -138,9 +130,9 @@ fn hair_rays_10k_strands(b: Bencher) {
 #[divan::bench]
 fn reference_sample(b: Bencher) {
     let env = sky_env(256);
-    let sampler = hairbake::reference::EnvSampler::new(&env);
-    let light = hairbake::reference::Lighting { env: &env, sampler: &sampler, exponent: 60.0 };
+    let sampler = hairbake::shading::reference::EnvSampler::new(&env);
+    let light = hairbake::shading::reference::Lighting { env: &env, sampler: &sampler, exponent: 60.0 };
     let material = Material { diffuse: Vec3::splat(0.7), specular: Vec3::splat(0.3), normals: 8 };
     let p = HairPoint { tangent: Vec3::X, view: Vec3::new(0.2, 0.9, 0.4).normalize(), n_o: Vec3::Z, h_o: 0.5, phase: 0.0 };
-    b.counter(64u32).bench(|| hairbake::reference::integrate_hair(&light, &material, black_box(&p), 64, 7, |_| 1.0));
+    b.counter(64u32).bench(|| hairbake::shading::reference::integrate_hair(&light, &material, black_box(&p), 64, 7, |_| 1.0));
 }

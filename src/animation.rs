@@ -13,13 +13,19 @@
 //! `R_f = F_f F_rest^T` for the frames F as matrices of columns (t, b, n). N_O follows the same
 //! rotations: `N_O(f) = R_f R_b^T N_O(b)` for attributes baked at frame b; h_O is unchanged. Where
 //! a frame equals the bake frame's bit for bit, N_O is left exactly as baked.
+//!
+//! A `Shot` holds attributes baked at one frame and poses them for any other (`Shot::pose`); it
+//! never modifies the bake, and rotations are always from the bake frame, never accumulated.
 
 use crate::accel::SkinBvh;
 use crate::bake::Attributes;
 use crate::skin::Mesh;
+use crate::skin::deform::SkinMotion;
 use crate::strands::Hair;
 use glam::{Mat3, Vec3};
 use rayon::prelude::*;
+use std::borrow::Cow;
+use std::time::{Duration, Instant};
 
 /// Where each strand's root sits on the rest skin.
 #[derive(Clone, Debug, PartialEq)]
@@ -118,6 +124,87 @@ impl StrandMotion {
             }
         }
         out
+    }
+}
+
+/// The skin at `frame` of `motion` (the rest skin for `None` or a still).
+pub fn skin_at(motion: Option<&SkinMotion>, rest: &Mesh, frame: Option<u32>) -> Mesh {
+    match (motion, frame) {
+        (Some(m), Some(f)) => m.mesh_at(rest, f),
+        _ => rest.clone(),
+    }
+}
+
+/// The skin and the strands posed at `frame`, the strands moved from the rest pose by `binding`
+/// (what a bake at that frame sees).
+pub fn posed(motion: Option<&SkinMotion>, rest_skin: &Mesh, rest_hair: &Hair, binding: &Binding, frame: Option<u32>) -> (Mesh, Hair) {
+    let skin = skin_at(motion, rest_skin, frame);
+    let hair = StrandMotion::between(binding, rest_skin, &skin).move_hair(rest_hair);
+    (skin, hair)
+}
+
+/// Skin, strands and attributes at one frame: borrowed where nothing moved.
+#[derive(Clone, Debug)]
+pub struct Pose<'a> {
+    pub skin: Cow<'a, Mesh>,
+    pub hair: Cow<'a, Hair>,
+    pub attributes: Cow<'a, Attributes>,
+}
+
+/// Where the time of posing a frame went.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PoseTimings {
+    /// Posing the skin and computing each strand's rotation.
+    pub deform: Duration,
+    /// Moving the strands and rotating N_O.
+    pub rotate: Duration,
+}
+
+/// Attributes baked at one frame of an animated skin, posed for every frame by the seed's rule
+/// (h_O kept, N_O rotated with the skin).
+#[derive(Clone, Debug)]
+pub struct Shot {
+    binding: Binding,
+    bake_frame: Option<u32>,
+    /// Skin and strands at the bake frame.
+    bake_skin: Mesh,
+    bake_hair: Hair,
+}
+
+impl Shot {
+    /// A shot of attributes baked at `bake_frame` (`None`: the rest pose) of `motion`, with the
+    /// strands bound to the rest skin by `binding`.
+    pub fn new(motion: Option<&SkinMotion>, rest_skin: &Mesh, rest_hair: &Hair, binding: Binding, bake_frame: Option<u32>) -> Shot {
+        let (bake_skin, bake_hair) = posed(motion, rest_skin, rest_hair, &binding, bake_frame);
+        Shot { binding, bake_frame, bake_skin, bake_hair }
+    }
+
+    pub fn bake_frame(&self) -> Option<u32> {
+        self.bake_frame
+    }
+
+    /// The strands at the bake frame.
+    pub fn bake_hair(&self) -> &Hair {
+        &self.bake_hair
+    }
+
+    /// The pose at `frame` of the `attributes` baked at the shot's bake frame. The bake frame
+    /// itself is returned as baked, borrowed (moving by the identity leaves it bit for bit).
+    pub fn pose<'a>(&'a self, motion: Option<&SkinMotion>, rest_skin: &Mesh, attributes: &'a Attributes, frame: Option<u32>) -> (Pose<'a>, PoseTimings) {
+        if frame == self.bake_frame {
+            let pose = Pose { skin: Cow::Borrowed(&self.bake_skin), hair: Cow::Borrowed(&self.bake_hair), attributes: Cow::Borrowed(attributes) };
+            return (pose, PoseTimings::default());
+        }
+        let t = Instant::now();
+        let skin = skin_at(motion, rest_skin, frame);
+        let motion = StrandMotion::between(&self.binding, &self.bake_skin, &skin);
+        let deform = t.elapsed();
+        let t = Instant::now();
+        let hair = motion.move_hair(&self.bake_hair);
+        let attributes = motion.rotate(&self.bake_hair, attributes);
+        let rotate = t.elapsed();
+        let pose = Pose { skin: Cow::Owned(skin), hair: Cow::Owned(hair), attributes: Cow::Owned(attributes) };
+        (pose, PoseTimings { deform, rotate })
     }
 }
 

@@ -4,6 +4,23 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+/// Why an atomic write failed (the target is left as it was).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct WriteError(pub String);
+
+impl From<&str> for WriteError {
+    fn from(s: &str) -> Self {
+        WriteError(s.to_string())
+    }
+}
+
+impl From<String> for WriteError {
+    fn from(s: String) -> Self {
+        WriteError(s)
+    }
+}
+
 /// A temporary name for writing `path`: unique per process and per call, so concurrent writers
 /// of the same target never share one.
 pub fn temp_path(path: &Path) -> PathBuf {
@@ -15,14 +32,14 @@ pub fn temp_path(path: &Path) -> PathBuf {
 
 /// Replaces `path` with what `write` produces into a temporary file, atomically. On any error
 /// the temporary file is removed and `path` is left as it was.
-pub fn replace_with(path: &Path, write: impl FnOnce(&Path) -> Result<(), String>) -> Result<(), String> {
+pub fn replace_with(path: &Path, write: impl FnOnce(&Path) -> Result<(), String>) -> Result<(), WriteError> {
     let tmp = temp_path(path);
     let result = write(&tmp)
         .and_then(|()| std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| e.to_string()))
         .and_then(|()| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
-    if result.is_err() {
+    if let Err(e) = result {
         let _ = std::fs::remove_file(&tmp);
-        return result;
+        return Err(WriteError(e));
     }
     // Make the rename itself durable.
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -34,7 +51,7 @@ pub fn replace_with(path: &Path, write: impl FnOnce(&Path) -> Result<(), String>
 }
 
 /// Atomically replaces `path` with `bytes`.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
     replace_with(path, |tmp| {
         let mut f = std::fs::File::create(tmp).map_err(|e| e.to_string())?;
         f.write_all(bytes).map_err(|e| e.to_string())

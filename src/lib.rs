@@ -1,22 +1,20 @@
 //! hairbake: quick image-based lighting of hair, after Neulander, "Quick Image-Based Lighting of
-//! Hair" (Rhythm & Hues). See `ARCHITECTURE.md` for the map of the modules.
+//! Hair" (Rhythm & Hues). See `ARCHITECTURE.md` for the map of the modules; `pipeline::Session`
+//! is the one recipe from a scene to its frames.
 
 pub use glam;
 
 pub mod accel;
-pub mod accuracy;
 pub mod animation;
 pub mod bake;
-pub mod bench;
 pub mod environment;
 pub mod fsutil;
+pub mod measure;
 pub mod occlusion;
 pub mod pipeline;
 pub mod plan;
-pub mod plot;
-pub mod reference;
 pub mod render;
-pub mod rng;
+pub mod sampling;
 pub mod scene;
 pub mod service;
 pub mod shading;

@@ -15,6 +15,22 @@
 
 use glam::Vec3;
 
+/// The model's own parameters: the density and the inner (skin) sphere.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Params {
+    /// Density rho, per virtual-sphere radius, >= 0.
+    pub rho: f32,
+    /// Inner (skin) sphere radius ratio r in [0,1); 0 for none.
+    pub inner_radius: f32,
+}
+
+impl Params {
+    /// The model prepared for a point at height `h_o` along `n_o`.
+    pub fn occluder(&self, n_o: Vec3, h_o: f32) -> Occluder {
+        Occluder::new(n_o, h_o, self.rho, self.inner_radius)
+    }
+}
+
 /// The geometry of one query, after clamping: height, `b = h mu` and the distance `s = h sin` of
 /// the ray's line from the centre.
 #[derive(Clone, Copy, Debug)]

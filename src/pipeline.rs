@@ -1,36 +1,44 @@
-//! The whole frame from a built scene, stage by stage, with the time of each: the skin source of
-//! N_O and h_O, the prefilter, and the render. The CLI and (later) the service call this; it does
-//! no I/O.
+//! The one recipe: scene + plan + bake -> frame. A `Session` is built once from a scene (planned,
+//! or as written), given its N_O and h_O (baked here or loaded from a bake file) and then asked
+//! for frames: `session.frame(n, &view)`, any frame of the shot at any view, each with the time
+//! of its stages. The CLI's `render` and `bake`, the service's frames and jobs and the accuracy
+//! ladder all go through it; none of them plans, chooses a source or poses on its own.
+//!
+//! Invariants: the numeric work happens below (`plan`, `bake`, `animation`, `render`,
+//! `shading`); this module only strings it together and does no I/O. A frame borrows the scene:
+//! changing its size or pose never copies the environment.
 
 use crate::accel::SkinBvh;
-use crate::bake::{Attributes, nearest_skin};
+use crate::animation::{self, Binding, Pose, PoseTimings, Shot};
+use crate::bake::file::{Bake, BakeFileError, BakeInfo};
+use crate::bake::raytrace::Cancelled;
+use crate::bake::{Attributes, Source, nearest_skin};
 use crate::environment::prefilter::{self, Prefiltered};
-use crate::render::{self, Frame, RenderStats, Stage};
+use crate::plan::{self, OcclusionPlan, Plan};
+use crate::render::{self, Frame, Geometry, RenderStats, Stage, View};
 use crate::scene::Scene;
+use crate::shading::Prefiltering;
+use crate::shading::reference::{self, EnvSampler, Lighting, Reference};
+use crate::skin::Mesh;
+use crate::strands::Hair;
+use std::borrow::Cow;
+use std::sync::OnceLock;
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
-
-/// Times of the stages of one frame.
-#[derive(Clone, Debug, Default)]
-pub struct Timings {
-    pub skin_bvh: Duration,
-    pub skin_source: Duration,
-    pub prefilter: Duration,
-    pub render: RenderStats,
-}
 
 /// N_O and h_O from the nearest skin point for every CP; returns the attributes, the layer
 /// thickness used and the time of the BVH build and of the queries.
 pub fn skin_source(scene: &Scene) -> (Attributes, f32, Duration, Duration) {
+    skin_source_of(&BakeInput::of(scene))
+}
+
+fn skin_source_of(input: &BakeInput) -> (Attributes, f32, Duration, Duration) {
     let t = Instant::now();
-    let bvh = SkinBvh::new(&scene.skin);
+    let bvh = SkinBvh::new(input.skin);
     let build = t.elapsed();
     let t = Instant::now();
-    let out = nearest_skin::compute(
-        &scene.hair,
-        &scene.skin,
-        &bvh,
-        nearest_skin::Params { inner_radius: scene.occlusion.inner_radius, layer_thickness: scene.layer_thickness },
-    );
+    let params = nearest_skin::Params { inner_radius: input.scene.occlusion.inner_radius, layer_thickness: input.scene.layer_thickness };
+    let out = nearest_skin::compute(input.hair, input.skin, &bvh, params);
     (out.attributes, out.layer_thickness, build, t.elapsed())
 }
 
@@ -39,17 +47,10 @@ pub fn prefilter(scene: &Scene) -> Prefiltered {
     prefilter::prefilter(&scene.environment, scene.prefilter)
 }
 
-/// Skin source, prefilter and render of one frame.
-pub fn frame(scene: &Scene, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, Timings) {
-    let (attributes, _, skin_bvh, skin_source) = skin_source(scene);
-    let (frame, timings) = frame_with(scene, &attributes, progress);
-    (frame, Timings { skin_bvh, skin_source, ..timings })
-}
-
 /// How to bake.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BakeOptions {
-    pub source: crate::bake::Source,
+    pub source: Source,
     /// K rays per CP for the ray-traced source.
     pub rays: u32,
     /// AO radius of the ray-traced source, world units (`f32::INFINITY` for none).
@@ -60,7 +61,7 @@ pub struct BakeOptions {
 
 impl Default for BakeOptions {
     fn default() -> Self {
-        BakeOptions { source: crate::bake::Source::Auto, rays: 64, ao_radius: f32::INFINITY, stride: 1 }
+        BakeOptions { source: Source::Auto, rays: 64, ao_radius: f32::INFINITY, stride: 1 }
     }
 }
 
@@ -78,15 +79,38 @@ pub struct BakeReport {
     pub table_error: f32,
 }
 
-/// Computes the attributes with the chosen source and packs them as a bake of this scene.
-pub fn bake(
-    scene: &Scene,
-    options: &BakeOptions,
-    progress: &(dyn Fn(u64, u64) + Sync),
-    cancel: &std::sync::atomic::AtomicBool,
-) -> Result<(crate::bake::file::Bake, BakeReport), crate::bake::raytrace::Cancelled> {
-    use crate::bake::file::{Bake, BakeInfo, SourceKind};
-    let choice = crate::bake::choose(options.source, &scene.hair, &scene.skin);
+/// What a bake reads of a scene: its strands and skin (posed at the bake frame) and the rest.
+struct BakeInput<'a> {
+    scene: &'a Scene,
+    hair: &'a Hair,
+    skin: &'a Mesh,
+}
+
+impl<'a> BakeInput<'a> {
+    fn of(scene: &'a Scene) -> Self {
+        BakeInput { scene, hair: &scene.hair, skin: &scene.skin }
+    }
+}
+
+/// The occlusion half of the plan, all a bake needs: applies the planned inner sphere to `scene`
+/// and resolves an `Auto` source in `options` to the planned one. What `hairbake bake` and the
+/// service's bake worker do before baking.
+pub fn plan_bake(scene: &mut Scene, options: &BakeOptions) -> (BakeOptions, OcclusionPlan) {
+    let occlusion = plan::occlusion(scene);
+    scene.occlusion.inner_radius = occlusion.inner_radius;
+    let source = if options.source == Source::Auto { occlusion.source } else { options.source };
+    (BakeOptions { source, ..*options }, occlusion)
+}
+
+/// Computes the attributes with the chosen source (`Auto` by the strand-length rule of
+/// `bake::choose`) and packs them as a bake of this scene.
+pub fn bake(scene: &Scene, options: &BakeOptions, progress: &(dyn Fn(u64, u64) + Sync), cancel: &AtomicBool) -> Result<(Bake, BakeReport), Cancelled> {
+    bake_input(&BakeInput::of(scene), options, progress, cancel)
+}
+
+fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, u64) + Sync), cancel: &AtomicBool) -> Result<(Bake, BakeReport), Cancelled> {
+    let scene = input.scene;
+    let choice = crate::bake::choose(options.source, input.hair, input.skin);
     let mut info = BakeInfo {
         source: choice.source,
         scene_hash: scene.bake_hash,
@@ -99,67 +123,53 @@ pub fn bake(
         mean_residual: 0.0,
         max_residual: 0.0,
     };
-    let t = Instant::now();
-    let (attributes, report) = match choice.source {
-        SourceKind::Skin => {
-            let (attributes, thickness, build, query) = skin_source(scene);
-            info.layer_thickness = thickness;
-            progress(scene.hair.n_points() as u64, scene.hair.n_points() as u64);
-            let report = BakeReport {
-                choice: choice.clone(),
-                build,
-                trace: query,
-                rays: 0,
-                hair_crossings: 0,
-                skin_blocked: 0,
-                fallback_normals: 0,
-                table_error: 0.0,
-            };
-            (attributes, report)
-        }
-        SourceKind::Raytrace => {
-            let skin_bvh = SkinBvh::new(&scene.skin);
-            let hair_bvh = crate::accel::HairBvh::new(&scene.hair);
-            let build = t.elapsed();
-            let t = Instant::now();
-            let params = crate::bake::raytrace::Params {
-                rays: options.rays.max(1),
-                ao_radius: options.ao_radius,
-                opacity: scene.hair_opacity,
-                min_transmittance: 1e-3,
-                rho: scene.occlusion.rho,
-                inner_radius: scene.occlusion.inner_radius,
-                direction_frame: glam::Quat::IDENTITY,
-            };
-            let out = crate::bake::raytrace::bake_strided(
-                &scene.hair,
-                &scene.skin,
-                &skin_bvh,
-                &hair_bvh,
-                &params,
-                options.stride.max(1) as usize,
-                progress,
-                cancel,
-            )?;
-            info.rays = params.rays;
-            info.ao_radius = params.ao_radius;
-            let n = out.residual.len().max(1) as f64;
-            info.mean_residual = (out.residual.iter().map(|&r| f64::from(r)).sum::<f64>() / n) as f32;
-            info.max_residual = out.residual.iter().cloned().fold(0.0, f32::max);
-            let report = BakeReport {
-                choice: choice.clone(),
-                build,
-                trace: t.elapsed(),
-                rays: out.rays,
-                hair_crossings: out.hair_crossings,
-                skin_blocked: out.skin_blocked,
-                fallback_normals: out.fallback_normals,
-                table_error: out.table_error,
-            };
-            (out.attributes, report)
-        }
+    let n_points = input.hair.n_points() as u64;
+    let report = |build, trace| BakeReport {
+        choice: choice.clone(),
+        build,
+        trace,
+        rays: 0,
+        hair_crossings: 0,
+        skin_blocked: 0,
+        fallback_normals: 0,
+        table_error: 0.0,
     };
-    let bake = Bake { info, starts: scene.hair.starts.clone(), positions: scene.hair.points.clone(), attributes };
+    let t = Instant::now();
+    let (attributes, report) = if choice.source == Source::Skin {
+        let (attributes, thickness, build, query) = skin_source_of(input);
+        info.layer_thickness = thickness;
+        progress(n_points, n_points);
+        (attributes, report(build, query))
+    } else {
+        let skin_bvh = SkinBvh::new(input.skin);
+        let hair_bvh = crate::accel::HairBvh::new(input.hair);
+        let build = t.elapsed();
+        let t = Instant::now();
+        let params = crate::bake::raytrace::Params {
+            rays: options.rays.max(1),
+            ao_radius: options.ao_radius,
+            opacity: scene.hair_opacity,
+            occlusion: scene.occlusion,
+            direction_frame: glam::Quat::IDENTITY,
+        };
+        let stride = options.stride.max(1) as usize;
+        let out = crate::bake::raytrace::bake_strided(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, stride, progress, cancel)?;
+        info.rays = params.rays;
+        info.ao_radius = params.ao_radius;
+        let n = out.residual.len().max(1) as f64;
+        info.mean_residual = (out.residual.iter().map(|&r| f64::from(r)).sum::<f64>() / n) as f32;
+        info.max_residual = out.residual.iter().cloned().fold(0.0, f32::max);
+        let report = BakeReport {
+            rays: out.rays,
+            hair_crossings: out.hair_crossings,
+            skin_blocked: out.skin_blocked,
+            fallback_normals: out.fallback_normals,
+            table_error: out.table_error,
+            ..report(build, t.elapsed())
+        };
+        (out.attributes, report)
+    };
+    let bake = Bake { info, starts: input.hair.starts.clone(), positions: input.hair.points.clone(), attributes };
     Ok((bake, report))
 }
 
@@ -167,7 +177,7 @@ pub fn bake(
 #[derive(Debug, thiserror::Error)]
 pub enum BakeMismatch {
     #[error(transparent)]
-    File(#[from] crate::bake::file::BakeFileError),
+    File(#[from] BakeFileError),
     #[error("the bake has {bake} strands / {bake_points} control points but the scene has {scene} / {scene_points}: re-bake")]
     Layout { bake: usize, bake_points: usize, scene: usize, scene_points: usize },
     #[error("the bake's control point {0} is not where the scene's is (the groom changed): re-bake")]
@@ -178,7 +188,7 @@ pub enum BakeMismatch {
 
 /// Decodes a bake file's bytes for `scene`: checks the file, the scene hash, the strand layout,
 /// the CP positions and (for a ray-traced bake) the strand opacity it traced.
-pub fn bake_for_scene(bytes: &[u8], scene: &Scene) -> Result<crate::bake::file::Bake, BakeMismatch> {
+pub fn bake_for_scene(bytes: &[u8], scene: &Scene) -> Result<Bake, BakeMismatch> {
     let bake = crate::bake::file::decode(bytes, Some(&scene.bake_hash))?;
     if bake.starts != scene.hair.starts {
         return Err(BakeMismatch::Layout {
@@ -191,33 +201,21 @@ pub fn bake_for_scene(bytes: &[u8], scene: &Scene) -> Result<crate::bake::file::
     if let Some(i) = (0..bake.positions.len()).find(|&i| bake.positions[i] != scene.hair.points[i]) {
         return Err(BakeMismatch::Moved(i));
     }
-    if bake.info.source == crate::bake::file::SourceKind::Raytrace && bake.info.opacity != scene.hair_opacity {
+    if bake.info.source == Source::Raytrace && bake.info.opacity != scene.hair_opacity {
         return Err(BakeMismatch::Opacity { bake: bake.info.opacity, scene: scene.hair_opacity });
     }
     Ok(bake)
 }
 
-/// Prefilter and render of one frame with attributes already computed (a loaded bake).
-pub fn frame_with(scene: &Scene, attributes: &Attributes, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, Timings) {
-    let t = Instant::now();
-    let env = prefilter(scene);
-    let prefilter = t.elapsed();
-    let (frame, render) = render::render(scene, attributes, &env, progress);
-    (frame, Timings { prefilter, render, ..Default::default() })
+/// How a session settles the effects: by the planner, or as the scene is written.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Planning {
+    Plan(plan::Request),
+    AsWritten,
 }
 
-/// A shot: attributes baked at one frame, re-posed for every other frame by the seed's rule
-/// (h_O kept, N_O rotated with the skin). Never modifies the bake.
-pub struct Shot<'a> {
-    scene: &'a Scene,
-    binding: crate::animation::Binding,
-    bake_mesh: crate::skin::Mesh,
-    bake_hair: crate::strands::Hair,
-    attributes: &'a Attributes,
-}
-
-/// Where a frame's time went.
-#[derive(Clone, Debug, Default)]
+/// Where the time of one frame went.
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct FrameTimings {
     /// Posing the skin and computing each strand's rotation.
     pub deform: Duration,
@@ -226,60 +224,194 @@ pub struct FrameTimings {
     pub render: RenderStats,
 }
 
-impl<'a> Shot<'a> {
-    /// `attributes` were baked at `bake_frame` (`None`: the rest pose) of the scene's motion.
-    pub fn new(scene: &'a Scene, attributes: &'a Attributes, bake_frame: Option<u32>) -> Self {
-        Self::with_binding(scene, attributes, bake_frame, Self::bind(scene))
+/// The attributes a session shades with.
+enum Baked {
+    /// A still, or the rest pose of a scene without motion.
+    Still(Attributes),
+    /// Baked at one frame of an animated scene, posed for every other.
+    Shot(Attributes, Shot),
+}
+
+/// A scene ready for frames: planned, its environment prefiltered, and (once given) its N_O and
+/// h_O. Built once; `frame` takes `&self`, so one session serves many threads.
+pub struct Session {
+    scene: Scene,
+    plan: Option<Plan>,
+    env: OnceLock<Prefiltered>,
+    planning: Duration,
+    binding: OnceLock<Binding>,
+    baked: Option<Baked>,
+}
+
+impl Session {
+    /// Plans `scene` (or takes it as written) and applies the plan. A planned session has its
+    /// environment prefiltered already (the planner chose it); one as written prefilters on
+    /// first use.
+    pub fn new(mut scene: Scene, planning: &Planning) -> Session {
+        let t = Instant::now();
+        let env = OnceLock::new();
+        let plan = match planning {
+            Planning::Plan(request) => {
+                let (plan, prefiltered) = plan::plan(&scene, request);
+                plan.apply(&mut scene);
+                let _ = env.set(prefiltered);
+                Some(plan)
+            }
+            Planning::AsWritten => None,
+        };
+        Session { scene, plan, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None }
     }
 
-    /// Each strand's root on the rest skin (what `new` computes; keep it to make many shots of
-    /// one scene).
-    pub fn bind(scene: &Scene) -> crate::animation::Binding {
-        crate::animation::bind(&scene.hair, &SkinBvh::new(&scene.skin))
+    /// A session of `scene` as written whose environment is already prefiltered (`env` must be
+    /// `prefilter(&scene)`; measurements reuse one across variants of a scene).
+    pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
+        Session { scene, plan: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None }
     }
 
-    /// As `new`, with the binding of `Shot::bind(scene)`.
-    pub fn with_binding(scene: &'a Scene, attributes: &'a Attributes, bake_frame: Option<u32>, binding: crate::animation::Binding) -> Self {
-        let bake_mesh = Self::pose(scene, bake_frame);
-        let bake_hair = crate::animation::StrandMotion::between(&binding, &scene.skin, &bake_mesh).move_hair(&scene.hair);
-        Shot { scene, binding, bake_mesh, bake_hair, attributes }
+    /// The scene as planned.
+    pub fn scene(&self) -> &Scene {
+        &self.scene
     }
 
-    /// The scene with its skin and hair posed at `frame` (to bake at that frame), for the
-    /// binding of `Shot::bind(scene)`.
-    pub fn posed_scene(scene: &Scene, binding: &crate::animation::Binding, frame: Option<u32>) -> Scene {
-        let mesh = Self::pose(scene, frame);
-        let hair = crate::animation::StrandMotion::between(binding, &scene.skin, &mesh).move_hair(&scene.hair);
-        Scene { skin: mesh, hair, ..scene.clone() }
+    pub fn plan(&self) -> Option<&Plan> {
+        self.plan.as_ref()
     }
 
-    /// The skin at `frame` (`None`: the rest pose).
-    pub fn pose(scene: &Scene, frame: Option<u32>) -> crate::skin::Mesh {
-        match (&scene.motion, frame) {
-            (Some(m), Some(f)) => m.mesh_at(&scene.skin, f),
-            _ => scene.skin.clone(),
+    /// The time planning took (the planner prefilters as it goes).
+    pub fn planning_time(&self) -> Duration {
+        self.planning
+    }
+
+    /// The prefiltered environment (computed on first use for a session as written).
+    pub fn environment(&self) -> &Prefiltered {
+        self.env.get_or_init(|| prefilter(&self.scene))
+    }
+
+    /// The scene's own view: its camera, image size, tessellation and background.
+    pub fn view(&self) -> View {
+        self.scene.view
+    }
+
+    /// Frames in the shot (1 for a still).
+    pub fn n_frames(&self) -> u32 {
+        self.scene.motion.as_ref().map_or(1, |m| m.n_frames())
+    }
+
+    /// `options` as this session bakes them: an `Auto` source becomes the planned one.
+    pub fn bake_options(&self, options: &BakeOptions) -> BakeOptions {
+        match (&self.plan, options.source) {
+            (Some(plan), Source::Auto) => BakeOptions { source: plan.source, ..*options },
+            _ => *options,
         }
     }
 
-    /// The scene posed at `frame`, with the hair's attributes rotated to it.
-    pub fn frame(&self, frame: Option<u32>) -> (Scene, Attributes, FrameTimings) {
-        let t = Instant::now();
-        let mesh = Self::pose(self.scene, frame);
-        let motion = crate::animation::StrandMotion::between(&self.binding, &self.bake_mesh, &mesh);
-        let deform = t.elapsed();
-        let t = Instant::now();
-        let hair = motion.move_hair(&self.bake_hair);
-        let attributes = motion.rotate(&self.bake_hair, self.attributes);
-        let rotate = t.elapsed();
-        let scene = Scene { skin: mesh, hair, ..self.scene.clone() };
-        (scene, attributes, FrameTimings { deform, rotate, ..Default::default() })
+    fn binding(&self) -> &Binding {
+        self.binding.get_or_init(|| animation::bind(&self.scene.hair, &SkinBvh::new(&self.scene.skin)))
     }
 
-    /// Renders `frame` with a prefiltered environment (shared by every frame).
-    pub fn render(&self, frame: Option<u32>, env: &Prefiltered, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, FrameTimings) {
-        let (scene, attributes, mut timings) = self.frame(frame);
-        let (image, stats) = render::render(&scene, &attributes, env, progress);
-        timings.render = stats;
-        (image, timings)
+    /// Bakes N_O and h_O at `frame` (`None`: the rest pose), the source resolved by
+    /// `bake_options`. Does not keep the result: hand it to `use_bake`.
+    pub fn bake(&self, options: &BakeOptions, frame: Option<u32>, progress: &(dyn Fn(u64, u64) + Sync), cancel: &AtomicBool) -> Result<(Bake, BakeReport), Cancelled> {
+        let options = self.bake_options(options);
+        let motion = self.scene.motion.as_ref();
+        if motion.is_none() || frame.is_none() {
+            return bake(&self.scene, &options, progress, cancel);
+        }
+        let (skin, hair) = animation::posed(motion, &self.scene.skin, &self.scene.hair, self.binding(), frame);
+        bake_input(&BakeInput { scene: &self.scene, hair: &hair, skin: &skin }, &options, progress, cancel)
+    }
+
+    /// Shades with `attributes`, baked at `bake_frame` (`None`: the rest pose).
+    pub fn use_bake(&mut self, attributes: Attributes, bake_frame: Option<u32>) {
+        assert_eq!(attributes.len(), self.scene.hair.n_points(), "one attribute per CP");
+        self.baked = Some(match &self.scene.motion {
+            None => Baked::Still(attributes),
+            Some(motion) => {
+                let shot = Shot::new(Some(motion), &self.scene.skin, &self.scene.hair, self.binding().clone(), bake_frame);
+                Baked::Shot(attributes, shot)
+            }
+        });
+    }
+
+    /// Checks a bake file's bytes against the scene and shades with it (a bake file holds the
+    /// rest pose). Returns its header.
+    pub fn load_bake(&mut self, bytes: &[u8]) -> Result<BakeInfo, BakeMismatch> {
+        let bake = bake_for_scene(bytes, &self.scene)?;
+        self.use_bake(bake.attributes, None);
+        Ok(bake.info)
+    }
+
+    /// The attributes in use, as baked.
+    pub fn attributes(&self) -> Option<&Attributes> {
+        match &self.baked {
+            Some(Baked::Still(a) | Baked::Shot(a, _)) => Some(a),
+            None => None,
+        }
+    }
+
+    /// Skin, strands and attributes at `frame` (`None`: the rest pose, or the only pose of a
+    /// still). Without a bake the attributes are placeholders (N_O = +z, h_O = 0).
+    pub fn pose(&self, frame: Option<u32>) -> (Pose<'_>, PoseTimings) {
+        let motion = self.scene.motion.as_ref();
+        match &self.baked {
+            Some(Baked::Shot(attributes, shot)) => shot.pose(motion, &self.scene.skin, attributes, frame),
+            baked => {
+                let attributes = match baked {
+                    Some(Baked::Still(a)) => Cow::Borrowed(a),
+                    _ => Cow::Owned(Attributes::placeholder(self.scene.hair.n_points())),
+                };
+                if motion.is_some() && frame.is_some() {
+                    let t = Instant::now();
+                    let (skin, hair) = animation::posed(motion, &self.scene.skin, &self.scene.hair, self.binding(), frame);
+                    let timings = PoseTimings { deform: t.elapsed(), ..Default::default() };
+                    (Pose { skin: Cow::Owned(skin), hair: Cow::Owned(hair), attributes }, timings)
+                } else {
+                    (Pose { skin: Cow::Borrowed(&self.scene.skin), hair: Cow::Borrowed(&self.scene.hair), attributes }, PoseTimings::default())
+                }
+            }
+        }
+    }
+
+    fn geometry<'a>(&'a self, pose: &'a Pose) -> Geometry<'a> {
+        Geometry { hair: &pose.hair, skin: &pose.skin, opacity: self.scene.hair_opacity, environment: &self.scene.environment }
+    }
+
+    /// Frame `frame` (`None`: the rest pose) through `view`, shaded by the seed's method.
+    pub fn frame(&self, frame: Option<u32>, view: &View, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, FrameTimings) {
+        let (pose, timings) = self.pose(frame);
+        let s = &self.scene;
+        let shader = Prefiltering { env: self.environment(), material: s.material, occlusion: s.occlusion, skin_colour: s.skin_colour };
+        let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress);
+        (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, render })
+    }
+
+    /// Frame `frame` through `view` by the reference integrals (`shading::reference`): traced
+    /// through the posed strands and skin, or through the virtual sphere of the bake in use.
+    pub fn reference(&self, frame: Option<u32>, view: &View, options: &reference::Options, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, RenderStats) {
+        let (pose, _) = self.pose(frame);
+        let s = &self.scene;
+        let sampler = EnvSampler::new(&s.environment);
+        let bvhs = match options.visibility {
+            reference::Visibility::Traced => Some((crate::accel::HairBvh::new(&pose.hair), SkinBvh::new(&pose.skin))),
+            reference::Visibility::Model => None,
+        };
+        let extent = pose.skin.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
+        let shader = Reference {
+            light: Lighting { env: &s.environment, sampler: &sampler, exponent: s.prefilter.exponent },
+            material: s.material,
+            occlusion: s.occlusion,
+            skin_colour: s.skin_colour,
+            opacity: s.hair_opacity,
+            options: *options,
+            bvhs: bvhs.as_ref().map(|(h, k)| (h, k)),
+            contact: Reference::contact_for(extent),
+        };
+        render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress)
+    }
+
+    /// Frame `frame` through `view` by any shader (masks and other measurements).
+    pub fn draw(&self, frame: Option<u32>, view: &View, shader: &dyn crate::shading::Shader) -> Frame {
+        let (pose, _) = self.pose(frame);
+        render::draw(&self.geometry(&pose), &pose.attributes, view, shader, &|_, _, _| {}).0
     }
 }

@@ -28,11 +28,12 @@
 //! the README); the prefilter times are measured while planning.
 
 use crate::accel::SkinBvh;
-use crate::bake::file::SourceKind;
+use crate::bake::Source;
 use crate::environment::LatLong;
 use crate::environment::prefilter::{self, Params, Prefiltered};
-use crate::occlusion::Occluder;
-use crate::rng::splitmix;
+use crate::occlusion;
+use crate::environment::luminance;
+use crate::sampling::{fibonacci_directions, splitmix};
 use crate::scene::Scene;
 use crate::shading::{self, HairPoint, Material};
 use glam::Vec3;
@@ -96,7 +97,7 @@ pub struct Choice {
 pub struct Plan {
     pub choices: Vec<Choice>,
     #[serde(skip)]
-    pub source: SourceKind,
+    pub source: Source,
     pub inner_radius: f32,
     pub specular: bool,
     pub rotation: bool,
@@ -119,11 +120,6 @@ impl Plan {
         scene.material.normals = self.normals;
         scene.prefilter.diffuse_size = self.diffuse_map_size;
         scene.prefilter.specular_size = self.specular_map_size;
-    }
-
-    /// The source as a bake request.
-    pub fn bake_source(&self) -> crate::bake::Source {
-        self.source.into()
     }
 
     /// The plan as a Markdown table.
@@ -151,7 +147,7 @@ struct Probe {
 /// hemisphere side (fur seen from outside).
 fn probes() -> Vec<Probe> {
     let n = 64;
-    let dirs = crate::bake::raytrace::fibonacci_directions(n);
+    let dirs = fibonacci_directions(n);
     (0..n as usize)
         .map(|i| {
             let h = |k: u64| (splitmix(i as u64 * 7919 + k) >> 11) as f32 / (1u64 << 53) as f32;
@@ -207,7 +203,7 @@ const CONVERGED_NORMALS: usize = 128;
 /// shading normals, visibility at each lobe centre as in `shading`, and the two kernels summed
 /// exactly over the texels of `diffuse_env` and `specular_env` (normalised by the discrete
 /// kernel sum, as the prefilter is) instead of looked up in cube maps.
-fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material, occlusion: &shading::Occlusion, exponent: f32, probes: &[Probe]) -> Vec<(Vec3, Vec3)> {
+fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material, occlusion: &occlusion::Params, exponent: f32, probes: &[Probe]) -> Vec<(Vec3, Vec3)> {
     let dt = texels(diffuse_env);
     let st = texels(specular_env);
     let cutoff = 1e-7f32.powf(1.0 / exponent.max(1e-3));
@@ -222,7 +218,7 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
             let v_perp_len = v_perp.length();
             let u = if v_perp_len > 1e-6 { v_perp / v_perp_len } else { t.any_orthonormal_vector() };
             let w = t.cross(u);
-            let o = Occluder::new(p.point.n_o, p.point.h_o, occlusion.rho, occlusion.inner_radius);
+            let o = occlusion.occluder(p.point.n_o, p.point.h_o);
             let (mut diffuse, mut specular) = (Vec3::ZERO, Vec3::ZERO);
             for k in 0..CONVERGED_NORMALS {
                 let a = std::f32::consts::TAU * k as f32 / CONVERGED_NORMALS as f32;
@@ -245,15 +241,16 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
         .collect()
 }
 
-fn luminance(c: Vec3) -> f64 {
-    f64::from(crate::environment::luminance(c))
+/// Luminance in f64 (sums over probes).
+fn lum(c: Vec3) -> f64 {
+    f64::from(luminance(c))
 }
 
 /// Relative RMS of `values` against `exact` totals (luminance).
 fn relative_rms(values: &[Vec3], exact: &[Vec3]) -> f64 {
     let n = exact.len().max(1) as f64;
-    let mean = exact.iter().map(|&e| luminance(e)).sum::<f64>() / n;
-    let mse = values.iter().zip(exact).map(|(&v, &e)| (luminance(v) - luminance(e)).powi(2)).sum::<f64>() / n;
+    let mean = exact.iter().map(|&e| lum(e)).sum::<f64>() / n;
+    let mse = values.iter().zip(exact).map(|(&v, &e)| (lum(v) - lum(e)).powi(2)).sum::<f64>() / n;
     if mean > 0.0 { mse.sqrt() / mean } else { 0.0 }
 }
 
@@ -263,15 +260,9 @@ const SIZES: [(usize, usize); 4] = [(8, 16), (16, 32), (32, 64), (64, 128)];
 
 /// The occlusion half of a plan (all a bake needs): the source and the inner sphere.
 pub struct OcclusionPlan {
-    pub source: SourceKind,
+    pub source: Source,
     pub inner_radius: f32,
     pub choices: Vec<Choice>,
-}
-
-impl OcclusionPlan {
-    pub fn bake_source(&self) -> crate::bake::Source {
-        self.source.into()
-    }
 }
 
 /// Plans the occlusion source and the inner sphere of `scene` (cheap: one closest-point query
@@ -297,20 +288,15 @@ pub fn occlusion(scene: &Scene) -> OcclusionPlan {
     let (source, reason) = if rooted {
         (auto.source, auto.reason)
     } else {
-        (SourceKind::Raytrace, format!("only {rooted_pct:.0} % of the roots are on the skin: the distance to it says nothing about occlusion"))
+        (Source::Raytrace, format!("only {rooted_pct:.0} % of the roots are on the skin: the distance to it says nothing about occlusion"))
     };
     let rays = 64.0;
     choices.push(Choice {
         effect: "occlusion source".into(),
-        decision: match source {
-            SourceKind::Skin => "nearest skin point".into(),
-            SourceKind::Raytrace => "ray-traced (64 rays per CP)".into(),
-        },
+        // `source` is resolved: skin or ray tracing.
+        decision: if source == Source::Skin { "nearest skin point".into() } else { "ray-traced (64 rays per CP)".into() },
         reason,
-        cost_seconds: match source {
-            SourceKind::Skin => n_cp * cost::SKIN_SOURCE_PER_CP,
-            SourceKind::Raytrace => n_cp * rays * cost::BAKE_PER_RAY,
-        },
+        cost_seconds: if source == Source::Skin { n_cp * cost::SKIN_SOURCE_PER_CP } else { n_cp * rays * cost::BAKE_PER_RAY },
         tolerance: None,
     });
     let r_scene = scene.occlusion.inner_radius;
@@ -336,7 +322,7 @@ pub fn occlusion(scene: &Scene) -> OcclusionPlan {
 pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
     let mut choices = Vec::new();
     let n_cp = scene.hair.n_points() as f64;
-    let vertices = (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.tessellation as usize + scene.hair.n_strands()) as f64;
+    let vertices = (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.view.tessellation as usize + scene.hair.n_strands()) as f64;
     let frames = scene.motion.as_ref().map_or(1, |m| m.n_frames()) as f64;
 
     let occ = occlusion(scene);
@@ -348,7 +334,7 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
     let probes = probes();
     let exponent = scene.prefilter.exponent;
     let rho = scene.occlusion.rho;
-    let occlusion = shading::Occlusion { rho, inner_radius };
+    let occlusion = occlusion::Params { rho, inner_radius };
     let diffuse_env = prefilter::downsample(&scene.environment, 256);
     let specular_env = prefilter::downsample(&scene.environment, 192);
     let exact = converged(&diffuse_env, &specular_env, &scene.material, &occlusion, exponent, &probes);
@@ -358,8 +344,8 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
     // Specular.
     let has_specular = scene.material.specular != Vec3::ZERO;
     let spec_share = {
-        let total: f64 = exact_total.iter().map(|&e| luminance(e)).sum();
-        let spec: f64 = exact.iter().map(|(_, s)| luminance(*s)).sum();
+        let total: f64 = exact_total.iter().map(|&e| lum(e)).sum();
+        let spec: f64 = exact.iter().map(|(_, s)| lum(*s)).sum();
         if total > 0.0 { spec / total } else { 0.0 }
     };
     let specular = has_specular && spec_share >= 0.1 * request.target_error;

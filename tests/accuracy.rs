@@ -2,14 +2,31 @@
 //! deterministic; it returns the furnace value; the seed's method approaches it as K and the
 //! prefilter resolution grow.
 
-use hairbake::accuracy::{compare, hair_mask};
-use hairbake::glam::Vec3;
-use hairbake::reference::{self, Options, Visibility};
-use hairbake::scene::{self, Scene, desc::SceneDesc};
+mod common;
 
-fn scene_from(json: &str) -> Scene {
-    let desc: SceneDesc = scene::parse(json, "test").unwrap();
-    scene::build(&desc, std::path::Path::new("."), "test").unwrap()
+use common::scene_from;
+use hairbake::bake::Attributes;
+use hairbake::glam::Vec3;
+use hairbake::measure::accuracy::{compare, hair_mask};
+use hairbake::pipeline::{Planning, Session};
+use hairbake::render::Frame;
+use hairbake::scene::Scene;
+use hairbake::shading::reference::{Options, Visibility};
+
+/// The reference image of `scene`, shading with `attributes` if given (for `Visibility::Model`).
+fn reference(scene: &Scene, attributes: Option<&Attributes>, options: &Options) -> Frame {
+    let mut session = Session::new(scene.clone(), &Planning::AsWritten);
+    if let Some(a) = attributes {
+        session.use_bake(a.clone(), None);
+    }
+    session.reference(None, &session.view(), options, &|_, _, _| {}).0
+}
+
+/// The seed's method on `scene` as written, with `attributes`.
+fn seed(scene: &Scene, attributes: &Attributes) -> Frame {
+    let mut session = Session::new(scene.clone(), &Planning::AsWritten);
+    session.use_bake(attributes.clone(), None);
+    session.frame(None, &session.view(), &|_, _, _| {}).0
 }
 
 fn small() -> Scene {
@@ -17,8 +34,8 @@ fn small() -> Scene {
     scene_from(r#"{"skin": {"torus": {"segments_u": 96, "segments_v": 32}}, "hair": {"groom": {"strands": 2000}}, "image": {"width": 128, "height": 96, "tessellation": 1}}"#)
 }
 
-fn traced(scene: &Scene, samples: u32, seed: u64) -> hairbake::render::Frame {
-    reference::render(scene, None, &Options { samples, seed, visibility: Visibility::Traced }, &|_, _, _| {}).0
+fn traced(scene: &Scene, samples: u32, seed: u64) -> Frame {
+    reference(scene, None, &Options { samples, seed, visibility: Visibility::Traced })
 }
 
 #[test]
@@ -52,7 +69,7 @@ fn the_reference_returns_the_furnace_value() {
     let n = scene.hair.n_points();
     let attributes = hairbake::bake::Attributes { n_o: vec![Vec3::Z; n], h_o: vec![0.5; n] };
     let options = Options { samples: 2048, seed: 1, visibility: Visibility::Model };
-    let (frame, _) = reference::render(&scene, Some(&attributes), &options, &|_, _, _| {});
+    let frame = reference(&scene, Some(&attributes), &options);
     let albedo = [0.7f32, 0.5, 0.4];
     let mut covered = 0;
     for p in frame.pixels.iter().filter(|p| p[3] > 0.99) {
@@ -74,7 +91,7 @@ fn the_seed_approaches_the_reference_as_k_and_the_maps_grow() {
     let options = hairbake::pipeline::BakeOptions { source: hairbake::bake::Source::Raytrace, rays: 64, ..Default::default() };
     let (bake, _) = hairbake::pipeline::bake(&scene, &options, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
     // The same model integrated exactly: the limit the seed's discretisation converges to.
-    let exact = reference::render(&scene, Some(&bake.attributes), &Options { samples: 128, seed: 3, visibility: Visibility::Model }, &|_, _, _| {}).0;
+    let exact = reference(&scene, Some(&bake.attributes), &Options { samples: 128, seed: 3, visibility: Visibility::Model });
     let mut against_reference = Vec::new();
     let mut against_exact = Vec::new();
     for (k, sizes) in [(1, (8, 16)), (2, (8, 16)), (4, (16, 32)), (8, (16, 32)), (16, (32, 64)), (32, (32, 64))] {
@@ -82,8 +99,7 @@ fn the_seed_approaches_the_reference_as_k_and_the_maps_grow() {
         s.material.normals = k;
         s.prefilter.diffuse_size = sizes.0;
         s.prefilter.specular_size = sizes.1;
-        let env = hairbake::pipeline::prefilter(&s);
-        let (image, _) = hairbake::render::render(&s, &bake.attributes, &env, &|_, _, _| {});
+        let image = seed(&s, &bake.attributes);
         against_reference.push(compare(&image, &truth, &mask).rmse);
         against_exact.push(compare(&image, &exact, &mask).rmse);
     }

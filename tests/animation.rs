@@ -1,35 +1,36 @@
 //! The seed's animation rule: h_O kept, N_O rotated with the skin.
 
+mod common;
+
+use common::deform;
+use hairbake::bake::Attributes;
 use hairbake::glam::{Quat, Vec3};
-use hairbake::pipeline::Shot;
-use hairbake::scene::{self, desc::*};
+use hairbake::pipeline::{Planning, Session};
+use hairbake::scene::{self, Scene, desc::*};
 use hairbake::skin::Mesh;
 use hairbake::skin::deform::SkinMotion;
 
-fn scene_with(strands: u32, animation: Option<AnimationDesc>) -> scene::Scene {
-    let (mut desc, base) = scene::load(scene::DEFAULT_SCENE).unwrap();
-    if let HairDesc::Groom(g) = &mut desc.hair {
-        g.strands = strands;
-    }
-    desc.image.width = 64;
-    desc.image.height = 48;
-    desc.animation = animation;
-    scene::build(&desc, &base, "test").unwrap()
+fn scene_with(strands: u32, animation: Option<AnimationDesc>) -> Scene {
+    common::default_animated(strands, 64, 48, animation)
 }
 
-fn deform(deformer: DeformerDesc, amplitude: f32, frames: u32) -> Option<AnimationDesc> {
-    Some(AnimationDesc::Deform(DeformDesc { deformer, amplitude, frames }))
+/// A session of `scene` shading with `attributes` baked at `bake_frame`.
+fn shot(scene: &Scene, attributes: &Attributes, bake_frame: Option<u32>) -> Session {
+    let mut session = Session::new(scene.clone(), &Planning::AsWritten);
+    session.use_bake(attributes.clone(), bake_frame);
+    session
 }
 
 #[test]
 fn the_identity_deformation_leaves_n_o_exactly_unchanged() {
-    let scene = scene_with(500, deform(DeformerDesc::Twist, 0.0, 10));
+    let scene = scene_with(500, deform(Deformer::Twist, 0.0, 10));
     let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
-    let shot = Shot::new(&scene, &attributes, None);
+    let shot = shot(&scene, &attributes, None);
     for f in [0, 5, 9] {
-        let (posed, rotated, _) = shot.frame(Some(f));
-        assert!(rotated == attributes, "frame {f}: N_O or h_O changed");
-        assert!(posed.hair == scene.hair, "frame {f}: strands moved");
+        let (posed, _) = shot.pose(Some(f));
+        let rotated = &*posed.attributes;
+        assert!(rotated == &attributes, "frame {f}: N_O or h_O changed");
+        assert!(*posed.hair == scene.hair, "frame {f}: strands moved");
     }
 }
 
@@ -46,8 +47,10 @@ fn a_rigid_rotation_of_the_skin_matches_a_re_bake() {
     };
     scene.motion = Some(SkinMotion::Sequence(vec![turned]));
     let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
-    let shot = Shot::new(&scene, &attributes, None);
-    let (posed, rotated, _) = shot.frame(Some(0));
+    let shot = shot(&scene, &attributes, None);
+    let (pose, _) = shot.pose(Some(0));
+    let rotated = pose.attributes.into_owned();
+    let posed = Scene { skin: pose.skin.into_owned(), hair: pose.hair.into_owned(), ..scene.clone() };
     for (p, r) in posed.hair.points.iter().zip(&scene.hair.points) {
         assert!(p.distance(q * *r) < 1e-4, "strands move rigidly with the skin");
     }
@@ -60,11 +63,12 @@ fn a_rigid_rotation_of_the_skin_matches_a_re_bake() {
 
 #[test]
 fn rotated_n_o_stays_unit_over_a_long_sequence() {
-    let scene = scene_with(300, deform(DeformerDesc::Wave, 0.1, 500));
+    let scene = scene_with(300, deform(Deformer::Wave, 0.1, 500));
     let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
-    let shot = Shot::new(&scene, &attributes, Some(250));
+    let shot = shot(&scene, &attributes, Some(250));
     for f in [0, 1, 123, 250, 377, 499] {
-        let (_, rotated, _) = shot.frame(Some(f));
+        let (pose, _) = shot.pose(Some(f));
+        let rotated = &pose.attributes;
         for n in &rotated.n_o {
             assert!(n.is_finite() && (n.length() - 1.0).abs() < 1e-5, "frame {f}: {n}");
         }
@@ -80,13 +84,13 @@ fn degenerate_skin_triangles_do_not_produce_nan() {
     let point = Mesh::new(vec![Vec3::ZERO; scene.skin.positions.len()], scene.skin.triangles.clone()).unwrap();
     scene.motion = Some(SkinMotion::Sequence(vec![line, point]));
     let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
-    let shot = Shot::new(&scene, &attributes, None);
-    let env = hairbake::pipeline::prefilter(&scene);
+    let shot = shot(&scene, &attributes, None);
     for f in 0..2 {
-        let (posed, rotated, _) = shot.frame(Some(f));
+        let (posed, _) = shot.pose(Some(f));
+        let rotated = &posed.attributes;
         assert!(rotated.n_o.iter().all(|n| n.is_finite() && (n.length() - 1.0).abs() < 1e-4), "frame {f}");
         assert!(posed.hair.points.iter().all(|p| p.is_finite()));
-        let (image, _) = shot.render(Some(f), &env, &|_, _, _| {});
+        let (image, _) = shot.frame(Some(f), &shot.view(), &|_, _, _| {});
         assert!(image.pixels.iter().flatten().all(|v| v.is_finite()), "frame {f}");
     }
 }

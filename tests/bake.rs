@@ -1,6 +1,8 @@
 //! The ray-traced bake on scenes whose answer is known: a slab, a ball, a rotated scene, growing
 //! K against a high-K reference, and agreement with the skin source on short dense fur.
 
+mod common;
+
 use hairbake::accel::{HairBvh, SkinBvh};
 use hairbake::bake::raytrace::{Output, Params, bake};
 use hairbake::glam::{Quat, Vec3};
@@ -13,9 +15,7 @@ fn params(rays: u32) -> Params {
         rays,
         ao_radius: f32::INFINITY,
         opacity: 0.5,
-        min_transmittance: 1e-3,
-        rho: 2.0,
-        inner_radius: 0.0,
+        occlusion: hairbake::occlusion::Params { rho: 2.0, inner_radius: 0.0 },
         direction_frame: Quat::IDENTITY,
     }
 }
@@ -117,7 +117,7 @@ fn rotating_the_scene_rotates_n_o_and_keeps_h_o() {
     let q = Quat::from_euler(hairbake::glam::EulerRot::XYZ, 0.7, -0.4, 1.9);
     let rotated_skin = Mesh::new(skin.positions.iter().map(|&p| q * p).collect(), skin.triangles.clone()).unwrap();
     let rotated_hair = Hair { points: hair.points.iter().map(|&p| q * p).collect(), ..hair.clone() };
-    let p = Params { inner_radius: 0.4, ..params(64) };
+    let p = Params { occlusion: hairbake::occlusion::Params { rho: 2.0, inner_radius: 0.4 }, ..params(64) };
     let a = run(&hair, &skin, &p);
     let b = run(&rotated_hair, &rotated_skin, &Params { direction_frame: q, ..p });
     let n = hair.n_points() as f32;
@@ -136,12 +136,17 @@ fn errors(out: &Output, reference: &Output) -> (f32, f32) {
 }
 
 fn small_torus_fur(strands: u32) -> hairbake::scene::Scene {
-    let (mut desc, base) = hairbake::scene::load("furry-torus").unwrap();
+    torus_fur(strands, 0.3, 10)
+}
+
+/// The built-in torus with `strands` strands of `length` and `cps` CPs each.
+fn torus_fur(strands: u32, length: f32, cps: u32) -> hairbake::scene::Scene {
+    let mut desc = common::default_desc(strands, 1024, 768, None);
     if let hairbake::scene::desc::HairDesc::Groom(g) = &mut desc.hair {
-        g.strands = strands;
-        g.length = 0.3;
+        g.length = length;
+        g.cps_per_strand = cps;
     }
-    hairbake::scene::build(&desc, &base, "test").unwrap()
+    hairbake::scene::build(&desc, std::path::Path::new("."), "test").unwrap()
 }
 
 #[test]
@@ -149,7 +154,7 @@ fn error_against_a_high_k_reference_falls_as_k_grows() {
     // Long fur (0.3) of 500 strands; reference K = 2048. Measured: K = 8, 32, 128 give mean
     // N_O errors of about 23, 8 and 3 degrees (falling like 1/sqrt(K)).
     let scene = small_torus_fur(500);
-    let p = Params { inner_radius: scene.occlusion.inner_radius, rho: scene.occlusion.rho, opacity: scene.hair_opacity, ..params(2048) };
+    let p = Params { occlusion: scene.occlusion, opacity: scene.hair_opacity, ..params(2048) };
     let reference = run(&scene.hair, &scene.skin, &p);
     let mut last = (f32::INFINITY, f32::INFINITY);
     for k in [8u32, 32, 128] {
@@ -165,15 +170,9 @@ fn skin_and_ray_traced_sources_agree_on_short_dense_fur() {
     // Short dense fur: 0.08 long, 30,000 strands. Where both sources are valid they agree on the
     // occlusion normal (stated tolerance: mean angle under 25 degrees) and order heights alike
     // (the ray-traced h_O rises from root to tip on at least 90 % of strands).
-    let (mut desc, base) = hairbake::scene::load("furry-torus").unwrap();
-    if let hairbake::scene::desc::HairDesc::Groom(g) = &mut desc.hair {
-        g.strands = 30_000;
-        g.length = 0.08;
-        g.cps_per_strand = 5;
-    }
-    let scene = hairbake::scene::build(&desc, &base, "test").unwrap();
+    let scene = torus_fur(30_000, 0.08, 5);
     let (skin_attrs, _, _, _) = hairbake::pipeline::skin_source(&scene);
-    let p = Params { inner_radius: scene.occlusion.inner_radius, rho: scene.occlusion.rho, opacity: scene.hair_opacity, ..params(64) };
+    let p = Params { occlusion: scene.occlusion, opacity: scene.hair_opacity, ..params(64) };
     let rt = run(&scene.hair, &scene.skin, &p);
     let n = scene.hair.n_points() as f32;
     let mean_angle = (0..scene.hair.n_points()).map(|i| skin_attrs.n_o[i].angle_between(rt.attributes.n_o[i])).sum::<f32>() / n;
@@ -191,7 +190,7 @@ fn skin_and_ray_traced_sources_agree_on_short_dense_fur() {
 #[test]
 fn strided_bake_equals_the_full_bake_where_it_traces() {
     let scene = small_torus_fur(200);
-    let p = Params { inner_radius: scene.occlusion.inner_radius, rho: scene.occlusion.rho, ..params(16) };
+    let p = Params { occlusion: scene.occlusion, ..params(16) };
     let (sb, hb) = (SkinBvh::new(&scene.skin), HairBvh::new(&scene.hair));
     let never = AtomicBool::new(false);
     let full = bake(&scene.hair, &scene.skin, &sb, &hb, &p, &|_, _| {}, &never).unwrap();

@@ -1,38 +1,20 @@
 //! `kill -9` of a real `hairbake serve` in the middle of a bake: after a restart every accepted
 //! bake finishes, and the result is the same as an uninterrupted bake's.
 
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::TcpStream;
-use std::process::{Child, Command, Stdio};
+mod common;
+
+use common::{Http, ResponseExt, serve_process as serve};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-fn serve(data: &std::path::Path) -> (Child, String) {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_hairbake"))
-        .args(["serve", "--addr", "127.0.0.1:0", "--data"])
-        .arg(data)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    let addr = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).expect("address line").to_string();
-    (child, addr)
+/// Status and body text of one request.
+fn http(addr: &Http, method: &str, path: &str, body: &str) -> (u16, String) {
+    let r = addr.request(method, path, &[("Content-Type", "application/json")], body.as_bytes());
+    (r.status, String::from_utf8_lossy(&r.body).into_owned())
 }
 
-fn http(addr: &str, method: &str, path: &str, body: &str) -> (u16, String) {
-    let mut s = TcpStream::connect(addr).unwrap();
-    write!(s, "{method} {path} HTTP/1.1\r\nHost: t\r\nConnection: close\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{body}", body.len()).unwrap();
-    let mut raw = String::new();
-    s.read_to_string(&mut raw).unwrap();
-    let status = raw.split(' ').nth(1).unwrap().parse().unwrap();
-    let body = raw.split("\r\n\r\n").nth(1).unwrap_or("").to_string();
-    (status, body)
-}
-
-fn state(addr: &str, id: &str) -> String {
-    let (_, body) = http(addr, "GET", &format!("/v1/bakes/{id}"), "");
-    serde_json::from_str::<serde_json::Value>(&body).unwrap()["state"].as_str().unwrap().to_string()
+fn state(addr: &Http, id: &str) -> String {
+    addr.get(&format!("/v1/bakes/{id}")).body_json()["state"].as_str().unwrap().to_string()
 }
 
 #[test]
@@ -84,7 +66,7 @@ fn kill_9_mid_bake_then_restart_finishes_it_identically() {
 fn submit_status_and_fetch_speak_to_a_server() {
     let dir = tempfile::tempdir().unwrap();
     let (mut child, addr) = serve(dir.path());
-    let url = format!("http://{addr}");
+    let url = format!("http://{}", addr.addr);
     let run = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).current_dir(dir.path()).output().unwrap();
     let out = run(&["submit", "--server", &url, "--strands", "200", "--source", "skin", "--wait"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -108,34 +90,13 @@ fn submit_status_and_fetch_speak_to_a_server() {
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("connecting to"));
 }
 
-fn job_state(addr: &str, id: &str) -> serde_json::Value {
-    let (_, body) = http(addr, "GET", &format!("/v1/jobs/{id}"), "");
-    serde_json::from_str(&body).unwrap()
+fn job_state(addr: &Http, id: &str) -> serde_json::Value {
+    addr.get(&format!("/v1/jobs/{id}")).body_json()
 }
 
-fn get_bytes(addr: &str, path: &str) -> (u16, Vec<u8>) {
-    let mut s = TcpStream::connect(addr).unwrap();
-    write!(s, "GET {path} HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n").unwrap();
-    let mut raw = Vec::new();
-    s.read_to_end(&mut raw).unwrap();
-    let end = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
-    let status = String::from_utf8_lossy(&raw[..end]).split(' ').nth(1).unwrap().parse().unwrap();
-    (status, raw[end + 4..].to_vec())
-}
-
-/// Polls a job until every frame is done.
-fn finish_job(addr: &str, id: &str) -> serde_json::Value {
-    let start = Instant::now();
-    loop {
-        let v = job_state(addr, id);
-        match v["state"].as_str().unwrap() {
-            "succeeded" => return v,
-            "failed" => panic!("job failed: {v}"),
-            _ => {}
-        }
-        assert!(start.elapsed() < Duration::from_secs(120), "job not finished: {v}");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+fn get_bytes(addr: &Http, path: &str) -> (u16, Vec<u8>) {
+    let r = addr.get(path);
+    (r.status, r.body)
 }
 
 #[test]
@@ -172,7 +133,7 @@ fn kill_9_mid_job_then_restart_serves_every_frame_intact() {
     std::fs::write(&damaged, &bytes).unwrap();
 
     let (mut child, addr) = serve(dir.path());
-    let done = finish_job(&addr, &id);
+    let done = addr.finish_job(&id);
     let resumed: Vec<Vec<u8>> = done["frames"]
         .as_array()
         .unwrap()
@@ -192,7 +153,7 @@ fn kill_9_mid_job_then_restart_serves_every_frame_intact() {
     let (mut child, addr) = serve(fresh.path());
     let (status, _) = http(&addr, "POST", "/v1/jobs", &job);
     assert_eq!(status, 202);
-    let done = finish_job(&addr, &id);
+    let done = addr.finish_job(&id);
     for (f, resumed) in done["frames"].as_array().unwrap().iter().zip(&resumed) {
         let (_, body) = get_bytes(&addr, f["url"].as_str().unwrap());
         assert!(&body == resumed, "frame {} differs from an uninterrupted run", f["frame"]);

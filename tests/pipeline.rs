@@ -1,19 +1,15 @@
 //! Whole-pipeline properties on the built-in scene and on a real light probe.
 
+mod common;
+
 use hairbake::environment::{LatLong, load, prefilter};
 use hairbake::glam::{DVec3, Vec3};
-use hairbake::scene::{self, desc::HairDesc};
+use hairbake::pipeline::{Planning, Session};
 use hairbake::shading::{HairPoint, shade_hair};
 use std::path::Path;
 
 fn small_default(strands: u32) -> hairbake::scene::Scene {
-    let (mut desc, base) = scene::load(scene::DEFAULT_SCENE).unwrap();
-    if let HairDesc::Groom(g) = &mut desc.hair {
-        g.strands = strands;
-    }
-    desc.image.width = 64;
-    desc.image.height = 48;
-    scene::build(&desc, &base, "test").unwrap()
+    common::default_scene(strands, 64, 48)
 }
 
 #[test]
@@ -117,8 +113,8 @@ fn degenerate_strands_render_without_nan() {
     // One-CP strands, coincident CPs, a strand along the view axis, a strand through the eye and
     // a strand crossing the near plane: all drawn (or skipped) without NaN in the frame.
     let mut scene = small_default(0);
-    let eye = scene.camera.eye;
-    let towards = (scene.camera.target - eye).normalize();
+    let eye = scene.view.camera.eye;
+    let towards = (scene.view.camera.target - eye).normalize();
     let strands = vec![
         vec![Vec3::new(0.0, 0.0, 0.4)],
         vec![Vec3::new(0.2, 0.0, 0.4); 5],
@@ -131,7 +127,8 @@ fn degenerate_strands_render_without_nan() {
     scene.hair = hairbake::strands::Hair::from_strands(&strands, 0.01);
     let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
     assert!(attributes.n_o.iter().all(|n| n.is_finite()) && attributes.h_o.iter().all(|h| h.is_finite()));
-    let env = hairbake::pipeline::prefilter(&scene);
-    let (frame, _) = hairbake::render::render(&scene, &attributes, &env, &|_, _, _| {});
+    let mut session = Session::new(scene, &Planning::AsWritten);
+    session.use_bake(attributes, None);
+    let (frame, _) = session.frame(None, &session.view(), &|_, _, _| {});
     assert!(frame.pixels.iter().flatten().all(|v| v.is_finite()), "NaN or inf in the frame");
 }

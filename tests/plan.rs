@@ -2,15 +2,14 @@
 //! expected plan; and for every approximating skip, the image with the effect forced on differs
 //! from the planned image by less than the tolerance the planner claims.
 
-use hairbake::accuracy::{compare, hair_mask};
-use hairbake::glam::Vec3;
-use hairbake::plan::{Plan, Request, plan};
-use hairbake::scene::{self, Scene, desc::SceneDesc};
+mod common;
 
-fn scene_from(json: &str) -> Scene {
-    let desc: SceneDesc = scene::parse(json, "test").unwrap();
-    scene::build(&desc, std::path::Path::new("."), "test").unwrap()
-}
+use common::scene_from;
+use hairbake::glam::Vec3;
+use hairbake::measure::accuracy::{compare, hair_mask};
+use hairbake::pipeline::{Planning, Session};
+use hairbake::plan::{Plan, Request, plan};
+use hairbake::scene::Scene;
 
 /// A small furry torus with `extra` merged into the scene JSON's top level.
 fn small(extra: &str) -> Scene {
@@ -28,11 +27,14 @@ fn planned_and_forced(scene: &Scene, request: &Request, force: impl Fn(&mut Scen
     let mut planned = scene.clone();
     p.apply(&mut planned);
     let (attributes, _, _, _) = hairbake::pipeline::skin_source(&planned);
-    let (a, _) = hairbake::render::render(&planned, &attributes, &env, &|_, _, _| {});
     let mut forced = planned.clone();
     force(&mut forced);
-    let env_forced = hairbake::pipeline::prefilter(&forced);
-    let (b, _) = hairbake::render::render(&forced, &attributes, &env_forced, &|_, _, _| {});
+    let frame = |session: &mut Session| {
+        session.use_bake(attributes.clone(), None);
+        session.frame(None, &session.view(), &|_, _, _| {}).0
+    };
+    let a = frame(&mut Session::with_environment(planned.clone(), env));
+    let b = frame(&mut Session::new(forced, &Planning::AsWritten));
     let mask = hair_mask(&planned);
     let errors = compare(&a, &b, &mask);
     assert!(errors.pixels > 200, "only {} hair pixels to compare", errors.pixels);
@@ -43,11 +45,11 @@ fn planned_and_forced(scene: &Scene, request: &Request, force: impl Fn(&mut Scen
 fn the_occlusion_source_follows_the_hair() {
     // Short fur grown on the skin: the nearest skin point.
     let p = hairbake::plan::occlusion(&small(""));
-    assert_eq!(p.source, hairbake::bake::file::SourceKind::Skin);
+    assert_eq!(p.source, hairbake::bake::Source::Skin);
     assert!(p.inner_radius > 0.0);
     // Long hair: ray tracing.
     let long = scene_from(r#"{"hair": {"groom": {"strands": 500, "length": 1.0}}, "image": {"width": 160, "height": 120}}"#);
-    assert_eq!(hairbake::plan::occlusion(&long).source, hairbake::bake::file::SourceKind::Raytrace);
+    assert_eq!(hairbake::plan::occlusion(&long).source, hairbake::bake::Source::Raytrace);
 }
 
 #[test]
@@ -64,7 +66,7 @@ fn the_inner_sphere_only_where_there_is_skin_under_the_hair() {
     }
     let p = hairbake::plan::occlusion(&floating);
     assert_eq!(p.inner_radius, 0.0);
-    assert_eq!(p.source, hairbake::bake::file::SourceKind::Raytrace);
+    assert_eq!(p.source, hairbake::bake::Source::Raytrace);
     assert!(p.choices[1].reason.contains("no skin under the hair"), "{}", p.choices[1].reason);
     // A scene that sets r = 0 keeps it, saying so.
     let none = small(r#""occlusion": {"inner_radius": 0}"#);

@@ -1,137 +1,11 @@
-//! The bake service over real HTTP on loopback (port 0), with a minimal HTTP/1.1 client.
+//! The bake service over real HTTP on loopback (port 0), through the library's own client.
 
+mod common;
+
+use common::{ResponseExt, Server};
 use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
-use std::path::Path;
+use std::net::TcpStream;
 use std::time::{Duration, Instant};
-
-struct Server {
-    addr: SocketAddr,
-    stop: Option<tokio::sync::oneshot::Sender<()>>,
-    thread: Option<std::thread::JoinHandle<()>>,
-}
-
-impl Server {
-    fn start(data: &Path) -> Server {
-        Self::start_with(hairbake::service::Config::new(data.to_path_buf()))
-    }
-
-    fn start_with(config: hairbake::service::Config) -> Server {
-        let (addr_tx, addr_rx) = std::sync::mpsc::channel();
-        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-        let thread = std::thread::spawn(move || {
-            let rt = tokio::runtime::Runtime::new().unwrap();
-            rt.block_on(async move {
-                let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-                addr_tx.send(listener.local_addr().unwrap()).unwrap();
-                hairbake::service::run(listener, config, async {
-                    let _ = stop_rx.await;
-                })
-                .await
-                .unwrap();
-            });
-        });
-        Server { addr: addr_rx.recv().unwrap(), stop: Some(stop_tx), thread: Some(thread) }
-    }
-
-    fn stop(mut self) {
-        let _ = self.stop.take().unwrap().send(());
-        self.thread.take().unwrap().join().unwrap();
-    }
-
-    fn request(&self, method: &str, path: &str, headers: &[(&str, &str)], body: &[u8]) -> Response {
-        let mut stream = TcpStream::connect(self.addr).unwrap();
-        stream.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
-        let mut req = format!("{method} {path} HTTP/1.1\r\nHost: test\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
-        for (k, v) in headers {
-            req.push_str(&format!("{k}: {v}\r\n"));
-        }
-        req.push_str("\r\n");
-        stream.write_all(req.as_bytes()).unwrap();
-        stream.write_all(body).unwrap();
-        let mut raw = Vec::new();
-        stream.read_to_end(&mut raw).unwrap();
-        Response::parse(&raw)
-    }
-
-    fn post_json(&self, path: &str, body: &str) -> Response {
-        self.request("POST", path, &[("Content-Type", "application/json")], body.as_bytes())
-    }
-
-    fn get(&self, path: &str) -> Response {
-        self.request("GET", path, &[], b"")
-    }
-
-    /// Polls a bake until it leaves queued/running.
-    fn wait(&self, id: &str) -> serde_json::Value {
-        let start = Instant::now();
-        loop {
-            let r = self.get(&format!("/v1/bakes/{id}"));
-            let v = r.json();
-            let state = v["state"].as_str().unwrap().to_string();
-            assert!((0.0..=1.0).contains(&v["progress"].as_f64().unwrap()));
-            if state != "queued" && state != "running" {
-                return v;
-            }
-            assert!(start.elapsed() < Duration::from_secs(120), "bake {id} did not finish");
-            std::thread::sleep(Duration::from_millis(50));
-        }
-    }
-}
-
-struct Response {
-    status: u16,
-    headers: Vec<(String, String)>,
-    body: Vec<u8>,
-}
-
-impl Response {
-    fn parse(raw: &[u8]) -> Response {
-        let end = raw.windows(4).position(|w| w == b"\r\n\r\n").expect("header end");
-        let head = String::from_utf8_lossy(&raw[..end]).to_string();
-        let mut lines = head.split("\r\n");
-        let status = lines.next().unwrap().split(' ').nth(1).unwrap().parse().unwrap();
-        let headers: Vec<(String, String)> = lines
-            .filter_map(|l| l.split_once(':').map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string())))
-            .collect();
-        let mut body = raw[end + 4..].to_vec();
-        if headers.iter().any(|(k, v)| k == "transfer-encoding" && v == "chunked") {
-            body = dechunk(&body);
-        }
-        Response { status, headers, body }
-    }
-
-    fn header(&self, name: &str) -> Option<&str> {
-        self.headers.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str())
-    }
-
-    fn json(&self) -> serde_json::Value {
-        serde_json::from_slice(&self.body).unwrap_or_else(|e| panic!("not JSON ({e}): {}", String::from_utf8_lossy(&self.body)))
-    }
-
-    /// A problem document with this status.
-    fn problem(&self, status: u16) -> String {
-        assert_eq!(self.status, status, "{}", String::from_utf8_lossy(&self.body));
-        assert_eq!(self.header("content-type"), Some("application/problem+json"));
-        let v = self.json();
-        assert_eq!(v["status"], status);
-        v["detail"].as_str().unwrap().to_string()
-    }
-}
-
-fn dechunk(mut b: &[u8]) -> Vec<u8> {
-    let mut out = Vec::new();
-    loop {
-        let line_end = b.windows(2).position(|w| w == b"\r\n").unwrap();
-        let size = usize::from_str_radix(std::str::from_utf8(&b[..line_end]).unwrap().trim(), 16).unwrap();
-        b = &b[line_end + 2..];
-        if size == 0 {
-            return out;
-        }
-        out.extend_from_slice(&b[..size]);
-        b = &b[size + 2..];
-    }
-}
 
 const SMALL: &str = r#"{"scene": "furry-torus", "strands": 300, "source": "skin"}"#;
 
@@ -147,7 +21,7 @@ fn submit_poll_and_fetch_frames_with_etags() {
 
     let r = server.post_json("/v1/bakes", SMALL);
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
-    let id = r.json()["id"].as_str().unwrap().to_string();
+    let id = r.body_json()["id"].as_str().unwrap().to_string();
     assert_eq!(r.header("location"), Some(format!("/v1/bakes/{id}").as_str()));
     // Progress as Server-Sent Events, to the end of the bake.
     let events = server.get(&format!("/v1/bakes/{id}/events"));
@@ -172,13 +46,13 @@ fn submit_poll_and_fetch_frames_with_etags() {
     // An Idempotency-Key binds to one request.
     let json = ("Content-Type", "application/json");
     let keyed = server.request("POST", "/v1/bakes", &[json, ("Idempotency-Key", "k-1")], SMALL.as_bytes());
-    assert_eq!(keyed.json()["id"], id.as_str());
+    assert_eq!(keyed.body_json()["id"], id.as_str());
     let other = r#"{"scene": "furry-torus", "strands": 301, "source": "skin"}"#;
     assert!(server.request("POST", "/v1/bakes", &[json, ("Idempotency-Key", "k-1")], other.as_bytes()).problem(422).contains("another request"));
     // The same request again is the same, finished bake.
     let again = server.post_json("/v1/bakes", SMALL);
     assert_eq!(again.status, 200);
-    assert_eq!(again.json()["id"], id.as_str());
+    assert_eq!(again.body_json()["id"], id.as_str());
 
     let png = server.get(&format!("/v1/bakes/{id}/frames/0?format=png&width=64&height=48"));
     assert_eq!(png.status, 200);
@@ -232,7 +106,7 @@ fn with_a_token_changes_need_it_and_reads_do_not() {
     let bearer = format!("Bearer {token}");
     let r = server.request("POST", "/v1/bakes", &[json, ("Authorization", &bearer)], SMALL.as_bytes());
     assert_eq!(r.status, 202);
-    let id = r.json()["id"].as_str().unwrap().to_string();
+    let id = r.body_json()["id"].as_str().unwrap().to_string();
     assert_eq!(server.get(&format!("/v1/bakes/{id}")).status, 200);
     server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"").problem(401);
     assert_eq!(server.wait(&id)["state"], "succeeded");
@@ -250,7 +124,7 @@ fn identical_concurrent_submissions_share_one_bake() {
             std::thread::spawn(move || {
                 let r = s.post_json("/v1/bakes", body);
                 assert!(r.status == 202 || r.status == 200, "{}", r.status);
-                r.json()["id"].as_str().unwrap().to_string()
+                r.body_json()["id"].as_str().unwrap().to_string()
             })
         })
         .collect::<Vec<_>>()
@@ -271,7 +145,7 @@ fn the_frame_cache_keeps_to_its_cap_least_recently_used_first() {
     let dir = tempfile::tempdir().unwrap();
     let config = hairbake::service::Config { frame_cache_bytes: 6_000, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
     let server = Server::start_with(config);
-    let id = server.post_json("/v1/bakes", SMALL).json()["id"].as_str().unwrap().to_string();
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
     assert_eq!(server.wait(&id)["state"], "succeeded");
     let frame = |w: u32| format!("/v1/bakes/{id}/frames/0?width={w}&height=24");
     for w in [30, 31, 32, 33, 34, 35] {
@@ -319,7 +193,7 @@ fn hostile_input_gets_the_right_problem() {
     server.get("/v1/nothing-here").problem(404);
 
     // Frames of a real bake: negative, huge, out-of-range numbers and bad formats.
-    let id = server.post_json("/v1/bakes", SMALL).json()["id"].as_str().unwrap().to_string();
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
     assert_eq!(server.wait(&id)["state"], "succeeded");
     assert!(server.get(&format!("/v1/bakes/{id}/frames/-1")).problem(400).contains("not a frame number"));
     assert!(server.get(&format!("/v1/bakes/{id}/frames/99999999999")).problem(400).contains("not a frame number"));
@@ -339,15 +213,15 @@ fn a_bake_accepted_before_a_restart_finishes_after_it() {
     let server = Server::start(dir.path());
     let r = server.post_json("/v1/bakes", slow);
     assert_eq!(r.status, 202);
-    let id = r.json()["id"].as_str().unwrap().to_string();
-    let queued_too = server.post_json("/v1/bakes", SMALL).json()["id"].as_str().unwrap().to_string();
+    let id = r.body_json()["id"].as_str().unwrap().to_string();
+    let queued_too = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
     std::thread::sleep(Duration::from_millis(300));
     server.stop();
     // Nothing half-written is in the store: no bake file, no temporary file.
     assert_eq!(std::fs::read_dir(dir.path().join("bakes")).unwrap().count(), 0);
     // Both are still recorded and unfinished.
     let server = Server::start(dir.path());
-    let state = server.get(&format!("/v1/bakes/{id}")).json()["state"].as_str().unwrap().to_string();
+    let state = server.get(&format!("/v1/bakes/{id}")).body_json()["state"].as_str().unwrap().to_string();
     assert!(state == "queued" || state == "running", "{state}");
     // Cancel the slow one to keep the test short; the small one must finish.
     assert_eq!(server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"").status, 202);
@@ -365,11 +239,11 @@ fn a_job_renders_its_frames_after_its_bake_and_pages_list_jobs() {
     let body = format!(r#"{{"bake": {bake}, "first": 1, "last": 3, "priority": 5, "width": 40, "height": 30}}"#);
     let r = server.post_json("/v1/jobs", &body);
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
-    let id = r.json()["id"].as_str().unwrap().to_string();
+    let id = r.body_json()["id"].as_str().unwrap().to_string();
     assert_eq!(r.header("location"), Some(format!("/v1/jobs/{id}").as_str()));
     let start = Instant::now();
     let job = loop {
-        let v = server.get(&format!("/v1/jobs/{id}")).json();
+        let v = server.get(&format!("/v1/jobs/{id}")).body_json();
         if v["state"] == "succeeded" || v["state"] == "failed" {
             break v;
         }
@@ -390,13 +264,13 @@ fn a_job_renders_its_frames_after_its_bake_and_pages_list_jobs() {
     let misses = |m: &str| m.lines().find(|l| l.starts_with("hairbake_frame_cache_total{outcome=\"miss\"}")).unwrap().to_string();
     assert_eq!(misses(&before), misses(&after), "serving a job's frames rendered nothing new");
     // The same job again is the same job; a second job pages after it.
-    assert_eq!(server.post_json("/v1/jobs", &body).json()["id"], id.as_str());
+    assert_eq!(server.post_json("/v1/jobs", &body).body_json()["id"], id.as_str());
     let other = format!(r#"{{"bake": {bake}, "first": 0, "last": 0}}"#);
-    let other_id = server.post_json("/v1/jobs", &other).json()["id"].as_str().unwrap().to_string();
-    let page = server.get("/v1/jobs?limit=1").json();
+    let other_id = server.post_json("/v1/jobs", &other).body_json()["id"].as_str().unwrap().to_string();
+    let page = server.get("/v1/jobs?limit=1").body_json();
     assert_eq!(page["jobs"][0]["id"], id.as_str());
     let next = page["next"].as_str().unwrap();
-    let page2 = server.get(&format!("/v1/jobs?limit=1&after={next}")).json();
+    let page2 = server.get(&format!("/v1/jobs?limit=1&after={next}")).body_json();
     assert_eq!(page2["jobs"][0]["id"], other_id.as_str());
     // Bad jobs.
     let beyond = format!(r#"{{"bake": {bake}, "first": 2, "last": 6}}"#);
@@ -416,12 +290,12 @@ fn an_accepted_job_survives_a_restart() {
     let server = Server::start(dir.path());
     let r = server.post_json("/v1/jobs", body);
     assert_eq!(r.status, 202);
-    let id = r.json()["id"].as_str().unwrap().to_string();
+    let id = r.body_json()["id"].as_str().unwrap().to_string();
     server.stop();
     let server = Server::start(dir.path());
     let start = Instant::now();
     loop {
-        let v = server.get(&format!("/v1/jobs/{id}")).json();
+        let v = server.get(&format!("/v1/jobs/{id}")).body_json();
         if v["state"] == "succeeded" {
             break;
         }
@@ -466,17 +340,17 @@ fn file_references_stay_inside_the_files_directory() {
     // Inside: accepted, baked from the file, and rendered.
     let r = server.post_json("/v1/bakes", &request("cube.obj"));
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
-    let id = r.json()["id"].as_str().unwrap().to_string();
+    let id = r.body_json()["id"].as_str().unwrap().to_string();
     assert_eq!(server.wait(&id)["state"], "succeeded");
     assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30")).status, 200);
     // The same file by another name inside is the same bake; the same name with other content
     // is a new one.
     let abs = files.path().join("cube.obj").to_string_lossy().into_owned();
-    assert_eq!(server.post_json("/v1/bakes", &request(&abs)).json()["id"], id.as_str());
-    let copy = server.post_json("/v1/bakes", &request("sub/cube.obj")).json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.post_json("/v1/bakes", &request(&abs)).body_json()["id"], id.as_str());
+    let copy = server.post_json("/v1/bakes", &request("sub/cube.obj")).body_json()["id"].as_str().unwrap().to_string();
     assert_ne!(copy, id, "another path is another scene description");
     std::fs::write(files.path().join("cube.obj"), cube_obj(1.3)).unwrap();
-    assert_ne!(server.post_json("/v1/bakes", &request("cube.obj")).json()["id"], id.as_str(), "changed content, same id");
+    assert_ne!(server.post_json("/v1/bakes", &request("cube.obj")).body_json()["id"], id.as_str(), "changed content, same id");
     // Outside, by every route: refused with the field named.
     let detail = server.post_json("/v1/bakes", &request("../x/secret.obj")).problem(422);
     assert!(detail.contains("skin.obj.path") && detail.contains(".."), "{detail}");
@@ -494,11 +368,11 @@ fn event_streams_are_capped_and_free_their_place_when_done() {
     let config = hairbake::service::Config { max_streams: 1, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
     let server = Server::start_with(config);
     // Long enough to still run while the second stream is asked for; canceled after.
-    let id = server.post_json("/v1/bakes", r#"{"scene": "furry-torus", "strands": 20000, "rays": 512, "source": "raytrace"}"#).json()["id"]
+    let id = server.post_json("/v1/bakes", r#"{"scene": "furry-torus", "strands": 20000, "rays": 512, "source": "raytrace"}"#).body_json()["id"]
         .as_str()
         .unwrap()
         .to_string();
-    let mut first = TcpStream::connect(server.addr).unwrap();
+    let mut first = TcpStream::connect(&server.addr).unwrap();
     write!(first, "GET /v1/bakes/{id}/events HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n").unwrap();
     let mut head = [0u8; 12];
     first.read_exact(&mut head).unwrap();

@@ -2,7 +2,7 @@
 //! to the scene being rendered. The layout is documented in `proto/bake-format.md`; this module
 //! encodes and decodes bytes (no I/O) and checks every field on the way in.
 
-use super::Attributes;
+use super::{Attributes, Source};
 use glam::Vec3;
 
 pub const MAGIC: &[u8; 8] = b"HAIRBAKE";
@@ -11,17 +11,10 @@ pub const HEADER_LEN: usize = 128;
 const CHECKSUM_LEN: usize = 32;
 const CP_LEN: usize = 28;
 
-/// Which source produced the attributes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum SourceKind {
-    Skin,
-    Raytrace,
-}
-
 /// The header fields of a bake.
 #[derive(Clone, Debug, PartialEq)]
 pub struct BakeInfo {
-    pub source: SourceKind,
+    pub source: Source,
     /// blake3 of the bake's inputs (skin, hair, occlusion parameters and the files they name).
     pub scene_hash: [u8; 32],
     /// K rays per CP (0 for the skin source).
@@ -70,6 +63,47 @@ pub enum BakeFileError {
     SceneMismatch { found: String, expected: String },
 }
 
+/// Writes `bake` as JSON: `{"scene_hash", "source", "rays", "control_points": [{"strand",
+/// "index", "position", "n_o", "h_o"}, ...]}`, streamed (no copy of the bake).
+pub fn write_json(bake: &Bake, out: impl std::io::Write) -> serde_json::Result<()> {
+    use serde::ser::{SerializeSeq, SerializeStruct};
+    struct Points<'a>(&'a Bake);
+    impl serde::Serialize for Points<'_> {
+        fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+            #[derive(serde::Serialize)]
+            struct Cp {
+                strand: usize,
+                index: usize,
+                position: [f32; 3],
+                n_o: [f32; 3],
+                h_o: f32,
+            }
+            let b = self.0;
+            let mut seq = s.serialize_seq(Some(b.positions.len()))?;
+            for strand in 0..b.starts.len().saturating_sub(1) {
+                for (index, k) in (b.starts[strand] as usize..b.starts[strand + 1] as usize).enumerate() {
+                    let (position, n_o, h_o) = (b.positions[k].to_array(), b.attributes.n_o[k].to_array(), b.attributes.h_o[k]);
+                    seq.serialize_element(&Cp { strand, index, position, n_o, h_o })?;
+                }
+            }
+            seq.end()
+        }
+    }
+    struct Dump<'a>(&'a Bake);
+    impl serde::Serialize for Dump<'_> {
+        fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+            let i = &self.0.info;
+            let mut st = s.serialize_struct("Bake", 4)?;
+            st.serialize_field("scene_hash", &hex(&i.scene_hash))?;
+            st.serialize_field("source", &i.source)?;
+            st.serialize_field("rays", &i.rays)?;
+            st.serialize_field("control_points", &Points(self.0))?;
+            st.end()
+        }
+    }
+    serde_json::to_writer(out, &Dump(bake))
+}
+
 pub fn hex(hash: &[u8; 32]) -> String {
     hash.iter().map(|b| format!("{b:02x}")).collect()
 }
@@ -88,7 +122,7 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
     let i = &bake.info;
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&VERSION.to_le_bytes());
-    out.extend_from_slice(&(match i.source { SourceKind::Skin => 0u32, SourceKind::Raytrace => 1 }).to_le_bytes());
+    out.extend_from_slice(&(match i.source { Source::Skin => 0u32, Source::Raytrace => 1, Source::Auto => unreachable!("a bake holds a resolved source (bake::choose)") }).to_le_bytes());
     out.extend_from_slice(&(n_strands as u64).to_le_bytes());
     out.extend_from_slice(&(n_points as u64).to_le_bytes());
     out.extend_from_slice(&i.scene_hash);
@@ -136,8 +170,8 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
         return Err(BakeFileError::WrongVersion { found: version });
     }
     let source = match u32_at(bytes, 12) {
-        0 => SourceKind::Skin,
-        1 => SourceKind::Raytrace,
+        0 => Source::Skin,
+        1 => Source::Raytrace,
         other => return Err(BakeFileError::BadSource(other)),
     };
     let (strands, points) = (u64_at(bytes, 16), u64_at(bytes, 24));
@@ -208,7 +242,7 @@ mod tests {
     fn sample() -> Bake {
         Bake {
             info: BakeInfo {
-                source: SourceKind::Raytrace,
+                source: Source::Raytrace,
                 scene_hash: [7; 32],
                 rays: 64,
                 rho: 2.0,

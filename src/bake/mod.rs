@@ -12,6 +12,7 @@ pub mod file;
 pub mod fit;
 pub mod nearest_skin;
 pub mod raytrace;
+pub mod transmittance;
 
 use glam::Vec3;
 
@@ -40,8 +41,11 @@ impl Attributes {
 use crate::skin::Mesh;
 use crate::strands::Hair;
 
-/// Which source of N_O and h_O to use.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// Where N_O and h_O come from: asked for (`Auto` included), or as a bake resolved it (never
+/// `Auto`: `choose` resolves it, and a bake file holds only the other two). On the wire and on
+/// the command line: `skin`, `raytrace`, `auto`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Source {
     /// The nearest skin point (short hair).
     Skin,
@@ -51,13 +55,19 @@ pub enum Source {
     Auto,
 }
 
-impl From<file::SourceKind> for Source {
-    /// A resolved source as a request for exactly that source.
-    fn from(kind: file::SourceKind) -> Self {
-        match kind {
-            file::SourceKind::Skin => Source::Skin,
-            file::SourceKind::Raytrace => Source::Raytrace,
+impl Source {
+    pub const ALL: [Source; 3] = [Source::Skin, Source::Raytrace, Source::Auto];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Source::Skin => "skin",
+            Source::Raytrace => "raytrace",
+            Source::Auto => "auto",
         }
+    }
+
+    pub fn parse(name: &str) -> Option<Source> {
+        Source::ALL.into_iter().find(|s| s.name() == name)
     }
 }
 
@@ -70,7 +80,8 @@ pub const AUTO_SHORT_HAIR: f32 = 0.25;
 /// The source a request resolves to, and why.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Choice {
-    pub source: file::SourceKind,
+    /// `Skin` or `Raytrace`.
+    pub source: Source,
     pub reason: String,
 }
 
@@ -88,8 +99,8 @@ pub fn mean_strand_length(hair: &Hair) -> f32 {
 /// Resolves `source` for this groom and skin.
 pub fn choose(source: Source, hair: &Hair, skin: &Mesh) -> Choice {
     match source {
-        Source::Skin => Choice { source: file::SourceKind::Skin, reason: "requested".into() },
-        Source::Raytrace => Choice { source: file::SourceKind::Raytrace, reason: "requested".into() },
+        Source::Skin => Choice { source: Source::Skin, reason: "requested".into() },
+        Source::Raytrace => Choice { source: Source::Raytrace, reason: "requested".into() },
         Source::Auto => {
             let area: f64 = (0..skin.triangles.len()).map(|t| f64::from(skin.area(t))).sum();
             let radius = (area / (4.0 * std::f64::consts::PI)).sqrt() as f32;
@@ -97,7 +108,7 @@ pub fn choose(source: Source, hair: &Hair, skin: &Mesh) -> Choice {
             let ratio = if radius > 0.0 { length / radius } else { f32::INFINITY };
             let short = ratio <= AUTO_SHORT_HAIR;
             Choice {
-                source: if short { file::SourceKind::Skin } else { file::SourceKind::Raytrace },
+                source: if short { Source::Skin } else { Source::Raytrace },
                 reason: format!(
                     "mean strand length {length:.3} is {:.0} % of the skin's equivalent radius {radius:.3}; \
                      up to {:.0} % is short hair: {}",
@@ -120,10 +131,10 @@ mod tests {
         let skin = Mesh::sphere(1.0, 32, 16);
         let short = Hair::from_strands(&[vec![Vec3::Z, Vec3::Z * 1.1]], 0.01);
         let long = Hair::from_strands(&[vec![Vec3::Z, Vec3::Z * 1.5, Vec3::Z * 2.0]], 0.01);
-        assert_eq!(choose(Source::Auto, &short, &skin).source, file::SourceKind::Skin);
+        assert_eq!(choose(Source::Auto, &short, &skin).source, Source::Skin);
         let c = choose(Source::Auto, &long, &skin);
-        assert_eq!(c.source, file::SourceKind::Raytrace);
+        assert_eq!(c.source, Source::Raytrace);
         assert!(c.reason.contains("ray tracing"), "{}", c.reason);
-        assert_eq!(choose(Source::Skin, &long, &skin).source, file::SourceKind::Skin);
+        assert_eq!(choose(Source::Skin, &long, &skin).source, Source::Skin);
     }
 }

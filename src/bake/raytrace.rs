@@ -10,9 +10,9 @@
 //!   skin is blocked by it for rays heading into the surface, not for rays leaving it;
 //! - otherwise has transmittance `prod (1 - alpha)` over the hair segments it crosses within the
 //!   AO radius, with `alpha` the strand opacity (the fraction of light one crossing of a strand
-//!   stops; the strand's width enters through the capsule the ray must pass through). The
-//!   traversal stops once the transmittance falls below `min_transmittance`, and the ray then
-//!   counts as 0.
+//!   stops; the strand's width enters through the capsule the ray must pass through), as
+//!   `transmittance::through_hair` computes it for the reference renderer too (a ray below
+//!   `MIN_TRANSMITTANCE` counts as 0).
 //!
 //! From the K visibilities V_k along d_k: the unoccluded fraction `f = mean V_k`, the bent normal
 //! `N_O = normalize(sum (V_k - f) d_k)` (the visibility-weighted mean direction, less the direction
@@ -27,7 +27,8 @@ use super::fit::HeightFit;
 use crate::accel::{HairBvh, SkinBvh};
 use crate::skin::Mesh;
 use crate::strands::Hair;
-use crate::rng::splitmix;
+use crate::occlusion;
+use crate::sampling::{fibonacci_directions, rotation_for};
 use glam::{Quat, Vec3};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -42,11 +43,8 @@ pub struct Params {
     pub ao_radius: f32,
     /// Opacity of one strand crossing, (0, 1].
     pub opacity: f32,
-    /// Transmittance below which a ray stops and counts as blocked.
-    pub min_transmittance: f32,
     /// The occlusion model's density and inner-sphere radius, for the h_O fit.
-    pub rho: f32,
-    pub inner_radius: f32,
+    pub occlusion: occlusion::Params,
     /// A rotation applied to every CP's direction set (identity for a normal bake). Rotating a
     /// scene and its direction frame together rotates the result exactly.
     pub direction_frame: Quat,
@@ -73,30 +71,6 @@ pub struct Output {
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 #[error("bake cancelled")]
 pub struct Cancelled;
-
-/// K directions of a spherical Fibonacci set: `z = 1 - (2k + 1)/K`, azimuth `k` golden angles.
-pub fn fibonacci_directions(k: u32) -> Vec<Vec3> {
-    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-    (0..k)
-        .map(|i| {
-            let z = 1.0 - (2.0 * i as f32 + 1.0) / k as f32;
-            let s = (1.0 - z * z).max(0.0).sqrt();
-            let a = golden * i as f32;
-            Vec3::new(s * a.cos(), s * a.sin(), z)
-        })
-        .collect()
-}
-
-
-/// A uniformly distributed rotation drawn from `index` (Shoemake 1992, from three uniforms).
-pub fn rotation_for(index: u64) -> Quat {
-    let h = splitmix(index ^ 0xA076_1D64_78BD_642F);
-    let u = |k: u32| ((h >> (k * 21)) & 0x1F_FFFF) as f32 / (1u32 << 21) as f32;
-    let (u1, u2, u3) = (u(0), u(1), u(2));
-    let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
-    let (t2, t3) = (std::f32::consts::TAU * u2, std::f32::consts::TAU * u3);
-    Quat::from_xyzw(a * t2.sin(), a * t2.cos(), b * t3.sin(), b * t3.cos()).normalize()
-}
 
 /// Bakes N_O and h_O for every CP of `hair`. `progress(done, total)` is called from worker
 /// threads; setting `cancel` stops the bake within a few CPs per thread.
@@ -127,11 +101,10 @@ pub fn bake_points(
     cancel: &AtomicBool,
 ) -> Result<Output, Cancelled> {
     let directions = fibonacci_directions(params.rays.max(1));
-    let fit = HeightFit::shared(params.rho, params.inner_radius);
+    let fit = HeightFit::shared(params.occlusion.rho, params.occlusion.inner_radius);
     let owner = hair.strand_of_points();
     let total = points.len() as u64;
     let done = AtomicU64::new(0);
-    let alpha = params.opacity.clamp(0.0, 1.0);
     let tmax = if params.ao_radius > 0.0 { params.ao_radius } else { f32::INFINITY };
     struct Cp {
         n_o: Vec3,
@@ -164,23 +137,18 @@ pub fn bake_points(
                     skin_blocked += 1;
                     continue;
                 }
-                let mut transmit = 1.0f32;
                 if tmin >= tmax {
                     // An AO radius inside the strand's own width: no hair to see.
                     bent += d;
                     sum += 1.0;
                     continue;
                 }
-                hair_bvh.for_each_crossing(p, d, tmin, tmax, |c, _| {
-                    // The two segments of its own strand that meet at the CP.
-                    if c.strand == own && (c.index as usize == i || c.index as usize + 1 == i) {
-                        return true;
-                    }
-                    crossings += 1;
-                    transmit *= 1.0 - alpha;
-                    transmit >= params.min_transmittance
+                // The two segments of its own strand that meet at the CP are not in the way.
+                let (transmit, n) = super::transmittance::through_hair(hair_bvh, p, d, tmin, tmax, params.opacity, |strand, index| {
+                    strand == own && (index as usize == i || index as usize + 1 == i)
                 });
-                if transmit >= params.min_transmittance {
+                crossings += n;
+                if transmit > 0.0 {
                     bent += transmit * d;
                     sum += transmit;
                 }
@@ -297,28 +265,10 @@ mod tests {
     use super::*;
 
     #[test]
-    fn fibonacci_set_is_balanced() {
-        for k in [8u32, 64, 256] {
-            let d = fibonacci_directions(k);
-            let mean: Vec3 = d.iter().copied().sum::<Vec3>() / k as f32;
-            assert!(mean.length() < 2.0 / k as f32, "K = {k}: {mean}");
-            assert!(d.iter().all(|v| (v.length() - 1.0).abs() < 1e-5));
-        }
-    }
-
-    #[test]
     fn strided_points_keep_ends() {
         let hair = Hair::from_strands(&[vec![Vec3::ZERO; 6], vec![Vec3::ONE], vec![Vec3::X; 3]], 0.01);
         assert_eq!(strided_points(&hair, 2), vec![0, 2, 4, 5, 6, 7, 9]);
         assert_eq!(strided_points(&hair, 1).len(), 10);
     }
 
-    #[test]
-    fn rotations_are_unit_and_differ_by_index() {
-        let a = rotation_for(1);
-        let b = rotation_for(2);
-        assert!((a.length() - 1.0).abs() < 1e-5 && (b.length() - 1.0).abs() < 1e-5);
-        assert!(a.dot(b).abs() < 0.999);
-        assert_eq!(rotation_for(7), rotation_for(7));
-    }
 }

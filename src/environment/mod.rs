@@ -113,6 +113,12 @@ pub fn luminance(c: Vec3) -> f32 {
     0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
 }
 
+/// The same weights in f64, for statistics summed over many pixels (`measure`): the luminance of
+/// the first three channels of an RGBA pixel.
+pub fn luminance_f64(c: [f32; 4]) -> f64 {
+    0.2126 * f64::from(c[0]) + 0.7152 * f64::from(c[1]) + 0.0722 * f64::from(c[2])
+}
+
 /// atan2(y, x) in (-pi, pi] by octant reduction and a degree-11 odd minimax polynomial for
 /// atan on [0,1]; absolute error below 1e-5 rad (tested against `f32::atan2`). 0 for (0, 0).
 #[inline]

@@ -10,14 +10,16 @@ use std::path::Path;
 pub enum OutputError {
     #[error("cannot write {path}: {message}")]
     Write { path: String, message: String },
+    #[error("cannot encode the frame as {format}: {message}")]
+    Encode { format: &'static str, message: String },
 }
 
-fn finish(path: &Path, result: Result<(), String>) -> Result<(), OutputError> {
-    result.map_err(|message| OutputError::Write { path: path.display().to_string(), message })
+fn finish(path: &Path, result: Result<(), crate::fsutil::WriteError>) -> Result<(), OutputError> {
+    result.map_err(|e| OutputError::Write { path: path.display().to_string(), message: e.0 })
 }
 
 /// The frame as the bytes of a linear RGBA OpenEXR file.
-pub fn encode_exr(frame: &Frame) -> Result<Vec<u8>, String> {
+pub fn encode_exr(frame: &Frame) -> Result<Vec<u8>, OutputError> {
     use exr::prelude::*;
     // PIZ: lossless and several times smaller than the default RLE on noisy HDR hair.
     let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
@@ -27,23 +29,27 @@ pub fn encode_exr(frame: &Frame) -> Result<Vec<u8>, String> {
     let layer = Layer::new((frame.width, frame.height), LayerAttributes::default(), Encoding::SMALL_FAST_LOSSLESS, channels);
     let mut out = std::io::Cursor::new(Vec::new());
     // Non-parallel: the exr crate would otherwise take the global rayon pool from the renderer.
-    Image::from_layer(layer).write().non_parallel().to_buffered(&mut out).map_err(|e| e.to_string())?;
+    Image::from_layer(layer)
+        .write()
+        .non_parallel()
+        .to_buffered(&mut out)
+        .map_err(|e| OutputError::Encode { format: "EXR", message: e.to_string() })?;
     Ok(out.into_inner())
 }
 
 /// The frame as the bytes of its sRGB PNG preview.
-pub fn encode_png(frame: &Frame, exposure: f32) -> Result<Vec<u8>, String> {
+pub fn encode_png(frame: &Frame, exposure: f32) -> Result<Vec<u8>, OutputError> {
     use image::ImageEncoder;
     let mut out = Vec::new();
     image::codecs::png::PngEncoder::new(&mut out)
         .write_image(&to_srgb8(frame, exposure), frame.width as u32, frame.height as u32, image::ExtendedColorType::Rgb8)
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| OutputError::Encode { format: "PNG", message: e.to_string() })?;
     Ok(out)
 }
 
 /// Writes the frame as a linear RGBA OpenEXR file.
 pub fn write_exr(frame: &Frame, path: &Path) -> Result<(), OutputError> {
-    let bytes = encode_exr(frame).map_err(|message| OutputError::Write { path: path.display().to_string(), message })?;
+    let bytes = encode_exr(frame)?;
     finish(path, crate::fsutil::write_atomic(path, &bytes))
 }
 
@@ -66,7 +72,7 @@ pub fn to_srgb8(frame: &Frame, exposure: f32) -> Vec<u8> {
 
 /// Writes the sRGB PNG preview.
 pub fn write_png(frame: &Frame, path: &Path, exposure: f32) -> Result<(), OutputError> {
-    let bytes = encode_png(frame, exposure).map_err(|message| OutputError::Write { path: path.display().to_string(), message })?;
+    let bytes = encode_png(frame, exposure)?;
     finish(path, crate::fsutil::write_atomic(path, &bytes))
 }
 

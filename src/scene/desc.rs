@@ -6,6 +6,8 @@
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+pub use crate::skin::deform::Deformer;
+
 /// A whole scene.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
@@ -33,7 +35,7 @@ pub enum AnimationDesc {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct DeformDesc {
-    pub deformer: DeformerDesc,
+    pub deformer: Deformer,
     /// Radians for twist and bend, world units for wave.
     pub amplitude: f32,
     /// Frames in the shot (0 to frames - 1).
@@ -42,16 +44,8 @@ pub struct DeformDesc {
 
 impl Default for DeformDesc {
     fn default() -> Self {
-        DeformDesc { deformer: DeformerDesc::Twist, amplitude: 0.5, frames: 24 }
+        DeformDesc { deformer: Deformer::Twist, amplitude: 0.5, frames: 24 }
     }
-}
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum DeformerDesc {
-    Twist,
-    Bend,
-    Wave,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]

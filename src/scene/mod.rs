@@ -9,9 +9,10 @@ pub mod desc;
 
 use crate::environment::prefilter;
 use crate::environment::{LatLong, load as env_load, sky::Sky};
-use crate::render::Background;
+use crate::occlusion;
 use crate::render::camera::Camera;
-use crate::shading::{Material, Occlusion};
+use crate::render::{Background, View};
+use crate::shading::Material;
 use crate::skin::Mesh;
 use crate::strands::{Hair, cyhair, groom};
 use desc::*;
@@ -293,13 +294,11 @@ pub struct Scene {
     pub hair: Hair,
     pub hair_opacity: f32,
     pub environment: LatLong,
-    pub camera: Camera,
-    pub width: usize,
-    pub height: usize,
+    /// Camera, image size, tessellation and background.
+    pub view: View,
+    /// Exposure of the PNG preview, stops.
     pub exposure: f32,
-    pub background: Background,
-    pub tessellation: u32,
-    pub occlusion: Occlusion,
+    pub occlusion: occlusion::Params,
     pub layer_thickness: Option<f32>,
     pub material: Material,
     pub skin_colour: Vec3,
@@ -370,11 +369,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
     let motion = match &d.animation {
         None => None,
         Some(AnimationDesc::Deform(a)) => Some(crate::skin::deform::SkinMotion::Deform {
-            deformer: match a.deformer {
-                DeformerDesc::Twist => crate::skin::deform::Deformer::Twist,
-                DeformerDesc::Bend => crate::skin::deform::Deformer::Bend,
-                DeformerDesc::Wave => crate::skin::deform::Deformer::Wave,
-            },
+            deformer: a.deformer,
             amplitude: a.amplitude,
             frames: a.frames,
         }),
@@ -424,21 +419,23 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         hair,
         hair_opacity: s.opacity,
         environment,
-        camera: Camera {
-            eye: d.camera.eye.into(),
-            target: d.camera.target.into(),
-            up: d.camera.up.into(),
-            fov_y: d.camera.fov_deg.to_radians(),
+        view: View {
+            camera: Camera {
+                eye: d.camera.eye.into(),
+                target: d.camera.target.into(),
+                up: d.camera.up.into(),
+                fov_y: d.camera.fov_deg.to_radians(),
+            },
+            width: d.image.width as usize,
+            height: d.image.height as usize,
+            tessellation: d.image.tessellation,
+            background: match d.image.background {
+                BackgroundDesc::Environment => Background::Environment,
+                BackgroundDesc::Black => Background::Black,
+            },
         },
-        width: d.image.width as usize,
-        height: d.image.height as usize,
         exposure: d.image.exposure,
-        background: match d.image.background {
-            BackgroundDesc::Environment => Background::Environment,
-            BackgroundDesc::Black => Background::Black,
-        },
-        tessellation: d.image.tessellation,
-        occlusion: Occlusion { rho: d.occlusion.rho, inner_radius: d.occlusion.inner_radius },
+        occlusion: occlusion::Params { rho: d.occlusion.rho, inner_radius: d.occlusion.inner_radius },
         layer_thickness: d.occlusion.layer_thickness,
         material: Material { diffuse: s.diffuse.into(), specular: s.specular.into(), normals: s.normals.unwrap_or(DEFAULT_NORMALS) },
         skin_colour: s.skin.into(),

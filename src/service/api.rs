@@ -9,8 +9,10 @@
 //!   the stored bake (rotation and shading, no ray tracing), cached, with `ETag`;
 //! - `GET /healthz`, `GET /readyz`.
 
-use super::store::{State, frame_key};
+use super::store::{FrameState, State, StoreError, frame_key};
 use super::{BakeJob, Shared};
+use crate::bake::Source;
+use crate::pipeline::{Planning, Session};
 use crate::scene::desc::SceneDesc;
 use axum::Router;
 use axum::body::Bytes;
@@ -136,7 +138,7 @@ async fn readyz(AxState(s): AxState<Arc<Shared>>) -> Response {
     off_runtime(move || {
         match s.store.get("") {
             Ok(_) => "ready\n".into_response(),
-            Err(e) => problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e),
+            Err(e) => problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e.to_string()),
         }
     })
     .await
@@ -256,9 +258,9 @@ fn normalise(body: &[u8], shared: &Shared) -> Result<BakeJob, (StatusCode, Strin
         return Err(unprocessable(format!("rays: must be in [1, 4096], got {rays}")));
     }
     let source = req.source.unwrap_or_else(|| "auto".into());
-    if !["auto", "skin", "raytrace"].contains(&source.as_str()) {
+    let Some(source) = Source::parse(&source) else {
         return Err(unprocessable(format!("source: must be auto, skin or raytrace, got {source:?}")));
-    }
+    };
     Ok(BakeJob { scene, rays, source, inputs })
 }
 
@@ -383,7 +385,7 @@ fn accept(s: &Shared, job: &BakeJob, id: &str) -> Result<super::store::Record, R
     let (record, inserted) = s.store.insert_queued(id, &request).map_err(internal)?;
     if inserted {
         s.enqueue(id);
-    } else if s.store.transition(id, &[State::Failed, State::Canceled], State::Queued) == Ok(true) {
+    } else if matches!(s.store.transition(id, &[State::Failed, State::Canceled], State::Queued), Ok(true)) {
         // A failed or canceled bake asked for again is retried.
         s.enqueue(id);
     }
@@ -467,16 +469,16 @@ async fn submit_job(AxState(s): AxState<Arc<Shared>>, body: Result<Bytes, axum::
 }
 
 /// A job with its per-frame states; the job's state is derived from them and its bake's.
-fn job_json(s: &Shared, id: &str) -> Result<Option<serde_json::Value>, String> {
+fn job_json(s: &Shared, id: &str) -> Result<Option<serde_json::Value>, StoreError> {
     let Some(job) = s.store.job(id)? else { return Ok(None) };
     let frames = s.store.job_frames(id)?;
     let bake_state = s.store.get(&job.bake)?.map_or(State::Failed, |r| r.state);
-    let count = |st: &str| frames.iter().filter(|f| f.1 == st).count();
-    let state = if count("done") == frames.len() {
+    let count = |st: FrameState| frames.iter().filter(|f| f.1 == st).count();
+    let state = if count(FrameState::Done) == frames.len() {
         "succeeded"
-    } else if count("failed") > 0 {
+    } else if count(FrameState::Failed) > 0 {
         "failed"
-    } else if count("done") > 0 || count("running") > 0 || bake_state == State::Running {
+    } else if count(FrameState::Done) > 0 || count(FrameState::Running) > 0 || bake_state == State::Running {
         "running"
     } else {
         "queued"
@@ -485,7 +487,7 @@ fn job_json(s: &Shared, id: &str) -> Result<Option<serde_json::Value>, String> {
         .iter()
         .map(|(n, st, err)| {
             serde_json::json!({
-                "frame": n, "state": st, "error": err,
+                "frame": n, "state": st.as_str(), "error": err,
                 "url": format!("/v1/bakes/{}/frames/{n}?format={}&width={}&height={}", job.bake, job.format, job.width, job.height)
             })
         })
@@ -527,7 +529,7 @@ async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQue
         }
         let page = match s.store.jobs_page(q.after.as_deref(), limit) {
             Ok(p) => p,
-            Err(e) if e.starts_with("after:") => return problem(StatusCode::BAD_REQUEST, "invalid query", e),
+            Err(e @ StoreError::UnknownJob(_)) => return problem(StatusCode::BAD_REQUEST, "invalid query", e.to_string()),
             Err(e) => return internal(e),
         };
         let mut jobs = Vec::new();
@@ -643,7 +645,7 @@ async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
             Ok(Some(r)) => {
                 // Queued: cancel it before the worker claims it; if the worker got there first, it
                 // is running, and its bake is stopped instead.
-                if s.store.transition(&id, &[State::Queued], State::Canceled) != Ok(true) {
+                if !matches!(s.store.transition(&id, &[State::Queued], State::Canceled), Ok(true)) {
                     if let Some(p) = s.progress(&id) {
                         p.user_cancel.store(true, Ordering::SeqCst);
                         p.cancel.store(true, Ordering::SeqCst);
@@ -659,9 +661,47 @@ async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
     .await
 }
 
+/// Why a frame could not be served.
+#[derive(Debug, thiserror::Error)]
+pub enum FrameError {
+    /// The stored bake was missing or corrupt; it is queued again (the frame waits for it).
+    #[error("the stored bake was unreadable and is being recomputed: {0}")]
+    Recomputing(String),
+    #[error(transparent)]
+    Scene(#[from] crate::scene::SceneError),
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error(transparent)]
+    Output(#[from] crate::render::output::OutputError),
+    #[error("rendering panicked (a bug: please report it)")]
+    Panicked,
+}
+
+/// The session every frame of bake `id` shares: from the warm cache, or built (planned as the
+/// CLI's render plans) with the stored bake, which is checked against the scene. A missing or
+/// corrupt bake is recomputed, never served (once: only the request that moves it from
+/// succeeded re-queues it).
+fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, FrameError> {
+    if let Some(session) = shared.warm(id) {
+        return Ok(session);
+    }
+    let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id)?;
+    let mut session = Session::new(scene, &Planning::Plan(crate::plan::Request::default()));
+    let stored = std::fs::read(shared.store.bake_path(id)).map_err(|e| e.to_string());
+    if let Err(e) = stored.and_then(|bytes| session.load_bake(&bytes).map_err(|e| e.to_string())) {
+        if shared.store.transition(id, &[State::Succeeded], State::Queued).is_ok_and(|moved| moved) {
+            shared.enqueue(id);
+        }
+        return Err(FrameError::Recomputing(e));
+    }
+    let session = Arc::new(session);
+    shared.keep_warm(id, session.clone());
+    Ok(session)
+}
+
 /// The bytes of frame `n` of bake `id` (succeeded) as `format` at `w` x `h`: from the frame
 /// cache, or rendered from the stored bake and cached. Blocking; CPU-heavy on a miss.
-pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, format: &str, w: u32, h: u32) -> Result<Vec<u8>, String> {
+pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, format: &str, w: u32, h: u32) -> Result<Vec<u8>, FrameError> {
     let key = frame_key(id, n, format, w, h);
     if let Some(bytes) = shared.store.frame(&key, format) {
         shared.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
@@ -669,45 +709,16 @@ pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, form
     }
     shared.metrics.frame_cache_misses.fetch_add(1, Ordering::Relaxed);
     let started = std::time::Instant::now();
-    let warm = match shared.warm(id) {
-        Some(w) => w,
-        None => {
-            let mut scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| e.to_string())?;
-            let stored = std::fs::read(shared.store.bake_path(id)).map_err(|e| e.to_string());
-            let bake = match stored.and_then(|b| crate::pipeline::bake_for_scene(&b, &scene).map_err(|e| e.to_string())) {
-                Ok(b) => b,
-                Err(e) => {
-                    // A missing or corrupt bake is recomputed, never served (once: only the
-                    // request that moves it from succeeded re-queues it).
-                    if shared.store.transition(id, &[State::Succeeded], State::Queued) == Ok(true) {
-                        shared.enqueue(id);
-                    }
-                    return Err(format!("{RECOMPUTING}: {e}"));
-                }
-            };
-            // Frames follow the plan, as the CLI's render does.
-            let (plan, env) = crate::plan::plan(&scene, &crate::plan::Request::default());
-            plan.apply(&mut scene);
-            let binding = scene.motion.as_ref().map(|_| crate::pipeline::Shot::bind(&scene));
-            let warm = std::sync::Arc::new(super::Warm { scene, bake, env, binding });
-            shared.keep_warm(id, warm.clone());
-            warm
-        }
-    };
-    let scene = crate::scene::Scene { width: w as usize, height: h as usize, ..warm.scene.clone() };
-    let frame = match &warm.binding {
-        Some(binding) => crate::pipeline::Shot::with_binding(&scene, &warm.bake.attributes, None, binding.clone())
-            .render(Some(n), &warm.env, &|_, _, _| {})
-            .0,
-        None => crate::render::render(&scene, &warm.bake.attributes, &warm.env, &|_, _, _| {}).0,
-    };
-    let out = if format == "png" { crate::render::output::encode_png(&frame, scene.exposure)? } else { crate::render::output::encode_exr(&frame)? };
+    let session = session(shared, id, job)?;
+    let view = crate::render::View { width: w as usize, height: h as usize, ..session.view() };
+    let (frame, _) = session.frame(Some(n), &view, &|_, _, _| {});
+    let exposure = session.scene().exposure;
+    let out = if format == "png" { crate::render::output::encode_png(&frame, exposure)? } else { crate::render::output::encode_exr(&frame)? };
     shared.store.put_frame(&key, format, &out)?;
     shared.metrics.frame_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
     shared.metrics.frames_timed.fetch_add(1, Ordering::Relaxed);
     Ok(out)
 }
-
 
 /// Frames in the shot of a bake request.
 pub(crate) fn shot_frames(job: &BakeJob) -> u32 {
@@ -716,8 +727,6 @@ pub(crate) fn shot_frames(job: &BakeJob) -> u32 {
         _ => 1,
     }
 }
-
-pub(crate) const RECOMPUTING: &str = "the stored bake was unreadable and is being recomputed";
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -790,7 +799,7 @@ async fn frame(
     let rendered = tokio::task::spawn_blocking(move || frame_bytes(&shared, &id, &job, n, &format, w, h)).await;
     match rendered {
         Ok(Ok(bytes)) => (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response(),
-        Ok(Err(e)) if e.starts_with(RECOMPUTING) => problem(StatusCode::CONFLICT, "bake not ready", e),
+        Ok(Err(e @ FrameError::Recomputing(_))) => problem(StatusCode::CONFLICT, "bake not ready", e.to_string()),
         Ok(Err(e)) => internal(e),
         Err(e) => internal(e),
     }

@@ -6,6 +6,24 @@ use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::time::Duration;
 
+/// What went wrong talking to a server.
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    #[error("{url}: {reason}")]
+    Url { url: String, reason: &'static str },
+    #[error("connecting to {authority}: {source}")]
+    Connect { authority: String, source: std::io::Error },
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    #[error("malformed response: {0}")]
+    Malformed(&'static str),
+    #[error("HTTP {status}: not JSON ({error}): {body}")]
+    NotJson { status: u16, error: serde_json::Error, body: String },
+    /// The server answered with a problem document.
+    #[error("HTTP {status}: {detail}")]
+    Problem { status: u16, detail: String },
+}
+
 /// A response: status, lower-cased headers, body.
 #[derive(Debug)]
 pub struct Response {
@@ -20,46 +38,52 @@ impl Response {
     }
 
     /// The body as JSON, or the problem document's detail as an error.
-    pub fn json(&self) -> Result<serde_json::Value, String> {
-        let v: serde_json::Value = serde_json::from_slice(&self.body)
-            .map_err(|e| format!("HTTP {}: not JSON ({e}): {}", self.status, String::from_utf8_lossy(&self.body)))?;
+    pub fn json(&self) -> Result<serde_json::Value, ClientError> {
+        let v: serde_json::Value = serde_json::from_slice(&self.body).map_err(|error| ClientError::NotJson {
+            status: self.status,
+            error,
+            body: String::from_utf8_lossy(&self.body).into_owned(),
+        })?;
         if self.status >= 400 {
-            return Err(format!("HTTP {}: {}", self.status, v["detail"].as_str().unwrap_or("")));
+            return Err(ClientError::Problem { status: self.status, detail: v["detail"].as_str().unwrap_or("").to_string() });
         }
         Ok(v)
     }
 }
 
 /// `host:port` of an `http://host:port[/]` URL.
-pub fn authority(url: &str) -> Result<String, String> {
-    let rest = url.strip_prefix("http://").ok_or_else(|| format!("{url}: only http:// URLs are supported"))?;
+pub fn authority(url: &str) -> Result<String, ClientError> {
+    let bad = |reason| ClientError::Url { url: url.to_string(), reason };
+    let rest = url.strip_prefix("http://").ok_or_else(|| bad("only http:// URLs are supported"))?;
     let host = rest.trim_end_matches('/');
     if host.is_empty() || host.contains('/') {
-        return Err(format!("{url}: expected http://host:port"));
+        return Err(bad("expected http://host:port"));
     }
     Ok(if host.contains(':') { host.to_string() } else { format!("{host}:80") })
 }
 
 /// Sends one request and reads the whole response.
-pub fn request(authority: &str, method: &str, path: &str, headers: &[(&str, &str)], body: &[u8]) -> Result<Response, String> {
-    let mut stream = TcpStream::connect(authority).map_err(|e| format!("connecting to {authority}: {e}"))?;
-    stream.set_read_timeout(Some(Duration::from_secs(600))).map_err(|e| e.to_string())?;
+pub fn request(authority: &str, method: &str, path: &str, headers: &[(&str, &str)], body: &[u8]) -> Result<Response, ClientError> {
+    let mut stream = TcpStream::connect(authority).map_err(|source| ClientError::Connect { authority: authority.to_string(), source })?;
+    stream.set_read_timeout(Some(Duration::from_secs(600)))?;
     let mut head = format!("{method} {path} HTTP/1.1\r\nHost: {authority}\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
     for (k, v) in headers {
         head.push_str(&format!("{k}: {v}\r\n"));
     }
     head.push_str("\r\n");
-    stream.write_all(head.as_bytes()).and_then(|()| stream.write_all(body)).map_err(|e| e.to_string())?;
+    stream.write_all(head.as_bytes())?;
+    stream.write_all(body)?;
     let mut raw = Vec::new();
-    stream.read_to_end(&mut raw).map_err(|e| e.to_string())?;
+    stream.read_to_end(&mut raw)?;
     parse(&raw)
 }
 
-fn parse(raw: &[u8]) -> Result<Response, String> {
-    let end = raw.windows(4).position(|w| w == b"\r\n\r\n").ok_or("truncated response")?;
+/// Parses a whole HTTP/1.1 response.
+pub fn parse(raw: &[u8]) -> Result<Response, ClientError> {
+    let end = raw.windows(4).position(|w| w == b"\r\n\r\n").ok_or(ClientError::Malformed("truncated response"))?;
     let head = String::from_utf8_lossy(&raw[..end]).to_string();
     let mut lines = head.split("\r\n");
-    let status = lines.next().and_then(|l| l.split(' ').nth(1)).and_then(|s| s.parse().ok()).ok_or("bad status line")?;
+    let status = lines.next().and_then(|l| l.split(' ').nth(1)).and_then(|s| s.parse().ok()).ok_or(ClientError::Malformed("bad status line"))?;
     let headers: Vec<(String, String)> =
         lines.filter_map(|l| l.split_once(':').map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_string()))).collect();
     let mut body = raw[end + 4..].to_vec();
@@ -69,17 +93,18 @@ fn parse(raw: &[u8]) -> Result<Response, String> {
     Ok(Response { status, headers, body })
 }
 
-fn dechunk(mut b: &[u8]) -> Result<Vec<u8>, String> {
+fn dechunk(mut b: &[u8]) -> Result<Vec<u8>, ClientError> {
     let mut out = Vec::new();
     loop {
-        let line = b.windows(2).position(|w| w == b"\r\n").ok_or("bad chunk")?;
-        let size = usize::from_str_radix(std::str::from_utf8(&b[..line]).map_err(|e| e.to_string())?.trim(), 16).map_err(|e| e.to_string())?;
+        let line = b.windows(2).position(|w| w == b"\r\n").ok_or(ClientError::Malformed("bad chunk"))?;
+        let size = std::str::from_utf8(&b[..line]).ok().and_then(|s| usize::from_str_radix(s.trim(), 16).ok());
+        let size = size.ok_or(ClientError::Malformed("bad chunk size"))?;
         b = &b[line + 2..];
         if size == 0 {
             return Ok(out);
         }
         if b.len() < size + 2 {
-            return Err("truncated chunk".into());
+            return Err(ClientError::Malformed("truncated chunk"));
         }
         out.extend_from_slice(&b[..size]);
         b = &b[size + 2..];

@@ -3,6 +3,11 @@
 //!
 //! - `api`: the routes (`/v1/bakes`, frames, health) and their RFC 9457 problem documents.
 //! - `store`: SQLite records and the content-addressed files.
+//! - `client`: the small blocking HTTP client of the CLI and the benchmark.
+//! - `bench`: `hairbake bench service`, the cache-reuse and load benchmark.
+//!
+//! Bakes and frames go through the library's one recipe (`pipeline::plan_bake`, `pipeline::bake`,
+//! `pipeline::Session`); nothing here plans, chooses a source or poses on its own.
 //!
 //! CPU work never runs on the async workers: bakes run one at a time on a dedicated worker
 //! thread (each bake is itself parallel over rayon), frames on tokio's blocking pool. A bake's id
@@ -11,15 +16,16 @@
 //! running back on the queue, so an accepted bake is never lost and a finished one never redone.
 
 pub mod api;
+pub mod bench;
 pub mod client;
 pub mod store;
 
-use crate::pipeline::{self, BakeOptions};
+use crate::pipeline::{self, BakeOptions, Session};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
-use store::{State, Store};
+use store::{FrameState, State, Store, StoreError};
 
 /// Limits and places of a server.
 #[derive(Clone)]
@@ -106,31 +112,22 @@ pub struct Shared {
     running: Mutex<HashMap<String, Arc<Progress>>>,
     stopping: AtomicBool,
     pub metrics: Metrics,
-    /// Recently used scenes with their bakes and prefiltered environments, by bake id: a
+    /// Recently used sessions (scene, plan, prefiltered environment, bake), by bake id: a
     /// re-shade then costs only the shading (bounded; cleared when full).
-    pub(crate) warm: Mutex<HashMap<String, Arc<Warm>>>,
+    pub(crate) warm: Mutex<HashMap<String, Arc<Session>>>,
     /// Open event streams (capped at `Config::max_streams`).
     pub(crate) streams: AtomicUsize,
-}
-
-/// What every frame of one bake shares.
-pub(crate) struct Warm {
-    pub scene: crate::scene::Scene,
-    pub bake: crate::bake::file::Bake,
-    pub env: crate::environment::prefilter::Prefiltered,
-    /// Strand roots on the rest skin, for animated scenes.
-    pub binding: Option<crate::animation::Binding>,
 }
 
 /// Warm entries kept at most.
 const WARM_CAPACITY: usize = 16;
 
 impl Shared {
-    pub(crate) fn warm(&self, id: &str) -> Option<Arc<Warm>> {
+    pub(crate) fn warm(&self, id: &str) -> Option<Arc<Session>> {
         self.warm.lock().unwrap_or_else(|e| e.into_inner()).get(id).cloned()
     }
 
-    pub(crate) fn keep_warm(&self, id: &str, warm: Arc<Warm>) {
+    pub(crate) fn keep_warm(&self, id: &str, warm: Arc<Session>) {
         let mut map = self.warm.lock().unwrap_or_else(|e| e.into_inner());
         if map.len() >= WARM_CAPACITY {
             map.clear();
@@ -192,7 +189,7 @@ impl Shared {
 pub struct BakeJob {
     pub scene: crate::scene::desc::SceneDesc,
     pub rays: u32,
-    pub source: String,
+    pub source: crate::bake::Source,
     /// blake3 of every file the scene names, in the order `api::file_refs` lists them: a file
     /// changed on disk makes a new bake id, never a stale bake or frame.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -206,12 +203,7 @@ impl BakeJob {
     }
 
     pub fn options(&self) -> BakeOptions {
-        let source = match self.source.as_str() {
-            "skin" => crate::bake::Source::Skin,
-            "raytrace" => crate::bake::Source::Raytrace,
-            _ => crate::bake::Source::Auto,
-        };
-        BakeOptions { source, rays: self.rays, ..Default::default() }
+        BakeOptions { source: self.source, rays: self.rays, ..Default::default() }
     }
 }
 
@@ -233,24 +225,24 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
         }
         // Claim it: only a queued bake runs (a DELETE may have canceled it, or it was queued
         // twice and is already done).
-        if shared.store.transition(&id, &[State::Queued], State::Running) != Ok(true) {
+        if !matches!(shared.store.transition(&id, &[State::Queued], State::Running), Ok(true)) {
             shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
             continue;
         }
         let start = std::time::Instant::now();
         // A panic in a bake fails that bake, not the worker.
         let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_bake(&shared, &id, &record.request, &progress)))
-            .unwrap_or_else(|_| Err(Some("the bake panicked (a bug: please report it)".into())));
+            .unwrap_or_else(|_| Err(BakeEnd::Failed("the bake panicked (a bug: please report it)".into())));
         let seconds = Some(start.elapsed().as_secs_f64());
         shared.metrics.bake_micros.fetch_add(start.elapsed().as_micros() as u64, Ordering::Relaxed);
         shared.metrics.bakes_timed.fetch_add(1, Ordering::Relaxed);
         shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
         let _ = match result {
             Ok(()) => shared.store.set_state(&id, State::Succeeded, None, seconds),
-            Err(None) if progress.user_cancel.load(Ordering::SeqCst) => shared.store.set_state(&id, State::Canceled, None, seconds),
+            Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) => shared.store.set_state(&id, State::Canceled, None, seconds),
             // Stopped by shutdown: back to the queue, resumed by the next start.
-            Err(None) => shared.store.set_state(&id, State::Queued, None, None),
-            Err(Some(e)) => shared.store.set_state(&id, State::Failed, Some(&e), seconds),
+            Err(BakeEnd::Stopped) => shared.store.set_state(&id, State::Queued, None, None),
+            Err(BakeEnd::Failed(e)) => shared.store.set_state(&id, State::Failed, Some(&e), seconds),
         };
     }
 }
@@ -266,38 +258,38 @@ fn job_worker(shared: Arc<Shared>) {
             shared.store.changes.wait_past(seen, std::time::Duration::from_secs(5));
             continue;
         };
-        let _ = shared.store.set_job_frame(&job.id, n, "running", None);
+        let _ = shared.store.set_job_frame(&job.id, n, FrameState::Running, None);
         let request = shared.store.get(&job.bake).ok().flatten().map(|r| r.request);
         let Some(bake_job) = request.and_then(|r| serde_json::from_str::<BakeJob>(&r).ok()) else {
-            let _ = shared.store.set_job_frame(&job.id, n, "failed", Some("the bake's request is unreadable"));
+            let _ = shared.store.set_job_frame(&job.id, n, FrameState::Failed, Some("the bake's request is unreadable"));
             continue;
         };
         let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             api::frame_bytes(&shared, &job.bake, &bake_job, n, &job.format, job.width, job.height)
         }))
-        .unwrap_or_else(|_| Err("rendering panicked (a bug: please report it)".into()));
+        .unwrap_or(Err(api::FrameError::Panicked));
         let _ = match result {
-            Ok(_) => shared.store.set_job_frame(&job.id, n, "done", None),
+            Ok(_) => shared.store.set_job_frame(&job.id, n, FrameState::Done, None),
             // The bake was unreadable and is being recomputed: the frame waits for it.
-            Err(e) if e.starts_with(api::RECOMPUTING) => shared.store.set_job_frame(&job.id, n, "pending", None),
-            Err(e) => shared.store.set_job_frame(&job.id, n, "failed", Some(&e)),
+            Err(api::FrameError::Recomputing(_)) => shared.store.set_job_frame(&job.id, n, FrameState::Pending, None),
+            Err(e) => shared.store.set_job_frame(&job.id, n, FrameState::Failed, Some(&e.to_string())),
         };
     }
 }
 
-/// Err(None): canceled; Err(Some(message)): failed.
-fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Result<(), Option<String>> {
-    let job: BakeJob = serde_json::from_str(request).map_err(|e| Some(format!("stored request unreadable: {e}")))?;
-    let mut scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| Some(e.to_string()))?;
-    // The occlusion half of the plan, as the CLI's bake: the inner sphere, and the source for auto.
-    let occlusion = crate::plan::occlusion(&scene);
-    scene.occlusion.inner_radius = occlusion.inner_radius;
-    let mut options = job.options();
-    if options.source == crate::bake::Source::Auto {
-        options.source = occlusion.bake_source();
-    }
+/// How a bake that did not succeed ended.
+enum BakeEnd {
+    /// Cancelled: by a user's DELETE, or by shutdown (then queued again).
+    Stopped,
+    Failed(String),
+}
+
+fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Result<(), BakeEnd> {
+    let job: BakeJob = serde_json::from_str(request).map_err(|e| BakeEnd::Failed(format!("stored request unreadable: {e}")))?;
+    let mut scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
+    let (options, occlusion) = pipeline::plan_bake(&mut scene, &job.options());
     let plan = serde_json::to_string(&occlusion.choices).expect("serialises");
-    shared.store.set_plan(id, &plan).map_err(|e| Some(format!("recording the plan: {e}")))?;
+    shared.store.set_plan(id, &plan).map_err(|e| BakeEnd::Failed(format!("recording the plan: {e}")))?;
     let (bake, _) = pipeline::bake(
         &scene,
         &options,
@@ -311,9 +303,47 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
         },
         &progress.cancel,
     )
-    .map_err(|_| None)?;
+    .map_err(|_| BakeEnd::Stopped)?;
     let bytes = crate::bake::file::encode(&bake);
-    shared.store.put_bake(id, &bytes).map_err(|e| Some(format!("storing the bake: {e}")))
+    shared.store.put_bake(id, &bytes).map_err(|e| BakeEnd::Failed(format!("storing the bake: {e}")))
+}
+
+/// Why the service could not start or serve.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("starting a worker thread: {0}")]
+    Thread(std::io::Error),
+    #[error("serving: {0}")]
+    Serve(std::io::Error),
+    #[error("binding {addr}: {source}")]
+    Bind { addr: std::net::SocketAddr, source: std::io::Error },
+}
+
+/// `hairbake serve`: serves on `addr` until Ctrl-C or SIGTERM, on a runtime of its own; `ready`
+/// is told the bound address (port 0 picks one) before the first request is taken.
+pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Result<(), ServiceError> {
+    let runtime = tokio::runtime::Runtime::new().map_err(ServiceError::Serve)?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| ServiceError::Bind { addr, source })?;
+        ready(listener.local_addr().map_err(ServiceError::Serve)?);
+        let shutdown = async {
+            let ctrl_c = tokio::signal::ctrl_c();
+            #[cfg(unix)]
+            {
+                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                    Ok(mut term) => tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} },
+                    Err(_) => {
+                        let _ = ctrl_c.await;
+                    }
+                }
+            }
+            #[cfg(not(unix))]
+            let _ = ctrl_c.await;
+        };
+        run(listener, config, shutdown).await
+    })
 }
 
 /// Serves on `listener` until `shutdown` resolves; then stops the worker, leaving an unfinished
@@ -322,7 +352,7 @@ pub async fn run(
     listener: tokio::net::TcpListener,
     config: Config,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
-) -> Result<(), String> {
+) -> Result<(), ServiceError> {
     let store = Store::open(&config.data, config.frame_cache_bytes)?;
     let recovered = store.recover()?;
     let (tx, rx) = std::sync::mpsc::channel();
@@ -344,12 +374,12 @@ pub async fn run(
     let worker_thread = std::thread::Builder::new()
         .name("hairbake-bake".into())
         .spawn(move || worker(worker_shared, rx))
-        .map_err(|e| e.to_string())?;
+        .map_err(ServiceError::Thread)?;
     let jobs_shared = shared.clone();
     let jobs_thread = std::thread::Builder::new()
         .name("hairbake-jobs".into())
         .spawn(move || job_worker(jobs_shared))
-        .map_err(|e| e.to_string())?;
+        .map_err(ServiceError::Thread)?;
     let app = api::app(shared.clone());
     // On the signal, stop the worker at once (event streams end with it), then let open
     // requests finish.
@@ -361,5 +391,55 @@ pub async fn run(
     let served = axum::serve(listener, app).with_graceful_shutdown(signal).await;
     shared.stop();
     let _ = tokio::task::spawn_blocking(move || (worker_thread.join(), jobs_thread.join())).await;
-    served.map_err(|e| e.to_string())
+    served.map_err(ServiceError::Serve)
+}
+
+/// A server on a thread of its own, bound to `127.0.0.1:0` (tests and benchmarks); stopped on
+/// `stop` or drop.
+pub struct Spawned {
+    pub addr: std::net::SocketAddr,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    thread: Option<std::thread::JoinHandle<Result<(), ServiceError>>>,
+}
+
+impl Spawned {
+    pub fn start(config: Config) -> std::io::Result<Spawned> {
+        let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+        listener.set_nonblocking(true)?;
+        let addr = listener.local_addr()?;
+        let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+        let runtime = tokio::runtime::Runtime::new()?;
+        let thread = std::thread::Builder::new().name("hairbake-server".into()).spawn(move || {
+            runtime.block_on(async move {
+                let listener = tokio::net::TcpListener::from_std(listener).map_err(ServiceError::Serve)?;
+                run(listener, config, async {
+                    let _ = stop_rx.await;
+                })
+                .await
+            })
+        })?;
+        Ok(Spawned { addr, stop: Some(stop_tx), thread: Some(thread) })
+    }
+
+    /// Stops the server (as on SIGTERM) and waits for it; returns how it ended.
+    pub fn stop(mut self) -> Result<(), ServiceError> {
+        self.finish()
+    }
+
+    fn finish(&mut self) -> Result<(), ServiceError> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        match self.thread.take().map(|t| t.join()) {
+            Some(Ok(result)) => result,
+            Some(Err(_)) => Err(ServiceError::Serve(std::io::Error::other("the server thread panicked"))),
+            None => Ok(()),
+        }
+    }
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        let _ = self.finish();
+    }
 }

@@ -4,9 +4,32 @@
 //! a frame file is stored with its blake3 next to it and verified too, so a corrupt entry is
 //! recomputed, never served.
 
+use crate::fsutil::WriteError;
 use rusqlite::{Connection, OptionalExtension, params};
 use std::path::{Path, PathBuf};
 use std::sync::{Condvar, Mutex};
+
+/// What went wrong in the store.
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("{0}")]
+    Sql(#[from] rusqlite::Error),
+    #[error("{context}: {source}")]
+    Open { context: String, source: Box<dyn std::error::Error + Send + Sync> },
+    #[error(transparent)]
+    Write(#[from] WriteError),
+    /// A page was asked for after a job that does not exist.
+    #[error("after: no job {0}")]
+    UnknownJob(String),
+    #[error("record {0} vanished")]
+    Vanished(String),
+}
+
+impl StoreError {
+    fn open(context: impl Into<String>, source: impl std::error::Error + Send + Sync + 'static) -> StoreError {
+        StoreError::Open { context: context.into(), source: Box::new(source) }
+    }
+}
 
 /// A counter bumped on every write to the store (and on bake progress), so that waiters wake on
 /// change instead of polling: the job worker blocks on the condition variable, event streams on
@@ -64,6 +87,35 @@ pub struct Job {
 
 fn job_row(r: &rusqlite::Row) -> rusqlite::Result<Job> {
     Ok(Job { id: r.get(0)?, bake: r.get(1)?, priority: r.get(2)?, format: r.get(3)?, width: r.get(4)?, height: r.get(5)? })
+}
+
+/// The state of one frame of a job.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FrameState {
+    Pending,
+    Running,
+    Done,
+    Failed,
+}
+
+impl FrameState {
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            FrameState::Pending => "pending",
+            FrameState::Running => "running",
+            FrameState::Done => "done",
+            FrameState::Failed => "failed",
+        }
+    }
+
+    fn parse(s: &str) -> FrameState {
+        match s {
+            "pending" => FrameState::Pending,
+            "running" => FrameState::Running,
+            "done" => FrameState::Done,
+            _ => FrameState::Failed,
+        }
+    }
 }
 
 /// The state of a bake.
@@ -131,11 +183,11 @@ fn dir_bytes(dir: &Path) -> u64 {
 
 impl Store {
     /// Opens (creating if needed) the store in `root`, keeping frames to `frame_cap` bytes.
-    pub fn open(root: &Path, frame_cap: u64) -> Result<Store, String> {
+    pub fn open(root: &Path, frame_cap: u64) -> Result<Store, StoreError> {
         for dir in [root.to_path_buf(), root.join("bakes"), root.join("frames")] {
-            std::fs::create_dir_all(&dir).map_err(|e| format!("creating {}: {e}", dir.display()))?;
+            std::fs::create_dir_all(&dir).map_err(|e| StoreError::open(format!("creating {}", dir.display()), e))?;
         }
-        let db = Connection::open(root.join("hairbake.db")).map_err(|e| format!("opening the database: {e}"))?;
+        let db = Connection::open(root.join("hairbake.db")).map_err(|e| StoreError::open("opening the database", e))?;
         db.execute_batch(
             "PRAGMA journal_mode = WAL;
              PRAGMA synchronous = FULL;
@@ -168,14 +220,14 @@ impl Store {
                  id TEXT NOT NULL
              );",
         )
-        .map_err(|e| format!("preparing the database: {e}"))?;
+        .map_err(|e| StoreError::open("preparing the database", e))?;
         // Databases made before the plan column: add it (an existing column is not an error).
         let has_plan: bool = db
             .prepare("SELECT 1 FROM pragma_table_info('bakes') WHERE name = 'plan'")
             .and_then(|mut st| st.exists([]))
-            .map_err(|e| format!("reading the database schema: {e}"))?;
+            .map_err(|e| StoreError::open("reading the database schema", e))?;
         if !has_plan {
-            db.execute_batch("ALTER TABLE bakes ADD COLUMN plan TEXT").map_err(|e| format!("upgrading the database: {e}"))?;
+            db.execute_batch("ALTER TABLE bakes ADD COLUMN plan TEXT").map_err(|e| StoreError::open("upgrading the database", e))?;
         }
         // Temporary files of writes a crash interrupted are never under a final name: drop them.
         for dir in [root.join("bakes"), root.join("frames")] {
@@ -193,7 +245,7 @@ impl Store {
         self.db.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    pub fn get(&self, id: &str) -> Result<Option<Record>, String> {
+    pub fn get(&self, id: &str) -> Result<Option<Record>, StoreError> {
         self.db()
             .query_row("SELECT id, request, state, error, seconds, plan FROM bakes WHERE id = ?1", params![id], |r| {
                 Ok(Record {
@@ -206,11 +258,11 @@ impl Store {
                 })
             })
             .optional()
-            .map_err(|e| e.to_string())
+            .map_err(StoreError::from)
     }
 
     /// Inserts a queued record unless one exists; returns the record as stored.
-    pub fn insert_queued(&self, id: &str, request: &str) -> Result<(Record, bool), String> {
+    pub fn insert_queued(&self, id: &str, request: &str) -> Result<(Record, bool), StoreError> {
         let db = self.db();
         let created = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
         let inserted = db
@@ -218,83 +270,83 @@ impl Store {
                 "INSERT OR IGNORE INTO bakes (id, request, state, created) VALUES (?1, ?2, 'queued', ?3)",
                 params![id, request, created],
             )
-            .map_err(|e| e.to_string())?;
+            ?;
         drop(db);
         self.changes.bump();
-        let record = self.get(id)?.ok_or("record vanished")?;
+        let record = self.get(id)?.ok_or_else(|| StoreError::Vanished(id.to_string()))?;
         Ok((record, inserted == 1))
     }
 
-    pub fn set_state(&self, id: &str, state: State, error: Option<&str>, seconds: Option<f64>) -> Result<(), String> {
+    pub fn set_state(&self, id: &str, state: State, error: Option<&str>, seconds: Option<f64>) -> Result<(), StoreError> {
         self.db()
             .execute("UPDATE bakes SET state = ?2, error = ?3, seconds = ?4 WHERE id = ?1", params![id, state.as_str(), error, seconds])
             .map(|_| self.changes.bump())
-            .map_err(|e| e.to_string())
+            .map_err(StoreError::from)
     }
 
     /// Records the plan a bake followed.
-    pub fn set_plan(&self, id: &str, plan: &str) -> Result<(), String> {
-        self.db().execute("UPDATE bakes SET plan = ?2 WHERE id = ?1", params![id, plan]).map(|_| ()).map_err(|e| e.to_string())
+    pub fn set_plan(&self, id: &str, plan: &str) -> Result<(), StoreError> {
+        self.db().execute("UPDATE bakes SET plan = ?2 WHERE id = ?1", params![id, plan]).map(|_| ()).map_err(StoreError::from)
     }
 
     /// Records a render-farm job and its frames (pending) unless it exists; true if new.
-    pub fn insert_job(&self, job: &Job, frames: std::ops::RangeInclusive<u32>) -> Result<bool, String> {
+    pub fn insert_job(&self, job: &Job, frames: std::ops::RangeInclusive<u32>) -> Result<bool, StoreError> {
         let mut db = self.db();
-        let tx = db.transaction().map_err(|e| e.to_string())?;
+        let tx = db.transaction()?;
         let created = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
         let n = tx
             .execute(
                 "INSERT OR IGNORE INTO jobs (id, bake, priority, format, width, height, created) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
                 params![job.id, job.bake, job.priority, job.format, job.width, job.height, created],
             )
-            .map_err(|e| e.to_string())?;
+            ?;
         if n == 1 {
             for f in frames {
                 tx.execute("INSERT INTO job_frames (job, frame, state) VALUES (?1, ?2, 'pending')", params![job.id, f])
-                    .map_err(|e| e.to_string())?;
+                    ?;
             }
         }
-        tx.commit().map_err(|e| e.to_string())?;
+        tx.commit()?;
         self.changes.bump();
         Ok(n == 1)
     }
 
-    pub fn job(&self, id: &str) -> Result<Option<Job>, String> {
+    pub fn job(&self, id: &str) -> Result<Option<Job>, StoreError> {
         self.db()
             .query_row("SELECT id, bake, priority, format, width, height FROM jobs WHERE id = ?1", params![id], job_row)
             .optional()
-            .map_err(|e| e.to_string())
+            .map_err(StoreError::from)
     }
 
     /// The frames of a job with their states and errors, in order.
-    pub fn job_frames(&self, id: &str) -> Result<Vec<(u32, String, Option<String>)>, String> {
+    pub fn job_frames(&self, id: &str) -> Result<Vec<(u32, FrameState, Option<String>)>, StoreError> {
         let db = self.db();
-        let mut stmt = db.prepare("SELECT frame, state, error FROM job_frames WHERE job = ?1 ORDER BY frame").map_err(|e| e.to_string())?;
-        let rows = stmt.query_map(params![id], |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?))).map_err(|e| e.to_string())?;
-        rows.collect::<Result<Vec<_>, _>>().map_err(|e| e.to_string())
+        let mut stmt = db.prepare("SELECT frame, state, error FROM job_frames WHERE job = ?1 ORDER BY frame")?;
+        let rows = stmt.query_map(params![id], |r| Ok((r.get(0)?, FrameState::parse(&r.get::<_, String>(1)?), r.get(2)?)))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(StoreError::from)
     }
 
     /// Jobs in the order they were accepted, `limit` of them after `after` (an id).
-    pub fn jobs_page(&self, after: Option<&str>, limit: u32) -> Result<Vec<Job>, String> {
+    pub fn jobs_page(&self, after: Option<&str>, limit: u32) -> Result<Vec<Job>, StoreError> {
         let db = self.db();
         let start: i64 = match after {
             Some(a) => db
                 .query_row("SELECT created FROM jobs WHERE id = ?1", params![a], |r| r.get(0))
                 .optional()
-                .map_err(|e| e.to_string())?
-                .ok_or_else(|| format!("after: no job {a}"))?,
+                ?
+                .ok_or_else(|| StoreError::UnknownJob(a.to_string()))?,
             None => i64::MIN,
         };
         let mut stmt = db
             .prepare("SELECT id, bake, priority, format, width, height FROM jobs WHERE created > ?1 ORDER BY created, id LIMIT ?2")
-            .map_err(|e| e.to_string())?;
-        let rows = stmt.query_map(params![start, limit], job_row).map_err(|e| e.to_string())?;
-        rows.collect::<Result<Vec<_>, _>>().map_err(|e| e.to_string())
+            ?;
+        let rows = stmt.query_map(params![start, limit], job_row)?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(StoreError::from)
     }
 
     /// The next pending frame whose bake is done, highest priority first, then oldest job, then
     /// frame order; also fails the pending frames of jobs whose bake failed or was canceled.
-    pub fn next_job_frame(&self) -> Result<Option<(Job, u32)>, String> {
+    pub fn next_job_frame(&self) -> Result<Option<(Job, u32)>, StoreError> {
         let db = self.db();
         let failed = db.execute(
             "UPDATE job_frames SET state = 'failed', error = 'the bake did not succeed'
@@ -302,7 +354,7 @@ impl Store {
                (SELECT j.id FROM jobs j JOIN bakes b ON b.id = j.bake WHERE b.state IN ('failed', 'canceled'))",
             [],
         )
-        .map_err(|e| e.to_string())?;
+        ?;
         if failed > 0 {
             self.changes.bump();
         }
@@ -315,31 +367,31 @@ impl Store {
             |r| Ok((job_row(r)?, r.get(6)?)),
         )
         .optional()
-        .map_err(|e| e.to_string())
+        .map_err(StoreError::from)
     }
 
-    pub fn set_job_frame(&self, job: &str, frame: u32, state: &str, error: Option<&str>) -> Result<(), String> {
+    pub fn set_job_frame(&self, job: &str, frame: u32, state: FrameState, error: Option<&str>) -> Result<(), StoreError> {
         self.db()
-            .execute("UPDATE job_frames SET state = ?3, error = ?4 WHERE job = ?1 AND frame = ?2", params![job, frame, state, error])
+            .execute("UPDATE job_frames SET state = ?3, error = ?4 WHERE job = ?1 AND frame = ?2", params![job, frame, state.as_str(), error])
             .map(|_| self.changes.bump())
-            .map_err(|e| e.to_string())
+            .map_err(StoreError::from)
     }
 
     /// Binds an Idempotency-Key to a bake id, or returns the id it is already bound to.
-    pub fn idempotent(&self, key: &str, id: &str) -> Result<String, String> {
+    pub fn idempotent(&self, key: &str, id: &str) -> Result<String, StoreError> {
         let db = self.db();
-        db.execute("INSERT OR IGNORE INTO idempotency (key, id) VALUES (?1, ?2)", params![key, id]).map_err(|e| e.to_string())?;
-        db.query_row("SELECT id FROM idempotency WHERE key = ?1", params![key], |r| r.get(0)).map_err(|e| e.to_string())
+        db.execute("INSERT OR IGNORE INTO idempotency (key, id) VALUES (?1, ?2)", params![key, id])?;
+        db.query_row("SELECT id FROM idempotency WHERE key = ?1", params![key], |r| r.get(0)).map_err(StoreError::from)
     }
 
     /// Moves a bake from one of `from` to `to` atomically; false if it was in no state of `from`
     /// (someone else moved it first).
-    pub fn transition(&self, id: &str, from: &[State], to: State) -> Result<bool, String> {
+    pub fn transition(&self, id: &str, from: &[State], to: State) -> Result<bool, StoreError> {
         let db = self.db();
         for f in from {
             let n = db
                 .execute("UPDATE bakes SET state = ?3, error = NULL WHERE id = ?1 AND state = ?2", params![id, f.as_str(), to.as_str()])
-                .map_err(|e| e.to_string())?;
+                ?;
             if n == 1 {
                 drop(db);
                 self.changes.bump();
@@ -351,21 +403,21 @@ impl Store {
 
     /// After a restart: bakes that were running go back to the queue; returns every queued id in
     /// the order they were accepted.
-    pub fn recover(&self) -> Result<Vec<String>, String> {
+    pub fn recover(&self) -> Result<Vec<String>, StoreError> {
         let db = self.db();
-        db.execute("UPDATE bakes SET state = 'queued' WHERE state = 'running'", []).map_err(|e| e.to_string())?;
-        db.execute("UPDATE job_frames SET state = 'pending' WHERE state = 'running'", []).map_err(|e| e.to_string())?;
-        let mut stmt = db.prepare("SELECT id FROM bakes WHERE state = 'queued' ORDER BY created").map_err(|e| e.to_string())?;
-        let ids = stmt.query_map([], |r| r.get(0)).map_err(|e| e.to_string())?.collect::<Result<Vec<String>, _>>();
-        ids.map_err(|e| e.to_string())
+        db.execute("UPDATE bakes SET state = 'queued' WHERE state = 'running'", [])?;
+        db.execute("UPDATE job_frames SET state = 'pending' WHERE state = 'running'", [])?;
+        let mut stmt = db.prepare("SELECT id FROM bakes WHERE state = 'queued' ORDER BY created")?;
+        let ids = stmt.query_map([], |r| r.get(0))?.collect::<Result<Vec<String>, _>>();
+        ids.map_err(StoreError::from)
     }
 
     /// Number of bakes in each state.
-    pub fn counts(&self) -> Result<Vec<(String, u64)>, String> {
+    pub fn counts(&self) -> Result<Vec<(String, u64)>, StoreError> {
         let db = self.db();
-        let mut stmt = db.prepare("SELECT state, COUNT(*) FROM bakes GROUP BY state").map_err(|e| e.to_string())?;
-        let rows = stmt.query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)? as u64))).map_err(|e| e.to_string())?;
-        rows.collect::<Result<Vec<_>, _>>().map_err(|e| e.to_string())
+        let mut stmt = db.prepare("SELECT state, COUNT(*) FROM bakes GROUP BY state")?;
+        let rows = stmt.query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)? as u64)))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(StoreError::from)
     }
 
     /// Bytes of bakes and frames stored.
@@ -374,7 +426,7 @@ impl Store {
     }
 
     /// Writes a bake file atomically and counts it.
-    pub fn put_bake(&self, id: &str, bytes: &[u8]) -> Result<(), String> {
+    pub fn put_bake(&self, id: &str, bytes: &[u8]) -> Result<(), StoreError> {
         let path = self.bake_path(id);
         let old = std::fs::metadata(&path).map_or(0, |m| m.len());
         crate::fsutil::write_atomic(&path, bytes)?;
@@ -420,7 +472,7 @@ impl Store {
     /// Keys of the rendered frames of unfinished jobs (some frame still pending or running):
     /// the job still needs them, so eviction leaves them. Once every frame of a job is done or
     /// failed, its frames are ordinary cache entries again.
-    fn pinned_frames(&self) -> Result<std::collections::HashSet<String>, String> {
+    fn pinned_frames(&self) -> Result<std::collections::HashSet<String>, StoreError> {
         let db = self.db();
         let mut stmt = db
             .prepare(
@@ -428,13 +480,13 @@ impl Store {
                  WHERE f.state = 'done' AND EXISTS
                    (SELECT 1 FROM job_frames g WHERE g.job = j.id AND g.state IN ('pending', 'running'))",
             )
-            .map_err(|e| e.to_string())?;
+            ?;
         let rows = stmt
             .query_map([], |r| {
                 Ok(frame_key(&r.get::<_, String>(0)?, r.get(4)?, &r.get::<_, String>(1)?, r.get(2)?, r.get(3)?))
             })
-            .map_err(|e| e.to_string())?;
-        rows.collect::<Result<_, _>>().map_err(|e| e.to_string())
+            ?;
+        rows.collect::<Result<_, _>>().map_err(StoreError::from)
     }
 
     pub fn bake_path(&self, id: &str) -> PathBuf {
@@ -459,7 +511,7 @@ impl Store {
 
     /// Stores a frame (checksum first, then the frame: a frame without a matching checksum is
     /// never served).
-    pub fn put_frame(&self, key: &str, ext: &str, bytes: &[u8]) -> Result<(), String> {
+    pub fn put_frame(&self, key: &str, ext: &str, bytes: &[u8]) -> Result<(), StoreError> {
         let path = self.root.join("frames").join(format!("{key}.{ext}"));
         crate::fsutil::write_atomic(&path.with_extension(format!("{ext}.b3")), blake3::hash(bytes).as_bytes())?;
         crate::fsutil::write_atomic(&path, bytes)?;
@@ -485,7 +537,7 @@ mod tests {
         let key = |n| frame_key("b", n, "png", 8, 8);
         for n in 0..2 {
             store.put_frame(&key(n), "png", &[n as u8; 1000]).unwrap();
-            store.set_job_frame("j", n, "done", None).unwrap();
+            store.set_job_frame("j", n, FrameState::Done, None).unwrap();
         }
         // Other frames come and go; the job's two stay although they are the oldest.
         for other in 0..4u8 {
@@ -495,7 +547,7 @@ mod tests {
         }
         // Finished, the job's frames are ordinary entries again and the oldest go first.
         store.put_frame(&key(2), "png", &[2; 1000]).unwrap();
-        store.set_job_frame("j", 2, "done", None).unwrap();
+        store.set_job_frame("j", 2, FrameState::Done, None).unwrap();
         std::thread::sleep(std::time::Duration::from_millis(20));
         store.put_frame("late", "png", &[9; 1000]).unwrap();
         let kept = (0..3).filter(|&n| store.frame(&key(n), "png").is_some()).count();

@@ -15,8 +15,9 @@
 use super::{Mesh, MeshError};
 use glam::{Quat, Vec3};
 
-/// A built-in deformer.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// A built-in deformer (in scene files and on the command line: `twist`, `bend`, `wave`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
 pub enum Deformer {
     Twist,
     Bend,
@@ -24,13 +25,10 @@ pub enum Deformer {
 }
 
 impl Deformer {
+    pub const ALL: [Deformer; 3] = [Deformer::Twist, Deformer::Bend, Deformer::Wave];
+
     pub fn parse(name: &str) -> Option<Self> {
-        match name {
-            "twist" => Some(Deformer::Twist),
-            "bend" => Some(Deformer::Bend),
-            "wave" => Some(Deformer::Wave),
-            _ => None,
-        }
+        Deformer::ALL.into_iter().find(|d| d.name() == name)
     }
 
     pub fn name(&self) -> &'static str {

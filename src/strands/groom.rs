@@ -13,7 +13,7 @@
 
 use super::Hair;
 use crate::skin::Mesh;
-use crate::rng::splitmix;
+use crate::sampling::splitmix;
 use glam::Vec3;
 
 /// Parameters of the built-in groom.

@@ -2,12 +2,23 @@
 //! Pareto front as a line; drawn with plotters into PNG bytes and SVG text. Text uses the bundled
 //! DejaVu Sans Mono (`assets/`, Bitstream Vera licence), never system fonts.
 
-use crate::accuracy::{Rung, pareto_front};
+use super::accuracy::{Rung, pareto_front};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-static FONT: &[u8] = include_bytes!("../assets/DejaVuSansMono.ttf");
+static FONT: &[u8] = include_bytes!("../../assets/DejaVuSansMono.ttf");
 const FAMILY: &str = "sans-serif";
+
+/// Why a plot could not be drawn or encoded.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("plot: {0}")]
+pub struct PlotError(String);
+
+impl From<String> for PlotError {
+    fn from(s: String) -> Self {
+        PlotError(s)
+    }
+}
 
 fn register_font() -> Result<(), String> {
     static REGISTERED: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
@@ -80,7 +91,7 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, caption: &str, series
 }
 
 /// The plot as SVG text and as PNG bytes, `width` x `height` pixels.
-pub fn error_vs_time(caption: &str, series: &Series, width: u32, height: u32) -> Result<(String, Vec<u8>), String> {
+pub fn error_vs_time(caption: &str, series: &Series, width: u32, height: u32) -> Result<(String, Vec<u8>), PlotError> {
     register_font()?;
     let mut svg = String::new();
     {
@@ -97,11 +108,11 @@ pub fn error_vs_time(caption: &str, series: &Series, width: u32, height: u32) ->
 }
 
 /// PNG bytes of an RGB8 image.
-pub fn encode_rgb_png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, String> {
+pub fn encode_rgb_png(rgb: &[u8], width: u32, height: u32) -> Result<Vec<u8>, PlotError> {
     let mut png = Vec::new();
     image::codecs::png::PngEncoder::new(&mut png)
         .write_image(rgb, width, height, image::ExtendedColorType::Rgb8)
-        .map_err(|e| e.to_string())?;
+        .map_err(|e| PlotError(e.to_string()))?;
     Ok(png)
 }
 
@@ -113,7 +124,7 @@ mod tests {
 
     #[test]
     fn the_plot_has_text_and_a_point_per_rung() {
-        let rung = crate::accuracy::test_rung;
+        let rung = crate::measure::accuracy::test_rung;
         let rungs = vec![rung("a", 0.1, 0.2), rung("b", 1.0, 0.05), rung("c", 10.0, 0.1)];
         let (svg, png) = error_vs_time("test", &Series { title: "still", rungs: &rungs, against: 0 }, 640, 480).unwrap();
         for name in ["a", "b", "c", "Pareto front", "relative RMSE"] {

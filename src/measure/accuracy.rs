@@ -12,12 +12,14 @@
 //! The reference is itself a Monte Carlo estimate; its noise is estimated from the convergence
 //! rungs (error^2 of N samples = sigma_N^2 + sigma_ref^2 with sigma^2 proportional to 1/N).
 
-use crate::bake::Attributes;
-use crate::environment::prefilter::{self, Params};
-use crate::pipeline::{self, BakeOptions, Shot};
-use crate::reference::{self, Visibility};
-use crate::render::{self, Frame, HairSample, Shader};
+use crate::bake::{Attributes, Source};
+use crate::environment::luminance_f64 as luminance;
+use crate::environment::prefilter::Params;
+use crate::pipeline::{BakeOptions, Planning, Session};
+use crate::render::{self, Background, Frame, Geometry, View};
 use crate::scene::Scene;
+use crate::shading::reference::{Options, Visibility};
+use crate::shading::{HairSample, Shader};
 use glam::Vec3;
 use std::sync::atomic::AtomicBool;
 use std::time::Instant;
@@ -30,10 +32,6 @@ pub struct ErrorStats {
     pub psnr_db: f64,
     pub worst_1pct: f64,
     pub pixels: usize,
-}
-
-fn luminance(c: [f32; 4]) -> f64 {
-    0.2126 * f64::from(c[0]) + 0.7152 * f64::from(c[1]) + 0.0722 * f64::from(c[2])
 }
 
 /// Per-pixel RGB error `e` (see the module doc).
@@ -81,10 +79,22 @@ impl Shader for Coverage {
 
 /// Pixels where visible hair (in front of the skin) covers at least a quarter of the pixel.
 pub fn hair_mask(scene: &Scene) -> Vec<bool> {
-    let scene = Scene { background: render::Background::Black, ..scene.clone() };
+    let geometry = Geometry { hair: &scene.hair, skin: &scene.skin, opacity: scene.hair_opacity, environment: &scene.environment };
     let attributes = Attributes::placeholder(scene.hair.n_points());
-    let (frame, _) = render::render_with(&scene, &attributes, &Coverage, &|_, _, _| {});
+    let view = View { background: Background::Black, ..scene.view };
+    let (frame, _) = render::draw(&geometry, &attributes, &view, &Coverage, &|_, _, _| {});
+    mask_of(&frame)
+}
+
+/// The mask of a coverage frame (hair white, skin and background black).
+fn mask_of(frame: &Frame) -> Vec<bool> {
     frame.pixels.iter().map(|p| p[0] >= 0.25).collect()
+}
+
+/// `hair_mask` of frame `frame` of a session.
+fn session_mask(session: &Session, frame: Option<u32>) -> Vec<bool> {
+    let view = View { background: Background::Black, ..session.view() };
+    mask_of(&session.draw(frame, &view, &Coverage))
 }
 
 /// A heat map of `e / M` (0 black, through red and yellow, to white at `full_scale`); pixels
@@ -167,31 +177,38 @@ pub struct Ladder {
     pub reference_noise: f64,
 }
 
+/// Why a ladder cannot run.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum LadderError {
+    #[error("the {width}x{height} image has no hair pixels (visible hair covering a quarter of a pixel): use more strands or a larger image")]
+    NoHairPixels { width: usize, height: usize },
+}
+
 /// Runs the ladder on `scene` (see `Config`); `log` receives a line per step. Fails, before any
 /// work, when the image has no hair pixels to compare.
-pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladder, String> {
+pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladder, LadderError> {
     let mask = hair_mask(scene);
     let pixels = mask.iter().filter(|&&m| m).count();
     if pixels == 0 {
-        return Err(format!(
-            "the {}x{} image has no hair pixels (visible hair covering a quarter of a pixel): use more strands or a larger image",
-            scene.width, scene.height
-        ));
+        return Err(LadderError::NoHairPixels { width: scene.view.width, height: scene.view.height });
     }
     let never = AtomicBool::new(false);
     let quiet = |_: render::Stage, _: u64, _: u64| {};
+    let view = scene.view;
     let mut rungs = Vec::new();
-    let traced = |scene: &Scene, samples: u32, seed: u64| {
+    // The scene as written: the reference, the bakes and the exact-environment rungs.
+    let mut written = Session::new(scene.clone(), &Planning::AsWritten);
+    let traced = |session: &Session, frame: Option<u32>, samples: u32, seed: u64| {
         let t = Instant::now();
-        let options = reference::Options { samples, seed, visibility: Visibility::Traced };
-        let (frame, _) = reference::render(scene, None, &options, &quiet);
+        let options = Options { samples, seed, visibility: Visibility::Traced };
+        let (frame, _) = session.reference(frame, &view, &options, &quiet);
         (frame, t.elapsed().as_secs_f64())
     };
     log(&format!("reference, {} samples per point", config.truth_samples));
-    let truth = traced(scene, config.truth_samples, 1);
+    let truth = traced(&written, None, config.truth_samples, 1);
     for &n in &config.reference_samples {
         log(&format!("reference, {n} samples"));
-        let (image, seconds) = traced(scene, n, 2);
+        let (image, seconds) = traced(&written, None, n, 2);
         rungs.push(Rung {
             name: format!("reference-{n}"),
             method: "reference (ray-traced visibility per sample)".into(),
@@ -209,26 +226,26 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
     });
 
     // Bakes: ray-traced at each K, and the skin source.
-    let mut bakes: Vec<(String, Attributes, f64)> = Vec::new();
+    let mut bakes: Vec<(String, u32, Attributes, f64)> = Vec::new();
     for &k in &config.bake_rays {
         log(&format!("ray-traced bake, K = {k}"));
         let t = Instant::now();
-        let options = BakeOptions { source: crate::bake::Source::Raytrace, rays: k, ..Default::default() };
-        let (bake, _) = pipeline::bake(scene, &options, &|_, _| {}, &never).expect("not cancelled");
-        bakes.push((format!("ray-traced bake K={k}"), bake.attributes, t.elapsed().as_secs_f64()));
+        let options = BakeOptions { source: Source::Raytrace, rays: k, ..Default::default() };
+        let (bake, _) = written.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
+        bakes.push((format!("ray-traced bake K={k}"), k, bake.attributes, t.elapsed().as_secs_f64()));
     }
     log("skin-source bake");
     let t = Instant::now();
-    let (skin_bake, _) = pipeline::bake(scene, &BakeOptions { source: crate::bake::Source::Skin, ..Default::default() }, &|_, _| {}, &never)
-        .expect("not cancelled");
+    let skin_options = BakeOptions { source: Source::Skin, ..Default::default() };
+    let (skin_bake, _) = written.bake(&skin_options, None, &|_, _| {}, &never).expect("not cancelled");
     let skin_time = t.elapsed().as_secs_f64();
 
-    for (bake_name, attributes, bake_time) in &bakes {
+    for (bake_name, k, attributes, bake_time) in &bakes {
         log(&format!("exact environment, {bake_name}"));
+        written.use_bake(attributes.clone(), None);
         let t = Instant::now();
-        let options = reference::Options { samples: config.exact_samples, seed: 3, visibility: Visibility::Model };
-        let (image, _) = reference::render(scene, Some(attributes), &options, &quiet);
-        let k = bake_name.rsplit('=').next().unwrap_or("");
+        let options = Options { samples: config.exact_samples, seed: 3, visibility: Visibility::Model };
+        let (image, _) = written.reference(None, &view, &options, &quiet);
         rungs.push(Rung {
             name: format!("exact-env-bake{k}"),
             method: "baked N_O/h_O, virtual sphere, exact environment".into(),
@@ -240,17 +257,21 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             against: 0,
         });
     }
-    // The seed's method on the first ray-traced bake.
-    let (bake_name, attributes, bake_time) = &bakes[0];
+    // The seed's method on the first ray-traced bake: each rung a session of the scene with its
+    // K or maps, timed from the prefilter to the image.
+    let (bake_name, _, attributes, bake_time) = &bakes[0];
     let default_params = scene.prefilter;
-    let seed_rung = |rungs: &mut Vec<Rung>, name: String, scene_k: &Scene, params: Params, attributes: &Attributes, bake: (&str, f64), method: &str| {
+    let seed_rung = |rungs: &mut Vec<Rung>, name: String, scene_k: Scene, attributes: &Attributes, bake: (&str, f64), method: &str| {
+        let params = scene_k.prefilter;
+        let normals = scene_k.material.normals;
+        let mut session = Session::new(scene_k, &Planning::AsWritten);
+        session.use_bake(attributes.clone(), None);
         let t = Instant::now();
-        let env = prefilter::prefilter(&scene_k.environment, params);
-        let (image, _) = render::render(scene_k, attributes, &env, &quiet);
+        let (image, _) = session.frame(None, &view, &quiet);
         rungs.push(Rung {
             name,
             method: method.into(),
-            parameters: format!("{}, K={}, maps {}/{}", bake.0, scene_k.material.normals, params.diffuse_size, params.specular_size),
+            parameters: format!("{}, K={}, maps {}/{}", bake.0, normals, params.diffuse_size, params.specular_size),
             seconds: bake.1 + t.elapsed().as_secs_f64(),
             frame_seconds: t.elapsed().as_secs_f64(),
             error: compare(&image, &truth.0, &mask),
@@ -258,28 +279,27 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             against: 0,
         });
     };
+    let bake = (bake_name.as_str(), *bake_time);
     for &k in &config.normals {
         log(&format!("seed's method, K = {k}"));
         let mut s = scene.clone();
         s.material.normals = k;
-        seed_rung(&mut rungs, format!("seed-k{k}"), &s, default_params, attributes, (bake_name, *bake_time), "seed: prefiltered, K normals");
+        seed_rung(&mut rungs, format!("seed-k{k}"), s, attributes, bake, "seed: prefiltered, K normals");
     }
     for &(d, sp) in &config.map_sizes {
         if (d, sp) == (default_params.diffuse_size, default_params.specular_size) {
             continue;
         }
         log(&format!("seed's method, maps {d}/{sp}"));
-        let params = Params { diffuse_size: d, specular_size: sp, ..default_params };
-        seed_rung(&mut rungs, format!("seed-maps{d}-{sp}"), scene, params, attributes, (bake_name, *bake_time), "seed: prefiltered, K normals");
+        let mut s = scene.clone();
+        s.prefilter = Params { diffuse_size: d, specular_size: sp, ..default_params };
+        seed_rung(&mut rungs, format!("seed-maps{d}-{sp}"), s, attributes, bake, "seed: prefiltered, K normals");
     }
     log("seed's method as planned");
-    let (plan, _) = crate::plan::plan(scene, &crate::plan::Request::default());
-    let mut planned = scene.clone();
-    plan.apply(&mut planned);
-    let planned_params = planned.prefilter;
-    seed_rung(&mut rungs, "seed-planned".into(), &planned, planned_params, attributes, (bake_name, *bake_time), "seed as the planner sets it");
+    let planned = Session::new(scene.clone(), &Planning::Plan(crate::plan::Request::default()));
+    seed_rung(&mut rungs, "seed-planned".into(), planned.scene().clone(), attributes, bake, "seed as the planner sets it");
     log("seed's method on the skin source");
-    seed_rung(&mut rungs, "seed-skin-source".into(), scene, default_params, &skin_bake.attributes, ("skin source", skin_time), "seed on the skin source");
+    seed_rung(&mut rungs, "seed-skin-source".into(), scene.clone(), &skin_bake.attributes, ("skin source", skin_time), "seed on the skin source");
 
     let mut references = vec![truth];
     let mut masks = vec![mask];
@@ -287,17 +307,17 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         use crate::skin::deform::{Deformer, SkinMotion};
         let animated = Scene { motion: Some(SkinMotion::Deform { deformer: Deformer::Twist, amplitude, frames: 24 }), ..scene.clone() };
         let frame = Some(23);
-        let binding = Shot::bind(&animated);
-        let posed = Shot::posed_scene(&animated, &binding, frame);
+        let mut shot = Session::new(animated, &Planning::AsWritten);
         log(&format!("reference of the animated frame (twist {amplitude}), {} samples", config.truth_samples));
-        let truth = traced(&posed, config.truth_samples, 1);
-        let mask = hair_mask(&posed);
-        let env = pipeline::prefilter(scene);
+        let truth = traced(&shot, frame, config.truth_samples, 1);
+        let mask = session_mask(&shot, frame);
+        shot.environment();
         for (rung_name, rest_attributes, rest_name) in [("rotated-raytrace", attributes, bake_name.as_str()), ("rotated-skin", &skin_bake.attributes, "skin source")] {
             log(&format!("animated frame: rotated N_O ({rest_name})"));
+            let rest_attributes = rest_attributes.clone();
             let t = Instant::now();
-            let shot = Shot::with_binding(&animated, rest_attributes, None, binding.clone());
-            let (image, _) = shot.render(frame, &env, &quiet);
+            shot.use_bake(rest_attributes, None);
+            let (image, _) = shot.frame(frame, &view, &quiet);
             rungs.push(Rung {
                 name: rung_name.into(),
                 method: "animated frame: N_O rotated from the rest bake".into(),
@@ -309,13 +329,14 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
                 against: 1,
             });
         }
-        for (rung_name, source, label) in [("rebaked-raytrace", crate::bake::Source::Raytrace, bake_name.as_str()), ("rebaked-skin", crate::bake::Source::Skin, "skin source")] {
+        for (rung_name, source, label) in [("rebaked-raytrace", Source::Raytrace, bake_name.as_str()), ("rebaked-skin", Source::Skin, "skin source")] {
             log(&format!("animated frame: re-bake ({label})"));
             let t = Instant::now();
-            let rays = config.bake_rays[0];
-            let (bake, _) = pipeline::bake(&posed, &BakeOptions { source, rays, ..Default::default() }, &|_, _| {}, &never).expect("not cancelled");
+            let options = BakeOptions { source, rays: config.bake_rays[0], ..Default::default() };
+            let (bake, _) = shot.bake(&options, frame, &|_, _| {}, &never).expect("not cancelled");
+            shot.use_bake(bake.attributes, frame);
             let t_frame = Instant::now();
-            let (image, _) = render::render(&posed, &bake.attributes, &env, &quiet);
+            let (image, _) = shot.frame(frame, &view, &quiet);
             let frame_seconds = t_frame.elapsed().as_secs_f64();
             rungs.push(Rung {
                 name: rung_name.into(),
@@ -399,6 +420,61 @@ pub fn table(ladder: &Ladder) -> String {
     }
     let _ = writeln!(md, "Estimated noise of the reference itself: {:.2} % relative RMSE.", 100.0 * ladder.reference_noise);
     md
+}
+
+/// Why a ladder's report could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum ReportError {
+    #[error("creating {path}: {source}")]
+    Directory { path: std::path::PathBuf, source: std::io::Error },
+    #[error("writing {path}: {source}")]
+    Write { path: std::path::PathBuf, source: crate::fsutil::WriteError },
+    #[error(transparent)]
+    Plot(#[from] super::plot::PlotError),
+    #[error(transparent)]
+    Output(#[from] crate::render::output::OutputError),
+}
+
+/// Writes a ladder's report into `dir`: `accuracy.md` (returned too), the plots
+/// (`accuracy-still.png|svg`, `accuracy-animated.png|svg`), every rung's image and a heat map
+/// per rung (`heat/`, at a fixed scale: 50 % of the mean hair radiance is white, so rungs
+/// compare). `name` names the scene and `scene` is the one the ladder ran on.
+pub fn write_report(ladder: &Ladder, scene: &Scene, name: &str, truth_samples: u32, dir: &std::path::Path) -> Result<String, ReportError> {
+    use crate::render::output::encode_png;
+    let heat = dir.join("heat");
+    std::fs::create_dir_all(&heat).map_err(|source| ReportError::Directory { path: heat.clone(), source })?;
+    let write = |path: std::path::PathBuf, bytes: &[u8]| crate::fsutil::write_atomic(&path, bytes).map_err(|source| ReportError::Write { path, source });
+    for r in &ladder.rungs {
+        let (reference, _) = &ladder.references[r.against];
+        let rgb = heat_map(&r.image, reference, &ladder.masks[r.against], 0.5);
+        write(heat.join(format!("{}.png", r.name)), &super::plot::encode_rgb_png(&rgb, r.image.width as u32, r.image.height as u32)?)?;
+        write(dir.join(format!("{}.png", r.name)), &encode_png(&r.image, scene.exposure)?)?;
+    }
+    for (i, (reference, _)) in ladder.references.iter().enumerate() {
+        let file = if i == 0 { "reference.png" } else { "reference-animated.png" };
+        write(dir.join(file), &encode_png(reference, scene.exposure)?)?;
+    }
+    let caption = format!("{} strands, {}x{}", scene.hair.n_strands(), scene.view.width, scene.view.height);
+    for (i, title) in ["still frame", "animated frame (twist 1.0, frame 23)"].iter().enumerate().take(ladder.references.len()) {
+        let series = super::plot::Series { title, rungs: &ladder.rungs, against: i };
+        let (svg, png) = super::plot::error_vs_time(&caption, &series, 1000, 700)?;
+        let stem = if i == 0 { "accuracy-still" } else { "accuracy-animated" };
+        write(dir.join(format!("{stem}.svg")), svg.as_bytes())?;
+        write(dir.join(format!("{stem}.png")), &png)?;
+    }
+    let md = format!(
+        "Scene {name}: {} strands, {} CPs, tessellation {}, {}x{}; environment {}x{}. Reference {truth_samples} samples per point.\n\n{}",
+        scene.hair.n_strands(),
+        scene.hair.n_points(),
+        scene.view.tessellation,
+        scene.view.width,
+        scene.view.height,
+        scene.environment.width,
+        scene.environment.height,
+        table(ladder)
+    );
+    write(dir.join("accuracy.md"), md.as_bytes())?;
+    Ok(md)
 }
 
 #[cfg(test)]

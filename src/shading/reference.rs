@@ -20,20 +20,18 @@
 //! evaluated by quadrature (`cone_phong`). A sample of a hair point casts at most three rays
 //! (environment, diffuse lobe, specular lobe), of a skin vertex two.
 //!
-//! Visibility is either `Traced` (rays through the real hair capsules and skin, transmittance
-//! `prod (1 - alpha)` over the strands crossed, 0 at the skin, as in the ray-traced bake) or
-//! `Model` (the virtual sphere of baked N_O and h_O: the "exact environment" rung of the ladder).
-//! Random numbers are a randomised quasi-random sequence per point (`uniforms`), offset by a hash
-//! of (seed, point), so an image is a function of its inputs.
+//! Visibility is either `Traced` (rays through the real hair capsules and skin, by the ray-traced
+//! bake's own `bake::transmittance`) or `Model` (the virtual sphere of baked N_O and h_O: the
+//! "exact environment" rung of the ladder). Random numbers are a randomised quasi-random sequence
+//! per point (`sampling::uniforms`), offset by a hash of (seed, point), so an image is a function
+//! of its inputs.
 
+use super::{HairPoint, HairRadiance, HairSample, Material, Shader};
 use crate::accel::{HairBvh, SkinBvh};
-use crate::bake::Attributes;
+use crate::bake::transmittance;
 use crate::environment::{LatLong, luminance};
-use crate::occlusion::{Occluder, visibility};
-use crate::render::{self, Frame, HairSample, RenderStats, Shader, Stage};
-use crate::rng::splitmix;
-use crate::scene::Scene;
-use crate::shading::{HairPoint, HairRadiance, Material, Occlusion};
+use crate::occlusion::{self, visibility};
+use crate::sampling::{splitmix, uniforms};
 use glam::Vec3;
 use std::f32::consts::{PI, TAU};
 
@@ -107,33 +105,6 @@ impl EnvSampler {
         let x = ((turns * self.width as f32) as usize).min(self.width - 1);
         self.prob[y * self.width + x] / self.row_omega[y]
     }
-}
-
-/// Ten uniforms in [0,1) for sample `j` of the point keyed `key`: a randomised Kronecker
-/// sequence (Roberts' R_10: `frac(offset_i + j alpha_i)`, `alpha_i = phi_10^-(i+1)` with
-/// `phi_10` the positive root of `x^11 = x + 1`), the offsets drawn from a hash of the key. Each
-/// sample is uniform, so the estimate stays unbiased, while the samples of one point spread
-/// more evenly than independent ones and the error falls faster with the sample count.
-fn uniforms(key: u64, j: u32) -> [f32; 10] {
-    static ALPHA: std::sync::OnceLock<[f64; 10]> = std::sync::OnceLock::new();
-    let alpha = ALPHA.get_or_init(|| {
-        // Newton on x^11 - x - 1 from 1.1.
-        let mut x = 1.1f64;
-        for _ in 0..50 {
-            x -= (x.powi(11) - x - 1.0) / (11.0 * x.powi(10) - 1.0);
-        }
-        std::array::from_fn(|i| x.powi(-(i as i32 + 1)))
-    });
-    let mut out = [0.0; 10];
-    let mut h = splitmix(key ^ 0x5851_F42D_4C95_7F2D);
-    for (i, u) in out.iter_mut().enumerate() {
-        h = splitmix(h);
-        let offset = (h >> 11) as f64 * (1.0 / 9_007_199_254_740_992.0);
-        let v = (offset + f64::from(j) * alpha[i]).fract() as f32;
-        // Rounding to f32 can give exactly 1.0; keep it below.
-        *u = v.min(1.0 - f32::EPSILON / 2.0);
-    }
-    out
 }
 
 /// A unit vector in the frame (u, w, n) at polar angle `cos_t` from `n`, azimuth `phi`.
@@ -343,45 +314,38 @@ impl Default for Options {
     }
 }
 
-/// Transmittance below which a traced ray counts as blocked.
-const MIN_TRANSMITTANCE: f32 = 1e-4;
-
-struct Integrator<'a> {
-    light: Lighting<'a>,
-    material: Material,
-    occlusion: Occlusion,
-    skin_colour: Vec3,
-    opacity: f32,
-    options: Options,
-    bvhs: Option<(HairBvh, SkinBvh)>,
+/// The reference integrator as a `Shader`. `bvhs` (hair, skin) are needed for `Traced`
+/// visibility; `Model` reads the occlusion attributes of each sample.
+pub struct Reference<'a> {
+    pub light: Lighting<'a>,
+    pub material: Material,
+    pub occlusion: occlusion::Params,
+    pub skin_colour: Vec3,
+    /// Strand opacity, as the bake's.
+    pub opacity: f32,
+    pub options: Options,
+    pub bvhs: Option<(&'a HairBvh, &'a SkinBvh)>,
     /// Skin contact distance (rays from a skin vertex ignore the surface closer than this).
-    contact: f32,
+    pub contact: f32,
 }
 
-impl Integrator<'_> {
+impl Reference<'_> {
+    /// The contact distance for a skin of `extent` (its largest coordinate magnitude).
+    pub fn contact_for(extent: f32) -> f32 {
+        1e-4 * extent.max(1e-3)
+    }
+
     /// Transmittance along `d` from `origin`, beyond `tmin`, skipping the capsules `skip` names.
     fn traced(&self, origin: Vec3, d: Vec3, tmin: f32, contact: f32, skip: impl Fn(u32, u32) -> bool) -> f32 {
-        let (hair, skin) = self.bvhs.as_ref().expect("traced visibility has its BVHs");
-        if skin.blocks_from(origin, d, contact) {
-            return 0.0;
-        }
-        let alpha = self.opacity.clamp(0.0, 1.0);
-        let mut transmit = 1.0f32;
-        hair.for_each_crossing(origin, d, tmin, f32::INFINITY, |c, _| {
-            if skip(c.strand, c.index) {
-                return true;
-            }
-            transmit *= 1.0 - alpha;
-            transmit >= MIN_TRANSMITTANCE
-        });
-        if transmit >= MIN_TRANSMITTANCE { transmit } else { 0.0 }
+        let (hair, skin) = self.bvhs.expect("traced visibility has its BVHs");
+        transmittance::through_skin_and_hair(skin, hair, origin, d, contact, tmin, self.opacity, skip)
     }
 }
 
-impl Shader for Integrator<'_> {
+impl Shader for Reference<'_> {
     fn hair(&self, s: &HairSample) -> Vec3 {
         let key = splitmix(self.options.seed ^ splitmix(((s.strand as u64) << 24) | s.vertex as u64));
-        let p = &s.point;
+        let p = &s.point(0.0);
         match self.options.visibility {
             Visibility::Traced => {
                 let (own, start) = (s.strand as u32, s.span_start as u32);
@@ -394,7 +358,7 @@ impl Shader for Integrator<'_> {
                 .total()
             }
             Visibility::Model => {
-                let o = Occluder::new(p.n_o, p.h_o, self.occlusion.rho, self.occlusion.inner_radius);
+                let o = self.occlusion.occluder(p.n_o, p.h_o);
                 integrate_hair(&self.light, &self.material, p, self.options.samples, key, |d| o.visibility(d)).total()
             }
         }
@@ -414,41 +378,6 @@ impl Shader for Integrator<'_> {
             }
         }
     }
-}
-
-/// Renders `scene` by the reference integrals. `attributes` are used by `Visibility::Model`
-/// only (pass `None` for a traced render).
-pub fn render(
-    scene: &Scene,
-    attributes: Option<&Attributes>,
-    options: &Options,
-    progress: &(dyn Fn(Stage, u64, u64) + Sync),
-) -> (Frame, RenderStats) {
-    let sampler = EnvSampler::new(&scene.environment);
-    let bvhs = match options.visibility {
-        Visibility::Traced => Some((HairBvh::new(&scene.hair), SkinBvh::new(&scene.skin))),
-        Visibility::Model => None,
-    };
-    let extent = scene.skin.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
-    let integrator = Integrator {
-        light: Lighting { env: &scene.environment, sampler: &sampler, exponent: scene.prefilter.exponent },
-        material: scene.material,
-        occlusion: scene.occlusion,
-        skin_colour: scene.skin_colour,
-        opacity: scene.hair_opacity,
-        options: *options,
-        bvhs,
-        contact: 1e-4 * extent.max(1e-3),
-    };
-    let placeholder;
-    let attributes = match attributes {
-        Some(a) => a,
-        None => {
-            placeholder = Attributes::placeholder(scene.hair.n_points());
-            &placeholder
-        }
-    };
-    render::render_with(scene, attributes, &integrator, progress)
 }
 
 #[cfg(test)]

@@ -22,10 +22,52 @@
 //!
 //! `V(d) = occlusion::visibility(N_O, h_O, d, rho, r)` is evaluated once per lookup, at the lobe's
 //! centre. Skin is Lambertian, `c_skin D(n) V(n)` with its own occlusion normal `n` at height `r`.
+//!
+//! The renderer asks a `Shader` for the colour of every tessellated hair point and skin vertex:
+//! `Prefiltering` is the seed's method above, `reference::Reference` its measuring stick (Monte
+//! Carlo against the full environment).
+
+pub mod prefiltering;
+pub mod reference;
+
+pub use prefiltering::Prefiltering;
 
 use crate::environment::prefilter::Prefiltered;
-use crate::occlusion::{Occluder, visibility};
+use crate::occlusion::{self, visibility};
 use glam::Vec3;
+
+/// A tessellated hair point to shade, with where it sits on its strand.
+#[derive(Clone, Copy, Debug)]
+pub struct HairSample {
+    pub position: Vec3,
+    /// Unit tangent of the strand, unit direction towards the eye, N_O and h_O at the point.
+    pub tangent: Vec3,
+    pub view: Vec3,
+    pub n_o: Vec3,
+    pub h_o: f32,
+    /// The strand, and the global index of the CP that starts the point's span.
+    pub strand: usize,
+    pub span_start: usize,
+    /// Index of the tessellated point along its strand (a seed for stochastic shaders).
+    pub vertex: usize,
+    /// Strand width at the point, world units.
+    pub width: f32,
+}
+
+impl HairSample {
+    /// The point as Kajiya-Kay shades it, with the set of shading normals turned by `phase`.
+    pub fn point(&self, phase: f32) -> HairPoint {
+        HairPoint { tangent: self.tangent, view: self.view, n_o: self.n_o, h_o: self.h_o, phase }
+    }
+}
+
+/// What colours hair points and skin vertices: the seed's prefiltered method (`Prefiltering`), or
+/// a reference integrator (`reference::Reference`). Called from worker threads.
+pub trait Shader: Sync {
+    fn hair(&self, sample: &HairSample) -> Vec3;
+    /// Skin vertex `index` at `position` with unit normal `normal`.
+    fn skin(&self, index: usize, position: Vec3, normal: Vec3) -> Vec3;
+}
 
 /// Hair reflectance and the number of shading normals.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -36,15 +78,6 @@ pub struct Material {
     pub specular: Vec3,
     /// K, the number of shading normals (and of specular lookups), >= 1.
     pub normals: u32,
-}
-
-/// Parameters of the virtual-sphere occlusion model.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Occlusion {
-    /// Density rho, per virtual-sphere radius, >= 0.
-    pub rho: f32,
-    /// Inner (skin) sphere radius ratio r in [0,1); 0 for none.
-    pub inner_radius: f32,
 }
 
 /// One hair shading point.
@@ -74,7 +107,7 @@ impl HairRadiance {
 }
 
 /// Shades one hair point (see the module doc for the formula).
-pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &Occlusion, p: &HairPoint) -> HairRadiance {
+pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &occlusion::Params, p: &HairPoint) -> HairRadiance {
     let t = p.tangent.normalize_or(Vec3::Z);
     let v = p.view.normalize_or(Vec3::Z);
     let v_t = v.dot(t);
@@ -89,7 +122,7 @@ pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &Occlusion,
     // for the set instead of one per normal (the drift over 256 steps stays below 1e-5).
     let (mut s, mut c) = p.phase.sin_cos();
     let (step_s, step_c) = step.sin_cos();
-    let occluder = Occluder::new(p.n_o, p.h_o, occlusion.rho, occlusion.inner_radius);
+    let occluder = occlusion.occluder(p.n_o, p.h_o);
     let mut diffuse = Vec3::ZERO;
     let mut specular = Vec3::ZERO;
     // A zero specular colour (or one the planner turned off) skips the specular lookups.
@@ -116,7 +149,7 @@ pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &Occlusion,
 
 /// Shades the skin at a point with unit normal `n`: `albedo D(n) V(n)`, where V treats the point
 /// as sitting on the inner sphere (h_O = r) with N_O = n.
-pub fn shade_skin(env: &Prefiltered, albedo: Vec3, occlusion: &Occlusion, n: Vec3) -> Vec3 {
+pub fn shade_skin(env: &Prefiltered, albedo: Vec3, occlusion: &occlusion::Params, n: Vec3) -> Vec3 {
     let vis = visibility(n, occlusion.inner_radius, n, occlusion.rho, occlusion.inner_radius);
     albedo * env.diffuse(n) * vis
 }
@@ -146,7 +179,7 @@ mod tests {
         let env = white_furnace();
         let albedo = Vec3::new(0.6, 0.4, 0.2);
         let material = Material { diffuse: albedo, specular: Vec3::ZERO, normals: 8 };
-        let occlusion = Occlusion { rho: 0.0, inner_radius: 0.0 };
+        let occlusion = occlusion::Params { rho: 0.0, inner_radius: 0.0 };
         for (t, v) in [(Vec3::Z, Vec3::X), (Vec3::X, Vec3::new(0.3, 0.4, 0.5)), (Vec3::Y, Vec3::Y)] {
             let p = HairPoint { tangent: t, view: v, n_o: Vec3::Z, h_o: 0.5, phase: 0.3 };
             let got = shade_hair(&env, &material, &occlusion, &p).diffuse;
@@ -158,7 +191,7 @@ mod tests {
     #[test]
     fn white_furnace_specular_returns_its_colour_for_any_k() {
         let env = white_furnace();
-        let occlusion = Occlusion { rho: 0.0, inner_radius: 0.0 };
+        let occlusion = occlusion::Params { rho: 0.0, inner_radius: 0.0 };
         for k in [1, 2, 3, 8, 16] {
             let material = Material { diffuse: Vec3::ZERO, specular: Vec3::splat(0.3), normals: k };
             let p = HairPoint { tangent: Vec3::X, view: Vec3::new(0.2, 0.5, 0.8), n_o: Vec3::Z, h_o: 0.1, phase: 1.0 };
@@ -172,9 +205,9 @@ mod tests {
         let env = white_furnace();
         let material = Material { diffuse: Vec3::ONE, specular: Vec3::ONE, normals: 8 };
         let p = HairPoint { tangent: Vec3::X, view: Vec3::Y, n_o: Vec3::Z, h_o: 0.5, phase: 0.3 };
-        let open = shade_hair(&env, &material, &Occlusion { rho: 0.0, inner_radius: 0.0 }, &p).total();
-        let dense = shade_hair(&env, &material, &Occlusion { rho: 2.0, inner_radius: 0.0 }, &p).total();
-        let skin = shade_hair(&env, &material, &Occlusion { rho: 2.0, inner_radius: 0.4 }, &p).total();
+        let open = shade_hair(&env, &material, &occlusion::Params { rho: 0.0, inner_radius: 0.0 }, &p).total();
+        let dense = shade_hair(&env, &material, &occlusion::Params { rho: 2.0, inner_radius: 0.0 }, &p).total();
+        let skin = shade_hair(&env, &material, &occlusion::Params { rho: 2.0, inner_radius: 0.4 }, &p).total();
         assert!(open.x > dense.x && dense.x > skin.x && skin.x > 0.0, "{open} {dense} {skin}");
     }
 
@@ -183,7 +216,7 @@ mod tests {
         let env = white_furnace();
         let material = Material { diffuse: Vec3::ONE, specular: Vec3::ONE, normals: 4 };
         let p = HairPoint { tangent: Vec3::Z, view: Vec3::Z, n_o: Vec3::ZERO, h_o: f32::NAN, phase: 0.0 };
-        let c = shade_hair(&env, &material, &Occlusion { rho: 1.0, inner_radius: 0.2 }, &p).total();
+        let c = shade_hair(&env, &material, &occlusion::Params { rho: 1.0, inner_radius: 0.2 }, &p).total();
         assert!(c.is_finite(), "{c}");
     }
 }

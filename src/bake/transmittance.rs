@@ -1,0 +1,45 @@
+//! What a ray sees through the hair and skin: 0 if it meets the skin, otherwise the product
+//! `prod (1 - alpha)` over the strand capsules it crosses, `alpha` the strand opacity (the
+//! fraction of light one crossing stops; the width enters through the capsule the ray must pass
+//! through). One function for the ray-traced bake and the reference renderer, so that the two
+//! agree on what a strand blocks.
+//!
+//! The traversal stops once the product falls below `MIN_TRANSMITTANCE`, and the ray then counts
+//! as blocked (0). The cut-off is 1e-3: it bounds the bias of a cut ray to a thousandth of the
+//! light it could carry, far below the reference's own noise (a few per cent at 128 samples) and
+//! the bake's (10 degrees of N_O at 64 rays), while stopping dense fur after four crossings at the
+//! default opacity 0.85 instead of five.
+
+use crate::accel::{HairBvh, SkinBvh};
+use glam::Vec3;
+
+/// Transmittance below which a ray counts as blocked.
+pub const MIN_TRANSMITTANCE: f32 = 1e-3;
+
+/// Transmittance from `origin` along unit `d` through the hair between `tmin` and `tmax`, each
+/// crossed capsule multiplying it by `1 - alpha` (`alpha` clamped to [0,1]), skipping the capsules
+/// `skip(strand, index)` names (a point's own strand). Returns the transmittance (0 once it fell
+/// below `MIN_TRANSMITTANCE`) and the number of capsules crossed.
+pub fn through_hair(hair: &HairBvh, origin: Vec3, d: Vec3, tmin: f32, tmax: f32, alpha: f32, skip: impl Fn(u32, u32) -> bool) -> (f32, u64) {
+    let alpha = alpha.clamp(0.0, 1.0);
+    let mut transmit = 1.0f32;
+    let mut crossings = 0u64;
+    hair.for_each_crossing(origin, d, tmin, tmax, |c, _| {
+        if skip(c.strand, c.index) {
+            return true;
+        }
+        crossings += 1;
+        transmit *= 1.0 - alpha;
+        transmit >= MIN_TRANSMITTANCE
+    });
+    (if transmit >= MIN_TRANSMITTANCE { transmit } else { 0.0 }, crossings)
+}
+
+/// As `through_hair` (without limit), after the skin: 0 if the ray meets the skin farther than
+/// `contact` (a point's own contact with the surface is not a hit).
+pub fn through_skin_and_hair(skin: &SkinBvh, hair: &HairBvh, origin: Vec3, d: Vec3, contact: f32, tmin: f32, alpha: f32, skip: impl Fn(u32, u32) -> bool) -> f32 {
+    if skin.blocks_from(origin, d, contact) {
+        return 0.0;
+    }
+    through_hair(hair, origin, d, tmin, f32::INFINITY, alpha, skip).0
+}

@@ -1,0 +1,454 @@
+//! The command line's types (clap) and their conversion into library requests: scene
+//! descriptions with the flags applied, plan requests, bake options, frame ranges.
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use hairbake::bake::Source;
+use hairbake::scene::{self, DEFAULT_SCENE, desc::*};
+use std::path::PathBuf;
+
+/// `--source skin|raytrace|auto` as a `Source`.
+fn source_parser() -> impl clap::builder::TypedValueParser<Value = Source> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(Source::ALL.map(Source::name)).map(|s| Source::parse(&s).expect("a possible value"))
+}
+
+#[derive(Parser)]
+#[command(name = "hairbake", version, about = "Quick image-based lighting of hair: occlusion bake, Kajiya-Kay shading, frames")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Render a frame to PREFIX.exr (linear RGBA) and PREFIX.png (sRGB preview).
+    Render(RenderArgs),
+    /// Compute N_O and h_O for every control point and write them as a bake file.
+    Bake(BakeArgs),
+    /// Summarise a bake file (or dump it as JSON).
+    Inspect(InspectArgs),
+    /// Write the scene's groom as a Cem Yuksel .hair file (and its skin as OBJ).
+    Export(ExportArgs),
+    /// Print the JSON Schema of scene files (the content of proto/scene.schema.json).
+    Schema,
+    /// Decide which effects the scene calls for and which it can skip, with reasons, estimated
+    /// costs and claimed errors (what `render` and `bake` then do).
+    Plan(PlanCmdArgs),
+    /// Serve the bake API over HTTP (queues bakes, serves shaded frames).
+    Serve(ServeArgs),
+    /// Submit a bake to a server and print its id (for render-farm scripts).
+    Submit(SubmitArgs),
+    /// Print a bake's state on a server as JSON.
+    Status(StatusArgs),
+    /// Fetch a shaded frame of a finished bake from a server.
+    Fetch(FetchArgs),
+    /// Measure what accuracy costs in time (prints Markdown tables).
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+#[derive(Args)]
+pub struct ServeArgs {
+    /// Address to listen on. Beyond loopback a token is required.
+    #[arg(long, default_value = "127.0.0.1:8080")]
+    pub addr: std::net::SocketAddr,
+    /// File whose first line is the bearer token that POST and DELETE requests must carry
+    /// (also read from $HAIRBAKE_TOKEN). Required to listen beyond loopback.
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+    /// Directory of the database, bakes and cached frames (created if needed).
+    #[arg(long, default_value = "hairbake-data")]
+    pub data: PathBuf,
+    /// Directory whose files requested scenes may reference (skin OBJ, cyHair, environment
+    /// maps, OBJ sequences); nothing outside it is read. Without it, file references are refused.
+    #[arg(long)]
+    pub files: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct ServerArg {
+    /// The server, as http://host:port.
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    pub server: String,
+    /// File whose first line is the server's bearer token (also read from $HAIRBAKE_TOKEN).
+    #[arg(long)]
+    pub token_file: Option<PathBuf>,
+}
+
+impl ServerArg {
+    /// The Authorization header value, if a token is configured.
+    pub fn bearer(&self) -> Result<Option<String>> {
+        Ok(read_token(self.token_file.as_deref())?.map(|t| format!("Bearer {t}")))
+    }
+}
+
+/// The bearer token: the first line of `file`, or $HAIRBAKE_TOKEN.
+pub fn read_token(file: Option<&std::path::Path>) -> Result<Option<String>> {
+    Ok(match file {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading --token-file {}", p.display()))?;
+            Some(text.lines().next().unwrap_or("").trim().to_string())
+        }
+        None => std::env::var("HAIRBAKE_TOKEN").ok().map(|t| t.trim().to_string()),
+    })
+}
+
+#[derive(Args)]
+pub struct SubmitArgs {
+    #[command(flatten)]
+    pub server: ServerArg,
+    /// A scene JSON file (without file references), or the built-in `furry-torus`.
+    #[arg(long, default_value = DEFAULT_SCENE)]
+    pub scene: String,
+    #[arg(long)]
+    pub strands: Option<u32>,
+    #[arg(long)]
+    pub rays: Option<u32>,
+    #[arg(long, value_parser = source_parser())]
+    pub source: Option<Source>,
+    /// Wait until the bake has finished (prints its final state).
+    #[arg(long)]
+    pub wait: bool,
+}
+
+#[derive(Args)]
+pub struct StatusArgs {
+    #[command(flatten)]
+    pub server: ServerArg,
+    /// The bake's id.
+    pub id: String,
+}
+
+#[derive(Args)]
+pub struct FetchArgs {
+    #[command(flatten)]
+    pub server: ServerArg,
+    /// The bake's id.
+    pub id: String,
+    /// Frame number.
+    pub frame: u32,
+    #[arg(long, default_value = "png", value_parser = ["png", "exr"])]
+    pub format: String,
+    #[arg(long)]
+    pub width: Option<u32>,
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Where to write the image.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Subcommand)]
+pub enum BenchCommand {
+    /// The ray-traced bake: K, AO radius, traversal rays/s, threads, and the skin source.
+    Bake(BenchBakeArgs),
+    /// Animation: rotated N_O against a re-bake of the frame, per deformer and amplitude.
+    Animation(BenchAnimationArgs),
+    /// The service: cold, warm-bake and cached frames; throughput and latency under load.
+    Service(BenchServiceArgs),
+    /// What accuracy costs in time: the ladder from the reference renderer to the seed's method,
+    /// each rung timed and compared with the reference (Markdown table, plots, heat maps).
+    Accuracy(BenchAccuracyArgs),
+}
+
+#[derive(Args)]
+pub struct BenchAccuracyArgs {
+    /// The scene (the built-in one at 20000 strands unless --strands says otherwise).
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Image size of the compared frames.
+    #[arg(long, default_value_t = 320)]
+    pub width: u32,
+    #[arg(long, default_value_t = 240)]
+    pub height: u32,
+    /// Tessellated points per span (the reference's cost grows with it).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=16))]
+    pub tessellation: u32,
+    /// Samples per point of the reference every rung is compared with.
+    #[arg(long, default_value_t = 128, value_parser = clap::value_parser!(u32).range(16..=65536))]
+    pub truth_samples: u32,
+    /// Skip the animated-frame rungs (and their second reference render).
+    #[arg(long)]
+    pub no_animation: bool,
+    /// A short ladder (K 2 and 8, maps 8/16 and 16/32, one bake of 16 rays): a smoke test of
+    /// the command, not a measurement.
+    #[arg(long)]
+    pub quick: bool,
+    /// Directory for accuracy.md, the plots (PNG and SVG), the images and the heat maps.
+    #[arg(long, default_value = "out/accuracy")]
+    pub out: PathBuf,
+}
+
+#[derive(Args)]
+pub struct BenchServiceArgs {
+    /// Strands of the built-in groom.
+    #[arg(long, default_value_t = 20_000)]
+    pub strands: u32,
+}
+
+#[derive(Args)]
+pub struct BenchAnimationArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Where N_O and h_O come from, for the rest bake and the re-bakes.
+    #[arg(long, value_parser = source_parser(), default_value = "auto")]
+    pub source: Source,
+    /// Rays per control point when the source is ray tracing.
+    #[arg(long, default_value_t = 32)]
+    pub rays: u32,
+    /// Image size of the compared frames.
+    #[arg(long, default_value_t = 512)]
+    pub width: u32,
+    #[arg(long, default_value_t = 384)]
+    pub height: u32,
+}
+
+#[derive(Args)]
+pub struct BenchBakeArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// About this many CPs are sampled for the errors and times.
+    #[arg(long, default_value_t = 2000)]
+    pub sample: usize,
+    /// Rays per CP of the reference.
+    #[arg(long, default_value_t = 4096)]
+    pub reference_rays: u32,
+}
+
+/// How the planner is asked, and what overrides it (shared by `plan` and `render`).
+#[derive(Args)]
+pub struct PlanArgs {
+    /// Largest relative RMS error of the prefilter and shading-normal discretisation the plan
+    /// may cost (against the converged method, measured on probes of the environment).
+    #[arg(long, default_value_t = hairbake::plan::DEFAULT_TARGET_ERROR)]
+    pub target_error: f64,
+    /// K shading normals, overriding the plan (and the scene).
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub normals: Option<u32>,
+    /// Prefilter face sizes DIFFUSE/SPECULAR, e.g. 16/32, overriding the plan (and the scene).
+    #[arg(long, value_name = "D/S")]
+    pub maps: Option<String>,
+    /// Use the scene's settings as written (defaults where it has none): no planning.
+    #[arg(long)]
+    pub no_plan: bool,
+}
+
+impl PlanArgs {
+    /// Applies --normals and --maps to a scene as fixed settings.
+    pub fn overrides(&self, scene: &mut scene::Scene) -> Result<()> {
+        if let Some(k) = self.normals {
+            scene.material.normals = k;
+            scene.fixed.normals = true;
+        }
+        if let Some(m) = &self.maps {
+            let parse = |v: &str, max: u32| -> Result<usize> {
+                let n: u32 = v.trim().parse().with_context(|| format!("--maps {m}: {v:?} is not a face size"))?;
+                if !(2..=max).contains(&n) {
+                    bail!("--maps {m}: face sizes must be in [2, {max}], got {n}");
+                }
+                Ok(n as usize)
+            };
+            let (d, sp) = m.split_once('/').with_context(|| format!("--maps {m}: expected DIFFUSE/SPECULAR, e.g. 16/32"))?;
+            scene.prefilter.diffuse_size = parse(d, scene::limits::MAX_DIFFUSE_MAP_SIZE)?;
+            scene.prefilter.specular_size = parse(sp, scene::limits::MAX_SPECULAR_MAP_SIZE)?;
+            scene.fixed.maps = true;
+        }
+        if !(self.target_error > 0.0 && self.target_error < 10.0) {
+            bail!("--target-error must be in (0, 10), got {}", self.target_error);
+        }
+        Ok(())
+    }
+
+    /// The planning the flags ask for (after `overrides` applied the fixed settings).
+    pub fn planning(&self, reference: bool) -> hairbake::pipeline::Planning {
+        if self.no_plan {
+            return hairbake::pipeline::Planning::AsWritten;
+        }
+        hairbake::pipeline::Planning::Plan(hairbake::plan::Request { target_error: self.target_error, reference, ..Default::default() })
+    }
+}
+
+#[derive(Args)]
+pub struct PlanCmdArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    #[command(flatten)]
+    pub plan: PlanArgs,
+    /// Plan for the reference renderer as well.
+    #[arg(long)]
+    pub reference: bool,
+    /// Print the plan as JSON instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args)]
+pub struct SceneArgs {
+    /// A scene JSON file, or the built-in `furry-torus`.
+    #[arg(long, default_value = DEFAULT_SCENE)]
+    pub scene: String,
+    /// Override the strand count of a built-in groom (quick previews).
+    #[arg(long)]
+    pub strands: Option<u32>,
+    /// Light with this lat-long .exr or .hdr file instead of the scene's environment.
+    #[arg(long)]
+    pub environment: Option<PathBuf>,
+}
+
+#[derive(Args)]
+pub struct RenderArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    #[command(flatten)]
+    pub plan: PlanArgs,
+    /// Image width in pixels (overrides the scene).
+    #[arg(long)]
+    pub width: Option<u32>,
+    /// Image height in pixels (overrides the scene).
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Output prefix: writes PREFIX.exr and PREFIX.png (directories are created).
+    #[arg(long, default_value = "out/frame")]
+    pub out: PathBuf,
+    /// Shade with the N_O and h_O of this bake file (made by `hairbake bake` for this scene)
+    /// instead of computing them.
+    #[arg(long, conflicts_with = "source")]
+    pub bake: Option<PathBuf>,
+    /// Where N_O and h_O come from when there is no --bake: skin (the nearest skin point, short
+    /// hair), raytrace (ray-traced bent-normal volumetric occlusion, long hair) or auto (as
+    /// planned; see the README for the rule).
+    #[arg(long, value_parser = source_parser())]
+    pub source: Option<Source>,
+    /// Rays per control point when the source is ray tracing.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub rays: u32,
+    /// Animate the skin with a built-in deformer: twist, bend or wave, optionally with an
+    /// amplitude (radians for twist and bend, world units for wave), e.g. `twist:0.8`.
+    #[arg(long, value_name = "NAME[:AMPLITUDE]")]
+    pub animation: Option<String>,
+    /// Render frames A to B inclusive of the animation, to PREFIX.NNNN.exr and .png.
+    #[arg(long, value_name = "A..B")]
+    pub frames: Option<String>,
+    /// The frame whose N_O and h_O are computed and then rotated to every other frame
+    /// (default: the rest pose). Not with --bake, which holds the rest pose.
+    #[arg(long, conflicts_with = "bake")]
+    pub bake_frame: Option<u32>,
+    /// Render the reference instead: Monte Carlo integration of Kajiya-Kay against the full
+    /// environment with visibility ray-traced through the hair and skin (slow; the measuring
+    /// stick of `bench accuracy`).
+    #[arg(long, conflicts_with_all = ["bake", "source", "frames", "bake_frame"])]
+    pub reference: bool,
+    /// Samples per shading point of --reference (three rays each).
+    #[arg(long, default_value_t = 64, requires = "reference", value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub samples: u32,
+    /// Seed of --reference's random numbers (the image is a function of it).
+    #[arg(long, default_value_t = 1, requires = "reference")]
+    pub seed: u64,
+}
+
+/// Parses `A..B` (inclusive).
+
+pub fn parse_frames(s: &str) -> Result<(u32, u32)> {
+    let (a, b) = s.split_once("..").with_context(|| format!("--frames {s}: expected A..B, e.g. 0..23"))?;
+    let a: u32 = a.trim().parse().with_context(|| format!("--frames {s}: {a:?} is not a frame number"))?;
+    let b: u32 = b.trim().parse().with_context(|| format!("--frames {s}: {b:?} is not a frame number"))?;
+    if b < a {
+        bail!("--frames {s}: the range ends before it starts");
+    }
+    Ok((a, b))
+}
+
+/// Applies `--animation NAME[:AMPLITUDE]` to a description.
+pub fn apply_animation(desc: &mut SceneDesc, arg: &str) -> Result<()> {
+    let (name, amplitude) = match arg.split_once(':') {
+        Some((n, a)) => (n, Some(a.parse::<f32>().with_context(|| format!("--animation {arg}: {a:?} is not an amplitude"))?)),
+        None => (arg, None),
+    };
+    let Some(deformer) = Deformer::parse(name) else {
+        bail!("--animation {arg}: unknown deformer {name:?} (twist, bend or wave)");
+    };
+    let mut d = match &desc.animation {
+        Some(AnimationDesc::Deform(d)) => d.clone(),
+        _ => DeformDesc::default(),
+    };
+    d.deformer = deformer;
+    if name == "wave" && amplitude.is_none() && !matches!(&desc.animation, Some(AnimationDesc::Deform(_))) {
+        d.amplitude = 0.05;
+    }
+    if let Some(a) = amplitude {
+        d.amplitude = a;
+    }
+    desc.animation = Some(AnimationDesc::Deform(d));
+    Ok(())
+}
+
+
+#[derive(Args)]
+pub struct BakeArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Rays per control point for the ray-traced source.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub rays: u32,
+    /// Where N_O and h_O come from.
+    #[arg(long, value_parser = source_parser(), default_value = "auto")]
+    pub source: Source,
+    /// Longest distance a ray looks for hair, world units (default: no limit).
+    #[arg(long)]
+    pub ao_radius: Option<f32>,
+    /// Trace every N-th control point of each strand (and its tip) and interpolate the rest.
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub stride: u32,
+    /// The bake file to write.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Args)]
+pub struct InspectArgs {
+    /// A bake file.
+    pub file: PathBuf,
+    /// Print every control point as JSON.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args)]
+pub struct ExportArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// The .hair file to write.
+    #[arg(long)]
+    pub hair: PathBuf,
+    /// Also write the skin mesh as OBJ.
+    #[arg(long)]
+    pub skin: Option<PathBuf>,
+}
+
+/// Loads the scene description and applies the command-line overrides, re-validating after.
+pub fn scene_desc(a: &SceneArgs, width: Option<u32>, height: Option<u32>) -> Result<(SceneDesc, PathBuf)> {
+    let (mut desc, base) = scene::load(&a.scene)?;
+    if let Some(n) = a.strands {
+        match &mut desc.hair {
+            HairDesc::Groom(g) => g.strands = n,
+            HairDesc::File(_) => bail!("--strands applies to a built-in groom, but scene {} reads its hair from a file", a.scene),
+        }
+    }
+    if let Some(env) = &a.environment {
+        let path = std::path::absolute(env).with_context(|| format!("--environment {}", env.display()))?;
+        desc.environment = EnvironmentDesc::File(EnvironmentFileDesc {
+            path: path.to_string_lossy().into_owned(),
+            intensity: 1.0,
+            rotation_deg: 0.0,
+        });
+    }
+    if let Some(w) = width {
+        desc.image.width = w;
+    }
+    if let Some(h) = height {
+        desc.image.height = h;
+    }
+    scene::validate(&desc).map_err(|errors| scene::SceneError { source_name: a.scene.clone(), errors })?;
+    Ok((desc, base))
+}

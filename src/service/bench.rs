@@ -1,0 +1,101 @@
+//! `hairbake bench service`: the cache-reuse benchmark, over loopback HTTP against a server in
+//! this process (a fresh data directory): time to a shaded frame cold (bake + shade), from a
+//! warm bake (shade only) and from the frame cache, then requests per second and latency
+//! percentiles for cached frames and for re-shading with 1, 8 and 64 concurrent clients.
+
+use std::fmt::Write;
+use std::time::Instant;
+
+/// Why the benchmark stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    #[error(transparent)]
+    Client(#[from] super::client::ClientError),
+    #[error("{0}")]
+    Message(String),
+}
+
+pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchError> {
+    use super::client;
+    let dir = std::env::temp_dir().join(format!("hairbake-bench-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let server = super::Spawned::start(super::Config::new(dir.clone())).map_err(|e| BenchError::Message(format!("starting the server: {e}")))?;
+    let addr = server.addr.to_string();
+    let get = |path: &str| -> Result<(u16, f64), BenchError> {
+        let t = Instant::now();
+        let r = client::request(&addr, "GET", path, &[], b"")?;
+        Ok((r.status, t.elapsed().as_secs_f64()))
+    };
+    let body = format!(r#"{{"scene": "furry-torus", "strands": {strands}, "source": "skin"}}"#);
+    let mut md = String::new();
+
+    log("cold frame");
+    let t = Instant::now();
+    let v = client::request(&addr, "POST", "/v1/bakes", &[("Content-Type", "application/json")], body.as_bytes())?.json()?;
+    let id = v["id"].as_str().unwrap_or_default().to_string();
+    loop {
+        let v = client::request(&addr, "GET", &format!("/v1/bakes/{id}"), &[], b"")?.json()?;
+        match v["state"].as_str() {
+            Some("succeeded") => break,
+            Some("queued" | "running") => std::thread::sleep(std::time::Duration::from_millis(5)),
+            other => return Err(BenchError::Message(format!("bake ended {other:?}"))),
+        }
+    }
+    let frame = |w: u32| format!("/v1/bakes/{id}/frames/0?width={w}&height={}", w * 3 / 4);
+    let (status, _) = get(&frame(512))?;
+    let cold = t.elapsed().as_secs_f64();
+    if status != 200 {
+        return Err(BenchError::Message(format!("frame: HTTP {status}")));
+    }
+    log("warm bake, new frame");
+    let (_, warm) = get(&frame(511))?;
+    log("cached frame");
+    let cached = (0..5).map(|_| get(&frame(512)).map(|r| r.1)).collect::<Result<Vec<_>, _>>()?.into_iter().fold(f64::INFINITY, f64::min);
+    let _ = writeln!(md, "Default groom at {strands} strands, skin source, 512 x 384 PNG frames, server and clients on one 2-core machine.\n");
+    let _ = writeln!(md, "| path to a shaded frame | time | against the frame cache |");
+    let _ = writeln!(md, "|---|---|---|");
+    let _ = writeln!(md, "| cold: bake + shade + encode | {:.3} s | {:.0}x |", cold, cold / cached);
+    let _ = writeln!(md, "| warm bake: shade + encode | {:.3} s | {:.0}x |", warm, warm / cached);
+    let _ = writeln!(md, "| frame cache | {:.2} ms | 1x |", cached * 1e3);
+
+    let load = |clients: usize, per_client: usize, path_of: &(dyn Fn(usize, usize) -> String + Sync)| -> Result<(f64, f64, f64), BenchError> {
+        let t = Instant::now();
+        let lat: Vec<f64> = std::thread::scope(|s| {
+            let handles: Vec<_> = (0..clients)
+                .map(|c| s.spawn(move || (0..per_client).map(|k| get(&path_of(c, k)).map(|r| r.1)).collect::<Result<Vec<f64>, BenchError>>()))
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(BenchError::Message("client panicked".into())))).collect::<Result<Vec<_>, _>>()
+        })?
+        .into_iter()
+        .flatten()
+        .collect();
+        let wall = t.elapsed().as_secs_f64();
+        let mut sorted = lat.clone();
+        sorted.sort_by(f64::total_cmp);
+        let pct = |p: f64| sorted[((sorted.len() as f64 - 1.0) * p).round() as usize];
+        Ok((lat.len() as f64 / wall, pct(0.5), pct(0.99)))
+    };
+    let _ = writeln!(md, "\n| load | clients | requests/s | p50 | p99 |");
+    let _ = writeln!(md, "|---|---|---|---|---|");
+    for clients in [1usize, 8, 64] {
+        log(&format!("cached frames, {clients} clients"));
+        let per = (640 / clients).max(10);
+        let (rps, p50, p99) = load(clients, per, &|_, _| frame(512))?;
+        let _ = writeln!(md, "| cached frame | {clients} | {rps:.0} | {:.2} ms | {:.2} ms |", p50 * 1e3, p99 * 1e3);
+    }
+    // Re-shading: every request a frame size not seen before (the bake is warm).
+    let counter = std::sync::atomic::AtomicUsize::new(0);
+    for clients in [1usize, 8, 64] {
+        log(&format!("re-shading, {clients} clients"));
+        let per = (64 / clients).max(1);
+        let next = |_: usize, _: usize| {
+            let k = counter.fetch_add(1, std::sync::atomic::Ordering::Relaxed) as u32;
+            format!("/v1/bakes/{id}/frames/0?width={}&height=96", 128 + k)
+        };
+        let (rps, p50, p99) = load(clients, per, &next)?;
+        let _ = writeln!(md, "| re-shade (128 x 96) | {clients} | {rps:.1} | {:.0} ms | {:.0} ms |", p50 * 1e3, p99 * 1e3);
+    }
+    let _ = server.stop();
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(md)
+}
