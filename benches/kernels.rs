@@ -118,7 +118,8 @@ fn hair_rays_10k_strands(b: Bencher) {
         let mut sum = 0.0f32;
         for &o in &origins {
             for &d in &dirs {
-                sum += hairbake::bake::transmittance::through_hair(black_box(&bvh), o, d, 0.01, f32::INFINITY, 0.85, |_, _| false).0;
+                let ray = hairbake::bake::transmittance::Ray { origin: o, dir: d, tmin: 0.01, tmax: f32::INFINITY };
+                sum += hairbake::bake::transmittance::through_hair(black_box(&bvh), ray, 0.85, |_, _| false).0;
             }
         }
         sum

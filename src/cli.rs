@@ -348,7 +348,6 @@ pub struct RenderArgs {
 }
 
 /// Parses `A..B` (inclusive).
-
 pub fn parse_frames(s: &str) -> Result<(u32, u32)> {
     let (a, b) = s.split_once("..").with_context(|| format!("--frames {s}: expected A..B, e.g. 0..23"))?;
     let a: u32 = a.trim().parse().with_context(|| format!("--frames {s}: {a:?} is not a frame number"))?;

@@ -9,7 +9,7 @@ use clap::Parser;
 use cli::*;
 use hairbake::bake::{Source, file as bake_file};
 use hairbake::pipeline::{self, BakeOptions, Session};
-use hairbake::render::{Frame, Stage, output};
+use hairbake::render::{Stage, output};
 use hairbake::scene::{self, DEFAULT_SCENE};
 use hairbake::service::client;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -100,39 +100,10 @@ fn ms(d: Duration) -> String {
     format!("{:.1} ms", d.as_secs_f64() * 1e3)
 }
 
-/// The plan's decisions on one line.
-fn plan_line(plan: &hairbake::plan::Plan) -> String {
-    plan.choices.iter().map(|c| format!("{} {}", c.effect, c.decision)).collect::<Vec<_>>().join("; ")
-}
-
-/// Creates the directory an output file goes into.
-fn ensure_parent(path: &Path) -> Result<()> {
-    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    }
-    Ok(())
-}
-
-fn with_extension(prefix: &Path, ext: &str) -> PathBuf {
-    let mut name = prefix.as_os_str().to_os_string();
-    name.push(".");
-    name.push(ext);
-    PathBuf::from(name)
-}
-
-/// Writes PREFIX.exr and PREFIX.png (creating directories); returns their paths.
-fn write_frame(frame: &Frame, prefix: &Path, exposure: f32) -> Result<(PathBuf, PathBuf)> {
-    ensure_parent(prefix)?;
-    let (exr, png) = (with_extension(prefix, "exr"), with_extension(prefix, "png"));
-    output::write_exr(frame, &exr)?;
-    output::write_png(frame, &png, exposure)?;
-    Ok((exr, png))
-}
-
 /// Reads a bake file into the session (checked against its scene); returns its header.
 fn load_bake(session: &mut Session, path: &Path) -> Result<bake_file::BakeInfo> {
     let bytes = std::fs::read(path).with_context(|| format!("reading bake {}", path.display()))?;
-    Ok(session.load_bake(&bytes).with_context(|| format!("bake {}", path.display()))?)
+    session.load_bake(&bytes).with_context(|| format!("bake {}", path.display()))
 }
 
 fn render(a: RenderArgs) -> Result<()> {
@@ -154,20 +125,10 @@ fn render(a: RenderArgs) -> Result<()> {
         return render_sequence(a, session, total);
     }
     if let Some(plan) = session.plan() {
-        say!("plan ({}, target {:.1} %): {}", ms(planning), 100.0 * plan.target_error, plan_line(plan));
+        say!("plan ({}, target {:.1} %): {}", ms(planning), 100.0 * plan.target_error, plan.line());
     }
     let (s, view) = (session.scene(), session.view());
-    say!(
-        "scene {}: {} strands, {} control points, skin {} triangles, environment {}x{}, image {}x{}",
-        a.scene.scene,
-        s.hair.n_strands(),
-        s.hair.n_points(),
-        s.skin.triangles.len(),
-        s.environment.width,
-        s.environment.height,
-        view.width,
-        view.height
-    );
+    say!("scene {}: {}", a.scene.scene, s.describe());
     let (exposure, n_points, n_strands) = (s.exposure, s.hair.n_points() as u64, s.hair.n_strands() as u64);
     let (shade_bar, raster_bar) = (bar(n_strands, "shade"), bar(0, "raster"));
     let progress = |stage: Stage, done: u64, len: u64| {
@@ -180,7 +141,7 @@ fn render(a: RenderArgs) -> Result<()> {
         let (frame, stats) = session.reference(None, &view, &options, &progress);
         shade_bar.finish_and_clear();
         raster_bar.finish_and_clear();
-        let (exr, png) = write_frame(&frame, &a.out, exposure)?;
+        let (exr, png) = output::write_pair(&frame, &a.out, exposure)?;
         say!("wrote {} and {}", exr.display(), png.display());
         say!(
             "  reference: {} samples per point, seed {}, {} vertices, shade {}, rasterise {}, total {}",
@@ -218,7 +179,7 @@ fn render(a: RenderArgs) -> Result<()> {
     shade_bar.finish_and_clear();
     raster_bar.finish_and_clear();
     let t = Instant::now();
-    let (exr, png) = write_frame(&frame, &a.out, exposure)?;
+    let (exr, png) = output::write_pair(&frame, &a.out, exposure)?;
     let write = t.elapsed();
     let r = &timings.render;
     say!("wrote {} and {}", exr.display(), png.display());
@@ -235,7 +196,7 @@ fn render(a: RenderArgs) -> Result<()> {
 /// `render --frames A..B`: N_O and h_O once, at the bake frame, then every frame re-posed.
 fn render_sequence(a: RenderArgs, mut session: Session, total: Instant) -> Result<()> {
     if let Some(plan) = session.plan() {
-        say!("plan (target {:.1} %): {}", 100.0 * plan.target_error, plan_line(plan));
+        say!("plan (target {:.1} %): {}", 100.0 * plan.target_error, plan.line());
     }
     if session.scene().motion.is_none() {
         bail!("--frames and --bake-frame need an animation: give --animation NAME[:AMPLITUDE] or an \"animation\" in the scene");
@@ -263,16 +224,14 @@ fn render_sequence(a: RenderArgs, mut session: Session, total: Instant) -> Resul
             session.use_bake(bake.attributes, a.bake_frame);
         }
     }
-    ensure_parent(&a.out)?;
+    output::ensure_parent(&a.out)?;
     say!("bake {} ; then per frame: deform, rotate, shade, rasterise, write", ms(t.elapsed()));
     let (view, exposure) = (session.view(), session.scene().exposure);
     let pb = bar(u64::from(last - first + 1), "frames");
     for f in first..=last {
         let (frame, timings) = session.frame(Some(f), &view, &|_, _, _| {});
         let t = Instant::now();
-        let prefix = PathBuf::from(format!("{}.{f:04}", a.out.display()));
-        output::write_exr(&frame, &with_extension(&prefix, "exr"))?;
-        output::write_png(&frame, &with_extension(&prefix, "png"), exposure)?;
+        output::write_pair(&frame, &PathBuf::from(format!("{}.{f:04}", a.out.display())), exposure)?;
         pb.inc(1);
         let (d, r) = (timings.deform, &timings.render);
         pb.suspend(|| {
@@ -286,10 +245,8 @@ fn render_sequence(a: RenderArgs, mut session: Session, total: Instant) -> Resul
 
 fn bake(a: BakeArgs) -> Result<()> {
     let total = Instant::now();
-    if let Some(r) = a.ao_radius {
-        if !(r > 0.0) {
-            bail!("--ao-radius must be a positive distance, got {r}");
-        }
+    if let Some(r) = a.ao_radius.filter(|r| r.is_nan() || *r <= 0.0) {
+        bail!("--ao-radius must be a positive distance, got {r}");
     }
     let mut scene = build(&a.scene, None, None)?;
     let requested = BakeOptions { source: a.source, rays: a.rays, ao_radius: a.ao_radius.unwrap_or(f32::INFINITY), stride: a.stride };
@@ -297,21 +254,10 @@ fn bake(a: BakeArgs) -> Result<()> {
     let cancel = AtomicBool::new(false);
     let (bake, report) = with_bar(scene.hair.n_points() as u64, "bake", |p| pipeline::bake(&scene, &options, p, &cancel))?;
     let bytes = bake_file::encode(&bake);
-    ensure_parent(&a.out)?;
+    output::ensure_parent(&a.out)?;
     hairbake::fsutil::write_atomic(&a.out, &bytes).with_context(|| format!("writing {}", a.out.display()))?;
-    let secs = report.trace.as_secs_f64();
     say!("wrote {} ({} bytes)", a.out.display(), bytes.len());
-    say!("  source      {:?}: {}", bake.info.source, report.choice.reason);
-    say!("  CPs         {} in {} strands", scene.hair.n_points(), scene.hair.n_strands());
-    if report.rays > 0 {
-        say!("  rays        {} ({} per CP), {:.2} M rays/s", report.rays, bake.info.rays, report.rays as f64 / secs.max(1e-9) / 1e6);
-        say!("  crossings   {} hair, {} rays blocked by skin", report.hair_crossings, report.skin_blocked);
-        say!("  h_O fit     mean residual {:.4}, max {:.4} (table accuracy {:.1e}); {} CPs with a fallback N_O",
-            bake.info.mean_residual, bake.info.max_residual, report.table_error, report.fallback_normals);
-    } else {
-        say!("  layer       thickness {:.4}", bake.info.layer_thickness);
-    }
-    say!("  time        BVH build {}, {} {}, total {}", ms(report.build), if report.rays > 0 { "trace" } else { "queries" }, ms(report.trace), ms(total.elapsed()));
+    say!("{}, total {}", report.summary(&bake), ms(total.elapsed()));
     Ok(())
 }
 
@@ -325,21 +271,8 @@ fn inspect(a: InspectArgs) -> Result<()> {
         let _ = bake_file::write_json(&bake, &mut out).map(|()| writeln!(out)).map(|_| out.flush());
         return Ok(());
     }
-    let (i, n) = (&bake.info, bake.positions.len());
-    let mean_h = bake.attributes.h_o.iter().map(|&h| f64::from(h)).sum::<f64>() / n.max(1) as f64;
     say!("{}: hairbake bake, format version {}", a.file.display(), bake_file::VERSION);
-    say!("  source        {:?}{}", i.source, if i.rays > 0 { format!(", {} rays per CP", i.rays) } else { String::new() });
-    say!("  scene hash    {}", bake_file::hex(&i.scene_hash));
-    say!("  strands       {}", bake.starts.len().saturating_sub(1));
-    say!("  CPs           {n}");
-    say!("  occlusion     rho {}, inner radius {}", i.rho, i.inner_radius);
-    if i.source == Source::Raytrace {
-        say!("  AO radius     {}", if i.ao_radius.is_finite() { format!("{}", i.ao_radius) } else { "none".into() });
-        say!("  h_O fit       mean residual {:.4}, max {:.4}", i.mean_residual, i.max_residual);
-    } else {
-        say!("  layer         thickness {:.4}", i.layer_thickness);
-    }
-    say!("  mean h_O      {mean_h:.4}");
+    say!("{}", bake.summary());
     Ok(())
 }
 
@@ -386,11 +319,7 @@ fn bench_accuracy(mut a: BenchAccuracyArgs) -> Result<()> {
         twist: if a.no_animation { None } else { Some(1.0) },
         ..Default::default()
     };
-    let config = if a.quick {
-        accuracy::Config { bake_rays: vec![16], normals: vec![2, 8], map_sizes: vec![(8, 16), (16, 32)], exact_samples: 16, ..config }
-    } else {
-        config
-    };
+    let config = if a.quick { config.quick() } else { config };
     let started = Instant::now();
     let ladder = accuracy::ladder(&scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
     say!("{}", accuracy::write_report(&ladder, &scene, &a.scene.scene, a.truth_samples, &a.out)?);
@@ -400,16 +329,8 @@ fn bench_accuracy(mut a: BenchAccuracyArgs) -> Result<()> {
 
 fn serve(a: ServeArgs) -> Result<()> {
     let token = read_token(a.token_file.as_deref())?;
-    if token.as_ref().is_some_and(|t| t.len() < 16) {
-        bail!("the bearer token must be at least 16 characters");
-    }
-    if !a.addr.ip().is_loopback() && token.is_none() {
-        bail!("--addr {}: serving beyond loopback needs a bearer token (--token-file or $HAIRBAKE_TOKEN)", a.addr);
-    }
-    if let Some(f) = a.files.as_ref().filter(|f| !f.is_dir()) {
-        bail!("--files {}: not a directory", f.display());
-    }
     let config = hairbake::service::Config { token, files: a.files.clone(), ..hairbake::service::Config::new(a.data.clone()) };
+    config.check(a.addr)?;
     let open = if config.token.is_some() { "need the bearer token" } else { "are open (loopback only)" };
     Ok(hairbake::service::serve(a.addr, config, |addr| {
         say!("hairbake serving on http://{addr} (data in {})", a.data.display());
@@ -436,39 +357,18 @@ fn submit(a: SubmitArgs) -> Result<()> {
     if let Some(s) = a.source {
         body["source"] = s.name().into();
     }
-    let bearer = a.server.bearer()?;
-    let mut headers = vec![("Content-Type", "application/json")];
-    if let Some(b) = &bearer {
-        headers.push(("Authorization", b.as_str()));
-    }
-    let body = body.to_string();
-    let mut v = client::request(&authority, "POST", "/v1/bakes", &headers, body.as_bytes())?.json()?;
-    let id = v["id"].as_str().unwrap_or_default().to_string();
-    while a.wait && matches!(v["state"].as_str(), Some("queued" | "running")) {
-        std::thread::sleep(Duration::from_millis(200));
-        v = client::request(&authority, "GET", &format!("/v1/bakes/{id}"), &[], b"")?.json()?;
-    }
+    let v = client::submit(&authority, &body, a.server.bearer()?.as_deref(), a.wait)?;
     say!("{v}");
     if a.wait && v["state"] != "succeeded" {
-        bail!("bake {id} ended {}", v["state"]);
+        bail!("bake {} ended {}", v["id"].as_str().unwrap_or_default(), v["state"]);
     }
     Ok(())
 }
 
 fn fetch(a: FetchArgs) -> Result<()> {
     let authority = client::authority(&a.server.server)?;
-    let mut path = format!("/v1/bakes/{}/frames/{}?format={}", a.id, a.frame, a.format);
-    for (k, v) in [("width", a.width), ("height", a.height)] {
-        if let Some(v) = v {
-            path.push_str(&format!("&{k}={v}"));
-        }
-    }
-    let r = client::request(&authority, "GET", &path, &[], b"")?;
-    if r.status != 200 {
-        r.json()?;
-        bail!("HTTP {}", r.status);
-    }
-    hairbake::fsutil::write_atomic(&a.out, &r.body).with_context(|| format!("writing {}", a.out.display()))?;
-    say!("wrote {} ({} bytes)", a.out.display(), r.body.len());
+    let bytes = client::frame(&authority, &a.id, a.frame, &a.format, a.width, a.height)?;
+    hairbake::fsutil::write_atomic(&a.out, &bytes).with_context(|| format!("writing {}", a.out.display()))?;
+    say!("wrote {} ({} bytes)", a.out.display(), bytes.len());
     Ok(())
 }

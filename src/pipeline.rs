@@ -79,6 +79,29 @@ pub struct BakeReport {
     pub table_error: f32,
 }
 
+impl BakeReport {
+    /// The bake's summary for people: source and why, counts, rays and their rate, the fit's
+    /// residuals, times.
+    pub fn summary(&self, bake: &Bake) -> String {
+        let i = &bake.info;
+        let n_points = bake.positions.len();
+        let mut out = format!("  source      {:?}: {}\n  CPs         {n_points} in {} strands\n", i.source, self.choice.reason, bake.starts.len().saturating_sub(1));
+        if self.rays > 0 {
+            let rate = self.rays as f64 / self.trace.as_secs_f64().max(1e-9) / 1e6;
+            out += &format!("  rays        {} ({} per CP), {rate:.2} M rays/s\n", self.rays, i.rays);
+            out += &format!("  crossings   {} hair, {} rays blocked by skin\n", self.hair_crossings, self.skin_blocked);
+            out += &format!(
+                "  h_O fit     mean residual {:.4}, max {:.4} (table accuracy {:.1e}); {} CPs with a fallback N_O\n",
+                i.mean_residual, i.max_residual, self.table_error, self.fallback_normals
+            );
+        } else {
+            out += &format!("  layer       thickness {:.4}\n", i.layer_thickness);
+        }
+        let ms = |d: Duration| format!("{:.1} ms", d.as_secs_f64() * 1e3);
+        out + &format!("  time        BVH build {}, {} {}", ms(self.build), if self.rays > 0 { "trace" } else { "queries" }, ms(self.trace))
+    }
+}
+
 /// What a bake reads of a scene: its strands and skin (posed at the bake frame) and the rest.
 struct BakeInput<'a> {
     scene: &'a Scene,

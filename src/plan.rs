@@ -122,6 +122,11 @@ impl Plan {
         scene.prefilter.specular_size = self.specular_map_size;
     }
 
+    /// The plan's decisions on one line.
+    pub fn line(&self) -> String {
+        self.choices.iter().map(|c| format!("{} {}", c.effect, c.decision)).collect::<Vec<_>>().join("; ")
+    }
+
     /// The plan as a Markdown table.
     pub fn table(&self) -> String {
         let mut out = String::from("| effect | decision | reason | est. cost | claimed error |\n|---|---|---|---|---|\n");

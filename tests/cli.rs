@@ -1,11 +1,9 @@
 //! The `hairbake` binary end to end: small renders, exports, and bad input.
 
-use std::path::Path;
-use std::process::{Command, Output};
+mod common;
 
-fn hairbake(args: &[&str], dir: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).current_dir(dir).output().expect("runs")
-}
+use common::hairbake;
+use std::path::Path;
 
 fn read_exr(path: &Path) -> (usize, usize, Vec<[f32; 4]>) {
     let img = exr::prelude::read_first_rgba_layer_from_file(

@@ -4,7 +4,6 @@
 mod common;
 
 use common::{Http, ResponseExt, serve_process as serve};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 /// Status and body text of one request.
@@ -67,7 +66,7 @@ fn submit_status_and_fetch_speak_to_a_server() {
     let dir = tempfile::tempdir().unwrap();
     let (mut child, addr) = serve(dir.path());
     let url = format!("http://{}", addr.addr);
-    let run = |args: &[&str]| Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).current_dir(dir.path()).output().unwrap();
+    let run = |args: &[&str]| common::hairbake(args, dir.path());
     let out = run(&["submit", "--server", &url, "--strands", "200", "--source", "skin", "--wait"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();

@@ -104,6 +104,30 @@ pub fn write_json(bake: &Bake, out: impl std::io::Write) -> serde_json::Result<(
     serde_json::to_writer(out, &Dump(bake))
 }
 
+impl Bake {
+    /// A summary of the bake for people: source, scene hash, counts, occlusion and fit.
+    pub fn summary(&self) -> String {
+        let (i, n) = (&self.info, self.positions.len());
+        let mean_h = self.attributes.h_o.iter().map(|&h| f64::from(h)).sum::<f64>() / n.max(1) as f64;
+        let rays = if i.rays > 0 { format!(", {} rays per CP", i.rays) } else { String::new() };
+        let mut out = format!(
+            "  source        {:?}{rays}\n  scene hash    {}\n  strands       {}\n  CPs           {n}\n  occlusion     rho {}, inner radius {}\n",
+            i.source,
+            hex(&i.scene_hash),
+            self.starts.len().saturating_sub(1),
+            i.rho,
+            i.inner_radius
+        );
+        if i.source == Source::Raytrace {
+            let radius = if i.ao_radius.is_finite() { format!("{}", i.ao_radius) } else { "none".into() };
+            out += &format!("  AO radius     {radius}\n  h_O fit       mean residual {:.4}, max {:.4}\n", i.mean_residual, i.max_residual);
+        } else {
+            out += &format!("  layer         thickness {:.4}\n", i.layer_thickness);
+        }
+        out + &format!("  mean h_O      {mean_h:.4}")
+    }
+}
+
 pub fn hex(hash: &[u8; 32]) -> String {
     hash.iter().map(|b| format!("{b:02x}")).collect()
 }

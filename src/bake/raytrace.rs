@@ -144,7 +144,8 @@ pub fn bake_points(
                     continue;
                 }
                 // The two segments of its own strand that meet at the CP are not in the way.
-                let (transmit, n) = super::transmittance::through_hair(hair_bvh, p, d, tmin, tmax, params.opacity, |strand, index| {
+                let ray = super::transmittance::Ray { origin: p, dir: d, tmin, tmax };
+                let (transmit, n) = super::transmittance::through_hair(hair_bvh, ray, params.opacity, |strand, index| {
                     strand == own && (index as usize == i || index as usize + 1 == i)
                 });
                 crossings += n;

@@ -16,15 +16,24 @@ use glam::Vec3;
 /// Transmittance below which a ray counts as blocked.
 pub const MIN_TRANSMITTANCE: f32 = 1e-3;
 
-/// Transmittance from `origin` along unit `d` through the hair between `tmin` and `tmax`, each
-/// crossed capsule multiplying it by `1 - alpha` (`alpha` clamped to [0,1]), skipping the capsules
-/// `skip(strand, index)` names (a point's own strand). Returns the transmittance (0 once it fell
-/// below `MIN_TRANSMITTANCE`) and the number of capsules crossed.
-pub fn through_hair(hair: &HairBvh, origin: Vec3, d: Vec3, tmin: f32, tmax: f32, alpha: f32, skip: impl Fn(u32, u32) -> bool) -> (f32, u64) {
+/// A ray segment: from `origin` along unit `dir`, between distances `tmin` and `tmax`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Ray {
+    pub origin: Vec3,
+    pub dir: Vec3,
+    pub tmin: f32,
+    pub tmax: f32,
+}
+
+/// Transmittance along `ray` through the hair, each crossed capsule multiplying it by
+/// `1 - alpha` (`alpha` clamped to [0,1]), skipping the capsules `skip(strand, index)` names (a
+/// point's own strand). Returns the transmittance (0 once it fell below `MIN_TRANSMITTANCE`) and
+/// the number of capsules crossed.
+pub fn through_hair(hair: &HairBvh, ray: Ray, alpha: f32, skip: impl Fn(u32, u32) -> bool) -> (f32, u64) {
     let alpha = alpha.clamp(0.0, 1.0);
     let mut transmit = 1.0f32;
     let mut crossings = 0u64;
-    hair.for_each_crossing(origin, d, tmin, tmax, |c, _| {
+    hair.for_each_crossing(ray.origin, ray.dir, ray.tmin, ray.tmax, |c, _| {
         if skip(c.strand, c.index) {
             return true;
         }
@@ -35,11 +44,11 @@ pub fn through_hair(hair: &HairBvh, origin: Vec3, d: Vec3, tmin: f32, tmax: f32,
     (if transmit >= MIN_TRANSMITTANCE { transmit } else { 0.0 }, crossings)
 }
 
-/// As `through_hair` (without limit), after the skin: 0 if the ray meets the skin farther than
+/// As `through_hair`, after the skin: 0 if the ray meets the skin at any distance beyond
 /// `contact` (a point's own contact with the surface is not a hit).
-pub fn through_skin_and_hair(skin: &SkinBvh, hair: &HairBvh, origin: Vec3, d: Vec3, contact: f32, tmin: f32, alpha: f32, skip: impl Fn(u32, u32) -> bool) -> f32 {
-    if skin.blocks_from(origin, d, contact) {
+pub fn through_skin_and_hair(skin: &SkinBvh, hair: &HairBvh, ray: Ray, contact: f32, alpha: f32, skip: impl Fn(u32, u32) -> bool) -> f32 {
+    if skin.blocks_from(ray.origin, ray.dir, contact) {
         return 0.0;
     }
-    through_hair(hair, origin, d, tmin, f32::INFINITY, alpha, skip).0
+    through_hair(hair, ray, alpha, skip).0
 }

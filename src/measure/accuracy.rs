@@ -167,6 +167,14 @@ impl Default for Config {
     }
 }
 
+impl Config {
+    /// A short ladder (K 2 and 8, maps 8/16 and 16/32, one bake of 16 rays): a smoke test of
+    /// the command, not a measurement.
+    pub fn quick(self) -> Config {
+        Config { bake_rays: vec![16], normals: vec![2, 8], map_sizes: vec![(8, 16), (16, 32)], exact_samples: 16, ..self }
+    }
+}
+
 /// The ladder's result: the rungs and the reference images they are compared with.
 pub struct Ladder {
     pub rungs: Vec<Rung>,

@@ -10,6 +10,8 @@ use std::path::Path;
 pub enum OutputError {
     #[error("cannot write {path}: {message}")]
     Write { path: String, message: String },
+    #[error("cannot create {path}: {message}")]
+    Directory { path: String, message: String },
     #[error("cannot encode the frame as {format}: {message}")]
     Encode { format: &'static str, message: String },
 }
@@ -74,6 +76,31 @@ pub fn to_srgb8(frame: &Frame, exposure: f32) -> Vec<u8> {
 pub fn write_png(frame: &Frame, path: &Path, exposure: f32) -> Result<(), OutputError> {
     let bytes = encode_png(frame, exposure)?;
     finish(path, crate::fsutil::write_atomic(path, &bytes))
+}
+
+/// `prefix` with `.ext` appended (`out/frame.0001` + `exr`).
+pub fn with_extension(prefix: &Path, ext: &str) -> std::path::PathBuf {
+    let mut name = prefix.as_os_str().to_os_string();
+    name.push(".");
+    name.push(ext);
+    std::path::PathBuf::from(name)
+}
+
+/// Creates the directory `path` goes into.
+pub fn ensure_parent(path: &Path) -> Result<(), OutputError> {
+    match path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        Some(dir) => std::fs::create_dir_all(dir).map_err(|e| OutputError::Directory { path: dir.display().to_string(), message: e.to_string() }),
+        None => Ok(()),
+    }
+}
+
+/// Writes `PREFIX.exr` and `PREFIX.png` (creating directories); returns their paths.
+pub fn write_pair(frame: &Frame, prefix: &Path, exposure: f32) -> Result<(std::path::PathBuf, std::path::PathBuf), OutputError> {
+    ensure_parent(prefix)?;
+    let (exr, png) = (with_extension(prefix, "exr"), with_extension(prefix, "png"));
+    write_exr(frame, &exr)?;
+    write_png(frame, &png, exposure)?;
+    Ok((exr, png))
 }
 
 #[cfg(test)]

@@ -312,6 +312,22 @@ pub struct Scene {
     pub fixed: Fixed,
 }
 
+impl Scene {
+    /// One line for people: strands, control points, skin triangles, environment and image sizes.
+    pub fn describe(&self) -> String {
+        format!(
+            "{} strands, {} control points, skin {} triangles, environment {}x{}, image {}x{}",
+            self.hair.n_strands(),
+            self.hair.n_points(),
+            self.skin.triangles.len(),
+            self.environment.width,
+            self.environment.height,
+            self.view.width,
+            self.view.height
+        )
+    }
+}
+
 fn resolve(base: &Path, p: &str) -> PathBuf {
     base.join(p)
 }

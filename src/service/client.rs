@@ -78,6 +78,39 @@ pub fn request(authority: &str, method: &str, path: &str, headers: &[(&str, &str
     parse(&raw)
 }
 
+/// Submits a bake (`request` as for `POST /v1/bakes`) with an optional `Authorization` value;
+/// with `wait`, polls until it leaves queued and running. Returns the bake's last state document.
+pub fn submit(authority: &str, request: &serde_json::Value, authorization: Option<&str>, wait: bool) -> Result<serde_json::Value, ClientError> {
+    let mut headers = vec![("Content-Type", "application/json")];
+    if let Some(a) = authorization {
+        headers.push(("Authorization", a));
+    }
+    let mut v = self::request(authority, "POST", "/v1/bakes", &headers, request.to_string().as_bytes())?.json()?;
+    let id = v["id"].as_str().unwrap_or_default().to_string();
+    while wait && matches!(v["state"].as_str(), Some("queued" | "running")) {
+        std::thread::sleep(Duration::from_millis(200));
+        v = self::request(authority, "GET", &format!("/v1/bakes/{id}"), &[], b"")?.json()?;
+    }
+    Ok(v)
+}
+
+/// The bytes of frame `frame` of bake `id` as `format` (png or exr), at the bake's size or the
+/// one given.
+pub fn frame(authority: &str, id: &str, frame: u32, format: &str, width: Option<u32>, height: Option<u32>) -> Result<Vec<u8>, ClientError> {
+    let mut path = format!("/v1/bakes/{id}/frames/{frame}?format={format}");
+    for (k, v) in [("width", width), ("height", height)] {
+        if let Some(v) = v {
+            path.push_str(&format!("&{k}={v}"));
+        }
+    }
+    let r = self::request(authority, "GET", &path, &[], b"")?;
+    if r.status != 200 {
+        r.json()?;
+        return Err(ClientError::Problem { status: r.status, detail: String::new() });
+    }
+    Ok(r.body)
+}
+
 /// Parses a whole HTTP/1.1 response.
 pub fn parse(raw: &[u8]) -> Result<Response, ClientError> {
     let end = raw.windows(4).position(|w| w == b"\r\n\r\n").ok_or(ClientError::Malformed("truncated response"))?;

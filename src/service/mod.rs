@@ -74,7 +74,33 @@ impl std::fmt::Debug for Config {
     }
 }
 
+/// A configuration the service refuses to run with.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum ConfigError {
+    #[error("the bearer token must be at least 16 characters")]
+    ShortToken,
+    #[error("--addr {0}: serving beyond loopback needs a bearer token (--token-file or $HAIRBAKE_TOKEN)")]
+    OpenBeyondLoopback(std::net::SocketAddr),
+    #[error("--files {0}: not a directory")]
+    FilesNotADirectory(String),
+}
+
 impl Config {
+    /// Checks the configuration for serving on `addr`: a token of at least 16 characters if any,
+    /// one at all beyond loopback, and an existing `files` directory.
+    pub fn check(&self, addr: std::net::SocketAddr) -> Result<(), ConfigError> {
+        if self.token.as_ref().is_some_and(|t| t.len() < 16) {
+            return Err(ConfigError::ShortToken);
+        }
+        if !addr.ip().is_loopback() && self.token.is_none() {
+            return Err(ConfigError::OpenBeyondLoopback(addr));
+        }
+        if let Some(f) = self.files.as_ref().filter(|f| !f.is_dir()) {
+            return Err(ConfigError::FilesNotADirectory(f.display().to_string()));
+        }
+        Ok(())
+    }
+
     pub fn new(data: PathBuf) -> Self {
         Config {
             data,

@@ -338,7 +338,8 @@ impl Reference<'_> {
     /// Transmittance along `d` from `origin`, beyond `tmin`, skipping the capsules `skip` names.
     fn traced(&self, origin: Vec3, d: Vec3, tmin: f32, contact: f32, skip: impl Fn(u32, u32) -> bool) -> f32 {
         let (hair, skin) = self.bvhs.expect("traced visibility has its BVHs");
-        transmittance::through_skin_and_hair(skin, hair, origin, d, contact, tmin, self.opacity, skip)
+        let ray = transmittance::Ray { origin, dir: d, tmin, tmax: f32::INFINITY };
+        transmittance::through_skin_and_hair(skin, hair, ray, contact, self.opacity, skip)
     }
 }
 

@@ -7,6 +7,11 @@ use hairbake::service::client::{self, Response};
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+/// Runs the `hairbake` binary in `dir`.
+pub fn hairbake(args: &[&str], dir: &Path) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).current_dir(dir).output().expect("runs")
+}
+
 /// A scene from JSON text (file paths relative to the current directory).
 pub fn scene_from(json: &str) -> Scene {
     let desc: SceneDesc = scene::parse(json, "test").unwrap();

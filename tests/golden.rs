@@ -1,0 +1,59 @@
+//! Frames recorded before the frame recipe moved into `pipeline::Session` (issue 10), compared
+//! bit for bit: a change that moves a pixel of the seed's method, the animation rule or the
+//! reference fails here, and says which. Each hash is the blake3 of a frame's f32 pixels (RGBA,
+//! little-endian, row-major), recorded with the code of commit 7d91397 through the old API
+//! (`plan::plan` + `Plan::apply`, `pipeline::skin_source` or `pipeline::bake`, `render::render`,
+//! `pipeline::Shot`, `reference::render`) on x86_64 Linux. The renderer's arithmetic is plain
+//! f32 with the platform's libm: another libm may round `exp`, `sin` or `pow` differently, and
+//! then these hashes, not the images' accuracy, are what changed.
+
+mod common;
+
+use hairbake::bake::Source;
+use hairbake::pipeline::{BakeOptions, Planning, Session};
+use hairbake::render::Frame;
+use hairbake::scene::desc::Deformer;
+use hairbake::shading::reference::{Options, Visibility};
+use std::sync::atomic::AtomicBool;
+
+fn hash(f: &Frame) -> String {
+    let mut h = blake3::Hasher::new();
+    for c in f.pixels.iter().flatten() {
+        h.update(&c.to_le_bytes());
+    }
+    h.finalize().to_hex().to_string()
+}
+
+/// Frame `frame` of the built-in scene (3000 strands, 128 x 96, `animation`), planned, baked
+/// at rest from `source` with `rays`.
+fn planned_frame(animation: Option<hairbake::scene::desc::AnimationDesc>, source: Source, rays: u32, frame: Option<u32>) -> String {
+    let mut session = Session::new(common::default_animated(3000, 128, 96, animation), &Planning::Plan(Default::default()));
+    let options = BakeOptions { source, rays, ..Default::default() };
+    let (bake, _) = session.bake(&options, None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
+    session.use_bake(bake.attributes, None);
+    hash(&session.frame(frame, &session.view(), &|_, _, _| {}).0)
+}
+
+#[test]
+fn the_planned_still_on_the_skin_source_is_the_recorded_frame() {
+    assert_eq!(planned_frame(None, Source::Skin, 64, None), "0d11c0be0e687af55b73a3fec348c163dc9d8cf064a16ed2248eefe056f9c652");
+}
+
+#[test]
+fn the_planned_still_on_a_ray_traced_bake_is_the_recorded_frame() {
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None), "0e31b9d919c5dead5a95545cbdb56823624668e772c831444ce5076d13a37cd9");
+}
+
+#[test]
+fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
+    let twist = common::deform(Deformer::Twist, 0.5, 24);
+    assert_eq!(planned_frame(twist, Source::Skin, 64, Some(7)), "a4a4465b1fca0941a846a36812ab8b5b00c6561bcb69fa18bc5d285c0b0ab223");
+}
+
+#[test]
+fn the_traced_reference_is_the_recorded_frame() {
+    let session = Session::new(common::default_scene(1000, 64, 48), &Planning::AsWritten);
+    let options = Options { samples: 4, seed: 1, visibility: Visibility::Traced };
+    let (frame, _) = session.reference(None, &session.view(), &options, &|_, _, _| {});
+    assert_eq!(hash(&frame), "ecb244cbfa3d95c4bbaa4bdc71c608c093370f5fc5d7a8bb2edf6b3d36cb9681");
+}
