@@ -51,11 +51,7 @@ fn kill_9_mid_bake_then_restart_finishes_it_identically() {
     child.wait().unwrap();
 
     // The same bake, uninterrupted, through the library.
-    let (mut desc, base) = hairbake::scene::load("furry-torus").unwrap();
-    if let hairbake::scene::desc::HairDesc::Groom(g) = &mut desc.hair {
-        g.strands = 3000;
-    }
-    let scene = hairbake::scene::build(&desc, &base, "t").unwrap();
+    let scene = common::default_scene(3000, 1024, 768);
     let options = hairbake::pipeline::BakeOptions { source: hairbake::bake::Source::Raytrace, rays: 128, ..Default::default() };
     let (bake, _) = hairbake::pipeline::bake(&scene, &options, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
     assert!(resumed == hairbake::bake::file::encode(&bake), "the resumed bake differs from an uninterrupted one");

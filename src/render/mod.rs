@@ -47,8 +47,9 @@ pub struct RenderStats {
     pub skin_pixels: u64,
 }
 
-/// What the background of the frame shows.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+/// What the background of the frame shows (in scene files: `environment` or `black`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
+#[serde(rename_all = "snake_case")]
 pub enum Background {
     Environment,
     Black,

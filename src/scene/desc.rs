@@ -6,6 +6,7 @@
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
+pub use crate::render::Background;
 pub use crate::skin::deform::Deformer;
 
 /// A whole scene.
@@ -264,23 +265,17 @@ pub struct ImageDesc {
     /// Exposure of the PNG preview, stops.
     pub exposure: f32,
     /// Background behind the hair: the environment or black.
-    pub background: BackgroundDesc,
+    pub background: Background,
     /// Pieces each CP-to-CP span is split into.
     pub tessellation: u32,
 }
 
 impl Default for ImageDesc {
     fn default() -> Self {
-        ImageDesc { width: 1024, height: 768, exposure: 0.5, background: BackgroundDesc::Environment, tessellation: 2 }
+        ImageDesc { width: 1024, height: 768, exposure: 0.5, background: Background::Environment, tessellation: 2 }
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
-#[serde(rename_all = "snake_case")]
-pub enum BackgroundDesc {
-    Environment,
-    Black,
-}
 
 /// The virtual-sphere occlusion model.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]

@@ -11,7 +11,7 @@ use crate::environment::prefilter;
 use crate::environment::{LatLong, load as env_load, sky::Sky};
 use crate::occlusion;
 use crate::render::camera::Camera;
-use crate::render::{Background, View};
+use crate::render::View;
 use crate::shading::Material;
 use crate::skin::Mesh;
 use crate::strands::{Hair, cyhair, groom};
@@ -445,10 +445,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             width: d.image.width as usize,
             height: d.image.height as usize,
             tessellation: d.image.tessellation,
-            background: match d.image.background {
-                BackgroundDesc::Environment => Background::Environment,
-                BackgroundDesc::Black => Background::Black,
-            },
+            background: d.image.background,
         },
         exposure: d.image.exposure,
         occlusion: occlusion::Params { rho: d.occlusion.rho, inner_radius: d.occlusion.inner_radius },
