@@ -8,7 +8,7 @@ use anyhow::{Context, Result, bail};
 use clap::Parser;
 use cli::*;
 use hairbake::bake::{Source, file as bake_file};
-use hairbake::pipeline::{self, BakeOptions, Session};
+use hairbake::pipeline::{BakeOptions, Planning, Session};
 use hairbake::render::{Stage, output};
 use hairbake::scene::{self, DEFAULT_SCENE};
 use hairbake::service::client;
@@ -163,16 +163,10 @@ fn render(a: RenderArgs) -> Result<()> {
             let options = BakeOptions { source: a.source.unwrap_or(Source::Auto), rays: a.rays, ..Default::default() };
             let cancel = AtomicBool::new(false);
             let (bake, report) = with_bar(n_points, "N_O, h_O", |p| session.bake(&options, None, p, &cancel))?;
-            let planned = session.plan().is_some() && options.source == Source::Auto;
             session.use_bake(bake.attributes, None);
-            format!(
-                "  N_O, h_O: {:?} source ({})\n    BVH build {}, {} {}",
-                bake.info.source,
-                if planned { "as planned" } else { report.choice.reason.as_str() },
-                ms(report.build),
-                if report.rays > 0 { "trace" } else { "closest-point queries" },
-                ms(report.trace)
-            )
+            let (build, trace) = (ms(report.build), ms(report.trace));
+            let traced = if report.rays > 0 { "trace" } else { "closest-point queries" };
+            format!("  N_O, h_O: {:?} source ({})\n    BVH build {build}, {traced} {trace}", bake.info.source, report.choice.reason)
         }
     };
     let (frame, timings) = session.frame(None, &view, &progress);
@@ -181,15 +175,11 @@ fn render(a: RenderArgs) -> Result<()> {
     let t = Instant::now();
     let (exr, png) = output::write_pair(&frame, &a.out, exposure)?;
     let write = t.elapsed();
-    let r = &timings.render;
     say!("wrote {} and {}", exr.display(), png.display());
     say!("  scene build (groom, skin, environment) {}", ms(build));
     say!("{source_line}");
     say!("  plan + environment prefilter           {}", ms(planning));
-    say!("  tessellate + shade ({} vertices)   {}", r.hair_vertices, ms(r.shade));
-    say!("  rasterise ({} fragments)          {}", r.hair_fragments, ms(r.raster));
-    say!("  write EXR + PNG                        {}", ms(write));
-    say!("  frame (shade + rasterise)              {}   total {}", ms(r.shade + r.raster), ms(total.elapsed()));
+    say!("{}   total {}", timings.report(write), ms(total.elapsed()));
     Ok(())
 }
 
@@ -233,10 +223,7 @@ fn render_sequence(a: RenderArgs, mut session: Session, total: Instant) -> Resul
         let t = Instant::now();
         output::write_pair(&frame, &PathBuf::from(format!("{}.{f:04}", a.out.display())), exposure)?;
         pb.inc(1);
-        let (d, r) = (timings.deform, &timings.render);
-        pb.suspend(|| {
-            say!("  frame {f:04}: deform {}, rotate {}, shade {}, rasterise {}, write {}", ms(d), ms(timings.rotate), ms(r.shade), ms(r.raster), ms(t.elapsed()))
-        });
+        pb.suspend(|| say!("  frame {f:04}: {}", timings.line(t.elapsed())));
     }
     pb.finish_and_clear();
     say!("wrote {}.{first:04}..{last:04}.exr/png in {}", a.out.display(), ms(total.elapsed()));
@@ -248,11 +235,11 @@ fn bake(a: BakeArgs) -> Result<()> {
     if let Some(r) = a.ao_radius.filter(|r| r.is_nan() || *r <= 0.0) {
         bail!("--ao-radius must be a positive distance, got {r}");
     }
-    let mut scene = build(&a.scene, None, None)?;
-    let requested = BakeOptions { source: a.source, rays: a.rays, ao_radius: a.ao_radius.unwrap_or(f32::INFINITY), stride: a.stride };
-    let (options, _) = pipeline::plan_bake(&mut scene, &requested);
+    // The occlusion half of the plan: the inner sphere, and the source for auto.
+    let session = Session::new(build(&a.scene, None, None)?, &Planning::Occlusion);
+    let options = BakeOptions { source: a.source, rays: a.rays, ao_radius: a.ao_radius.unwrap_or(f32::INFINITY), stride: a.stride };
     let cancel = AtomicBool::new(false);
-    let (bake, report) = with_bar(scene.hair.n_points() as u64, "bake", |p| pipeline::bake(&scene, &options, p, &cancel))?;
+    let (bake, report) = with_bar(session.scene().hair.n_points() as u64, "bake", |p| session.bake(&options, None, p, &cancel))?;
     let bytes = bake_file::encode(&bake);
     output::ensure_parent(&a.out)?;
     hairbake::fsutil::write_atomic(&a.out, &bytes).with_context(|| format!("writing {}", a.out.display()))?;
@@ -346,18 +333,8 @@ fn submit(a: SubmitArgs) -> Result<()> {
         let text = std::fs::read_to_string(&a.scene).with_context(|| format!("reading {}", a.scene))?;
         serde_json::from_str(&text).with_context(|| format!("{} is not JSON", a.scene))?
     };
-    // Absent flags are left out: the server's defaults apply.
-    let mut body = serde_json::json!({ "scene": scene });
-    if let Some(n) = a.strands {
-        body["strands"] = n.into();
-    }
-    if let Some(k) = a.rays {
-        body["rays"] = k.into();
-    }
-    if let Some(s) = a.source {
-        body["source"] = s.name().into();
-    }
-    let v = client::submit(&authority, &body, a.server.bearer()?.as_deref(), a.wait)?;
+    let request = client::BakeRequest { scene, strands: a.strands, rays: a.rays, source: a.source };
+    let v = client::submit(&authority, &request, a.server.bearer()?.as_deref(), a.wait)?;
     say!("{v}");
     if a.wait && v["state"] != "succeeded" {
         bail!("bake {} ended {}", v["id"].as_str().unwrap_or_default(), v["state"]);

@@ -97,7 +97,6 @@ impl BakeReport {
         } else {
             out += &format!("  layer       thickness {:.4}\n", i.layer_thickness);
         }
-        let ms = |d: Duration| format!("{:.1} ms", d.as_secs_f64() * 1e3);
         out + &format!("  time        BVH build {}, {} {}", ms(self.build), if self.rays > 0 { "trace" } else { "queries" }, ms(self.trace))
     }
 }
@@ -113,16 +112,6 @@ impl<'a> BakeInput<'a> {
     fn of(scene: &'a Scene) -> Self {
         BakeInput { scene, hair: &scene.hair, skin: &scene.skin }
     }
-}
-
-/// The occlusion half of the plan, all a bake needs: applies the planned inner sphere to `scene`
-/// and resolves an `Auto` source in `options` to the planned one. What `hairbake bake` and the
-/// service's bake worker do before baking.
-pub fn plan_bake(scene: &mut Scene, options: &BakeOptions) -> (BakeOptions, OcclusionPlan) {
-    let occlusion = plan::occlusion(scene);
-    scene.occlusion.inner_radius = occlusion.inner_radius;
-    let source = if options.source == Source::Auto { occlusion.source } else { options.source };
-    (BakeOptions { source, ..*options }, occlusion)
 }
 
 /// Computes the attributes with the chosen source (`Auto` by the strand-length rule of
@@ -230,10 +219,12 @@ pub fn bake_for_scene(bytes: &[u8], scene: &Scene) -> Result<Bake, BakeMismatch>
     Ok(bake)
 }
 
-/// How a session settles the effects: by the planner, or as the scene is written.
+/// How a session settles the effects: by the planner, by its occlusion half only (all a bake
+/// needs: the source and the inner sphere, no prefilter), or as the scene is written.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Planning {
     Plan(plan::Request),
+    Occlusion,
     AsWritten,
 }
 
@@ -245,6 +236,33 @@ pub struct FrameTimings {
     /// Moving the strands and rotating N_O.
     pub rotate: Duration,
     pub render: RenderStats,
+}
+
+fn ms(d: Duration) -> String {
+    format!("{:.1} ms", d.as_secs_f64() * 1e3)
+}
+
+impl FrameTimings {
+    /// The stages of a still for people: shading (with the vertices), rasterising (with the
+    /// fragments) and the frame's total, one per line; `write` is the time its files took.
+    pub fn report(&self, write: Duration) -> String {
+        let r = &self.render;
+        format!(
+            "  tessellate + shade ({} vertices)   {}\n  rasterise ({} fragments)          {}\n  write EXR + PNG                        {}\n  frame (shade + rasterise)              {}",
+            r.hair_vertices,
+            ms(r.shade),
+            r.hair_fragments,
+            ms(r.raster),
+            ms(write),
+            ms(r.shade + r.raster)
+        )
+    }
+
+    /// A frame of a sequence on one line.
+    pub fn line(&self, write: Duration) -> String {
+        let r = &self.render;
+        format!("deform {}, rotate {}, shade {}, rasterise {}, write {}", ms(self.deform), ms(self.rotate), ms(r.shade), ms(r.raster), ms(write))
+    }
 }
 
 /// The attributes a session shades with.
@@ -260,6 +278,8 @@ enum Baked {
 pub struct Session {
     scene: Scene,
     plan: Option<Plan>,
+    /// The occlusion half of the plan (also inside a full plan).
+    occlusion: Option<OcclusionPlan>,
     env: OnceLock<Prefiltered>,
     planning: Duration,
     binding: OnceLock<Binding>,
@@ -273,22 +293,28 @@ impl Session {
     pub fn new(mut scene: Scene, planning: &Planning) -> Session {
         let t = Instant::now();
         let env = OnceLock::new();
-        let plan = match planning {
+        let (plan, occlusion) = match planning {
             Planning::Plan(request) => {
                 let (plan, prefiltered) = plan::plan(&scene, request);
                 plan.apply(&mut scene);
                 let _ = env.set(prefiltered);
-                Some(plan)
+                let occlusion = plan.occlusion.clone();
+                (Some(plan), Some(occlusion))
             }
-            Planning::AsWritten => None,
+            Planning::Occlusion => {
+                let occlusion = plan::occlusion(&scene);
+                scene.occlusion.inner_radius = occlusion.inner_radius;
+                (None, Some(occlusion))
+            }
+            Planning::AsWritten => (None, None),
         };
-        Session { scene, plan, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None }
     }
 
     /// A session of `scene` as written whose environment is already prefiltered (`env` must be
     /// `prefilter(&scene)`; measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
-        Session { scene, plan: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None }
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None }
     }
 
     /// The scene as planned.
@@ -298,6 +324,12 @@ impl Session {
 
     pub fn plan(&self) -> Option<&Plan> {
         self.plan.as_ref()
+    }
+
+    /// The occlusion half of the plan: the source and the inner sphere, with their reasons
+    /// (`None` for a session as written).
+    pub fn occlusion_plan(&self) -> Option<&OcclusionPlan> {
+        self.occlusion.as_ref()
     }
 
     /// The time planning took (the planner prefilters as it goes).
@@ -320,10 +352,11 @@ impl Session {
         self.scene.motion.as_ref().map_or(1, |m| m.n_frames())
     }
 
-    /// `options` as this session bakes them: an `Auto` source becomes the planned one.
+    /// `options` as this session bakes them: an `Auto` source becomes the planned one (as
+    /// written, `bake::choose` resolves it by strand length).
     pub fn bake_options(&self, options: &BakeOptions) -> BakeOptions {
-        match (&self.plan, options.source) {
-            (Some(plan), Source::Auto) => BakeOptions { source: plan.source, ..*options },
+        match (&self.occlusion, options.source) {
+            (Some(occlusion), Source::Auto) => BakeOptions { source: occlusion.source, ..*options },
             _ => *options,
         }
     }
@@ -333,15 +366,21 @@ impl Session {
     }
 
     /// Bakes N_O and h_O at `frame` (`None`: the rest pose), the source resolved by
-    /// `bake_options`. Does not keep the result: hand it to `use_bake`.
+    /// `bake_options` (the report's reason then says "as planned"). Does not keep the result:
+    /// hand it to `use_bake`, or encode it (`bake::file`).
     pub fn bake(&self, options: &BakeOptions, frame: Option<u32>, progress: &(dyn Fn(u64, u64) + Sync), cancel: &AtomicBool) -> Result<(Bake, BakeReport), Cancelled> {
-        let options = self.bake_options(options);
+        let resolved = self.bake_options(options);
         let motion = self.scene.motion.as_ref();
-        if motion.is_none() || frame.is_none() {
-            return bake(&self.scene, &options, progress, cancel);
+        let (bake, mut report) = if motion.is_none() || frame.is_none() {
+            bake(&self.scene, &resolved, progress, cancel)?
+        } else {
+            let (skin, hair) = animation::posed(motion, &self.scene.skin, &self.scene.hair, self.binding(), frame);
+            bake_input(&BakeInput { scene: &self.scene, hair: &hair, skin: &skin }, &resolved, progress, cancel)?
+        };
+        if resolved.source != options.source {
+            report.choice.reason = "as planned".into();
         }
-        let (skin, hair) = animation::posed(motion, &self.scene.skin, &self.scene.hair, self.binding(), frame);
-        bake_input(&BakeInput { scene: &self.scene, hair: &hair, skin: &skin }, &options, progress, cancel)
+        Ok((bake, report))
     }
 
     /// Shades with `attributes`, baked at `bake_frame` (`None`: the rest pose).
@@ -399,7 +438,8 @@ impl Session {
         Geometry { hair: &pose.hair, skin: &pose.skin, opacity: self.scene.hair_opacity, environment: &self.scene.environment }
     }
 
-    /// Frame `frame` (`None`: the rest pose) through `view`, shaded by the seed's method.
+    /// Frame `frame` (`None`: the rest pose) through `view`, shaded by the seed's method with
+    /// the bake in use (give one first: without, every CP has N_O = +z and h_O = 0).
     pub fn frame(&self, frame: Option<u32>, view: &View, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, FrameTimings) {
         let (pose, timings) = self.pose(frame);
         let s = &self.scene;

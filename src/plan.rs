@@ -108,6 +108,9 @@ pub struct Plan {
     pub target_error: f64,
     /// The probe error of the chosen prefilter and K.
     pub estimated_error: f64,
+    /// The occlusion half on its own (its choices are the first of `choices`).
+    #[serde(skip)]
+    pub occlusion: OcclusionPlan,
 }
 
 impl Plan {
@@ -246,16 +249,11 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
         .collect()
 }
 
-/// Luminance in f64 (sums over probes).
-fn lum(c: Vec3) -> f64 {
-    f64::from(luminance(c))
-}
-
 /// Relative RMS of `values` against `exact` totals (luminance).
 fn relative_rms(values: &[Vec3], exact: &[Vec3]) -> f64 {
     let n = exact.len().max(1) as f64;
-    let mean = exact.iter().map(|&e| lum(e)).sum::<f64>() / n;
-    let mse = values.iter().zip(exact).map(|(&v, &e)| (lum(v) - lum(e)).powi(2)).sum::<f64>() / n;
+    let mean = exact.iter().map(|&e| f64::from(luminance(e))).sum::<f64>() / n;
+    let mse = values.iter().zip(exact).map(|(&v, &e)| (f64::from(luminance(v)) - f64::from(luminance(e))).powi(2)).sum::<f64>() / n;
     if mean > 0.0 { mse.sqrt() / mean } else { 0.0 }
 }
 
@@ -264,6 +262,7 @@ const KS: [u32; 7] = [1, 2, 4, 8, 16, 32, 64];
 const SIZES: [(usize, usize); 4] = [(8, 16), (16, 32), (32, 64), (64, 128)];
 
 /// The occlusion half of a plan (all a bake needs): the source and the inner sphere.
+#[derive(Clone, Debug, PartialEq)]
 pub struct OcclusionPlan {
     pub source: Source,
     pub inner_radius: f32,
@@ -332,7 +331,7 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
 
     let occ = occlusion(scene);
     let (source, inner_radius) = (occ.source, occ.inner_radius);
-    choices.extend(occ.choices);
+    choices.extend(occ.choices.iter().cloned());
 
     // The environment: probes against the exact model integral.
     let t = Instant::now();
@@ -349,8 +348,8 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
     // Specular.
     let has_specular = scene.material.specular != Vec3::ZERO;
     let spec_share = {
-        let total: f64 = exact_total.iter().map(|&e| lum(e)).sum();
-        let spec: f64 = exact.iter().map(|(_, s)| lum(*s)).sum();
+        let total: f64 = exact_total.iter().map(|&e| f64::from(luminance(e))).sum();
+        let spec: f64 = exact.iter().map(|(_, s)| f64::from(luminance(*s))).sum();
         if total > 0.0 { spec / total } else { 0.0 }
     };
     let specular = has_specular && spec_share >= 0.1 * request.target_error;
@@ -496,6 +495,7 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
         reference: request.reference,
         target_error: request.target_error,
         estimated_error: chosen.error,
+        occlusion: occ,
     };
     (plan, env)
 }

@@ -108,15 +108,20 @@ impl LatLong {
     }
 }
 
-/// Rec. 709 luminance of linear RGB radiance.
+/// The Rec. 709 luminance weights of linear RGB.
+pub const LUMINANCE_WEIGHTS: [f64; 3] = [0.2126, 0.7152, 0.0722];
+
+/// Rec. 709 luminance of linear RGB radiance, in f32 (the weights rounded to f32).
 pub fn luminance(c: Vec3) -> f32 {
-    0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+    let [r, g, b] = LUMINANCE_WEIGHTS;
+    r as f32 * c.x + g as f32 * c.y + b as f32 * c.z
 }
 
-/// The same weights in f64, for statistics summed over many pixels (`measure`): the luminance of
-/// the first three channels of an RGBA pixel.
+/// The same luminance in f64, for statistics summed over many pixels (`measure`), of the first
+/// three channels of an RGBA pixel.
 pub fn luminance_f64(c: [f32; 4]) -> f64 {
-    0.2126 * f64::from(c[0]) + 0.7152 * f64::from(c[1]) + 0.0722 * f64::from(c[2])
+    let [r, g, b] = LUMINANCE_WEIGHTS;
+    r * f64::from(c[0]) + g * f64::from(c[1]) + b * f64::from(c[2])
 }
 
 /// atan2(y, x) in (-pi, pi] by octant reduction and a degree-11 odd minimax polynomial for

@@ -71,13 +71,16 @@ pub fn animation_ladder(scene: &Scene, options: &BakeOptions, log: &dyn Fn(&str)
             let (image_rotated, _) = shot.frame(frame, &view, &quiet);
             let rotate_time = t.elapsed().as_secs_f64();
             let rotated = shot.pose(frame).0.attributes.into_owned();
-            // A full re-bake of the frame.
+            // A full re-bake of the frame, timed as the bake and the frame (handing the bake to
+            // the session poses the frame once more, which a re-baked shot would not do).
             let t = Instant::now();
             let (rebaked, _) = shot.bake(options, frame, &|_, _| {}, &never).expect("not cancelled");
+            let bake_time = t.elapsed().as_secs_f64();
             let rebaked = rebaked.attributes;
             shot.use_bake(rebaked.clone(), frame);
+            let t = Instant::now();
             let (image_rebaked, _) = shot.frame(frame, &view, &quiet);
-            let rebake_time = t.elapsed().as_secs_f64();
+            let rebake_time = bake_time + t.elapsed().as_secs_f64();
             let (angle, dh) = attribute_errors(&rotated, &rebaked);
             let _ = writeln!(
                 md,

@@ -666,7 +666,7 @@ async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
 pub enum FrameError {
     /// The stored bake was missing or corrupt; it is queued again (the frame waits for it).
     #[error("the stored bake was unreadable and is being recomputed: {0}")]
-    Recomputing(String),
+    Recomputing(Unreadable),
     #[error(transparent)]
     Scene(#[from] crate::scene::SceneError),
     #[error(transparent)]
@@ -675,6 +675,15 @@ pub enum FrameError {
     Output(#[from] crate::render::output::OutputError),
     #[error("rendering panicked (a bug: please report it)")]
     Panicked,
+}
+
+/// Why a stored bake could not be used.
+#[derive(Debug, thiserror::Error)]
+pub enum Unreadable {
+    #[error("{0}")]
+    Read(std::io::Error),
+    #[error(transparent)]
+    Mismatch(#[from] crate::pipeline::BakeMismatch),
 }
 
 /// The session every frame of bake `id` shares: from the warm cache, or built (planned as the
@@ -686,14 +695,19 @@ fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, Fra
         return Ok(session);
     }
     let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id)?;
-    let mut session = Session::new(scene, &Planning::Plan(crate::plan::Request::default()));
-    let stored = std::fs::read(shared.store.bake_path(id)).map_err(|e| e.to_string());
-    if let Err(e) = stored.and_then(|bytes| session.load_bake(&bytes).map_err(|e| e.to_string())) {
-        if shared.store.transition(id, &[State::Succeeded], State::Queued).is_ok_and(|moved| moved) {
-            shared.enqueue(id);
+    // Checked before planning: a bake that cannot serve costs no plan.
+    let stored = std::fs::read(shared.store.bake_path(id)).map_err(Unreadable::Read);
+    let bake = match stored.and_then(|bytes| Ok(crate::pipeline::bake_for_scene(&bytes, &scene)?)) {
+        Ok(bake) => bake,
+        Err(e) => {
+            if shared.store.transition(id, &[State::Succeeded], State::Queued).is_ok_and(|moved| moved) {
+                shared.enqueue(id);
+            }
+            return Err(FrameError::Recomputing(e));
         }
-        return Err(FrameError::Recomputing(e));
-    }
+    };
+    let mut session = Session::new(scene, &Planning::Plan(crate::plan::Request::default()));
+    session.use_bake(bake.attributes, None);
     let session = Arc::new(session);
     shared.keep_warm(id, session.clone());
     Ok(session)

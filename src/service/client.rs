@@ -78,14 +78,28 @@ pub fn request(authority: &str, method: &str, path: &str, headers: &[(&str, &str
     parse(&raw)
 }
 
-/// Submits a bake (`request` as for `POST /v1/bakes`) with an optional `Authorization` value;
-/// with `wait`, polls until it leaves queued and running. Returns the bake's last state document.
-pub fn submit(authority: &str, request: &serde_json::Value, authorization: Option<&str>, wait: bool) -> Result<serde_json::Value, ClientError> {
+/// The body of `POST /v1/bakes`: a scene (the built-in's name, or a scene document) and the
+/// optional overrides; absent ones are left out, so the server's defaults apply.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BakeRequest {
+    pub scene: serde_json::Value,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub strands: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rays: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub source: Option<crate::bake::Source>,
+}
+
+/// Submits a bake with an optional `Authorization` value; with `wait`, polls until it leaves
+/// queued and running. Returns the bake's last state document.
+pub fn submit(authority: &str, request: &BakeRequest, authorization: Option<&str>, wait: bool) -> Result<serde_json::Value, ClientError> {
     let mut headers = vec![("Content-Type", "application/json")];
     if let Some(a) = authorization {
         headers.push(("Authorization", a));
     }
-    let mut v = self::request(authority, "POST", "/v1/bakes", &headers, request.to_string().as_bytes())?.json()?;
+    let body = serde_json::to_vec(request).expect("serialises");
+    let mut v = self::request(authority, "POST", "/v1/bakes", &headers, &body)?.json()?;
     let id = v["id"].as_str().unwrap_or_default().to_string();
     while wait && matches!(v["state"].as_str(), Some("queued" | "running")) {
         std::thread::sleep(Duration::from_millis(200));

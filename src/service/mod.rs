@@ -6,8 +6,8 @@
 //! - `client`: the small blocking HTTP client of the CLI and the benchmark.
 //! - `bench`: `hairbake bench service`, the cache-reuse and load benchmark.
 //!
-//! Bakes and frames go through the library's one recipe (`pipeline::plan_bake`, `pipeline::bake`,
-//! `pipeline::Session`); nothing here plans, chooses a source or poses on its own.
+//! Bakes and frames go through the library's one recipe (`pipeline::Session`); nothing here
+//! plans, chooses a source or poses on its own.
 //!
 //! CPU work never runs on the async workers: bakes run one at a time on a dedicated worker
 //! thread (each bake is itself parallel over rayon), frames on tokio's blocking pool. A bake's id
@@ -20,7 +20,7 @@ pub mod bench;
 pub mod client;
 pub mod store;
 
-use crate::pipeline::{self, BakeOptions, Session};
+use crate::pipeline::{BakeOptions, Planning, Session};
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
@@ -312,13 +312,15 @@ enum BakeEnd {
 
 fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Result<(), BakeEnd> {
     let job: BakeJob = serde_json::from_str(request).map_err(|e| BakeEnd::Failed(format!("stored request unreadable: {e}")))?;
-    let mut scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
-    let (options, occlusion) = pipeline::plan_bake(&mut scene, &job.options());
-    let plan = serde_json::to_string(&occlusion.choices).expect("serialises");
+    let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
+    // The occlusion half of the plan, as the CLI's bake: the inner sphere, and the source for auto.
+    let session = Session::new(scene, &Planning::Occlusion);
+    let choices = session.occlusion_plan().map(|o| o.choices.as_slice()).unwrap_or_default();
+    let plan = serde_json::to_string(choices).expect("serialises");
     shared.store.set_plan(id, &plan).map_err(|e| BakeEnd::Failed(format!("recording the plan: {e}")))?;
-    let (bake, _) = pipeline::bake(
-        &scene,
-        &options,
+    let (bake, _) = session.bake(
+        &job.options(),
+        None,
         &|done, total| {
             let before = progress.done.swap(done, Ordering::Relaxed);
             progress.total.store(total, Ordering::Relaxed);
