@@ -232,6 +232,9 @@ pub struct PlanArgs {
     /// Use the scene's settings as written (defaults where it has none): no planning.
     #[arg(long)]
     pub no_plan: bool,
+    /// Do not calibrate the occlusion model against traced rays (the seed's model as it stands).
+    #[arg(long)]
+    pub no_calibrate: bool,
 }
 
 impl PlanArgs {
@@ -265,7 +268,8 @@ impl PlanArgs {
         if self.no_plan {
             return hairbake::pipeline::Planning::AsWritten;
         }
-        hairbake::pipeline::Planning::Plan(hairbake::plan::Request { target_error: self.target_error, reference, ..Default::default() })
+        let calibrate = !self.no_calibrate;
+        hairbake::pipeline::Planning::Plan(hairbake::plan::Request { target_error: self.target_error, reference, calibrate, ..Default::default() })
     }
 }
 

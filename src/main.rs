@@ -163,10 +163,12 @@ fn render(a: RenderArgs) -> Result<()> {
             let options = BakeOptions { source: a.source.unwrap_or(Source::Auto), rays: a.rays, ..Default::default() };
             let cancel = AtomicBool::new(false);
             let (bake, report) = with_bar(n_points, "N_O, h_O", |p| session.bake(&options, None, p, &cancel))?;
-            session.use_bake(bake.attributes, None);
+            let info = bake.info.clone();
+            session.adopt(bake, None);
             let (build, trace) = (ms(report.build), ms(report.trace));
             let traced = if report.rays > 0 { "trace" } else { "closest-point queries" };
-            format!("  N_O, h_O: {:?} source ({})\n    BVH build {build}, {traced} {trace}", bake.info.source, report.choice.reason)
+            let calibrated = info.calibration.skin().map_or(String::new(), |v| format!(", calibrated (skin visibility {v:.3})"));
+            format!("  N_O, h_O: {:?} source ({}){calibrated}\n    BVH build {build}, {traced} {trace}", info.source, report.choice.reason)
         }
     };
     let (frame, timings) = session.frame(None, &view, &progress);
@@ -211,7 +213,7 @@ fn render_sequence(a: RenderArgs, mut session: Session, total: Instant) -> Resul
             let (bake, report) = session.bake(&options, a.bake_frame, &|_, _| {}, &AtomicBool::new(false))?;
             let at = a.bake_frame.map_or("the rest pose".to_string(), |f| format!("frame {f}"));
             say!("N_O, h_O at {at}: {:?} source ({})", bake.info.source, report.choice.reason);
-            session.use_bake(bake.attributes, a.bake_frame);
+            session.adopt(bake, a.bake_frame);
         }
     }
     output::ensure_parent(&a.out)?;
@@ -237,7 +239,7 @@ fn bake(a: BakeArgs) -> Result<()> {
     }
     // The occlusion half of the plan: the inner sphere, and the source for auto.
     let session = Session::new(build(&a.scene, None, None)?, &Planning::Occlusion);
-    let options = BakeOptions { source: a.source, rays: a.rays, ao_radius: a.ao_radius.unwrap_or(f32::INFINITY), stride: a.stride };
+    let options = BakeOptions { source: a.source, rays: a.rays, ao_radius: a.ao_radius.unwrap_or(f32::INFINITY), stride: a.stride, ..Default::default() };
     let cancel = AtomicBool::new(false);
     let (bake, report) = with_bar(session.scene().hair.n_points() as u64, "bake", |p| session.bake(&options, None, p, &cancel))?;
     let bytes = bake_file::encode(&bake);

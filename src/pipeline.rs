@@ -10,9 +10,9 @@
 
 use crate::accel::SkinBvh;
 use crate::animation::{self, Binding, Pose, PoseTimings, Shot};
-use crate::bake::file::{Bake, BakeFileError, BakeInfo};
+use crate::bake::file::{Bake, BakeFileError, BakeInfo, Calibration};
 use crate::bake::raytrace::Cancelled;
-use crate::bake::{Attributes, Source, nearest_skin};
+use crate::bake::{Attributes, Source, calibrate, nearest_skin};
 use crate::environment::prefilter::{self, Prefiltered};
 use crate::plan::{self, OcclusionPlan, Plan};
 use crate::render::{self, Frame, Geometry, RenderStats, Stage, View};
@@ -57,11 +57,14 @@ pub struct BakeOptions {
     pub ao_radius: f32,
     /// Trace every `stride`-th CP of a strand and interpolate the rest (1: trace all).
     pub stride: u32,
+    /// Calibrate against traced rays (`bake::calibrate`): the skin visibility, and for the skin
+    /// source its height table.
+    pub calibrate: bool,
 }
 
 impl Default for BakeOptions {
     fn default() -> Self {
-        BakeOptions { source: Source::Auto, rays: 64, ao_radius: f32::INFINITY, stride: 1 }
+        BakeOptions { source: Source::Auto, rays: 64, ao_radius: f32::INFINITY, stride: 1, calibrate: false }
     }
 }
 
@@ -77,6 +80,10 @@ pub struct BakeReport {
     pub skin_blocked: u64,
     pub fallback_normals: u64,
     pub table_error: f32,
+    /// Of `trace`, the calibration's rays (its BVH build is in `build`).
+    pub calibration: Duration,
+    /// Whether the bake was calibrated.
+    pub calibrated: bool,
 }
 
 impl BakeReport {
@@ -134,6 +141,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         layer_thickness: 0.0,
         mean_residual: 0.0,
         max_residual: 0.0,
+        calibration: Default::default(),
     };
     let n_points = input.hair.n_points() as u64;
     let report = |build, trace| BakeReport {
@@ -145,9 +153,37 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         skin_blocked: 0,
         fallback_normals: 0,
         table_error: 0.0,
+        calibration: Duration::ZERO,
+        calibrated: options.calibrate,
     };
     let t = Instant::now();
-    let (attributes, report) = if choice.source == Source::Skin {
+    let (attributes, report) = if choice.source == Source::Skin && options.calibrate {
+        // The nearest skin point's normal, and the height through the traced fraction.
+        let (skin_bvh, hair_bvh) = (SkinBvh::new(input.skin), crate::accel::HairBvh::new(input.hair));
+        let build = t.elapsed();
+        let t = Instant::now();
+        let nearest = nearest_skin::nearest(input.hair, input.skin, &skin_bvh);
+        let distances: Vec<f32> = nearest.iter().map(|&(_, d)| d).collect();
+        let x = calibrate::relative_distances(input.hair, &distances);
+        let query = t.elapsed();
+        let t = Instant::now();
+        let params = crate::bake::raytrace::Params {
+            rays: calibrate::HEIGHT_RAYS,
+            ao_radius: f32::INFINITY,
+            opacity: scene.hair_opacity,
+            occlusion: scene.occlusion,
+            direction_frame: glam::Quat::IDENTITY,
+        };
+        let table = calibrate::height_table(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, &x, cancel)?;
+        let fit = crate::bake::fit::HeightFit::shared(scene.occlusion.rho, scene.occlusion.inner_radius);
+        let h_o = calibrate::calibrated_heights(&table, &fit, &x);
+        info.calibration.height_cps = table.traced;
+        calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
+        let calibration = t.elapsed();
+        progress(n_points, n_points);
+        let attributes = Attributes { n_o: nearest.into_iter().map(|(n, _)| n).collect(), h_o };
+        (attributes, BakeReport { calibration, ..report(build, query + calibration) })
+    } else if choice.source == Source::Skin {
         let (attributes, thickness, build, query) = skin_source_of(input);
         info.layer_thickness = thickness;
         progress(n_points, n_points);
@@ -166,6 +202,11 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         };
         let stride = options.stride.max(1) as usize;
         let out = crate::bake::raytrace::bake_strided(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, stride, progress, cancel)?;
+        let t_calibration = Instant::now();
+        if options.calibrate {
+            calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
+        }
+        let calibration = t_calibration.elapsed();
         info.rays = params.rays;
         info.ao_radius = params.ao_radius;
         let n = out.residual.len().max(1) as f64;
@@ -177,12 +218,20 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             skin_blocked: out.skin_blocked,
             fallback_normals: out.fallback_normals,
             table_error: out.table_error,
+            calibration,
             ..report(build, t.elapsed())
         };
         (out.attributes, report)
     };
     let bake = Bake { info, starts: input.hair.starts.clone(), positions: input.hair.points.clone(), attributes };
     Ok((bake, report))
+}
+
+/// Measures the skin visibility of `input` into `info` (`bake::calibrate::skin_visibility`).
+fn calibrate_skin(info: &mut BakeInfo, input: &BakeInput, skin_bvh: &SkinBvh, hair_bvh: &crate::accel::HairBvh) {
+    let v = calibrate::skin_visibility(input.skin, skin_bvh, hair_bvh, input.scene.hair_opacity, calibrate::SKIN_POINTS, calibrate::SKIN_RAYS);
+    info.calibration.skin_points = calibrate::SKIN_POINTS as u32;
+    info.calibration.skin_visibility = v.clamp(0.0, 1.0);
 }
 
 /// Why a bake cannot be used with a scene.
@@ -196,6 +245,10 @@ pub enum BakeMismatch {
     Moved(usize),
     #[error("the bake traced strands of opacity {bake}, the scene's are {scene}: re-bake")]
     Opacity { bake: f32, scene: f32 },
+    #[error("the bake was made for rho {}, r {}, the render uses rho {}, r {}: re-bake", .bake.0, .bake.1, .scene.0, .scene.1)]
+    Occlusion { bake: (f32, f32), scene: (f32, f32) },
+    #[error("the bake is not calibrated against traced rays, and the plan calibrates: re-bake")]
+    Uncalibrated,
 }
 
 /// Decodes a bake file's bytes for `scene`: checks the file, the scene hash, the strand layout,
@@ -284,6 +337,8 @@ pub struct Session {
     planning: Duration,
     binding: OnceLock<Binding>,
     baked: Option<Baked>,
+    /// The calibration of the bake in use.
+    calibration: Calibration,
 }
 
 impl Session {
@@ -308,13 +363,13 @@ impl Session {
             }
             Planning::AsWritten => (None, None),
         };
-        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, calibration: Calibration::default() }
     }
 
     /// A session of `scene` as written whose environment is already prefiltered (`env` must be
     /// `prefilter(&scene)`; measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
-        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None }
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, calibration: Calibration::default() }
     }
 
     /// The scene as planned.
@@ -352,12 +407,14 @@ impl Session {
         self.scene.motion.as_ref().map_or(1, |m| m.n_frames())
     }
 
-    /// `options` as this session bakes them: an `Auto` source becomes the planned one (as
-    /// written, `bake::choose` resolves it by strand length).
+    /// `options` as this session bakes them: planned, an `Auto` source becomes the planned one
+    /// and the calibration is the plan's (as written, `bake::choose` resolves `Auto` by strand
+    /// length and the options' own calibration stands).
     pub fn bake_options(&self, options: &BakeOptions) -> BakeOptions {
         match (&self.occlusion, options.source) {
-            (Some(occlusion), Source::Auto) => BakeOptions { source: occlusion.source, ..*options },
-            _ => *options,
+            (Some(occlusion), Source::Auto) => BakeOptions { source: occlusion.source, calibrate: occlusion.calibrate, ..*options },
+            (Some(occlusion), _) => BakeOptions { calibrate: occlusion.calibrate, ..*options },
+            (None, _) => *options,
         }
     }
 
@@ -380,6 +437,7 @@ impl Session {
         if resolved.source != options.source {
             report.choice.reason = "as planned".into();
         }
+        report.calibrated = resolved.calibrate;
         Ok((bake, report))
     }
 
@@ -399,8 +457,29 @@ impl Session {
     /// rest pose). Returns its header.
     pub fn load_bake(&mut self, bytes: &[u8]) -> Result<BakeInfo, BakeMismatch> {
         let bake = bake_for_scene(bytes, &self.scene)?;
-        self.use_bake(bake.attributes, None);
-        Ok(bake.info)
+        self.check(&bake.info)?;
+        let info = bake.info.clone();
+        self.adopt(bake, None);
+        Ok(info)
+    }
+
+    /// Whether a bake fits what this session would bake: the same rho and inner sphere, and a
+    /// calibration if the plan calibrates.
+    pub fn check(&self, info: &BakeInfo) -> Result<(), BakeMismatch> {
+        let o = &self.scene.occlusion;
+        if info.rho != o.rho || info.inner_radius != o.inner_radius {
+            return Err(BakeMismatch::Occlusion { bake: (info.rho, info.inner_radius), scene: (o.rho, o.inner_radius) });
+        }
+        if self.occlusion.as_ref().is_some_and(|p| p.calibrate) && info.calibration.skin().is_none() {
+            return Err(BakeMismatch::Uncalibrated);
+        }
+        Ok(())
+    }
+
+    /// Shades with a bake made at `bake_frame`: its attributes and its calibration.
+    pub fn adopt(&mut self, bake: Bake, bake_frame: Option<u32>) {
+        self.calibration = bake.info.calibration;
+        self.use_bake(bake.attributes, bake_frame);
     }
 
     /// The attributes in use, as baked.
@@ -443,7 +522,8 @@ impl Session {
     pub fn frame(&self, frame: Option<u32>, view: &View, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, FrameTimings) {
         let (pose, timings) = self.pose(frame);
         let s = &self.scene;
-        let shader = Prefiltering { env: self.environment(), material: s.material, occlusion: s.occlusion, skin_colour: s.skin_colour };
+        let skin_visibility = self.calibration.skin();
+        let shader = Prefiltering { env: self.environment(), material: s.material, occlusion: s.occlusion, skin_colour: s.skin_colour, skin_visibility };
         let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress);
         (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, render })
     }
@@ -467,7 +547,7 @@ impl Session {
             opacity: s.hair_opacity,
             options: *options,
             bvhs: bvhs.as_ref().map(|(h, k)| (h, k)),
-            contact: Reference::contact_for(extent),
+            contact: crate::bake::transmittance::skin_contact(extent),
         };
         render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress)
     }

@@ -47,6 +47,8 @@ pub mod cost {
     pub const SKIN_SOURCE_PER_CP: f64 = 1.0e-6;
     /// Ray-traced bake, per ray (43 s for 600k CPs x 64 rays).
     pub const BAKE_PER_RAY: f64 = 1.1e-6;
+    /// Building the hair BVH, per strand segment (0.42 s for the default 540k segments).
+    pub const HAIR_BVH_PER_SEGMENT: f64 = 0.8e-6;
     /// Shading, per tessellated vertex and shading normal (diffuse and specular lookups).
     pub const SHADE_PER_VERTEX_K: f64 = 65e-9;
     /// The same with the specular lookups skipped.
@@ -71,11 +73,14 @@ pub struct Request {
     pub reference: bool,
     /// Samples per point of the reference.
     pub reference_samples: u32,
+    /// Calibrate the model against traced rays where the scene calls for it (off: the seed's
+    /// model as it stands, to compare).
+    pub calibrate: bool,
 }
 
 impl Default for Request {
     fn default() -> Self {
-        Request { target_error: DEFAULT_TARGET_ERROR, reference: false, reference_samples: 64 }
+        Request { target_error: DEFAULT_TARGET_ERROR, reference: false, reference_samples: 64, calibrate: true }
     }
 }
 
@@ -266,6 +271,8 @@ const SIZES: [(usize, usize); 4] = [(8, 16), (16, 32), (32, 64), (64, 128)];
 pub struct OcclusionPlan {
     pub source: Source,
     pub inner_radius: f32,
+    /// Calibrate the model against traced rays (`bake::calibrate`).
+    pub calibrate: bool,
     pub choices: Vec<Choice>,
 }
 
@@ -318,7 +325,40 @@ pub fn occlusion(scene: &Scene) -> OcclusionPlan {
         cost_seconds: 0.0,
         tolerance: None,
     });
-    OcclusionPlan { source, inner_radius, choices }
+    // Calibration: wherever hair meets skin, the skin's visibility is traced, and so are the
+    // heights of the skin source.
+    let calibrate = n_strands > 0 && area > 0.0;
+    let segments = scene.hair.n_points().saturating_sub(n_strands) as f64;
+    let skin_rays = (crate::bake::calibrate::SKIN_POINTS as f64) * f64::from(crate::bake::calibrate::SKIN_RAYS);
+    let height_rays = if source == Source::Skin {
+        (crate::bake::calibrate::HEIGHT_CPS.min(scene.hair.n_points()) as f64) * f64::from(crate::bake::calibrate::HEIGHT_RAYS)
+    } else {
+        0.0
+    };
+    // The ray-traced bake builds the hair BVH anyway.
+    let bvh = if source == Source::Skin { segments * cost::HAIR_BVH_PER_SEGMENT } else { 0.0 };
+    choices.push(Choice {
+        effect: "calibration".into(),
+        decision: if !calibrate {
+            "off".into()
+        } else if source == Source::Skin {
+            "skin visibility and skin-source heights, traced".into()
+        } else {
+            "skin visibility, traced".into()
+        },
+        reason: if calibrate {
+            format!(
+                "rho and r alone set the skin's visibility{}: measured on {} rays",
+                if source == Source::Skin { " and the heights' scale" } else { "" },
+                (skin_rays + height_rays) as u64
+            )
+        } else {
+            "no hair or no skin".into()
+        },
+        cost_seconds: if calibrate { (skin_rays + height_rays) * cost::BAKE_PER_RAY + bvh } else { 0.0 },
+        tolerance: None,
+    });
+    OcclusionPlan { source, inner_radius, calibrate, choices }
 }
 
 /// Plans `scene`. Returns the plan and the prefiltered environment it chose (reuse it: it is
@@ -329,7 +369,13 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
     let vertices = (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.view.tessellation as usize + scene.hair.n_strands()) as f64;
     let frames = scene.motion.as_ref().map_or(1, |m| m.n_frames()) as f64;
 
-    let occ = occlusion(scene);
+    let mut occ = occlusion(scene);
+    if !request.calibrate && occ.calibrate {
+        occ.calibrate = false;
+        if let Some(c) = occ.choices.iter_mut().find(|c| c.effect == "calibration") {
+            (c.decision, c.reason, c.cost_seconds) = ("off".into(), "not asked for (the seed's model as it stands)".into(), 0.0);
+        }
+    }
     let (source, inner_radius) = (occ.source, occ.inner_radius);
     choices.extend(occ.choices.iter().cloned());
 

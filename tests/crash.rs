@@ -53,7 +53,9 @@ fn kill_9_mid_bake_then_restart_finishes_it_identically() {
     // The same bake, uninterrupted, through the library.
     let scene = common::default_scene(3000, 1024, 768);
     let options = hairbake::pipeline::BakeOptions { source: hairbake::bake::Source::Raytrace, rays: 128, ..Default::default() };
-    let (bake, _) = hairbake::pipeline::bake(&scene, &options, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+    // As the service bakes: the occlusion half of the plan (inner sphere, calibration).
+    let session = hairbake::pipeline::Session::new(scene, &hairbake::pipeline::Planning::Occlusion);
+    let (bake, _) = session.bake(&options, None, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
     assert!(resumed == hairbake::bake::file::encode(&bake), "the resumed bake differs from an uninterrupted one");
 }
 

@@ -1,5 +1,6 @@
-//! Frames recorded before the frame recipe moved into `pipeline::Session` (issue 10), compared
-//! bit for bit: a change that moves a pixel of the seed's method, the animation rule or the
+//! Frames recorded before the frame recipe moved into `pipeline::Session` (issue 10; planned
+//! without calibration, as the recipe was then), and frames of the calibrated default path
+//! recorded when the calibration landed (issue 11), compared bit for bit: a change that moves a pixel of the seed's method, the animation rule or the
 //! reference fails here, and says which. Each hash is the blake3 of a frame's f32 pixels (RGBA,
 //! little-endian, row-major), recorded with the code of commit 7d91397 through the old API
 //! (`plan::plan` + `Plan::apply`, `pipeline::skin_source` or `pipeline::bake`, `render::render`,
@@ -24,30 +25,38 @@ fn hash(f: &Frame) -> String {
     h.finalize().to_hex().to_string()
 }
 
-/// Frame `frame` of the built-in scene (3000 strands, 128 x 96, `animation`), planned, baked
-/// at rest from `source` with `rays`.
-fn planned_frame(animation: Option<hairbake::scene::desc::AnimationDesc>, source: Source, rays: u32, frame: Option<u32>) -> String {
-    let mut session = Session::new(common::default_animated(3000, 128, 96, animation), &Planning::Plan(Default::default()));
+/// Frame `frame` of the built-in scene (3000 strands, 128 x 96, `animation`), planned (with or
+/// without calibration), baked at rest from `source` with `rays`.
+fn planned_frame(animation: Option<hairbake::scene::desc::AnimationDesc>, source: Source, rays: u32, frame: Option<u32>, calibrate: bool) -> String {
+    let request = hairbake::plan::Request { calibrate, ..Default::default() };
+    let mut session = Session::new(common::default_animated(3000, 128, 96, animation), &Planning::Plan(request));
     let options = BakeOptions { source, rays, ..Default::default() };
     let (bake, _) = session.bake(&options, None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
-    session.use_bake(bake.attributes, None);
+    session.adopt(bake, None);
     hash(&session.frame(frame, &session.view(), &|_, _, _| {}).0)
 }
 
 #[test]
 fn the_planned_still_on_the_skin_source_is_the_recorded_frame() {
-    assert_eq!(planned_frame(None, Source::Skin, 64, None), "0d11c0be0e687af55b73a3fec348c163dc9d8cf064a16ed2248eefe056f9c652");
+    assert_eq!(planned_frame(None, Source::Skin, 64, None, false), "0d11c0be0e687af55b73a3fec348c163dc9d8cf064a16ed2248eefe056f9c652");
 }
 
 #[test]
 fn the_planned_still_on_a_ray_traced_bake_is_the_recorded_frame() {
-    assert_eq!(planned_frame(None, Source::Raytrace, 16, None), "0e31b9d919c5dead5a95545cbdb56823624668e772c831444ce5076d13a37cd9");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, false), "0e31b9d919c5dead5a95545cbdb56823624668e772c831444ce5076d13a37cd9");
 }
 
 #[test]
 fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
     let twist = common::deform(Deformer::Twist, 0.5, 24);
-    assert_eq!(planned_frame(twist, Source::Skin, 64, Some(7)), "a4a4465b1fca0941a846a36812ab8b5b00c6561bcb69fa18bc5d285c0b0ab223");
+    assert_eq!(planned_frame(twist, Source::Skin, 64, Some(7), false), "a4a4465b1fca0941a846a36812ab8b5b00c6561bcb69fa18bc5d285c0b0ab223");
+}
+
+/// The calibrated default path (issue 11), recorded when the calibration landed.
+#[test]
+fn the_calibrated_frames_are_the_recorded_frames() {
+    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "db8da97950b72f908f288f10e5ce59dbb70c4f1a57749194acf3a286b8ca2901");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "007eb3569105f714958c8ef81e78e7c42a7a24b711ca299c4e59b4df3d1df7cc");
 }
 
 #[test]

@@ -28,6 +28,27 @@ pub struct BakeInfo {
     pub layer_thickness: f32,
     pub mean_residual: f32,
     pub max_residual: f32,
+    /// The calibration the bake was made with (`calibrate`); all zero for none.
+    pub calibration: Calibration,
+}
+
+/// A bake's calibration against traced rays (`bake::calibrate`).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Calibration {
+    /// CPs traced for the skin source's height table (0: the seed's linear map, or a ray-traced
+    /// bake, whose heights are traced anyway).
+    pub height_cps: u32,
+    /// Skin points traced for the skin visibility (0: none; the model's value is used).
+    pub skin_points: u32,
+    /// The traced cosine-weighted mean visibility of the skin, in [0, 1].
+    pub skin_visibility: f32,
+}
+
+impl Calibration {
+    /// The skin visibility to shade with, if the bake measured one.
+    pub fn skin(&self) -> Option<f32> {
+        (self.skin_points > 0).then_some(self.skin_visibility)
+    }
 }
 
 /// A whole bake: header, strand layout, CP positions and attributes.
@@ -59,6 +80,8 @@ pub enum BakeFileError {
     BadStarts,
     #[error("control point {0} has a non-finite or out-of-range value")]
     BadValue(usize),
+    #[error("the calibrated skin visibility {0} is not in [0, 1]")]
+    BadCalibration(f32),
     #[error("baked from a different scene (scene hash {found}, the scene's is {expected}): re-bake")]
     SceneMismatch { found: String, expected: String },
 }
@@ -121,8 +144,13 @@ impl Bake {
         if i.source == Source::Raytrace {
             let radius = if i.ao_radius.is_finite() { format!("{}", i.ao_radius) } else { "none".into() };
             out += &format!("  AO radius     {radius}\n  h_O fit       mean residual {:.4}, max {:.4}\n", i.mean_residual, i.max_residual);
+        } else if i.calibration.height_cps > 0 {
+            out += &format!("  heights       calibrated on {} traced CPs\n", i.calibration.height_cps);
         } else {
             out += &format!("  layer         thickness {:.4}\n", i.layer_thickness);
+        }
+        if let Some(v) = i.calibration.skin() {
+            out += &format!("  skin          visibility {v:.4} (traced at {} points)\n", i.calibration.skin_points);
         }
         out + &format!("  mean h_O      {mean_h:.4}")
     }
@@ -154,6 +182,10 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
     for v in [i.rho, i.inner_radius, i.ao_radius, i.opacity, i.layer_thickness, i.mean_residual, i.max_residual] {
         out.extend_from_slice(&v.to_le_bytes());
     }
+    let c = &i.calibration;
+    out.extend_from_slice(&c.height_cps.to_le_bytes());
+    out.extend_from_slice(&c.skin_points.to_le_bytes());
+    out.extend_from_slice(&c.skin_visibility.to_le_bytes());
     out.resize(HEADER_LEN, 0);
     for s in starts {
         out.extend_from_slice(&s.to_le_bytes());
@@ -226,7 +258,12 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
         layer_thickness: f32_at(bytes, 84),
         mean_residual: f32_at(bytes, 88),
         max_residual: f32_at(bytes, 92),
+        calibration: Calibration { height_cps: u32_at(bytes, 96), skin_points: u32_at(bytes, 100), skin_visibility: f32_at(bytes, 104) },
     };
+    let v = info.calibration.skin_visibility;
+    if !(0.0..=1.0).contains(&v) {
+        return Err(BakeFileError::BadCalibration(v));
+    }
     let (n_strands, n_points) = (strands as usize, points as usize);
     let mut at = HEADER_LEN;
     let starts: Vec<u32> = (0..=n_strands).map(|k| u32_at(bytes, at + 4 * k)).collect();
@@ -276,6 +313,7 @@ mod tests {
                 layer_thickness: 0.0,
                 mean_residual: 0.01,
                 max_residual: 0.2,
+                calibration: Calibration { height_cps: 1536, skin_points: 256, skin_visibility: 0.4 },
             },
             starts: vec![0, 2, 3],
             positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],

@@ -8,6 +8,7 @@
 //! Invariant: every source returns one finite unit N_O and one h_O in [0,1] per CP, whatever the
 //! geometry (CPs inside the skin, coincident CPs, empty grooms).
 
+pub mod calibrate;
 pub mod file;
 pub mod fit;
 pub mod nearest_skin;

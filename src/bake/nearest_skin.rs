@@ -38,6 +38,30 @@ pub struct Output {
 
 /// Computes N_O and h_O for every CP of `hair` from the nearest point of `mesh`.
 pub fn compute(hair: &Hair, mesh: &Mesh, bvh: &SkinBvh, params: Params) -> Output {
+    let flat = nearest(hair, mesh, bvh);
+    let layer_thickness = params
+        .layer_thickness
+        .unwrap_or_else(|| flat.iter().map(|&(_, d)| d).fold(0.0, f32::max));
+    let r = params.inner_radius.clamp(0.0, 1.0);
+    let h_of = |d: f32| {
+        if layer_thickness > 0.0 && layer_thickness.is_finite() {
+            r + (1.0 - r) * (d / layer_thickness).clamp(0.0, 1.0)
+        } else {
+            r
+        }
+    };
+    Output {
+        attributes: Attributes {
+            n_o: flat.iter().map(|&(n, _)| n).collect(),
+            h_o: flat.iter().map(|&(_, d)| h_of(d)).collect(),
+        },
+        layer_thickness,
+    }
+}
+
+/// For every CP of `hair`: the smooth skin normal at its nearest point of `mesh`, and its
+/// distance to it (0 behind the skin).
+pub fn nearest(hair: &Hair, mesh: &Mesh, bvh: &SkinBvh) -> Vec<(Vec3, f32)> {
     let nearest: Vec<Vec<(Vec3, f32)>> = (0..hair.n_strands())
         .into_par_iter()
         .map(|s| {
@@ -64,25 +88,7 @@ pub fn compute(hair: &Hair, mesh: &Mesh, bvh: &SkinBvh, params: Params) -> Outpu
                 .collect()
         })
         .collect();
-    let flat: Vec<(Vec3, f32)> = nearest.into_iter().flatten().collect();
-    let layer_thickness = params
-        .layer_thickness
-        .unwrap_or_else(|| flat.iter().map(|&(_, d)| d).fold(0.0, f32::max));
-    let r = params.inner_radius.clamp(0.0, 1.0);
-    let h_of = |d: f32| {
-        if layer_thickness > 0.0 && layer_thickness.is_finite() {
-            r + (1.0 - r) * (d / layer_thickness).clamp(0.0, 1.0)
-        } else {
-            r
-        }
-    };
-    Output {
-        attributes: Attributes {
-            n_o: flat.iter().map(|&(n, _)| n).collect(),
-            h_o: flat.iter().map(|&(_, d)| h_of(d)).collect(),
-        },
-        layer_thickness,
-    }
+    nearest.into_iter().flatten().collect()
 }
 
 #[cfg(test)]

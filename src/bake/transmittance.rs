@@ -16,6 +16,12 @@ use glam::Vec3;
 /// Transmittance below which a ray counts as blocked.
 pub const MIN_TRANSMITTANCE: f32 = 1e-3;
 
+/// How far from a skin point its rays ignore the skin (its own contact with the surface), for a
+/// skin whose largest coordinate magnitude is `extent`.
+pub fn skin_contact(extent: f32) -> f32 {
+    1e-4 * extent.max(1e-3)
+}
+
 /// A ray segment: from `origin` along unit `dir`, between distances `tmin` and `tmax`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Ray {

@@ -697,17 +697,17 @@ fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, Fra
     let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id)?;
     // Checked before planning: a bake that cannot serve costs no plan.
     let stored = std::fs::read(shared.store.bake_path(id)).map_err(Unreadable::Read);
-    let bake = match stored.and_then(|bytes| Ok(crate::pipeline::bake_for_scene(&bytes, &scene)?)) {
-        Ok(bake) => bake,
-        Err(e) => {
-            if shared.store.transition(id, &[State::Succeeded], State::Queued).is_ok_and(|moved| moved) {
-                shared.enqueue(id);
-            }
-            return Err(FrameError::Recomputing(e));
+    let recompute = |e: Unreadable| {
+        if shared.store.transition(id, &[State::Succeeded], State::Queued).is_ok_and(|moved| moved) {
+            shared.enqueue(id);
         }
+        FrameError::Recomputing(e)
     };
+    let bake = stored.and_then(|bytes| Ok(crate::pipeline::bake_for_scene(&bytes, &scene)?)).map_err(recompute)?;
     let mut session = Session::new(scene, &Planning::Plan(crate::plan::Request::default()));
-    session.use_bake(bake.attributes, None);
+    // A bake from before the calibration (or of other occlusion settings) is made again.
+    session.check(&bake.info).map_err(|e| recompute(e.into()))?;
+    session.adopt(bake, None);
     let session = Arc::new(session);
     shared.keep_warm(id, session.clone());
     Ok(session)

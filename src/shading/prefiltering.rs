@@ -16,6 +16,9 @@ pub struct Prefiltering<'a> {
     pub material: Material,
     pub occlusion: occlusion::Params,
     pub skin_colour: Vec3,
+    /// The skin's calibrated cosine-weighted mean visibility (`bake::calibrate`); `None`: the
+    /// model's visibility on the inner sphere along the normal.
+    pub skin_visibility: Option<f32>,
 }
 
 /// A deterministic value in [0,1) per strand: the rotation of the strand's shading normals, as a
@@ -31,6 +34,11 @@ impl Shader for Prefiltering<'_> {
     }
 
     fn skin(&self, _: usize, _: Vec3, n: Vec3) -> Vec3 {
-        shade_skin(self.env, self.skin_colour, &self.occlusion, n)
+        match self.skin_visibility {
+            // Lambertian skin under a visibility that barely depends on direction: D(n) times
+            // its cosine-weighted mean.
+            Some(v) => self.skin_colour * self.env.diffuse(n) * v,
+            None => shade_skin(self.env, self.skin_colour, &self.occlusion, n),
+        }
     }
 }

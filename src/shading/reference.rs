@@ -330,11 +330,6 @@ pub struct Reference<'a> {
 }
 
 impl Reference<'_> {
-    /// The contact distance for a skin of `extent` (its largest coordinate magnitude).
-    pub fn contact_for(extent: f32) -> f32 {
-        1e-4 * extent.max(1e-3)
-    }
-
     /// Transmittance along `d` from `origin`, beyond `tmin`, skipping the capsules `skip` names.
     fn traced(&self, origin: Vec3, d: Vec3, tmin: f32, contact: f32, skip: impl Fn(u32, u32) -> bool) -> f32 {
         let (hair, skin) = self.bvhs.expect("traced visibility has its BVHs");
