@@ -223,7 +223,18 @@ pub struct HairBvh {
 }
 
 impl HairBvh {
+    /// The BVH for many rays (a bake): a medium-quality build.
     pub fn new(hair: &Hair) -> Self {
+        Self::build(hair, BvhBuildParams::medium_build())
+    }
+
+    /// The BVH for a few rays (a calibration): the fastest build. Every traversal visits the
+    /// same crossings whatever the tree, so results equal `new`'s; only the speed differs.
+    pub fn for_few_rays(hair: &Hair) -> Self {
+        Self::build(hair, BvhBuildParams::fastest_build())
+    }
+
+    fn build(hair: &Hair, params: BvhBuildParams) -> Self {
         let mut capsules = Vec::with_capacity(hair.n_points());
         for s in 0..hair.n_strands() {
             let range = hair.range(s);
@@ -242,7 +253,7 @@ impl HairBvh {
             return HairBvh { bvh: CwBvh::default(), ordered: Vec::new() };
         }
         let mut build_time = std::time::Duration::ZERO;
-        let bvh = build_cwbvh(&capsules, BvhBuildParams::medium_build(), &mut build_time);
+        let bvh = build_cwbvh(&capsules, params, &mut build_time);
         let ordered = bvh.primitive_indices.iter().map(|&i| capsules[i as usize]).collect();
         HairBvh { bvh, ordered }
     }

@@ -159,7 +159,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
     let t = Instant::now();
     let (attributes, report) = if choice.source == Source::Skin && options.calibrate {
         // The nearest skin point's normal, and the height through the traced fraction.
-        let (skin_bvh, hair_bvh) = (SkinBvh::new(input.skin), crate::accel::HairBvh::new(input.hair));
+        let (skin_bvh, hair_bvh) = (SkinBvh::new(input.skin), crate::accel::HairBvh::for_few_rays(input.hair));
         let build = t.elapsed();
         let t = Instant::now();
         let nearest = nearest_skin::nearest(input.hair, input.skin, &skin_bvh);

@@ -55,8 +55,8 @@ fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
 /// The calibrated default path (issue 11), recorded when the calibration landed.
 #[test]
 fn the_calibrated_frames_are_the_recorded_frames() {
-    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "db8da97950b72f908f288f10e5ce59dbb70c4f1a57749194acf3a286b8ca2901");
-    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "007eb3569105f714958c8ef81e78e7c42a7a24b711ca299c4e59b4df3d1df7cc");
+    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "bfface8117529c203385dd38d89316e67e95992e91c65e638fa9a7fedc0de555");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "e4129bea9f2f37bf268cbd2de585f291a7e01f8a4650edaeb7f5d9a896a17337");
 }
 
 #[test]

@@ -30,8 +30,8 @@ use rayon::prelude::*;
 use std::sync::atomic::AtomicBool;
 
 /// Skin points and rays per point of the skin visibility.
-pub const SKIN_POINTS: usize = 256;
-pub const SKIN_RAYS: u32 = 64;
+pub const SKIN_POINTS: usize = 1024;
+pub const SKIN_RAYS: u32 = 32;
 /// CPs traced, rays per CP and bins of x of the skin-source height table.
 pub const HEIGHT_CPS: usize = 1536;
 pub const HEIGHT_RAYS: u32 = 64;

@@ -308,6 +308,48 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
     seed_rung(&mut rungs, "seed-planned".into(), planned.scene().clone(), attributes, bake, "seed as the planner sets it");
     log("seed's method on the skin source");
     seed_rung(&mut rungs, "seed-skin-source".into(), scene.clone(), &skin_bake.attributes, ("skin source", skin_time), "seed on the skin source");
+    // Calibrated against traced rays (`bake::calibrate`): each source, and the default path
+    // (planned, calibrated, the planned source), timed from the built scene to the image.
+    for (name, source, label) in [("seed-skin-calibrated", Source::Skin, "skin source, calibrated"), ("seed-raytrace-calibrated", Source::Raytrace, "ray-traced bake, calibrated")] {
+        log(&format!("seed's method, {label}"));
+        let t = Instant::now();
+        let mut session = Session::new(scene.clone(), &Planning::AsWritten);
+        let options = BakeOptions { source, rays: config.bake_rays[0], calibrate: true, ..Default::default() };
+        let (bake, _) = session.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
+        session.adopt(bake, None);
+        let t_frame = Instant::now();
+        let (image, _) = session.frame(None, &view, &quiet);
+        let p = scene.prefilter;
+        rungs.push(Rung {
+            name: name.into(),
+            method: format!("seed on the {label}"),
+            parameters: format!("K={}, maps {}/{}, {} rays", scene.material.normals, p.diffuse_size, p.specular_size, config.bake_rays[0]),
+            seconds: t.elapsed().as_secs_f64(),
+            frame_seconds: t_frame.elapsed().as_secs_f64(),
+            error: compare(&image, &truth.0, &mask),
+            image,
+            against: 0,
+        });
+    }
+    log("the default path: planned, calibrated");
+    let t = Instant::now();
+    let mut default = Session::new(scene.clone(), &Planning::Plan(crate::plan::Request::default()));
+    let options = BakeOptions { rays: config.bake_rays[0], ..Default::default() };
+    let (bake, _) = default.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
+    default.adopt(bake, None);
+    let t_frame = Instant::now();
+    let (image, _) = default.frame(None, &view, &quiet);
+    let (d, p) = (default.scene(), default.scene().prefilter);
+    rungs.push(Rung {
+        name: "default-path".into(),
+        method: "the default path: planned source, calibrated".into(),
+        parameters: format!("{:?} source, K={}, maps {}/{}", default.bake_options(&options).source, d.material.normals, p.diffuse_size, p.specular_size),
+        seconds: t.elapsed().as_secs_f64(),
+        frame_seconds: t_frame.elapsed().as_secs_f64(),
+        error: compare(&image, &truth.0, &mask),
+        image,
+        against: 0,
+    });
 
     let mut references = vec![truth];
     let mut masks = vec![mask];

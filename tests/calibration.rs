@@ -1,0 +1,161 @@
+//! Calibration against traced rays: the skin visibility agrees with an independent brute-force
+//! trace, the calibrated skin-source heights come closer to a ray-traced bake's than the seed's
+//! linear map, a denser groom calibrates darker, and nothing depends on the thread count.
+
+mod common;
+
+use hairbake::accel::{HairBvh, SkinBvh};
+use hairbake::bake::calibrate::{self, HeightTable};
+use hairbake::bake::transmittance::{self, Ray};
+use hairbake::bake::{Source, raytrace};
+use hairbake::glam::{Quat, Vec3};
+use hairbake::pipeline::{BakeOptions, Planning, Session};
+use hairbake::sampling::splitmix;
+use hairbake::scene::Scene;
+use std::sync::atomic::AtomicBool;
+
+fn fur(strands: u32) -> Scene {
+    common::scene_from(&format!(r#"{{"hair": {{"groom": {{"strands": {strands}}}}}, "skin": {{"torus": {{"segments_u": 128, "segments_v": 48}}}}}}"#))
+}
+
+fn bvhs(scene: &Scene) -> (SkinBvh, HairBvh) {
+    (SkinBvh::new(&scene.skin), HairBvh::new(&scene.hair))
+}
+
+fn calibrated_skin(scene: &Scene) -> f32 {
+    let (sb, hb) = bvhs(scene);
+    calibrate::skin_visibility(&scene.skin, &sb, &hb, scene.hair_opacity, calibrate::SKIN_POINTS, calibrate::SKIN_RAYS)
+}
+
+fn uniform(h: u64) -> f64 {
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// `(1/pi) integral V max(0, n.w) dw` averaged over the skin by area, estimated independently of
+/// the calibration: triangles drawn by area with random numbers, uniform hemisphere directions
+/// weighted by the cosine, in f64.
+fn brute_force_skin(scene: &Scene, points: usize, rays: usize) -> f64 {
+    let (sb, hb) = bvhs(scene);
+    let mesh = &scene.skin;
+    let areas: Vec<f64> = (0..mesh.triangles.len()).map(|t| f64::from(mesh.area(t))).collect();
+    let total: f64 = areas.iter().sum();
+    let extent = mesh.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
+    let contact = transmittance::skin_contact(extent);
+    let (mut num, mut den) = (0.0f64, 0.0f64);
+    for k in 0..points as u64 {
+        let mut u = uniform(splitmix(k * 31 + 7)) * total;
+        let t = areas.iter().position(|&a| {
+            u -= a;
+            u <= 0.0
+        });
+        let t = t.unwrap_or(areas.len() - 1);
+        let (a, b) = (uniform(splitmix(k * 31 + 8)) as f32, uniform(splitmix(k * 31 + 9)) as f32);
+        let s = a.sqrt();
+        let bary = Vec3::new(1.0 - s, s * (1.0 - b), s * b);
+        let (p, n) = (mesh.point(t, bary), mesh.smooth_normal(t, bary));
+        let frame = Quat::from_rotation_arc(Vec3::Z, n);
+        for j in 0..rays as u64 {
+            let z = uniform(splitmix((k << 20) ^ (j * 2 + 1)));
+            let phi = std::f64::consts::TAU * uniform(splitmix((k << 20) ^ (j * 2 + 2)));
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            let d = frame * Vec3::new((r * phi.cos()) as f32, (r * phi.sin()) as f32, z as f32);
+            let ray = Ray { origin: p, dir: d, tmin: contact, tmax: f32::INFINITY };
+            let v = transmittance::through_skin_and_hair(&sb, &hb, ray, contact, scene.hair_opacity, |_, _| false);
+            num += f64::from(v) * z;
+            den += z;
+        }
+    }
+    num / den
+}
+
+#[test]
+fn the_calibrated_skin_visibility_matches_a_brute_force_trace() {
+    for strands in [5_000, 20_000] {
+        let scene = fur(strands);
+        let calibrated = f64::from(calibrated_skin(&scene));
+        let brute = brute_force_skin(&scene, 4096, 128);
+        eprintln!("{strands} strands: calibrated {calibrated:.4}, brute force {brute:.4}");
+        assert!((calibrated - brute).abs() < 0.02 * brute, "{strands} strands: calibrated {calibrated} against {brute}");
+        // The model's own value on the skin, exp(-rho (1 - r)), is what the calibration replaces.
+        let model = f64::from((-scene.occlusion.rho * (1.0 - scene.occlusion.inner_radius)).exp());
+        assert!((model - brute).abs() > 0.05, "the uncalibrated model would already do: {model} vs {brute}");
+    }
+}
+
+#[test]
+fn a_denser_groom_calibrates_darker() {
+    let (sparse, dense) = (fur(6_000), fur(18_000));
+    let (vs, vd) = (calibrated_skin(&sparse), calibrated_skin(&dense));
+    assert!(vd < 0.9 * vs, "skin visibility: {vs} with 6k strands, {vd} with 18k");
+    let table = |scene: &Scene| {
+        let (sb, hb) = bvhs(scene);
+        let near = hairbake::bake::nearest_skin::nearest(&scene.hair, &scene.skin, &sb);
+        let x = calibrate::relative_distances(&scene.hair, &near.iter().map(|n| n.1).collect::<Vec<_>>());
+        let params = raytrace::Params { rays: 32, ao_radius: f32::INFINITY, opacity: scene.hair_opacity, occlusion: scene.occlusion, direction_frame: Quat::IDENTITY };
+        calibrate::height_table(&scene.hair, &scene.skin, &sb, &hb, &params, &x, &AtomicBool::new(false)).unwrap()
+    };
+    let (ts, td): (HeightTable, HeightTable) = (table(&sparse), table(&dense));
+    let mean = |t: &HeightTable| t.fractions.iter().sum::<f32>() / t.fractions.len() as f32;
+    assert!(mean(&td) < mean(&ts), "traced fractions: {:?} sparse, {:?} dense", ts.fractions, td.fractions);
+    // The fraction grows from the roots to the tips.
+    for t in [&ts, &td] {
+        assert!(t.fractions[t.fractions.len() - 1] > t.fractions[0] + 0.2, "{:?}", t.fractions);
+    }
+}
+
+#[test]
+fn calibrated_skin_source_heights_come_closer_to_a_ray_traced_bake() {
+    let scene = fur(12_000);
+    let bake = |source, calibrate| {
+        let session = Session::new(scene.clone(), &Planning::AsWritten);
+        let options = BakeOptions { source, rays: 64, calibrate, ..Default::default() };
+        session.bake(&options, None, &|_, _| {}, &AtomicBool::new(false)).unwrap().0
+    };
+    let traced = bake(Source::Raytrace, false);
+    let (linear, calibrated) = (bake(Source::Skin, false), bake(Source::Skin, true));
+    let mean_dh = |b: &hairbake::bake::file::Bake| {
+        b.attributes.h_o.iter().zip(&traced.attributes.h_o).map(|(a, t)| f64::from((a - t).abs())).sum::<f64>() / traced.attributes.len() as f64
+    };
+    let (dl, dc) = (mean_dh(&linear), mean_dh(&calibrated));
+    eprintln!("mean |h_O - traced h_O|: linear map {dl:.4}, calibrated {dc:.4}");
+    assert!(dc < 0.6 * dl, "calibrated {dc} against linear {dl}");
+    // The bake says how it was calibrated, and the file keeps it.
+    let c = calibrated.info.calibration;
+    assert!(c.height_cps > 1000 && c.skin_points as usize == calibrate::SKIN_POINTS && c.skin().is_some(), "{c:?}");
+    let back = hairbake::bake::file::decode(&hairbake::bake::file::encode(&calibrated), None).unwrap();
+    assert_eq!(back.info.calibration, c);
+    assert_eq!(linear.info.calibration, Default::default());
+}
+
+#[test]
+fn calibration_is_deterministic_and_independent_of_the_thread_count() {
+    let scene = fur(4_000);
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let session = Session::new(scene.clone(), &Planning::Occlusion);
+            session.bake(&BakeOptions::default(), None, &|_, _| {}, &AtomicBool::new(false)).unwrap().0
+        })
+    };
+    let (one, two) = (run(1), run(2));
+    assert!(one.info.calibration.skin().is_some());
+    assert!(one == two, "the calibrated bake differs between 1 and 2 threads");
+}
+
+#[test]
+fn a_render_refuses_a_bake_it_would_calibrate_differently() {
+    let scene = fur(500);
+    let uncalibrated = Session::new(scene.clone(), &Planning::AsWritten).bake(&BakeOptions::default(), None, &|_, _| {}, &AtomicBool::new(false)).unwrap().0;
+    let mut planned = Session::new(scene.clone(), &Planning::Plan(Default::default()));
+    let e = planned.load_bake(&hairbake::bake::file::encode(&uncalibrated)).unwrap_err();
+    assert!(e.to_string().contains("not calibrated") && e.to_string().contains("re-bake"), "{e}");
+    // Other occlusion settings are refused too.
+    let mut other = scene.clone();
+    other.occlusion.rho = 3.0;
+    let mut session = Session::new(other, &Planning::AsWritten);
+    let e = session.load_bake(&hairbake::bake::file::encode(&uncalibrated)).unwrap_err();
+    assert!(e.to_string().contains("rho 2") && e.to_string().contains("re-bake"), "{e}");
+    // Without the plan's calibration asked for, the same bake is fine.
+    let request = hairbake::plan::Request { calibrate: false, ..Default::default() };
+    assert!(Session::new(scene, &Planning::Plan(request)).load_bake(&hairbake::bake::file::encode(&uncalibrated)).is_ok());
+}
