@@ -210,7 +210,8 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         info.rays = params.rays;
         info.ao_radius = params.ao_radius;
         let n = out.residual.len().max(1) as f64;
-        info.mean_residual = (out.residual.iter().map(|&r| f64::from(r)).sum::<f64>() / n) as f32;
+        // `+ 0.0`: an empty sum is -0.0, which would print as "-0.0000".
+        info.mean_residual = (out.residual.iter().map(|&r| f64::from(r)).sum::<f64>() / n + 0.0) as f32;
         info.max_residual = out.residual.iter().cloned().fold(0.0, f32::max);
         let report = BakeReport {
             rays: out.rays,

@@ -390,3 +390,25 @@ fn event_streams_are_capped_and_free_their_place_when_done() {
     assert!(String::from_utf8(again.body).unwrap().contains(r#""state":"canceled""#));
     server.stop();
 }
+
+#[test]
+fn a_stored_bake_without_the_calibration_is_made_again_not_served() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    // What a server from before the calibration stored: the same bake, uncalibrated.
+    let scene = common::default_scene(300, 1024, 768);
+    let session = hairbake::pipeline::Session::new(scene, &hairbake::pipeline::Planning::AsWritten);
+    let options = hairbake::pipeline::BakeOptions { source: hairbake::bake::Source::Skin, ..Default::default() };
+    let (old, _) = session.bake(&options, None, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+    let path = dir.path().join(format!("bakes/{id}.hbake"));
+    std::fs::write(&path, hairbake::bake::file::encode(&old)).unwrap();
+    let frame = format!("/v1/bakes/{id}/frames/0?width=32&height=24");
+    assert!(server.get(&frame).problem(409).contains("not calibrated"));
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    assert_eq!(server.get(&frame).status, 200);
+    let rebaked = hairbake::bake::file::decode(&std::fs::read(&path).unwrap(), None).unwrap();
+    assert!(rebaked.info.calibration.skin().is_some(), "{:?}", rebaked.info.calibration);
+    server.stop();
+}

@@ -131,7 +131,7 @@ impl Bake {
     /// A summary of the bake for people: source, scene hash, counts, occlusion and fit.
     pub fn summary(&self) -> String {
         let (i, n) = (&self.info, self.positions.len());
-        let mean_h = self.attributes.h_o.iter().map(|&h| f64::from(h)).sum::<f64>() / n.max(1) as f64;
+        let mean_h = self.attributes.h_o.iter().map(|&h| f64::from(h)).sum::<f64>() / n.max(1) as f64 + 0.0;
         let rays = if i.rays > 0 { format!(", {} rays per CP", i.rays) } else { String::new() };
         let mut out = format!(
             "  source        {:?}{rays}\n  scene hash    {}\n  strands       {}\n  CPs           {n}\n  occlusion     rho {}, inner radius {}\n",
@@ -328,6 +328,26 @@ mod tests {
         assert_eq!(bytes.len(), 128 + 12 + 3 * 28 + 32);
         assert_eq!(decode(&bytes, Some(&[7; 32])).unwrap(), b);
         assert_eq!(decode(&bytes, None).unwrap(), b);
+    }
+
+    #[test]
+    fn the_calibration_round_trips_and_old_files_read_as_uncalibrated() {
+        let mut b = sample();
+        b.info.calibration = Calibration::default();
+        let bytes = encode(&b);
+        // Files from before the calibration fields hold zeros there: uncalibrated.
+        assert!(bytes[96..128].iter().all(|&x| x == 0));
+        assert_eq!(decode(&bytes, None).unwrap().info.calibration.skin(), None);
+        b.info.calibration.skin_visibility = 1.5;
+        b.info.calibration.skin_points = 8;
+        assert_eq!(decode(&encode(&b), None), Err(BakeFileError::BadCalibration(1.5)));
+    }
+
+    #[test]
+    fn an_empty_bake_summarises_without_negative_zeros() {
+        let b = Bake { starts: vec![0], positions: vec![], attributes: Attributes::default(), ..sample() };
+        let text = b.summary();
+        assert!(text.contains("mean h_O      0.0000") && !text.contains("-0"), "{text}");
     }
 
     #[test]
