@@ -82,8 +82,6 @@ pub struct BakeReport {
     pub table_error: f32,
     /// Of `trace`, the calibration's rays (its BVH build is in `build`).
     pub calibration: Duration,
-    /// Whether the bake was calibrated.
-    pub calibrated: bool,
 }
 
 impl BakeReport {
@@ -154,7 +152,6 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         fallback_normals: 0,
         table_error: 0.0,
         calibration: Duration::ZERO,
-        calibrated: options.calibrate,
     };
     let t = Instant::now();
     let (attributes, report) = if choice.source == Source::Skin && options.calibrate {
@@ -438,7 +435,6 @@ impl Session {
         if resolved.source != options.source {
             report.choice.reason = "as planned".into();
         }
-        report.calibrated = resolved.calibrate;
         Ok((bake, report))
     }
 

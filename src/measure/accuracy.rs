@@ -310,12 +310,14 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
     seed_rung(&mut rungs, "seed-skin-source".into(), scene.clone(), &skin_bake.attributes, ("skin source", skin_time), "seed on the skin source");
     // Calibrated against traced rays (`bake::calibrate`): each source, and the default path
     // (planned, calibrated, the planned source), timed from the built scene to the image.
+    let mut calibrated = Vec::new();
     for (name, source, label) in [("seed-skin-calibrated", Source::Skin, "skin source, calibrated"), ("seed-raytrace-calibrated", Source::Raytrace, "ray-traced bake, calibrated")] {
         log(&format!("seed's method, {label}"));
         let t = Instant::now();
         let mut session = Session::new(scene.clone(), &Planning::AsWritten);
         let options = BakeOptions { source, rays: config.bake_rays[0], calibrate: true, ..Default::default() };
         let (bake, _) = session.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
+        calibrated.push(bake.clone());
         session.adopt(bake, None);
         let t_frame = Instant::now();
         let (image, _) = session.frame(None, &view, &quiet);
@@ -362,15 +364,16 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         let truth = traced(&shot, frame, config.truth_samples, 1);
         let mask = session_mask(&shot, frame);
         shot.environment();
-        for (rung_name, rest_attributes, rest_name) in [("rotated-raytrace", attributes, bake_name.as_str()), ("rotated-skin", &skin_bake.attributes, "skin source")] {
+        // The calibrated rest bakes (skin source, ray-traced), as the default path shoots them.
+        for (rung_name, rest, rest_name) in [("rotated-raytrace", &calibrated[1], bake_name.as_str()), ("rotated-skin", &calibrated[0], "skin source")] {
             log(&format!("animated frame: rotated N_O ({rest_name})"));
-            let rest_attributes = rest_attributes.clone();
+            let rest = rest.clone();
             let t = Instant::now();
-            shot.use_bake(rest_attributes, None);
+            shot.adopt(rest, None);
             let (image, _) = shot.frame(frame, &view, &quiet);
             rungs.push(Rung {
                 name: rung_name.into(),
-                method: "animated frame: N_O rotated from the rest bake".into(),
+                method: "animated frame: N_O rotated from the calibrated rest bake".into(),
                 parameters: format!("{rest_name} at rest, twist {amplitude}, frame 23"),
                 seconds: t.elapsed().as_secs_f64(),
                 frame_seconds: t.elapsed().as_secs_f64(),
@@ -382,15 +385,15 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         for (rung_name, source, label) in [("rebaked-raytrace", Source::Raytrace, bake_name.as_str()), ("rebaked-skin", Source::Skin, "skin source")] {
             log(&format!("animated frame: re-bake ({label})"));
             let t = Instant::now();
-            let options = BakeOptions { source, rays: config.bake_rays[0], ..Default::default() };
+            let options = BakeOptions { source, rays: config.bake_rays[0], calibrate: true, ..Default::default() };
             let (bake, _) = shot.bake(&options, frame, &|_, _| {}, &never).expect("not cancelled");
-            shot.use_bake(bake.attributes, frame);
+            shot.adopt(bake, frame);
             let t_frame = Instant::now();
             let (image, _) = shot.frame(frame, &view, &quiet);
             let frame_seconds = t_frame.elapsed().as_secs_f64();
             rungs.push(Rung {
                 name: rung_name.into(),
-                method: "animated frame: re-baked at the frame".into(),
+                method: "animated frame: re-baked (calibrated) at the frame".into(),
                 parameters: format!("{label} at frame 23, twist {amplitude}"),
                 seconds: t.elapsed().as_secs_f64(),
                 frame_seconds,
