@@ -79,22 +79,32 @@ impl Shader for Coverage {
 
 /// Pixels where visible hair (in front of the skin) covers at least a quarter of the pixel.
 pub fn hair_mask(scene: &Scene) -> Vec<bool> {
+    hair_pixels(&coverage(scene))
+}
+
+/// Hair white, skin black, over a black background: a pixel's red is the visible hair's
+/// coverage, its alpha the hair's and the skin's together.
+fn coverage(scene: &Scene) -> Frame {
     let geometry = Geometry { hair: &scene.hair, skin: &scene.skin, opacity: scene.hair_opacity, environment: &scene.environment };
     let attributes = Attributes::placeholder(scene.hair.n_points());
     let view = View { background: Background::Black, ..scene.view };
-    let (frame, _) = render::draw(&geometry, &attributes, &view, &Coverage, &|_, _, _| {});
-    mask_of(&frame)
+    render::draw(&geometry, &attributes, &view, &Coverage, &|_, _, _| {}).0
 }
 
-/// The mask of a coverage frame (hair white, skin and background black).
-fn mask_of(frame: &Frame) -> Vec<bool> {
+/// Hair pixels of a coverage frame: visible hair covers at least a quarter.
+fn hair_pixels(frame: &Frame) -> Vec<bool> {
     frame.pixels.iter().map(|p| p[0] >= 0.25).collect()
 }
 
-/// `hair_mask` of frame `frame` of a session.
-fn session_mask(session: &Session, frame: Option<u32>) -> Vec<bool> {
+/// Skin pixels of a coverage frame: visible skin covers at least three quarters.
+fn skin_pixels(frame: &Frame) -> Vec<bool> {
+    frame.pixels.iter().map(|p| p[3] - p[0] >= 0.75).collect()
+}
+
+/// The coverage frame of frame `frame` of a session.
+fn session_coverage(session: &Session, frame: Option<u32>) -> Frame {
     let view = View { background: Background::Black, ..session.view() };
-    mask_of(&session.draw(frame, &view, &Coverage))
+    session.draw(frame, &view, &Coverage)
 }
 
 /// A heat map of `e / M` (0 black, through red and yellow, to white at `full_scale`); pixels
@@ -181,6 +191,9 @@ pub struct Ladder {
     /// The still's reference, and the animated frame's if any.
     pub references: Vec<(Frame, f64)>,
     pub masks: Vec<Vec<bool>>,
+    /// The skin pixels of each reference (visible skin covering three quarters of the pixel),
+    /// for the split of the error between hair and skin.
+    pub skin_masks: Vec<Vec<bool>>,
     /// Estimated relative RMSE of the reference itself.
     pub reference_noise: f64,
 }
@@ -195,7 +208,8 @@ pub enum LadderError {
 /// Runs the ladder on `scene` (see `Config`); `log` receives a line per step. Fails, before any
 /// work, when the image has no hair pixels to compare.
 pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladder, LadderError> {
-    let mask = hair_mask(scene);
+    let cover = coverage(scene);
+    let (mask, skin_mask) = (hair_pixels(&cover), skin_pixels(&cover));
     let pixels = mask.iter().filter(|&&m| m).count();
     if pixels == 0 {
         return Err(LadderError::NoHairPixels { width: scene.view.width, height: scene.view.height });
@@ -355,6 +369,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
 
     let mut references = vec![truth];
     let mut masks = vec![mask];
+    let mut skin_masks = vec![skin_mask];
     if let Some(amplitude) = config.twist {
         use crate::skin::deform::{Deformer, SkinMotion};
         let animated = Scene { motion: Some(SkinMotion::Deform { deformer: Deformer::Twist, amplitude, frames: 24 }), ..scene.clone() };
@@ -362,7 +377,9 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         let mut shot = Session::new(animated, &Planning::AsWritten);
         log(&format!("reference of the animated frame (twist {amplitude}), {} samples", config.truth_samples));
         let truth = traced(&shot, frame, config.truth_samples, 1);
-        let mask = session_mask(&shot, frame);
+        let cover = session_coverage(&shot, frame);
+        let mask = hair_pixels(&cover);
+        skin_masks.push(skin_pixels(&cover));
         shot.environment();
         // The calibrated rest bakes (skin source, ray-traced), as the default path shoots them.
         for (rung_name, rest, rest_name) in [("rotated-raytrace", &calibrated[1], bake_name.as_str()), ("rotated-skin", &calibrated[0], "skin source")] {
@@ -405,7 +422,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         references.push(truth);
         masks.push(mask);
     }
-    Ok(Ladder { rungs, references, masks, reference_noise })
+    Ok(Ladder { rungs, references, masks, skin_masks, reference_noise })
 }
 
 /// Indices of the rungs on the Pareto front of (seconds, relative RMSE) among those compared
@@ -448,13 +465,13 @@ pub fn table(ladder: &Ladder) -> String {
         let front = pareto_front(&ladder.rungs, against);
         let _ = writeln!(
             md,
-            "{}\n\n| rung | method | parameters | time | of which frame | speed-up vs reference | rel. RMSE | rel. mean | PSNR | worst 1 % |\n|---|---|---|---|---|---|---|---|---|---|",
+            "{}\n\n| rung | method | parameters | time | of which frame | speed-up vs reference | rel. RMSE | rel. mean | PSNR | worst 1 % | skin pixels: rel. mean |\n|---|---|---|---|---|---|---|---|---|---|---|",
             if against == 0 { "Still frame:" } else { "Animated frame:" }
         );
         for (i, r) in ladder.rungs.iter().enumerate().filter(|(_, r)| r.against == against) {
             let _ = writeln!(
                 md,
-                "| {}{} | {} | {} | {:.2} s | {:.2} s | {:.0}x | {:.2} % | {:+.2} % | {:.1} dB | {:.1} % |",
+                "| {}{} | {} | {} | {:.2} s | {:.2} s | {:.0}x | {:.2} % | {:+.2} % | {:.1} dB | {:.1} % | {:+.2} % |",
                 r.name,
                 if front.contains(&i) { " *" } else { "" },
                 r.method,
@@ -465,11 +482,13 @@ pub fn table(ladder: &Ladder) -> String {
                 100.0 * r.error.rmse,
                 100.0 * r.error.mean,
                 r.error.psnr_db,
-                100.0 * r.error.worst_1pct
+                100.0 * r.error.worst_1pct,
+                100.0 * compare(&r.image, &ladder.references[against].0, &ladder.skin_masks[against]).mean
             );
         }
         let pixels = ladder.masks[against].iter().filter(|&&m| m).count();
-        let _ = writeln!(md, "\nReference: {ref_seconds:.1} s; {pixels} hair pixels. `*`: on the Pareto front of time and RMSE.\n");
+        let skin = ladder.skin_masks[against].iter().filter(|&&m| m).count();
+        let _ = writeln!(md, "\nReference: {ref_seconds:.1} s; {pixels} hair pixels (the errors), {skin} skin pixels (the last column). `*`: on the Pareto front of time and RMSE.\n");
     }
     let _ = writeln!(md, "Estimated noise of the reference itself: {:.2} % relative RMSE.", 100.0 * ladder.reference_noise);
     md
