@@ -179,15 +179,6 @@ impl Shot {
         Shot { binding, bake_frame, bake_skin, bake_hair }
     }
 
-    pub fn bake_frame(&self) -> Option<u32> {
-        self.bake_frame
-    }
-
-    /// The strands at the bake frame.
-    pub fn bake_hair(&self) -> &Hair {
-        &self.bake_hair
-    }
-
     /// The pose at `frame` of the `attributes` baked at the shot's bake frame. The bake frame
     /// itself is returned as baked, borrowed (moving by the identity leaves it bit for bit).
     pub fn pose<'a>(&'a self, motion: Option<&SkinMotion>, rest_skin: &Mesh, attributes: &'a Attributes, frame: Option<u32>) -> (Pose<'a>, PoseTimings) {

@@ -329,7 +329,8 @@ enum Baked {
 pub struct Session {
     scene: Scene,
     plan: Option<Plan>,
-    /// The occlusion half of the plan (also inside a full plan).
+    /// The occlusion half of the plan, for a session planned with `Planning::Occlusion` (a full
+    /// plan carries its own).
     occlusion: Option<OcclusionPlan>,
     env: OnceLock<Prefiltered>,
     planning: Duration,
@@ -351,8 +352,7 @@ impl Session {
                 let (plan, prefiltered) = plan::plan(&scene, request);
                 plan.apply(&mut scene);
                 let _ = env.set(prefiltered);
-                let occlusion = plan.occlusion.clone();
-                (Some(plan), Some(occlusion))
+                (Some(plan), None)
             }
             Planning::Occlusion => {
                 let occlusion = plan::occlusion(&scene);
@@ -382,7 +382,7 @@ impl Session {
     /// The occlusion half of the plan: the source and the inner sphere, with their reasons
     /// (`None` for a session as written).
     pub fn occlusion_plan(&self) -> Option<&OcclusionPlan> {
-        self.occlusion.as_ref()
+        self.plan.as_ref().map(|p| &p.occlusion).or(self.occlusion.as_ref())
     }
 
     /// The time planning took (the planner prefilters as it goes).
@@ -409,7 +409,7 @@ impl Session {
     /// and the calibration is the plan's (as written, `bake::choose` resolves `Auto` by strand
     /// length and the options' own calibration stands).
     pub fn bake_options(&self, options: &BakeOptions) -> BakeOptions {
-        match (&self.occlusion, options.source) {
+        match (self.occlusion_plan(), options.source) {
             (Some(occlusion), Source::Auto) => BakeOptions { source: occlusion.source, calibrate: occlusion.calibrate, ..*options },
             (Some(occlusion), _) => BakeOptions { calibrate: occlusion.calibrate, ..*options },
             (None, _) => *options,
@@ -467,7 +467,7 @@ impl Session {
         if info.rho != o.rho || info.inner_radius != o.inner_radius {
             return Err(BakeMismatch::Occlusion { bake: (info.rho, info.inner_radius), scene: (o.rho, o.inner_radius) });
         }
-        if self.occlusion.as_ref().is_some_and(|p| p.calibrate) && info.calibration.skin().is_none() {
+        if self.occlusion_plan().is_some_and(|p| p.calibrate) && info.calibration.skin().is_none() {
             return Err(BakeMismatch::Uncalibrated);
         }
         Ok(())
@@ -477,14 +477,6 @@ impl Session {
     pub fn adopt(&mut self, bake: Bake, bake_frame: Option<u32>) {
         self.calibration = bake.info.calibration;
         self.use_bake(bake.attributes, bake_frame);
-    }
-
-    /// The attributes in use, as baked.
-    pub fn attributes(&self) -> Option<&Attributes> {
-        match &self.baked {
-            Some(Baked::Still(a) | Baked::Shot(a, _)) => Some(a),
-            None => None,
-        }
     }
 
     /// Skin, strands and attributes at `frame` (`None`: the rest pose, or the only pose of a

@@ -279,6 +279,11 @@ pub struct OcclusionPlan {
 /// Plans the occlusion source and the inner sphere of `scene` (cheap: one closest-point query
 /// per strand root).
 pub fn occlusion(scene: &Scene) -> OcclusionPlan {
+    occlusion_with(scene, true)
+}
+
+/// `occlusion`, with the calibration asked for or not (off: the seed's model as it stands).
+fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
     let mut choices = Vec::new();
     let n_cp = scene.hair.n_points() as f64;
     // Skin under the hair: roots within 1 % of the skin's equivalent radius.
@@ -327,7 +332,8 @@ pub fn occlusion(scene: &Scene) -> OcclusionPlan {
     });
     // Calibration: wherever hair meets skin, the skin's visibility is traced, and so are the
     // heights of the skin source.
-    let calibrate = n_strands > 0 && area > 0.0;
+    let possible = n_strands > 0 && area > 0.0;
+    let calibrate = possible && asked;
     let segments = scene.hair.n_points().saturating_sub(n_strands) as f64;
     let skin_rays = (crate::bake::calibrate::SKIN_POINTS as f64) * f64::from(crate::bake::calibrate::SKIN_RAYS);
     let height_rays = if source == Source::Skin {
@@ -352,6 +358,8 @@ pub fn occlusion(scene: &Scene) -> OcclusionPlan {
                 if source == Source::Skin { " and the heights' scale" } else { "" },
                 (skin_rays + height_rays) as u64
             )
+        } else if possible {
+            "not asked for (the seed's model as it stands)".into()
         } else {
             "no hair or no skin".into()
         },
@@ -369,13 +377,7 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
     let vertices = (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.view.tessellation as usize + scene.hair.n_strands()) as f64;
     let frames = scene.motion.as_ref().map_or(1, |m| m.n_frames()) as f64;
 
-    let mut occ = occlusion(scene);
-    if !request.calibrate && occ.calibrate {
-        occ.calibrate = false;
-        if let Some(c) = occ.choices.iter_mut().find(|c| c.effect == "calibration") {
-            (c.decision, c.reason, c.cost_seconds) = ("off".into(), "not asked for (the seed's model as it stands)".into(), 0.0);
-        }
-    }
+    let occ = occlusion_with(scene, request.calibrate);
     let (source, inner_radius) = (occ.source, occ.inner_radius);
     choices.extend(occ.choices.iter().cloned());
 

@@ -7,7 +7,7 @@
 
 use crate::accel::{HairBvh, SkinBvh};
 use crate::bake::raytrace::{self, Output, Params};
-use crate::sampling::{fibonacci_directions, rotation_for, weyl};
+use crate::sampling::{fibonacci_directions, rotation_for};
 use crate::scene::Scene;
 use glam::{Quat, Vec3};
 use rayon::prelude::*;
@@ -30,11 +30,7 @@ pub fn bake_ladder(scene: &Scene, sample: usize, reference_k: u32, log: &dyn Fn(
     let build = t.elapsed().as_secs_f64();
     // A golden-ratio (Weyl) sample of the CPs: spread over the scene and over the positions along
     // strands (a plain stride that divides the CPs per strand would sample only roots).
-    let mut points: Vec<u32> = (0..sample.min(n_points))
-        .map(|k| (weyl(k as f64 + 0.5) * n_points as f64) as u32)
-        .collect();
-    points.sort_unstable();
-    points.dedup();
+    let points = crate::bake::calibrate::sample_points(n_points, sample);
     let scale = n_points as f64 / points.len().max(1) as f64;
     let base = Params {
         rays: reference_k,

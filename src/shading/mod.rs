@@ -147,11 +147,16 @@ pub fn shade_hair(env: &Prefiltered, material: &Material, occlusion: &occlusion:
     HairRadiance { diffuse: material.diffuse * diffuse * inv_k, specular: material.specular * specular * inv_k }
 }
 
-/// Shades the skin at a point with unit normal `n`: `albedo D(n) V(n)`, where V treats the point
-/// as sitting on the inner sphere (h_O = r) with N_O = n.
-pub fn shade_skin(env: &Prefiltered, albedo: Vec3, occlusion: &occlusion::Params, n: Vec3) -> Vec3 {
-    let vis = visibility(n, occlusion.inner_radius, n, occlusion.rho, occlusion.inner_radius);
-    albedo * env.diffuse(n) * vis
+/// Shades the skin at a point with unit normal `n`: `albedo D(n) V`, V its visibility (the
+/// calibrated one, or `skin_visibility`).
+pub fn shade_skin(env: &Prefiltered, albedo: Vec3, visibility: f32, n: Vec3) -> Vec3 {
+    albedo * env.diffuse(n) * visibility
+}
+
+/// The model's visibility of the skin at unit normal `n`: the point on the inner sphere
+/// (h_O = r) with N_O = n, seen along n, `exp(-rho (1 - r))`.
+pub fn skin_visibility(occlusion: &occlusion::Params, n: Vec3) -> f32 {
+    visibility(n, occlusion.inner_radius, n, occlusion.rho, occlusion.inner_radius)
 }
 
 #[cfg(test)]

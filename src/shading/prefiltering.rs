@@ -5,7 +5,7 @@
 //! golden-ratio sequence over the strands), so that a sharp highlight falling between two of the K
 //! directions shows on some strands instead of vanishing from all of them.
 
-use super::{HairSample, Material, Shader, shade_hair, shade_skin};
+use super::{HairSample, Material, Shader, shade_hair, shade_skin, skin_visibility};
 use crate::environment::prefilter::Prefiltered;
 use crate::occlusion;
 use glam::Vec3;
@@ -34,11 +34,9 @@ impl Shader for Prefiltering<'_> {
     }
 
     fn skin(&self, _: usize, _: Vec3, n: Vec3) -> Vec3 {
-        match self.skin_visibility {
-            // Lambertian skin under a visibility that barely depends on direction: D(n) times
-            // its cosine-weighted mean.
-            Some(v) => self.skin_colour * self.env.diffuse(n) * v,
-            None => shade_skin(self.env, self.skin_colour, &self.occlusion, n),
-        }
+        // Calibrated: Lambertian skin under a visibility that barely depends on direction, D(n)
+        // times its cosine-weighted mean.
+        let v = self.skin_visibility.unwrap_or_else(|| skin_visibility(&self.occlusion, n));
+        shade_skin(self.env, self.skin_colour, v, n)
     }
 }
