@@ -150,6 +150,44 @@ pub enum BenchCommand {
     /// What accuracy costs in time: the ladder from the reference renderer to the seed's method,
     /// each rung timed and compared with the reference (Markdown table, plots, heat maps).
     Accuracy(BenchAccuracyArgs),
+    /// Where the error falls: the default path (calibrated and not) and the calibrated
+    /// ray-traced bake against the reference, over hair / skin / frame pixels, per strand count
+    /// and lighting (the scene's, its sky without the sun, probes).
+    Split(BenchSplitArgs),
+}
+
+#[derive(Args)]
+pub struct BenchSplitArgs {
+    /// A scene JSON file, or the built-in `furry-torus`.
+    #[arg(long, default_value = DEFAULT_SCENE)]
+    pub scene: String,
+    /// Strand counts of the built-in groom, comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = [20_000u32, 60_000])]
+    pub strands: Vec<u32>,
+    /// A lat-long probe (.exr or .hdr) to light with besides the scene's own; repeat for more.
+    #[arg(long)]
+    pub probe: Vec<PathBuf>,
+    /// Leave out the scene's sky without its sun (needed for a scene lit by a file).
+    #[arg(long)]
+    pub no_sunless: bool,
+    /// Image size of the compared frames.
+    #[arg(long, default_value_t = 200)]
+    pub width: u32,
+    #[arg(long, default_value_t = 150)]
+    pub height: u32,
+    /// Reference samples per point of each of the two truth renders (their average is the truth).
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub samples: u32,
+    /// Rays per CP of the ray-traced bake.
+    #[arg(long, default_value_t = 64, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub rays: u32,
+    /// Write the table to DIR/accuracy-split.md.
+    #[arg(long, default_value = "out/accuracy")]
+    pub out: PathBuf,
+    /// Also replace the block between `<!-- split:begin -->` and `<!-- split:end -->` in this
+    /// Markdown file (the README) with the table.
+    #[arg(long)]
+    pub readme: Option<PathBuf>,
 }
 
 #[derive(Args)]

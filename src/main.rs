@@ -69,6 +69,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench(BenchCommand::Accuracy(a)) => bench_accuracy(a),
+        Command::Bench(BenchCommand::Split(a)) => bench_split(a),
     }
 }
 
@@ -167,7 +168,8 @@ fn render(a: RenderArgs) -> Result<()> {
             session.adopt(bake, None);
             let (build, trace) = (ms(report.build), ms(report.trace));
             let traced = if report.rays > 0 { "trace" } else { "closest-point queries" };
-            let calibrated = info.calibration.skin().map_or(String::new(), |v| format!(", calibrated (skin visibility {v:.3})"));
+            let rho = if info.calibration.fitted_density() { format!(", rho {:.3} fitted", info.rho) } else { String::new() };
+            let calibrated = info.calibration.skin().map_or(String::new(), |v| format!(", calibrated (skin visibility {v:.3}{rho})"));
             format!("  N_O, h_O: {:?} source ({}){calibrated}\n    BVH build {build}, {traced} {trace}", info.source, report.choice.reason)
         }
     };
@@ -313,6 +315,38 @@ fn bench_accuracy(mut a: BenchAccuracyArgs) -> Result<()> {
     let ladder = accuracy::ladder(&scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
     say!("{}", accuracy::write_report(&ladder, &scene, &a.scene.scene, a.truth_samples, &a.out)?);
     say!("wrote {}/accuracy.md, accuracy-*.png|svg, the rung images and heat/*.png", a.out.display());
+    Ok(())
+}
+
+fn bench_split(a: BenchSplitArgs) -> Result<()> {
+    use hairbake::measure::split::{self, Lighting};
+    let args = SceneArgs { scene: a.scene.clone(), strands: None, environment: None };
+    let (mut desc, base) = scene_desc(&args, Some(a.width), Some(a.height))?;
+    desc.image.tessellation = 1;
+    let mut lightings = vec![Lighting::Scene];
+    if !a.no_sunless {
+        lightings.push(Lighting::NoSun);
+    }
+    lightings.extend(a.probe.iter().cloned().map(Lighting::Probe));
+    let config = split::Config { strands: a.strands.clone(), lightings, samples: a.samples, rays: a.rays };
+    // The README's block is checked before the hours of work, not after.
+    let readme = a.readme.as_ref().map(|p| std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))).transpose()?;
+    if let Some(text) = &readme {
+        split::splice(text, "").with_context(|| format!("--readme {}", a.readme.as_ref().unwrap().display()))?;
+    }
+    let started = Instant::now();
+    let cases = split::split(&desc, &base, &a.scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
+    let command = format!("hairbake bench split --strands {} --samples {} --rays {} --width {} --height {}{}", a.strands.iter().map(u32::to_string).collect::<Vec<_>>().join(","), a.samples, a.rays, a.width, a.height, a.probe.iter().map(|p| format!(" --probe {}", p.display())).collect::<String>());
+    let block = format!("{}\n{}\nMade by `{command}` ({:.0} s).\n", split::table(&cases), split::details(&cases), started.elapsed().as_secs_f64());
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let path = a.out.join("accuracy-split.md");
+    std::fs::write(&path, format!("# Where the error falls\n\nRelative mean error against the reference (negative: too dark) over hair, skin and all covered pixels.\n\n{block}")).with_context(|| format!("writing {}", path.display()))?;
+    say!("{block}");
+    say!("wrote {}", path.display());
+    if let (Some(p), Some(text)) = (&a.readme, &readme) {
+        hairbake::fsutil::write_atomic(p, split::splice(text, &block)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
+        say!("updated {}", p.display());
+    }
     Ok(())
 }
 

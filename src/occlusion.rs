@@ -156,6 +156,21 @@ pub fn visibility(n_o: Vec3, h_o: f32, l: Vec3, rho: f32, inner_radius: f32) -> 
 /// surface). Non-decreasing in `h_o` (a higher point has less material above it and, with a skin,
 /// a narrower shadow cone) and non-increasing in `rho`; the tests check both.
 pub fn mean_visibility(h_o: f32, rho: f32, inner_radius: f32) -> f32 {
+    sphere_moment(h_o, rho, inner_radius, false).clamp(0.0, 1.0) as f32
+}
+
+/// The model's first moment of visibility about N_O: `(1/4pi) * integral V(w) (N_O . w) dw`
+/// `= (1/2) * integral_{mu_min}^{1} mu exp(-rho t(mu)) dmu`, how much of the visibility leans
+/// towards N_O (0 for a point at the centre, 1/4 for a point on a sphere of no density; the
+/// traced counterpart is `bake::raytrace::Output::moment`). Same quadrature and domain as
+/// [`mean_visibility`]. Range [0, 1/4]: the visibility never falls towards N_O, and the outward
+/// half contributes at most `(1/2) integral_0^1 mu dmu`.
+pub fn first_moment(h_o: f32, rho: f32, inner_radius: f32) -> f32 {
+    sphere_moment(h_o, rho, inner_radius, true).clamp(0.0, 0.25) as f32
+}
+
+/// `(1/2) integral_{mu_min}^{1} mu^k exp(-rho t(mu)) dmu` for k = 0 or 1 (`first`), in f64.
+fn sphere_moment(h_o: f32, rho: f32, inner_radius: f32, first: bool) -> f64 {
     let h = f64::from(h_o.max(0.0).min(1.0));
     let rho = f64::from(clamp_rho(rho));
     let r = f64::from(clamp_radius(inner_radius));
@@ -173,7 +188,8 @@ pub fn mean_visibility(h_o: f32, rho: f32, inner_radius: f32) -> f32 {
         let b = h * mu;
         let root = (b * b + one_minus_h2).sqrt();
         let t = if b <= 0.0 { root - b } else { one_minus_h2 / (b + root) };
-        (-rho * t).exp()
+        let v = (-rho * t).exp();
+        if first { mu * v } else { v }
     };
     let knee = one_minus_h2.sqrt();
     let mut breaks = vec![mu_min, 1.0, 0.0];
@@ -188,7 +204,7 @@ pub fn mean_visibility(h_o: f32, rho: f32, inner_radius: f32) -> f32 {
     for pair in breaks.windows(2) {
         total += adaptive_simpson(&integrand, pair[0], pair[1], 1e-10, 40);
     }
-    (0.5 * total).clamp(0.0, 1.0) as f32
+    0.5 * total
 }
 
 /// Adaptive Simpson quadrature of `f` over [a, b] to absolute tolerance `tol`.
@@ -274,5 +290,32 @@ mod tests {
         let (h, r) = (0.8f64, 0.5f64);
         let expect = 0.5 * (1.0 + (1.0 - r * r / (h * h)).sqrt());
         assert!((f64::from(mean_visibility(h as f32, 0.0, r as f32)) - expect).abs() < 1e-6);
+    }
+
+    #[test]
+    fn first_moment_closed_forms() {
+        // h = 0: the same path in every direction, so nothing leans anywhere.
+        assert!(first_moment(0.0, 2.0, 0.0).abs() < 1e-7);
+        // h = 1, no skin: (1/2)(1/2 + integral_{-1}^{0} mu exp(2 rho mu) dmu).
+        let rho = 3.0f64;
+        let a = 2.0 * rho;
+        let inward = -1.0 / (a * a) + (-a).exp() * (1.0 / a + 1.0 / (a * a));
+        let expect = 0.5 * (0.5 + inward);
+        assert!((f64::from(first_moment(1.0, rho as f32, 0.0)) - expect).abs() < 1e-6);
+        // rho = 0 with a skin: (1/4)(1 - mu_min^2) = r^2 / (4 h^2).
+        let (h, r) = (0.8f64, 0.5f64);
+        assert!((f64::from(first_moment(h as f32, 0.0, r as f32)) - r * r / (4.0 * h * h)).abs() < 1e-6);
+        // Against a brute-force sum over directions of the visibility itself.
+        let (h, rho, r) = (0.7f32, 2.0f32, 0.4f32);
+        let n = 2_000_000usize;
+        let brute: f64 = (0..n)
+            .map(|i| {
+                let mu = -1.0 + 2.0 * (i as f64 + 0.5) / n as f64;
+                let l = Vec3::new((1.0 - mu * mu).sqrt() as f32, 0.0, mu as f32);
+                mu * f64::from(visibility(Vec3::Z, h, l, rho, r))
+            })
+            .sum::<f64>()
+            / n as f64;
+        assert!((f64::from(first_moment(h, rho, r)) - brute).abs() < 1e-4, "{} {brute}", first_moment(h, rho, r));
     }
 }

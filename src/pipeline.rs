@@ -21,6 +21,8 @@ use crate::shading::Prefiltering;
 use crate::shading::reference::{self, EnvSampler, Lighting, Reference};
 use crate::skin::Mesh;
 use crate::strands::Hair;
+use glam::Vec3;
+use rayon::prelude::*;
 use std::borrow::Cow;
 use std::sync::OnceLock;
 use std::sync::atomic::AtomicBool;
@@ -171,14 +173,15 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             occlusion: scene.occlusion,
             direction_frame: glam::Quat::IDENTITY,
         };
-        let table = calibrate::height_table(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, &x, cancel)?;
-        let fit = crate::bake::fit::HeightFit::shared(scene.occlusion.rho, scene.occlusion.inner_radius);
+        let n_o: Vec<Vec3> = nearest.into_iter().map(|(n, _)| n).collect();
+        let (table, density) = calibrate::skin_source(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, &x, &n_o, cancel)?;
+        let fit = adopt_density(&mut info, &density);
         let h_o = calibrate::calibrated_heights(&table, &fit, &x);
         info.calibration.height_cps = table.traced;
         calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
         let calibration = t.elapsed();
         progress(n_points, n_points);
-        let attributes = Attributes { n_o: nearest.into_iter().map(|(n, _)| n).collect(), h_o };
+        let attributes = Attributes { n_o, h_o };
         (attributes, BakeReport { calibration, ..report(build, query + calibration) })
     } else if choice.source == Source::Skin {
         let (attributes, thickness, build, query) = skin_source_of(input);
@@ -198,9 +201,18 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             direction_frame: glam::Quat::IDENTITY,
         };
         let stride = options.stride.max(1) as usize;
-        let out = crate::bake::raytrace::bake_strided(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, stride, progress, cancel)?;
+        let mut out = crate::bake::raytrace::bake_strided(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, stride, progress, cancel)?;
         let t_calibration = Instant::now();
         if options.calibrate {
+            // The density from the bake's own moments; every h_O refitted to its fraction with it.
+            let points = calibrate::sample_points(out.fraction.len(), calibrate::DENSITY_CPS);
+            let moments: Vec<(f32, f32)> = points.iter().map(|&i| (out.fraction[i as usize], out.moment[i as usize])).collect();
+            let density = calibrate::fit_density(&moments, scene.occlusion.inner_radius, scene.occlusion.rho);
+            let fit = adopt_density(&mut info, &density);
+            let refit: Vec<crate::bake::fit::Fit> = out.fraction.par_iter().map(|&f| fit.solve(f)).collect();
+            out.attributes.h_o = refit.iter().map(|f| f.h_o).collect();
+            out.residual = refit.iter().map(|f| f.residual).collect();
+            out.table_error = fit.table_error;
             calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
         }
         let calibration = t_calibration.elapsed();
@@ -225,6 +237,14 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
     Ok((bake, report))
 }
 
+/// Records a fitted density in `info` (its rho becomes the bake's) and returns the h_O fit for it.
+fn adopt_density(info: &mut BakeInfo, density: &calibrate::DensityFit) -> std::sync::Arc<crate::bake::fit::HeightFit> {
+    info.rho = density.rho;
+    let c = &mut info.calibration;
+    (c.density_cps, c.traced_moment, c.model_moment) = (density.cps, density.traced, density.model);
+    crate::bake::fit::HeightFit::shared(info.rho, info.inner_radius)
+}
+
 /// Measures the skin visibility of `input` into `info` (`bake::calibrate::skin_visibility`).
 fn calibrate_skin(info: &mut BakeInfo, input: &BakeInput, skin_bvh: &SkinBvh, hair_bvh: &crate::accel::HairBvh) {
     let v = calibrate::skin_visibility(input.skin, skin_bvh, hair_bvh, input.scene.hair_opacity, calibrate::SKIN_POINTS, calibrate::SKIN_RAYS);
@@ -247,6 +267,8 @@ pub enum BakeMismatch {
     Occlusion { bake: (f32, f32), scene: (f32, f32) },
     #[error("the bake is not calibrated against traced rays, and the plan calibrates: re-bake")]
     Uncalibrated,
+    #[error("the bake is calibrated (rho fitted to {rho}) and this render does not calibrate: re-bake, or render with the calibration")]
+    Calibrated { rho: f32 },
 }
 
 /// Decodes a bake file's bytes for `scene`: checks the file, the scene hash, the strand layout,
@@ -460,22 +482,32 @@ impl Session {
         Ok(info)
     }
 
-    /// Whether a bake fits what this session would bake: the same rho and inner sphere, and a
-    /// calibration if the plan calibrates.
+    /// Whether a bake fits what this session would bake: the same inner sphere; if the plan
+    /// calibrates, a calibrated bake (skin visibility and fitted density, whose rho is then the
+    /// bake's own), otherwise the scene's rho and no fitted density.
     pub fn check(&self, info: &BakeInfo) -> Result<(), BakeMismatch> {
         let o = &self.scene.occlusion;
-        if info.rho != o.rho || info.inner_radius != o.inner_radius {
-            return Err(BakeMismatch::Occlusion { bake: (info.rho, info.inner_radius), scene: (o.rho, o.inner_radius) });
-        }
-        if self.occlusion_plan().is_some_and(|p| p.calibrate) && info.calibration.skin().is_none() {
+        let calibrates = self.occlusion_plan().is_some_and(|p| p.calibrate);
+        let c = &info.calibration;
+        if calibrates && (c.skin().is_none() || !c.fitted_density()) {
             return Err(BakeMismatch::Uncalibrated);
+        }
+        if !calibrates && c.fitted_density() {
+            return Err(BakeMismatch::Calibrated { rho: info.rho });
+        }
+        if info.inner_radius != o.inner_radius || (!calibrates && info.rho != o.rho) {
+            return Err(BakeMismatch::Occlusion { bake: (info.rho, info.inner_radius), scene: (o.rho, o.inner_radius) });
         }
         Ok(())
     }
 
-    /// Shades with a bake made at `bake_frame`: its attributes and its calibration.
+    /// Shades with a bake made at `bake_frame`: its attributes and its calibration (a fitted
+    /// density replaces the scene's rho).
     pub fn adopt(&mut self, bake: Bake, bake_frame: Option<u32>) {
         self.calibration = bake.info.calibration;
+        if self.calibration.fitted_density() {
+            self.scene.occlusion.rho = bake.info.rho;
+        }
         self.use_bake(bake.attributes, bake_frame);
     }
 

@@ -49,6 +49,9 @@ pub mod cost {
     pub const BAKE_PER_RAY: f64 = 1.1e-6;
     /// Building the hair BVH, per strand segment (0.42 s for the default 540k segments).
     pub const HAIR_BVH_PER_SEGMENT: f64 = 0.8e-6;
+    /// Fitting the density (the scan and bisection of `calibrate::fit_density`) and tabulating
+    /// the h_O fit for it, seconds.
+    pub const DENSITY_FIT: f64 = 0.05;
     /// Shading, per tessellated vertex and shading normal (diffuse and specular lookups).
     pub const SHADE_PER_VERTEX_K: f64 = 65e-9;
     /// The same with the specular lookups skipped.
@@ -330,8 +333,9 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
         cost_seconds: 0.0,
         tolerance: None,
     });
-    // Calibration: wherever hair meets skin, the skin's visibility is traced, and so are the
-    // heights of the skin source.
+    // Calibration: wherever hair meets skin, the skin's visibility is traced, the density fitted
+    // to the traced first moment (`bake::calibrate::fit_density`), and the skin source's heights
+    // traced too.
     let possible = n_strands > 0 && area > 0.0;
     let calibrate = possible && asked;
     let segments = scene.hair.n_points().saturating_sub(n_strands) as f64;
@@ -348,13 +352,13 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
         decision: if !calibrate {
             "off".into()
         } else if source == Source::Skin {
-            "skin visibility and skin-source heights, traced".into()
+            "skin visibility, density and skin-source heights, traced".into()
         } else {
-            "skin visibility, traced".into()
+            "skin visibility and density, traced".into()
         },
         reason: if calibrate {
             format!(
-                "rho and r alone set the skin's visibility{}: measured on {} rays",
+                "rho and r alone set the skin's visibility, how the model leans{}: measured on {} rays",
                 if source == Source::Skin { " and the heights' scale" } else { "" },
                 (skin_rays + height_rays) as u64
             )
@@ -363,7 +367,7 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
         } else {
             "no hair or no skin".into()
         },
-        cost_seconds: if calibrate { (skin_rays + height_rays) * cost::BAKE_PER_RAY + bvh } else { 0.0 },
+        cost_seconds: if calibrate { (skin_rays + height_rays) * cost::BAKE_PER_RAY + bvh + cost::DENSITY_FIT } else { 0.0 },
         tolerance: None,
     });
     OcclusionPlan { source, inner_radius, calibrate, choices }

@@ -1,6 +1,7 @@
 //! Calibration against traced rays: the skin visibility agrees with an independent brute-force
 //! trace, the calibrated skin-source heights come closer to a ray-traced bake's than the seed's
-//! linear map, a denser groom calibrates darker, and nothing depends on the thread count.
+//! linear map, the fitted density gives the model the traced first moment of visibility, a
+//! denser groom calibrates darker, and nothing depends on the thread count.
 
 mod common;
 
@@ -158,4 +159,59 @@ fn a_render_refuses_a_bake_it_would_calibrate_differently() {
     // Without the plan's calibration asked for, the same bake is fine.
     let request = hairbake::plan::Request { calibrate: false, ..Default::default() };
     assert!(Session::new(scene, &Planning::Plan(request)).load_bake(&hairbake::bake::file::encode(&uncalibrated)).is_ok());
+}
+
+/// Mean over `cps` sample CPs of the first moment of visibility about each CP's N_O, traced
+/// through the strands and skin along `rays` random directions per CP (the bake's rules: skin
+/// opaque, the CP's own two segments skipped), and the model's at the bake's h_O and rho along
+/// the same directions.
+fn brute_force_moments(scene: &Scene, bake: &hairbake::bake::file::Bake, cps: usize, rays: usize) -> (f64, f64) {
+    let (sb, hb) = bvhs(scene);
+    let owner = scene.hair.strand_of_points();
+    let n = scene.hair.n_points();
+    let occluder = |i: usize| hairbake::occlusion::Params { rho: bake.info.rho, inner_radius: bake.info.inner_radius }.occluder(bake.attributes.n_o[i], bake.attributes.h_o[i]);
+    let (mut traced, mut model) = (0.0f64, 0.0f64);
+    for c in 0..cps {
+        let i = (uniform(splitmix(900 + c as u64)) * n as f64) as usize;
+        let (p, tmin, own, n_o) = (scene.hair.points[i], scene.hair.widths[i].max(1e-6), owner[i], bake.attributes.n_o[i]);
+        let o = occluder(i);
+        for k in 0..rays {
+            let z = 2.0 * uniform(splitmix((c * rays + k) as u64 * 2 + 1)) - 1.0;
+            let phi = std::f64::consts::TAU * uniform(splitmix((c * rays + k) as u64 * 2 + 2));
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            let d = Vec3::new((r * phi.cos()) as f32, (r * phi.sin()) as f32, z as f32);
+            let v = if sb.blocks_from(p, d, tmin) {
+                0.0
+            } else {
+                let ray = Ray { origin: p, dir: d, tmin, tmax: f32::INFINITY };
+                transmittance::through_hair(&hb, ray, scene.hair_opacity, |s, j| s == own && (j as usize == i || j as usize + 1 == i)).0
+            };
+            let mu = f64::from(d.dot(n_o));
+            traced += f64::from(v) * mu;
+            model += f64::from(o.visibility(d)) * mu;
+        }
+    }
+    let count = (cps * rays) as f64;
+    (traced / count, model / count)
+}
+
+#[test]
+fn the_fitted_density_gives_the_model_the_traced_first_moment() {
+    let scene = fur(10_000);
+    for source in [Source::Raytrace, Source::Skin] {
+        let bake = |calibrate| {
+            let options = BakeOptions { source, rays: 64, calibrate, ..Default::default() };
+            Session::new(scene.clone(), &Planning::AsWritten).bake(&options, None, &|_, _| {}, &AtomicBool::new(false)).unwrap().0
+        };
+        let (seed, calibrated) = (bake(false), bake(true));
+        let (traced, model) = brute_force_moments(&scene, &calibrated, 400, 256);
+        let (_, seed_model) = brute_force_moments(&scene, &seed, 400, 256);
+        let c = calibrated.info.calibration;
+        eprintln!("{source:?}: rho {} fitted on {} CPs; first moment traced {traced:.4}, model {model:.4} (seed's rho {}: {seed_model:.4})", calibrated.info.rho, c.density_cps, scene.occlusion.rho);
+        assert!((model - traced).abs() < 0.02 * traced, "{source:?}: model {model} against traced {traced}");
+        assert!((seed_model - traced).abs() > 0.06 * traced, "{source:?}: the seed's rho would already do: {seed_model} against {traced}");
+        // The bake's own record of the fit agrees with the independent trace.
+        assert!(c.fitted_density() && (f64::from(c.traced_moment) - traced).abs() < 0.05 * traced, "{c:?} against {traced}");
+        assert!((c.model_moment / c.traced_moment - 1.0).abs() < 0.01, "{c:?}");
+    }
 }

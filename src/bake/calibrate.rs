@@ -15,6 +15,14 @@
 //!   `x = d / (the strand's tip distance)`, give a table `f(x)`, and each CP's h_O is the height
 //!   whose model mean visibility is `f(x)` (`fit`). N_O stays the nearest skin normal.
 //!
+//! - **Density.** h_O matches each CP's traced mean visibility whatever rho is; rho sets how
+//!   strongly the model's visibility leans towards N_O. It is chosen so that the model's first
+//!   moment about N_O, `(1/4pi) integral V(w) (N_O . w) dw` (`occlusion::first_moment` at the
+//!   fitted h_O), summed over the groom, equals the traced one: the bake's own rays for the
+//!   ray-traced bake (`raytrace::Output::moment`, no extra rays), the height table's CPs for the
+//!   skin source (`raytrace::Output::bent` along the skin normal, its N_O).
+//!   The inner radius stays the scene's (planned) one: one statistic fits one parameter.
+//!
 //! Everything is deterministic (points and rays from `sampling`, sums in index order), so the
 //! calibration does not depend on the thread count.
 
@@ -36,6 +44,12 @@ pub const SKIN_RAYS: u32 = 32;
 pub const HEIGHT_CPS: usize = 1536;
 pub const HEIGHT_RAYS: u32 = 64;
 pub const HEIGHT_BINS: usize = 16;
+/// At most this many CPs (spread over the groom) enter the density fit.
+pub const DENSITY_CPS: usize = 8192;
+/// The densities searched, per virtual-sphere radius.
+pub const DENSITY_RANGE: (f32, f32) = (1.0 / 16.0, 64.0);
+/// Densities scanned over `DENSITY_RANGE` before the bisection.
+pub const DENSITY_STEPS: usize = 11;
 
 /// `k` directions distributed by the cosine about +z (a spiral: `cos theta = sqrt(1 - (i+1/2)/k)`,
 /// azimuth `i` golden angles), so that their plain mean of a function is its cosine-weighted
@@ -180,16 +194,135 @@ pub fn sample_points(n_points: usize, n: usize) -> Vec<u32> {
 /// The height table of a groom: `HEIGHT_CPS` sample CPs traced with `params` (its `rays`), their
 /// fractions binned by `x` (per CP, from `relative_distances`).
 pub fn height_table(hair: &Hair, skin: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, params: &raytrace::Params, x: &[f32], cancel: &AtomicBool) -> Result<HeightTable, Cancelled> {
+    let (points, out) = trace_sample(hair, skin, skin_bvh, hair_bvh, params, cancel)?;
+    Ok(table_of(&points, &out, x))
+}
+
+/// The skin source's whole calibration from one trace of `HEIGHT_CPS` sample CPs: the height
+/// table (as `height_table`) and the density fitted to their first moments about `normals` (the
+/// skin source's N_O, per CP), each at its height from the table.
+#[allow(clippy::too_many_arguments)]
+pub fn skin_source(hair: &Hair, skin: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, params: &raytrace::Params, x: &[f32], normals: &[Vec3], cancel: &AtomicBool) -> Result<(HeightTable, DensityFit), Cancelled> {
+    let (points, out) = trace_sample(hair, skin, skin_bvh, hair_bvh, params, cancel)?;
+    let table = table_of(&points, &out, x);
+    let moments: Vec<(f32, f32)> = points.iter().zip(&out.bent).map(|(&i, b)| (table.fraction(x[i as usize]), b.dot(normals[i as usize]))).collect();
+    let density = fit_density(&moments, params.occlusion.inner_radius, params.occlusion.rho);
+    Ok((table, density))
+}
+
+fn trace_sample(hair: &Hair, skin: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, params: &raytrace::Params, cancel: &AtomicBool) -> Result<(Vec<u32>, raytrace::Output), Cancelled> {
     let points = sample_points(hair.n_points(), HEIGHT_CPS);
     let out = raytrace::bake_points(hair, skin, skin_bvh, hair_bvh, params, &points, &|_, _| {}, cancel)?;
+    Ok((points, out))
+}
+
+fn table_of(points: &[u32], out: &raytrace::Output, x: &[f32]) -> HeightTable {
     let samples: Vec<(f32, f32)> = points.iter().zip(&out.fraction).map(|(&i, &f)| (x[i as usize], f)).collect();
-    Ok(HeightTable::from_samples(&samples, HEIGHT_BINS))
+    HeightTable::from_samples(&samples, HEIGHT_BINS)
 }
 
 /// h_O of every CP through the table: the height whose model mean visibility (for the fit's rho
 /// and r) is `table.fraction(x)`.
 pub fn calibrated_heights(table: &HeightTable, fit: &HeightFit, x: &[f32]) -> Vec<f32> {
     x.par_iter().map(|&x| fit.solve(table.fraction(x)).h_o).collect()
+}
+
+/// The density that makes the model lean as the traced visibility does (see the module doc).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DensityFit {
+    /// The fitted rho, in `DENSITY_RANGE`.
+    pub rho: f32,
+    /// Mean traced first moment over the CPs fitted on.
+    pub traced: f32,
+    /// Mean model first moment over the same CPs at the fitted rho.
+    pub model: f32,
+    /// CPs fitted on.
+    pub cps: u32,
+}
+
+/// The model's first moment as a function of its mean visibility, at one (rho, r): both
+/// tabulated on heights from r (or 0) to 1, dense at both ends, and read by interpolation.
+struct MomentCurve {
+    means: Vec<f64>,
+    moments: Vec<f64>,
+}
+
+impl MomentCurve {
+    fn new(rho: f32, inner_radius: f32) -> Self {
+        let n = 48;
+        let r = inner_radius.clamp(0.0, 1.0);
+        let mut heights: Vec<f32> = (0..=n)
+            .flat_map(|i| {
+                let u = i as f32 / n as f32;
+                [r + (1.0 - r) * u, 1.0 - (1.0 - r) * (1.0 - u).powi(2), r + (1.0 - r) * u * u]
+            })
+            .collect();
+        heights.sort_by(f32::total_cmp);
+        heights.dedup();
+        let pairs: Vec<(f64, f64)> = heights
+            .par_iter()
+            .map(|&h| (f64::from(crate::occlusion::mean_visibility(h, rho, r)), f64::from(crate::occlusion::first_moment(h, rho, r))))
+            .collect();
+        let mut means: Vec<f64> = pairs.iter().map(|p| p.0).collect();
+        for i in 1..means.len() {
+            means[i] = means[i].max(means[i - 1]);
+        }
+        MomentCurve { means, moments: pairs.iter().map(|p| p.1).collect() }
+    }
+
+    /// The first moment at the height whose mean is `fraction` (clamped to the model's range,
+    /// as `fit::HeightFit::solve` clamps h_O).
+    fn moment(&self, fraction: f32) -> f64 {
+        let f = f64::from(fraction);
+        let k = self.means.partition_point(|&m| m < f);
+        if k == 0 {
+            return self.moments[0];
+        }
+        if k == self.means.len() {
+            return *self.moments.last().unwrap();
+        }
+        let (m0, m1) = (self.means[k - 1], self.means[k]);
+        let t = if m1 > m0 { (f - m0) / (m1 - m0) } else { 1.0 };
+        self.moments[k - 1] + (self.moments[k] - self.moments[k - 1]) * t
+    }
+
+    /// Mean model moment over `samples` (fraction, traced moment).
+    fn mean(&self, samples: &[(f32, f32)]) -> f64 {
+        samples.iter().map(|&(f, _)| self.moment(f)).sum::<f64>() / samples.len() as f64
+    }
+}
+
+/// The rho in `DENSITY_RANGE` whose model, with h_O fitted to each sample's fraction, has the
+/// samples' mean traced first moment (samples: (fraction, traced moment about N_O)).
+///
+/// Where the model can express the fractions, its moment at a given fraction grows with rho (a
+/// denser sphere needs a higher point for the same mean, and leans more). At small rho it cannot:
+/// dark fractions clamp to h = r, on the skin, whose shadow is a whole hemisphere, and the moment
+/// rises again. So the range is scanned at `DENSITY_STEPS` densities evenly in log rho, the
+/// crossing at the highest density (the expressive side) is bisected in log rho to 0.1 %, and
+/// without a crossing the scanned density nearest the traced moment is taken. Without samples,
+/// `rho` unchanged.
+pub fn fit_density(samples: &[(f32, f32)], inner_radius: f32, rho: f32) -> DensityFit {
+    if samples.is_empty() {
+        return DensityFit { rho, traced: 0.0, model: 0.0, cps: 0 };
+    }
+    let traced = samples.iter().map(|&(_, m)| f64::from(m)).sum::<f64>() / samples.len() as f64;
+    let at = |log_rho: f32| MomentCurve::new(log_rho.exp(), inner_radius).mean(samples) - traced;
+    let (lo, hi) = (DENSITY_RANGE.0.ln(), DENSITY_RANGE.1.ln());
+    let grid: Vec<(f32, f64)> = (0..DENSITY_STEPS).map(|i| lo + (hi - lo) * i as f32 / (DENSITY_STEPS - 1) as f32).map(|x| (x, at(x))).collect();
+    let crossing = grid.windows(2).rev().find(|w| w[0].1 < 0.0 && w[1].1 >= 0.0);
+    let fitted = match crossing {
+        Some(w) => {
+            let (mut a, mut b) = (w[0].0, w[1].0);
+            while b - a > 1e-3 {
+                let mid = 0.5 * (a + b);
+                if at(mid) < 0.0 { a = mid } else { b = mid }
+            }
+            0.5 * (a + b)
+        }
+        None => grid.iter().min_by(|p, q| p.1.abs().total_cmp(&q.1.abs())).unwrap().0,
+    };
+    DensityFit { rho: fitted.exp(), traced: traced as f32, model: (at(fitted) + traced) as f32, cps: samples.len() as u32 }
 }
 
 #[cfg(test)]
@@ -225,5 +358,30 @@ mod tests {
         assert!(pts.iter().all(|(p, n)| (p.length() - 2.0).abs() < 0.01 && n.angle_between(*p) < 0.05));
         let mean: Vec3 = pts.iter().map(|(p, _)| *p).sum::<Vec3>() / 500.0;
         assert!(mean.length() < 0.1, "{mean}");
+    }
+
+    #[test]
+    fn the_density_fit_recovers_the_density_of_a_model_groom() {
+        // CPs whose traced visibility is the model's own at rho = 5: the fit finds 5.
+        let (rho, r) = (5.0f32, 0.4f32);
+        let samples: Vec<(f32, f32)> = (0..200)
+            .map(|i| {
+                let h = r + (1.0 - r) * (i as f32 + 0.5) / 200.0;
+                (crate::occlusion::mean_visibility(h, rho, r), crate::occlusion::first_moment(h, rho, r))
+            })
+            .collect();
+        let fit = fit_density(&samples, r, 2.0);
+        assert!((fit.rho / rho - 1.0).abs() < 0.01, "{fit:?}");
+        assert!((fit.model / fit.traced - 1.0).abs() < 1e-3, "{fit:?}");
+        // The model's moment at a fraction grows with rho where the model expresses the
+        // fractions, and rises again at small rho, where they clamp to the skin (the scan's reason).
+        let means: Vec<f64> = [0.25f32, 1.0, 4.0, 16.0].iter().map(|&p| MomentCurve::new(p, r).mean(&samples)).collect();
+        assert!(means[1] < means[2] && means[2] < means[3] && means[0] > means[1], "{means:?}");
+        // Beyond reach: the nearest the range gets; no samples: unchanged.
+        let none = fit_density(&[(0.5, 0.0)], r, 2.0);
+        assert!(none.model > 0.0 && DENSITY_RANGE.0 <= none.rho && none.rho <= DENSITY_RANGE.1, "{none:?}");
+        let all = fit_density(&[(0.5, 0.3)], r, 2.0);
+        assert!(all.model < 0.3, "{all:?}");
+        assert_eq!(fit_density(&[], r, 2.0).rho, 2.0);
     }
 }

@@ -42,12 +42,23 @@ pub struct Calibration {
     pub skin_points: u32,
     /// The traced cosine-weighted mean visibility of the skin, in [0, 1].
     pub skin_visibility: f32,
+    /// CPs the density (the header's rho) was fitted on (0: rho as the scene gave it).
+    pub density_cps: u32,
+    /// Their mean first moment of visibility about N_O, traced and of the model at the fitted
+    /// rho, in [-1, 1].
+    pub traced_moment: f32,
+    pub model_moment: f32,
 }
 
 impl Calibration {
     /// The skin visibility to shade with, if the bake measured one.
     pub fn skin(&self) -> Option<f32> {
         (self.skin_points > 0).then_some(self.skin_visibility)
+    }
+
+    /// Whether rho was fitted to traced rays.
+    pub fn fitted_density(&self) -> bool {
+        self.density_cps > 0
     }
 }
 
@@ -80,8 +91,8 @@ pub enum BakeFileError {
     BadStarts,
     #[error("control point {0} has a non-finite or out-of-range value")]
     BadValue(usize),
-    #[error("the calibrated skin visibility {0} is not in [0, 1]")]
-    BadCalibration(f32),
+    #[error("the calibration's {0} {1} is out of its range")]
+    BadCalibration(&'static str, f32),
     #[error("baked from a different scene (scene hash {found}, the scene's is {expected}): re-bake")]
     SceneMismatch { found: String, expected: String },
 }
@@ -149,6 +160,10 @@ impl Bake {
         } else {
             out += &format!("  layer         thickness {:.4}\n", i.layer_thickness);
         }
+        let c = &i.calibration;
+        if c.fitted_density() {
+            out += &format!("  density       rho fitted on {} CPs: first moment {:.4} traced, {:.4} model\n", c.density_cps, c.traced_moment, c.model_moment);
+        }
         if let Some(v) = i.calibration.skin() {
             out += &format!("  skin          visibility {v:.4} (traced at {} points)\n", i.calibration.skin_points);
         }
@@ -186,6 +201,9 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
     out.extend_from_slice(&c.height_cps.to_le_bytes());
     out.extend_from_slice(&c.skin_points.to_le_bytes());
     out.extend_from_slice(&c.skin_visibility.to_le_bytes());
+    out.extend_from_slice(&c.density_cps.to_le_bytes());
+    out.extend_from_slice(&c.traced_moment.to_le_bytes());
+    out.extend_from_slice(&c.model_moment.to_le_bytes());
     out.resize(HEADER_LEN, 0);
     for s in starts {
         out.extend_from_slice(&s.to_le_bytes());
@@ -258,11 +276,20 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
         layer_thickness: f32_at(bytes, 84),
         mean_residual: f32_at(bytes, 88),
         max_residual: f32_at(bytes, 92),
-        calibration: Calibration { height_cps: u32_at(bytes, 96), skin_points: u32_at(bytes, 100), skin_visibility: f32_at(bytes, 104) },
+        calibration: Calibration {
+            height_cps: u32_at(bytes, 96),
+            skin_points: u32_at(bytes, 100),
+            skin_visibility: f32_at(bytes, 104),
+            density_cps: u32_at(bytes, 108),
+            traced_moment: f32_at(bytes, 112),
+            model_moment: f32_at(bytes, 116),
+        },
     };
-    let v = info.calibration.skin_visibility;
-    if !(0.0..=1.0).contains(&v) {
-        return Err(BakeFileError::BadCalibration(v));
+    let c = &info.calibration;
+    for (what, v, range) in [("skin visibility", c.skin_visibility, 0.0..=1.0), ("traced first moment", c.traced_moment, -1.0..=1.0), ("model first moment", c.model_moment, -1.0..=1.0)] {
+        if !range.contains(&v) {
+            return Err(BakeFileError::BadCalibration(what, v));
+        }
     }
     let (n_strands, n_points) = (strands as usize, points as usize);
     let mut at = HEADER_LEN;
@@ -313,7 +340,7 @@ mod tests {
                 layer_thickness: 0.0,
                 mean_residual: 0.01,
                 max_residual: 0.2,
-                calibration: Calibration { height_cps: 1536, skin_points: 256, skin_visibility: 0.4 },
+                calibration: Calibration { height_cps: 1536, skin_points: 256, skin_visibility: 0.4, density_cps: 1536, traced_moment: 0.12, model_moment: 0.121 },
             },
             starts: vec![0, 2, 3],
             positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
@@ -340,7 +367,15 @@ mod tests {
         assert_eq!(decode(&bytes, None).unwrap().info.calibration.skin(), None);
         b.info.calibration.skin_visibility = 1.5;
         b.info.calibration.skin_points = 8;
-        assert_eq!(decode(&encode(&b), None), Err(BakeFileError::BadCalibration(1.5)));
+        assert_eq!(decode(&encode(&b), None), Err(BakeFileError::BadCalibration("skin visibility", 1.5)));
+        b.info.calibration.skin_visibility = 0.5;
+        b.info.calibration.model_moment = f32::NAN;
+        let e = decode(&encode(&b), None).unwrap_err();
+        assert!(e.to_string().contains("model first moment NaN"), "{e}");
+        // A calibrated sample round-trips whole, its summary naming the fit.
+        let c = sample();
+        assert_eq!(decode(&encode(&c), None).unwrap().info.calibration, c.info.calibration);
+        assert!(c.summary().contains("rho fitted on 1536 CPs: first moment 0.1200 traced, 0.1210 model"), "{}", c.summary());
     }
 
     #[test]

@@ -34,7 +34,7 @@ pub struct Fit {
 
 impl HeightFit {
     /// The table for (rho, r) with 512 steps, built once per process and shared (building it
-    /// costs tens of milliseconds, more than baking a small sample of CPs).
+    /// costs tens of milliseconds, more than baking a small sample of CPs); at most 64 kept.
     pub fn shared(rho: f32, inner_radius: f32) -> std::sync::Arc<HeightFit> {
         use std::collections::HashMap;
         use std::sync::{Arc, Mutex, OnceLock};
@@ -45,7 +45,12 @@ impl HeightFit {
             return fit.clone();
         }
         let fit = Arc::new(HeightFit::new(rho, inner_radius, 512));
-        cache.lock().unwrap_or_else(|e| e.into_inner()).insert(key, fit.clone());
+        let mut cache = cache.lock().unwrap_or_else(|e| e.into_inner());
+        // Fitted densities differ per groom: keep the cache bounded in a long-lived service.
+        if cache.len() >= 64 {
+            cache.clear();
+        }
+        cache.insert(key, fit.clone());
         fit
     }
 

@@ -56,6 +56,11 @@ pub struct Output {
     pub attributes: Attributes,
     /// Unoccluded fraction per CP.
     pub fraction: Vec<f32>,
+    /// The visibility-weighted mean direction per CP, `(1/K) sum (V_k - f) d_k`: its component
+    /// along a fixed axis is the traced first moment of visibility about it (`calibrate`).
+    pub bent: Vec<Vec3>,
+    /// The traced first moment about the CP's own N_O (`debiased_moment`).
+    pub moment: Vec<f32>,
     /// |model - fraction| per CP after the h_O fit (0 where the model can express the fraction).
     pub residual: Vec<f32>,
     /// Accuracy of the fit's table.
@@ -110,6 +115,8 @@ pub fn bake_points(
         n_o: Vec3,
         h_o: f32,
         fraction: f32,
+        bent: Vec3,
+        moment: f32,
         residual: f32,
         crossings: u64,
         skin_blocked: u64,
@@ -127,11 +134,15 @@ pub fn bake_points(
             let own = owner[i];
             let tmin = hair.widths[i].max(1e-6);
             let rotation = params.direction_frame * rotation_for(i as u64);
-            let (mut bent, mut sum) = (Vec3::ZERO, 0.0f32);
+            // Sums over all rays (in ray order, so N_O is what it always was), and over the even-
+            // and odd-numbered rays apart (for the moment's bias, below).
+            let (mut bent, mut sum, mut halves) = (Vec3::ZERO, 0.0f32, [Vec3::ZERO; 2]);
             let set_sum: Vec3 = directions.iter().map(|&d0| rotation * d0).sum();
+            let mut set_halves = [Vec3::ZERO; 2];
             let (mut crossings, mut skin_blocked) = (0u64, 0u64);
-            for &d0 in &directions {
+            for (k, &d0) in directions.iter().enumerate() {
                 let d = rotation * d0;
+                set_halves[k % 2] += d;
                 // A skin hit closer than the strand's width is the CP's own contact (a root).
                 if skin_bvh.blocks_from(p, d, tmin) {
                     skin_blocked += 1;
@@ -140,6 +151,7 @@ pub fn bake_points(
                 if tmin >= tmax {
                     // An AO radius inside the strand's own width: no hair to see.
                     bent += d;
+                    halves[k % 2] += d;
                     sum += 1.0;
                     continue;
                 }
@@ -151,10 +163,15 @@ pub fn bake_points(
                 crossings += n;
                 if transmit > 0.0 {
                     bent += transmit * d;
+                    halves[k % 2] += transmit * d;
                     sum += transmit;
                 }
             }
             let fraction = sum / directions.len() as f32;
+            let moment = debiased_moment(
+                (bent - fraction * set_sum) / directions.len() as f32,
+                [0, 1].map(|h| (halves[h] - fraction * set_halves[h]) / ((directions.len() + 1 - h) / 2).max(1) as f32),
+            );
             let solved = fit.solve(fraction);
             // sum (V_k - f) d_k: the visibility-weighted direction without the direction set's own
             // small imbalance, which would otherwise give a fully open CP an arbitrary N_O.
@@ -173,7 +190,8 @@ pub fn bake_points(
             if d % 4096 == 0 || d == total {
                 progress(d, total);
             }
-            Some(Cp { n_o, h_o: solved.h_o, fraction, residual: solved.residual, crossings, skin_blocked, fallback })
+            let bent = bent / directions.len() as f32;
+            Some(Cp { n_o, h_o: solved.h_o, fraction, bent, moment, residual: solved.residual, crossings, skin_blocked, fallback })
         })
         .collect();
     if cancel.load(Ordering::Relaxed) || results.iter().any(Option::is_none) {
@@ -184,12 +202,33 @@ pub fn bake_points(
         out.attributes.n_o.push(cp.n_o);
         out.attributes.h_o.push(cp.h_o);
         out.fraction.push(cp.fraction);
+        out.bent.push(cp.bent);
+        out.moment.push(cp.moment);
         out.residual.push(cp.residual);
         out.hair_crossings += cp.crossings;
         out.skin_blocked += cp.skin_blocked;
         out.fallback_normals += u64::from(cp.fallback);
     }
     Ok(out)
+}
+
+/// The first moment of the true visibility about N_O = `bent / |bent|`, estimated from the K
+/// rays that also chose N_O. `|bent|` itself is biased up: the rays' noise lengthens the vector
+/// along the axis it picks, by about `s / 2B` (B the true length, s the noise's variance across
+/// the axis), while the true visibility's moment about that noisy axis is `B - s / 2B`. The
+/// moment with the axis from one half of the rays (`halves`: the even and the odd ones, each
+/// vector divided by its own count) and the length along it from the other, averaged both ways,
+/// is about `B - s / B` when the rays' noise is independent (half the rays, twice the noise: a
+/// ray through hair meets strands or not). `(|bent| + 2 split) / 3` cancels the bias to first
+/// order. (Where the visibility is smooth the quasi-random set's halves are noisier than that and
+/// this overcorrects, but there the bias is tiny: 0.6 % at 64 rays for a two-step sky.) Falls
+/// back to `|bent|` when a half's vector vanishes.
+pub fn debiased_moment(bent: Vec3, halves: [Vec3; 2]) -> f32 {
+    let full = bent.length();
+    match (halves[0].try_normalize(), halves[1].try_normalize()) {
+        (Some(a), Some(b)) => (full + halves[1].dot(a) + halves[0].dot(b)) / 3.0,
+        _ => full,
+    }
 }
 
 /// The CPs a strided bake traces: every `stride`-th CP of each strand, and always its last.
@@ -208,8 +247,8 @@ pub fn strided_points(hair: &Hair, stride: usize) -> Vec<u32> {
 }
 
 /// Reuses work along each strand: traces only [`strided_points`] and interpolates the CPs in
-/// between from their traced neighbours on the strand (N_O renormalised, h_O, fraction and
-/// residual linearly, by CP index). `stride` 1 is the full bake.
+/// between from their traced neighbours on the strand (N_O renormalised, h_O, fraction, bent
+/// vector and residual linearly, by CP index). `stride` 1 is the full bake.
 #[allow(clippy::too_many_arguments)]
 pub fn bake_strided(
     hair: &Hair,
@@ -230,6 +269,8 @@ pub fn bake_strided(
     let mut out = Output {
         attributes: Attributes { n_o: vec![Vec3::Z; n], h_o: vec![0.0; n] },
         fraction: vec![0.0; n],
+        bent: vec![Vec3::ZERO; n],
+        moment: vec![0.0; n],
         residual: vec![0.0; n],
         table_error: traced.table_error,
         rays: traced.rays,
@@ -242,6 +283,8 @@ pub fn bake_strided(
         out.attributes.n_o[i] = traced.attributes.n_o[k];
         out.attributes.h_o[i] = traced.attributes.h_o[k];
         out.fraction[i] = traced.fraction[k];
+        out.bent[i] = traced.bent[k];
+        out.moment[i] = traced.moment[k];
         out.residual[i] = traced.residual[k];
     }
     // Fill the gaps between consecutive traced CPs of the same strand.
@@ -255,6 +298,8 @@ pub fn bake_strided(
             out.attributes.n_o[i] = crate::strands::lerp_normal(out.attributes.n_o[a], out.attributes.n_o[b], t);
             out.attributes.h_o[i] = out.attributes.h_o[a] + (out.attributes.h_o[b] - out.attributes.h_o[a]) * t;
             out.fraction[i] = out.fraction[a] + (out.fraction[b] - out.fraction[a]) * t;
+            out.bent[i] = out.bent[a].lerp(out.bent[b], t);
+            out.moment[i] = out.moment[a] + (out.moment[b] - out.moment[a]) * t;
             out.residual[i] = out.residual[a] + (out.residual[b] - out.residual[a]) * t;
         }
     }
@@ -264,6 +309,44 @@ pub fn bake_strided(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_debiased_moment_removes_most_of_the_bias_of_the_bent_length() {
+        // Rays that each see a strand or not at random, with probability 0.8 of open sky above
+        // z = 0.3 and 0.2 below: the true mean direction is b = 0.6 (1 - 0.09) / 4 z, the moment
+        // about an axis n is b . n. Over many CPs |bent| overestimates the moment about its own
+        // axis; the debiased estimate lands much closer.
+        let b = Vec3::new(0.0, 0.0, 0.6 * 0.91 / 4.0);
+        for rays in [64u32, 256] {
+            let directions = fibonacci_directions(rays);
+            let (mut full, mut debiased, mut truth) = (0.0f64, 0.0f64, 0.0f64);
+            let trials = 20_000u64;
+            for trial in 0..trials {
+                let rotation = rotation_for(trial);
+                let (mut halves, mut set_halves, mut sum) = ([Vec3::ZERO; 2], [Vec3::ZERO; 2], 0.0);
+                for (k, &d0) in directions.iter().enumerate() {
+                    let d = rotation * d0;
+                    let open = if d.z > 0.3 { 0.8 } else { 0.2 };
+                    let u = (crate::sampling::splitmix(trial * 1000 + k as u64) >> 11) as f32 / (1u64 << 53) as f32;
+                    let v = if u < open { 1.0 } else { 0.0 };
+                    halves[k % 2] += v * d;
+                    set_halves[k % 2] += d;
+                    sum += v;
+                }
+                let f = sum / rays as f32;
+                let bent = (halves[0] + halves[1] - f * (set_halves[0] + set_halves[1])) / rays as f32;
+                let m = debiased_moment(bent, [0, 1].map(|h| (halves[h] - f * set_halves[h]) / (rays / 2) as f32));
+                full += f64::from(bent.length());
+                debiased += f64::from(m);
+                truth += f64::from(bent.try_normalize().map_or(0.0, |n| b.dot(n)));
+            }
+            let (full, debiased, truth) = (full / trials as f64, debiased / trials as f64, truth / trials as f64);
+            assert!(full > 1.02 * truth, "{rays} rays: no bias to remove: {full} {truth}");
+            assert!((debiased - truth).abs() < 0.25 * (full - truth), "{rays} rays: full {full}, debiased {debiased}, truth {truth}");
+        }
+        // Degenerate halves fall back to the full length.
+        assert_eq!(debiased_moment(Vec3::new(0.0, 0.0, 0.2), [Vec3::ZERO, Vec3::Z]), 0.2);
+    }
 
     #[test]
     fn strided_points_keep_ends() {

@@ -84,7 +84,7 @@ pub fn hair_mask(scene: &Scene) -> Vec<bool> {
 
 /// Hair white, skin black, over a black background: a pixel's red is the visible hair's
 /// coverage, its alpha the hair's and the skin's together.
-fn coverage(scene: &Scene) -> Frame {
+pub(crate) fn coverage(scene: &Scene) -> Frame {
     let geometry = Geometry { hair: &scene.hair, skin: &scene.skin, opacity: scene.hair_opacity, environment: &scene.environment };
     let attributes = Attributes::placeholder(scene.hair.n_points());
     let view = View { background: Background::Black, ..scene.view };
@@ -92,12 +92,12 @@ fn coverage(scene: &Scene) -> Frame {
 }
 
 /// Hair pixels of a coverage frame: visible hair covers at least a quarter.
-fn hair_pixels(frame: &Frame) -> Vec<bool> {
+pub(crate) fn hair_pixels(frame: &Frame) -> Vec<bool> {
     frame.pixels.iter().map(|p| p[0] >= 0.25).collect()
 }
 
 /// Skin pixels of a coverage frame: visible skin covers at least three quarters.
-fn skin_pixels(frame: &Frame) -> Vec<bool> {
+pub(crate) fn skin_pixels(frame: &Frame) -> Vec<bool> {
     frame.pixels.iter().map(|p| p[3] - p[0] >= 0.75).collect()
 }
 

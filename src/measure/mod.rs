@@ -5,6 +5,8 @@
 //! - `accuracy`: the ladder from the reference renderer to the seed's method (`bench accuracy`);
 //! - `bake`: the ray-traced bake's K, stride, AO radius and traversal (`bench bake`);
 //! - `animation`: rotated N_O against re-baking each frame (`bench animation`);
+//! - `split`: where the default path's error falls, hair / skin / frame, over grooms and
+//!   lightings (`bench split`);
 //! - `plot`: the error-against-time plots.
 //!
 //! The service's load benchmark (`bench service`) lives with the service (`service::bench`).
@@ -13,6 +15,7 @@ pub mod accuracy;
 pub mod animation;
 pub mod bake;
 pub mod plot;
+pub mod split;
 
 use crate::bake::Attributes;
 
