@@ -144,6 +144,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         calibration: Default::default(),
     };
     let n_points = input.hair.n_points() as u64;
+    let mut skin = Vec::new();
     let report = |build, trace| BakeReport {
         choice: choice.clone(),
         build,
@@ -178,7 +179,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         let fit = adopt_density(&mut info, &density);
         let h_o = calibrate::calibrated_heights(&table, &fit, &x);
         info.calibration.height_cps = table.traced;
-        calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
+        skin = calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
         let calibration = t.elapsed();
         progress(n_points, n_points);
         let attributes = Attributes { n_o, h_o };
@@ -213,7 +214,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             out.attributes.h_o = refit.iter().map(|f| f.h_o).collect();
             out.residual = refit.iter().map(|f| f.residual).collect();
             out.table_error = fit.table_error;
-            calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
+            skin = calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
         }
         let calibration = t_calibration.elapsed();
         info.rays = params.rays;
@@ -233,7 +234,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         };
         (out.attributes, report)
     };
-    let bake = Bake { info, starts: input.hair.starts.clone(), positions: input.hair.points.clone(), attributes };
+    let bake = Bake { info, starts: input.hair.starts.clone(), positions: input.hair.points.clone(), attributes, skin };
     Ok((bake, report))
 }
 
@@ -245,11 +246,13 @@ fn adopt_density(info: &mut BakeInfo, density: &calibrate::DensityFit) -> std::s
     crate::bake::fit::HeightFit::shared(info.rho, info.inner_radius)
 }
 
-/// Measures the skin visibility of `input` into `info` (`bake::calibrate::skin_visibility`).
-fn calibrate_skin(info: &mut BakeInfo, input: &BakeInput, skin_bvh: &SkinBvh, hair_bvh: &crate::accel::HairBvh) {
-    let v = calibrate::skin_visibility(input.skin, skin_bvh, hair_bvh, input.scene.hair_opacity, calibrate::SKIN_POINTS, calibrate::SKIN_RAYS);
-    info.calibration.skin_points = calibrate::SKIN_POINTS as u32;
-    info.calibration.skin_visibility = v.clamp(0.0, 1.0);
+/// Traces the skin visibility of every vertex of `input`'s skin
+/// (`bake::calibrate::skin_vertex_visibility`), recording their area-weighted mean in `info`.
+fn calibrate_skin(info: &mut BakeInfo, input: &BakeInput, skin_bvh: &SkinBvh, hair_bvh: &crate::accel::HairBvh) -> Vec<f32> {
+    let v = calibrate::skin_vertex_visibility(input.skin, skin_bvh, hair_bvh, input.scene.hair_opacity, calibrate::SKIN_VERTEX_RAYS);
+    info.calibration.skin_points = v.len() as u32;
+    info.calibration.skin_visibility = calibrate::area_weighted_mean(input.skin, &v).clamp(0.0, 1.0);
+    v
 }
 
 /// Why a bake cannot be used with a scene.
@@ -265,6 +268,8 @@ pub enum BakeMismatch {
     Opacity { bake: f32, scene: f32 },
     #[error("the bake was made for rho {}, r {}, the render uses rho {}, r {}: re-bake", .bake.0, .bake.1, .scene.0, .scene.1)]
     Occlusion { bake: (f32, f32), scene: (f32, f32) },
+    #[error("the bake's skin visibility has {bake} vertices but the scene's skin has {scene}: re-bake")]
+    SkinVertices { bake: usize, scene: usize },
     #[error("the bake is not calibrated against traced rays, and the plan calibrates: re-bake")]
     Uncalibrated,
     #[error("the bake is calibrated (rho fitted to {rho}) and this render does not calibrate: re-bake, or render with the calibration")]
@@ -285,6 +290,9 @@ pub fn bake_for_scene(bytes: &[u8], scene: &Scene) -> Result<Bake, BakeMismatch>
     }
     if let Some(i) = (0..bake.positions.len()).find(|&i| bake.positions[i] != scene.hair.points[i]) {
         return Err(BakeMismatch::Moved(i));
+    }
+    if !bake.skin.is_empty() && bake.skin.len() != scene.skin.positions.len() {
+        return Err(BakeMismatch::SkinVertices { bake: bake.skin.len(), scene: scene.skin.positions.len() });
     }
     if bake.info.source == Source::Raytrace && bake.info.opacity != scene.hair_opacity {
         return Err(BakeMismatch::Opacity { bake: bake.info.opacity, scene: scene.hair_opacity });
@@ -358,8 +366,9 @@ pub struct Session {
     planning: Duration,
     binding: OnceLock<Binding>,
     baked: Option<Baked>,
-    /// The calibration of the bake in use.
+    /// The calibration of the bake in use, and its skin visibility per vertex (empty for none).
     calibration: Calibration,
+    skin_visibility: Vec<f32>,
 }
 
 impl Session {
@@ -383,13 +392,13 @@ impl Session {
             }
             Planning::AsWritten => (None, None),
         };
-        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, calibration: Calibration::default() }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, calibration: Calibration::default(), skin_visibility: Vec::new() }
     }
 
     /// A session of `scene` as written whose environment is already prefiltered (`env` must be
     /// `prefilter(&scene)`; measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
-        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, calibration: Calibration::default() }
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, calibration: Calibration::default(), skin_visibility: Vec::new() }
     }
 
     /// The scene as planned.
@@ -476,7 +485,7 @@ impl Session {
     /// rest pose). Returns its header.
     pub fn load_bake(&mut self, bytes: &[u8]) -> Result<BakeInfo, BakeMismatch> {
         let bake = bake_for_scene(bytes, &self.scene)?;
-        self.check(&bake.info)?;
+        self.check(&bake)?;
         let info = bake.info.clone();
         self.adopt(bake, None);
         Ok(info)
@@ -485,11 +494,11 @@ impl Session {
     /// Whether a bake fits what this session would bake: the same inner sphere; if the plan
     /// calibrates, a calibrated bake (skin visibility and fitted density, whose rho is then the
     /// bake's own), otherwise the scene's rho and no fitted density.
-    pub fn check(&self, info: &BakeInfo) -> Result<(), BakeMismatch> {
-        let o = &self.scene.occlusion;
+    pub fn check(&self, bake: &Bake) -> Result<(), BakeMismatch> {
+        let (info, o) = (&bake.info, &self.scene.occlusion);
         let calibrates = self.occlusion_plan().is_some_and(|p| p.calibrate);
         let c = &info.calibration;
-        if calibrates && (c.skin().is_none() || !c.fitted_density()) {
+        if calibrates && (c.skin().is_none() || !c.fitted_density() || bake.skin.len() != self.scene.skin.positions.len()) {
             return Err(BakeMismatch::Uncalibrated);
         }
         if !calibrates && c.fitted_density() {
@@ -505,6 +514,7 @@ impl Session {
     /// density replaces the scene's rho).
     pub fn adopt(&mut self, bake: Bake, bake_frame: Option<u32>) {
         self.calibration = bake.info.calibration;
+        self.skin_visibility = bake.skin;
         if self.calibration.fitted_density() {
             self.scene.occlusion.rho = bake.info.rho;
         }
@@ -543,7 +553,7 @@ impl Session {
     pub fn frame(&self, frame: Option<u32>, view: &View, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, FrameTimings) {
         let (pose, timings) = self.pose(frame);
         let s = &self.scene;
-        let skin_visibility = self.calibration.skin();
+        let skin_visibility = (!self.skin_visibility.is_empty()).then_some(self.skin_visibility.as_slice());
         let shader = Prefiltering { env: self.environment(), material: s.material, occlusion: s.occlusion, skin_colour: s.skin_colour, skin_visibility };
         let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress);
         (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, render })

@@ -339,7 +339,7 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
     let possible = n_strands > 0 && area > 0.0;
     let calibrate = possible && asked;
     let segments = scene.hair.n_points().saturating_sub(n_strands) as f64;
-    let skin_rays = (crate::bake::calibrate::SKIN_POINTS as f64) * f64::from(crate::bake::calibrate::SKIN_RAYS);
+    let skin_rays = (scene.skin.positions.len() as f64) * f64::from(crate::bake::calibrate::SKIN_VERTEX_RAYS);
     let height_rays = if source == Source::Skin {
         (crate::bake::calibrate::HEIGHT_CPS.min(scene.hair.n_points()) as f64) * f64::from(crate::bake::calibrate::HEIGHT_RAYS)
     } else {

@@ -25,7 +25,7 @@ fn bvhs(scene: &Scene) -> (SkinBvh, HairBvh) {
 
 fn calibrated_skin(scene: &Scene) -> f32 {
     let (sb, hb) = bvhs(scene);
-    calibrate::skin_visibility(&scene.skin, &sb, &hb, scene.hair_opacity, calibrate::SKIN_POINTS, calibrate::SKIN_RAYS)
+    calibrate::area_weighted_mean(&scene.skin, &calibrate::skin_vertex_visibility(&scene.skin, &sb, &hb, scene.hair_opacity, calibrate::SKIN_VERTEX_RAYS))
 }
 
 fn uniform(h: u64) -> f64 {
@@ -122,7 +122,7 @@ fn calibrated_skin_source_heights_come_closer_to_a_ray_traced_bake() {
     assert!(dc < 0.6 * dl, "calibrated {dc} against linear {dl}");
     // The bake says how it was calibrated, and the file keeps it.
     let c = calibrated.info.calibration;
-    assert!(c.height_cps > 1000 && c.skin_points as usize == calibrate::SKIN_POINTS && c.skin().is_some(), "{c:?}");
+    assert!(c.height_cps > 1000 && c.skin_points as usize == scene.skin.positions.len() && calibrated.skin.len() == scene.skin.positions.len() && c.skin().is_some(), "{c:?}");
     let back = hairbake::bake::file::decode(&hairbake::bake::file::encode(&calibrated), None).unwrap();
     assert_eq!(back.info.calibration, c);
     assert_eq!(linear.info.calibration, Default::default());
@@ -156,7 +156,20 @@ fn a_render_refuses_a_bake_it_would_calibrate_differently() {
     let mut session = Session::new(other, &Planning::AsWritten);
     let e = session.load_bake(&hairbake::bake::file::encode(&uncalibrated)).unwrap_err();
     assert!(e.to_string().contains("rho 2") && e.to_string().contains("re-bake"), "{e}");
-    // Without the plan's calibration asked for, the same bake is fine.
+    // A calibrated bake loads; one whose skin visibility misses a vertex is refused, naming both counts.
+    let calibrated = Session::new(scene.clone(), &Planning::Occlusion).bake(&BakeOptions::default(), None, &|_, _| {}, &AtomicBool::new(false)).unwrap().0;
+    let mut planned = Session::new(scene.clone(), &Planning::Plan(Default::default()));
+    assert!(planned.load_bake(&hairbake::bake::file::encode(&calibrated)).is_ok());
+    let mut short = calibrated.clone();
+    short.skin.pop();
+    let e = planned.load_bake(&hairbake::bake::file::encode(&short)).unwrap_err();
+    let n = scene.skin.positions.len();
+    assert!(e.to_string().contains(&format!("{} vertices but the scene's skin has {n}", n - 1)), "{e}");
+    // And an uncalibrated render refuses the calibrated bake rather than shade it with another rho.
+    let request = hairbake::plan::Request { calibrate: false, ..Default::default() };
+    let e = Session::new(scene.clone(), &Planning::Plan(request)).load_bake(&hairbake::bake::file::encode(&calibrated)).unwrap_err();
+    assert!(e.to_string().contains("is calibrated (rho fitted to"), "{e}");
+    // Without the plan's calibration asked for, the uncalibrated bake is fine.
     let request = hairbake::plan::Request { calibrate: false, ..Default::default() };
     assert!(Session::new(scene, &Planning::Plan(request)).load_bake(&hairbake::bake::file::encode(&uncalibrated)).is_ok());
 }

@@ -1,6 +1,6 @@
 //! Frames recorded before the frame recipe moved into `pipeline::Session` (issue 10; planned
 //! without calibration, as the recipe was then), and frames of the calibrated default path
-//! re-recorded when the fitted density landed (issue 11), compared bit for bit: a change that moves a pixel of the seed's method, the animation rule or the
+//! re-recorded when the fitted density and the per-vertex skin landed (issue 11), compared bit for bit: a change that moves a pixel of the seed's method, the animation rule or the
 //! reference fails here, and says which. Each hash is the blake3 of a frame's f32 pixels (RGBA,
 //! little-endian, row-major), recorded with the code of commit 7d91397 through the old API
 //! (`plan::plan` + `Plan::apply`, `pipeline::skin_source` or `pipeline::bake`, `render::render`,
@@ -52,11 +52,11 @@ fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
     assert_eq!(planned_frame(twist, Source::Skin, 64, Some(7), false), "a4a4465b1fca0941a846a36812ab8b5b00c6561bcb69fa18bc5d285c0b0ab223");
 }
 
-/// The calibrated default path (issue 11), recorded when the density fit landed.
+/// The calibrated default path (issue 11), recorded when the per-vertex skin landed.
 #[test]
 fn the_calibrated_frames_are_the_recorded_frames() {
-    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "74c038de3bae209fcfbcba6136b9e72b4626f20a32b98b93743a5318916ea4b2");
-    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "d10d5459b749a217cd15ba105d82abb9442e12ee8187e87274a801669d063c03");
+    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "b8af1fec9f6d9cf7bcec980a74fb790777df144a6865a99cd849a9e6bc74711a");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "c8d36eee177a488dcbc4a828615ae8c8d76b6a2afe4da53cd967144c6ce9d4d1");
 }
 
 #[test]

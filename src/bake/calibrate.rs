@@ -5,9 +5,11 @@
 //! - **Skin visibility.** The skin sits on the inner sphere (h = r), where the model's
 //!   visibility along the normal, `exp(-rho (1 - r))`, depends on rho and r alone, whatever the
 //!   groom. Lambertian skin sees its cosine-weighted mean visibility
-//!   `V_skin = (1/pi) integral V(w) max(0, n.w) dw`; it is measured at `SKIN_POINTS` points
-//!   spread over the skin by area, `SKIN_RAYS` cosine-distributed rays each, and the skin is
-//!   shaded with it (`shading::shade_skin`).
+//!   `V_skin = (1/pi) integral V(w) max(0, n.w) dw`; it is traced at every skin vertex
+//!   (`SKIN_VERTEX_RAYS` cosine-distributed rays each, `skin_vertex_visibility`), and each vertex
+//!   is shaded with its own (`shading::shade_skin`): the skin a camera sees between strands is
+//!   where they are sparse, and one value for the whole skin (its mean) made that skin 14 %
+//!   (20,000 strands) to 35 % (60,000) too dark, against 8 % and 16 % per vertex.
 //! - **Skin-source heights.** The seed maps a CP's distance d to the skin linearly,
 //!   `h = r + (1 - r) d / T`, with T the largest distance in the groom. Calibrated, the map goes
 //!   through the traced unoccluded fraction instead: `HEIGHT_CPS` CPs spread over the groom are
@@ -37,9 +39,8 @@ use glam::{Quat, Vec3};
 use rayon::prelude::*;
 use std::sync::atomic::AtomicBool;
 
-/// Skin points and rays per point of the skin visibility.
-pub const SKIN_POINTS: usize = 1024;
-pub const SKIN_RAYS: u32 = 32;
+/// Rays per skin vertex of the per-vertex visibility the skin is shaded with.
+pub const SKIN_VERTEX_RAYS: u32 = 8;
 /// CPs traced, rays per CP and bins of x of the skin-source height table.
 pub const HEIGHT_CPS: usize = 1536;
 pub const HEIGHT_RAYS: u32 = 64;
@@ -66,46 +67,18 @@ pub fn cosine_directions(k: u32) -> Vec<Vec3> {
         .collect()
 }
 
-/// `n` points on `mesh` spread by area (a triangle by a golden-ratio sequence over the
-/// cumulative area, a point in it by a second one), with their smooth normals.
-pub fn skin_points(mesh: &Mesh, n: usize) -> Vec<(Vec3, Vec3)> {
-    let mut cumulative = Vec::with_capacity(mesh.triangles.len());
-    let mut total = 0.0f64;
-    for t in 0..mesh.triangles.len() {
-        total += f64::from(mesh.area(t));
-        cumulative.push(total);
-    }
-    if total <= 0.0 {
-        return Vec::new();
-    }
-    (0..n)
-        .map(|k| {
-            let u = weyl(k as f64 + 0.5) * total;
-            let t = cumulative.partition_point(|&c| c <= u).min(cumulative.len() - 1);
-            // A point uniform in the triangle from two more sequence values (square-root map).
-            let (a, b) = (weyl(2.0 * k as f64 + 0.25) as f32, weyl(3.0 * k as f64 + 0.75) as f32);
-            let s = a.sqrt();
-            let bary = Vec3::new(1.0 - s, s * (1.0 - b), s * b);
-            (mesh.point(t, bary), mesh.smooth_normal(t, bary))
-        })
-        .collect()
-}
-
-/// The traced cosine-weighted mean visibility of the skin (see the module doc): 0 where a ray
-/// meets the skin again, else its transmittance through the strands of `opacity`.
-pub fn skin_visibility(mesh: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, opacity: f32, points: usize, rays: u32) -> f32 {
-    let pts = skin_points(mesh, points);
-    if pts.is_empty() {
-        return 1.0;
-    }
+/// The traced cosine-weighted visibility of every skin vertex, `rays` cosine-distributed rays
+/// about its normal each (the set turned about the normal by a hash of the vertex), as
+/// the reference traces them. Per vertex, because the skin a camera sees between strands is
+/// where they are sparse, brighter than the skin's mean; noisy at few rays, unbiased.
+pub fn skin_vertex_visibility(mesh: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, opacity: f32, rays: u32) -> Vec<f32> {
     let directions = cosine_directions(rays.max(1));
     let extent = mesh.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
     let contact = transmittance::skin_contact(extent);
-    let per_point: Vec<f64> = pts
-        .par_iter()
-        .enumerate()
-        .map(|(i, &(p, n))| {
-            // The set about the normal, turned about it by a hash of the point (decorrelation).
+    (0..mesh.positions.len())
+        .into_par_iter()
+        .map(|i| {
+            let (p, n) = (mesh.positions[i], mesh.normals.get(i).copied().unwrap_or(Vec3::Z));
             let frame = Quat::from_rotation_arc(Vec3::Z, n.normalize_or(Vec3::Z)) * Quat::from_rotation_z(std::f32::consts::TAU * weyl(i as f64 + 1.0) as f32);
             let sum: f64 = directions
                 .iter()
@@ -114,10 +87,23 @@ pub fn skin_visibility(mesh: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, opac
                     f64::from(transmittance::through_skin_and_hair(skin_bvh, hair_bvh, ray, contact, opacity, |_, _| false))
                 })
                 .sum();
-            sum / directions.len() as f64
+            ((sum / directions.len() as f64) as f32).clamp(0.0, 1.0)
         })
-        .collect();
-    (per_point.iter().sum::<f64>() / per_point.len() as f64) as f32
+        .collect()
+}
+
+/// The area-weighted mean of per-vertex values (each vertex a third of its triangles' area);
+/// 1 for a mesh without area.
+pub fn area_weighted_mean(mesh: &Mesh, values: &[f32]) -> f32 {
+    let (mut sum, mut area) = (0.0f64, 0.0f64);
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let a = f64::from(mesh.area(t)) / 3.0;
+        for &v in tri {
+            sum += a * f64::from(values.get(v as usize).copied().unwrap_or(1.0));
+            area += a;
+        }
+    }
+    if area > 0.0 { (sum / area) as f32 } else { 1.0 }
 }
 
 /// The traced unoccluded fraction against `x = d / (tip distance)`, at the centres of
@@ -348,16 +334,6 @@ mod tests {
         assert_eq!(t.fraction(0.0), 0.3);
         assert!((t.fraction(0.1) - (0.3 + (t.fractions[1] - 0.3) * 0.5)).abs() < 1e-6);
         assert_eq!(HeightTable::from_samples(&[], 4).fractions, vec![1.0; 4]);
-    }
-
-    #[test]
-    fn skin_points_lie_on_the_skin_and_cover_it() {
-        let mesh = Mesh::sphere(2.0, 64, 32);
-        let pts = skin_points(&mesh, 500);
-        assert_eq!(pts.len(), 500);
-        assert!(pts.iter().all(|(p, n)| (p.length() - 2.0).abs() < 0.01 && n.angle_between(*p) < 0.05));
-        let mean: Vec3 = pts.iter().map(|(p, _)| *p).sum::<Vec3>() / 500.0;
-        assert!(mean.length() < 0.1, "{mean}");
     }
 
     #[test]

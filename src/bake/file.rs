@@ -38,9 +38,10 @@ pub struct Calibration {
     /// CPs traced for the skin source's height table (0: the seed's linear map, or a ray-traced
     /// bake, whose heights are traced anyway).
     pub height_cps: u32,
-    /// Skin points traced for the skin visibility (0: none; the model's value is used).
+    /// Skin vertices traced for the skin visibility (0: none; the model's value is used).
     pub skin_points: u32,
-    /// The traced cosine-weighted mean visibility of the skin, in [0, 1].
+    /// The area-weighted mean of their traced cosine-weighted visibilities (`Bake::skin`), in
+    /// [0, 1].
     pub skin_visibility: f32,
     /// CPs the density (the header's rho) was fitted on (0: rho as the scene gave it).
     pub density_cps: u32,
@@ -70,6 +71,9 @@ pub struct Bake {
     pub starts: Vec<u32>,
     pub positions: Vec<Vec3>,
     pub attributes: Attributes,
+    /// The calibrated cosine-weighted visibility of each skin vertex (`calibrate`), in [0, 1];
+    /// empty for none.
+    pub skin: Vec<f32>,
 }
 
 /// Everything a bake file can get wrong, each with its own message.
@@ -83,8 +87,8 @@ pub enum BakeFileError {
     WrongVersion { found: u32 },
     #[error("unknown source code {0}")]
     BadSource(u32),
-    #[error("truncated or padded: header says {strands} strands and {points} points, so {expected} bytes, but the file has {actual}")]
-    WrongLength { strands: u64, points: u64, expected: u64, actual: u64 },
+    #[error("truncated or padded: header says {strands} strands, {points} points and {skin_vertices} skin vertices, so {expected} bytes, but the file has {actual}")]
+    WrongLength { strands: u64, points: u64, skin_vertices: u32, expected: u64, actual: u64 },
     #[error("checksum mismatch: the file is corrupted")]
     BadChecksum,
     #[error("strand offsets are not increasing from 0 to the point count")]
@@ -165,7 +169,7 @@ impl Bake {
             out += &format!("  density       rho fitted on {} CPs: first moment {:.4} traced, {:.4} model\n", c.density_cps, c.traced_moment, c.model_moment);
         }
         if let Some(v) = i.calibration.skin() {
-            out += &format!("  skin          visibility {v:.4} (traced at {} points)\n", i.calibration.skin_points);
+            out += &format!("  skin          visibility {v:.4} (area-weighted mean of {} traced vertices)\n", i.calibration.skin_points);
         }
         out + &format!("  mean h_O      {mean_h:.4}")
     }
@@ -185,7 +189,7 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
     let n_strands = bake.starts.len().saturating_sub(1);
     // An empty groom may come with no offsets at all; the file always holds S + 1 of them.
     let starts: &[u32] = if bake.starts.is_empty() { &[0] } else { &bake.starts };
-    let mut out = Vec::with_capacity(HEADER_LEN + 4 * bake.starts.len() + CP_LEN * n_points + CHECKSUM_LEN);
+    let mut out = Vec::with_capacity(HEADER_LEN + 4 * bake.starts.len() + CP_LEN * n_points + 4 * bake.skin.len() + CHECKSUM_LEN);
     let i = &bake.info;
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&VERSION.to_le_bytes());
@@ -204,6 +208,7 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
     out.extend_from_slice(&c.density_cps.to_le_bytes());
     out.extend_from_slice(&c.traced_moment.to_le_bytes());
     out.extend_from_slice(&c.model_moment.to_le_bytes());
+    out.extend_from_slice(&(bake.skin.len() as u32).to_le_bytes());
     out.resize(HEADER_LEN, 0);
     for s in starts {
         out.extend_from_slice(&s.to_le_bytes());
@@ -213,6 +218,9 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
         for v in [p.x, p.y, p.z, n.x, n.y, n.z, bake.attributes.h_o[k]] {
             out.extend_from_slice(&v.to_le_bytes());
         }
+    }
+    for v in &bake.skin {
+        out.extend_from_slice(&v.to_le_bytes());
     }
     let sum = blake3::hash(&out);
     out.extend_from_slice(sum.as_bytes());
@@ -248,13 +256,14 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
         1 => Source::Raytrace,
         other => return Err(BakeFileError::BadSource(other)),
     };
-    let (strands, points) = (u64_at(bytes, 16), u64_at(bytes, 24));
+    let (strands, points, skin_vertices) = (u64_at(bytes, 16), u64_at(bytes, 24), u32_at(bytes, 120));
     // In u128, so absurd counts cannot overflow; compared before anything is allocated.
-    let expected = HEADER_LEN as u128 + 4 * (u128::from(strands) + 1) + CP_LEN as u128 * u128::from(points) + CHECKSUM_LEN as u128;
+    let expected = HEADER_LEN as u128 + 4 * (u128::from(strands) + 1) + CP_LEN as u128 * u128::from(points) + 4 * u128::from(skin_vertices) + CHECKSUM_LEN as u128;
     if expected != bytes.len() as u128 {
         return Err(BakeFileError::WrongLength {
             strands,
             points,
+            skin_vertices,
             expected: expected.min(u128::from(u64::MAX)) as u64,
             actual: bytes.len() as u64,
         });
@@ -303,6 +312,7 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
         starts,
         positions: Vec::with_capacity(n_points),
         attributes: Attributes { n_o: Vec::with_capacity(n_points), h_o: Vec::with_capacity(n_points) },
+        skin: Vec::with_capacity(skin_vertices as usize),
     };
     for k in 0..n_points {
         let v: [f32; 7] = std::array::from_fn(|j| f32_at(bytes, at + 4 * j));
@@ -314,6 +324,14 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
         bake.positions.push(p);
         bake.attributes.n_o.push(n);
         bake.attributes.h_o.push(h);
+    }
+    for _ in 0..skin_vertices {
+        let v = f32_at(bytes, at);
+        at += 4;
+        if !(0.0..=1.0).contains(&v) {
+            return Err(BakeFileError::BadCalibration("skin vertex visibility", v));
+        }
+        bake.skin.push(v);
     }
     if let Some(expected) = expected_scene {
         if expected != &bake.info.scene_hash {
@@ -345,6 +363,7 @@ mod tests {
             starts: vec![0, 2, 3],
             positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
             attributes: Attributes { n_o: vec![Vec3::Z, Vec3::X, Vec3::NEG_Y], h_o: vec![0.4, 0.7, 1.0] },
+            skin: vec![0.25, 0.5],
         }
     }
 
@@ -352,14 +371,14 @@ mod tests {
     fn round_trip() {
         let b = sample();
         let bytes = encode(&b);
-        assert_eq!(bytes.len(), 128 + 12 + 3 * 28 + 32);
+        assert_eq!(bytes.len(), 128 + 12 + 3 * 28 + 2 * 4 + 32);
         assert_eq!(decode(&bytes, Some(&[7; 32])).unwrap(), b);
         assert_eq!(decode(&bytes, None).unwrap(), b);
     }
 
     #[test]
     fn the_calibration_round_trips_and_old_files_read_as_uncalibrated() {
-        let mut b = sample();
+        let mut b = Bake { skin: vec![], ..sample() };
         b.info.calibration = Calibration::default();
         let bytes = encode(&b);
         // Files from before the calibration fields hold zeros there: uncalibrated.
@@ -376,6 +395,12 @@ mod tests {
         let c = sample();
         assert_eq!(decode(&encode(&c), None).unwrap().info.calibration, c.info.calibration);
         assert!(c.summary().contains("rho fitted on 1536 CPs: first moment 0.1200 traced, 0.1210 model"), "{}", c.summary());
+        // The skin's per-vertex visibility: out of range is refused, with what it was.
+        let mut d = sample();
+        d.skin[1] = 1.25;
+        assert_eq!(decode(&encode(&d), None), Err(BakeFileError::BadCalibration("skin vertex visibility", 1.25)));
+        let e = decode(&encode(&sample())[..200], None).unwrap_err();
+        assert!(e.to_string().contains("2 skin vertices"), "{e}");
     }
 
     #[test]

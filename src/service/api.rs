@@ -706,7 +706,7 @@ fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, Fra
     let bake = stored.and_then(|bytes| Ok(crate::pipeline::bake_for_scene(&bytes, &scene)?)).map_err(recompute)?;
     let mut session = Session::new(scene, &Planning::Plan(crate::plan::Request::default()));
     // A bake from before the calibration (or of other occlusion settings) is made again.
-    session.check(&bake.info).map_err(|e| recompute(e.into()))?;
+    session.check(&bake).map_err(|e| recompute(e.into()))?;
     session.adopt(bake, None);
     let session = Arc::new(session);
     shared.keep_warm(id, session.clone());

@@ -16,9 +16,9 @@ pub struct Prefiltering<'a> {
     pub material: Material,
     pub occlusion: occlusion::Params,
     pub skin_colour: Vec3,
-    /// The skin's calibrated cosine-weighted mean visibility (`bake::calibrate`); `None`: the
-    /// model's visibility on the inner sphere along the normal.
-    pub skin_visibility: Option<f32>,
+    /// The skin's calibrated cosine-weighted visibility per vertex (`bake::calibrate`); `None`
+    /// (or a vertex beyond it): the model's visibility on the inner sphere along the normal.
+    pub skin_visibility: Option<&'a [f32]>,
 }
 
 /// A deterministic value in [0,1) per strand: the rotation of the strand's shading normals, as a
@@ -33,10 +33,10 @@ impl Shader for Prefiltering<'_> {
         shade_hair(self.env, &self.material, &self.occlusion, &s.point(phase)).total()
     }
 
-    fn skin(&self, _: usize, _: Vec3, n: Vec3) -> Vec3 {
+    fn skin(&self, index: usize, _: Vec3, n: Vec3) -> Vec3 {
         // Calibrated: Lambertian skin under a visibility that barely depends on direction, D(n)
-        // times its cosine-weighted mean.
-        let v = self.skin_visibility.unwrap_or_else(|| skin_visibility(&self.occlusion, n));
+        // times the vertex's cosine-weighted mean.
+        let v = self.skin_visibility.and_then(|v| v.get(index).copied()).unwrap_or_else(|| skin_visibility(&self.occlusion, n));
         shade_skin(self.env, self.skin_colour, v, n)
     }
 }
