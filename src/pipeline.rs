@@ -10,7 +10,7 @@
 
 use crate::accel::SkinBvh;
 use crate::animation::{self, Binding, Pose, PoseTimings, Shot};
-use crate::bake::file::{Bake, BakeFileError, BakeInfo, Calibration};
+use crate::bake::file::{Bake, BakeFileError, BakeInfo};
 use crate::bake::raytrace::Cancelled;
 use crate::bake::{Attributes, Source, calibrate, nearest_skin};
 use crate::environment::prefilter::{self, Prefiltered};
@@ -366,8 +366,7 @@ pub struct Session {
     planning: Duration,
     binding: OnceLock<Binding>,
     baked: Option<Baked>,
-    /// The calibration of the bake in use, and its skin visibility per vertex (empty for none).
-    calibration: Calibration,
+    /// The calibrated skin visibility per vertex of the bake in use (empty for none).
     skin_visibility: Vec<f32>,
 }
 
@@ -392,13 +391,13 @@ impl Session {
             }
             Planning::AsWritten => (None, None),
         };
-        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, calibration: Calibration::default(), skin_visibility: Vec::new() }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new() }
     }
 
     /// A session of `scene` as written whose environment is already prefiltered (`env` must be
     /// `prefilter(&scene)`; measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
-        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, calibration: Calibration::default(), skin_visibility: Vec::new() }
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new() }
     }
 
     /// The scene as planned.
@@ -513,9 +512,8 @@ impl Session {
     /// Shades with a bake made at `bake_frame`: its attributes and its calibration (a fitted
     /// density replaces the scene's rho).
     pub fn adopt(&mut self, bake: Bake, bake_frame: Option<u32>) {
-        self.calibration = bake.info.calibration;
         self.skin_visibility = bake.skin;
-        if self.calibration.fitted_density() {
+        if bake.info.calibration.fitted_density() {
             self.scene.occlusion.rho = bake.info.rho;
         }
         self.use_bake(bake.attributes, bake_frame);

@@ -93,7 +93,8 @@ fn a_denser_groom_calibrates_darker() {
         let near = hairbake::bake::nearest_skin::nearest(&scene.hair, &scene.skin, &sb);
         let x = calibrate::relative_distances(&scene.hair, &near.iter().map(|n| n.1).collect::<Vec<_>>());
         let params = raytrace::Params { rays: 32, ao_radius: f32::INFINITY, opacity: scene.hair_opacity, occlusion: scene.occlusion, direction_frame: Quat::IDENTITY };
-        calibrate::height_table(&scene.hair, &scene.skin, &sb, &hb, &params, &x, &AtomicBool::new(false)).unwrap()
+        let normals: Vec<Vec3> = near.iter().map(|n| n.0).collect();
+        calibrate::skin_source(&scene.hair, &scene.skin, &sb, &hb, &params, &x, &normals, &AtomicBool::new(false)).unwrap().0
     };
     let (ts, td): (HeightTable, HeightTable) = (table(&sparse), table(&dense));
     let mean = |t: &HeightTable| t.fractions.iter().sum::<f32>() / t.fractions.len() as f32;

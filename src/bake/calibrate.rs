@@ -177,34 +177,19 @@ pub fn sample_points(n_points: usize, n: usize) -> Vec<u32> {
     points
 }
 
-/// The height table of a groom: `HEIGHT_CPS` sample CPs traced with `params` (its `rays`), their
-/// fractions binned by `x` (per CP, from `relative_distances`).
-pub fn height_table(hair: &Hair, skin: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, params: &raytrace::Params, x: &[f32], cancel: &AtomicBool) -> Result<HeightTable, Cancelled> {
-    let (points, out) = trace_sample(hair, skin, skin_bvh, hair_bvh, params, cancel)?;
-    Ok(table_of(&points, &out, x))
-}
-
-/// The skin source's whole calibration from one trace of `HEIGHT_CPS` sample CPs: the height
-/// table (as `height_table`) and the density fitted to their first moments about `normals` (the
+/// The skin source's whole calibration from one trace of `HEIGHT_CPS` sample CPs (with
+/// `params`, its `rays`): the height table, their fractions binned by `x` (per CP, from
+/// `relative_distances`), and the density fitted to their first moments about `normals` (the
 /// skin source's N_O, per CP), each at its height from the table.
 #[allow(clippy::too_many_arguments)]
 pub fn skin_source(hair: &Hair, skin: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, params: &raytrace::Params, x: &[f32], normals: &[Vec3], cancel: &AtomicBool) -> Result<(HeightTable, DensityFit), Cancelled> {
-    let (points, out) = trace_sample(hair, skin, skin_bvh, hair_bvh, params, cancel)?;
-    let table = table_of(&points, &out, x);
+    let points = sample_points(hair.n_points(), HEIGHT_CPS);
+    let out = raytrace::bake_points(hair, skin, skin_bvh, hair_bvh, params, &points, &|_, _| {}, cancel)?;
+    let samples: Vec<(f32, f32)> = points.iter().zip(&out.fraction).map(|(&i, &f)| (x[i as usize], f)).collect();
+    let table = HeightTable::from_samples(&samples, HEIGHT_BINS);
     let moments: Vec<(f32, f32)> = points.iter().zip(&out.bent).map(|(&i, b)| (table.fraction(x[i as usize]), b.dot(normals[i as usize]))).collect();
     let density = fit_density(&moments, params.occlusion.inner_radius, params.occlusion.rho);
     Ok((table, density))
-}
-
-fn trace_sample(hair: &Hair, skin: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, params: &raytrace::Params, cancel: &AtomicBool) -> Result<(Vec<u32>, raytrace::Output), Cancelled> {
-    let points = sample_points(hair.n_points(), HEIGHT_CPS);
-    let out = raytrace::bake_points(hair, skin, skin_bvh, hair_bvh, params, &points, &|_, _| {}, cancel)?;
-    Ok((points, out))
-}
-
-fn table_of(points: &[u32], out: &raytrace::Output, x: &[f32]) -> HeightTable {
-    let samples: Vec<(f32, f32)> = points.iter().zip(&out.fraction).map(|(&i, &f)| (x[i as usize], f)).collect();
-    HeightTable::from_samples(&samples, HEIGHT_BINS)
 }
 
 /// h_O of every CP through the table: the height whose model mean visibility (for the fit's rho
