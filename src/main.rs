@@ -170,7 +170,8 @@ fn render(a: RenderArgs) -> Result<()> {
             let traced = if report.rays > 0 { "trace" } else { "closest-point queries" };
             let rho = if info.calibration.fitted_density() { format!(", rho {:.3} fitted", info.rho) } else { String::new() };
             let calibrated = info.calibration.skin().map_or(String::new(), |v| format!(", calibrated (skin visibility {v:.3}{rho})"));
-            format!("  N_O, h_O: {:?} source ({}){calibrated}\n    BVH build {build}, {traced} {trace}", info.source, report.choice.reason)
+            let of_which = if report.calibration > Duration::ZERO { format!(" (of which calibration {})", ms(report.calibration)) } else { String::new() };
+            format!("  N_O, h_O: {:?} source ({}){calibrated}\n    BVH build {build}, {traced} {trace}{of_which}", info.source, report.choice.reason)
         }
     };
     let (frame, timings) = session.frame(None, &view, &progress);

@@ -82,7 +82,9 @@ pub struct BakeReport {
     pub skin_blocked: u64,
     pub fallback_normals: u64,
     pub table_error: f32,
-    /// Of `trace`, the calibration's rays (its BVH build is in `build`).
+    /// Of `trace`, the calibration: for the skin source everything it adds (its hair BVH,
+    /// exposure, rays and fits); for a ray-traced bake what it adds to the bake's own rays (the
+    /// density fit, the refit of h_O and the skin's rays).
     pub calibration: Duration,
 }
 
@@ -159,14 +161,13 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
     let t = Instant::now();
     let (attributes, report) = if choice.source == Source::Skin && options.calibrate {
         // The nearest skin point's normal, and the height through the traced fraction.
-        let (skin_bvh, hair_bvh) = (SkinBvh::new(input.skin), crate::accel::HairBvh::for_few_rays(input.hair));
+        let skin_bvh = SkinBvh::new(input.skin);
         let build = t.elapsed();
         let t = Instant::now();
         let nearest = nearest_skin::nearest(input.hair, input.skin, &skin_bvh);
-        let distances: Vec<f32> = nearest.iter().map(|&(_, d)| d).collect();
-        let x = calibrate::relative_distances(input.hair, &distances);
         let query = t.elapsed();
         let t = Instant::now();
+        let hair_bvh = crate::accel::HairBvh::for_few_rays(input.hair);
         let params = crate::bake::raytrace::Params {
             rays: calibrate::HEIGHT_RAYS,
             ao_radius: f32::INFINITY,
@@ -175,6 +176,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             direction_frame: glam::Quat::IDENTITY,
         };
         let n_o: Vec<Vec3> = nearest.into_iter().map(|(n, _)| n).collect();
+        let x = crate::bake::exposure::exposure(input.hair, &n_o, scene.hair_opacity);
         let (table, density) = calibrate::skin_source(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, &x, &n_o, cancel)?;
         let fit = adopt_density(&mut info, &density);
         let h_o = calibrate::calibrated_heights(&table, &fit, &x);

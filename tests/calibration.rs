@@ -88,20 +88,24 @@ fn a_denser_groom_calibrates_darker() {
     let (sparse, dense) = (fur(6_000), fur(18_000));
     let (vs, vd) = (calibrated_skin(&sparse), calibrated_skin(&dense));
     assert!(vd < 0.9 * vs, "skin visibility: {vs} with 6k strands, {vd} with 18k");
-    let table = |scene: &Scene| {
+    // The skin source's calibrated fraction of every CP: the table at its exposure.
+    let fractions = |scene: &Scene| {
         let (sb, hb) = bvhs(scene);
         let near = hairbake::bake::nearest_skin::nearest(&scene.hair, &scene.skin, &sb);
-        let x = calibrate::relative_distances(&scene.hair, &near.iter().map(|n| n.1).collect::<Vec<_>>());
-        let params = raytrace::Params { rays: 32, ao_radius: f32::INFINITY, opacity: scene.hair_opacity, occlusion: scene.occlusion, direction_frame: Quat::IDENTITY };
         let normals: Vec<Vec3> = near.iter().map(|n| n.0).collect();
-        calibrate::skin_source(&scene.hair, &scene.skin, &sb, &hb, &params, &x, &normals, &AtomicBool::new(false)).unwrap().0
+        let e = hairbake::bake::exposure::exposure(&scene.hair, &normals, scene.hair_opacity);
+        let params = raytrace::Params { rays: 32, ao_radius: f32::INFINITY, opacity: scene.hair_opacity, occlusion: scene.occlusion, direction_frame: Quat::IDENTITY };
+        let table: HeightTable = calibrate::skin_source(&scene.hair, &scene.skin, &sb, &hb, &params, &e, &normals, &AtomicBool::new(false)).unwrap().0;
+        e.iter().map(|&e| table.fraction(e)).collect::<Vec<f32>>()
     };
-    let (ts, td): (HeightTable, HeightTable) = (table(&sparse), table(&dense));
-    let mean = |t: &HeightTable| t.fractions.iter().sum::<f32>() / t.fractions.len() as f32;
-    assert!(mean(&td) < mean(&ts), "traced fractions: {:?} sparse, {:?} dense", ts.fractions, td.fractions);
+    let mean = |f: &[f32]| f.iter().map(|&v| f64::from(v)).sum::<f64>() / f.len() as f64;
+    let (fs, fd) = (fractions(&sparse), fractions(&dense));
+    assert!(mean(&fd) < 0.9 * mean(&fs), "mean calibrated fraction: {} sparse, {} dense", mean(&fs), mean(&fd));
     // The fraction grows from the roots to the tips.
-    for t in [&ts, &td] {
-        assert!(t.fractions[t.fractions.len() - 1] > t.fractions[0] + 0.2, "{:?}", t.fractions);
+    for (scene, f) in [(&sparse, &fs), (&dense, &fd)] {
+        let ends: Vec<(f32, f32)> = (0..scene.hair.n_strands()).map(|s| { let r = scene.hair.range(s); (f[r.start], f[r.end - 1]) }).collect();
+        let (roots, tips) = (mean(&ends.iter().map(|e| e.0).collect::<Vec<_>>()), mean(&ends.iter().map(|e| e.1).collect::<Vec<_>>()));
+        assert!(tips > roots + 0.1, "roots {roots} tips {tips}");
     }
 }
 

@@ -52,10 +52,10 @@ fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
     assert_eq!(planned_frame(twist, Source::Skin, 64, Some(7), false), "a4a4465b1fca0941a846a36812ab8b5b00c6561bcb69fa18bc5d285c0b0ab223");
 }
 
-/// The calibrated default path (issue 11), recorded when the per-vertex skin landed.
+/// The calibrated default path (issue 11), recorded when the skin source keyed its heights by exposure.
 #[test]
 fn the_calibrated_frames_are_the_recorded_frames() {
-    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "b8af1fec9f6d9cf7bcec980a74fb790777df144a6865a99cd849a9e6bc74711a");
+    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "792b052a9d17f4b8e09af33dd14cae2a5c5867c1b878ba67c5bfe1d1a07d9de8");
     assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "c8d36eee177a488dcbc4a828615ae8c8d76b6a2afe4da53cd967144c6ce9d4d1");
 }
 

@@ -13,9 +13,13 @@
 //! - **Skin-source heights.** The seed maps a CP's distance d to the skin linearly,
 //!   `h = r + (1 - r) d / T`, with T the largest distance in the groom. Calibrated, the map goes
 //!   through the traced unoccluded fraction instead: `HEIGHT_CPS` CPs spread over the groom are
-//!   traced like the ray-traced bake (`HEIGHT_RAYS` rays each); their fractions, binned by
-//!   `x = d / (the strand's tip distance)`, give a table `f(x)`, and each CP's h_O is the height
-//!   whose model mean visibility is `f(x)` (`fit`). N_O stays the nearest skin normal.
+//!   traced like the ray-traced bake (`HEIGHT_RAYS` rays each); their fractions, binned by their
+//!   exposure `e` in [0, 1] (`exposure`: how open a CP is to the sky through a voxel grid of the
+//!   strands), give a table `f(e)`, and each CP's h_O is the height whose model mean visibility
+//!   is `f(e)` (`fit`). N_O stays the nearest skin normal. Binned by `d / (the strand's tip
+//!   distance)` instead, every CP at one relative height got the mean of that height, and the
+//!   fur the camera sees, on top of the rest, came out 12 % (60,000 strands, overcast sky) to
+//!   4 % (20,000) too dark; by the exposure, within 2 %.
 //!
 //! - **Density.** h_O matches each CP's traced mean visibility whatever rho is; rho sets how
 //!   strongly the model's visibility leans towards N_O. It is chosen so that the model's first
@@ -41,7 +45,7 @@ use std::sync::atomic::AtomicBool;
 
 /// Rays per skin vertex of the per-vertex visibility the skin is shaded with.
 pub const SKIN_VERTEX_RAYS: u32 = 8;
-/// CPs traced, rays per CP and bins of x of the skin-source height table.
+/// CPs traced, rays per CP and bins of the exposure of the skin-source height table.
 pub const HEIGHT_CPS: usize = 1536;
 pub const HEIGHT_RAYS: u32 = 64;
 pub const HEIGHT_BINS: usize = 16;
@@ -106,7 +110,7 @@ pub fn area_weighted_mean(mesh: &Mesh, values: &[f32]) -> f32 {
     if area > 0.0 { (sum / area) as f32 } else { 1.0 }
 }
 
-/// The traced unoccluded fraction against `x = d / (tip distance)`, at the centres of
+/// The traced unoccluded fraction against a key in [0, 1] (the exposure), at the centres of
 /// `HEIGHT_BINS` equal bins of [0, 1], linearly interpolated between them.
 #[derive(Clone, Debug, PartialEq)]
 pub struct HeightTable {
@@ -116,7 +120,7 @@ pub struct HeightTable {
 }
 
 impl HeightTable {
-    /// f(x), x clamped to [0, 1].
+    /// f(x), the key x clamped to [0, 1].
     pub fn fraction(&self, x: f32) -> f32 {
         let n = self.fractions.len();
         let at = (x.clamp(0.0, 1.0) * n as f32 - 0.5).clamp(0.0, (n - 1) as f32);
@@ -155,20 +159,6 @@ impl HeightTable {
     }
 }
 
-/// Each CP's `x = d / (its strand's tip distance)` in [0, 1], from its distance to the skin
-/// (`distances`, indexed like `hair.points`); 0 for strands whose tip touches the skin.
-pub fn relative_distances(hair: &Hair, distances: &[f32]) -> Vec<f32> {
-    let mut x = vec![0.0f32; distances.len()];
-    for s in 0..hair.n_strands() {
-        let r = hair.range(s);
-        let tip = r.clone().last().map_or(0.0, |i| distances[i]);
-        for i in r {
-            x[i] = if tip > 0.0 { (distances[i] / tip).clamp(0.0, 1.0) } else { 0.0 };
-        }
-    }
-    x
-}
-
 /// CP indices spread over the groom (a golden-ratio sequence), about `n` of them, sorted.
 pub fn sample_points(n_points: usize, n: usize) -> Vec<u32> {
     let mut points: Vec<u32> = (0..n.min(n_points)).map(|k| (weyl(k as f64 + 0.5) * n_points as f64) as u32).collect();
@@ -178,9 +168,9 @@ pub fn sample_points(n_points: usize, n: usize) -> Vec<u32> {
 }
 
 /// The skin source's whole calibration from one trace of `HEIGHT_CPS` sample CPs (with
-/// `params`, its `rays`): the height table, their fractions binned by `x` (per CP, from
-/// `relative_distances`), and the density fitted to their first moments about `normals` (the
-/// skin source's N_O, per CP), each at its height from the table.
+/// `params`, its `rays`): the height table, their fractions binned by `x` (per CP: its
+/// `exposure`), and the density fitted to their first moments about `normals` (the skin
+/// source's N_O, per CP), each at its height from the table.
 #[allow(clippy::too_many_arguments)]
 pub fn skin_source(hair: &Hair, skin: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, params: &raytrace::Params, x: &[f32], normals: &[Vec3], cancel: &AtomicBool) -> Result<(HeightTable, DensityFit), Cancelled> {
     let points = sample_points(hair.n_points(), HEIGHT_CPS);

@@ -9,6 +9,7 @@
 //! geometry (CPs inside the skin, coincident CPs, empty grooms).
 
 pub mod calibrate;
+pub mod exposure;
 pub mod file;
 pub mod fit;
 pub mod nearest_skin;
