@@ -378,15 +378,30 @@ fn nearest_on_edges(p: Vec3A, a: Vec3A, b: Vec3A, c: Vec3A) -> Vec3 {
 mod tests {
     use super::*;
 
+    /// The distance from `p` to the mesh, in f64 and without `closest_on_triangle`: per
+    /// triangle, the foot of the perpendicular on its plane when it falls inside (same side of
+    /// all three edges), else the nearest of its three edges.
     fn brute_force(mesh: &Mesh, p: Vec3) -> f32 {
+        use glam::DVec3;
+        let p = p.as_dvec3();
+        let segment = |a: DVec3, b: DVec3| {
+            let e = b - a;
+            let t = if e.length_squared() > 0.0 { ((p - a).dot(e) / e.length_squared()).clamp(0.0, 1.0) } else { 0.0 };
+            (a + e * t).distance(p)
+        };
         (0..mesh.triangles.len())
             .map(|t| {
-                let [v0, v1, v2] = mesh.corners(t).map(Vec3A::from);
-                let tri = Triangle { v0, v1, v2 };
-                let b = closest_on_triangle(Vec3A::from(p), &tri);
-                Vec3::from(v0 * b.x + v1 * b.y + v2 * b.z).distance(p)
+                let [a, b, c] = mesh.corners(t).map(|v| v.as_dvec3());
+                let n = (b - a).cross(c - a);
+                let edges = segment(a, b).min(segment(b, c)).min(segment(c, a));
+                if n.length_squared() == 0.0 {
+                    return edges;
+                }
+                let q = p - n * ((p - a).dot(n) / n.length_squared());
+                let inside = [(a, b), (b, c), (c, a)].iter().all(|&(x, y)| (y - x).cross(q - x).dot(n) >= 0.0);
+                if inside { q.distance(p).min(edges) } else { edges }
             })
-            .fold(f32::INFINITY, f32::min)
+            .fold(f64::INFINITY, f64::min) as f32
     }
 
     #[test]

@@ -62,10 +62,24 @@ fn a_rigid_rotation_of_the_skin_matches_a_re_bake() {
 }
 
 #[test]
-fn rotated_n_o_stays_unit_over_a_long_sequence() {
+fn rotated_n_o_stays_unit_and_follows_the_skin_over_a_long_sequence() {
     let scene = scene_with(300, deform(Deformer::Wave, 0.1, 500));
-    let (attributes, _, _, _) = hairbake::pipeline::skin_source(&scene);
+    // Baked on frame 250's pose (the strands and skin as they are there).
+    let posed_at = |attributes: &Attributes, bake_frame: Option<u32>, f: u32| {
+        let session = shot(&scene, attributes, bake_frame);
+        let (pose, _) = session.pose(Some(f));
+        (Scene { skin: pose.skin.into_owned(), hair: pose.hair.into_owned(), ..scene.clone() }, pose.attributes.into_owned())
+    };
+    let placeholder = Attributes::placeholder(scene.hair.n_points());
+    let (at_250, _) = posed_at(&placeholder, None, 250);
+    let (attributes, _, _, _) = hairbake::pipeline::skin_source(&at_250);
     let shot = shot(&scene, &attributes, Some(250));
+    // The bake frame itself reproduces the baked attributes (its rotation is the identity, to
+    // rounding of the frames' product).
+    let (pose, _) = shot.pose(Some(250));
+    let worst = pose.attributes.n_o.iter().zip(&attributes.n_o).map(|(a, b)| a.angle_between(*b)).fold(0.0f32, f32::max);
+    assert!(worst < 1e-3, "the bake frame turns N_O by {worst} rad");
+    let mean_angle = |a: &[Vec3], b: &[Vec3]| a.iter().zip(b).map(|(x, y)| x.angle_between(*y)).sum::<f32>() / a.len() as f32;
     for f in [0, 1, 123, 250, 377, 499] {
         let (pose, _) = shot.pose(Some(f));
         let rotated = &pose.attributes;
@@ -73,6 +87,18 @@ fn rotated_n_o_stays_unit_over_a_long_sequence() {
             assert!(n.is_finite() && (n.length() - 1.0).abs() < 1e-5, "frame {f}: {n}");
         }
         assert!(rotated.h_o == attributes.h_o, "frame {f}: h_O changed");
+        // Against the skin source re-run on the posed frame (the nearest skin normal of the
+        // moved strands): the rotated N_O follows it (measured: at most 1.5 degrees off, the
+        // wave bends the skin between triangles), far closer than the baked N_O left unrotated
+        // (up to 9 degrees off); a rotation the wrong way, or by the wrong frame, would not.
+        let posed = Scene { skin: pose.skin.into_owned(), hair: pose.hair.into_owned(), ..scene.clone() };
+        let (rebaked, _, _, _) = hairbake::pipeline::skin_source(&posed);
+        let (followed, left) = (mean_angle(&rotated.n_o, &rebaked.n_o), mean_angle(&attributes.n_o, &rebaked.n_o));
+        eprintln!("frame {f}: rotated {:.3} degrees from the re-bake, unrotated {:.3}", followed.to_degrees(), left.to_degrees());
+        assert!(followed.to_degrees() < 2.0, "frame {f}: rotated N_O {} degrees from the re-bake", followed.to_degrees());
+        if f != 250 {
+            assert!(followed < 0.25 * left, "frame {f}: rotated {followed} vs unrotated {left}");
+        }
     }
 }
 

@@ -152,7 +152,10 @@ fn torus_fur(strands: u32, length: f32, cps: u32) -> hairbake::scene::Scene {
 #[test]
 fn error_against_a_high_k_reference_falls_as_k_grows() {
     // Long fur (0.3) of 500 strands; reference K = 2048. Measured: K = 8, 32, 128 give mean
-    // N_O errors of about 23, 8 and 3 degrees (falling like 1/sqrt(K)).
+    // N_O errors of about 23, 8 and 3 degrees. Independent random rays would fall like
+    // 1/sqrt(K), a factor 0.5 per 4x rays; the spiral's stratified rays do a little better. So
+    // each 4x must at least cut both errors to 0.6x (a bake whose rays were correlated, or
+    // whose noise did not average, stalls), and K = 128 must be under 5 degrees.
     let scene = small_torus_fur(500);
     let p = Params { occlusion: scene.occlusion, opacity: scene.hair_opacity, ..params(2048) };
     let reference = run(&scene.hair, &scene.skin, &p);
@@ -160,9 +163,10 @@ fn error_against_a_high_k_reference_falls_as_k_grows() {
     for k in [8u32, 32, 128] {
         let e = errors(&run(&scene.hair, &scene.skin, &Params { rays: k, ..p }), &reference);
         eprintln!("K = {k}: mean N_O angle {:.2} degrees, mean |dh_O| {:.4}", e.0.to_degrees(), e.1);
-        assert!(e.0 < last.0 && e.1 < last.1, "K = {k}: {e:?} not below {last:?}");
+        assert!(e.0 < 0.6 * last.0 && e.1 < 0.6 * last.1, "K = {k}: {e:?} not below 0.6 x {last:?}");
         last = e;
     }
+    assert!(last.0 < 5f32.to_radians(), "K = 128: {} degrees", last.0.to_degrees());
 }
 
 #[test]
@@ -234,4 +238,20 @@ fn cancelling_stops_the_bake() {
     }, &cancel);
     assert_eq!(r.unwrap_err(), hairbake::bake::raytrace::Cancelled);
     assert!(calls.load(std::sync::atomic::Ordering::Relaxed) >= 1);
+}
+
+#[test]
+fn where_every_ray_is_blocked_n_o_falls_back_to_the_nearest_skin_normal() {
+    // A strand sealed inside a skin sphere of radius 1: the skin blocks every ray, the bent
+    // vector vanishes, and N_O is the sphere's normal at the nearest point, (1, 0, 0) for CPs
+    // on the x axis (to the mesh's facets: under 2 degrees at 64 x 32 segments).
+    let skin = Mesh::sphere(1.0, 64, 32);
+    let hair = Hair::from_strands(&[vec![Vec3::new(0.55, 0.0, 0.0), Vec3::new(0.6, 0.0, 0.0), Vec3::new(0.65, 0.0, 0.0)]], 0.01);
+    let out = run(&hair, &skin, &params(64));
+    assert_eq!(out.fallback_normals, 3);
+    assert_eq!(out.skin_blocked, 3 * 64);
+    for (i, n) in out.attributes.n_o.iter().enumerate() {
+        assert!(n.angle_between(Vec3::X) < 2f32.to_radians(), "CP {i}: N_O {n}");
+        assert_eq!(out.fraction[i], 0.0);
+    }
 }

@@ -34,10 +34,16 @@ fn render_writes_a_deterministic_exr_and_png() {
     assert!(covered > w * h / 10, "the torus covers only {covered} pixels");
     let png = image::open(dir.path().join("a/frame.png")).unwrap();
     assert_eq!((png.width(), png.height()), (96, 72));
-    // Same inputs, same frame.
-    let args2 = ["render", "--strands", "2000", "--width", "96", "--height", "72", "--out", "b/frame"];
-    assert!(hairbake(&args2, dir.path()).status.success());
-    assert_eq!(read_exr(&dir.path().join("b/frame.exr")).2, px);
+    // Same inputs, same file, whatever the thread count (the calibrated default path included).
+    let first = std::fs::read(dir.path().join("a/frame.exr")).unwrap();
+    for threads in ["1", "2", "8"] {
+        let out = format!("t{threads}/frame");
+        let args = ["render", "--strands", "2000", "--width", "96", "--height", "72", "--out", &out];
+        let run = std::process::Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).current_dir(dir.path()).env("RAYON_NUM_THREADS", threads).output().unwrap();
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        let again = std::fs::read(dir.path().join(format!("{out}.exr"))).unwrap();
+        assert!(again == first, "RAYON_NUM_THREADS={threads}: the EXR differs");
+    }
 }
 
 #[test]

@@ -1,7 +1,9 @@
 //! Frames recorded before the frame recipe moved into `pipeline::Session` (issue 10; planned
 //! without calibration, as the recipe was then), and frames of the calibrated default path
-//! re-recorded when the fitted density and the per-vertex skin landed (issue 11), compared bit for bit: a change that moves a pixel of the seed's method, the animation rule or the
-//! reference fails here, and says which. Each hash is the blake3 of a frame's f32 pixels (RGBA,
+//! (issue 11), compared bit for bit: a change that moves a pixel of the seed's method, the
+//! animation rule or the reference fails here, and says which. Re-recorded on purpose: the
+//! ray-traced frames (calibrated and not) when the h_O table gained steps just above the skin
+//! (`bake::fit`), the calibrated skin-source frame when its heights were keyed by exposure. Each hash is the blake3 of a frame's f32 pixels (RGBA,
 //! little-endian, row-major), recorded with the code of commit 7d91397 through the old API
 //! (`plan::plan` + `Plan::apply`, `pipeline::skin_source` or `pipeline::bake`, `render::render`,
 //! `pipeline::Shot`, `reference::render`) on x86_64 Linux. The renderer's arithmetic is plain
@@ -43,7 +45,7 @@ fn the_planned_still_on_the_skin_source_is_the_recorded_frame() {
 
 #[test]
 fn the_planned_still_on_a_ray_traced_bake_is_the_recorded_frame() {
-    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, false), "0e31b9d919c5dead5a95545cbdb56823624668e772c831444ce5076d13a37cd9");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, false), "8285aa75262ba55c067f98c36424266077ded63727d98723f0bdfe2076c3aa75");
 }
 
 #[test]
@@ -55,8 +57,8 @@ fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
 /// The calibrated default path (issue 11), recorded when the skin source keyed its heights by exposure.
 #[test]
 fn the_calibrated_frames_are_the_recorded_frames() {
-    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "792b052a9d17f4b8e09af33dd14cae2a5c5867c1b878ba67c5bfe1d1a07d9de8");
-    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "c8d36eee177a488dcbc4a828615ae8c8d76b6a2afe4da53cd967144c6ce9d4d1");
+    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "6593939e721ef022725c934bb254fbd72356d4378247d9156f913c1712f0ae54");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "0b8a6ff83448fbb5e3c1bdcaac2083ab6740578d0cd18b508622daba790a419e");
 }
 
 #[test]

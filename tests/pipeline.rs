@@ -90,22 +90,70 @@ fn prefilter_errors(env: &LatLong, params: prefilter::Params) -> [f64; 4] {
 }
 
 #[test]
+#[cfg_attr(not(shared_data), ignore = "needs ../shared/data/probes/grace.hdr, absent here")]
 fn prefiltered_real_probe_matches_brute_force_integration() {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/probes/grace.hdr");
-    if !path.exists() {
-        eprintln!("skipping: {} is absent", path.display());
-        return;
-    }
     let env = load::load(&path).unwrap();
     let coarse = prefilter_errors(&env, prefilter::Params { diffuse_size: 16, specular_size: 32, exponent: 40.0 });
     let fine = prefilter_errors(&env, prefilter::Params { diffuse_size: 32, specular_size: 64, exponent: 40.0 });
     eprintln!("worst relative errors [diffuse lookup, specular lookup, diffuse texel, specular texel]: faces 16/32 {coarse:?}, 32/64 {fine:?}");
-    // At texel centres only the working-copy downsampling separates the maps from brute force.
-    assert!(coarse[2] < 0.005 && coarse[3] < 0.02, "{coarse:?}");
+    // The README's figures, as bounds. At texel centres only the working-copy downsampling
+    // separates the maps from brute force (measured 5e-8 diffuse, 1.5e-5 specular).
+    assert!(coarse[2] < 1e-6 && coarse[3] < 5e-5, "{coarse:?}");
     // Between texels bilinear interpolation adds error where a bright window crosses the
-    // kernel's horizon (a kink in the filtered field); it shrinks as the maps grow.
-    assert!(coarse[0] < 0.12 && coarse[1] < 0.12, "{coarse:?}");
-    assert!(fine[0] < coarse[0] && fine[1] < coarse[1], "{fine:?} vs {coarse:?}");
+    // kernel's horizon (a kink in the filtered field): measured 9.7 % and 8.2 % at faces 16/32,
+    // 2.6 % and 1.7 % at 32/64.
+    assert!(coarse[0] < 0.10 && coarse[1] < 0.085, "{coarse:?}");
+    assert!(fine[0] < 0.03 && fine[1] < 0.02, "{fine:?}");
+}
+
+/// A lat-long map of 2 + w (per channel: 2 + w.x, 2 + w.y, 2 + w.z), its texel directions from
+/// the documented layout (row 0 at the zenith, theta = pi (y + 1/2) / H, phi = 2 pi (x + 1/2) / W
+/// - pi), not from the code under test.
+fn linear_sky(width: usize, height: usize) -> LatLong {
+    let mut texels = Vec::with_capacity(width * height);
+    for y in 0..height {
+        for x in 0..width {
+            let theta = std::f64::consts::PI * (y as f64 + 0.5) / height as f64;
+            let phi = std::f64::consts::TAU * (x as f64 + 0.5) / width as f64 - std::f64::consts::PI;
+            let w = DVec3::new(theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos());
+            texels.push((DVec3::splat(2.0) + w).as_vec3());
+        }
+    }
+    LatLong { width, height, texels, rotation: 0.0 }
+}
+
+#[test]
+fn the_prefilter_of_a_linear_sky_has_its_closed_form() {
+    // For L(w) = 2 + a.w and the normalised lobe (p + 1)/(2 pi) max(0, n.w)^p, the integral is
+    // 2 + a.n (p + 1)/(p + 2): a.w splits into (a.n)(n.w) and a part odd about n. Diffuse is
+    // p = 1 (2 + 2/3 a.n). Independent of the prefilter's own sums and of brute_force above.
+    let env = linear_sky(256, 128);
+    let exponent = 40.0f32;
+    let pre = prefilter::prefilter(&env, prefilter::Params { diffuse_size: 16, specular_size: 32, exponent });
+    let p = f64::from(exponent);
+    let mut worst = [0.0f64; 2];
+    for i in 0..200 {
+        let z = 1.0 - 2.0 * (i as f64 + 0.5) / 200.0;
+        let a = i as f64 * 2.399_963_229_728_653;
+        let n = DVec3::new((1.0 - z * z).sqrt() * a.cos(), (1.0 - z * z).sqrt() * a.sin(), z);
+        let rel = |got: Vec3, expect: DVec3| ((got.as_dvec3() - expect) / expect).abs().max_element();
+        worst[0] = worst[0].max(rel(pre.diffuse(n.as_vec3()), DVec3::splat(2.0) + n * (2.0 / 3.0)));
+        worst[1] = worst[1].max(rel(pre.specular(n.as_vec3()), DVec3::splat(2.0) + n * ((p + 1.0) / (p + 2.0))));
+    }
+    // A smooth field: the maps' bilinear interpolation and the working copy cost well under 1 %
+    // (a wrong normalisation, kernel power or orientation costs tens of percent).
+    assert!(worst[0] < 0.01 && worst[1] < 0.01, "worst relative error diffuse {} specular {}", worst[0], worst[1]);
+}
+
+/// A CI that mounts the shared data says so (`HAIRBAKE_EXPECT_DATA=1`): then its absence is a
+/// failure, not a list of ignored tests.
+#[test]
+fn the_shared_data_is_there_when_it_is_expected() {
+    let expected = std::env::var("HAIRBAKE_EXPECT_DATA").is_ok_and(|v| v == "1");
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/probes/grace.hdr");
+    assert!(!expected || path.exists(), "HAIRBAKE_EXPECT_DATA=1 but {} is absent", path.display());
+    assert_eq!(cfg!(shared_data), path.exists(), "build.rs saw another ../shared/data: cargo clean -p hairbake");
 }
 
 #[test]
@@ -131,4 +179,25 @@ fn degenerate_strands_render_without_nan() {
     session.use_bake(attributes, None);
     let (frame, _) = session.frame(None, &session.view(), &|_, _, _| {});
     assert!(frame.pixels.iter().flatten().all(|v| v.is_finite()), "NaN or inf in the frame");
+}
+
+#[test]
+fn a_bake_is_refused_for_other_skin_or_occlusion_and_kept_for_camera_light_and_shading() {
+    let json = |extra: &str| format!(r#"{{"hair": {{"groom": {{"strands": 400}}}}, "image": {{"width": 48, "height": 36}}{extra}}}"#);
+    let base = common::scene_from(&json(""));
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let (bake, _) = Session::new(base, &Planning::AsWritten).bake(&Default::default(), None, &|_, _| {}, &never).unwrap();
+    let bytes = hairbake::bake::file::encode(&bake);
+    let load = |extra: &str| Session::new(common::scene_from(&json(extra)), &Planning::AsWritten).load_bake(&bytes).map(|_| ());
+    for refused in [r#", "skin": {"torus": {"minor_radius": 0.37}}"#, r#", "occlusion": {"rho": 3}"#, r#", "occlusion": {"inner_radius": 0.3}"#] {
+        let e = load(refused).expect_err(refused).to_string();
+        assert!(e.contains("re-bake"), "{refused}: {e}");
+    }
+    for kept in [
+        r#", "camera": {"eye": [1.0, -3.0, 2.0], "fov_deg": 30}"#,
+        r#", "environment": {"sky": {"sun_radius_deg": 0}}"#,
+        r#", "shading": {"diffuse": [0.5, 0.4, 0.3], "specular_exponent": 30}"#,
+    ] {
+        assert!(load(kept).is_ok(), "{kept}: {:?}", load(kept));
+    }
 }

@@ -80,11 +80,14 @@ fn specular_only_where_its_weight_is_not_zero() {
     let (p, _) = plan(&small(""), &request);
     assert!(p.specular);
     assert_eq!(choice(&p, "specular").decision, "on");
-    // Zero colour: off, exactly (the forced-on image is the same image).
+    // Zero colour: off, and exact (it claims no tolerance and costs nothing). The term it drops
+    // is c_s times the lookups, zero whatever they are, so there is no image to compare: what
+    // can go wrong is the plan calling it an approximation, or turning it off at a colour that
+    // is not zero (next case, and `shading`'s furnace tests for the term itself).
     let zero = small(r#""shading": {"specular": [0, 0, 0]}"#);
-    let (diff, p) = planned_and_forced(&zero, &request, |s| s.material.specular = Vec3::ZERO);
-    assert!(!p.specular && choice(&p, "specular").tolerance.is_none());
-    assert_eq!(diff, 0.0);
+    let (p, _) = plan(&zero, &request);
+    let c = choice(&p, "specular");
+    assert!(!p.specular && c.tolerance.is_none() && c.cost_seconds == 0.0, "{}", p.table());
     // A trace of specular: skipped, within the share it claims.
     let faint = small(r#""shading": {"specular": [0.0004, 0.0004, 0.0004]}"#);
     let (diff, p) = planned_and_forced(&faint, &request, |s| s.material.specular = Vec3::splat(0.0004));
@@ -121,15 +124,29 @@ fn a_constant_sky_needs_little_and_a_small_bright_sun_more() {
     let (flat, _) = plan(&small(CONSTANT_SKY), &request);
     let (sun, _) = plan(&small(SMALL_SUN), &request);
     assert!(flat.estimated_error <= request.target_error && sun.estimated_error <= request.target_error, "{}\n{}", flat.table(), sun.table());
-    assert_eq!((flat.diffuse_map_size, flat.specular_map_size), (8, 16), "{}", flat.table());
-    let cost = |p: &Plan| p.normals as usize * 1000 + p.specular_map_size;
-    assert!(cost(&sun) > cost(&flat), "the sun needs more than the flat sky:\n{}\n{}", flat.table(), sun.table());
+    // The README's figures: K = 2 and maps 8/16 for the constant sky, K = 16 for the sun.
+    assert_eq!((flat.normals, flat.diffuse_map_size, flat.specular_map_size), (2, 8, 16), "{}", flat.table());
+    assert_eq!(sun.normals, 16, "{}", sun.table());
+}
+
+const GRACE: &str = r#""environment": {"file": {"path": "../shared/data/probes/grace.hdr"}}"#;
+
+#[test]
+#[cfg_attr(not(shared_data), ignore = "needs ../shared/data/probes/grace.hdr, absent here")]
+fn the_grace_probe_plans_sixteen_normals() {
+    let (p, _) = plan(&small(GRACE), &Request::default());
+    assert_eq!(p.normals, 16, "{}", p.table());
+    assert!(p.estimated_error <= Request::default().target_error, "{}", p.table());
 }
 
 #[test]
 fn the_planned_environment_settings_stay_within_their_claimed_tolerance() {
     let request = Request::default();
-    for sky in [CONSTANT_SKY, SMALL_SUN] {
+    let mut skies = vec![CONSTANT_SKY, SMALL_SUN];
+    if cfg!(shared_data) {
+        skies.push(GRACE);
+    }
+    for sky in skies {
         let scene = small(sky);
         // The finest setting: K = 32 and the largest maps the planner tries cheaply.
         let (diff, p) = planned_and_forced(&scene, &request, |s| {
@@ -138,7 +155,11 @@ fn the_planned_environment_settings_stay_within_their_claimed_tolerance() {
             s.prefilter.specular_size = 64;
         });
         let claimed = choice(&p, "shading normals").tolerance.unwrap();
+        eprintln!("{sky}: image difference {diff:.4}, probe error {:.4}, claimed {claimed:.4}", p.estimated_error);
         assert!(diff < claimed, "{sky}: forcing the finest setting changed the image by {diff}, claimed {claimed}\n{}", p.table());
+        // The claim is twice the probe error; the image must also keep near the probe error
+        // itself (the probes are hair points under the same environment).
+        assert!(diff < 1.25 * p.estimated_error.max(0.01), "{sky}: image difference {diff} against a probe error of {}", p.estimated_error);
     }
 }
 

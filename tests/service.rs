@@ -143,20 +143,36 @@ fn identical_concurrent_submissions_share_one_bake() {
 #[test]
 fn the_frame_cache_keeps_to_its_cap_least_recently_used_first() {
     let dir = tempfile::tempdir().unwrap();
-    let config = hairbake::service::Config { frame_cache_bytes: 6_000, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
-    let server = Server::start_with(config);
+    let frame_bytes = || -> u64 { std::fs::read_dir(dir.path().join("frames")).unwrap().flatten().map(|e| e.metadata().unwrap().len()).sum() };
+    // First learn how big one frame is (with its checksum); then restart with room for two and
+    // a half, so that every third frame evicts one.
+    let server = Server::start(dir.path());
     let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
     assert_eq!(server.wait(&id)["state"], "succeeded");
     let frame = |w: u32| format!("/v1/bakes/{id}/frames/0?width={w}&height=24");
-    for w in [30, 31, 32, 33, 34, 35] {
+    let first = server.get(&frame(30));
+    assert_eq!(first.status, 200);
+    let one = frame_bytes();
+    server.stop();
+    let cap = one * 5 / 2;
+    let config = hairbake::service::Config { frame_cache_bytes: cap, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
+    let server = Server::start_with(config);
+    // Which sizes are on disk (each frame's file is named by its key).
+    let stored = |w: u32| dir.path().join("frames").join(format!("{}.png", hairbake::service::store::frame_key(&id, 0, "png", w, 24))).exists();
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    for w in [31, 32, 33, 34, 35] {
         assert_eq!(server.get(&frame(w)).status, 200);
-        let bytes: u64 = std::fs::read_dir(dir.path().join("frames")).unwrap().flatten().map(|e| e.metadata().unwrap().len()).sum();
-        assert!(bytes <= 6_000, "frames take {bytes} bytes");
+        // Keep 31 in use: it must outlive frames written after it.
+        assert_eq!(server.get(&frame(31)).status, 200);
+        assert!(frame_bytes() <= cap, "frames take {} bytes, the cap is {cap}", frame_bytes());
+        std::thread::sleep(std::time::Duration::from_millis(20));
     }
+    assert!(!stored(30), "the least recently used frame is still stored");
+    assert!(stored(31) && stored(35), "the frame in use and the newest were evicted");
     // Evicted frames are rendered again, identically.
     let again = server.get(&frame(30));
     assert_eq!(again.status, 200);
-    assert_eq!(image::load_from_memory(&again.body).unwrap().width(), 30);
+    assert!(again.body == first.body, "the re-rendered frame differs");
     // The bake itself is never evicted.
     assert!(dir.path().join(format!("bakes/{id}.hbake")).exists());
     server.stop();

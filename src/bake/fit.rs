@@ -32,8 +32,11 @@ pub struct Fit {
     pub residual: f32,
 }
 
+/// Steps of the tables `HeightFit::shared` builds (what every bake uses).
+pub const STEPS: usize = 512;
+
 impl HeightFit {
-    /// The table for (rho, r) with 512 steps, built once per process and shared (building it
+    /// The table for (rho, r) with `STEPS` steps, built once per process and shared (building it
     /// costs tens of milliseconds, more than baking a small sample of CPs); at most 64 kept.
     pub fn shared(rho: f32, inner_radius: f32) -> std::sync::Arc<HeightFit> {
         use std::collections::HashMap;
@@ -44,7 +47,7 @@ impl HeightFit {
         if let Some(fit) = cache.lock().unwrap_or_else(|e| e.into_inner()).get(&key) {
             return fit.clone();
         }
-        let fit = Arc::new(HeightFit::new(rho, inner_radius, 512));
+        let fit = Arc::new(HeightFit::new(rho, inner_radius, STEPS));
         let mut cache = cache.lock().unwrap_or_else(|e| e.into_inner());
         // Fitted densities differ per groom: keep the cache bounded in a long-lived service.
         if cache.len() >= 64 {
@@ -54,16 +57,17 @@ impl HeightFit {
         fit
     }
 
-    /// Tabulates the model at `3 (n + 1)` heights: `n` uniform steps, steps dense near h = 1
-    /// (`1 - (1 - i/n)^2`, where the model's knee narrows as sqrt(1 - h^2)), and steps dense just
-    /// above r (`r + (1 - r)(i/n)^2`, where the skin's shadow cone `sqrt(1 - r^2/h^2)` opens with
-    /// infinite slope).
+    /// Tabulates the model at `4 (n + 1)` heights: `n` uniform steps, steps dense near h = 1
+    /// (`1 - (1 - i/n)^2`, where the model's knee narrows as sqrt(1 - h^2)), and two families
+    /// dense just above r (`r + (1 - r)(i/n)^2` and `(i/n)^4`), where the skin's shadow cone
+    /// `sqrt(1 - r^2/h^2)` opens like sqrt(h - r): with squares alone the first step above r
+    /// still held that square root, and a fraction just above the skin's came back 6e-4 off.
     pub fn new(rho: f32, inner_radius: f32, n: usize) -> Self {
         let r = inner_radius.clamp(0.0, 1.0);
-        let mut heights = Vec::with_capacity(3 * (n + 1));
+        let mut heights = Vec::with_capacity(4 * (n + 1));
         for i in 0..=n {
             let u = i as f32 / n as f32;
-            heights.extend([u, 1.0 - (1.0 - u).powi(2), r + (1.0 - r) * u * u]);
+            heights.extend([u, 1.0 - (1.0 - u).powi(2), r + (1.0 - r) * u * u, r + (1.0 - r) * u.powi(4)]);
         }
         heights.sort_by(f32::total_cmp);
         heights.dedup();
@@ -129,19 +133,32 @@ mod tests {
 
     #[test]
     fn solves_the_model_back_to_its_height() {
-        for (rho, r) in [(2.0f32, 0.0f32), (2.0, 0.4), (0.5, 0.2), (10.0, 0.0)] {
-            let fit = HeightFit::new(rho, r, 256);
-            assert!(fit.table_error < 1e-3, "table error {}", fit.table_error);
-            for h in [0.0f32, 0.1, 0.3, 0.45, 0.6, 0.8, 0.95, 1.0] {
-                if r > 0.0 && h < r {
-                    continue;
+        // The production table, over the densities a calibration may fit (DENSITY_RANGE) and
+        // the inner radii a plan uses: every fraction the model can express, 2,000 of them
+        // evenly over its range, is reproduced to 4e-5 (the README's figure), the model
+        // evaluated here directly, not through the table's own error estimate. Within 1e-3 of
+        // the skin's own value the bound is 1e-4: there the model opens like sqrt(h - r), and
+        // one f32 step of h (1.5e-8 at r = 0.2) moves the fraction by about 2e-4; and above
+        // rho = 20, where the knee near h = 1 is sharpest (4.1e-5 measured at rho 64).
+        for rho in [1.0f32 / 16.0, 0.5, 2.0, 6.0, 20.0, 64.0] {
+            for r in [0.0f32, 0.2, 0.4, 0.7] {
+                let fit = HeightFit::new(rho, r, STEPS);
+                let on_skin = if r > 0.0 { mean_visibility(r, rho, r) } else { 0.0 };
+                let (lo, hi) = fit.range();
+                for i in 0..4000 {
+                    let f = lo.max(on_skin) + (hi - lo.max(on_skin)) * (i as f32 + 0.5) / 4000.0;
+                    let got = fit.solve(f);
+                    assert!(got.residual == 0.0 && (r..=1.0).contains(&got.h_o), "rho {rho} r {r} f {f}: {got:?}");
+                    let off = (mean_visibility(got.h_o, rho, r) - f).abs();
+                    let bound = if (r > 0.0 && f < on_skin + 1e-3) || rho > 20.0 { 1e-4 } else { 4e-5 };
+                    assert!(off < bound, "rho {rho} r {r}: fraction {f} (on the skin {on_skin}) reproduced {off} off");
                 }
-                let f = mean_visibility(h, rho, r);
-                let got = fit.solve(f);
-                let reproduced = mean_visibility(got.h_o, rho, r);
-                assert!((reproduced - f).abs() <= fit.table_error.max(1e-6), "rho {rho} r {r} h {h}: {got:?}");
-                assert!(got.residual <= 1e-6);
             }
+        }
+        // And h_O itself comes back where the model is steep enough to say it.
+        for h in [0.45f32, 0.6, 0.8, 0.95] {
+            let got = HeightFit::new(2.0, 0.4, STEPS).solve(mean_visibility(h, 2.0, 0.4));
+            assert!((got.h_o - h).abs() < 1e-3, "h {h}: {got:?}");
         }
     }
 

@@ -139,4 +139,21 @@ mod tests {
         assert!(c.reason.contains("ray tracing"), "{}", c.reason);
         assert_eq!(choose(Source::Skin, &long, &skin).source, Source::Skin);
     }
+
+    #[test]
+    fn the_auto_threshold_is_a_quarter_of_the_equivalent_radius() {
+        // Strands of length 0.24 and 0.26 against the equivalent radius of the mesh (computed
+        // here from its area), either side of AUTO_SHORT_HAIR = 0.25.
+        let skin = Mesh::sphere(1.0, 32, 16);
+        let area: f64 = (0..skin.triangles.len()).map(|t| f64::from(skin.area(t))).sum();
+        let radius = (area / (4.0 * std::f64::consts::PI)).sqrt() as f32;
+        let of = |ratio: f32| Hair::from_strands(&[vec![Vec3::Z, Vec3::Z * (1.0 + ratio * radius)]], 0.01);
+        assert_eq!(choose(Source::Auto, &of(0.24), &skin).source, Source::Skin);
+        let c = choose(Source::Auto, &of(0.26), &skin);
+        assert_eq!(c.source, Source::Raytrace);
+        assert!(c.reason.contains("26 %") && c.reason.contains("up to 25 %"), "{}", c.reason);
+        // No skin area: nothing is short.
+        let flat = Mesh { positions: vec![Vec3::ZERO; 3], normals: vec![Vec3::Z; 3], triangles: vec![[0, 1, 2]] };
+        assert_eq!(choose(Source::Auto, &of(0.01), &flat).source, Source::Raytrace);
+    }
 }

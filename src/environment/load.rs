@@ -151,12 +151,9 @@ mod tests {
     }
 
     #[test]
+    #[cfg_attr(not(shared_data), ignore = "needs ../shared/data/probes/grace.hdr, absent here")]
     fn real_probe_loads() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/probes/grace.hdr");
-        if !path.exists() {
-            eprintln!("skipping: {} is absent", path.display());
-            return;
-        }
         let map = load(&path).unwrap();
         assert_eq!((map.width, map.height), (256, 128));
         assert!(map.mean().max_element() > 0.0);

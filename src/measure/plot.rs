@@ -125,11 +125,15 @@ mod tests {
     #[test]
     fn the_plot_has_text_and_a_point_per_rung() {
         let rung = crate::measure::accuracy::test_rung;
-        let rungs = vec![rung("a", 0.1, 0.2), rung("b", 1.0, 0.05), rung("c", 10.0, 0.1)];
+        let rungs = vec![rung("first rung", 0.1, 0.2), rung("second rung", 1.0, 0.05), rung("third rung", 10.0, 0.1)];
         let (svg, png) = error_vs_time("test", &Series { title: "still", rungs: &rungs, against: 0 }, 640, 480).unwrap();
-        for name in ["a", "b", "c", "Pareto front", "relative RMSE"] {
-            assert!(svg.contains(&format!(">{name}")) || svg.contains(name), "{name} missing from the SVG");
+        // Each label as the whole content of a text element (plotters writes it on a line of
+        // its own; names no other part of a plot has).
+        for name in ["first rung", "second rung", "third rung", "Pareto front"] {
+            assert!(svg.lines().any(|l| l.trim() == name), "{name} missing from the SVG:\n{svg}");
         }
+        assert!(svg.contains("relative RMSE"), "axis label missing");
+        assert_eq!(svg.matches("<circle").count(), 3, "one point per rung");
         let img = image::load_from_memory(&png).unwrap().to_rgb8();
         assert_eq!((img.width(), img.height()), (640, 480));
         // Not blank: dark text and axis pixels, and the red of the front.

@@ -435,15 +435,23 @@ impl Store {
         Ok(())
     }
 
-    /// Evicts the least recently used frames until the frames fit the cap.
+    /// Evicts the least recently used frames until the frames fit the cap. A frame and its
+    /// checksum (`.b3`, beside it) are one entry: counted together, removed together (the frame
+    /// first: a checksum without its frame is never read).
     fn evict_frames(&self) {
         let dir = self.root.join("frames");
         let mut frames: Vec<(std::time::SystemTime, PathBuf, u64)> = std::fs::read_dir(&dir)
             .map(|e| {
                 e.flatten()
                     .filter_map(|e| {
+                        let path = e.path();
+                        let name = path.file_name()?.to_str()?;
+                        if name.ends_with(".b3") || name.starts_with('.') {
+                            return None;
+                        }
                         let m = e.metadata().ok()?;
-                        Some((m.modified().ok()?, e.path(), m.len()))
+                        let sum = std::fs::metadata(checksum_path(&path)).map_or(0, |m| m.len());
+                        Some((m.modified().ok()?, path, m.len() + sum))
                     })
                     .collect()
             })
@@ -463,6 +471,7 @@ impl Store {
                 continue;
             }
             if std::fs::remove_file(&path).is_ok() {
+                let _ = std::fs::remove_file(checksum_path(&path));
                 total -= len;
                 self.bytes.fetch_sub(len.min(self.bytes_stored()), std::sync::atomic::Ordering::Relaxed);
             }
@@ -497,7 +506,7 @@ impl Store {
     pub fn frame(&self, key: &str, ext: &str) -> Option<Vec<u8>> {
         let path = self.root.join("frames").join(format!("{key}.{ext}"));
         let bytes = std::fs::read(&path).ok()?;
-        let sum = std::fs::read(path.with_extension(format!("{ext}.b3"))).ok()?;
+        let sum = std::fs::read(checksum_path(&path)).ok()?;
         if blake3::hash(&bytes).as_bytes()[..] == sum[..] {
             // Used: move it to the back of the eviction order.
             if let Ok(f) = std::fs::File::options().append(true).open(&path) {
@@ -513,12 +522,19 @@ impl Store {
     /// never served).
     pub fn put_frame(&self, key: &str, ext: &str, bytes: &[u8]) -> Result<(), StoreError> {
         let path = self.root.join("frames").join(format!("{key}.{ext}"));
-        crate::fsutil::write_atomic(&path.with_extension(format!("{ext}.b3")), blake3::hash(bytes).as_bytes())?;
+        crate::fsutil::write_atomic(&checksum_path(&path), blake3::hash(bytes).as_bytes())?;
         crate::fsutil::write_atomic(&path, bytes)?;
         self.bytes.fetch_add(bytes.len() as u64 + 32, std::sync::atomic::Ordering::Relaxed);
         self.evict_frames();
         Ok(())
     }
+}
+
+/// The checksum file of a stored frame: `KEY.EXT.b3` beside `KEY.EXT`.
+fn checksum_path(frame: &std::path::Path) -> PathBuf {
+    let mut name = frame.as_os_str().to_owned();
+    name.push(".b3");
+    PathBuf::from(name)
 }
 
 #[cfg(test)]
@@ -550,9 +566,34 @@ mod tests {
         store.set_job_frame("j", 2, FrameState::Done, None).unwrap();
         std::thread::sleep(std::time::Duration::from_millis(20));
         store.put_frame("late", "png", &[9; 1000]).unwrap();
-        let kept = (0..3).filter(|&n| store.frame(&key(n), "png").is_some()).count();
-        assert!(kept < 3, "nothing of the finished job was evicted");
+        // Frame 2 came while 0 and 1 were pinned and filled the cap: it was evicted at once.
+        // Now least recently used first: 0 (read just before 1) goes, 1 and the late frame
+        // stay, each with its checksum, and nothing else is left on disk.
+        let kept: Vec<u32> = (0..3).filter(|&n| store.frame(&key(n), "png").is_some()).collect();
+        assert_eq!(kept, vec![1], "the job's frames kept");
         assert!(store.frame("late", "png").is_some());
+        let mut names: Vec<String> = std::fs::read_dir(dir.path().join("frames")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+        names.sort();
+        assert_eq!(names, vec![format!("{}.png", key(1)), format!("{}.png.b3", key(1)), "late.png".into(), "late.png.b3".into()]);
+        assert_eq!(store.bytes_stored(), 2 * 1032);
+    }
+
+    #[test]
+    fn the_frame_cache_evicts_the_least_recently_used_first() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path(), 2_100).unwrap();
+        let pause = || std::thread::sleep(std::time::Duration::from_millis(20));
+        store.put_frame("a", "png", &[1; 1000]).unwrap();
+        pause();
+        store.put_frame("b", "png", &[2; 1000]).unwrap();
+        pause();
+        // Reading a makes b the least recently used, though a was written first.
+        assert!(store.frame("a", "png").is_some());
+        pause();
+        store.put_frame("c", "png", &[3; 1000]).unwrap();
+        assert!(store.frame("b", "png").is_none(), "b was the least recently used");
+        assert_eq!(store.frame("a", "png"), Some(vec![1; 1000]));
+        assert_eq!(store.frame("c", "png"), Some(vec![3; 1000]));
     }
 
     #[test]

@@ -403,6 +403,137 @@ mod tests {
         })
     }
 
+    /// A black sky with one bright spot of half-angle ~1.8 degrees straight up.
+    fn spot_sky() -> LatLong {
+        LatLong::from_fn(256, 128, |d| if d.z > 0.9995 { Vec3::splat(100.0) } else { Vec3::ZERO })
+    }
+
+    /// The reference's traced radiance at a hair point at the origin (tangent +x, on `strand`'s
+    /// span `span_start`) among `hair`'s strands (width 0.2) under `skin`.
+    fn traced_at(hair: &crate::strands::Hair, skin: &crate::skin::Mesh, strand: usize, span_start: usize) -> Vec3 {
+        let env = spot_sky();
+        let sampler = EnvSampler::new(&env);
+        let (hair_bvh, skin_bvh) = (HairBvh::new(hair), SkinBvh::new(skin));
+        let shader = Reference {
+            light: Lighting { env: &env, sampler: &sampler, exponent: 20.0 },
+            material: Material { diffuse: Vec3::ONE, specular: Vec3::ZERO, normals: 8 },
+            occlusion: occlusion::Params { rho: 2.0, inner_radius: 0.0 },
+            skin_colour: Vec3::ONE,
+            opacity: 0.5,
+            options: Options { samples: 64, seed: 3, visibility: Visibility::Traced },
+            bvhs: Some((&hair_bvh, &skin_bvh)),
+            contact: 1e-4,
+        };
+        let sample = HairSample { position: Vec3::ZERO, tangent: Vec3::X, view: Vec3::Y, n_o: Vec3::Z, h_o: 1.0, strand, span_start, vertex: 0, width: 0.01 };
+        shader.hair(&sample)
+    }
+
+    /// A straight strand along x at height z over the origin, 2 CPs.
+    fn bar(z: f32) -> Vec<Vec3> {
+        vec![Vec3::new(-1.0, 0.0, z), Vec3::new(1.0, 0.0, z)]
+    }
+
+    /// A tiny triangle far below: a skin that blocks nothing.
+    fn no_skin() -> crate::skin::Mesh {
+        let at = Vec3::new(0.0, 0.0, -100.0);
+        crate::skin::Mesh { positions: vec![at, at + Vec3::X * 1e-3, at + Vec3::Y * 1e-3], normals: vec![Vec3::Z; 3], triangles: vec![[0, 1, 2]] }
+    }
+
+    #[test]
+    fn behind_n_capsules_a_point_sees_exactly_one_minus_alpha_to_the_n() {
+        // The point (strand 0, a short strand of its own at the origin) under n parallel bars of
+        // radius 0.1 at heights 1, 1.1, ...: every direction the spot lights crosses all n, so
+        // with the same samples the radiance is (1 - 0.5)^n times the unoccluded one, to
+        // rounding (the transmittance is a product of exact halvings).
+        let own = vec![Vec3::new(0.0, -0.05, 0.0), Vec3::new(0.0, 0.05, 0.0)];
+        let open = traced_at(&crate::strands::Hair::from_strands(std::slice::from_ref(&own), 0.2), &no_skin(), 0, 0);
+        assert!(open.x > 0.005, "the spot lights the point: {open}");
+        for n in 1..=4 {
+            let mut strands = vec![own.clone()];
+            strands.extend((0..n).map(|k| bar(1.0 + 0.1 * k as f32)));
+            let got = traced_at(&crate::strands::Hair::from_strands(&strands, 0.2), &no_skin(), 0, 0);
+            let expect = open * 0.5f32.powi(n);
+            assert!((got - expect).abs().max_element() <= 1e-5 * open.x, "n = {n}: {got} vs {expect}");
+        }
+    }
+
+    #[test]
+    fn skin_above_blocks_completely_and_the_own_span_is_skipped() {
+        // A skin quad at z = 2 over everything the spot lights: nothing at all.
+        let (a, b, c, d) = (Vec3::new(-5.0, -5.0, 2.0), Vec3::new(5.0, -5.0, 2.0), Vec3::new(5.0, 5.0, 2.0), Vec3::new(-5.0, 5.0, 2.0));
+        let roof = crate::skin::Mesh { positions: vec![a, b, c, d], normals: vec![Vec3::NEG_Z; 4], triangles: vec![[0, 1, 2], [0, 2, 3]] };
+        let own = vec![Vec3::new(0.0, -0.05, 0.0), Vec3::new(0.0, 0.05, 0.0)];
+        let hair = crate::strands::Hair::from_strands(std::slice::from_ref(&own), 0.2);
+        assert_eq!(traced_at(&hair, &roof, 0, 0), Vec3::ZERO);
+        // A strand that rises at x = 1 and folds back over the point: its span 1 passes 0.25
+        // above it. On the point's own strand it is skipped (the point sits on it); the same fold on
+        // another strand blocks like any capsule.
+        let fold = vec![Vec3::new(1.0, 0.0, -0.5), Vec3::new(1.0, 0.0, 0.0), Vec3::new(-1.0, 0.0, 0.5)];
+        let open = traced_at(&crate::strands::Hair::from_strands(std::slice::from_ref(&own), 0.2), &no_skin(), 0, 0);
+        let on_own = traced_at(&crate::strands::Hair::from_strands(std::slice::from_ref(&fold), 0.2), &no_skin(), 0, 0);
+        assert!((on_own - open).abs().max_element() <= 1e-5 * open.x, "own fold: {on_own} vs open {open}");
+        let other = traced_at(&crate::strands::Hair::from_strands(&[own, fold], 0.2), &no_skin(), 0, 0);
+        assert!((other - open * 0.5).abs().max_element() <= 1e-5 * open.x, "another strand's fold: {other} vs {}", open * 0.5);
+    }
+
+    #[test]
+    fn the_reference_and_the_bake_agree_on_a_slab_s_unoccluded_fraction() {
+        // A slab of 1,600 random-ish strands; at CPs in its middle the reference's traced
+        // visibility, averaged over 4,096 uniform directions, and the bake's fraction (4,096
+        // rays) estimate the same thing with the same transmittance: they agree within their
+        // noise (sd about 0.005 each).
+        let mut strands = Vec::new();
+        for k in 0..1600u64 {
+            let (u, v) = (crate::sampling::weyl(k as f64), crate::sampling::weyl(k as f64 * 1.618 + 0.3));
+            let (x, y) = (u as f32 * 2.0 - 1.0, v as f32 * 2.0 - 1.0);
+            let lean = Vec3::new(0.3 * (k as f32 * 0.7).sin(), 0.3 * (k as f32 * 1.3).cos(), 1.0);
+            strands.push((0..6).map(|j| Vec3::new(x, y, -0.3) + lean * (0.12 * j as f32)).collect::<Vec<_>>());
+        }
+        let hair = crate::strands::Hair::from_strands(&strands, 0.01);
+        let skin = no_skin();
+        let (hair_bvh, skin_bvh) = (HairBvh::new(&hair), SkinBvh::new(&skin));
+        let params = crate::bake::raytrace::Params {
+            rays: 4096,
+            ao_radius: f32::INFINITY,
+            opacity: 0.5,
+            occlusion: occlusion::Params { rho: 2.0, inner_radius: 0.0 },
+            direction_frame: glam::Quat::IDENTITY,
+        };
+        let points: Vec<u32> = (0..8).map(|s| (s * 200 * 6 + 2) as u32).collect();
+        let never = std::sync::atomic::AtomicBool::new(false);
+        let bake = crate::bake::raytrace::bake_points(&hair, &skin, &skin_bvh, &hair_bvh, &params, &points, &|_, _| {}, &never).unwrap();
+        let env = spot_sky();
+        let sampler = EnvSampler::new(&env);
+        let shader = Reference {
+            light: Lighting { env: &env, sampler: &sampler, exponent: 20.0 },
+            material: Material { diffuse: Vec3::ONE, specular: Vec3::ZERO, normals: 8 },
+            occlusion: params.occlusion,
+            skin_colour: Vec3::ONE,
+            opacity: 0.5,
+            options: Options::default(),
+            bvhs: Some((&hair_bvh, &skin_bvh)),
+            contact: 1e-4,
+        };
+        let owner = hair.strand_of_points();
+        for (k, &i) in points.iter().enumerate() {
+            let (own, start) = (owner[i as usize], i);
+            let skip = |strand: u32, index: u32| strand == own && index + 1 >= start && index <= start + 1;
+            let tmin = hair.widths[i as usize];
+            let mut sum = 0.0f64;
+            for j in 0..4096u32 {
+                let r = uniforms(99 + k as u64, j);
+                let z = 1.0 - 2.0 * r[0];
+                let phi = TAU * r[1];
+                let d = Vec3::new((1.0 - z * z).max(0.0).sqrt() * phi.cos(), (1.0 - z * z).max(0.0).sqrt() * phi.sin(), z);
+                sum += f64::from(shader.traced(hair.points[i as usize], d, tmin, tmin, skip));
+            }
+            let reference = sum / 4096.0;
+            let baked = f64::from(bake.fraction[k]);
+            assert!(baked > 0.05 && baked < 0.95, "CP {i}: fraction {baked} says little");
+            assert!((reference - baked).abs() < 0.03, "CP {i}: reference {reference} vs bake {baked}");
+        }
+    }
+
     #[test]
     fn the_sampler_density_integrates_to_one_and_matches_its_samples() {
         let env = sky(64, 32);
