@@ -236,7 +236,112 @@ fn the_reference_render_and_the_accuracy_bench_write_their_files() {
         assert!(md.contains(&format!("| {rung}")), "{rung} missing:\n{md}");
         assert!(dir.path().join(format!("acc/heat/{rung}.png")).exists(), "no heat map for {rung}");
     }
+    // And what the figures say: the reference at 4 samples is unbiased, the calibrated default
+    // path within 5 % in the mean (README: within 2.1 % at 200 x 150), the uncalibrated skin
+    // source far darker (README: -42 % and worse).
+    let mean_of = |rung: &str| -> f64 {
+        let row = md.lines().find(|l| l.starts_with(&format!("| {rung} ")) ).unwrap_or_else(|| panic!("no row {rung}"));
+        let cell = row.split('|').nth(8).unwrap().trim();
+        cell.trim_end_matches('%').trim().parse::<f64>().unwrap_or_else(|_| panic!("{rung}: rel. mean {cell:?}"))
+    };
+    assert!(mean_of("reference-4").abs() < 5.0, "{md}");
+    assert!(mean_of("default-path").abs() < 5.0, "{md}");
+    assert!(mean_of("seed-skin-source") < -20.0, "{md}");
     let svg = std::fs::read_to_string(dir.path().join("acc/accuracy-still.svg")).unwrap();
     assert!(svg.contains("<svg") && svg.contains("Pareto front"));
     assert!(image::open(dir.path().join("acc/accuracy-still.png")).unwrap().width() == 1000);
+}
+
+#[test]
+fn serve_reads_its_token_from_hairbake_token() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |token: &str, args: &[&str]| {
+        let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_hairbake"));
+        c.args(args).current_dir(dir.path()).env("HAIRBAKE_TOKEN", token);
+        c
+    };
+    // A short token from the environment is refused like one from a file.
+    let out = run("abc", &["serve", "--data", "d"]).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("at least 16 characters"));
+    // A good one lets the server listen beyond loopback, and guards changes.
+    let token = "a-token-of-twenty-one";
+    let mut child = run(token, &["serve", "--addr", "0.0.0.0:0", "--data", "d"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
+    let port: u16 = line.split("0.0.0.0:").nth(1).and_then(|r| r.split_whitespace().next()).and_then(|p| p.parse().ok()).unwrap_or_else(|| panic!("no port in {line:?}"));
+    let post = |auth: &str| {
+        use std::io::{Read, Write};
+        let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
+        write!(s, "POST /v1/bakes HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 2\r\nConnection: close\r\n{auth}\r\n{{}}").unwrap();
+        let mut reply = String::new();
+        s.read_to_string(&mut reply).unwrap();
+        reply.lines().next().unwrap_or_default().to_string()
+    };
+    let without = post("");
+    let with = post(&format!("Authorization: Bearer {token}\r\n"));
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(without.contains(" 401 "), "without the token: {without}");
+    assert!(!with.contains(" 401 ") && with.starts_with("HTTP/1.1 "), "with the token: {with}");
+}
+
+#[test]
+fn render_lights_with_an_environment_file() {
+    // A uniform grey EXR written here: the frame lit by it differs from the built-in sky's, and
+    // under uniform light the left and right halves of the symmetric torus match closely.
+    let dir = tempfile::tempdir().unwrap();
+    exr::prelude::write_rgb_file(dir.path().join("grey.exr"), 32, 16, |_, _| (0.5f32, 0.5f32, 0.5f32)).unwrap();
+    let base = ["render", "--strands", "1500", "--width", "64", "--height", "48"];
+    let run = |extra: &[&str], out: &str| {
+        let mut args: Vec<&str> = base.to_vec();
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--out", out]);
+        let o = hairbake(&args, dir.path());
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        read_exr(&dir.path().join(format!("{out}.exr"))).2
+    };
+    let sky = run(&[], "sky");
+    let grey = run(&["--environment", "grey.exr"], "grey");
+    assert!(grey.iter().flatten().all(|v| v.is_finite()));
+    assert!(grey != sky, "the environment file changed nothing");
+    let lum = |p: &[f32; 4]| p[0] + p[1] + p[2];
+    let (w, h) = (64usize, 48usize);
+    let half = |range: std::ops::Range<usize>| (0..h).flat_map(|y| range.clone().map(move |x| y * w + x)).map(|i| lum(&grey[i])).sum::<f32>();
+    let (left, right) = (half(0..w / 2), half(w / 2..w));
+    assert!((left / right - 1.0).abs() < 0.1, "uniform light, yet left {left} and right {right}");
+    fails_with(&["render", "--environment", "missing.exr"], dir.path(), "missing.exr");
+}
+
+/// The numbers in a Markdown table row, in order (cells that do not start with one are skipped).
+fn numbers(row: &str) -> Vec<f64> {
+    row.split('|').filter_map(|c| c.trim().split(|ch: char| !(ch.is_ascii_digit() || ch == '.' || ch == '-')).next()?.parse().ok()).collect()
+}
+
+#[test]
+fn the_bake_animation_and_service_benches_run_and_say_what_they_measure() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |args: &[&str]| {
+        let o = hairbake(args, dir.path());
+        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8(o.stdout).unwrap()
+    };
+    // The bake: N_O error against the K = 256 reference falls with K and is zero at 256.
+    let bake = run(&["bench", "bake", "--strands", "300", "--sample", "100", "--reference-rays", "256"]);
+    let k_rows: Vec<Vec<f64>> = bake.lines().filter(|l| l.starts_with("| ") && l.contains(" deg |") && l.contains(" M |")).map(numbers).collect();
+    assert_eq!(k_rows.iter().map(|r| r[0]).collect::<Vec<_>>(), vec![8.0, 16.0, 32.0, 64.0, 128.0, 256.0], "{bake}");
+    let n_o: Vec<f64> = k_rows.iter().map(|r| r[r.len() - 2]).collect();
+    assert!(n_o.windows(2).all(|w| w[1] < w[0]) && n_o[5] == 0.0, "N_O error by K: {n_o:?}\n{bake}");
+    assert!(bake.contains("Traversal of the same") && bake.contains("Sources on the whole scene"), "{bake}");
+    // Animation: per deformer, the rotated N_O's error grows with the amplitude.
+    let anim = run(&["bench", "animation", "--strands", "300", "--width", "48", "--height", "36"]);
+    for deformer in ["twist", "bend", "wave"] {
+        let errors: Vec<f64> = anim.lines().filter(|l| l.starts_with(&format!("| {deformer} |"))).map(|l| numbers(l)[1]).collect();
+        assert!(errors.len() >= 3 && errors.windows(2).all(|w| w[1] > w[0]), "{deformer}: {errors:?}\n{anim}");
+    }
+    // The service: the three paths and the loads, every figure a finite number.
+    let service = run(&["bench", "service", "--strands", "300"]);
+    for row in ["| warm bake: shade + encode |", "| frame cache |", "| cached frame | 64 |", "| re-shade (128 x 96) | 8 |"] {
+        let line = service.lines().find(|l| l.contains(row)).unwrap_or_else(|| panic!("no {row:?} in\n{service}"));
+        assert!(!numbers(line).is_empty() && numbers(line).iter().all(|v| v.is_finite()), "{line}");
+    }
 }

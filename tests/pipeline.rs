@@ -201,3 +201,18 @@ fn a_bake_is_refused_for_other_skin_or_occlusion_and_kept_for_camera_light_and_s
         assert!(load(kept).is_ok(), "{kept}: {:?}", load(kept));
     }
 }
+
+#[test]
+fn the_frame_loop_traces_no_rays() {
+    // The README's promise that a frame only shades and rasterises (rays are the bake's and the
+    // reference's): the renderer and the seed's shader do not name the tracer or its BVHs. A
+    // source check, because a ray traced there would be correct, only slow.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+    let files = ["render/mod.rs", "render/raster.rs", "render/camera.rs", "render/output.rs", "shading/mod.rs", "shading/prefiltering.rs"];
+    for f in files {
+        let text = std::fs::read_to_string(root.join(f)).unwrap();
+        for name in ["transmittance", "HairBvh", "SkinBvh", "raytrace", "for_each_crossing"] {
+            assert!(!text.contains(name), "src/{f} mentions {name}");
+        }
+    }
+}

@@ -428,3 +428,50 @@ fn a_stored_bake_without_the_calibration_is_made_again_not_served() {
     assert!(rebaked.info.calibration.skin().is_some(), "{:?}", rebaked.info.calibration);
     server.stop();
 }
+
+#[test]
+fn an_idle_job_worker_waits_for_a_change_instead_of_polling() {
+    // The job worker looks for work once per change to the store (and once per 5 s safety
+    // timeout). Idle for 1.5 s it looks at most twice (its first look, and one for a change the
+    // start-up may make); a worker polling every 100 ms would look 15 times. Then a write wakes it.
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let looks = |server: &Server| -> u64 {
+        let m = String::from_utf8(server.get("/metrics").body).unwrap();
+        m.lines().find_map(|l| l.strip_prefix("hairbake_job_worker_looks_total ")).expect("the counter is exported").trim().parse().unwrap()
+    };
+    std::thread::sleep(Duration::from_millis(1500));
+    let idle = looks(&server);
+    assert!((1..=2).contains(&idle), "an idle worker looked {idle} times in 1.5 s");
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let start = Instant::now();
+    while looks(&server) == idle {
+        assert!(start.elapsed() < Duration::from_secs(4), "a finished bake did not wake the job worker");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    server.stop();
+}
+
+#[test]
+fn service_frames_follow_the_plan_as_the_cli_render_does() {
+    // The same scene, source and size through the service and through `hairbake render`
+    // (which follows the plan, calibration included): the same pixels; `--no-plan` differs.
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(&dir.path().join("data"));
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let served = server.get(&format!("/v1/bakes/{id}/frames/0?format=png&width=40&height=30"));
+    assert_eq!(served.status, 200);
+    server.stop();
+    let served = image::load_from_memory(&served.body).unwrap().to_rgba8();
+    let cli = |extra: &[&str], out: &str| {
+        let mut args = vec!["render", "--strands", "300", "--source", "skin", "--width", "40", "--height", "30", "--out", out];
+        args.extend_from_slice(extra);
+        let o = common::hairbake(&args, dir.path());
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        image::open(dir.path().join(format!("{out}.png"))).unwrap().to_rgba8()
+    };
+    assert!(cli(&[], "planned") == served, "the service's frame is not the planned render");
+    assert!(cli(&["--no-plan"], "as-written") != served, "planning changed nothing: the comparison says nothing");
+}

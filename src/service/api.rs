@@ -119,7 +119,8 @@ async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
              hairbake_bake_seconds_sum {}\nhairbake_bake_seconds_count {}\n\
              # HELP hairbake_frame_seconds Time spent rendering frames (cache misses).\n# TYPE hairbake_frame_seconds summary\n\
              hairbake_frame_seconds_sum {}\nhairbake_frame_seconds_count {}\n\
-             # HELP hairbake_stored_bytes Bytes of bakes and frames on disk.\n# TYPE hairbake_stored_bytes gauge\nhairbake_stored_bytes {}\n",
+             # HELP hairbake_stored_bytes Bytes of bakes and frames on disk.\n# TYPE hairbake_stored_bytes gauge\nhairbake_stored_bytes {}\n\
+             # HELP hairbake_job_worker_looks_total Times the job worker looked for work (once per change).\n# TYPE hairbake_job_worker_looks_total counter\nhairbake_job_worker_looks_total {}\n",
             s.queue_depth(),
             load(&m.frame_cache_hits),
             load(&m.frame_cache_misses),
@@ -127,7 +128,8 @@ async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
             load(&m.bakes_timed),
             load(&m.frame_micros) as f64 / 1e6,
             load(&m.frames_timed),
-            s.store.bytes_stored()
+            s.store.bytes_stored(),
+            load(&m.job_worker_looks)
         ));
         ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
     })

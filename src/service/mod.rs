@@ -172,6 +172,9 @@ pub struct Metrics {
     pub bakes_timed: AtomicU64,
     pub frame_micros: AtomicU64,
     pub frames_timed: AtomicU64,
+    /// Times the job worker looked for work: once per change to the store (and per 5 s
+    /// safety timeout), never in a polling loop.
+    pub job_worker_looks: AtomicU64,
 }
 
 impl Shared {
@@ -278,6 +281,7 @@ fn job_worker(shared: Arc<Shared>) {
     while !shared.stopping() {
         // Read before looking, so a change made after the look still wakes the wait.
         let seen = shared.store.changes.current();
+        shared.metrics.job_worker_looks.fetch_add(1, Ordering::Relaxed);
         let Ok(Some((job, n))) = shared.store.next_job_frame() else {
             // Woken by any write (a finished bake, a new job, shutdown); the timeout only
             // bounds the damage of a missed wake-up.

@@ -579,6 +579,26 @@ mod tests {
     }
 
     #[test]
+    fn job_frames_come_highest_priority_first_then_oldest_job_then_frame_order() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path(), 1 << 20).unwrap();
+        store.insert_queued("b", "{}").unwrap();
+        store.set_state("b", State::Succeeded, None, None).unwrap();
+        let job = |id: &str, priority: i64| Job { id: id.into(), bake: "b".into(), priority, format: "png".into(), width: 8, height: 8 };
+        // Submitted low, high, then another high: the two high jobs first (older first), each in
+        // frame order, then the low one.
+        store.insert_job(&job("low", 0), 0..=1).unwrap();
+        store.insert_job(&job("high", 5), 3..=4).unwrap();
+        store.insert_job(&job("high2", 5), 0..=0).unwrap();
+        let mut order = Vec::new();
+        while let Some((j, f)) = store.next_job_frame().unwrap() {
+            store.set_job_frame(&j.id, f, FrameState::Done, None).unwrap();
+            order.push(format!("{}:{f}", j.id));
+        }
+        assert_eq!(order, ["high:3", "high:4", "high2:0", "low:0", "low:1"]);
+    }
+
+    #[test]
     fn the_frame_cache_evicts_the_least_recently_used_first() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path(), 2_100).unwrap();
