@@ -269,6 +269,20 @@ fn relative_rms(values: &[Vec3], exact: &[Vec3]) -> f64 {
 const KS: [u32; 7] = [1, 2, 4, 8, 16, 32, 64];
 const SIZES: [(usize, usize); 4] = [(8, 16), (16, 32), (32, 64), (64, 128)];
 
+/// The error a source claims: the largest relative mean error over hair pixels against the
+/// traced reference that `hairbake bench split` measured for it (20,000 and 60,000 strands;
+/// the built-in sky without its sun, Grace and Pisa), rounded up. Calibrated, both sources were
+/// within 2.3 % (claimed: 5 %); uncalibrated, the skin source was 14-50 % dark and the
+/// ray-traced bake 17-21 % (the accuracy ladder). A sun adds the lobe-centre error on top,
+/// which no source removes (issue 16).
+pub fn source_error(source: Source, calibrated: bool) -> f64 {
+    match (source, calibrated) {
+        (_, true) => 0.05,
+        (Source::Skin, false) => 0.55,
+        (_, false) => 0.25,
+    }
+}
+
 /// The occlusion half of a plan (all a bake needs): the source and the inner sphere.
 #[derive(Clone, Debug, PartialEq)]
 pub struct OcclusionPlan {
@@ -310,13 +324,15 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
         (Source::Raytrace, format!("only {rooted_pct:.0} % of the roots are on the skin: the distance to it says nothing about occlusion"))
     };
     let rays = 64.0;
+    let possible = n_strands > 0 && area > 0.0;
+    let calibrate = possible && asked;
     choices.push(Choice {
         effect: "occlusion source".into(),
         // `source` is resolved: skin or ray tracing.
         decision: if source == Source::Skin { "nearest skin point".into() } else { "ray-traced (64 rays per CP)".into() },
         reason,
         cost_seconds: if source == Source::Skin { n_cp * cost::SKIN_SOURCE_PER_CP } else { n_cp * rays * cost::BAKE_PER_RAY },
-        tolerance: None,
+        tolerance: Some(source_error(source, calibrate)),
     });
     let r_scene = scene.occlusion.inner_radius;
     let inner_radius = if rooted { r_scene } else { 0.0 };
@@ -335,9 +351,7 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
     });
     // Calibration: wherever hair meets skin, the skin's visibility is traced, the density fitted
     // to the traced first moment (`bake::calibrate::fit_density`), and the skin source's heights
-    // traced too.
-    let possible = n_strands > 0 && area > 0.0;
-    let calibrate = possible && asked;
+    // traced too (`calibrate`, decided above).
     let segments = scene.hair.n_points().saturating_sub(n_strands) as f64;
     let skin_rays = (scene.skin.positions.len() as f64) * f64::from(crate::bake::calibrate::SKIN_VERTEX_RAYS);
     let height_rays = if source == Source::Skin {

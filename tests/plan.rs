@@ -170,3 +170,26 @@ fn settings_the_scene_fixes_are_kept() {
     assert_eq!((p.normals, p.diffuse_map_size, p.specular_map_size), (3, 12, 24));
     assert!(choice(&p, "shading normals").reason.contains("set by the scene"));
 }
+
+#[test]
+fn the_skin_source_claims_its_error_and_stays_within_it_of_a_ray_traced_bake() {
+    // Invariant 12 for the occlusion source: the skin source is an approximation of ray tracing
+    // and claims an error (larger uncalibrated); forcing ray tracing on moves the planned image
+    // by less than the claim (relative mean over hair pixels).
+    let scene = small("");
+    let (p, _) = plan(&scene, &Request::default());
+    let claimed = choice(&p, "occlusion source").tolerance.expect("the skin source claims its error");
+    let (uncalibrated, _) = plan(&scene, &Request { calibrate: false, ..Default::default() });
+    assert!(choice(&uncalibrated, "occlusion source").tolerance.unwrap() > claimed, "{}", uncalibrated.table());
+    let never = std::sync::atomic::AtomicBool::new(false);
+    let mut session = Session::new(scene.clone(), &Planning::Plan(Request::default()));
+    let mut frame_of = |source| {
+        let options = hairbake::pipeline::BakeOptions { source, rays: 64, ..Default::default() };
+        let (bake, _) = session.bake(&options, None, &|_, _| {}, &never).unwrap();
+        session.adopt(bake, None);
+        session.frame(None, &session.view(), &|_, _, _| {}).0
+    };
+    let (planned, traced) = (frame_of(hairbake::bake::Source::Auto), frame_of(hairbake::bake::Source::Raytrace));
+    let e = compare(&planned, &traced, &hair_mask(&scene));
+    assert!(e.pixels > 200 && e.mean.abs() < claimed, "the skin source is {:+.1} % from the ray-traced bake, claimed {claimed}", 100.0 * e.mean);
+}
