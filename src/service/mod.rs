@@ -265,7 +265,6 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
         let seconds = Some(start.elapsed().as_secs_f64());
         shared.metrics.bake_micros.fetch_add(start.elapsed().as_micros() as u64, Ordering::Relaxed);
         shared.metrics.bakes_timed.fetch_add(1, Ordering::Relaxed);
-        shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
         let _ = match result {
             Ok(()) => shared.store.set_state(&id, State::Succeeded, None, seconds),
             Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) => shared.store.set_state(&id, State::Canceled, None, seconds),
@@ -273,6 +272,9 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
             Err(BakeEnd::Stopped) => shared.store.set_state(&id, State::Queued, None, None),
             Err(BakeEnd::Failed(e)) => shared.store.set_state(&id, State::Failed, Some(&e), seconds),
         };
+        // Only now, with the final state stored: a status read in between would otherwise see a
+        // running bake without its progress and report 0 after 1 (event streams went backwards).
+        shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
     }
 }
 
