@@ -18,7 +18,7 @@
 //!   strands), give a table `f(e)`, and each CP's h_O is the height whose model mean visibility
 //!   is `f(e)` (`fit`). N_O stays the nearest skin normal. Binned by `d / (the strand's tip
 //!   distance)` instead, every CP at one relative height got the mean of that height, and the
-//!   fur the camera sees, on top of the rest, came out 12 % (60,000 strands, overcast sky) to
+//!   fur the camera sees, on top of the rest, came out 12 % (60,000 strands, sunless sky) to
 //!   4 % (20,000) too dark; by the exposure, within 2 %.
 //!
 //! - **Density.** h_O matches each CP's traced mean visibility whatever rho is; rho sets how

@@ -5,8 +5,8 @@
 //! The nearest-skin source knows a CP's distance to the skin and nothing of the strands above
 //! it. Two CPs at the same height differ when one lies on top of the fur and the other under it,
 //! and the camera sees the top one; a map from the height alone gives both the mean and leaves
-//! the visible fur too dark (17 % at 60,000 strands under an overcast sky). The exposure tells
-//! them apart for a few hundredths of a second:
+//! the visible fur too dark (12 % at 60,000 strands under the sky without its sun, `bench
+//! split`). The exposure tells them apart for a few hundredths of a second:
 //!
 //! - **Density.** The strands' segments are deposited into a grid of `CELLS` voxels along the
 //!   groom's longest side (at most `CELLS + 1` per side, whatever the groom): a segment of length
