@@ -53,10 +53,12 @@ paths:
         "200": {description: The bake., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
         "404": {$ref: "#/components/responses/Problem"}
     delete:
-      summary: Cancel a queued or running bake.
+      summary: Cancel a queued or running bake (again on a canceled one); a bake that already succeeded or failed stays as it is.
       responses:
         "202": {description: Cancellation requested., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
+        "401": {$ref: "#/components/responses/Problem"}
         "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
   /v1/bakes/{id}/events:
     parameters:
       - {name: id, in: path, required: true, schema: {type: string}}

@@ -475,3 +475,116 @@ fn service_frames_follow_the_plan_as_the_cli_render_does() {
     assert!(cli(&[], "planned") == served, "the service's frame is not the planned render");
     assert!(cli(&["--no-plan"], "as-written") != served, "planning changed nothing: the comparison says nothing");
 }
+
+#[test]
+fn delete_on_a_finished_bake_is_409_and_leaves_it_as_it_is() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let r = server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"");
+    assert!(r.problem(409).contains("has succeeded"));
+    assert_eq!(server.get(&format!("/v1/bakes/{id}")).body_json()["state"], "succeeded");
+    assert!(dir.path().join(format!("bakes/{id}.hbake")).exists());
+    assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=32&height=24")).status, 200);
+    server.stop();
+}
+
+#[test]
+fn the_bearer_scheme_is_case_insensitive() {
+    let dir = tempfile::tempdir().unwrap();
+    let token = "correct-horse-battery-staple";
+    let server = Server::start_with(hairbake::service::Config { token: Some(token.into()), ..hairbake::service::Config::new(dir.path().to_path_buf()) });
+    let json = ("Content-Type", "application/json");
+    for (k, scheme) in ["bearer", "BEARER", "bEaReR"].into_iter().enumerate() {
+        let body = format!(r#"{{"scene": "furry-torus", "strands": {}, "source": "skin"}}"#, 200 + k);
+        let auth = format!("{scheme} {token}");
+        let r = server.request("POST", "/v1/bakes", &[json, ("Authorization", &auth)], body.as_bytes());
+        assert_eq!(r.status, 202, "{scheme}: {}", String::from_utf8_lossy(&r.body));
+    }
+    // Still no token, or another scheme: refused.
+    for auth in ["Basic correct-horse-battery-staple", "bearer", "bearer  ", "Bearerx correct-horse-battery-staple"] {
+        server.request("POST", "/v1/bakes", &[json, ("Authorization", auth)], SMALL.as_bytes()).problem(401);
+    }
+    server.stop();
+}
+
+/// A ray-traced bake long enough to keep the worker busy for seconds.
+const SLOW: &str = r#"{"scene": "furry-torus", "strands": 20000, "rays": 256, "source": "raytrace"}"#;
+
+/// Waits until bake `id` is running.
+fn wait_running(server: &Server, id: &str) {
+    let start = Instant::now();
+    while server.get(&format!("/v1/bakes/{id}")).body_json()["state"] != "running" {
+        assert!(start.elapsed() < Duration::from_secs(30), "bake {id} never ran");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn small_with(strands: u32) -> String {
+    format!(r#"{{"scene": "furry-torus", "strands": {strands}, "source": "skin"}}"#)
+}
+
+#[test]
+fn canceled_bakes_do_not_count_as_queued() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start_with(hairbake::service::Config { queue_capacity: 2, ..hairbake::service::Config::new(dir.path().to_path_buf()) });
+    let slow = server.post_json("/v1/bakes", SLOW).body_json()["id"].as_str().unwrap().to_string();
+    wait_running(&server, &slow);
+    // Fill the queue, cancel both, and fill it again: the canceled ones hold no place.
+    for round in 0..3u32 {
+        let ids: Vec<String> = (0..2).map(|k| {
+            let r = server.post_json("/v1/bakes", &small_with(100 + 10 * round + k));
+            assert_eq!(r.status, 202, "round {round}: {}", String::from_utf8_lossy(&r.body));
+            r.body_json()["id"].as_str().unwrap().to_string()
+        }).collect();
+        server.post_json("/v1/bakes", &small_with(999)).problem(429);
+        for id in &ids {
+            assert_eq!(server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"").status, 202);
+        }
+        let metrics = String::from_utf8(server.get("/metrics").body).unwrap();
+        assert!(metrics.contains("hairbake_queue_depth 0\n"), "round {round}:\n{metrics}");
+    }
+    server.request("DELETE", &format!("/v1/bakes/{slow}"), &[], b"");
+    server.stop();
+}
+
+#[test]
+fn concurrent_distinct_submissions_never_overfill_the_queue() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = std::sync::Arc::new(Server::start_with(hairbake::service::Config { queue_capacity: 4, ..hairbake::service::Config::new(dir.path().to_path_buf()) }));
+    let slow = server.post_json("/v1/bakes", SLOW).body_json()["id"].as_str().unwrap().to_string();
+    wait_running(&server, &slow);
+    let threads: Vec<_> = (0..24u32)
+        .map(|k| {
+            let server = server.clone();
+            std::thread::spawn(move || server.post_json("/v1/bakes", &small_with(500 + k)).status)
+        })
+        .collect();
+    let statuses: Vec<u16> = threads.into_iter().map(|t| t.join().unwrap()).collect();
+    assert_eq!(statuses.iter().filter(|&&s| s == 202).count(), 4, "{statuses:?}");
+    assert!(statuses.iter().all(|&s| s == 202 || s == 429), "{statuses:?}");
+    let metrics = String::from_utf8(server.get("/metrics").body).unwrap();
+    assert!(metrics.contains("hairbake_queue_depth 4\n"), "{metrics}");
+    server.request("DELETE", &format!("/v1/bakes/{slow}"), &[], b"");
+    std::sync::Arc::try_unwrap(server).ok().unwrap().stop();
+}
+
+#[test]
+fn a_bake_deleted_while_running_and_resubmitted_at_once_runs_to_succeeded() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    // Small enough to finish, long enough to be caught running; three distinct bakes.
+    for attempt in 0..3 {
+        let body = format!(r#"{{"scene": "furry-torus", "strands": {}, "rays": 64, "source": "raytrace"}}"#, 3000 + attempt);
+        let id = server.post_json("/v1/bakes", &body).body_json()["id"].as_str().unwrap().to_string();
+        wait_running(&server, &id);
+        assert_eq!(server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"").status, 202);
+        let again = server.post_json("/v1/bakes", &body);
+        assert!(again.status == 202 || again.status == 200, "attempt {attempt}: {}", again.status);
+        assert_eq!(again.body_json()["id"], id.as_str());
+        assert_eq!(server.wait(&id)["state"], "succeeded", "attempt {attempt}");
+        assert!(dir.path().join(format!("bakes/{id}.hbake")).exists());
+    }
+    server.stop();
+}

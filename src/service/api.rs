@@ -67,6 +67,13 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 }
 
 /// With a token configured, every request that changes something must carry
+/// The token of an `Authorization` value: the scheme `Bearer` in any case (RFC 9110 11.1:
+/// schemes are case-insensitive), one or more spaces, the token.
+fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, token) = value.split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start_matches(' ')).filter(|t| !t.is_empty())
+}
+
 /// `Authorization: Bearer <token>`; reads stay open.
 async fn authenticate(
     AxState(s): AxState<Arc<Shared>>,
@@ -75,7 +82,7 @@ async fn authenticate(
 ) -> Response {
     let mutating = !matches!(*request.method(), axum::http::Method::GET | axum::http::Method::HEAD);
     if let (true, Some(token)) = (mutating, &s.config.token) {
-        let given = request.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| v.strip_prefix("Bearer "));
+        let given = request.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(bearer_token);
         if !given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
             let mut r = problem(StatusCode::UNAUTHORIZED, "unauthorized", "this request needs a valid bearer token".into());
             r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
@@ -378,10 +385,15 @@ fn accept(s: &Shared, job: &BakeJob, id: &str) -> Result<super::store::Record, R
         r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("30"));
         r
     };
-    let existing = s.store.get(id).map_err(internal)?;
+    let mut existing = s.store.get(id).map_err(internal)?;
+    // A running bake a DELETE is stopping, asked for again: it is queued again when it stops.
+    // If it stopped meanwhile, its final state is stored: read it again.
+    if existing.as_ref().is_some_and(|r| r.state == State::Running) && !s.resubmit_running(id) {
+        existing = s.store.get(id).map_err(internal)?;
+    }
     let needs_queue = existing.as_ref().is_none_or(|r| matches!(r.state, State::Failed | State::Canceled));
-    // Room is checked before anything is recorded, so a refused request leaves nothing behind.
-    if needs_queue && !s.has_room() {
+    // Room is taken before anything is recorded, so a refused request leaves nothing behind.
+    if needs_queue && !s.reserve(id) {
         return Err(queue_full(s));
     }
     let (record, inserted) = s.store.insert_queued(id, &request).map_err(internal)?;
@@ -390,6 +402,9 @@ fn accept(s: &Shared, job: &BakeJob, id: &str) -> Result<super::store::Record, R
     } else if matches!(s.store.transition(id, &[State::Failed, State::Canceled], State::Queued), Ok(true)) {
         // A failed or canceled bake asked for again is retried.
         s.enqueue(id);
+    } else if needs_queue && !matches!(s.store.get(id).ok().flatten().map(|r| r.state), Some(State::Queued)) {
+        // Someone else moved it on first (and it is not waiting): the place is not needed.
+        s.release(id);
     }
     Ok(s.store.get(id).ok().flatten().unwrap_or(record))
 }
@@ -644,14 +659,21 @@ async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
             return unknown(&id);
         }
         match s.store.get(&id) {
+            Ok(Some(r)) if matches!(r.state, State::Succeeded | State::Failed) => problem(
+                StatusCode::CONFLICT,
+                "bake already ended",
+                format!("bake {id} has {}: there is nothing to cancel, and it stays as it is", r.state.as_str()),
+            ),
             Ok(Some(r)) => {
                 // Queued: cancel it before the worker claims it; if the worker got there first, it
                 // is running, and its bake is stopped instead.
-                if !matches!(s.store.transition(&id, &[State::Queued], State::Canceled), Ok(true)) {
-                    if let Some(p) = s.progress(&id) {
-                        p.user_cancel.store(true, Ordering::SeqCst);
-                        p.cancel.store(true, Ordering::SeqCst);
-                    }
+                if matches!(s.store.transition(&id, &[State::Queued], State::Canceled), Ok(true)) {
+                    // Its message is still in the worker's channel (skipped there): its place is free.
+                    s.release(&id);
+                } else if let Some(p) = s.progress(&id) {
+                    p.resubmitted.store(false, Ordering::SeqCst);
+                    p.user_cancel.store(true, Ordering::SeqCst);
+                    p.cancel.store(true, Ordering::SeqCst);
                 }
                 let r = s.store.get(&id).ok().flatten().unwrap_or(r);
                 (StatusCode::ACCEPTED, axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds, r.plan.as_deref()))).into_response()

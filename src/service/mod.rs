@@ -127,6 +127,8 @@ pub struct Progress {
     pub cancel: AtomicBool,
     /// Set with `cancel` by a user's DELETE: the bake ends canceled, not queued again.
     pub user_cancel: AtomicBool,
+    /// Set by a submission of the same bake after that DELETE: it ends queued again instead.
+    pub resubmitted: AtomicBool,
 }
 
 /// Shared state of a server.
@@ -134,7 +136,9 @@ pub struct Shared {
     pub config: Config,
     pub store: Store,
     queue: std::sync::mpsc::Sender<String>,
-    depth: AtomicUsize,
+    /// Ids sent to the worker and still waiting: counted once each, released when the worker
+    /// takes them or a DELETE cancels them first.
+    queued: Mutex<std::collections::HashSet<String>>,
     running: Mutex<HashMap<String, Arc<Progress>>>,
     stopping: AtomicBool,
     pub metrics: Metrics,
@@ -178,14 +182,29 @@ pub struct Metrics {
 }
 
 impl Shared {
-    /// Whether the queue has room for one more bake.
-    pub(crate) fn has_room(&self) -> bool {
-        self.depth.load(Ordering::SeqCst) < self.config.queue_capacity
+    /// Takes a place in the queue for `id` if there is room (or it has one already): the check
+    /// and the count in one step, so concurrent submissions cannot overfill it.
+    pub(crate) fn reserve(&self, id: &str) -> bool {
+        let mut queued = self.queued.lock().unwrap_or_else(|e| e.into_inner());
+        if queued.contains(id) {
+            return true;
+        }
+        if queued.len() >= self.config.queue_capacity {
+            return false;
+        }
+        queued.insert(id.to_string());
+        true
     }
 
-    /// Queues a recorded bake (callers check `has_room` first).
+    /// Gives back `id`'s place (it was canceled while waiting, or never sent).
+    pub(crate) fn release(&self, id: &str) {
+        self.queued.lock().unwrap_or_else(|e| e.into_inner()).remove(id);
+    }
+
+    /// Sends a recorded bake to the worker (callers `reserve` first; recovered bakes at start
+    /// are counted whatever the capacity).
     pub(crate) fn enqueue(&self, id: &str) {
-        self.depth.fetch_add(1, Ordering::SeqCst);
+        self.queued.lock().unwrap_or_else(|e| e.into_inner()).insert(id.to_string());
         let _ = self.queue.send(id.to_string());
     }
 
@@ -205,7 +224,22 @@ impl Shared {
     }
 
     pub fn queue_depth(&self) -> usize {
-        self.depth.load(Ordering::SeqCst)
+        self.queued.lock().unwrap_or_else(|e| e.into_inner()).len()
+    }
+
+    /// A submission of bake `id` while it runs: if a DELETE is stopping it, it is queued again
+    /// when it stops (true); false if it is not running (any more: its final state is stored).
+    pub(crate) fn resubmit_running(&self, id: &str) -> bool {
+        let running = self.running.lock().unwrap_or_else(|e| e.into_inner());
+        match running.get(id) {
+            Some(p) => {
+                if p.user_cancel.load(Ordering::SeqCst) {
+                    p.resubmitted.store(true, Ordering::SeqCst);
+                }
+                true
+            }
+            None => false,
+        }
     }
 
     pub fn progress(&self, id: &str) -> Option<Arc<Progress>> {
@@ -243,7 +277,7 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
         if shared.stopping.load(Ordering::SeqCst) {
             break;
         }
-        shared.depth.fetch_sub(1, Ordering::SeqCst);
+        shared.release(&id);
         let Ok(Some(record)) = shared.store.get(&id) else { continue };
         let progress = Arc::new(Progress::default());
         shared.running.lock().unwrap_or_else(|e| e.into_inner()).insert(id.clone(), progress.clone());
@@ -265,8 +299,18 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
         let seconds = Some(start.elapsed().as_secs_f64());
         shared.metrics.bake_micros.fetch_add(start.elapsed().as_micros() as u64, Ordering::Relaxed);
         shared.metrics.bakes_timed.fetch_add(1, Ordering::Relaxed);
+        // The final state is decided and stored under the running set's lock, so that a
+        // submission of the same bake (`resubmit_running`) either flags it before this reads the
+        // flag, or finds it gone and its final state stored.
+        let mut running = shared.running.lock().unwrap_or_else(|e| e.into_inner());
         let _ = match result {
             Ok(()) => shared.store.set_state(&id, State::Succeeded, None, seconds),
+            // Canceled, then asked for again while it was stopping: it runs again.
+            Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) && progress.resubmitted.load(Ordering::SeqCst) => {
+                let r = shared.store.set_state(&id, State::Queued, None, None);
+                shared.enqueue(&id);
+                r
+            }
             Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) => shared.store.set_state(&id, State::Canceled, None, seconds),
             // Stopped by shutdown: back to the queue, resumed by the next start.
             Err(BakeEnd::Stopped) => shared.store.set_state(&id, State::Queued, None, None),
@@ -274,7 +318,7 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
         };
         // Only now, with the final state stored: a status read in between would otherwise see a
         // running bake without its progress and report 0 after 1 (event streams went backwards).
-        shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
+        running.remove(&id);
     }
 }
 
@@ -394,7 +438,7 @@ pub async fn run(
         config,
         store,
         queue: tx,
-        depth: AtomicUsize::new(0),
+        queued: Mutex::new(Default::default()),
         running: Mutex::new(HashMap::new()),
         stopping: AtomicBool::new(false),
         metrics: Metrics::default(),
