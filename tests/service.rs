@@ -588,3 +588,42 @@ fn a_bake_deleted_while_running_and_resubmitted_at_once_runs_to_succeeded() {
     }
     server.stop();
 }
+
+#[test]
+fn a_second_server_on_the_same_data_directory_is_refused_naming_the_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    // Serving, so holding the directory (the lock is taken on the server's thread).
+    assert_eq!(server.get("/healthz").status, 200);
+    let holder = format!("pid {}", std::process::id());
+    // In process: the second one ends at once with the reason.
+    let second = hairbake::service::Spawned::start(hairbake::service::Config::new(dir.path().to_path_buf())).unwrap();
+    let e = second.stop().unwrap_err().to_string();
+    assert!(e.contains("is in use by another hairbake") && e.contains(&holder), "{e}");
+    // From the command line: refused before it listens, naming the holder.
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_hairbake"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--data"])
+        .arg(dir.path())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while child.try_wait().unwrap().is_none() {
+        if start.elapsed() > Duration::from_secs(20) {
+            let _ = child.kill();
+            panic!("a second server started on the same directory");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("in use by another hairbake") && stderr.contains(&holder), "{stderr}");
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("serving on"), "it listened first");
+    // The first is unharmed; once it stops, the directory is free again.
+    assert_eq!(server.get("/healthz").status, 200);
+    server.stop();
+    let again = Server::start(dir.path());
+    assert_eq!(again.get("/healthz").status, 200);
+    again.stop();
+}

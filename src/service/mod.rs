@@ -397,11 +397,49 @@ pub enum ServiceError {
     Serve(std::io::Error),
     #[error("binding {addr}: {source}")]
     Bind { addr: std::net::SocketAddr, source: std::io::Error },
+    #[error("--data {dir} is in use by another hairbake ({holder}): stop it, or serve another directory")]
+    Locked { dir: String, holder: String },
+    #[error("locking --data {dir}: {source}")]
+    Lock { dir: String, source: std::io::Error },
+}
+
+/// The exclusive hold of one server on its `--data` directory: an advisory lock on `DIR/lock`
+/// (released by the system when the process ends, even by `kill -9`), with the holder's pid
+/// written in it so that a second server can say who has it.
+pub struct DataLock {
+    _file: std::fs::File,
+}
+
+impl DataLock {
+    pub fn acquire(dir: &std::path::Path) -> Result<DataLock, ServiceError> {
+        use std::io::{Read, Seek, Write};
+        let fail = |source| ServiceError::Lock { dir: dir.display().to_string(), source };
+        std::fs::create_dir_all(dir).map_err(fail)?;
+        let path = dir.join("lock");
+        let mut file = std::fs::OpenOptions::new().read(true).write(true).create(true).truncate(false).open(&path).map_err(fail)?;
+        match file.try_lock() {
+            Ok(()) => {
+                file.set_len(0).map_err(fail)?;
+                file.seek(std::io::SeekFrom::Start(0)).map_err(fail)?;
+                writeln!(file, "pid {}", std::process::id()).map_err(fail)?;
+                Ok(DataLock { _file: file })
+            }
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut holder = String::new();
+                let _ = file.read_to_string(&mut holder);
+                let holder = holder.trim();
+                Err(ServiceError::Locked { dir: dir.display().to_string(), holder: if holder.is_empty() { "pid unknown".into() } else { holder.to_string() } })
+            }
+            Err(std::fs::TryLockError::Error(e)) => Err(fail(e)),
+        }
+    }
 }
 
 /// `hairbake serve`: serves on `addr` until Ctrl-C or SIGTERM, on a runtime of its own; `ready`
 /// is told the bound address (port 0 picks one) before the first request is taken.
 pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Result<(), ServiceError> {
+    // Before anything listens: a second server on the same directory is refused at once.
+    let lock = DataLock::acquire(&config.data)?;
     let runtime = tokio::runtime::Runtime::new().map_err(ServiceError::Serve)?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| ServiceError::Bind { addr, source })?;
@@ -420,7 +458,7 @@ pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std:
             #[cfg(not(unix))]
             let _ = ctrl_c.await;
         };
-        run(listener, config, shutdown).await
+        run_locked(listener, config, lock, shutdown).await
     })
 }
 
@@ -429,6 +467,17 @@ pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std:
 pub async fn run(
     listener: tokio::net::TcpListener,
     config: Config,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> Result<(), ServiceError> {
+    let lock = DataLock::acquire(&config.data)?;
+    run_locked(listener, config, lock, shutdown).await
+}
+
+/// `run`, holding `--data` already; the hold ends when this returns.
+async fn run_locked(
+    listener: tokio::net::TcpListener,
+    config: Config,
+    _lock: DataLock,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
     let store = Store::open(&config.data, config.frame_cache_bytes)?;
