@@ -627,3 +627,15 @@ fn a_second_server_on_the_same_data_directory_is_refused_naming_the_first() {
     assert_eq!(again.get("/healthz").status, 200);
     again.stop();
 }
+
+#[test]
+fn a_405_is_a_problem_document_naming_the_allowed_methods() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let r = server.request("PUT", "/v1/jobs", &[("Content-Type", "application/json")], b"{}");
+    assert_eq!(r.header("content-type"), Some("application/problem+json"));
+    let detail = r.problem(405);
+    assert!(detail.contains("PUT /v1/jobs") && detail.contains("GET") && detail.contains("POST"), "{detail}");
+    assert!(r.header("allow").is_some_and(|a| a.contains("GET") && a.contains("POST")), "{:?}", r.header("allow"));
+    server.stop();
+}

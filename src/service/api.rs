@@ -58,7 +58,37 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .fallback(|| async { problem(StatusCode::NOT_FOUND, "not found", "no such route".into()) })
         .layer(DefaultBodyLimit::max(limit))
         .layer(axum::middleware::from_fn_with_state(shared.clone(), authenticate))
+        .layer(axum::middleware::from_fn(method_not_allowed))
         .with_state(shared)
+}
+
+/// The router's bare 405 (no body) as a problem document with the `Allow` header RFC 9110
+/// asks for, both naming the methods `ROUTES` lists for the path.
+async fn method_not_allowed(request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let (method, path) = (request.method().clone(), request.uri().path().to_string());
+    let response = next.run(request).await;
+    if response.status() != StatusCode::METHOD_NOT_ALLOWED || response.headers().contains_key(header::CONTENT_TYPE) {
+        return response;
+    }
+    let allowed = allowed_methods(&path).join(", ");
+    let mut r = problem(StatusCode::METHOD_NOT_ALLOWED, "method not allowed", format!("{method} {path}: this route allows {allowed}"));
+    if let Ok(v) = HeaderValue::from_str(&allowed) {
+        r.headers_mut().insert(header::ALLOW, v);
+    }
+    r
+}
+
+/// The methods `ROUTES` lists for `path` (a `{name}` segment matches any one segment), upper case.
+fn allowed_methods(path: &str) -> Vec<String> {
+    let segments: Vec<&str> = path.split('/').collect();
+    ROUTES
+        .iter()
+        .filter(|(pattern, _)| {
+            let p: Vec<&str> = pattern.split('/').collect();
+            p.len() == segments.len() && p.iter().zip(&segments).all(|(a, b)| a.starts_with('{') || a == b)
+        })
+        .flat_map(|(_, methods)| methods.iter().map(|m| m.to_ascii_uppercase()))
+        .collect()
 }
 
 /// Equality of two byte strings in time that depends only on their lengths.
@@ -66,7 +96,6 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// With a token configured, every request that changes something must carry
 /// The token of an `Authorization` value: the scheme `Bearer` in any case (RFC 9110 11.1:
 /// schemes are case-insensitive), one or more spaces, the token.
 fn bearer_token(value: &str) -> Option<&str> {
@@ -74,6 +103,7 @@ fn bearer_token(value: &str) -> Option<&str> {
     scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start_matches(' ')).filter(|t| !t.is_empty())
 }
 
+/// With a token configured, every request that changes something must carry
 /// `Authorization: Bearer <token>`; reads stay open.
 async fn authenticate(
     AxState(s): AxState<Arc<Shared>>,
