@@ -92,18 +92,24 @@ fn every_documented_route_is_served_and_only_with_its_methods() {
     server.stop();
 }
 
+const TOKEN: &str = "correct-horse-battery-staple";
+
+/// A server on `dir` that wants `TOKEN` for changes.
+fn with_token(dir: &std::path::Path) -> Server {
+    Server::start_with(hairbake::service::Config { token: Some(TOKEN.into()), ..hairbake::service::Config::new(dir.to_path_buf()) })
+}
+
 #[test]
 fn with_a_token_changes_need_it_and_reads_do_not() {
     let dir = tempfile::tempdir().unwrap();
-    let token = "correct-horse-battery-staple";
-    let server = Server::start_with(hairbake::service::Config { token: Some(token.into()), ..hairbake::service::Config::new(dir.path().to_path_buf()) });
+    let server = with_token(dir.path());
     let json = ("Content-Type", "application/json");
     let r = server.request("POST", "/v1/bakes", &[json], SMALL.as_bytes());
     assert!(r.problem(401).contains("bearer token"));
     assert_eq!(r.header("www-authenticate"), Some("Bearer"));
     server.request("POST", "/v1/bakes", &[json, ("Authorization", "Bearer wrong-token-wrong-token!")], SMALL.as_bytes()).problem(401);
-    server.request("POST", "/v1/bakes", &[json, ("Authorization", token)], SMALL.as_bytes()).problem(401);
-    let bearer = format!("Bearer {token}");
+    server.request("POST", "/v1/bakes", &[json, ("Authorization", TOKEN)], SMALL.as_bytes()).problem(401);
+    let bearer = format!("Bearer {TOKEN}");
     let r = server.request("POST", "/v1/bakes", &[json, ("Authorization", &bearer)], SMALL.as_bytes());
     assert_eq!(r.status, 202);
     let id = r.body_json()["id"].as_str().unwrap().to_string();
@@ -225,9 +231,8 @@ fn hostile_input_gets_the_right_problem() {
 fn a_bake_accepted_before_a_restart_finishes_after_it() {
     let dir = tempfile::tempdir().unwrap();
     // A ray-traced bake long enough to be running when the server stops.
-    let slow = r#"{"scene": "furry-torus", "strands": 20000, "rays": 256, "source": "raytrace"}"#;
     let server = Server::start(dir.path());
-    let r = server.post_json("/v1/bakes", slow);
+    let r = server.post_json("/v1/bakes", SLOW);
     assert_eq!(r.status, 202);
     let id = r.body_json()["id"].as_str().unwrap().to_string();
     let queued_too = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
@@ -493,12 +498,11 @@ fn delete_on_a_finished_bake_is_409_and_leaves_it_as_it_is() {
 #[test]
 fn the_bearer_scheme_is_case_insensitive() {
     let dir = tempfile::tempdir().unwrap();
-    let token = "correct-horse-battery-staple";
-    let server = Server::start_with(hairbake::service::Config { token: Some(token.into()), ..hairbake::service::Config::new(dir.path().to_path_buf()) });
+    let server = with_token(dir.path());
     let json = ("Content-Type", "application/json");
     for (k, scheme) in ["bearer", "BEARER", "bEaReR"].into_iter().enumerate() {
-        let body = format!(r#"{{"scene": "furry-torus", "strands": {}, "source": "skin"}}"#, 200 + k);
-        let auth = format!("{scheme} {token}");
+        let body = small_with(200 + k as u32);
+        let auth = format!("{scheme} {TOKEN}");
         let r = server.request("POST", "/v1/bakes", &[json, ("Authorization", &auth)], body.as_bytes());
         assert_eq!(r.status, 202, "{scheme}: {}", String::from_utf8_lossy(&r.body));
     }
