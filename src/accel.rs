@@ -13,7 +13,7 @@ use glam::{Vec3, Vec3A};
 use crate::strands::Hair;
 use glam::UVec2;
 use obvhs::{
-    Boundable, BvhBuildParams, aabb::Aabb, bvh2::Bvh2, bvh2::builder::build_bvh2_from_tris, cwbvh::CwBvh,
+    Boundable, BvhBuildParams, aabb::Aabb, bvh2::Bvh2, bvh2::builder::{build_bvh2, build_bvh2_from_tris}, cwbvh::CwBvh,
     cwbvh::builder::build_cwbvh, ray::Ray, triangle::Triangle,
 };
 
@@ -215,30 +215,63 @@ impl Capsule {
     }
 }
 
-/// A BVH over every hair segment.
+/// Segments per chain of `HairBvh::for_few_rays`.
+pub const FEW_RAYS_CHAIN: usize = 4;
+
+/// A BVH over every hair segment, its leaves holding *chains*: runs of up to `chain`
+/// consecutive segments of one strand, boxed together.
+///
+/// - For many rays (a bake, `new`): chains of one in an 8-wide tree of medium build quality.
+/// - For a few rays (a calibration, `for_few_rays`): chains of `FEW_RAYS_CHAIN` in a binary tree
+///   of the fastest build, which skips the conversion to the wide layout. At the default 540,000
+///   segments it builds in 55 ms instead of 350 ms; a ray costs about twice as much, which pays
+///   below some 200,000 rays.
+///
+/// Either way a traversal visits every crossed segment, so the crossings found, and every
+/// transmittance, are the same whatever the tree.
 pub struct HairBvh {
-    bvh: CwBvh,
-    /// Capsules in BVH order (`ordered[i]` is segment `bvh.primitive_indices[i]`).
+    bvh: Tree,
+    /// Segments in BVH order: BVH primitive `p` is the chain `ordered[starts[p]..starts[p + 1]]`.
     ordered: Vec<Capsule>,
+    starts: Vec<u32>,
+}
+
+/// The tree over the chains.
+enum Tree {
+    Wide(CwBvh),
+    Binary(Bvh2),
+}
+
+/// A chain of segments as one BVH primitive (its box the union of theirs).
+struct Chain<'a>(&'a [Capsule]);
+
+impl Boundable for Chain<'_> {
+    fn aabb(&self) -> Aabb {
+        self.0.iter().fold(Aabb::empty(), |b, c| b.union(&c.aabb()))
+    }
 }
 
 impl HairBvh {
-    /// The BVH for many rays (a bake): a medium-quality build.
+    /// The BVH for many rays (a bake).
     pub fn new(hair: &Hair) -> Self {
-        Self::build(hair, BvhBuildParams::medium_build())
+        Self::build(hair, BvhBuildParams::medium_build(), 1, true)
     }
 
-    /// The BVH for a few rays (a calibration): the fastest build. Every traversal visits the
-    /// same crossings whatever the tree, so results equal `new`'s; only the speed differs.
+    /// The BVH for a few rays (a calibration). Results equal `new`'s; only the speed differs.
     pub fn for_few_rays(hair: &Hair) -> Self {
-        Self::build(hair, BvhBuildParams::fastest_build())
+        Self::build(hair, BvhBuildParams::fastest_build(), FEW_RAYS_CHAIN, false)
     }
 
-    fn build(hair: &Hair, params: BvhBuildParams) -> Self {
+    fn build(hair: &Hair, params: BvhBuildParams, chain: usize, wide: bool) -> Self {
+        let chain = chain.max(1);
         let mut capsules = Vec::with_capacity(hair.n_points());
+        let mut chains = Vec::with_capacity(hair.n_points() / chain + hair.n_strands() + 1);
         for s in 0..hair.n_strands() {
             let range = hair.range(s);
             for i in range.start..range.end.saturating_sub(1) {
+                if (i - range.start) % chain == 0 {
+                    chains.push(capsules.len());
+                }
                 capsules.push(Capsule {
                     a: hair.points[i].into(),
                     b: hair.points[i + 1].into(),
@@ -250,12 +283,28 @@ impl HairBvh {
             }
         }
         if capsules.is_empty() {
-            return HairBvh { bvh: CwBvh::default(), ordered: Vec::new() };
+            return HairBvh { bvh: Tree::Wide(CwBvh::default()), ordered: Vec::new(), starts: vec![0] };
         }
+        chains.push(capsules.len());
+        let prims: Vec<Chain> = chains.windows(2).map(|w| Chain(&capsules[w[0]..w[1]])).collect();
         let mut build_time = std::time::Duration::ZERO;
-        let bvh = build_cwbvh(&capsules, params, &mut build_time);
-        let ordered = bvh.primitive_indices.iter().map(|&i| capsules[i as usize]).collect();
-        HairBvh { bvh, ordered }
+        let (bvh, order) = if wide {
+            let bvh = build_cwbvh(&prims, params, &mut build_time);
+            let order = bvh.primitive_indices.clone();
+            (Tree::Wide(bvh), order)
+        } else {
+            let bvh = build_bvh2(&prims, params, &mut build_time);
+            let order = bvh.primitive_indices.clone();
+            (Tree::Binary(bvh), order)
+        };
+        let mut ordered = Vec::with_capacity(capsules.len());
+        let mut starts = Vec::with_capacity(prims.len() + 1);
+        for &p in &order {
+            starts.push(ordered.len() as u32);
+            ordered.extend_from_slice(prims[p as usize].0);
+        }
+        starts.push(ordered.len() as u32);
+        HairBvh { bvh, ordered, starts }
     }
 
     pub fn n_segments(&self) -> usize {
@@ -270,19 +319,41 @@ impl HairBvh {
         }
         let (o, d) = (Vec3A::from(origin), Vec3A::from(dir));
         let ray = Ray::new(o, d, tmin, tmax);
-        let bvh = &self.bvh;
-        let mut state = bvh.new_traversal(ray.direction);
-        let mut node;
-        // The traverse! macro's own loop ignores a plain `break`: leave through the label.
-        'traversal: {
-            obvhs::traverse!(bvh, node, state, node.intersect_ray(&ray, state.oct_inv4), {
-                let capsule = &self.ordered[state.primitive_id as usize];
+        // Visits the crossings of primitive (chain) `p`; false once `visit` asked to stop.
+        let mut chain = |p: usize| {
+            for capsule in &self.ordered[self.starts[p] as usize..self.starts[p + 1] as usize] {
                 if let Some(t) = capsule.crossing(o, d, tmin, tmax) {
                     if !visit(capsule, t) {
-                        break 'traversal;
+                        return false;
                     }
                 }
-            });
+            }
+            true
+        };
+        match &self.bvh {
+            Tree::Wide(bvh) => {
+                let mut state = bvh.new_traversal(ray.direction);
+                let mut node;
+                // The traverse! macro's own loop ignores a plain `break`: leave through the label.
+                'traversal: {
+                    obvhs::traverse!(bvh, node, state, node.intersect_ray(&ray, state.oct_inv4), {
+                        if !chain(state.primitive_id as usize) {
+                            break 'traversal;
+                        }
+                    });
+                }
+            }
+            Tree::Binary(bvh) => {
+                thread_local! {
+                    // One traversal stack per thread, reused: a ray allocates nothing.
+                    static STACK: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+                }
+                let mut stack = STACK.with(|s| std::mem::take(&mut *s.borrow_mut()));
+                stack.clear();
+                let mut hit = obvhs::ray::RayHit::none();
+                bvh.ray_traverse_dynamic(&mut stack, ray, &mut hit, |node, _, _| (node.first_index..node.first_index + node.prim_count).all(|p| chain(p as usize)));
+                STACK.with(|s| *s.borrow_mut() = stack);
+            }
         }
     }
 
@@ -295,15 +366,18 @@ impl HairBvh {
         let (o, d) = (Vec3A::from(origin), Vec3A::from(dir));
         let ray = Ray::new(o, d, tmin, tmax);
         let mut hit = obvhs::ray::RayHit::none();
-        self.bvh
-            .ray_traverse(ray, &mut hit, |ray, i| {
-                let c = &self.ordered[i];
-                if skip(c) {
-                    return f32::INFINITY;
-                }
-                c.crossing(o, d, ray.tmin, ray.tmax).unwrap_or(f32::INFINITY)
-            })
-            .then_some(hit.t)
+        let nearest = |ray: &Ray, p: usize| {
+            self.ordered[self.starts[p] as usize..self.starts[p + 1] as usize]
+                .iter()
+                .filter(|c| !skip(c))
+                .filter_map(|c| c.crossing(o, d, ray.tmin, ray.tmax))
+                .fold(f32::INFINITY, f32::min)
+        };
+        let found = match &self.bvh {
+            Tree::Wide(bvh) => bvh.ray_traverse(ray, &mut hit, nearest),
+            Tree::Binary(bvh) => bvh.ray_traverse(ray, &mut hit, nearest),
+        };
+        found.then_some(hit.t)
     }
 }
 
@@ -454,37 +528,39 @@ mod tests {
             .map(|k| (0..5).map(|i| Vec3::new(i as f32 * 0.5, k as f32 * 0.1, 0.0)).collect())
             .collect();
         let hair = Hair::from_strands(&strands, 0.02);
-        let bvh = HairBvh::new(&hair);
-        assert_eq!(bvh.n_segments(), 40);
-        for x in [0.25f32, 1.0, 1.5] {
-            let mut hits = Vec::new();
-            bvh.for_each_crossing(Vec3::new(x, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |c, t| {
-                hits.push((c.strand, t));
+        // The same answers from the bake's tree and the calibration's chains.
+        for bvh in [HairBvh::new(&hair), HairBvh::for_few_rays(&hair)] {
+            assert_eq!(bvh.n_segments(), 40);
+            for x in [0.25f32, 1.0, 1.5] {
+                let mut hits = Vec::new();
+                bvh.for_each_crossing(Vec3::new(x, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |c, t| {
+                    hits.push((c.strand, t));
+                    true
+                });
+                hits.sort_by(|a, b| a.0.cmp(&b.0));
+                assert_eq!(hits.iter().map(|h| h.0).collect::<Vec<_>>(), (0..10).collect::<Vec<u32>>(), "x = {x}");
+                for (k, t) in hits {
+                    assert!((t - (1.0 + 0.1 * k as f32)).abs() < 1e-4);
+                }
+            }
+            // Stopping early visits fewer.
+            let mut n = 0;
+            bvh.for_each_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |_, _| {
+                n += 1;
+                n < 3
+            });
+            assert_eq!(n, 3);
+            // A ray range that stops short, and one that misses.
+            let mut n = 0;
+            bvh.for_each_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 1.25, |_, _| {
+                n += 1;
                 true
             });
-            hits.sort_by(|a, b| a.0.cmp(&b.0));
-            assert_eq!(hits.iter().map(|h| h.0).collect::<Vec<_>>(), (0..10).collect::<Vec<u32>>(), "x = {x}");
-            for (k, t) in hits {
-                assert!((t - (1.0 + 0.1 * k as f32)).abs() < 1e-4);
-            }
+            assert_eq!(n, 3);
+            let first = bvh.first_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |c| c.strand == 0).unwrap();
+            assert!((first - 1.1).abs() < 1e-4, "{first}");
+            assert!(bvh.first_crossing(Vec3::new(0.25, -1.0, 0.5), Vec3::Y, 0.0, 10.0, |_| false).is_none());
         }
-        // Stopping early visits fewer.
-        let mut n = 0;
-        bvh.for_each_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |_, _| {
-            n += 1;
-            n < 3
-        });
-        assert_eq!(n, 3);
-        // A ray range that stops short, and one that misses.
-        let mut n = 0;
-        bvh.for_each_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 1.25, |_, _| {
-            n += 1;
-            true
-        });
-        assert_eq!(n, 3);
-        let first = bvh.first_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |c| c.strand == 0).unwrap();
-        assert!((first - 1.1).abs() < 1e-4, "{first}");
-        assert!(bvh.first_crossing(Vec3::new(0.25, -1.0, 0.5), Vec3::Y, 0.0, 10.0, |_| false).is_none());
     }
 
     #[test]

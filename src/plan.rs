@@ -49,6 +49,11 @@ pub mod cost {
     pub const BAKE_PER_RAY: f64 = 1.1e-6;
     /// Building the hair BVH, per strand segment (0.42 s for the default 540k segments).
     pub const HAIR_BVH_PER_SEGMENT: f64 = 0.8e-6;
+    /// Building the calibration's hair BVH (`HairBvh::for_few_rays`), per segment (55 ms for 540k).
+    pub const FEW_RAYS_BVH_PER_SEGMENT: f64 = 0.1e-6;
+    /// A calibration ray through that BVH (about three times a bake's: a looser tree, and skin
+    /// rays cross the whole layer; 0.25 s for the default skin's 49k rays).
+    pub const CALIBRATION_PER_RAY: f64 = 4e-6;
     /// Fitting the density (the scan and bisection of `calibrate::fit_density`) and tabulating
     /// the h_O fit for it, seconds.
     pub const DENSITY_FIT: f64 = 0.05;
@@ -359,8 +364,9 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
     } else {
         0.0
     };
-    // The ray-traced bake builds the hair BVH anyway.
-    let bvh = if source == Source::Skin { segments * cost::HAIR_BVH_PER_SEGMENT } else { 0.0 };
+    // The ray-traced bake builds the hair BVH anyway (and traces the skin's rays through it);
+    // the skin source builds the calibration's own.
+    let (bvh, per_ray) = if source == Source::Skin { (segments * cost::FEW_RAYS_BVH_PER_SEGMENT, cost::CALIBRATION_PER_RAY) } else { (0.0, cost::BAKE_PER_RAY) };
     choices.push(Choice {
         effect: "calibration".into(),
         decision: if !calibrate {
@@ -381,7 +387,7 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
         } else {
             "no hair or no skin".into()
         },
-        cost_seconds: if calibrate { (skin_rays + height_rays) * cost::BAKE_PER_RAY + bvh + cost::DENSITY_FIT } else { 0.0 },
+        cost_seconds: if calibrate { (skin_rays + height_rays) * per_ray + bvh + cost::DENSITY_FIT } else { 0.0 },
         tolerance: None,
     });
     OcclusionPlan { source, inner_radius, calibrate, choices }

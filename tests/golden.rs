@@ -3,7 +3,9 @@
 //! (issue 11), compared bit for bit: a change that moves a pixel of the seed's method, the
 //! animation rule or the reference fails here, and says which. Re-recorded on purpose: the
 //! ray-traced frames (calibrated and not) when the h_O table gained steps just above the skin
-//! (`bake::fit`), the calibrated skin-source frame when its heights were keyed by exposure. Each hash is the blake3 of a frame's f32 pixels (RGBA,
+//! (`bake::fit`), the calibrated skin-source frame when its heights were keyed by exposure, both
+//! calibrated frames when the calibration's rays were cut to a third (skin visibility smoothed over
+//! triangles). Each hash is the blake3 of a frame's f32 pixels (RGBA,
 //! little-endian, row-major), recorded with the code of commit 7d91397 through the old API
 //! (`plan::plan` + `Plan::apply`, `pipeline::skin_source` or `pipeline::bake`, `render::render`,
 //! `pipeline::Shot`, `reference::render`) on x86_64 Linux. The renderer's arithmetic is plain
@@ -54,11 +56,12 @@ fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
     assert_eq!(planned_frame(twist, Source::Skin, 64, Some(7), false), "a4a4465b1fca0941a846a36812ab8b5b00c6561bcb69fa18bc5d285c0b0ab223");
 }
 
-/// The calibrated default path (issue 11), recorded when the skin source keyed its heights by exposure.
+/// The calibrated default path (issue 11), re-recorded when the skin visibility went to 2 rays per
+/// vertex smoothed over its triangles and the height table to 1,024 CPs x 32 rays.
 #[test]
 fn the_calibrated_frames_are_the_recorded_frames() {
-    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "6593939e721ef022725c934bb254fbd72356d4378247d9156f913c1712f0ae54");
-    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "0b8a6ff83448fbb5e3c1bdcaac2083ab6740578d0cd18b508622daba790a419e");
+    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "f0e181c7bc279890fcb4c88fee1673c7c3e5a566a947b045d585fcb66ea6d8f5");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "9688721e3663f5e4aec4142f970d5ba6add3c8f7d9c00cac81e9536e932225ee");
 }
 
 #[test]

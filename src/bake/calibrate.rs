@@ -6,7 +6,8 @@
 //!   visibility along the normal, `exp(-rho (1 - r))`, depends on rho and r alone, whatever the
 //!   groom. Lambertian skin sees its cosine-weighted mean visibility
 //!   `V_skin = (1/pi) integral V(w) max(0, n.w) dw`; it is traced at every skin vertex
-//!   (`SKIN_VERTEX_RAYS` cosine-distributed rays each, `skin_vertex_visibility`), and each vertex
+//!   (`SKIN_VERTEX_RAYS` cosine-distributed rays each, smoothed over the vertex's triangles:
+//!   `skin_vertex_visibility`), and each vertex
 //!   is shaded with its own (`shading::shade_skin`): the skin a camera sees between strands is
 //!   where they are sparse, and one value for the whole skin (its mean) made that skin 14 %
 //!   (20,000 strands) to 35 % (60,000) too dark, against 8 % and 16 % per vertex.
@@ -43,11 +44,12 @@ use glam::{Quat, Vec3};
 use rayon::prelude::*;
 use std::sync::atomic::AtomicBool;
 
-/// Rays per skin vertex of the per-vertex visibility the skin is shaded with.
-pub const SKIN_VERTEX_RAYS: u32 = 8;
+/// Rays per skin vertex of the per-vertex visibility the skin is shaded with (smoothed over
+/// the vertex's triangles, `skin_vertex_visibility`).
+pub const SKIN_VERTEX_RAYS: u32 = 2;
 /// CPs traced, rays per CP and bins of the exposure of the skin-source height table.
-pub const HEIGHT_CPS: usize = 1536;
-pub const HEIGHT_RAYS: u32 = 64;
+pub const HEIGHT_CPS: usize = 1024;
+pub const HEIGHT_RAYS: u32 = 32;
 pub const HEIGHT_BINS: usize = 16;
 /// At most this many CPs (spread over the groom) enter the density fit.
 pub const DENSITY_CPS: usize = 8192;
@@ -71,29 +73,61 @@ pub fn cosine_directions(k: u32) -> Vec<Vec3> {
         .collect()
 }
 
-/// The traced cosine-weighted visibility of every skin vertex, `rays` cosine-distributed rays
-/// about its normal each (the set turned about the normal by a hash of the vertex), as
-/// the reference traces them. Per vertex, because the skin a camera sees between strands is
-/// where they are sparse, brighter than the skin's mean; noisy at few rays, unbiased.
+/// The traced cosine-weighted visibility of every skin vertex, smoothed over its triangles.
+///
+/// Each vertex traces `rays` cosine-distributed rays about its normal, stratified in
+/// `u = 1 - cos^2 theta`: ray `j` at `u = (j + o) / rays`, azimuth `j` golden angles, with the
+/// offset `o` and a turn about the normal drawn per vertex (`weyl`), so that neighbouring vertices
+/// look in different directions and their mean is an unbiased estimate over many directions.
+/// Each vertex then takes the area-weighted mean over its triangles of their corners' mean
+/// (`smooth_over_triangles`): at 2 rays this is about 14 directions per vertex, the noise of 8
+/// unsmoothed rays at a quarter of their cost. Per vertex, because the skin a camera sees between
+/// strands is where they are sparse, brighter than the skin's mean.
 pub fn skin_vertex_visibility(mesh: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, opacity: f32, rays: u32) -> Vec<f32> {
-    let directions = cosine_directions(rays.max(1));
+    let k = rays.max(1);
+    let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
     let extent = mesh.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
     let contact = transmittance::skin_contact(extent);
-    (0..mesh.positions.len())
+    let traced: Vec<f32> = (0..mesh.positions.len())
         .into_par_iter()
         .map(|i| {
             let (p, n) = (mesh.positions[i], mesh.normals.get(i).copied().unwrap_or(Vec3::Z));
-            let frame = Quat::from_rotation_arc(Vec3::Z, n.normalize_or(Vec3::Z)) * Quat::from_rotation_z(std::f32::consts::TAU * weyl(i as f64 + 1.0) as f32);
-            let sum: f64 = directions
-                .iter()
-                .map(|&d| {
-                    let ray = Ray { origin: p, dir: frame * d, tmin: contact, tmax: f32::INFINITY };
+            let offset = weyl(i as f64 + 1.0) as f32;
+            let turn = std::f32::consts::TAU * weyl(2.0 * i as f64 + 7.0) as f32;
+            let frame = Quat::from_rotation_arc(Vec3::Z, n.normalize_or(Vec3::Z)) * Quat::from_rotation_z(turn);
+            let sum: f64 = (0..k)
+                .map(|j| {
+                    let u = (j as f32 + offset) / k as f32;
+                    let cos_t = (1.0 - u).max(0.0).sqrt();
+                    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+                    let a = golden * j as f32;
+                    let dir = frame * Vec3::new(sin_t * a.cos(), sin_t * a.sin(), cos_t);
+                    let ray = Ray { origin: p, dir, tmin: contact, tmax: f32::INFINITY };
                     f64::from(transmittance::through_skin_and_hair(skin_bvh, hair_bvh, ray, contact, opacity, |_, _| false))
                 })
                 .sum();
-            ((sum / directions.len() as f64) as f32).clamp(0.0, 1.0)
+            ((sum / f64::from(k)) as f32).clamp(0.0, 1.0)
         })
-        .collect()
+        .collect();
+    smooth_over_triangles(mesh, &traced)
+}
+
+/// Per vertex, `sum_t A_t m_t / sum_t A_t` over the triangles t it belongs to (`A_t` the area,
+/// `m_t` the mean of the three corners' values): the vertex itself and its one-ring, weighted by
+/// area. A vertex of no triangle with area keeps its value. Preserves constants and the range.
+pub fn smooth_over_triangles(mesh: &Mesh, values: &[f32]) -> Vec<f32> {
+    let mut sum = vec![0.0f64; values.len()];
+    let mut weight = vec![0.0f64; values.len()];
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let Some(corners) = tri.iter().map(|&v| values.get(v as usize).copied()).collect::<Option<Vec<f32>>>() else { continue };
+        let a = f64::from(mesh.area(t));
+        let mean = corners.iter().map(|&c| f64::from(c)).sum::<f64>() / 3.0;
+        for &v in tri {
+            sum[v as usize] += a * mean;
+            weight[v as usize] += a;
+        }
+    }
+    values.iter().zip(sum.iter().zip(&weight)).map(|(&v, (&s, &w))| if w > 0.0 { (s / w) as f32 } else { v }).collect()
 }
 
 /// The area-weighted mean of per-vertex values (each vertex a third of its triangles' area);
