@@ -5,6 +5,10 @@ info:
   description: >
     Queues bakes of the occlusion attributes (N_O, h_O) of a hair scene and serves frames shaded
     from them. Every error is an RFC 9457 problem document (application/problem+json).
+    Besides the statuses listed per route, any request may get 421 (a server without a token
+    answers only Host names of loopback: localhost, *.localhost, loopback addresses), 408 (a body
+    slower than `serve --body-timeout`), and a connection over `serve --max-connections` gets 503
+    with Retry-After before its request is read.
 paths:
   /healthz:
     get:
@@ -16,7 +20,7 @@ paths:
       summary: Readiness (the database answers).
       responses:
         "200": {description: Ready.}
-        "503": {$ref: "#/components/responses/Problem"}
+        "503": {description: "Not ready: the database does not answer, or the store cannot take a write (a full disk); ready again by itself once it can (problem document)."}
   /metrics:
     get:
       summary: Prometheus counters (bakes by state, queue depth, bake and frame durations, frame cache hits and misses, bytes stored).
@@ -41,9 +45,12 @@ paths:
         "200": {description: That exact bake is already done., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
         "202": {description: Accepted; Location names the bake., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
         "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
         "413": {$ref: "#/components/responses/Problem"}
+        "415": {description: "The body is not application/json (problem document, with Accept-Post)."}
         "422": {$ref: "#/components/responses/Problem"}
         "429": {$ref: "#/components/responses/Problem"}
+        "507": {description: "The server's disk is full; nothing was recorded (problem document, with Retry-After)."}
   /v1/bakes/{id}:
     parameters:
       - {name: id, in: path, required: true, schema: {type: string, pattern: "^[0-9a-f]{64}$"}}
@@ -81,6 +88,7 @@ paths:
         "200": {description: "image/png (sRGB preview) or image/x-exr (linear RGBA); with ETag."}
         "304": {description: Not modified (If-None-Match matched the ETag).}
         "400": {$ref: "#/components/responses/Problem"}
+        "401": {description: "With a token configured, a frame that is not cached needs it to be rendered (cached frames are open)."}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
   /v1/jobs:
@@ -113,8 +121,12 @@ paths:
       responses:
         "202": {description: Accepted; Location names the job., content: {application/json: {schema: {$ref: "#/components/schemas/Job"}}}}
         "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "413": {$ref: "#/components/responses/Problem"}
+        "415": {description: "The body is not application/json (problem document, with Accept-Post)."}
         "422": {$ref: "#/components/responses/Problem"}
         "429": {$ref: "#/components/responses/Problem"}
+        "507": {description: "The server's disk is full; nothing was recorded (problem document, with Retry-After)."}
   /v1/jobs/{id}:
     parameters:
       - {name: id, in: path, required: true, schema: {type: string}}

@@ -64,6 +64,19 @@ pub struct ServeArgs {
     /// maps, OBJ sequences); nothing outside it is read. Without it, file references are refused.
     #[arg(long)]
     pub files: Option<PathBuf>,
+    /// Seconds a client has to send a request's head; also the longest idle wait between
+    /// requests on a kept-alive connection.
+    #[arg(long, default_value_t = 10.0, value_parser = seconds_parser)]
+    pub header_timeout: f64,
+    /// Seconds a client has to send a request's body.
+    #[arg(long, default_value_t = 30.0, value_parser = seconds_parser)]
+    pub body_timeout: f64,
+    /// Connections open at once; one more is answered 503 with Retry-After.
+    #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub max_connections: u32,
+    /// Seconds open requests get to finish after SIGTERM or Ctrl-C.
+    #[arg(long, default_value_t = 20.0, value_parser = seconds_parser)]
+    pub shutdown_deadline: f64,
 }
 
 #[derive(Args)]
@@ -414,7 +427,7 @@ pub fn apply_animation(desc: &mut SceneDesc, arg: &str) -> Result<()> {
         _ => DeformDesc::default(),
     };
     d.deformer = deformer;
-    if name == "wave" && amplitude.is_none() && !matches!(&desc.animation, Some(AnimationDesc::Deform(_))) {
+    if deformer == Deformer::Wave && amplitude.is_none() && !matches!(&desc.animation, Some(AnimationDesc::Deform(_))) {
         d.amplitude = 0.05;
     }
     if let Some(a) = amplitude {
@@ -492,4 +505,10 @@ pub fn scene_desc(a: &SceneArgs, width: Option<u32>, height: Option<u32>) -> Res
     }
     scene::validate(&desc).map_err(|errors| scene::SceneError { source_name: a.scene.clone(), errors })?;
     Ok((desc, base))
+}
+
+/// A duration in seconds: finite, above 0 and at most a day.
+fn seconds_parser(text: &str) -> Result<f64, String> {
+    let s: f64 = text.parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
+    if s.is_finite() && s > 0.0 && s <= 86_400.0 { Ok(s) } else { Err(format!("{text}: must be above 0 and at most 86400 seconds")) }
 }

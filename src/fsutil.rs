@@ -4,20 +4,37 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-/// Why an atomic write failed (the target is left as it was).
+/// Why an atomic write failed (the target is left as it was), and whether the disk (or the
+/// user's quota) was full: a condition that passes once space is freed, unlike the others.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-#[error("{0}")]
-pub struct WriteError(pub String);
+#[error("{message}")]
+pub struct WriteError {
+    pub message: String,
+    pub storage_full: bool,
+}
+
+impl WriteError {
+    /// From an I/O error, full when its kind (or errno: ENOSPC, EDQUOT) says so.
+    pub fn io(e: std::io::Error) -> Self {
+        WriteError { storage_full: is_storage_full(&e), message: e.to_string() }
+    }
+}
+
+/// Whether an I/O error means no space is left (disk or quota full).
+pub fn is_storage_full(e: &std::io::Error) -> bool {
+    use std::io::ErrorKind;
+    matches!(e.kind(), ErrorKind::StorageFull | ErrorKind::QuotaExceeded) || matches!(e.raw_os_error(), Some(28 | 122))
+}
 
 impl From<&str> for WriteError {
     fn from(s: &str) -> Self {
-        WriteError(s.to_string())
+        WriteError { message: s.to_string(), storage_full: false }
     }
 }
 
 impl From<String> for WriteError {
     fn from(s: String) -> Self {
-        WriteError(s)
+        WriteError { message: s, storage_full: false }
     }
 }
 
@@ -32,14 +49,14 @@ pub fn temp_path(path: &Path) -> PathBuf {
 
 /// Replaces `path` with what `write` produces into a temporary file, atomically. On any error
 /// the temporary file is removed and `path` is left as it was.
-pub fn replace_with(path: &Path, write: impl FnOnce(&Path) -> Result<(), String>) -> Result<(), WriteError> {
+pub fn replace_with(path: &Path, write: impl FnOnce(&Path) -> Result<(), WriteError>) -> Result<(), WriteError> {
     let tmp = temp_path(path);
     let result = write(&tmp)
-        .and_then(|()| std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| e.to_string()))
-        .and_then(|()| std::fs::rename(&tmp, path).map_err(|e| e.to_string()));
+        .and_then(|()| std::fs::File::open(&tmp).and_then(|f| f.sync_all()).map_err(WriteError::io))
+        .and_then(|()| std::fs::rename(&tmp, path).map_err(WriteError::io));
     if let Err(e) = result {
         let _ = std::fs::remove_file(&tmp);
-        return Err(WriteError(e));
+        return Err(e);
     }
     // Make the rename itself durable.
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
@@ -53,8 +70,8 @@ pub fn replace_with(path: &Path, write: impl FnOnce(&Path) -> Result<(), String>
 /// Atomically replaces `path` with `bytes`.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), WriteError> {
     replace_with(path, |tmp| {
-        let mut f = std::fs::File::create(tmp).map_err(|e| e.to_string())?;
-        f.write_all(bytes).map_err(|e| e.to_string())
+        let mut f = std::fs::File::create(tmp).map_err(WriteError::io)?;
+        f.write_all(bytes).map_err(WriteError::io)
     })
 }
 
@@ -76,5 +93,13 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
         write_atomic(&path, b"new").unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), b"new");
+    }
+
+    #[test]
+    fn a_full_disk_is_told_apart_from_other_write_errors() {
+        assert!(WriteError::io(std::io::Error::from(std::io::ErrorKind::StorageFull)).storage_full);
+        assert!(WriteError::io(std::io::Error::from_raw_os_error(28)).storage_full);
+        assert!(!WriteError::io(std::io::Error::from(std::io::ErrorKind::PermissionDenied)).storage_full);
+        assert!(!WriteError::from("encoder failed").storage_full);
     }
 }

@@ -341,7 +341,7 @@ fn bench_split(a: BenchSplitArgs) -> Result<()> {
     let block = format!("{}\n{}\nMade by `{command}` ({:.0} s).\n", split::table(&cases), split::details(&cases), started.elapsed().as_secs_f64());
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let path = a.out.join("accuracy-split.md");
-    std::fs::write(&path, format!("# Where the error falls\n\nRelative mean error against the reference (negative: too dark) over hair, skin and all covered pixels.\n\n{block}")).with_context(|| format!("writing {}", path.display()))?;
+    hairbake::fsutil::write_atomic(&path, split::report(&block).as_bytes()).with_context(|| format!("writing {}", path.display()))?;
     say!("{block}");
     say!("wrote {}", path.display());
     if let (Some(p), Some(text)) = (&a.readme, &readme) {
@@ -353,7 +353,13 @@ fn bench_split(a: BenchSplitArgs) -> Result<()> {
 
 fn serve(a: ServeArgs) -> Result<()> {
     let token = read_token(a.token_file.as_deref())?;
-    let config = hairbake::service::Config { token, files: a.files.clone(), ..hairbake::service::Config::new(a.data.clone()) };
+    let limits = hairbake::service::listen::Limits {
+        header_timeout: std::time::Duration::from_secs_f64(a.header_timeout),
+        body_timeout: std::time::Duration::from_secs_f64(a.body_timeout),
+        max_connections: a.max_connections as usize,
+        shutdown_deadline: std::time::Duration::from_secs_f64(a.shutdown_deadline),
+    };
+    let config = hairbake::service::Config { token, files: a.files.clone(), limits, ..hairbake::service::Config::new(a.data.clone()) };
     config.check(a.addr)?;
     let open = if config.token.is_some() { "need the bearer token" } else { "are open (loopback only)" };
     Ok(hairbake::service::serve(a.addr, config, |addr| {

@@ -269,20 +269,17 @@ fn serve_reads_its_token_from_hairbake_token() {
     let mut line = String::new();
     std::io::BufRead::read_line(&mut std::io::BufReader::new(child.stdout.take().unwrap()), &mut line).unwrap();
     let port: u16 = line.split("0.0.0.0:").nth(1).and_then(|r| r.split_whitespace().next()).and_then(|p| p.parse().ok()).unwrap_or_else(|| panic!("no port in {line:?}"));
-    let post = |auth: &str| {
-        use std::io::{Read, Write};
-        let mut s = std::net::TcpStream::connect(("127.0.0.1", port)).unwrap();
-        write!(s, "POST /v1/bakes HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 2\r\nConnection: close\r\n{auth}\r\n{{}}").unwrap();
-        let mut reply = String::new();
-        s.read_to_string(&mut reply).unwrap();
-        reply.lines().next().unwrap_or_default().to_string()
+    let post = |auth: Option<&str>| {
+        let mut headers = vec![("Content-Type", "application/json")];
+        headers.extend(auth.map(|a| ("Authorization", a)));
+        hairbake::service::client::request(&format!("127.0.0.1:{port}"), "POST", "/v1/bakes", &headers, b"{}").unwrap().status
     };
-    let without = post("");
-    let with = post(&format!("Authorization: Bearer {token}\r\n"));
+    let without = post(None);
+    let with = post(Some(&format!("Bearer {token}")));
     let _ = child.kill();
     let _ = child.wait();
-    assert!(without.contains(" 401 "), "without the token: {without}");
-    assert!(!with.contains(" 401 ") && with.starts_with("HTTP/1.1 "), "with the token: {with}");
+    assert_eq!(without, 401, "without the token");
+    assert_ne!(with, 401, "with the token");
 }
 
 #[test]
@@ -343,5 +340,20 @@ fn the_bake_animation_and_service_benches_run_and_say_what_they_measure() {
     for row in ["| warm bake: shade + encode |", "| frame cache |", "| cached frame | 64 |", "| re-shade (128 x 96) | 8 |"] {
         let line = service.lines().find(|l| l.contains(row)).unwrap_or_else(|| panic!("no {row:?} in\n{service}"));
         assert!(!numbers(line).is_empty() && numbers(line).iter().all(|v| v.is_finite()), "{line}");
+    }
+}
+
+#[test]
+fn serve_refuses_timeouts_and_caps_it_cannot_honour() {
+    let dir = tempfile::tempdir().unwrap();
+    for (args, says) in [
+        (&["serve", "--header-timeout", "0"][..], "must be above 0"),
+        (&["serve", "--body-timeout", "nan"][..], "must be above 0"),
+        (&["serve", "--shutdown-deadline", "soon"][..], "is not a number of seconds"),
+        (&["serve", "--max-connections", "0"][..], "--max-connections"),
+    ] {
+        let out = common::hairbake(args, dir.path());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(says), "{args:?}: {err}");
     }
 }

@@ -394,7 +394,7 @@ fn event_streams_are_capped_and_free_their_place_when_done() {
         .unwrap()
         .to_string();
     let mut first = TcpStream::connect(&server.addr).unwrap();
-    write!(first, "GET /v1/bakes/{id}/events HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n").unwrap();
+    write!(first, "GET /v1/bakes/{id}/events HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n").unwrap();
     let mut head = [0u8; 12];
     first.read_exact(&mut head).unwrap();
     assert_eq!(&head, b"HTTP/1.1 200");
@@ -641,5 +641,260 @@ fn a_405_is_a_problem_document_naming_the_allowed_methods() {
     let detail = r.problem(405);
     assert!(detail.contains("PUT /v1/jobs") && detail.contains("GET") && detail.contains("POST"), "{detail}");
     assert!(r.header("allow").is_some_and(|a| a.contains("GET") && a.contains("POST")), "{:?}", r.header("allow"));
+    server.stop();
+}
+
+/// A server on `dir` with these connection limits.
+fn with_limits(dir: &std::path::Path, limits: hairbake::service::listen::Limits) -> Server {
+    let server = Server::start_with(hairbake::service::Config { limits, ..hairbake::service::Config::new(dir.to_path_buf()) });
+    assert_eq!(server.get("/healthz").status, 200);
+    server
+}
+
+/// Reads from `stream` until the server closes it (or `give_up` passes); returns what came.
+fn read_until_closed(stream: &mut std::net::TcpStream, give_up: Duration) -> (Vec<u8>, bool) {
+    use std::io::Read;
+    stream.set_read_timeout(Some(give_up)).unwrap();
+    let mut got = Vec::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        match stream.read(&mut buf) {
+            Ok(0) => return (got, true),
+            Ok(n) => got.extend_from_slice(&buf[..n]),
+            Err(e) if e.kind() == std::io::ErrorKind::ConnectionReset => return (got, true),
+            Err(_) => return (got, false),
+        }
+    }
+}
+
+#[test]
+fn a_client_that_sends_half_a_request_head_is_dropped_after_the_header_timeout() {
+    let dir = tempfile::tempdir().unwrap();
+    let limits = hairbake::service::listen::Limits { header_timeout: Duration::from_millis(300), ..Default::default() };
+    let server = with_limits(dir.path(), limits);
+    let mut half = std::net::TcpStream::connect(&server.addr).unwrap();
+    half.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n").unwrap();
+    let mut idle = std::net::TcpStream::connect(&server.addr).unwrap();
+    // Both are closed by the server (well before the 60 s the test would wait).
+    assert!(read_until_closed(&mut half, Duration::from_secs(60)).1, "a half-sent head kept its socket");
+    assert!(read_until_closed(&mut idle, Duration::from_secs(60)).1, "an idle connection kept its socket");
+    // The server still answers.
+    assert_eq!(server.get("/healthz").status, 200);
+    server.stop();
+}
+
+#[test]
+fn a_body_that_never_arrives_gets_408() {
+    let dir = tempfile::tempdir().unwrap();
+    let limits = hairbake::service::listen::Limits { body_timeout: Duration::from_millis(300), ..Default::default() };
+    let server = with_limits(dir.path(), limits);
+    let mut slow = std::net::TcpStream::connect(&server.addr).unwrap();
+    slow.write_all(b"POST /v1/bakes HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\nContent-Length: 100\r\n\r\n{\"scene\"").unwrap();
+    let (answer, closed) = read_until_closed(&mut slow, Duration::from_secs(60));
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(answer.contains("application/problem+json") && answer.contains("did not arrive"), "{answer}");
+    assert!(closed || !answer.is_empty());
+    server.stop();
+}
+
+#[test]
+fn connections_over_the_cap_get_503_with_retry_after_and_free_their_place() {
+    let dir = tempfile::tempdir().unwrap();
+    let limits = hairbake::service::listen::Limits { max_connections: 4, ..Default::default() };
+    let server = with_limits(dir.path(), limits);
+    // The cap's worth of idle connections, each seen by the server (a request answered on it).
+    let mut held: Vec<std::net::TcpStream> = (0..4)
+        .map(|_| {
+            let mut s = std::net::TcpStream::connect(&server.addr).unwrap();
+            s.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n").unwrap();
+            let mut buf = [0u8; 256];
+            s.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+            let n = s.read(&mut buf).unwrap();
+            assert!(buf[..n].starts_with(b"HTTP/1.1 200"));
+            s
+        })
+        .collect();
+    let mut over = std::net::TcpStream::connect(&server.addr).unwrap();
+    let (answer, closed) = read_until_closed(&mut over, Duration::from_secs(30));
+    let answer = String::from_utf8_lossy(&answer).to_string();
+    assert!(closed && answer.starts_with("HTTP/1.1 503"), "{answer}");
+    assert!(answer.contains("retry-after: 1") && answer.contains("limit of 4 connections"), "{answer}");
+    // Closing one frees its place.
+    drop(held.pop());
+    let start = Instant::now();
+    loop {
+        let r = server.get("/healthz");
+        if r.status == 200 {
+            break;
+        }
+        assert_eq!(r.status, 503);
+        assert!(start.elapsed() < Duration::from_secs(30), "the freed place was never reused");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    server.stop();
+}
+
+#[test]
+fn shutdown_does_not_wait_past_its_deadline_for_a_slow_client() {
+    let dir = tempfile::tempdir().unwrap();
+    // Heads may take ten minutes, the drain one second: stopping must not wait for the head.
+    let limits = hairbake::service::listen::Limits { header_timeout: Duration::from_secs(600), shutdown_deadline: Duration::from_secs(1), ..Default::default() };
+    let server = with_limits(dir.path(), limits);
+    let mut slow = std::net::TcpStream::connect(&server.addr).unwrap();
+    slow.write_all(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n").unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        server.stop();
+        tx.send(true).unwrap();
+    });
+    // Far less than the header timeout: the deadline, not the client, ended the wait.
+    assert_eq!(rx.recv_timeout(Duration::from_secs(120)), Ok(true), "stop waited for the slow client");
+    drop(slow);
+}
+
+#[test]
+fn a_post_body_that_is_not_json_gets_415() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    for (headers, shown) in [(&[][..], "none"), (&[("Content-Type", "text/plain")][..], "\"text/plain\""), (&[("Content-Type", "application/x-www-form-urlencoded")][..], "urlencoded")] {
+        for path in ["/v1/bakes", "/v1/jobs"] {
+            let r = server.request("POST", path, headers, SMALL.as_bytes());
+            assert!(r.problem(415).contains(shown), "{path} {shown}");
+            assert_eq!(r.header("accept-post"), Some("application/json"));
+        }
+    }
+    // JSON with parameters, or a +json type, is JSON.
+    for ct in ["application/json; charset=utf-8", "Application/JSON", "application/merge-patch+json"] {
+        assert_eq!(server.request("POST", "/v1/bakes", &[("Content-Type", ct)], SMALL.as_bytes()).status, 202, "{ct}");
+    }
+    server.stop();
+}
+
+#[test]
+fn without_a_token_only_loopback_host_names_are_served() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let raw = |host: &str| {
+        let mut s = TcpStream::connect(&server.addr).unwrap();
+        write!(s, "GET /healthz HTTP/1.1\r\nHost: {host}\r\nConnection: close\r\n\r\n").unwrap();
+        let mut reply = String::new();
+        s.read_to_string(&mut reply).unwrap();
+        reply
+    };
+    for host in ["127.0.0.1", "127.0.0.1:8080", "localhost:9", "LOCALHOST", "app.localhost", "[::1]:80", "127.1.2.3"] {
+        assert!(raw(host).starts_with("HTTP/1.1 200"), "{host}");
+    }
+    // A rebinding page's own name, a farm name, a public address, a malformed port.
+    for host in ["evil.example:8080", "farm01", "10.0.0.7", "localhost.evil.example", "127.0.0.1:x"] {
+        let reply = raw(host);
+        assert!(reply.starts_with("HTTP/1.1 421") && reply.contains("not a loopback name"), "{host}: {reply}");
+    }
+    server.stop();
+    // With a token, the token guards and any Host is served.
+    let dir = tempfile::tempdir().unwrap();
+    let server = with_token(dir.path());
+    let mut s = TcpStream::connect(&server.addr).unwrap();
+    write!(s, "GET /healthz HTTP/1.1\r\nHost: farm01:8080\r\nConnection: close\r\n\r\n").unwrap();
+    let mut reply = String::new();
+    s.read_to_string(&mut reply).unwrap();
+    assert!(reply.starts_with("HTTP/1.1 200"), "{reply}");
+    server.stop();
+}
+
+#[test]
+fn with_a_token_an_uncached_frame_render_needs_it_and_a_cached_one_does_not() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = with_token(dir.path());
+    let bearer = format!("Bearer {TOKEN}");
+    let auth = [("Content-Type", "application/json"), ("Authorization", bearer.as_str())];
+    let id = server.request("POST", "/v1/bakes", &auth, SMALL.as_bytes()).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let path = format!("/v1/bakes/{id}/frames/0?width=32&height=24");
+    let r = server.get(&path);
+    assert!(r.problem(401).contains("not cached"));
+    assert_eq!(r.header("www-authenticate"), Some("Bearer"));
+    let rendered = server.request("GET", &path, &auth[1..], b"");
+    assert_eq!(rendered.status, 200);
+    // Cached now: open to anyone, the same bytes.
+    let open = server.get(&path);
+    assert_eq!((open.status, &open.body), (200, &rendered.body));
+    server.stop();
+}
+
+/// A tmpfs of `megabytes` mounted at `dir` for the life of the guard, or None (with the reason)
+/// where mounting is not allowed (not root, no tmpfs).
+struct Tmpfs(std::path::PathBuf);
+
+impl Tmpfs {
+    fn mount(dir: &std::path::Path, megabytes: u32) -> Result<Tmpfs, String> {
+        std::fs::create_dir_all(dir).unwrap();
+        let out = std::process::Command::new("mount").args(["-t", "tmpfs", "-o", &format!("size={megabytes}m"), "tmpfs"]).arg(dir).output();
+        match out {
+            Ok(o) if o.status.success() => Ok(Tmpfs(dir.to_path_buf())),
+            Ok(o) => Err(String::from_utf8_lossy(&o.stderr).trim().to_string()),
+            Err(e) => Err(e.to_string()),
+        }
+    }
+}
+
+impl Drop for Tmpfs {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+/// Fills the file system of `dir` with one file; returns its path.
+fn fill(dir: &std::path::Path) -> std::path::PathBuf {
+    let path = dir.join("filler");
+    let mut f = std::fs::File::create(&path).unwrap();
+    let chunk = vec![0u8; 64 << 10];
+    while f.write_all(&chunk).is_ok() {}
+    let _ = f.sync_all();
+    path
+}
+
+#[test]
+fn a_full_disk_serves_frames_uncached_says_not_ready_and_recovers_once_space_is_freed() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let _tmpfs = match Tmpfs::mount(&data, 16) {
+        Ok(t) => t,
+        Err(why) => {
+            eprintln!("skipped: cannot mount a small tmpfs to fill ({why}); run as root to test a full disk");
+            return;
+        }
+    };
+    let server = Server::start(&data);
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    assert_eq!(server.get("/readyz").status, 200);
+    let filler = fill(&data);
+    // Not ready while nothing can be written.
+    assert!(server.get("/readyz").problem(503).contains("disk is full"));
+    // A render that cannot be cached is still served.
+    let frame = server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30"));
+    assert_eq!(frame.status, 200);
+    assert!(frame.body.starts_with(b"\x89PNG"));
+    // A new bake is refused with 507, or accepted (the database may have room) and then waits
+    // for space to store its result; either way nothing is lost.
+    let other = small_with(301);
+    let r = server.post_json("/v1/bakes", &other);
+    assert!(r.status == 202 || r.status == 507, "{}", r.status);
+    if r.status == 507 {
+        assert!(r.header("retry-after").is_some());
+        assert!(r.problem(507).contains("disk is full"));
+    }
+    std::fs::remove_file(filler).unwrap();
+    let start = Instant::now();
+    while server.get("/readyz").status != 200 {
+        assert!(start.elapsed() < Duration::from_secs(60), "never ready again");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let r = server.post_json("/v1/bakes", &other);
+    assert!(r.status == 202 || r.status == 200, "{}", r.status);
+    let other_id = r.body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&other_id)["state"], "succeeded");
+    assert_eq!(server.get(&format!("/v1/bakes/{other_id}/frames/0?width=40&height=30")).status, 200);
     server.stop();
 }

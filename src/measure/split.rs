@@ -204,6 +204,12 @@ fn pct(x: f64) -> String {
 
 /// The split as Markdown: one table of relative mean errors (hair / skin / frame) per method,
 /// then the hair pixels' relative RMSE and the truth's noise.
+/// The whole `docs/accuracy-split.md`: a heading and what the numbers are, then `block` (the
+/// table, the details and the command that made them).
+pub fn report(block: &str) -> String {
+    format!("# Where the error falls\n\nRelative mean error against the reference (negative: too dark) over hair, skin and all covered pixels.\n\n{block}")
+}
+
 pub fn table(cases: &[Case]) -> String {
     let mut out = String::from("| groom | lighting |");
     for m in METHODS {

@@ -17,7 +17,7 @@ pub enum OutputError {
 }
 
 fn finish(path: &Path, result: Result<(), crate::fsutil::WriteError>) -> Result<(), OutputError> {
-    result.map_err(|e| OutputError::Write { path: path.display().to_string(), message: e.0 })
+    result.map_err(|e| OutputError::Write { path: path.display().to_string(), message: e.message })
 }
 
 /// The frame as the bytes of a linear RGBA OpenEXR file.

@@ -44,6 +44,7 @@ pub const ROUTES: &[(&str, &[&str])] = &[
 /// The router, testable without a socket.
 pub fn app(shared: Arc<Shared>) -> Router {
     let limit = shared.config.max_body;
+    let body = (shared.config.limits.body_timeout, limit);
     Router::new()
         .route("/healthz", get(|| async { "ok\n" }))
         .route("/openapi.yaml", get(|| async { ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI) }))
@@ -57,7 +58,10 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .route("/v1/jobs/{id}", get(job_status))
         .fallback(|| async { problem(StatusCode::NOT_FOUND, "not found", "no such route".into()) })
         .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::from_fn_with_state(body, super::listen::read_body))
+        .layer(axum::middleware::from_fn(json_bodies))
         .layer(axum::middleware::from_fn_with_state(shared.clone(), authenticate))
+        .layer(axum::middleware::from_fn_with_state(shared.clone(), loopback_hosts))
         .layer(axum::middleware::from_fn(method_not_allowed))
         .with_state(shared)
 }
@@ -91,6 +95,76 @@ fn allowed_methods(path: &str) -> Vec<String> {
         .collect()
 }
 
+/// A POST to a route that takes one must say its body is JSON (`application/json`, or a
+/// `+json` type): 415 otherwise. Browsers send `text/plain` forms cross-site without asking, but
+/// never `application/json` without a CORS preflight this server does not grant.
+async fn json_bodies(request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let takes_body = request.method() == axum::http::Method::POST && allowed_methods(request.uri().path()).iter().any(|m| m == "POST");
+    if takes_body {
+        let given = request.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("");
+        let essence = given.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+        if essence != "application/json" && !(essence.starts_with("application/") && essence.ends_with("+json")) {
+            let shown = if given.is_empty() { "none".to_string() } else { format!("{given:?}") };
+            let mut r = problem(StatusCode::UNSUPPORTED_MEDIA_TYPE, "unsupported media type", format!("the body must be application/json (Content-Type was {shown})"));
+            r.headers_mut().insert("accept-post", HeaderValue::from_static("application/json"));
+            return r;
+        }
+    }
+    next.run(request).await
+}
+
+/// Without a token, the server answers only requests addressed to a loopback name
+/// (`localhost`, `*.localhost`, a loopback address, any port): a web page whose own name was made
+/// to resolve to 127.0.0.1 (DNS rebinding) gets 421 instead of a tokenless server. With a token,
+/// the token is the guard and any Host is served (behind a proxy, for one).
+async fn loopback_hosts(AxState(s): AxState<Arc<Shared>>, request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    if s.config.token.is_none() {
+        if let Some(host) = request.headers().get(header::HOST) {
+            let text = host.to_str().unwrap_or("");
+            if !is_loopback_host(text) {
+                return problem(
+                    StatusCode::MISDIRECTED_REQUEST,
+                    "misdirected request",
+                    format!("Host {text:?} is not a loopback name: without a token this server answers only localhost and loopback addresses"),
+                );
+            }
+        }
+    }
+    next.run(request).await
+}
+
+/// Whether a Host header value (name or address, optional port) names this machine's loopback.
+fn is_loopback_host(host: &str) -> bool {
+    let name = if let Some(rest) = host.strip_prefix('[') {
+        match rest.split_once(']') {
+            Some((inside, port)) if port.is_empty() || port.strip_prefix(':').is_some_and(|p| p.bytes().all(|b| b.is_ascii_digit())) => inside,
+            _ => return false,
+        }
+    } else {
+        match host.rsplit_once(':') {
+            Some((name, port)) if port.bytes().all(|b| b.is_ascii_digit()) => name,
+            Some(_) => return false,
+            None => host,
+        }
+    };
+    let name = name.trim_end_matches('.').to_ascii_lowercase();
+    name == "localhost" || name.ends_with(".localhost") || name.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+/// Whether `headers` carry the configured token (true when none is configured).
+fn authorized(s: &Shared, headers: &HeaderMap) -> bool {
+    let Some(token) = &s.config.token else { return true };
+    let given = headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(bearer_token);
+    given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes()))
+}
+
+/// The 401 of a request without the token.
+fn unauthorized(detail: &str) -> Response {
+    let mut r = problem(StatusCode::UNAUTHORIZED, "unauthorized", detail.into());
+    r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+    r
+}
+
 /// Equality of two byte strings in time that depends only on their lengths.
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
@@ -111,13 +185,8 @@ async fn authenticate(
     next: axum::middleware::Next,
 ) -> Response {
     let mutating = !matches!(*request.method(), axum::http::Method::GET | axum::http::Method::HEAD);
-    if let (true, Some(token)) = (mutating, &s.config.token) {
-        let given = request.headers().get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(bearer_token);
-        if !given.is_some_and(|g| constant_time_eq(g.as_bytes(), token.as_bytes())) {
-            let mut r = problem(StatusCode::UNAUTHORIZED, "unauthorized", "this request needs a valid bearer token".into());
-            r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
-            return r;
-        }
+    if mutating && !authorized(&s, request.headers()) {
+        return unauthorized("this request needs a valid bearer token");
     }
     next.run(request).await
 }
@@ -136,6 +205,17 @@ async fn off_runtime(f: impl FnOnce() -> Response + Send + 'static) -> Response 
 
 fn internal(e: impl std::fmt::Display) -> Response {
     problem(StatusCode::INTERNAL_SERVER_ERROR, "internal error", e.to_string())
+}
+
+/// A store failure: 507 with `Retry-After` when the disk is full (it passes once space is freed;
+/// nothing was recorded), otherwise 500.
+fn store_failure(e: StoreError) -> Response {
+    if !e.storage_full() {
+        return internal(e);
+    }
+    let mut r = problem(StatusCode::INSUFFICIENT_STORAGE, "insufficient storage", "the server's disk is full: nothing was recorded; retry once space is freed".into());
+    r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("30"));
+    r
 }
 
 /// Prometheus text exposition of the service's counters.
@@ -173,11 +253,20 @@ async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
     .await
 }
 
+/// Ready when the database answers and the store takes a write (a probe file written atomically
+/// and removed): a full disk is not ready, and is ready again once space is freed.
 async fn readyz(AxState(s): AxState<Arc<Shared>>) -> Response {
     off_runtime(move || {
-        match s.store.get("") {
-            Ok(_) => "ready\n".into_response(),
-            Err(e) => problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e.to_string()),
+        if let Err(e) = s.store.get("") {
+            return problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e.to_string());
+        }
+        let probe = s.config.data.join(".readyz");
+        let written = crate::fsutil::write_atomic(&probe, b"ready\n");
+        let _ = std::fs::remove_file(&probe);
+        match written {
+            Ok(()) => "ready\n".into_response(),
+            Err(e) if e.storage_full => problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", "the store cannot take a write: its disk is full".into()),
+            Err(e) => problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", format!("the store cannot take a write: {e}")),
         }
     })
     .await
@@ -207,6 +296,28 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn a_full_disk_is_507_with_retry_after_and_other_store_failures_500() {
+        let full = super::StoreError::Write(crate::fsutil::WriteError { message: "No space left on device".into(), storage_full: true });
+        let r = super::store_failure(full);
+        assert_eq!(r.status(), super::StatusCode::INSUFFICIENT_STORAGE);
+        assert_eq!(r.headers().get(super::header::RETRY_AFTER).unwrap(), "30");
+        let sql_full = super::StoreError::Sql(rusqlite::Error::SqliteFailure(rusqlite::ffi::Error::new(rusqlite::ffi::SQLITE_FULL), None));
+        assert_eq!(super::store_failure(sql_full).status(), super::StatusCode::INSUFFICIENT_STORAGE);
+        let other = super::StoreError::Vanished("x".into());
+        assert_eq!(super::store_failure(other).status(), super::StatusCode::INTERNAL_SERVER_ERROR);
+    }
+
+    #[test]
+    fn loopback_host_names() {
+        for h in ["localhost", "localhost:1", "127.0.0.1", "[::1]", "[::1]:8080", "a.localhost.", "127.255.0.1:2"] {
+            assert!(super::is_loopback_host(h), "{h}");
+        }
+        for h in ["", "[::1", "[::1]x", "::1", "example.com", "localhost:8o", "0.0.0.0", "[::2]:1"] {
+            assert!(!super::is_loopback_host(h), "{h}");
+        }
     }
 
     #[test]
@@ -391,7 +502,7 @@ async fn submit(
                     return problem(StatusCode::UNPROCESSABLE_ENTITY, "Idempotency-Key reused", format!("key {key:?} was used for another request (bake {bound})"));
                 }
                 Ok(_) => {}
-                Err(e) => return internal(e),
+                Err(e) => return store_failure(e),
             }
         }
         match accept(&s, &job, &id) {
@@ -415,18 +526,23 @@ fn accept(s: &Shared, job: &BakeJob, id: &str) -> Result<super::store::Record, R
         r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("30"));
         r
     };
-    let mut existing = s.store.get(id).map_err(internal)?;
+    let mut existing = s.store.get(id).map_err(store_failure)?;
     // A running bake a DELETE is stopping, asked for again: it is queued again when it stops.
     // If it stopped meanwhile, its final state is stored: read it again.
     if existing.as_ref().is_some_and(|r| r.state == State::Running) && !s.resubmit_running(id) {
-        existing = s.store.get(id).map_err(internal)?;
+        existing = s.store.get(id).map_err(store_failure)?;
     }
     let needs_queue = existing.as_ref().is_none_or(|r| matches!(r.state, State::Failed | State::Canceled));
     // Room is taken before anything is recorded, so a refused request leaves nothing behind.
     if needs_queue && !s.reserve(id) {
         return Err(queue_full(s));
     }
-    let (record, inserted) = s.store.insert_queued(id, &request).map_err(internal)?;
+    let (record, inserted) = s.store.insert_queued(id, &request).map_err(|e| {
+        if needs_queue {
+            s.release(id);
+        }
+        store_failure(e)
+    })?;
     if inserted {
         s.enqueue(id);
     } else if matches!(s.store.transition(id, &[State::Failed, State::Canceled], State::Queued), Ok(true)) {
@@ -501,7 +617,7 @@ async fn submit_job(AxState(s): AxState<Arc<Shared>>, body: Result<Bytes, axum::
         let id = crate::bake::file::hex(blake3::hash(format!("job/{bake_id}/{}..{}/{format}/{w}x{h}", req.first, req.last).as_bytes()).as_bytes());
         let job = super::store::Job { id: id.clone(), bake: bake_id, priority: req.priority, format, width: w, height: h };
         if let Err(e) = s.store.insert_job(&job, req.first..=req.last) {
-            return internal(e);
+            return store_failure(e);
         }
         match job_json(&s, &id) {
             Ok(Some(body)) => {
@@ -782,7 +898,10 @@ pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, form
     let (frame, _) = session.frame(Some(n), &view, &|_, _, _| {});
     let exposure = session.scene().exposure;
     let out = if format == "png" { crate::render::output::encode_png(&frame, exposure)? } else { crate::render::output::encode_exr(&frame)? };
-    shared.store.put_frame(&key, format, &out)?;
+    // A frame that cannot be cached (a full disk) is still served; the next request renders it again.
+    if shared.store.put_frame(&key, format, &out).is_err() {
+        shared.metrics.frame_store_failures.fetch_add(1, Ordering::Relaxed);
+    }
     shared.metrics.frame_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
     shared.metrics.frames_timed.fetch_add(1, Ordering::Relaxed);
     Ok(out)
@@ -858,16 +977,26 @@ async fn frame(
         s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
         return (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response();
     }
-    // Two renders at a time at most (the machine's cores); others wait their turn.
+    // A render costs CPU a cached frame does not: with a token configured, it needs the token.
+    if !authorized(&s, &headers) {
+        return unauthorized("this frame is not cached: rendering it needs a valid bearer token (cached frames are open)");
+    }
+    // Two renders at a time at most (the machine's cores); others wait their turn. The permit
+    // goes with the render, so a client that hangs up does not free a slot a render still holds.
     static RENDERS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(2);
-    let Ok(_permit) = RENDERS.acquire().await else {
+    let Ok(permit) = RENDERS.acquire().await else {
         return internal("render limiter closed");
     };
     let shared = s.clone();
-    let rendered = tokio::task::spawn_blocking(move || frame_bytes(&shared, &id, &job, n, &format, w, h)).await;
+    let rendered = tokio::task::spawn_blocking(move || {
+        let _permit = permit;
+        frame_bytes(&shared, &id, &job, n, &format, w, h)
+    })
+    .await;
     match rendered {
         Ok(Ok(bytes)) => (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response(),
         Ok(Err(e @ FrameError::Recomputing(_))) => problem(StatusCode::CONFLICT, "bake not ready", e.to_string()),
+        Ok(Err(FrameError::Store(e))) => store_failure(e),
         Ok(Err(e)) => internal(e),
         Err(e) => internal(e),
     }

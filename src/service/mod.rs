@@ -18,6 +18,7 @@
 pub mod api;
 pub mod bench;
 pub mod client;
+pub mod listen;
 pub mod store;
 
 use crate::pipeline::{BakeOptions, Planning, Session};
@@ -53,6 +54,8 @@ pub struct Config {
     pub max_control_points: u64,
     /// Event streams open at most; more are refused with 503 and `Retry-After`.
     pub max_streams: usize,
+    /// Timeouts, the connection cap and the shutdown deadline (`listen`).
+    pub limits: listen::Limits,
 }
 
 impl std::fmt::Debug for Config {
@@ -68,6 +71,7 @@ impl std::fmt::Debug for Config {
             .field("max_file_bytes", &self.max_file_bytes)
             .field("max_control_points", &self.max_control_points)
             .field("max_streams", &self.max_streams)
+            .field("limits", &self.limits)
             // The token itself is never printed.
             .field("token", &self.token.as_ref().map(|_| "<redacted>"))
             .finish()
@@ -114,6 +118,7 @@ impl Config {
             max_file_bytes: 1 << 30,
             max_control_points: 10_000_000,
             max_streams: 256,
+            limits: listen::Limits::default(),
         }
     }
 }
@@ -179,6 +184,10 @@ pub struct Metrics {
     /// Times the job worker looked for work: once per change to the store (and per 5 s
     /// safety timeout), never in a polling loop.
     pub job_worker_looks: AtomicU64,
+    /// Rendered frames served but not cached because the store refused them (a full disk).
+    pub frame_store_failures: AtomicU64,
+    /// Writes of a bake's or a job frame's state that failed and were retried.
+    pub state_write_retries: AtomicU64,
 }
 
 impl Shared {
@@ -270,6 +279,23 @@ impl BakeJob {
     }
 }
 
+/// Stores a state change, retrying (1 s apart, waking early on any change) until it is stored
+/// or the server stops: a full disk must not leave a bake or frame `running` in the database
+/// once space is back, nor make a worker spin. Returns whether it was stored.
+fn record_state(shared: &Shared, write: impl Fn() -> Result<(), StoreError>) -> bool {
+    loop {
+        if write().is_ok() {
+            return true;
+        }
+        shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
+        if shared.stopping() {
+            return false;
+        }
+        let seen = shared.store.changes.current();
+        shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+    }
+}
+
 /// Runs queued bakes until the sender side closes or the server stops.
 fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
     while let Ok(id) = jobs.recv() {
@@ -303,19 +329,34 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
         // submission of the same bake (`resubmit_running`) either flags it before this reads the
         // flag, or finds it gone and its final state stored.
         let mut running = shared.running.lock().unwrap_or_else(|e| e.into_inner());
-        let _ = match result {
-            Ok(()) => shared.store.set_state(&id, State::Succeeded, None, seconds),
-            // Canceled, then asked for again while it was stopping: it runs again.
-            Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) && progress.resubmitted.load(Ordering::SeqCst) => {
-                let r = shared.store.set_state(&id, State::Queued, None, None);
-                shared.enqueue(&id);
-                r
+        loop {
+            let (state, error, seconds) = match &result {
+                Ok(()) => (State::Succeeded, None, seconds),
+                // Canceled, then asked for again while it was stopping: it runs again.
+                Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) && progress.resubmitted.load(Ordering::SeqCst) => (State::Queued, None, None),
+                Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) => (State::Canceled, None, seconds),
+                // Stopped by shutdown: back to the queue, resumed by the next start.
+                Err(BakeEnd::Stopped) => (State::Queued, None, None),
+                Err(BakeEnd::Failed(e)) => (State::Failed, Some(e.as_str()), seconds),
+            };
+            if shared.store.set_state(&id, state, error, seconds).is_ok() {
+                if state == State::Queued && !shared.stopping() {
+                    shared.enqueue(&id);
+                }
+                break;
             }
-            Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) => shared.store.set_state(&id, State::Canceled, None, seconds),
-            // Stopped by shutdown: back to the queue, resumed by the next start.
-            Err(BakeEnd::Stopped) => shared.store.set_state(&id, State::Queued, None, None),
-            Err(BakeEnd::Failed(e)) => shared.store.set_state(&id, State::Failed, Some(&e), seconds),
-        };
+            // Not stored (a full disk): the bake still shows as running, and the write is retried
+            // with the lock released (status reads go on), the decision made again each time.
+            // Unstored at shutdown, it stays `running` in the database and `recover` queues it.
+            shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
+            if shared.stopping() {
+                break;
+            }
+            drop(running);
+            let seen = shared.store.changes.current();
+            shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+            running = shared.running.lock().unwrap_or_else(|e| e.into_inner());
+        }
         // Only now, with the final state stored: a status read in between would otherwise see a
         // running bake without its progress and report 0 after 1 (event streams went backwards).
         running.remove(&id);
@@ -334,22 +375,29 @@ fn job_worker(shared: Arc<Shared>) {
             shared.store.changes.wait_past(seen, std::time::Duration::from_secs(5));
             continue;
         };
-        let _ = shared.store.set_job_frame(&job.id, n, FrameState::Running, None);
+        if shared.store.set_job_frame(&job.id, n, FrameState::Running, None).is_err() {
+            // Nothing can be recorded (a full disk): wait for a change instead of spinning.
+            shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
+            shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+            continue;
+        }
         let request = shared.store.get(&job.bake).ok().flatten().map(|r| r.request);
         let Some(bake_job) = request.and_then(|r| serde_json::from_str::<BakeJob>(&r).ok()) else {
-            let _ = shared.store.set_job_frame(&job.id, n, FrameState::Failed, Some("the bake's request is unreadable"));
+            record_state(&shared, || shared.store.set_job_frame(&job.id, n, FrameState::Failed, Some("the bake's request is unreadable")));
             continue;
         };
         let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             api::frame_bytes(&shared, &job.bake, &bake_job, n, &job.format, job.width, job.height)
         }))
         .unwrap_or(Err(api::FrameError::Panicked));
-        let _ = match result {
-            Ok(_) => shared.store.set_job_frame(&job.id, n, FrameState::Done, None),
+        let (state, error) = match result {
+            Ok(_) => (FrameState::Done, None),
             // The bake was unreadable and is being recomputed: the frame waits for it.
-            Err(api::FrameError::Recomputing(_)) => shared.store.set_job_frame(&job.id, n, FrameState::Pending, None),
-            Err(e) => shared.store.set_job_frame(&job.id, n, FrameState::Failed, Some(&e.to_string())),
+            Err(api::FrameError::Recomputing(_)) => (FrameState::Pending, None),
+            Err(e) => (FrameState::Failed, Some(e.to_string())),
         };
+        // Unstored at shutdown, the frame stays `running`; `recover` makes it pending again.
+        record_state(&shared, || shared.store.set_job_frame(&job.id, n, state, error.as_deref()));
     }
 }
 
@@ -383,7 +431,22 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
     )
     .map_err(|_| BakeEnd::Stopped)?;
     let bytes = crate::bake::file::encode(&bake);
-    shared.store.put_bake(id, &bytes).map_err(|e| BakeEnd::Failed(format!("storing the bake: {e}")))
+    // On a full disk the bake is kept in memory and stored once space is freed (never baked
+    // twice); a shutdown meanwhile queues it again.
+    loop {
+        match shared.store.put_bake(id, &bytes) {
+            Ok(()) => return Ok(()),
+            Err(e) if e.storage_full() => {
+                shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
+                if shared.stopping() || progress.cancel.load(Ordering::SeqCst) {
+                    return Err(BakeEnd::Stopped);
+                }
+                let seen = shared.store.changes.current();
+                shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+            }
+            Err(e) => return Err(BakeEnd::Failed(format!("storing the bake: {e}"))),
+        }
+    }
 }
 
 /// Why the service could not start or serve.
@@ -441,7 +504,7 @@ pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std:
     // Before anything listens: a second server on the same directory is refused at once.
     let lock = DataLock::acquire(&config.data)?;
     let runtime = tokio::runtime::Runtime::new().map_err(ServiceError::Serve)?;
-    runtime.block_on(async {
+    let served = runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| ServiceError::Bind { addr, source })?;
         ready(listener.local_addr().map_err(ServiceError::Serve)?);
         let shutdown = async {
@@ -459,7 +522,11 @@ pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std:
             let _ = ctrl_c.await;
         };
         run_locked(listener, config, lock, shutdown).await
-    })
+    });
+    // Past the drain deadline nothing waits: a render still running on the blocking pool is
+    // abandoned (its frame was never stored; the next request renders it again).
+    runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+    served
 }
 
 /// Serves on `listener` until `shutdown` resolves; then stops the worker, leaving an unfinished
@@ -515,10 +582,10 @@ async fn run_locked(
         shutdown.await;
         stopper.stop();
     };
-    let served = axum::serve(listener, app).with_graceful_shutdown(signal).await;
+    listen::serve(listener, app, shared.config.limits, signal).await;
     shared.stop();
     let _ = tokio::task::spawn_blocking(move || (worker_thread.join(), jobs_thread.join())).await;
-    served.map_err(ServiceError::Serve)
+    Ok(())
 }
 
 /// A server on a thread of its own, bound to `127.0.0.1:0` (tests and benchmarks); stopped on
@@ -537,13 +604,15 @@ impl Spawned {
         let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
         let runtime = tokio::runtime::Runtime::new()?;
         let thread = std::thread::Builder::new().name("hairbake-server".into()).spawn(move || {
-            runtime.block_on(async move {
+            let served = runtime.block_on(async move {
                 let listener = tokio::net::TcpListener::from_std(listener).map_err(ServiceError::Serve)?;
                 run(listener, config, async {
                     let _ = stop_rx.await;
                 })
                 .await
-            })
+            });
+            runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+            served
         })?;
         Ok(Spawned { addr, stop: Some(stop_tx), thread: Some(thread) })
     }

@@ -26,6 +26,15 @@ pub enum StoreError {
 }
 
 impl StoreError {
+    /// Whether the failure was a full disk (or quota), which passes once space is freed.
+    pub fn storage_full(&self) -> bool {
+        match self {
+            StoreError::Write(w) => w.storage_full,
+            StoreError::Sql(rusqlite::Error::SqliteFailure(e, _)) => e.code == rusqlite::ErrorCode::DiskFull,
+            _ => false,
+        }
+    }
+
     fn open(context: impl Into<String>, source: impl std::error::Error + Send + Sync + 'static) -> StoreError {
         StoreError::Open { context: context.into(), source: Box::new(source) }
     }
