@@ -158,3 +158,36 @@ fn kill_9_mid_job_then_restart_serves_every_frame_intact() {
     child.kill().unwrap();
     child.wait().unwrap();
 }
+
+#[test]
+fn a_bake_that_keeps_ending_the_server_fails_after_three_instead_of_looping() {
+    let dir = tempfile::tempdir().unwrap();
+    let request = r#"{"scene": "furry-torus", "strands": 20000, "rays": 256, "source": "raytrace"}"#;
+    let mut id = String::new();
+    for crash in 1..=hairbake::service::store::MAX_CRASHES {
+        let (mut child, addr) = serve(dir.path());
+        if crash == 1 {
+            let (status, body) = http(&addr, "POST", "/v1/bakes", request);
+            assert_eq!(status, 202, "{body}");
+            id = serde_json::from_str::<serde_json::Value>(&body).unwrap()["id"].as_str().unwrap().to_string();
+        }
+        // Resumed after each earlier end; killed while it runs (as a bake that crashes would).
+        let start = Instant::now();
+        while state(&addr, &id) != "running" {
+            assert!(start.elapsed() < Duration::from_secs(60), "crash {crash}: never running again");
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
+    let (mut child, addr) = serve(dir.path());
+    let v = addr.get(&format!("/v1/bakes/{id}")).body_json();
+    assert_eq!(v["state"], "failed", "{v}");
+    assert!(v["error"].as_str().unwrap().contains("3 times in a row"), "{v}");
+    // Asked for again, it runs afresh (and a clean stop would not count as a crash).
+    let (status, body) = http(&addr, "POST", "/v1/bakes", request);
+    assert_eq!(status, 202, "{body}");
+    assert!(matches!(state(&addr, &id).as_str(), "queued" | "running"));
+    child.kill().unwrap();
+    child.wait().unwrap();
+}

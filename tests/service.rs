@@ -368,18 +368,55 @@ fn file_references_stay_inside_the_files_directory() {
     // is a new one.
     let abs = files.path().join("cube.obj").to_string_lossy().into_owned();
     assert_eq!(server.post_json("/v1/bakes", &request(&abs)).body_json()["id"], id.as_str());
+    // Bakes read the store's copy of a file, named by its content: the same content by another
+    // name is the same bake.
     let copy = server.post_json("/v1/bakes", &request("sub/cube.obj")).body_json()["id"].as_str().unwrap().to_string();
-    assert_ne!(copy, id, "another path is another scene description");
+    assert_eq!(copy, id, "the same content under another name");
     std::fs::write(files.path().join("cube.obj"), cube_obj(1.3)).unwrap();
     assert_ne!(server.post_json("/v1/bakes", &request("cube.obj")).body_json()["id"], id.as_str(), "changed content, same id");
     // Outside, by every route: refused with the field named.
     let detail = server.post_json("/v1/bakes", &request("../x/secret.obj")).problem(422);
     assert!(detail.contains("skin.obj.path") && detail.contains(".."), "{detail}");
+    // One refusal for every path that is not a file inside: nothing tells whether something
+    // exists outside.
     let secret = outside.path().join("secret.obj").to_string_lossy().into_owned();
-    assert!(server.post_json("/v1/bakes", &request(&secret)).problem(422).contains("outside the server's files directory"));
-    assert!(server.post_json("/v1/bakes", &request("link.obj")).problem(422).contains("outside the server's files directory"));
-    assert!(server.post_json("/v1/bakes", &request("missing.obj")).problem(422).contains("no such file"));
-    assert!(server.post_json("/v1/bakes", &request("sub")).problem(422).contains("not a regular file"));
+    let nothing = outside.path().join("nothing.obj").to_string_lossy().into_owned();
+    let refusal = |path: &str| server.post_json("/v1/bakes", &request(path)).problem(422).replace(&format!("{path:?}"), "PATH");
+    let uniform = refusal(&secret);
+    assert!(uniform.contains("skin.obj.path: PATH is not a file inside the server's files directory"), "{uniform}");
+    for path in [nothing.as_str(), "link.obj", "missing.obj", "sub", "/etc/passwd", "/nonexistent/x.obj"] {
+        assert_eq!(refusal(path), uniform, "{path}");
+    }
+    server.stop();
+}
+
+#[test]
+fn a_file_changed_after_its_submission_is_baked_as_submitted_and_errors_show_no_server_paths() {
+    let dir = tempfile::tempdir().unwrap();
+    let files = tempfile::tempdir().unwrap();
+    std::fs::write(files.path().join("cube.obj"), cube_obj(1.2)).unwrap();
+    std::fs::write(files.path().join("broken.obj"), "v 0 0 0\nf 1 2 3\n").unwrap();
+    let config = hairbake::service::Config { files: Some(files.path().to_path_buf()), ..hairbake::service::Config::new(dir.path().to_path_buf()) };
+    let server = Server::start_with(config);
+    let request = |path: &str| format!(r#"{{"scene": {{"skin": {{"obj": {{"path": "{path}"}}}}, "hair": {{"groom": {{"strands": 300}}}}}}, "source": "skin"}}"#);
+    // The worker is busy, so this one waits in the queue while its file is replaced by garbage.
+    let slow = server.post_json("/v1/bakes", SLOW).body_json()["id"].as_str().unwrap().to_string();
+    wait_running(&server, &slow);
+    let id = server.post_json("/v1/bakes", &request("cube.obj")).body_json()["id"].as_str().unwrap().to_string();
+    std::fs::write(files.path().join("cube.obj"), "not an OBJ").unwrap();
+    assert_eq!(server.request("DELETE", &format!("/v1/bakes/{slow}"), &[], b"").status, 202);
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    // A file that fails only when baked: its error names the field and the file, never where
+    // the server keeps its data or reads its files.
+    let broken = server.post_json("/v1/bakes", &request("broken.obj")).body_json()["id"].as_str().unwrap().to_string();
+    let v = server.wait(&broken);
+    assert_eq!(v["state"], "failed", "{v}");
+    let error = v["error"].as_str().unwrap();
+    assert!(error.contains("skin.obj.path"), "{error}");
+    for private in [dir.path(), files.path()] {
+        let p = private.to_string_lossy();
+        assert!(!error.contains(p.as_ref()), "{error} shows {p}");
+    }
     server.stop();
 }
 

@@ -31,7 +31,13 @@ pub enum EnvironmentError {
 
 /// Loads a lat-long environment. Negative radiance (filter ringing in some files) is clamped to 0.
 pub fn load(path: &Path) -> Result<LatLong, EnvironmentError> {
-    let name = path.display().to_string();
+    load_named(path, &path.display().to_string())
+}
+
+/// `load`, naming the file `name` in errors (the path as a scene wrote it, not where it was
+/// found: a server's errors never show its own directories).
+pub fn load_named(path: &Path, name: &str) -> Result<LatLong, EnvironmentError> {
+    let name = name.to_string();
     let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
     let (width, height, texels) = match ext.as_deref() {
         Some("exr") => read_exr(path, &name)?,

@@ -101,19 +101,21 @@ pub fn load(arg: &str) -> Result<(SceneDesc, PathBuf), SceneError> {
         return Ok((SceneDesc::default(), PathBuf::from(".")));
     }
     let path = Path::new(arg);
-    let text = read_limited(path).map_err(|m| error(arg, "", m))?;
+    let text = read_limited(path, arg).map_err(|m| error(arg, "", m))?;
     let text = String::from_utf8(text).map_err(|_| error(arg, "", "not UTF-8 text"))?;
     let desc = parse(&text, arg)?;
     let base = path.parent().map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
     Ok((desc, base))
 }
 
-fn read_limited(path: &Path) -> Result<Vec<u8>, String> {
-    let meta = std::fs::metadata(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+/// The bytes of `path` (at most `MAX_FILE_BYTES`), errors naming it `written` (the path as the
+/// scene wrote it, which the writer can fix, and which shows no directory of a server's own).
+fn read_limited(path: &Path, written: &str) -> Result<Vec<u8>, String> {
+    let meta = std::fs::metadata(path).map_err(|e| format!("cannot read {written}: {e}"))?;
     if meta.len() > limits::MAX_FILE_BYTES {
-        return Err(format!("{} is {} bytes, more than the limit of {}", path.display(), meta.len(), limits::MAX_FILE_BYTES));
+        return Err(format!("{written} is {} bytes, more than the limit of {}", meta.len(), limits::MAX_FILE_BYTES));
     }
-    std::fs::read(path).map_err(|e| format!("cannot read {}: {e}", path.display()))
+    std::fs::read(path).map_err(|e| format!("cannot read {written}: {e}"))
 }
 
 struct Checker {
@@ -355,11 +357,11 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         SkinDesc::Torus(t) => Mesh::torus(t.major_radius, t.minor_radius, t.segments_u, t.segments_v),
         SkinDesc::Obj(f) => {
             let path = resolve(base, &f.path);
-            let bytes = read_limited(&path).map_err(|m| fail("skin.obj.path", m))?;
+            let bytes = read_limited(&path, &f.path).map_err(|m| fail("skin.obj.path", m))?;
             hash_file(&bytes);
-            let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail("skin.obj.path", format!("{}: {e}", path.display())))?;
+            let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail("skin.obj.path", format!("{}: {e}", f.path)))?;
             if let Some(i) = mesh.positions.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
-                return Err(fail("skin.obj.path", format!("{}: vertex {i} is farther than {:e} from the origin", path.display(), limits::MAX_COORDINATE)));
+                return Err(fail("skin.obj.path", format!("{}: vertex {i} is farther than {:e} from the origin", f.path, limits::MAX_COORDINATE)));
             }
             mesh
         }
@@ -368,15 +370,15 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         HairDesc::Groom(g) => groom::grow(&skin, &groom_params(g)),
         HairDesc::File(f) => {
             let path = resolve(base, &f.path);
-            let bytes = read_limited(&path).map_err(|m| fail("hair.file.path", m))?;
+            let bytes = read_limited(&path, &f.path).map_err(|m| fail("hair.file.path", m))?;
             hash_file(&bytes);
             let max_points = (limits::MAX_CONTROL_POINTS).min(limits::MAX_HAIR_VERTICES / u64::from(d.image.tessellation));
-            let file = cyhair::parse(&bytes, f.width, max_points).map_err(|e| fail("hair.file.path", format!("{}: {e}", path.display())))?;
+            let file = cyhair::parse(&bytes, f.width, max_points).map_err(|e| fail("hair.file.path", format!("{}: {e}", f.path)))?;
             if let Some(i) = file.hair.points.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
-                return Err(fail("hair.file.path", format!("{}: point {i} is farther than {:e} from the origin", path.display(), limits::MAX_COORDINATE)));
+                return Err(fail("hair.file.path", format!("{}: point {i} is farther than {:e} from the origin", f.path, limits::MAX_COORDINATE)));
             }
             if let Some(i) = file.hair.widths.iter().position(|&w| w > limits::MAX_COORDINATE) {
-                return Err(fail("hair.file.path", format!("{}: thickness of point {i} exceeds {:e}", path.display(), limits::MAX_COORDINATE)));
+                return Err(fail("hair.file.path", format!("{}: thickness of point {i} exceeds {:e}", f.path, limits::MAX_COORDINATE)));
             }
             file.hair
         }
@@ -394,14 +396,14 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             for (k, p) in q.paths.iter().enumerate() {
                 let field = format!("animation.obj_sequence.paths[{k}]");
                 let path = resolve(base, p);
-                let bytes = read_limited(&path).map_err(|m| fail(&field, m))?;
-                let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail(&field, format!("{}: {e}", path.display())))?;
+                let bytes = read_limited(&path, p).map_err(|m| fail(&field, m))?;
+                let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail(&field, format!("{}: {e}", p)))?;
                 if mesh.positions.len() != skin.positions.len() || mesh.triangles != skin.triangles {
                     return Err(fail(
                         &field,
                         format!(
                             "frame file {} has {} vertices and {} faces, the skin {} and {}: a sequence must keep the skin's topology",
-                            path.display(),
+                            p,
                             mesh.positions.len(),
                             mesh.triangles.len(),
                             skin.positions.len(),
@@ -418,7 +420,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         EnvironmentDesc::Sky(s) => sky(s).render(2 * s.height as usize, s.height as usize),
         EnvironmentDesc::File(f) => {
             let path = resolve(base, &f.path);
-            let mut env = env_load::load(&path).map_err(|e| fail("environment.file.path", e.to_string()))?;
+            let mut env = env_load::load_named(&path, &f.path).map_err(|e| fail("environment.file.path", e.to_string()))?;
             for t in &mut env.texels {
                 *t *= f.intensity;
             }

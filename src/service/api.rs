@@ -390,17 +390,32 @@ fn normalise(body: &[u8], shared: &Shared) -> Result<BakeJob, (StatusCode, Strin
     crate::scene::validate(&scene).map_err(|errors| {
         unprocessable(errors.iter().map(|e| e.to_string()).collect::<Vec<_>>().join("; "))
     })?;
-    // Every file reference is confined to the configured directory and replaced by its
-    // canonical path; the files' hashes join the bake's id.
+    // Every file reference is confined to the configured directory, read once, copied into the
+    // store by content and replaced by the copy's path (relative to the store); the files'
+    // hashes join the bake's id. A file named again (an OBJ sequence repeating a frame) is read
+    // once per request.
     let mut inputs = Vec::new();
+    let mut seen: std::collections::HashMap<String, (String, String)> = std::collections::HashMap::new();
     for (field, path) in file_refs(&mut scene) {
         let Some(root) = &c.files else {
             return Err(unprocessable(format!(
                 "{field}: file references are not accepted by this server (it was started without --files DIR; use built-in skin, groom, sky and deformers)"
             )));
         };
-        let (canonical, hash) = confine(root, path, c.max_file_bytes).map_err(|e| unprocessable(format!("{field}: {e}")))?;
-        *path = canonical.to_string_lossy().into_owned();
+        let (stored, hash) = match seen.get(path.as_str()) {
+            Some(known) => known.clone(),
+            None => {
+                let (bytes, hash) = confine(root, path, c.max_file_bytes).map_err(|e| unprocessable(format!("{field}: {e}")))?;
+                let ext = std::path::Path::new(path.as_str()).extension().and_then(|e| e.to_str()).filter(|e| e.bytes().all(|b| b.is_ascii_alphanumeric())).unwrap_or("");
+                let stored = shared.store.put_input(&hash, &ext.to_ascii_lowercase(), &bytes).map_err(|e| {
+                    let status = if e.storage_full() { StatusCode::INSUFFICIENT_STORAGE } else { StatusCode::INTERNAL_SERVER_ERROR };
+                    (status, format!("{field}: keeping a copy of the file: {e}"))
+                })?;
+                seen.insert(path.clone(), (stored.clone(), hash.clone()));
+                (stored, hash)
+            }
+        };
+        *path = stored;
         inputs.push(hash);
     }
     let rays = req.rays.unwrap_or(64);
@@ -435,31 +450,36 @@ pub(crate) fn file_refs(scene: &mut SceneDesc) -> Vec<(String, &mut String)> {
     out
 }
 
-/// Resolves `path` inside `root`: relative paths start at `root`; `..` is refused outright; the
-/// canonical path (symlinks followed) must lie inside `root`'s canonical path and be a regular
-/// file of at most `max_bytes`. Returns it with the blake3 of its content.
-pub(crate) fn confine(root: &std::path::Path, path: &str, max_bytes: u64) -> Result<(std::path::PathBuf, String), String> {
+/// Reads `path` inside `root` (relative paths start there): without `..`, its canonical path
+/// (symlinks followed) must be a regular file inside `root`'s, of at most `max_bytes`. Returns
+/// its bytes and their blake3. One refusal for every path that is not such a file (absolute,
+/// missing, leading out, not regular), so that answers never tell what exists outside `root`.
+pub(crate) fn confine(root: &std::path::Path, path: &str, max_bytes: u64) -> Result<(Vec<u8>, String), String> {
+    use std::io::Read;
     use std::path::{Component, Path};
     let given = Path::new(path);
     if given.components().any(|c| c == Component::ParentDir) {
         return Err(format!("{path:?} must not contain \"..\""));
     }
-    let root = root.canonicalize().map_err(|e| format!("the server's files directory is unavailable: {e}"))?;
-    let canonical = root.join(given).canonicalize().map_err(|_| format!("{path:?}: no such file in the server's files directory"))?;
-    if !canonical.starts_with(&root) {
-        return Err(format!("{path:?} resolves outside the server's files directory"));
-    }
-    let meta = std::fs::metadata(&canonical).map_err(|e| format!("{path:?}: {e}"))?;
-    if !meta.is_file() {
-        return Err(format!("{path:?} is not a regular file"));
+    let root = root.canonicalize().map_err(|_| "the server's files directory is unavailable".to_string())?;
+    let not_inside = || format!("{path:?} is not a file inside the server's files directory");
+    let canonical = root.join(given).canonicalize().map_err(|_| not_inside())?;
+    let meta = std::fs::metadata(&canonical).map_err(|_| not_inside())?;
+    if !canonical.starts_with(&root) || !meta.is_file() {
+        return Err(not_inside());
     }
     if meta.len() > max_bytes {
         return Err(format!("{path:?} is {} bytes; at most {max_bytes} on this server", meta.len()));
     }
-    let mut hasher = blake3::Hasher::new();
-    let mut file = std::fs::File::open(&canonical).map_err(|e| format!("{path:?}: {e}"))?;
-    std::io::copy(&mut file, &mut hasher).map_err(|e| format!("{path:?}: {e}"))?;
-    Ok((canonical, hasher.finalize().to_hex().to_string()))
+    let mut bytes = Vec::with_capacity(meta.len() as usize);
+    std::fs::File::open(&canonical)
+        .and_then(|f| f.take(max_bytes + 1).read_to_end(&mut bytes))
+        .map_err(|e| format!("{path:?}: {}", e.kind()))?;
+    if bytes.len() as u64 > max_bytes {
+        return Err(format!("{path:?} grew past {max_bytes} bytes while it was read"));
+    }
+    let hash = blake3::hash(&bytes).to_hex().to_string();
+    Ok((bytes, hash))
 }
 
 fn bake_json(id: &str, state: State, shared: &Shared, error: Option<&str>, seconds: Option<f64>, plan: Option<&str>) -> serde_json::Value {
@@ -864,7 +884,7 @@ fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, Fra
     if let Some(session) = shared.warm(id) {
         return Ok(session);
     }
-    let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id)?;
+    let scene = crate::scene::build(&job.scene, shared.store.root(), id)?;
     // Checked before planning: a bake that cannot serve costs no plan.
     let stored = std::fs::read(shared.store.bake_path(id)).map_err(Unreadable::Read);
     let recompute = |e: Unreadable| {

@@ -410,7 +410,9 @@ enum BakeEnd {
 
 fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Result<(), BakeEnd> {
     let job: BakeJob = serde_json::from_str(request).map_err(|e| BakeEnd::Failed(format!("stored request unreadable: {e}")))?;
-    let scene = crate::scene::build(&job.scene, std::path::Path::new("."), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
+    // Input paths are relative to the store (its copies of the files a request named), so that
+    // errors never show the server's own directories.
+    let scene = crate::scene::build(&job.scene, shared.store.root(), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
     // The occlusion half of the plan, as the CLI's bake: the inner sphere, and the source for auto.
     let session = Session::new(scene, &Planning::Occlusion);
     let choices = session.occlusion_plan().map(|o| o.choices.as_slice()).unwrap_or_default();

@@ -25,6 +25,9 @@ pub enum StoreError {
     Vanished(String),
 }
 
+/// Ends of the process in a row during one bake after which `recover` fails it.
+pub const MAX_CRASHES: u32 = 3;
+
 impl StoreError {
     /// Whether the failure was a full disk (or quota), which passes once space is freed.
     pub fn storage_full(&self) -> bool {
@@ -193,7 +196,7 @@ fn dir_bytes(dir: &Path) -> u64 {
 impl Store {
     /// Opens (creating if needed) the store in `root`, keeping frames to `frame_cap` bytes.
     pub fn open(root: &Path, frame_cap: u64) -> Result<Store, StoreError> {
-        for dir in [root.to_path_buf(), root.join("bakes"), root.join("frames")] {
+        for dir in [root.to_path_buf(), root.join("bakes"), root.join("frames"), root.join("inputs")] {
             std::fs::create_dir_all(&dir).map_err(|e| StoreError::open(format!("creating {}", dir.display()), e))?;
         }
         let db = Connection::open(root.join("hairbake.db")).map_err(|e| StoreError::open("opening the database", e))?;
@@ -238,8 +241,16 @@ impl Store {
         if !has_plan {
             db.execute_batch("ALTER TABLE bakes ADD COLUMN plan TEXT").map_err(|e| StoreError::open("upgrading the database", e))?;
         }
+        // And before the count of runs a crash interrupted.
+        let has_crashes: bool = db
+            .prepare("SELECT 1 FROM pragma_table_info('bakes') WHERE name = 'crashes'")
+            .and_then(|mut st| st.exists([]))
+            .map_err(|e| StoreError::open("reading the database schema", e))?;
+        if !has_crashes {
+            db.execute_batch("ALTER TABLE bakes ADD COLUMN crashes INTEGER NOT NULL DEFAULT 0").map_err(|e| StoreError::open("upgrading the database", e))?;
+        }
         // Temporary files of writes a crash interrupted are never under a final name: drop them.
-        for dir in [root.join("bakes"), root.join("frames")] {
+        for dir in [root.join("bakes"), root.join("frames"), root.join("inputs")] {
             for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
                 if entry.file_name().to_string_lossy().starts_with('.') {
                     let _ = std::fs::remove_file(entry.path());
@@ -286,9 +297,10 @@ impl Store {
         Ok((record, inserted == 1))
     }
 
+    /// Stores the state a run ended in (the run ended without a crash: its count is reset).
     pub fn set_state(&self, id: &str, state: State, error: Option<&str>, seconds: Option<f64>) -> Result<(), StoreError> {
         self.db()
-            .execute("UPDATE bakes SET state = ?2, error = ?3, seconds = ?4 WHERE id = ?1", params![id, state.as_str(), error, seconds])
+            .execute("UPDATE bakes SET state = ?2, error = ?3, seconds = ?4, crashes = 0 WHERE id = ?1", params![id, state.as_str(), error, seconds])
             .map(|_| self.changes.bump())
             .map_err(StoreError::from)
     }
@@ -397,10 +409,14 @@ impl Store {
     /// (someone else moved it first).
     pub fn transition(&self, id: &str, from: &[State], to: State) -> Result<bool, StoreError> {
         let db = self.db();
+        // Queued anew by a request (a retry, a recomputation): its crash count starts again.
+        let sql = if to == State::Queued {
+            "UPDATE bakes SET state = ?3, error = NULL, crashes = 0 WHERE id = ?1 AND state = ?2"
+        } else {
+            "UPDATE bakes SET state = ?3, error = NULL WHERE id = ?1 AND state = ?2"
+        };
         for f in from {
-            let n = db
-                .execute("UPDATE bakes SET state = ?3, error = NULL WHERE id = ?1 AND state = ?2", params![id, f.as_str(), to.as_str()])
-                ?;
+            let n = db.execute(sql, params![id, f.as_str(), to.as_str()])?;
             if n == 1 {
                 drop(db);
                 self.changes.bump();
@@ -414,6 +430,14 @@ impl Store {
     /// the order they were accepted.
     pub fn recover(&self) -> Result<Vec<String>, StoreError> {
         let db = self.db();
+        // A bake still `running` was interrupted by the end of the process: count it, and one
+        // that was running at `MAX_CRASHES` ends in a row (a bake that kills the server) fails
+        // instead of looping.
+        db.execute("UPDATE bakes SET crashes = crashes + 1 WHERE state = 'running'", [])?;
+        db.execute(
+            "UPDATE bakes SET state = 'failed', error = ?1 WHERE state = 'running' AND crashes >= ?2",
+            params![format!("the server ended {MAX_CRASHES} times in a row while running this bake (crashed or killed); it is not retried on its own: submit it again to retry"), MAX_CRASHES],
+        )?;
         db.execute("UPDATE bakes SET state = 'queued' WHERE state = 'running'", [])?;
         db.execute("UPDATE job_frames SET state = 'pending' WHERE state = 'running'", [])?;
         let mut stmt = db.prepare("SELECT id FROM bakes WHERE state = 'queued' ORDER BY created")?;
@@ -505,6 +529,24 @@ impl Store {
             })
             ?;
         rows.collect::<Result<_, _>>().map_err(StoreError::from)
+    }
+
+    /// Keeps the bytes of a file a request names, content-addressed: `inputs/<hash>.<ext>`
+    /// (relative to the store's root, as the bake reads it), written once. A bake reads this
+    /// copy, never the original, so a file changed after the submission cannot reach a bake
+    /// under the old content's id.
+    pub fn put_input(&self, hash: &str, ext: &str, bytes: &[u8]) -> Result<String, StoreError> {
+        let name = if ext.is_empty() { format!("inputs/{hash}") } else { format!("inputs/{hash}.{ext}") };
+        let path = self.root.join(&name);
+        if !path.is_file() {
+            crate::fsutil::write_atomic(&path, bytes)?;
+        }
+        Ok(name)
+    }
+
+    /// The directory the stored requests' input paths are relative to.
+    pub fn root(&self) -> &std::path::Path {
+        &self.root
     }
 
     pub fn bake_path(&self, id: &str) -> PathBuf {
