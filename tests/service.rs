@@ -935,3 +935,32 @@ fn a_full_disk_serves_frames_uncached_says_not_ready_and_recovers_once_space_is_
     assert_eq!(server.get(&format!("/v1/bakes/{other_id}/frames/0?width=40&height=30")).status, 200);
     server.stop();
 }
+
+#[test]
+fn a_job_posted_again_after_its_bake_was_canceled_renders_and_takes_the_new_priority() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    // The bake of the job waits behind a slow one; it is canceled while queued, which fails the
+    // job's frames.
+    let slow = server.post_json("/v1/bakes", SLOW).body_json()["id"].as_str().unwrap().to_string();
+    wait_running(&server, &slow);
+    let bake = small_with(302);
+    let body = |priority: i32| format!(r#"{{"bake": {bake}, "first": 0, "last": 0, "priority": {priority}, "width": 40, "height": 30}}"#);
+    let job = server.post_json("/v1/jobs", &body(1)).body_json();
+    let (id, bake_id) = (job["id"].as_str().unwrap().to_string(), job["bake"].as_str().unwrap().to_string());
+    assert_eq!(server.request("DELETE", &format!("/v1/bakes/{bake_id}"), &[], b"").status, 202);
+    assert_eq!(server.request("DELETE", &format!("/v1/bakes/{slow}"), &[], b"").status, 202);
+    let start = Instant::now();
+    while server.get(&format!("/v1/jobs/{id}")).body_json()["state"] != "failed" {
+        assert!(start.elapsed() < Duration::from_secs(60), "the frames never failed");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    // Posted again with another priority: the same job, the new priority, its bake queued
+    // again, and its frame rendered.
+    let again = server.post_json("/v1/jobs", &body(7));
+    assert_eq!(again.status, 202);
+    let v = again.body_json();
+    assert_eq!((v["id"].as_str(), v["priority"].as_i64()), (Some(id.as_str()), Some(7)), "{v}");
+    assert_eq!(server.finish_job(&id)["priority"], 7);
+    server.stop();
+}

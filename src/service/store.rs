@@ -185,6 +185,9 @@ pub struct Store {
     bytes: std::sync::atomic::AtomicU64,
     /// Frames are evicted, least recently used first, beyond this many bytes. Bakes never are.
     frame_cap: u64,
+    /// The cached frames in order of last use, with their sizes: listed from the directory once,
+    /// at open (by modification time, which a hit also moves), then kept up to date.
+    frame_index: Mutex<FrameIndex>,
     /// Bumped on every write.
     pub changes: Changes,
 }
@@ -230,7 +233,10 @@ impl Store {
              CREATE TABLE IF NOT EXISTS idempotency (
                  key TEXT PRIMARY KEY,
                  id TEXT NOT NULL
-             );",
+             );
+             CREATE INDEX IF NOT EXISTS job_frames_by_state ON job_frames (state, job);
+             CREATE INDEX IF NOT EXISTS bakes_by_state ON bakes (state);
+             CREATE INDEX IF NOT EXISTS jobs_by_bake ON jobs (bake);",
         )
         .map_err(|e| StoreError::open("preparing the database", e))?;
         // Databases made before the plan column: add it (an existing column is not an error).
@@ -258,7 +264,8 @@ impl Store {
             }
         }
         let bytes = dir_bytes(&root.join("bakes")) + dir_bytes(&root.join("frames"));
-        Ok(Store { db: Mutex::new(db), root: root.to_path_buf(), bytes: bytes.into(), frame_cap, changes: Changes::default() })
+        let frame_index = Mutex::new(FrameIndex::list(&root.join("frames")));
+        Ok(Store { db: Mutex::new(db), root: root.to_path_buf(), bytes: bytes.into(), frame_cap, frame_index, changes: Changes::default() })
     }
 
     fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
@@ -310,7 +317,8 @@ impl Store {
         self.db().execute("UPDATE bakes SET plan = ?2 WHERE id = ?1", params![id, plan]).map(|_| ()).map_err(StoreError::from)
     }
 
-    /// Records a render-farm job and its frames (pending) unless it exists; true if new.
+    /// Records a render-farm job and its frames (pending); true if new. Posted again, the job
+    /// takes the new priority and its failed frames are pending again.
     pub fn insert_job(&self, job: &Job, frames: std::ops::RangeInclusive<u32>) -> Result<bool, StoreError> {
         let mut db = self.db();
         let tx = db.transaction()?;
@@ -322,10 +330,15 @@ impl Store {
             )
             ?;
         if n == 1 {
+            let mut insert = tx.prepare("INSERT INTO job_frames (job, frame, state) VALUES (?1, ?2, 'pending')")?;
             for f in frames {
-                tx.execute("INSERT INTO job_frames (job, frame, state) VALUES (?1, ?2, 'pending')", params![job.id, f])
-                    ?;
+                insert.execute(params![job.id, f])?;
             }
+        } else {
+            // Posted again: a retry. Its priority is the new one, and frames that failed (its
+            // bake was canceled or failed, and has been queued again) render again.
+            tx.execute("UPDATE jobs SET priority = ?2 WHERE id = ?1", params![job.id, job.priority])?;
+            tx.execute("UPDATE job_frames SET state = 'pending', error = NULL WHERE job = ?1 AND state = 'failed'", params![job.id])?;
         }
         tx.commit()?;
         self.changes.bump();
@@ -468,45 +481,33 @@ impl Store {
         Ok(())
     }
 
-    /// Evicts the least recently used frames until the frames fit the cap. A frame and its
-    /// checksum (`.b3`, beside it) are one entry: counted together, removed together (the frame
-    /// first: a checksum without its frame is never read).
+    /// Evicts cached frames, least recently used first (sparing `pinned_frames`), until they
+    /// fit the cap. The order comes from the in-memory index, so nothing lists the directory.
     fn evict_frames(&self) {
-        let dir = self.root.join("frames");
-        let mut frames: Vec<(std::time::SystemTime, PathBuf, u64)> = std::fs::read_dir(&dir)
-            .map(|e| {
-                e.flatten()
-                    .filter_map(|e| {
-                        let path = e.path();
-                        let name = path.file_name()?.to_str()?;
-                        if name.ends_with(".b3") || name.starts_with('.') {
-                            return None;
-                        }
-                        let m = e.metadata().ok()?;
-                        let sum = std::fs::metadata(checksum_path(&path)).map_or(0, |m| m.len());
-                        Some((m.modified().ok()?, path, m.len() + sum))
-                    })
-                    .collect()
-            })
-            .unwrap_or_default();
-        let mut total: u64 = frames.iter().map(|f| f.2).sum();
-        if total <= self.frame_cap {
+        let mut index = self.frame_index.lock().unwrap_or_else(|e| e.into_inner());
+        if index.total <= self.frame_cap {
             return;
         }
         let pinned = self.pinned_frames().unwrap_or_default();
-        frames.sort();
-        for (_, path, len) in frames {
-            if total <= self.frame_cap {
+        let dir = self.root.join("frames");
+        let order: Vec<(u64, String)> = index.by_use.iter().map(|(&t, n)| (t, n.clone())).collect();
+        for (_, name) in order {
+            if index.total <= self.frame_cap {
                 break;
             }
-            let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             if pinned.contains(name.split('.').next().unwrap_or("")) {
                 continue;
             }
-            if std::fs::remove_file(&path).is_ok() {
+            let path = dir.join(&name);
+            let gone = match std::fs::remove_file(&path) {
+                Ok(()) => true,
+                Err(e) => e.kind() == std::io::ErrorKind::NotFound,
+            };
+            if gone {
                 let _ = std::fs::remove_file(checksum_path(&path));
-                total -= len;
-                self.bytes.fetch_sub(len.min(self.bytes_stored()), std::sync::atomic::Ordering::Relaxed);
+                if let Some(len) = index.remove(&name) {
+                    self.bytes.fetch_sub(len.min(self.bytes_stored()), std::sync::atomic::Ordering::Relaxed);
+                }
             }
         }
     }
@@ -518,9 +519,12 @@ impl Store {
         let db = self.db();
         let mut stmt = db
             .prepare(
-                "SELECT j.bake, j.format, j.width, j.height, f.frame FROM jobs j JOIN job_frames f ON f.job = j.id
-                 WHERE f.state = 'done' AND EXISTS
-                   (SELECT 1 FROM job_frames g WHERE g.job = j.id AND g.state IN ('pending', 'running'))",
+                // The jobs still rendering first (through the state index), then their done frames:
+                // linear in the frames, where a per-frame EXISTS was quadratic in a job's size.
+                "WITH active AS (SELECT DISTINCT job FROM job_frames WHERE state IN ('pending', 'running'))
+                 SELECT j.bake, j.format, j.width, j.height, f.frame
+                 FROM active a JOIN jobs j ON j.id = a.job JOIN job_frames f ON f.job = a.job
+                 WHERE f.state = 'done'",
             )
             ?;
         let rows = stmt
@@ -559,10 +563,12 @@ impl Store {
         let bytes = std::fs::read(&path).ok()?;
         let sum = std::fs::read(checksum_path(&path)).ok()?;
         if blake3::hash(&bytes).as_bytes()[..] == sum[..] {
-            // Used: move it to the back of the eviction order.
+            // Used: move it to the back of the eviction order (in memory, and on disk for the
+            // next start).
             if let Ok(f) = std::fs::File::options().append(true).open(&path) {
                 let _ = f.set_modified(std::time::SystemTime::now());
             }
+            self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).used(&format!("{key}.{ext}"), bytes.len() as u64 + sum.len() as u64);
             Some(bytes)
         } else {
             None
@@ -576,12 +582,66 @@ impl Store {
         crate::fsutil::write_atomic(&checksum_path(&path), blake3::hash(bytes).as_bytes())?;
         crate::fsutil::write_atomic(&path, bytes)?;
         self.bytes.fetch_add(bytes.len() as u64 + 32, std::sync::atomic::Ordering::Relaxed);
+        self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).used(&format!("{key}.{ext}"), bytes.len() as u64 + 32);
         self.evict_frames();
         Ok(())
     }
 }
 
 /// The checksum file of a stored frame: `KEY.EXT.b3` beside `KEY.EXT`.
+/// The cached frames by last use: a use counter per file name, and the names by counter.
+#[derive(Default)]
+struct FrameIndex {
+    by_name: std::collections::HashMap<String, (u64, u64)>,
+    by_use: std::collections::BTreeMap<u64, String>,
+    clock: u64,
+    /// Bytes of the frames and their checksums.
+    total: u64,
+}
+
+impl FrameIndex {
+    /// The frames in `dir` (their checksums counted with them), oldest modification first.
+    fn list(dir: &Path) -> FrameIndex {
+        let mut found: Vec<(std::time::SystemTime, String, u64)> = std::fs::read_dir(dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| {
+                let name = e.file_name().to_str()?.to_string();
+                if name.ends_with(".b3") || name.starts_with('.') {
+                    return None;
+                }
+                let m = e.metadata().ok()?;
+                let sum = std::fs::metadata(checksum_path(&e.path())).map_or(0, |m| m.len());
+                Some((m.modified().ok()?, name, m.len() + sum))
+            })
+            .collect();
+        found.sort();
+        let mut index = FrameIndex::default();
+        for (_, name, len) in found {
+            index.used(&name, len);
+        }
+        index
+    }
+
+    /// `name` (of `len` bytes) was written or read: it is now the most recently used.
+    fn used(&mut self, name: &str, len: u64) {
+        self.remove(name);
+        self.clock += 1;
+        self.by_name.insert(name.to_string(), (self.clock, len));
+        self.by_use.insert(self.clock, name.to_string());
+        self.total += len;
+    }
+
+    /// Forgets `name`; its size if it was there.
+    fn remove(&mut self, name: &str) -> Option<u64> {
+        let (tick, len) = self.by_name.remove(name)?;
+        self.by_use.remove(&tick);
+        self.total -= len.min(self.total);
+        Some(len)
+    }
+}
+
 fn checksum_path(frame: &std::path::Path) -> PathBuf {
     let mut name = frame.as_os_str().to_owned();
     name.push(".b3");
@@ -591,6 +651,29 @@ fn checksum_path(frame: &std::path::Path) -> PathBuf {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pinned_frames_are_the_done_frames_of_jobs_still_rendering_at_farm_scale() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path(), 1 << 30).unwrap();
+        store.insert_queued("b", "{}").unwrap();
+        store.set_state("b", State::Succeeded, None, None).unwrap();
+        // One job of 40,000 frames, all done but one; one finished job of 100.
+        let big = Job { id: "big".into(), bake: "b".into(), priority: 0, format: "png".into(), width: 8, height: 8 };
+        let done = Job { id: "done".into(), bake: "b".into(), priority: 0, format: "png".into(), width: 16, height: 16 };
+        store.insert_job(&big, 0..=39_999).unwrap();
+        store.insert_job(&done, 0..=99).unwrap();
+        store.db().execute("UPDATE job_frames SET state = 'done' WHERE NOT (job = 'big' AND frame = 0)", []).unwrap();
+        let started = std::time::Instant::now();
+        let pinned = store.pinned_frames().unwrap();
+        eprintln!("pinned_frames over 40,100 job frames: {:?}", started.elapsed());
+        assert_eq!(pinned.len(), 39_999);
+        assert!(pinned.contains(&frame_key("b", 39_999, "png", 8, 8)) && !pinned.contains(&frame_key("b", 0, "png", 8, 8)));
+        assert!(!pinned.contains(&frame_key("b", 1, "png", 16, 16)));
+        // Finished, nothing is pinned.
+        store.set_job_frame("big", 0, FrameState::Done, None).unwrap();
+        assert!(store.pinned_frames().unwrap().is_empty());
+    }
 
     #[test]
     fn eviction_spares_the_frames_of_an_unfinished_job() {
