@@ -964,3 +964,22 @@ fn a_job_posted_again_after_its_bake_was_canceled_renders_and_takes_the_new_prio
     assert_eq!(server.finish_job(&id)["priority"], 7);
     server.stop();
 }
+
+#[test]
+fn every_error_is_a_problem_document_and_scene_errors_keep_their_field_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    // A URI over the limit: 414.
+    let long = format!("/healthz?{}", "x".repeat(hairbake::service::api::MAX_URI));
+    assert!(server.get(&long).problem(414).contains("at most 8192"));
+    // A path segment that is not valid UTF-8 once decoded: the extractor's 400, as a problem.
+    let bad = server.get("/v1/bakes/%FF%FE/frames/0");
+    assert!(!bad.problem(400).is_empty());
+    // An error deep inside a scene names its field.
+    let detail = server.post_json("/v1/bakes", r#"{"scene": {"hair": {"groom": {"strands": "many"}}}}"#).problem(422);
+    assert!(detail.starts_with("scene.hair.groom.strands: invalid type"), "{detail}");
+    let detail = server.post_json("/v1/bakes", r#"{"scene": {"occlusion": {"rhoo": 2}}}"#).problem(422);
+    assert!(detail.starts_with("scene.occlusion.rhoo: unknown field `rhoo`"), "{detail}");
+    assert!(server.post_json("/v1/bakes", r#"{"scene": 7}"#).problem(422).contains("built-in scene's name"));
+    server.stop();
+}

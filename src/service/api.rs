@@ -62,25 +62,46 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .layer(axum::middleware::from_fn(json_bodies))
         .layer(axum::middleware::from_fn_with_state(shared.clone(), authenticate))
         .layer(axum::middleware::from_fn_with_state(shared.clone(), loopback_hosts))
-        .layer(axum::middleware::from_fn(method_not_allowed))
+        .layer(axum::middleware::from_fn(problem_documents))
         .with_state(shared)
 }
 
-/// The router's bare 405 (no body) as a problem document with the `Allow` header RFC 9110
-/// asks for, both naming the methods `ROUTES` lists for the path.
-async fn method_not_allowed(request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+/// Every error answer as an RFC 9457 problem document, whoever made it: the router's bare 405
+/// gets the `Allow` header RFC 9110 asks for (naming the methods `ROUTES` lists for the path),
+/// and extractor rejections (a path segment that is not valid, a body over the limit) their text
+/// as the detail. A URI longer than `MAX_URI` is refused here with 414.
+async fn problem_documents(request: axum::extract::Request, next: axum::middleware::Next) -> Response {
     let (method, path) = (request.method().clone(), request.uri().path().to_string());
+    let uri_len = request.uri().to_string().len();
+    if uri_len > MAX_URI {
+        return problem(StatusCode::URI_TOO_LONG, "URI too long", format!("the request URI is {uri_len} bytes; at most {MAX_URI}"));
+    }
     let response = next.run(request).await;
-    if response.status() != StatusCode::METHOD_NOT_ALLOWED || response.headers().contains_key(header::CONTENT_TYPE) {
+    let status = response.status();
+    let is_problem = response.headers().get(header::CONTENT_TYPE).is_some_and(|v| v.as_bytes().starts_with(b"application/problem+json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_problem {
         return response;
     }
-    let allowed = allowed_methods(&path).join(", ");
-    let mut r = problem(StatusCode::METHOD_NOT_ALLOWED, "method not allowed", format!("{method} {path}: this route allows {allowed}"));
-    if let Ok(v) = HeaderValue::from_str(&allowed) {
-        r.headers_mut().insert(header::ALLOW, v);
+    let title = status.canonical_reason().unwrap_or("error").to_ascii_lowercase();
+    if status == StatusCode::METHOD_NOT_ALLOWED {
+        let allowed = allowed_methods(&path).join(", ");
+        let mut r = problem(status, &title, format!("{method} {path}: this route allows {allowed}"));
+        if let Ok(v) = HeaderValue::from_str(&allowed) {
+            r.headers_mut().insert(header::ALLOW, v);
+        }
+        return r;
+    }
+    let retry_after = response.headers().get(header::RETRY_AFTER).cloned();
+    let text = axum::body::to_bytes(response.into_body(), 4096).await.map(|b| String::from_utf8_lossy(&b).trim().to_string()).unwrap_or_default();
+    let mut r = problem(status, &title, if text.is_empty() { format!("{method} {path}: {title}") } else { text });
+    if let Some(v) = retry_after {
+        r.headers_mut().insert(header::RETRY_AFTER, v);
     }
     r
 }
+
+/// The longest request URI served, bytes.
+pub const MAX_URI: usize = 8192;
 
 /// The methods `ROUTES` lists for `path` (a `{name}` segment matches any one segment), upper case.
 fn allowed_methods(path: &str) -> Vec<String> {
@@ -338,16 +359,11 @@ mod tests {
 }
 
 #[derive(Deserialize)]
-#[serde(untagged)]
-enum SceneArg {
-    Name(String),
-    Scene(Box<SceneDesc>),
-}
-
-#[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct BakeRequest {
-    scene: SceneArg,
+    /// A built-in scene's name or a scene object, told apart by hand (an untagged enum would
+    /// lose the field path of an error inside the scene).
+    scene: serde_json::Value,
     strands: Option<u32>,
     rays: Option<u32>,
     source: Option<String>,
@@ -363,9 +379,14 @@ fn normalise(body: &[u8], shared: &Shared) -> Result<BakeJob, (StatusCode, Strin
     })?;
     let unprocessable = |m: String| (StatusCode::UNPROCESSABLE_ENTITY, m);
     let mut scene = match req.scene {
-        SceneArg::Name(name) if name == crate::scene::DEFAULT_SCENE => SceneDesc::default(),
-        SceneArg::Name(name) => return Err(unprocessable(format!("scene: unknown built-in scene {name:?} (try \"furry-torus\")"))),
-        SceneArg::Scene(s) => *s,
+        serde_json::Value::String(name) if name == crate::scene::DEFAULT_SCENE => SceneDesc::default(),
+        serde_json::Value::String(name) => return Err(unprocessable(format!("scene: unknown built-in scene {name:?} (try \"furry-torus\")"))),
+        value @ serde_json::Value::Object(_) => serde_path_to_error::deserialize::<_, SceneDesc>(value).map_err(|e| {
+            let path = e.path().to_string();
+            let at = if path == "." { "scene".to_string() } else { format!("scene.{path}") };
+            unprocessable(format!("{at}: {}", e.into_inner()))
+        })?,
+        _ => return Err(unprocessable("scene: must be a built-in scene's name (\"furry-torus\") or a scene object".into())),
     };
     use crate::scene::desc::HairDesc;
     match (&mut scene.hair, req.strands) {
