@@ -7,7 +7,7 @@ info:
     from them. Every error is an RFC 9457 problem document (application/problem+json).
     Besides the statuses listed per route, any request may get 421 (a server without a token
     answers only Host names of loopback: localhost, *.localhost, loopback addresses), 414 (a URI
-    over 8192 bytes), 408 (a body
+    over 8192 bytes), 405 with Allow (a method the route does not take), 408 (a body
     slower than `serve --body-timeout`), and a connection over `serve --max-connections` gets 503
     with Retry-After before its request is read.
 paths:

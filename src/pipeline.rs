@@ -373,6 +373,33 @@ pub struct Session {
 }
 
 impl Session {
+    /// The bytes of the session's large arrays (environment and prefiltered maps, strands, skin
+    /// and its sequence, attributes, a shot's copies): what keeping it costs a cache, less the
+    /// small fixed parts.
+    pub fn approximate_bytes(&self) -> u64 {
+        let v3 = std::mem::size_of::<Vec3>() as u64;
+        let hair = |h: &Hair| h.points.len() as u64 * (v3 + 4) + h.starts.len() as u64 * 4;
+        let mesh = |m: &Mesh| (m.positions.len() + m.normals.len()) as u64 * v3 + m.triangles.len() as u64 * 12;
+        let attributes = |a: &crate::bake::Attributes| a.n_o.len() as u64 * v3 + a.h_o.len() as u64 * 4;
+        let s = &self.scene;
+        let mut total = s.environment.texels.len() as u64 * v3 + hair(&s.hair) + mesh(&s.skin) + self.skin_visibility.len() as u64 * 4;
+        if let Some(crate::skin::deform::SkinMotion::Sequence(frames)) = &s.motion {
+            total += frames.iter().map(mesh).sum::<u64>();
+        }
+        if let Some(env) = self.env.get() {
+            total += (env.diffuse.texels.len() + env.specular.texels.len()) as u64 * v3;
+        }
+        if let Some(b) = self.binding.get() {
+            total += b.roots.len() as u64 * (4 + v3);
+        }
+        total += match &self.baked {
+            None => 0,
+            Some(Baked::Still(a)) => attributes(a),
+            Some(Baked::Shot(a, shot)) => attributes(a) + shot.approximate_bytes(),
+        };
+        total
+    }
+
     /// Plans `scene` (or takes it as written) and applies the plan. A planned session has its
     /// environment prefiltered already (the planner chose it); one as written prefilters on
     /// first use.

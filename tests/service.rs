@@ -983,3 +983,137 @@ fn every_error_is_a_problem_document_and_scene_errors_keep_their_field_path() {
     assert!(server.post_json("/v1/bakes", r#"{"scene": 7}"#).problem(422).contains("built-in scene's name"));
     server.stop();
 }
+
+/// The value of the metric line that starts with `name` (labels included), if any.
+fn metric(text: &str, name: &str) -> Option<f64> {
+    text.lines().find(|l| l.starts_with(name) && l[name.len()..].starts_with(' ')).and_then(|l| l.rsplit(' ').next()?.parse().ok())
+}
+
+#[test]
+fn metrics_count_requests_by_route_and_status_with_latency_and_the_warm_sessions_by_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    for _ in 0..3 {
+        assert_eq!(server.get("/healthz").status, 200);
+    }
+    server.get("/no/such/route").problem(404);
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30")).status, 200);
+    let text = String::from_utf8(server.get("/metrics").body).unwrap();
+    assert_eq!(metric(&text, r#"hairbake_requests_total{route="/healthz",method="get",status="200"}"#), Some(3.0), "{text}");
+    assert_eq!(metric(&text, r#"hairbake_requests_total{route="other",method="get",status="404"}"#), Some(1.0));
+    assert_eq!(metric(&text, r#"hairbake_requests_total{route="/v1/bakes",method="post",status="202"}"#), Some(1.0));
+    assert_eq!(metric(&text, r#"hairbake_request_seconds_count{route="/healthz"}"#), Some(3.0));
+    assert_eq!(metric(&text, r#"hairbake_request_seconds_bucket{route="/healthz",le="+Inf"}"#), Some(3.0));
+    assert_eq!(metric(&text, "hairbake_event_streams"), Some(0.0));
+    // The session of the frame is kept, and its bytes counted.
+    let warm = metric(&text, "hairbake_warm_session_bytes").unwrap();
+    assert!(warm > 100_000.0, "{warm}");
+    server.stop();
+    // With a budget smaller than one session, none is kept.
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start_with(hairbake::service::Config { warm_bytes: 1000, ..hairbake::service::Config::new(dir.path().to_path_buf()) });
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30")).status, 200);
+    let text = String::from_utf8(server.get("/metrics").body).unwrap();
+    assert_eq!(metric(&text, "hairbake_warm_session_bytes"), Some(0.0));
+    server.stop();
+}
+
+/// The statuses `proto/openapi.yaml` lists per (path, method), read by its indentation (the
+/// document is ours and keeps that layout), and the ones its description allows anywhere.
+fn documented_statuses() -> (std::collections::HashSet<(String, String, u16)>, Vec<u16>) {
+    let doc = hairbake::service::api::OPENAPI;
+    let (mut path, mut method) = (String::new(), String::new());
+    let mut listed = std::collections::HashSet::new();
+    for line in doc.lines() {
+        let indent = line.len() - line.trim_start().len();
+        let t = line.trim();
+        match indent {
+            2 if t.starts_with('/') => path = t.trim_end_matches(':').to_string(),
+            4 if t.ends_with(':') => method = t.trim_end_matches(':').to_string(),
+            8 if t.starts_with('"') => {
+                if let Ok(status) = t[1..4].parse::<u16>() {
+                    listed.insert((path.clone(), method.clone(), status));
+                }
+            }
+            _ => {}
+        }
+    }
+    (listed, vec![405, 408, 414, 421])
+}
+
+#[test]
+fn every_status_a_route_answered_is_in_the_openapi_document() {
+    let json = ("Content-Type", "application/json");
+    let mut seen = String::new();
+    // A tour of every route, good and bad, on an open server and on one with a token.
+    {
+        let dir = tempfile::tempdir().unwrap();
+        let server = Server::start(dir.path());
+        for path in ["/healthz", "/readyz", "/metrics", "/openapi.yaml", "/v1/jobs", "/v1/jobs?limit=0", "/v1/jobs/0000", "/v1/bakes/0000", "/v1/bakes/0000/events", "/v1/bakes/0000/frames/0"] {
+            server.get(path);
+        }
+        let slow = server.post_json("/v1/bakes", SLOW).body_json()["id"].as_str().unwrap().to_string();
+        wait_running(&server, &slow);
+        let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+        server.get(&format!("/v1/bakes/{id}/frames/0"));
+        server.request("DELETE", &format!("/v1/bakes/{slow}"), &[], b"");
+        server.wait(&id);
+        server.post_json("/v1/bakes", SMALL);
+        server.post_json("/v1/bakes", "{");
+        server.post_json("/v1/bakes", r#"{"scene": {"nope": 1}}"#);
+        server.request("POST", "/v1/bakes", &[json], &vec![b' '; (1 << 20) + 10]);
+        server.request("POST", "/v1/bakes", &[], SMALL.as_bytes());
+        server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"");
+        server.request("DELETE", "/v1/bakes/0000", &[], b"");
+        server.get(&format!("/v1/bakes/{id}"));
+        server.get(&format!("/v1/bakes/{id}/events"));
+        for q in ["?width=40&height=30", "?format=gif", "?width=0"] {
+            server.get(&format!("/v1/bakes/{id}/frames/0{q}"));
+        }
+        let etag = server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30")).header("etag").unwrap().to_string();
+        server.request("GET", &format!("/v1/bakes/{id}/frames/0?width=40&height=30"), &[("If-None-Match", &etag)], b"");
+        server.get(&format!("/v1/bakes/{id}/frames/9"));
+        let job = server.post_json("/v1/jobs", &format!(r#"{{"bake": {SMALL}, "first": 0, "last": 0, "width": 40, "height": 30}}"#)).body_json();
+        server.get(&format!("/v1/jobs/{}", job["id"].as_str().unwrap()));
+        server.post_json("/v1/jobs", "{");
+        server.post_json("/v1/jobs", r#"{"bake": {}, "first": 2, "last": 1}"#);
+        server.request("PUT", "/v1/jobs", &[json], b"{}");
+        seen += &String::from_utf8(server.get("/metrics").body).unwrap();
+        server.stop();
+    }
+    {
+        let dir = tempfile::tempdir().unwrap();
+        let server = with_token(dir.path());
+        server.post_json("/v1/bakes", SMALL);
+        server.post_json("/v1/jobs", "{}");
+        server.request("DELETE", "/v1/bakes/0000", &[], b"");
+        let bearer = format!("Bearer {TOKEN}");
+        let id = server.request("POST", "/v1/bakes", &[json, ("Authorization", &bearer)], SMALL.as_bytes()).body_json()["id"].as_str().unwrap().to_string();
+        server.wait(&id);
+        server.get(&format!("/v1/bakes/{id}/frames/0"));
+        seen += &String::from_utf8(server.get("/metrics").body).unwrap();
+        server.stop();
+    }
+    let (listed, anywhere) = documented_statuses();
+    let mut answered = std::collections::BTreeSet::new();
+    for line in seen.lines().filter(|l| l.starts_with("hairbake_requests_total{")) {
+        let label = |name: &str| line.split(&format!("{name}=\"")).nth(1).and_then(|r| r.split('"').next()).unwrap().to_string();
+        let (route, method, status) = (label("route"), label("method"), label("status").parse::<u16>().unwrap());
+        if route != "other" {
+            answered.insert((route, method, status));
+        }
+    }
+    let missing: Vec<_> = answered.iter().filter(|(r, m, s)| !anywhere.contains(s) && !listed.contains(&(r.clone(), m.clone(), *s))).collect();
+    assert!(missing.is_empty(), "answered but not documented: {missing:?}");
+    // The tour covered every documented route and method.
+    let toured: std::collections::BTreeSet<(String, String)> = answered.iter().map(|(r, m, _)| (r.clone(), m.clone())).collect();
+    for (path, methods) in hairbake::service::api::ROUTES {
+        for m in *methods {
+            assert!(toured.contains(&(path.to_string(), m.to_string())), "the tour missed {m} {path}");
+        }
+    }
+}

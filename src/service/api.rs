@@ -63,6 +63,7 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .layer(axum::middleware::from_fn_with_state(shared.clone(), authenticate))
         .layer(axum::middleware::from_fn_with_state(shared.clone(), loopback_hosts))
         .layer(axum::middleware::from_fn(problem_documents))
+        .layer(axum::middleware::from_fn_with_state(shared.clone(), observe))
         .with_state(shared)
 }
 
@@ -100,20 +101,37 @@ async fn problem_documents(request: axum::extract::Request, next: axum::middlewa
     r
 }
 
+/// Counts every answer by route and status, and its latency (to the response head; an event
+/// stream's is its start) in `Metrics::requests`.
+async fn observe(AxState(s): AxState<Arc<Shared>>, request: axum::extract::Request, next: axum::middleware::Next) -> Response {
+    let (route, method) = (route_of(request.uri().path()), request.method().to_string());
+    let started = std::time::Instant::now();
+    let response = next.run(request).await;
+    let seconds = started.elapsed().as_secs_f64();
+    s.metrics.requests.lock().unwrap_or_else(|e| e.into_inner()).record(route, &method, response.status().as_u16(), seconds);
+    response
+}
+
+/// The `ROUTES` pattern `path` matches (a `{name}` segment matches any one segment), or `other`.
+fn route_of(path: &str) -> &'static str {
+    let segments: Vec<&str> = path.split('/').collect();
+    ROUTES
+        .iter()
+        .map(|(pattern, _)| *pattern)
+        .find(|pattern| {
+            let p: Vec<&str> = pattern.split('/').collect();
+            p.len() == segments.len() && p.iter().zip(&segments).all(|(a, b)| a.starts_with('{') || a == b)
+        })
+        .unwrap_or("other")
+}
+
 /// The longest request URI served, bytes.
 pub const MAX_URI: usize = 8192;
 
 /// The methods `ROUTES` lists for `path` (a `{name}` segment matches any one segment), upper case.
 fn allowed_methods(path: &str) -> Vec<String> {
-    let segments: Vec<&str> = path.split('/').collect();
-    ROUTES
-        .iter()
-        .filter(|(pattern, _)| {
-            let p: Vec<&str> = pattern.split('/').collect();
-            p.len() == segments.len() && p.iter().zip(&segments).all(|(a, b)| a.starts_with('{') || a == b)
-        })
-        .flat_map(|(_, methods)| methods.iter().map(|m| m.to_ascii_uppercase()))
-        .collect()
+    let route = route_of(path);
+    ROUTES.iter().filter(|(pattern, _)| *pattern == route).flat_map(|(_, methods)| methods.iter().map(|m| m.to_ascii_uppercase())).collect()
 }
 
 /// A POST to a route that takes one must say its body is JSON (`application/json`, or a
@@ -269,6 +287,35 @@ async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
             s.store.bytes_stored(),
             load(&m.job_worker_looks)
         ));
+        out.push_str("# HELP hairbake_job_frames Job frames by state.\n# TYPE hairbake_job_frames gauge\n");
+        for (state, n) in s.store.job_frame_counts().unwrap_or_default() {
+            out.push_str(&format!("hairbake_job_frames{{state=\"{state}\"}} {n}\n"));
+        }
+        out.push_str(&format!(
+            "# HELP hairbake_event_streams Event streams open.\n# TYPE hairbake_event_streams gauge\nhairbake_event_streams {}\n\
+             # HELP hairbake_warm_session_bytes Bytes of the sessions kept warm for their next frames.\n# TYPE hairbake_warm_session_bytes gauge\nhairbake_warm_session_bytes {}\n\
+             # HELP hairbake_frame_store_failures_total Rendered frames served but not cached (a full disk).\n# TYPE hairbake_frame_store_failures_total counter\nhairbake_frame_store_failures_total {}\n\
+             # HELP hairbake_state_write_retries_total State writes that failed and were retried.\n# TYPE hairbake_state_write_retries_total counter\nhairbake_state_write_retries_total {}\n",
+            s.streams.load(Ordering::Relaxed),
+            s.warm_bytes(),
+            load(&m.frame_store_failures),
+            load(&m.state_write_retries)
+        ));
+        let requests = m.requests.lock().unwrap_or_else(|e| e.into_inner());
+        out.push_str("# HELP hairbake_requests_total Answered requests by route and status.\n# TYPE hairbake_requests_total counter\n");
+        for ((route, method, status), n) in &requests.by_status {
+            out.push_str(&format!("hairbake_requests_total{{route=\"{route}\",method=\"{method}\",status=\"{status}\"}} {n}\n"));
+        }
+        out.push_str("# HELP hairbake_request_seconds Time to the response head by route.\n# TYPE hairbake_request_seconds histogram\n");
+        for (route, (buckets, sum)) in &requests.latency {
+            let mut cumulative = 0;
+            for (i, n) in buckets.iter().enumerate() {
+                cumulative += n;
+                let le = super::LATENCY_BUCKETS.get(i).map_or("+Inf".to_string(), |b| b.to_string());
+                out.push_str(&format!("hairbake_request_seconds_bucket{{route=\"{route}\",le=\"{le}\"}} {cumulative}\n"));
+            }
+            out.push_str(&format!("hairbake_request_seconds_sum{{route=\"{route}\"}} {sum}\nhairbake_request_seconds_count{{route=\"{route}\"}} {cumulative}\n"));
+        }
         ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
     })
     .await

@@ -56,6 +56,9 @@ pub struct Config {
     pub max_streams: usize,
     /// Timeouts, the connection cap and the shutdown deadline (`listen`).
     pub limits: listen::Limits,
+    /// Bytes the sessions kept warm for their next frames may hold (least recently used
+    /// dropped first); a session over it is not kept.
+    pub warm_bytes: u64,
 }
 
 impl std::fmt::Debug for Config {
@@ -72,6 +75,7 @@ impl std::fmt::Debug for Config {
             .field("max_control_points", &self.max_control_points)
             .field("max_streams", &self.max_streams)
             .field("limits", &self.limits)
+            .field("warm_bytes", &self.warm_bytes)
             // The token itself is never printed.
             .field("token", &self.token.as_ref().map(|_| "<redacted>"))
             .finish()
@@ -119,6 +123,7 @@ impl Config {
             max_control_points: 10_000_000,
             max_streams: 256,
             limits: listen::Limits::default(),
+            warm_bytes: 1 << 30,
         }
     }
 }
@@ -149,26 +154,57 @@ pub struct Shared {
     pub metrics: Metrics,
     /// Recently used sessions (scene, plan, prefiltered environment, bake), by bake id: a
     /// re-shade then costs only the shading (bounded; cleared when full).
-    pub(crate) warm: Mutex<HashMap<String, Arc<Session>>>,
+    pub(crate) warm: Mutex<Warm>,
     /// Open event streams (capped at `Config::max_streams`).
     pub(crate) streams: AtomicUsize,
 }
 
-/// Warm entries kept at most.
-const WARM_CAPACITY: usize = 16;
-
 impl Shared {
     pub(crate) fn warm(&self, id: &str) -> Option<Arc<Session>> {
-        self.warm.lock().unwrap_or_else(|e| e.into_inner()).get(id).cloned()
+        let mut warm = self.warm.lock().unwrap_or_else(|e| e.into_inner());
+        warm.clock += 1;
+        let clock = warm.clock;
+        warm.sessions.get_mut(id).map(|(used, _, s)| {
+            *used = clock;
+            s.clone()
+        })
     }
 
-    pub(crate) fn keep_warm(&self, id: &str, warm: Arc<Session>) {
-        let mut map = self.warm.lock().unwrap_or_else(|e| e.into_inner());
-        if map.len() >= WARM_CAPACITY {
-            map.clear();
+    /// Keeps a session for the next frames of its bake, within `Config::warm_bytes`: the least
+    /// recently used go first, and a session larger than the whole budget is not kept.
+    pub(crate) fn keep_warm(&self, id: &str, session: Arc<Session>) {
+        let bytes = session.approximate_bytes();
+        let budget = self.config.warm_bytes;
+        if bytes > budget {
+            return;
         }
-        map.insert(id.to_string(), warm);
+        let mut warm = self.warm.lock().unwrap_or_else(|e| e.into_inner());
+        warm.clock += 1;
+        let clock = warm.clock;
+        if let Some((_, old, _)) = warm.sessions.insert(id.to_string(), (clock, bytes, session)) {
+            warm.bytes -= old;
+        }
+        warm.bytes += bytes;
+        while warm.bytes > budget {
+            let Some(oldest) = warm.sessions.iter().min_by_key(|(_, (used, _, _))| *used).map(|(k, _)| k.clone()) else { break };
+            if let Some((_, b, _)) = warm.sessions.remove(&oldest) {
+                warm.bytes -= b;
+            }
+        }
     }
+
+    /// Bytes of the warm sessions.
+    pub(crate) fn warm_bytes(&self) -> u64 {
+        self.warm.lock().unwrap_or_else(|e| e.into_inner()).bytes
+    }
+}
+
+/// The warm sessions: per bake id its last use, its bytes and the session.
+#[derive(Default)]
+pub(crate) struct Warm {
+    sessions: HashMap<String, (u64, u64, Arc<Session>)>,
+    bytes: u64,
+    clock: u64,
 }
 
 /// Counters for `/metrics`.
@@ -188,6 +224,30 @@ pub struct Metrics {
     pub frame_store_failures: AtomicU64,
     /// Writes of a bake's or a job frame's state that failed and were retried.
     pub state_write_retries: AtomicU64,
+    /// Requests by route and status, and their latency by route.
+    pub requests: Mutex<Requests>,
+}
+
+/// Upper bounds of the latency histogram's buckets, seconds (Prometheus `le`).
+pub const LATENCY_BUCKETS: [f64; 13] = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
+
+/// Counts of answered requests, keyed by route pattern (`api::ROUTES`, or `other`).
+#[derive(Default)]
+pub struct Requests {
+    /// (route, method, status) -> requests.
+    pub by_status: std::collections::BTreeMap<(&'static str, String, u16), u64>,
+    /// route -> (count per bucket of `LATENCY_BUCKETS`, then beyond; sum of seconds).
+    pub latency: std::collections::BTreeMap<&'static str, ([u64; 14], f64)>,
+}
+
+impl Requests {
+    pub fn record(&mut self, route: &'static str, method: &str, status: u16, seconds: f64) {
+        *self.by_status.entry((route, method.to_ascii_lowercase(), status)).or_default() += 1;
+        let (buckets, sum) = self.latency.entry(route).or_insert(([0; 14], 0.0));
+        let i = LATENCY_BUCKETS.iter().position(|&b| seconds <= b).unwrap_or(LATENCY_BUCKETS.len());
+        buckets[i] += 1;
+        *sum += seconds;
+    }
 }
 
 impl Shared {
@@ -560,7 +620,7 @@ async fn run_locked(
         running: Mutex::new(HashMap::new()),
         stopping: AtomicBool::new(false),
         metrics: Metrics::default(),
-        warm: Mutex::new(HashMap::new()),
+        warm: Mutex::new(Warm::default()),
         streams: AtomicUsize::new(0),
     });
     for id in &recovered {

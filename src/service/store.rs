@@ -459,6 +459,14 @@ impl Store {
     }
 
     /// Number of bakes in each state.
+    /// Job frames by state.
+    pub fn job_frame_counts(&self) -> Result<Vec<(String, u64)>, StoreError> {
+        let db = self.db();
+        let mut stmt = db.prepare("SELECT state, COUNT(*) FROM job_frames GROUP BY state")?;
+        let rows = stmt.query_map([], |r| Ok((r.get::<_, String>(0)?, r.get::<_, i64>(1)? as u64)))?;
+        rows.collect::<Result<Vec<_>, _>>().map_err(StoreError::from)
+    }
+
     pub fn counts(&self) -> Result<Vec<(String, u64)>, StoreError> {
         let db = self.db();
         let mut stmt = db.prepare("SELECT state, COUNT(*) FROM bakes GROUP BY state")?;
