@@ -1117,3 +1117,22 @@ fn every_status_a_route_answered_is_in_the_openapi_document() {
         }
     }
 }
+
+#[test]
+fn cached_frames_are_served_within_a_byte_budget_even_one_smaller_than_a_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = hairbake::service::Config { max_hit_kib: 1, max_render_pixels: 100, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
+    let server = Server::start_with(config);
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    // A render larger than the pixel budget runs alone; its cached copy is larger than the
+    // byte budget and is still served, one at a time.
+    let path = format!("/v1/bakes/{id}/frames/0?width=40&height=30");
+    let first = server.get(&path);
+    assert_eq!(first.status, 200);
+    assert!(first.body.len() > 1024);
+    for _ in 0..3 {
+        assert_eq!(server.get(&path).body, first.body);
+    }
+    server.stop();
+}

@@ -77,11 +77,26 @@ fn read_exr(path: &Path, name: &str) -> Result<Texels, EnvironmentError> {
     }
     // The reader takes the first layer with RGB channels, which need not be the first header:
     // bound them all before it allocates one of them.
+    // Its tiles and offset tables too, which a crafted header can make huge (found by fuzzing:
+    // a 2 KiB file whose 16 x 8 layer declared 256 x 1,048,832 tiles took 1.8 GiB): a tile may
+    // exceed its layer only up to 256 texels a side, and every chunk's offset must fit in the file.
+    let file_len = std::fs::metadata(path).map_err(|source| EnvironmentError::Io { path: name.into(), source })?.len();
+    let mut offsets = 0u64;
     for header in meta.headers.iter() {
         let size = header.layer_size;
         if size.width() > MAX_SIDE || size.height() > MAX_SIDE {
             return Err(EnvironmentError::BadSize { path: name.into(), width: size.width(), height: size.height() });
         }
+        if let exr::meta::BlockDescription::Tiles(tiles) = &header.blocks {
+            let t = tiles.tile_size;
+            if t.width() > size.width().max(256) || t.height() > size.height().max(256) {
+                return Err(EnvironmentError::Exr { path: name.into(), message: format!("tiles of {}x{} for a {}x{} layer", t.width(), t.height(), size.width(), size.height()) });
+            }
+        }
+        offsets = offsets.saturating_add(8u64.saturating_mul(header.chunk_count as u64));
+    }
+    if offsets > file_len {
+        return Err(EnvironmentError::Exr { path: name.into(), message: format!("its headers declare more chunks than its {file_len} bytes can hold") });
     }
     let image = exr::prelude::read_first_rgba_layer_from_file(
         path,
@@ -125,6 +140,27 @@ mod tests {
         })
         .unwrap();
         assert_eq!(load(&path).unwrap(), map);
+    }
+
+    #[test]
+    fn an_exr_declaring_tiles_far_larger_than_its_layer_is_refused_before_allocating_them() {
+        // A tiled 16 x 8 image whose header claims 64 x 65,536 tiles (the fuzzer's find was of
+        // this shape): refused by the check, where the reader would allocate 64 MiB per channel.
+        use exr::prelude::*;
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tiles.exr");
+        let channels = SpecificChannels::rgba(|_: Vec2<usize>| (1.0f32, 1.0f32, 1.0f32, 1.0f32));
+        let mut layer = Layer::new((16, 8), LayerAttributes::named("env"), Encoding::UNCOMPRESSED, channels);
+        layer.encoding.blocks = Blocks::Tiles(Vec2(16, 8));
+        Image::from_layer(layer).write().to_file(&path).unwrap();
+        assert!(load(&path).is_ok());
+        // The tile height is a u32 at a fixed place after the "tiles" attribute's name and type.
+        let mut bytes = std::fs::read(&path).unwrap();
+        let at = bytes.windows(6).position(|w| w == b"tiles\0").unwrap() + b"tiles\0tiledesc\0".len() + 4;
+        bytes[at + 4..at + 8].copy_from_slice(&65_536u32.to_le_bytes());
+        std::fs::write(&path, &bytes).unwrap();
+        let e = load(&path).unwrap_err().to_string();
+        assert!(e.contains("tiles of 16x65536 for a 16x8 layer"), "{e}");
     }
 
     #[test]

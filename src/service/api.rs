@@ -246,6 +246,13 @@ fn internal(e: impl std::fmt::Display) -> Response {
     problem(StatusCode::INTERNAL_SERVER_ERROR, "internal error", e.to_string())
 }
 
+/// 503 with `Retry-After: 1`: a bound on costly work is reached; the request can be repeated.
+fn busy(detail: &str) -> Response {
+    let mut r = problem(StatusCode::SERVICE_UNAVAILABLE, "busy", format!("{detail}: retry shortly"));
+    r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+    r
+}
+
 /// A store failure: 507 with `Retry-After` when the disk is full (it passes once space is freed;
 /// nothing was recorded), otherwise 500.
 fn store_failure(e: StoreError) -> Response {
@@ -418,6 +425,16 @@ struct BakeRequest {
 
 /// Parses and normalises a bake request; errors are (status, detail).
 fn normalise(body: &[u8], shared: &Shared) -> Result<BakeJob, (StatusCode, String)> {
+    normalise_with(body, &shared.config, Some(&shared.store))
+}
+
+/// `normalise` on a configuration alone, for the fuzzer (`fuzz/`): without a store, file
+/// references are refused as if `--files` were not set.
+pub fn normalise_request(body: &[u8], config: &super::Config) -> Result<BakeJob, (StatusCode, String)> {
+    normalise_with(body, &super::Config { files: None, ..config.clone() }, None)
+}
+
+fn normalise_with(body: &[u8], c: &super::Config, store: Option<&super::store::Store>) -> Result<BakeJob, (StatusCode, String)> {
     let value: serde_json::Value =
         serde_json::from_slice(body).map_err(|e| (StatusCode::BAD_REQUEST, format!("malformed JSON: {e}")))?;
     let req: BakeRequest = serde_path_to_error::deserialize(value).map_err(|e| {
@@ -441,7 +458,6 @@ fn normalise(body: &[u8], shared: &Shared) -> Result<BakeJob, (StatusCode, Strin
         (HairDesc::File(_), Some(_)) => return Err(unprocessable("strands: overrides a groom; this scene's hair is a file".into())),
         _ => {}
     }
-    let c = &shared.config;
     if let HairDesc::Groom(g) = &scene.hair {
         if g.strands > c.max_strands {
             return Err(unprocessable(format!("strands: at most {} on this server, got {}", c.max_strands, g.strands)));
@@ -475,7 +491,10 @@ fn normalise(body: &[u8], shared: &Shared) -> Result<BakeJob, (StatusCode, Strin
             None => {
                 let (bytes, hash) = confine(root, path, c.max_file_bytes).map_err(|e| unprocessable(format!("{field}: {e}")))?;
                 let ext = std::path::Path::new(path.as_str()).extension().and_then(|e| e.to_str()).filter(|e| e.bytes().all(|b| b.is_ascii_alphanumeric())).unwrap_or("");
-                let stored = shared.store.put_input(&hash, &ext.to_ascii_lowercase(), &bytes).map_err(|e| {
+                let Some(store) = store else {
+                    return Err(unprocessable(format!("{field}: file references are not accepted here")));
+                };
+                let stored = store.put_input(&hash, &ext.to_ascii_lowercase(), &bytes).map_err(|e| {
                     let status = if e.storage_full() { StatusCode::INSUFFICIENT_STORAGE } else { StatusCode::INTERNAL_SERVER_ERROR };
                     (status, format!("{field}: keeping a copy of the file: {e}"))
                 })?;
@@ -1059,16 +1078,33 @@ async fn frame(
         return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
     }
     let content_type = if format == "png" { "image/png" } else { "image/x-exr" };
-    // A cached frame needs no render slot.
+    // A cached frame needs no render slot, but its bytes count against the budget of bytes
+    // read for answers at once (KiB permits, taken before the file is read).
     let (s2, key2, format2) = (s.clone(), key.clone(), format.clone());
-    if let Ok(Some(bytes)) = tokio::task::spawn_blocking(move || s2.store.frame(&key2, &format2)).await {
-        s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
-        return (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response();
+    if let Ok(Some(len)) = tokio::task::spawn_blocking(move || s2.store.frame_len(&key2, &format2)).await {
+        let kib = (len.div_ceil(1024)).clamp(1, u64::from(s.config.max_hit_kib.max(1))) as u32;
+        let Ok(held) = s.hit_budget.clone().try_acquire_many_owned(kib) else {
+            return busy("cached frames being sent hold the server's memory budget for them");
+        };
+        let (s2, key2, format2) = (s.clone(), key.clone(), format.clone());
+        if let Ok(Some(bytes)) = tokio::task::spawn_blocking(move || s2.store.frame(&key2, &format2)).await {
+            s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
+            // The budget is held until the body is handed to the connection.
+            let body = axum::body::Body::from_stream(futures_util::stream::once(async move {
+                let _held = held;
+                Ok::<_, std::convert::Infallible>(Bytes::from(bytes))
+            }));
+            return (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], body).into_response();
+        }
     }
     // A render costs CPU a cached frame does not: with a token configured, it needs the token.
     if !authorized(&s, &headers) {
         return unauthorized("this frame is not cached: rendering it needs a valid bearer token (cached frames are open)");
     }
+    // Renders waiting or running are bounded by their pixels: beyond the budget, 503.
+    let Some(_admitted) = s.render_pixels.admit(u64::from(w) * u64::from(h)) else {
+        return busy("the renders waiting and running hold the server's pixel budget");
+    };
     // Two renders at a time at most (the machine's cores); others wait their turn. The permit
     // goes with the render, so a client that hangs up does not free a slot a render still holds.
     static RENDERS: tokio::sync::Semaphore = tokio::sync::Semaphore::const_new(2);

@@ -62,7 +62,13 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
         let t = Instant::now();
         let lat: Vec<f64> = std::thread::scope(|s| {
             let handles: Vec<_> = (0..clients)
-                .map(|c| s.spawn(move || (0..per_client).map(|k| get(&path_of(c, k)).map(|r| r.1)).collect::<Result<Vec<f64>, BenchError>>()))
+                .map(|c| {
+                    s.spawn(move || {
+                        let r = (0..per_client).map(|k| get(&path_of(c, k)).map(|r| r.1)).collect::<Result<Vec<f64>, BenchError>>();
+                        count_thread_cpu();
+                        r
+                    })
+                })
                 .collect();
             handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(BenchError::Message("client panicked".into())))).collect::<Result<Vec<_>, _>>()
         })?
@@ -83,6 +89,25 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
         let (rps, p50, p99) = load(clients, per, &|_, _| frame(512))?;
         let _ = writeln!(md, "| cached frame | {clients} | {rps:.0} | {:.2} ms | {:.2} ms |", p50 * 1e3, p99 * 1e3);
     }
+    // Thumbnails at 64 clients, closed loop, with the load generator's own CPU share.
+    log("cached thumbnails, 64 clients");
+    let thumb = format!("/v1/bakes/{id}/frames/0?width=160&height=120");
+    get(&thumb)?;
+    let cpu_before = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed);
+    let t = Instant::now();
+    let (rps, p50, p99) = load(64, 40, &|_, _| thumb.clone())?;
+    let share = client_share(cpu_before, t.elapsed().as_secs_f64());
+    let _ = writeln!(md, "| cached 160 x 120 thumbnail | 64 | {rps:.0} | {:.2} ms | {:.2} ms | (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+    // 1024 x 768 PNGs at an open-loop rate of 500 requests/s: latency from when each request
+    // was due, so a server that falls behind is charged for the queue (no coordinated omission).
+    log("cached 1024 x 768 frames, open loop at 500 requests/s");
+    let big = format!("/v1/bakes/{id}/frames/0?width=1024&height=768");
+    get(&big)?;
+    let cpu_before = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed);
+    let t = Instant::now();
+    let (rps, p50, p99) = open_loop(&addr, &big, 500.0, 1000, 64)?;
+    let share = client_share(cpu_before, t.elapsed().as_secs_f64());
+    let _ = writeln!(md, "| cached 1024 x 768, open loop at 500/s | 64 | {rps:.0} | {:.2} ms | {:.2} ms | (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
     // Re-shading: every request a frame size not seen before (the bake is warm).
     let counter = std::sync::atomic::AtomicUsize::new(0);
     for clients in [1usize, 8, 64] {
@@ -98,4 +123,68 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
     let _ = server.stop();
     let _ = std::fs::remove_dir_all(&dir);
     Ok(md)
+}
+
+/// CPU time of the finished client threads, clock ticks (`count_thread_cpu`).
+static CLIENT_CPU: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Adds this thread's CPU time (user + system, from `/proc/thread-self/stat`) to `CLIENT_CPU`;
+/// nothing where that file does not exist.
+fn count_thread_cpu() {
+    let Ok(stat) = std::fs::read_to_string("/proc/thread-self/stat") else { return };
+    // Fields after the parenthesised name: state is the 3rd, utime the 14th, stime the 15th.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let fields: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| fields.get(i).and_then(|f| f.parse::<u64>().ok()).unwrap_or(0);
+    CLIENT_CPU.fetch_add(ticks(11) + ticks(12), std::sync::atomic::Ordering::Relaxed);
+}
+
+/// The clients' share of the machine's cores since `before` over `wall` seconds (clock ticks
+/// taken as 100 a second, Linux's USER_HZ).
+fn client_share(before: u64, wall: f64) -> f64 {
+    let ticks = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed).saturating_sub(before) as f64;
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
+    ticks / 100.0 / (wall * cores)
+}
+
+/// `total` GETs of `path` due at `rate` a second, sent by `workers` threads as they fall due;
+/// each one's latency runs from when it was due. Returns (requests/s achieved, p50, p99).
+fn open_loop(addr: &str, path: &str, rate: f64, total: usize, workers: usize) -> Result<(f64, f64, f64), BenchError> {
+    let start = Instant::now() + std::time::Duration::from_millis(20);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let latencies: Vec<f64> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..workers)
+            .map(|_| {
+                s.spawn(|| {
+                    let mut out = Vec::new();
+                    loop {
+                        let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        if k >= total {
+                            break;
+                        }
+                        let due = start + std::time::Duration::from_secs_f64(k as f64 / rate);
+                        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+                            std::thread::sleep(wait);
+                        }
+                        let r = super::client::request(addr, "GET", path, &[], b"")?;
+                        if r.status != 200 {
+                            return Err(BenchError::Message(format!("open loop: HTTP {}", r.status)));
+                        }
+                        out.push(Instant::now().duration_since(due).as_secs_f64());
+                    }
+                    count_thread_cpu();
+                    Ok(out)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(BenchError::Message("client panicked".into())))).collect::<Result<Vec<_>, _>>()
+    })?
+    .into_iter()
+    .flatten()
+    .collect();
+    let wall = start.elapsed().as_secs_f64();
+    let mut sorted = latencies;
+    sorted.sort_by(f64::total_cmp);
+    let pct = |p: f64| sorted[((sorted.len() as f64 - 1.0) * p).round() as usize];
+    Ok((sorted.len() as f64 / wall, pct(0.5), pct(0.99)))
 }

@@ -59,6 +59,11 @@ pub struct Config {
     /// Bytes the sessions kept warm for their next frames may hold (least recently used
     /// dropped first); a session over it is not kept.
     pub warm_bytes: u64,
+    /// KiB of cached frames read and sent at once; beyond, 503 with `Retry-After`.
+    pub max_hit_kib: u32,
+    /// Pixels of the frame renders waiting and running at once; beyond, 503 with `Retry-After`
+    /// (a single frame larger than this still runs, alone).
+    pub max_render_pixels: u64,
 }
 
 impl std::fmt::Debug for Config {
@@ -76,6 +81,8 @@ impl std::fmt::Debug for Config {
             .field("max_streams", &self.max_streams)
             .field("limits", &self.limits)
             .field("warm_bytes", &self.warm_bytes)
+            .field("max_hit_kib", &self.max_hit_kib)
+            .field("max_render_pixels", &self.max_render_pixels)
             // The token itself is never printed.
             .field("token", &self.token.as_ref().map(|_| "<redacted>"))
             .finish()
@@ -124,6 +131,8 @@ impl Config {
             max_streams: 256,
             limits: listen::Limits::default(),
             warm_bytes: 1 << 30,
+            max_hit_kib: 512 << 10,
+            max_render_pixels: 4 * 4096 * 4096,
         }
     }
 }
@@ -157,6 +166,51 @@ pub struct Shared {
     pub(crate) warm: Mutex<Warm>,
     /// Open event streams (capped at `Config::max_streams`).
     pub(crate) streams: AtomicUsize,
+    /// KiB of cached frames being read and sent (`Config::max_hit_kib` permits).
+    pub(crate) hit_budget: Arc<tokio::sync::Semaphore>,
+    /// Pixels of the renders waiting and running (`Config::max_render_pixels`).
+    pub(crate) render_pixels: Admission,
+}
+
+/// Admission of work by its cost against a budget: admitted while the admitted total stays
+/// within it, and always when nothing else is admitted (so that one piece larger than the
+/// budget runs alone rather than never).
+pub struct Admission {
+    budget: u64,
+    admitted: Arc<Mutex<u64>>,
+}
+
+/// An admitted cost, given back when dropped.
+pub struct Admitted {
+    cost: u64,
+    admitted: Arc<Mutex<u64>>,
+}
+
+impl Admission {
+    pub fn new(budget: u64) -> Self {
+        Admission { budget, admitted: Arc::new(Mutex::new(0)) }
+    }
+
+    pub fn admit(&self, cost: u64) -> Option<Admitted> {
+        let mut total = self.admitted.lock().unwrap_or_else(|e| e.into_inner());
+        if *total > 0 && total.saturating_add(cost) > self.budget {
+            return None;
+        }
+        *total += cost;
+        Some(Admitted { cost, admitted: self.admitted.clone() })
+    }
+
+    /// The cost admitted now.
+    pub fn admitted(&self) -> u64 {
+        *self.admitted.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+impl Drop for Admitted {
+    fn drop(&mut self) {
+        let mut total = self.admitted.lock().unwrap_or_else(|e| e.into_inner());
+        *total -= self.cost.min(*total);
+    }
 }
 
 impl Shared {
@@ -611,6 +665,7 @@ async fn run_locked(
 ) -> Result<(), ServiceError> {
     let store = Store::open(&config.data, config.frame_cache_bytes)?;
     let recovered = store.recover()?;
+    let (config_hit_kib, config_render_pixels) = (config.max_hit_kib.max(1) as usize, config.max_render_pixels);
     let (tx, rx) = std::sync::mpsc::channel();
     let shared = Arc::new(Shared {
         config,
@@ -622,6 +677,8 @@ async fn run_locked(
         metrics: Metrics::default(),
         warm: Mutex::new(Warm::default()),
         streams: AtomicUsize::new(0),
+        hit_budget: Arc::new(tokio::sync::Semaphore::new(config_hit_kib)),
+        render_pixels: Admission::new(config_render_pixels),
     });
     for id in &recovered {
         shared.enqueue(id);
@@ -699,5 +756,29 @@ impl Spawned {
 impl Drop for Spawned {
     fn drop(&mut self) {
         let _ = self.finish();
+    }
+}
+
+#[cfg(test)]
+mod admission_tests {
+    use super::Admission;
+
+    #[test]
+    fn admission_keeps_to_its_budget_and_lets_one_oversized_piece_run_alone() {
+        let a = Admission::new(100);
+        let first = a.admit(60).unwrap();
+        let second = a.admit(40).unwrap();
+        assert!(a.admit(1).is_none(), "over the budget");
+        drop(first);
+        assert_eq!(a.admitted(), 40);
+        assert!(a.admit(61).is_none());
+        let third = a.admit(60).unwrap();
+        drop((second, third));
+        assert_eq!(a.admitted(), 0);
+        // Larger than the whole budget: admitted alone, and nothing beside it.
+        let huge = a.admit(1000).unwrap();
+        assert!(a.admit(1).is_none());
+        drop(huge);
+        assert!(a.admit(1).is_some());
     }
 }
