@@ -125,26 +125,28 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
     Ok(md)
 }
 
-/// CPU time of the finished client threads, clock ticks (`count_thread_cpu`).
+/// CPU time of the finished client threads, microseconds (`count_thread_cpu`).
 static CLIENT_CPU: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
-/// Adds this thread's CPU time (user + system, from `/proc/thread-self/stat`) to `CLIENT_CPU`;
-/// nothing where that file does not exist.
+/// Adds this thread's CPU time (user + system, `getrusage(RUSAGE_THREAD)`) to `CLIENT_CPU`.
 fn count_thread_cpu() {
-    let Ok(stat) = std::fs::read_to_string("/proc/thread-self/stat") else { return };
-    // Fields after the parenthesised name: state is the 3rd, utime the 14th, stime the 15th.
-    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
-    let fields: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| fields.get(i).and_then(|f| f.parse::<u64>().ok()).unwrap_or(0);
-    CLIENT_CPU.fetch_add(ticks(11) + ticks(12), std::sync::atomic::Ordering::Relaxed);
+    // SAFETY: getrusage writes into the zeroed struct it is given and reads nothing else.
+    let usage = unsafe {
+        let mut usage: libc::rusage = std::mem::zeroed();
+        if libc::getrusage(libc::RUSAGE_THREAD, &mut usage) != 0 {
+            return;
+        }
+        usage
+    };
+    let micros = |t: libc::timeval| t.tv_sec as u64 * 1_000_000 + t.tv_usec as u64;
+    CLIENT_CPU.fetch_add(micros(usage.ru_utime) + micros(usage.ru_stime), std::sync::atomic::Ordering::Relaxed);
 }
 
-/// The clients' share of the machine's cores since `before` over `wall` seconds (clock ticks
-/// taken as 100 a second, Linux's USER_HZ).
+/// The clients' share of the machine's cores since `before` over `wall` seconds.
 fn client_share(before: u64, wall: f64) -> f64 {
-    let ticks = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed).saturating_sub(before) as f64;
+    let seconds = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed).saturating_sub(before) as f64 / 1e6;
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
-    ticks / 100.0 / (wall * cores)
+    seconds / (wall * cores)
 }
 
 /// `total` GETs of `path` due at `rate` a second, sent by `workers` threads as they fall due;
