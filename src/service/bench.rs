@@ -70,16 +70,9 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
                     })
                 })
                 .collect();
-            handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(BenchError::Message("client panicked".into())))).collect::<Result<Vec<_>, _>>()
-        })?
-        .into_iter()
-        .flatten()
-        .collect();
-        let wall = t.elapsed().as_secs_f64();
-        let mut sorted = lat.clone();
-        sorted.sort_by(f64::total_cmp);
-        let pct = |p: f64| sorted[((sorted.len() as f64 - 1.0) * p).round() as usize];
-        Ok((lat.len() as f64 / wall, pct(0.5), pct(0.99)))
+            gather(handles)
+        })?;
+        Ok(rate_and_percentiles(lat, t.elapsed().as_secs_f64()))
     };
     let _ = writeln!(md, "\n| load | clients | requests/s | p50 | p99 |");
     let _ = writeln!(md, "|---|---|---|---|---|");
@@ -179,14 +172,23 @@ fn open_loop(addr: &str, path: &str, rate: f64, total: usize, workers: usize) ->
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(BenchError::Message("client panicked".into())))).collect::<Result<Vec<_>, _>>()
-    })?
-    .into_iter()
-    .flatten()
-    .collect();
-    let wall = start.elapsed().as_secs_f64();
-    let mut sorted = latencies;
-    sorted.sort_by(f64::total_cmp);
-    let pct = |p: f64| sorted[((sorted.len() as f64 - 1.0) * p).round() as usize];
-    Ok((sorted.len() as f64 / wall, pct(0.5), pct(0.99)))
+        gather(handles)
+    })?;
+    Ok(rate_and_percentiles(latencies, start.elapsed().as_secs_f64()))
+}
+
+/// (requests a second over `wall`, p50, p99) of `latencies`, seconds; zeros for none.
+fn rate_and_percentiles(mut latencies: Vec<f64>, wall: f64) -> (f64, f64, f64) {
+    if latencies.is_empty() {
+        return (0.0, 0.0, 0.0);
+    }
+    latencies.sort_by(f64::total_cmp);
+    let pct = |p: f64| latencies[((latencies.len() as f64 - 1.0) * p).round() as usize];
+    (latencies.len() as f64 / wall.max(1e-9), pct(0.5), pct(0.99))
+}
+
+/// Joins scoped client threads and gathers their latencies (a panicked client is an error).
+fn gather<'s>(handles: Vec<std::thread::ScopedJoinHandle<'s, Result<Vec<f64>, BenchError>>>) -> Result<Vec<f64>, BenchError> {
+    let per_client = handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(BenchError::Message("client panicked".into())))).collect::<Result<Vec<_>, _>>()?;
+    Ok(per_client.into_iter().flatten().collect())
 }

@@ -239,21 +239,16 @@ impl Store {
              CREATE INDEX IF NOT EXISTS jobs_by_bake ON jobs (bake);",
         )
         .map_err(|e| StoreError::open("preparing the database", e))?;
-        // Databases made before the plan column: add it (an existing column is not an error).
-        let has_plan: bool = db
-            .prepare("SELECT 1 FROM pragma_table_info('bakes') WHERE name = 'plan'")
-            .and_then(|mut st| st.exists([]))
-            .map_err(|e| StoreError::open("reading the database schema", e))?;
-        if !has_plan {
-            db.execute_batch("ALTER TABLE bakes ADD COLUMN plan TEXT").map_err(|e| StoreError::open("upgrading the database", e))?;
-        }
-        // And before the count of runs a crash interrupted.
-        let has_crashes: bool = db
-            .prepare("SELECT 1 FROM pragma_table_info('bakes') WHERE name = 'crashes'")
-            .and_then(|mut st| st.exists([]))
-            .map_err(|e| StoreError::open("reading the database schema", e))?;
-        if !has_crashes {
-            db.execute_batch("ALTER TABLE bakes ADD COLUMN crashes INTEGER NOT NULL DEFAULT 0").map_err(|e| StoreError::open("upgrading the database", e))?;
+        // Databases made before the plan column, or before the count of runs a crash
+        // interrupted: add them.
+        for (column, declaration) in [("plan", "plan TEXT"), ("crashes", "crashes INTEGER NOT NULL DEFAULT 0")] {
+            let has: bool = db
+                .prepare("SELECT 1 FROM pragma_table_info('bakes') WHERE name = ?1")
+                .and_then(|mut st| st.exists([column]))
+                .map_err(|e| StoreError::open("reading the database schema", e))?;
+            if !has {
+                db.execute_batch(&format!("ALTER TABLE bakes ADD COLUMN {declaration}")).map_err(|e| StoreError::open("upgrading the database", e))?;
+            }
         }
         // Temporary files of writes a crash interrupted are never under a final name: drop them.
         for dir in [root.join("bakes"), root.join("frames"), root.join("inputs")] {
