@@ -1136,3 +1136,26 @@ fn cached_frames_are_served_within_a_byte_budget_even_one_smaller_than_a_frame()
     }
     server.stop();
 }
+
+#[test]
+fn a_cached_frame_replaced_by_a_directory_is_rendered_and_served_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let path = format!("/v1/bakes/{id}/frames/0?width=40&height=30");
+    let first = server.get(&path);
+    assert_eq!(first.status, 200);
+    // Every cached frame's file becomes a directory of the same name.
+    for entry in std::fs::read_dir(dir.path().join("frames")).unwrap().flatten() {
+        let p = entry.path();
+        if p.extension().is_some_and(|e| e == "png") {
+            std::fs::remove_file(&p).unwrap();
+            std::fs::create_dir(&p).unwrap();
+        }
+    }
+    // Not a 500: a miss, rendered again (it cannot be cached over the directory) and served.
+    let again = server.get(&path);
+    assert_eq!((again.status, &again.body), (200, &first.body));
+    server.stop();
+}
