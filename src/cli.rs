@@ -74,6 +74,10 @@ pub struct ServeArgs {
     /// Connections open at once; one more is answered 503 with Retry-After.
     #[arg(long, default_value_t = 256, value_parser = clap::value_parser!(u32).range(1..=65536))]
     pub max_connections: u32,
+    /// Days finished jobs, Idempotency-Keys and failed or canceled bakes are kept (succeeded
+    /// bakes are kept; frames are capped by bytes).
+    #[arg(long, default_value_t = 30.0, value_parser = days_parser)]
+    pub retain_days: f64,
     /// Seconds open requests get to finish after SIGTERM or Ctrl-C.
     #[arg(long, default_value_t = 20.0, value_parser = seconds_parser)]
     pub shutdown_deadline: f64,
@@ -511,4 +515,10 @@ pub fn scene_desc(a: &SceneArgs, width: Option<u32>, height: Option<u32>) -> Res
 fn seconds_parser(text: &str) -> Result<f64, String> {
     let s: f64 = text.parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
     if s.is_finite() && s > 0.0 && s <= 86_400.0 { Ok(s) } else { Err(format!("{text}: must be above 0 and at most 86400 seconds")) }
+}
+
+/// A number of days: finite, at least 0 and at most 100 years.
+fn days_parser(text: &str) -> Result<f64, String> {
+    let d: f64 = text.parse().map_err(|_| format!("{text:?} is not a number of days"))?;
+    if d.is_finite() && (0.0..=36_500.0).contains(&d) { Ok(d) } else { Err(format!("{text}: must be in [0, 36500] days")) }
 }

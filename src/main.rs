@@ -359,7 +359,8 @@ fn serve(a: ServeArgs) -> Result<()> {
         max_connections: a.max_connections as usize,
         shutdown_deadline: std::time::Duration::from_secs_f64(a.shutdown_deadline),
     };
-    let config = hairbake::service::Config { token, files: a.files.clone(), limits, ..hairbake::service::Config::new(a.data.clone()) };
+    let retain = std::time::Duration::from_secs_f64(a.retain_days * 86_400.0);
+    let config = hairbake::service::Config { token, files: a.files.clone(), limits, retain, ..hairbake::service::Config::new(a.data.clone()) };
     config.check(a.addr)?;
     let open = if config.token.is_some() { "need the bearer token" } else { "are open (loopback only)" };
     Ok(hairbake::service::serve(a.addr, config, |addr| {

@@ -351,6 +351,7 @@ fn serve_refuses_timeouts_and_caps_it_cannot_honour() {
         (&["serve", "--body-timeout", "nan"][..], "must be above 0"),
         (&["serve", "--shutdown-deadline", "soon"][..], "is not a number of seconds"),
         (&["serve", "--max-connections", "0"][..], "--max-connections"),
+        (&["serve", "--retain-days=-1"][..], "must be in [0, 36500] days"),
     ] {
         let out = common::hairbake(args, dir.path());
         let err = String::from_utf8_lossy(&out.stderr);

@@ -1159,3 +1159,25 @@ fn a_cached_frame_replaced_by_a_directory_is_rendered_and_served_again() {
     assert_eq!((again.status, &again.body), (200, &first.body));
     server.stop();
 }
+
+#[test]
+fn finished_history_past_the_retention_time_is_forgotten_and_succeeded_bakes_stay() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let job = server.post_json("/v1/jobs", &format!(r#"{{"bake": {SMALL}, "first": 0, "last": 0, "width": 40, "height": 30}}"#)).body_json();
+    let (id, bake) = (job["id"].as_str().unwrap().to_string(), job["bake"].as_str().unwrap().to_string());
+    server.finish_job(&id);
+    server.stop();
+    // Restarted with no retention at all: the finished job goes at start; its bake stays.
+    let config = hairbake::service::Config { retain: Duration::ZERO, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
+    let server = Server::start_with(config);
+    let start = Instant::now();
+    while server.get(&format!("/v1/jobs/{id}")).status != 404 {
+        assert!(start.elapsed() < Duration::from_secs(30), "the finished job was never collected");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let text = String::from_utf8(server.get("/metrics").body).unwrap();
+    assert_eq!(metric(&text, r#"hairbake_collected_total{what="jobs"}"#), Some(1.0), "{text}");
+    assert_eq!(server.get(&format!("/v1/bakes/{bake}")).body_json()["state"], "succeeded");
+    server.stop();
+}

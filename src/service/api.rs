@@ -308,6 +308,13 @@ async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
             load(&m.frame_store_failures),
             load(&m.state_write_retries)
         ));
+        out.push_str(&format!(
+            "# HELP hairbake_collected_total History forgotten after the retention time.\n# TYPE hairbake_collected_total counter\n\
+             hairbake_collected_total{{what=\"jobs\"}} {}\nhairbake_collected_total{{what=\"idempotency_keys\"}} {}\nhairbake_collected_total{{what=\"bakes\"}} {}\n",
+            load(&m.collected_jobs),
+            load(&m.collected_keys),
+            load(&m.collected_bakes)
+        ));
         let requests = m.requests.lock().unwrap_or_else(|e| e.into_inner());
         out.push_str("# HELP hairbake_requests_total Answered requests by route and status.\n# TYPE hairbake_requests_total counter\n");
         for ((route, method, status), n) in &requests.by_status {

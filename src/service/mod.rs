@@ -64,6 +64,9 @@ pub struct Config {
     /// Pixels of the frame renders waiting and running at once; beyond, 503 with `Retry-After`
     /// (a single frame larger than this still runs, alone).
     pub max_render_pixels: u64,
+    /// Finished jobs, Idempotency-Keys and failed or canceled bakes older than this are
+    /// forgotten (`Store::collect`, at start and every hour).
+    pub retain: std::time::Duration,
 }
 
 impl std::fmt::Debug for Config {
@@ -83,6 +86,7 @@ impl std::fmt::Debug for Config {
             .field("warm_bytes", &self.warm_bytes)
             .field("max_hit_kib", &self.max_hit_kib)
             .field("max_render_pixels", &self.max_render_pixels)
+            .field("retain", &self.retain)
             // The token itself is never printed.
             .field("token", &self.token.as_ref().map(|_| "<redacted>"))
             .finish()
@@ -133,6 +137,7 @@ impl Config {
             warm_bytes: 1 << 30,
             max_hit_kib: 512 << 10,
             max_render_pixels: 4 * 4096 * 4096,
+            retain: std::time::Duration::from_secs(30 * 24 * 3600),
         }
     }
 }
@@ -280,6 +285,10 @@ pub struct Metrics {
     pub state_write_retries: AtomicU64,
     /// Requests by route and status, and their latency by route.
     pub requests: Mutex<Requests>,
+    /// What the hourly collection forgot: finished jobs, Idempotency-Keys, failed or canceled bakes.
+    pub collected_jobs: AtomicU64,
+    pub collected_keys: AtomicU64,
+    pub collected_bakes: AtomicU64,
 }
 
 /// Upper bounds of the latency histogram's buckets, seconds (Prometheus `le`).
@@ -693,6 +702,27 @@ async fn run_locked(
         .name("hairbake-jobs".into())
         .spawn(move || job_worker(jobs_shared))
         .map_err(ServiceError::Thread)?;
+    // The history nothing needs any more, forgotten at start and every hour after.
+    let collector = {
+        let shared = shared.clone();
+        tokio::spawn(async move {
+            let mut every = tokio::time::interval(std::time::Duration::from_secs(3600));
+            loop {
+                every.tick().await;
+                let s = shared.clone();
+                let _ = tokio::task::spawn_blocking(move || {
+                    let cutoff = store::now_nanos().saturating_sub(s.config.retain.as_nanos().min(i64::MAX as u128) as i64);
+                    if let Ok(c) = s.store.collect(cutoff) {
+                        let m = &s.metrics;
+                        m.collected_jobs.fetch_add(c.jobs, Ordering::Relaxed);
+                        m.collected_keys.fetch_add(c.keys, Ordering::Relaxed);
+                        m.collected_bakes.fetch_add(c.bakes, Ordering::Relaxed);
+                    }
+                })
+                .await;
+            }
+        })
+    };
     let app = api::app(shared.clone());
     // On the signal, stop the worker at once (event streams end with it), then let open
     // requests finish.
@@ -702,6 +732,7 @@ async fn run_locked(
         stopper.stop();
     };
     listen::serve(listener, app, shared.config.limits, signal).await;
+    collector.abort();
     shared.stop();
     let _ = tokio::task::spawn_blocking(move || (worker_thread.join(), jobs_thread.join())).await;
     Ok(())

@@ -25,6 +25,20 @@ pub enum StoreError {
     Vanished(String),
 }
 
+/// What `Store::collect` forgot.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Collected {
+    pub jobs: u64,
+    pub frames: u64,
+    pub keys: u64,
+    pub bakes: u64,
+}
+
+/// Now, nanoseconds since the epoch (the `created` columns' unit).
+pub fn now_nanos() -> i64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64)
+}
+
 /// Ends of the process in a row during one bake after which `recover` fails it.
 pub const MAX_CRASHES: u32 = 3;
 
@@ -240,14 +254,19 @@ impl Store {
         )
         .map_err(|e| StoreError::open("preparing the database", e))?;
         // Databases made before the plan column, or before the count of runs a crash
-        // interrupted: add them.
-        for (column, declaration) in [("plan", "plan TEXT"), ("crashes", "crashes INTEGER NOT NULL DEFAULT 0")] {
+        // interrupted, add them.
+        // (And idempotency keys before their time of use; keys from before count as old.)
+        for (table, column, declaration) in [
+            ("bakes", "plan", "plan TEXT"),
+            ("bakes", "crashes", "crashes INTEGER NOT NULL DEFAULT 0"),
+            ("idempotency", "created", "created INTEGER NOT NULL DEFAULT 0"),
+        ] {
             let has: bool = db
-                .prepare("SELECT 1 FROM pragma_table_info('bakes') WHERE name = ?1")
+                .prepare(&format!("SELECT 1 FROM pragma_table_info('{table}') WHERE name = ?1"))
                 .and_then(|mut st| st.exists([column]))
                 .map_err(|e| StoreError::open("reading the database schema", e))?;
             if !has {
-                db.execute_batch(&format!("ALTER TABLE bakes ADD COLUMN {declaration}")).map_err(|e| StoreError::open("upgrading the database", e))?;
+                db.execute_batch(&format!("ALTER TABLE {table} ADD COLUMN {declaration}")).map_err(|e| StoreError::open("upgrading the database", e))?;
             }
         }
         // Temporary files of writes a crash interrupted are never under a final name: drop them.
@@ -286,7 +305,7 @@ impl Store {
     /// Inserts a queued record unless one exists; returns the record as stored.
     pub fn insert_queued(&self, id: &str, request: &str) -> Result<(Record, bool), StoreError> {
         let db = self.db();
-        let created = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
+        let created = now_nanos();
         let inserted = db
             .execute(
                 "INSERT OR IGNORE INTO bakes (id, request, state, created) VALUES (?1, ?2, 'queued', ?3)",
@@ -317,7 +336,7 @@ impl Store {
     pub fn insert_job(&self, job: &Job, frames: std::ops::RangeInclusive<u32>) -> Result<bool, StoreError> {
         let mut db = self.db();
         let tx = db.transaction()?;
-        let created = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos() as i64);
+        let created = now_nanos();
         let n = tx
             .execute(
                 "INSERT OR IGNORE INTO jobs (id, bake, priority, format, width, height, created) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
@@ -406,10 +425,30 @@ impl Store {
             .map_err(StoreError::from)
     }
 
+    /// Forgets the history older than `cutoff` (nanoseconds since the epoch) that nothing needs:
+    /// jobs with every frame done or failed (and their frames), Idempotency-Keys, and failed or
+    /// canceled bakes no remaining job names. Succeeded bakes stay (they are what the cache
+    /// serves) and so does anything queued or running. Returns what went, in that order.
+    pub fn collect(&self, cutoff: i64) -> Result<Collected, StoreError> {
+        let mut db = self.db();
+        let tx = db.transaction()?;
+        let finished = "SELECT id FROM jobs j WHERE j.created < ?1
+             AND NOT EXISTS (SELECT 1 FROM job_frames f WHERE f.job = j.id AND f.state IN ('pending', 'running'))";
+        let frames = tx.execute(&format!("DELETE FROM job_frames WHERE job IN ({finished})"), params![cutoff])?;
+        let jobs = tx.execute("DELETE FROM jobs WHERE created < ?1 AND NOT EXISTS (SELECT 1 FROM job_frames f WHERE f.job = jobs.id)", params![cutoff])?;
+        let keys = tx.execute("DELETE FROM idempotency WHERE created < ?1", params![cutoff])?;
+        let bakes = tx.execute(
+            "DELETE FROM bakes WHERE created < ?1 AND state IN ('failed', 'canceled') AND NOT EXISTS (SELECT 1 FROM jobs j WHERE j.bake = bakes.id)",
+            params![cutoff],
+        )?;
+        tx.commit()?;
+        Ok(Collected { jobs: jobs as u64, frames: frames as u64, keys: keys as u64, bakes: bakes as u64 })
+    }
+
     /// Binds an Idempotency-Key to a bake id, or returns the id it is already bound to.
     pub fn idempotent(&self, key: &str, id: &str) -> Result<String, StoreError> {
         let db = self.db();
-        db.execute("INSERT OR IGNORE INTO idempotency (key, id) VALUES (?1, ?2)", params![key, id])?;
+        db.execute("INSERT OR IGNORE INTO idempotency (key, id, created) VALUES (?1, ?2, ?3)", params![key, id, now_nanos()])?;
         db.query_row("SELECT id FROM idempotency WHERE key = ?1", params![key], |r| r.get(0)).map_err(StoreError::from)
     }
 
@@ -681,6 +720,44 @@ mod tests {
         // Finished, nothing is pinned.
         store.set_job_frame("big", 0, FrameState::Done, None).unwrap();
         assert!(store.pinned_frames().unwrap().is_empty());
+    }
+
+    #[test]
+    fn collection_forgets_old_finished_history_and_keeps_what_is_needed() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path(), 1 << 30).unwrap();
+        for (id, state) in [("ok", State::Succeeded), ("bad", State::Failed), ("gone", State::Canceled), ("wait", State::Queued)] {
+            store.insert_queued(id, "{}").unwrap();
+            store.set_state(id, state, None, None).unwrap();
+        }
+        let job = |id: &str, bake: &str| Job { id: id.into(), bake: bake.into(), priority: 0, format: "png".into(), width: 8, height: 8 };
+        store.insert_job(&job("old-done", "ok"), 0..=1).unwrap();
+        store.insert_job(&job("old-active", "ok"), 0..=1).unwrap();
+        store.insert_job(&job("new-done", "ok"), 0..=0).unwrap();
+        store.insert_job(&job("old-failed", "bad"), 0..=0).unwrap();
+        for (j, f, st) in [("old-done", 0, FrameState::Done), ("old-done", 1, FrameState::Failed), ("old-active", 0, FrameState::Done), ("new-done", 0, FrameState::Done), ("old-failed", 0, FrameState::Failed)] {
+            store.set_job_frame(j, f, st, None).unwrap();
+        }
+        store.idempotent("old-key", "ok").unwrap();
+        let cutoff = now_nanos();
+        store.idempotent("new-key", "ok").unwrap();
+        // Everything above is "old" but the new job and key, made after the cutoff.
+        store.db().execute("UPDATE jobs SET created = created - 1000000000000 WHERE id LIKE 'old-%'", []).unwrap();
+        store.db().execute("UPDATE bakes SET created = 0", []).unwrap();
+        store.db().execute("UPDATE jobs SET created = ?1 WHERE id = 'new-done'", params![cutoff + 1]).unwrap();
+        let c = store.collect(cutoff).unwrap();
+        assert_eq!(c, Collected { jobs: 2, frames: 3, keys: 1, bakes: 2 });
+        assert!(store.job("old-done").unwrap().is_none() && store.job("old-failed").unwrap().is_none());
+        assert!(store.job("old-active").unwrap().is_some() && store.job("new-done").unwrap().is_some());
+        assert_eq!(store.job_frames("old-active").unwrap().len(), 2);
+        // The succeeded bake (the cache's value) and the queued one stay; the failed and the
+        // canceled ones, named by no job now, go.
+        let left: Vec<String> = ["ok", "bad", "gone", "wait"].iter().filter(|id| store.get(id).unwrap().is_some()).map(|s| s.to_string()).collect();
+        assert_eq!(left, ["ok", "wait"]);
+        assert_eq!(store.idempotent("old-key", "other").unwrap(), "other", "an old key is free again");
+        assert_eq!(store.idempotent("new-key", "other").unwrap(), "ok");
+        // Nothing more to collect.
+        assert_eq!(store.collect(cutoff).unwrap(), Collected::default());
     }
 
     #[test]
