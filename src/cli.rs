@@ -171,6 +171,19 @@ pub enum BenchCommand {
     /// ray-traced bake against the reference, over hair / skin / frame pixels, per strand count
     /// and lighting (the scene's, its sky without the sun, probes).
     Split(BenchSplitArgs),
+    /// The service under a mixed load for minutes (submits, cancels, frames, jobs): resident
+    /// memory, open descriptors and the database's size at the start and the end.
+    Soak(BenchSoakArgs),
+}
+
+#[derive(Args)]
+pub struct BenchSoakArgs {
+    /// Minutes of load.
+    #[arg(long, default_value_t = 10.0)]
+    pub minutes: f64,
+    /// Client threads.
+    #[arg(long, default_value_t = 8)]
+    pub clients: usize,
 }
 
 #[derive(Args)]

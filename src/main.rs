@@ -68,6 +68,10 @@ fn run(cli: Cli) -> Result<()> {
             say!("{}", hairbake::service::bench::service_ladder(a.strands, &log)?);
             Ok(())
         }
+        Command::Bench(BenchCommand::Soak(a)) => {
+            say!("{}", hairbake::service::bench::soak(std::time::Duration::from_secs_f64(a.minutes.max(0.0) * 60.0), a.clients.max(1), &log)?);
+            Ok(())
+        }
         Command::Bench(BenchCommand::Accuracy(a)) => bench_accuracy(a),
         Command::Bench(BenchCommand::Split(a)) => bench_split(a),
     }

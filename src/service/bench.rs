@@ -192,3 +192,123 @@ fn gather<'s>(handles: Vec<std::thread::ScopedJoinHandle<'s, Result<Vec<f64>, Be
     let per_client = handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(BenchError::Message("client panicked".into())))).collect::<Result<Vec<_>, _>>()?;
     Ok(per_client.into_iter().flatten().collect())
 }
+
+/// What the process holds, sampled during a soak.
+#[derive(Clone, Copy, Debug, Default)]
+struct Sample {
+    seconds: f64,
+    rss_kib: u64,
+    fds: usize,
+    db_bytes: u64,
+    stored_bytes: u64,
+}
+
+fn sample(dir: &std::path::Path, started: Instant) -> Sample {
+    let rss_kib = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()))
+        .unwrap_or(0);
+    let fds = std::fs::read_dir("/proc/self/fd").map_or(0, |d| d.count());
+    let size = |p: std::path::PathBuf| std::fs::metadata(p).map_or(0, |m| m.len());
+    let db_bytes = size(dir.join("hairbake.db")) + size(dir.join("hairbake.db-wal"));
+    let dir_bytes = |d: std::path::PathBuf| std::fs::read_dir(d).map_or(0, |e| e.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum::<u64>());
+    let stored_bytes = dir_bytes(dir.join("bakes")) + dir_bytes(dir.join("frames")) + dir_bytes(dir.join("inputs"));
+    Sample { seconds: started.elapsed().as_secs_f64(), rss_kib, fds, db_bytes, stored_bytes }
+}
+
+/// `hairbake bench soak`: `clients` threads drive a server in this process (a fresh data
+/// directory, a 64 MiB frame cache) with a fixed rotation of work for `duration`: submit one of
+/// 40 small bakes, cancel one, fetch frames of finished bakes at sizes that keep the cache
+/// evicting, post two-frame jobs, read statuses and job lists. Samples what the process holds
+/// every tenth of the time; reports the first and last samples and the answers by status.
+pub fn soak(duration: std::time::Duration, clients: usize, log: &dyn Fn(&str)) -> Result<String, BenchError> {
+    use super::client;
+    use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+    let dir = std::env::temp_dir().join(format!("hairbake-soak-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let config = super::Config { frame_cache_bytes: 64 << 20, ..super::Config::new(dir.clone()) };
+    let server = super::Spawned::start(config).map_err(|e| BenchError::Message(format!("starting the server: {e}")))?;
+    let addr = server.addr.to_string();
+    let started = Instant::now();
+    let mut samples = vec![sample(&dir, started)];
+    let stop = AtomicBool::new(false);
+    let statuses: std::sync::Mutex<std::collections::BTreeMap<u16, u64>> = Default::default();
+    let requests = AtomicU64::new(0);
+    let json = [("Content-Type", "application/json")];
+    let bake = |k: usize| format!(r#"{{"scene": {{"hair": {{"groom": {{"strands": {}}}}}, "animation": {{"deform": {{"deformer": "bend", "amplitude": 0.3, "frames": 4}}}}}}, "source": "skin"}}"#, 200 + (k % 40));
+    std::thread::scope(|s| -> Result<(), BenchError> {
+        let workers: Vec<_> = (0..clients)
+            .map(|c| {
+                let (addr, stop, statuses, requests, bake) = (&addr, &stop, &statuses, &requests, &bake);
+                s.spawn(move || -> Result<(), BenchError> {
+                    let mut ids: Vec<String> = Vec::new();
+                    let mut iteration = 0usize;
+                    while !stop.load(Ordering::Relaxed) {
+                        // Every client goes through every kind of request, offset by its index.
+                        iteration += 1;
+                        let k = iteration * clients + c;
+                        let r = match (iteration + c) % 8 {
+                            0 | 1 => {
+                                let r = client::request(addr, "POST", "/v1/bakes", &json, bake(k).as_bytes())?;
+                                if let Some(id) = r.json().ok().and_then(|v| v["id"].as_str().map(str::to_string)) {
+                                    ids.push(id);
+                                }
+                                r
+                            }
+                            2 => match ids.get(k % ids.len().max(1)) {
+                                Some(id) if iteration % 3 == 0 => client::request(addr, "DELETE", &format!("/v1/bakes/{id}"), &[], b"")?,
+                                Some(id) => client::request(addr, "GET", &format!("/v1/bakes/{id}"), &[], b"")?,
+                                None => client::request(addr, "GET", "/healthz", &[], b"")?,
+                            },
+                            3 => {
+                                let body = format!(r#"{{"bake": {}, "first": {}, "last": {}, "width": 48, "height": 36, "priority": {}}}"#, bake(k), k % 2, k % 2 + 1, k % 3);
+                                client::request(addr, "POST", "/v1/jobs", &json, body.as_bytes())?
+                            }
+                            4 => client::request(addr, "GET", "/v1/jobs?limit=20", &[], b"")?,
+                            _ => match ids.get(k % ids.len().max(1)) {
+                                Some(id) => {
+                                    let w = 32 + (k * 7) % 129;
+                                    client::request(addr, "GET", &format!("/v1/bakes/{id}/frames/{}?width={w}&height={}", k % 4, w * 3 / 4), &[], b"")?
+                                }
+                                None => client::request(addr, "GET", "/readyz", &[], b"")?,
+                            },
+                        };
+                        requests.fetch_add(1, Ordering::Relaxed);
+                        *statuses.lock().unwrap_or_else(|e| e.into_inner()).entry(r.status).or_default() += 1;
+                        if r.status >= 500 && r.status != 503 {
+                            return Err(BenchError::Message(format!("HTTP {} on a soak request: {}", r.status, String::from_utf8_lossy(&r.body))));
+                        }
+                    }
+                    Ok(())
+                })
+            })
+            .collect();
+        let tenth = duration / 10;
+        for i in 1..=10 {
+            std::thread::sleep(tenth);
+            let now = sample(&dir, started);
+            log(&format!("{:.0} s: {} requests, RSS {} MiB, {} descriptors, database {} KiB", now.seconds, requests.load(Ordering::Relaxed), now.rss_kib / 1024, now.fds, now.db_bytes / 1024));
+            samples.push(now);
+            if i == 10 {
+                stop.store(true, Ordering::Relaxed);
+            }
+        }
+        for w in workers {
+            w.join().unwrap_or_else(|_| Err(BenchError::Message("client panicked".into())))?;
+        }
+        Ok(())
+    })?;
+    let (first, last) = (samples[1], *samples.last().unwrap_or(&samples[0]));
+    let max_rss = samples.iter().map(|s| s.rss_kib).max().unwrap_or(0);
+    let mut md = String::new();
+    let _ = writeln!(md, "{clients} clients for {:.0} s against one server in this process (2 cores), {} requests.\n", duration.as_secs_f64(), requests.load(Ordering::Relaxed));
+    let _ = writeln!(md, "| at | RSS | open descriptors | database | bakes, frames, inputs |");
+    let _ = writeln!(md, "|---|---|---|---|---|");
+    for s in [samples[0], first, last] {
+        let _ = writeln!(md, "| {:.0} s | {} MiB | {} | {} KiB | {} KiB |", s.seconds, s.rss_kib / 1024, s.fds, s.db_bytes / 1024, s.stored_bytes / 1024);
+    }
+    let _ = writeln!(md, "\nLargest RSS sampled: {} MiB. Answers by status: {}.", max_rss / 1024, statuses.lock().unwrap_or_else(|e| e.into_inner()).iter().map(|(s, n)| format!("{s}: {n}")).collect::<Vec<_>>().join(", "));
+    let _ = server.stop();
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(md)
+}
