@@ -175,9 +175,7 @@ impl Shot {
     /// The bytes of its copies of the skin and strands at the bake frame and of its binding.
     pub fn approximate_bytes(&self) -> u64 {
         let v3 = std::mem::size_of::<glam::Vec3>() as u64;
-        let skin = (self.bake_skin.positions.len() + self.bake_skin.normals.len()) as u64 * v3 + self.bake_skin.triangles.len() as u64 * 12;
-        let hair = self.bake_hair.points.len() as u64 * (v3 + 4) + self.bake_hair.starts.len() as u64 * 4;
-        skin + hair + self.binding.roots.len() as u64 * (4 + v3)
+        self.bake_skin.approximate_bytes() + self.bake_hair.approximate_bytes() + self.binding.roots.len() as u64 * (4 + v3)
     }
 
     /// A shot of attributes baked at `bake_frame` (`None`: the rest pose) of `motion`, with the

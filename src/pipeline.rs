@@ -378,13 +378,11 @@ impl Session {
     /// small fixed parts.
     pub fn approximate_bytes(&self) -> u64 {
         let v3 = std::mem::size_of::<Vec3>() as u64;
-        let hair = |h: &Hair| h.points.len() as u64 * (v3 + 4) + h.starts.len() as u64 * 4;
-        let mesh = |m: &Mesh| (m.positions.len() + m.normals.len()) as u64 * v3 + m.triangles.len() as u64 * 12;
         let attributes = |a: &crate::bake::Attributes| a.n_o.len() as u64 * v3 + a.h_o.len() as u64 * 4;
         let s = &self.scene;
-        let mut total = s.environment.texels.len() as u64 * v3 + hair(&s.hair) + mesh(&s.skin) + self.skin_visibility.len() as u64 * 4;
+        let mut total = s.environment.texels.len() as u64 * v3 + s.hair.approximate_bytes() + s.skin.approximate_bytes() + self.skin_visibility.len() as u64 * 4;
         if let Some(crate::skin::deform::SkinMotion::Sequence(frames)) = &s.motion {
-            total += frames.iter().map(mesh).sum::<u64>();
+            total += frames.iter().map(Mesh::approximate_bytes).sum::<u64>();
         }
         if let Some(env) = self.env.get() {
             total += (env.diffuse.texels.len() + env.specular.texels.len()) as u64 * v3;

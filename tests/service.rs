@@ -759,16 +759,11 @@ fn connections_over_the_cap_get_503_with_retry_after_and_free_their_place() {
     assert!(answer.contains("retry-after: 1") && answer.contains("limit of 4 connections"), "{answer}");
     // Closing one frees its place.
     drop(held.pop());
-    let start = Instant::now();
-    loop {
+    common::eventually(Duration::from_secs(30), "the freed place was never reused", || {
         let r = server.get("/healthz");
-        if r.status == 200 {
-            break;
-        }
-        assert_eq!(r.status, 503);
-        assert!(start.elapsed() < Duration::from_secs(30), "the freed place was never reused");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+        assert!(r.status == 200 || r.status == 503, "{}", r.status);
+        r.status == 200
+    });
     server.stop();
 }
 
@@ -923,11 +918,7 @@ fn a_full_disk_serves_frames_uncached_says_not_ready_and_recovers_once_space_is_
         assert!(r.problem(507).contains("disk is full"));
     }
     std::fs::remove_file(filler).unwrap();
-    let start = Instant::now();
-    while server.get("/readyz").status != 200 {
-        assert!(start.elapsed() < Duration::from_secs(60), "never ready again");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    common::eventually(Duration::from_secs(60), "never ready again", || server.get("/readyz").status == 200);
     let r = server.post_json("/v1/bakes", &other);
     assert!(r.status == 202 || r.status == 200, "{}", r.status);
     let other_id = r.body_json()["id"].as_str().unwrap().to_string();
@@ -950,11 +941,7 @@ fn a_job_posted_again_after_its_bake_was_canceled_renders_and_takes_the_new_prio
     let (id, bake_id) = (job["id"].as_str().unwrap().to_string(), job["bake"].as_str().unwrap().to_string());
     assert_eq!(server.request("DELETE", &format!("/v1/bakes/{bake_id}"), &[], b"").status, 202);
     assert_eq!(server.request("DELETE", &format!("/v1/bakes/{slow}"), &[], b"").status, 202);
-    let start = Instant::now();
-    while server.get(&format!("/v1/jobs/{id}")).body_json()["state"] != "failed" {
-        assert!(start.elapsed() < Duration::from_secs(60), "the frames never failed");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    common::eventually(Duration::from_secs(60), "the frames never failed", || server.get(&format!("/v1/jobs/{id}")).body_json()["state"] == "failed");
     // Posted again with another priority: the same job, the new priority, its bake queued
     // again, and its frame rendered.
     let again = server.post_json("/v1/jobs", &body(7));
@@ -1171,11 +1158,7 @@ fn finished_history_past_the_retention_time_is_forgotten_and_succeeded_bakes_sta
     // Restarted with no retention at all: the finished job goes at start; its bake stays.
     let config = hairbake::service::Config { retain: Duration::ZERO, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
     let server = Server::start_with(config);
-    let start = Instant::now();
-    while server.get(&format!("/v1/jobs/{id}")).status != 404 {
-        assert!(start.elapsed() < Duration::from_secs(30), "the finished job was never collected");
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    common::eventually(Duration::from_secs(30), "the finished job was never collected", || server.get(&format!("/v1/jobs/{id}")).status == 404);
     let text = String::from_utf8(server.get("/metrics").body).unwrap();
     assert_eq!(metric(&text, r#"hairbake_collected_total{what="jobs"}"#), Some(1.0), "{text}");
     assert_eq!(server.get(&format!("/v1/bakes/{bake}")).body_json()["state"], "succeeded");

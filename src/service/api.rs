@@ -1087,14 +1087,24 @@ async fn frame(
     let content_type = if format == "png" { "image/png" } else { "image/x-exr" };
     // A cached frame needs no render slot, but its bytes count against the budget of bytes
     // read for answers at once (KiB permits, taken before the file is read).
+    // One trip to the blocking pool: the size, the budget, the read.
+    enum Hit {
+        Miss,
+        Busy,
+        Bytes(Vec<u8>, tokio::sync::OwnedSemaphorePermit),
+    }
     let (s2, key2, format2) = (s.clone(), key.clone(), format.clone());
-    if let Ok(Some(len)) = tokio::task::spawn_blocking(move || s2.store.frame_len(&key2, &format2)).await {
-        let kib = (len.div_ceil(1024)).clamp(1, u64::from(s.config.max_hit_kib.max(1))) as u32;
-        let Ok(held) = s.hit_budget.clone().try_acquire_many_owned(kib) else {
-            return busy("cached frames being sent hold the server's memory budget for them");
-        };
-        let (s2, key2, format2) = (s.clone(), key.clone(), format.clone());
-        if let Ok(Some(bytes)) = tokio::task::spawn_blocking(move || s2.store.frame(&key2, &format2)).await {
+    let hit = tokio::task::spawn_blocking(move || {
+        let Some(len) = s2.store.frame_len(&key2, &format2) else { return Hit::Miss };
+        let kib = len.div_ceil(1024).clamp(1, u64::from(s2.config.max_hit_kib.max(1))) as u32;
+        let Ok(held) = s2.hit_budget.clone().try_acquire_many_owned(kib) else { return Hit::Busy };
+        s2.store.frame(&key2, &format2).map_or(Hit::Miss, |bytes| Hit::Bytes(bytes, held))
+    })
+    .await
+    .unwrap_or(Hit::Miss);
+    match hit {
+        Hit::Busy => return busy("cached frames being sent hold the server's memory budget for them"),
+        Hit::Bytes(bytes, held) => {
             s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
             // The budget is held until the body is handed to the connection.
             let body = axum::body::Body::from_stream(futures_util::stream::once(async move {
@@ -1103,6 +1113,7 @@ async fn frame(
             }));
             return (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], body).into_response();
         }
+        Hit::Miss => {}
     }
     // A render costs CPU a cached frame does not: with a token configured, it needs the token.
     if !authorized(&s, &headers) {

@@ -402,20 +402,20 @@ impl BakeJob {
     }
 }
 
-/// Stores a state change, retrying (1 s apart, waking early on any change) until it is stored
-/// or the server stops: a full disk must not leave a bake or frame `running` in the database
-/// once space is back, nor make a worker spin. Returns whether it was stored.
+/// Stores a state change; on a full disk retries it (1 s apart, waking early on any change)
+/// until it is stored or the server stops, so that a frame is not left `running` in the
+/// database once space is back, nor a worker spinning. Returns whether it was stored.
 fn record_state(shared: &Shared, write: impl Fn() -> Result<(), StoreError>) -> bool {
     loop {
-        if write().is_ok() {
-            return true;
+        match write() {
+            Ok(()) => return true,
+            Err(e) if e.storage_full() && !shared.stopping() => {
+                shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
+                let seen = shared.store.changes.current();
+                shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+            }
+            Err(_) => return false,
         }
-        shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
-        if shared.stopping() {
-            return false;
-        }
-        let seen = shared.store.changes.current();
-        shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
     }
 }
 
@@ -462,19 +462,20 @@ fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
                 Err(BakeEnd::Stopped) => (State::Queued, None, None),
                 Err(BakeEnd::Failed(e)) => (State::Failed, Some(e.as_str()), seconds),
             };
-            if shared.store.set_state(&id, state, error, seconds).is_ok() {
-                if state == State::Queued && !shared.stopping() {
-                    shared.enqueue(&id);
+            match shared.store.set_state(&id, state, error, seconds) {
+                Ok(()) => {
+                    if state == State::Queued && !shared.stopping() {
+                        shared.enqueue(&id);
+                    }
+                    break;
                 }
-                break;
-            }
-            // Not stored (a full disk): the bake still shows as running, and the write is retried
-            // with the lock released (status reads go on), the decision made again each time.
-            // Unstored at shutdown, it stays `running` in the database and `recover` queues it.
-            shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
-            if shared.stopping() {
-                break;
-            }
+                // Not stored on a full disk: the bake still shows as running, and the write is
+                // retried with the lock released (status reads go on), the decision made again
+                // each time. Unstored at shutdown (or for another reason), it stays `running`
+                // in the database and `recover` queues it.
+                Err(e) if e.storage_full() && !shared.stopping() => shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed),
+                Err(_) => break,
+            };
             drop(running);
             let seen = shared.store.changes.current();
             shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));

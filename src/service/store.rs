@@ -531,15 +531,21 @@ impl Store {
             return;
         }
         let pinned = self.pinned_frames().unwrap_or_default();
+        // The least recently used unpinned frames whose bytes cover the excess, oldest first.
+        let mut excess = index.total - self.frame_cap;
+        let victims: Vec<String> = index
+            .by_use
+            .values()
+            .filter(|name| !pinned.contains(name.split('.').next().unwrap_or("")))
+            .take_while(|name| {
+                let more = excess > 0;
+                excess = excess.saturating_sub(index.by_name.get(name.as_str()).map_or(0, |e| e.1));
+                more
+            })
+            .cloned()
+            .collect();
         let dir = self.root.join("frames");
-        let order: Vec<(u64, String)> = index.by_use.iter().map(|(&t, n)| (t, n.clone())).collect();
-        for (_, name) in order {
-            if index.total <= self.frame_cap {
-                break;
-            }
-            if pinned.contains(name.split('.').next().unwrap_or("")) {
-                continue;
-            }
+        for name in victims {
             let path = dir.join(&name);
             let gone = match std::fs::remove_file(&path) {
                 Ok(()) => true,
@@ -699,12 +705,18 @@ fn checksum_path(frame: &std::path::Path) -> PathBuf {
 mod tests {
     use super::*;
 
+    /// A store in `dir` with a frame cap of `cap` bytes and one succeeded bake, `b`.
+    fn with_bake_b(dir: &Path, cap: u64) -> Store {
+        let store = Store::open(dir, cap).unwrap();
+        store.insert_queued("b", "{}").unwrap();
+        store.set_state("b", State::Succeeded, None, None).unwrap();
+        store
+    }
+
     #[test]
     fn pinned_frames_are_the_done_frames_of_jobs_still_rendering_at_farm_scale() {
         let dir = tempfile::tempdir().unwrap();
-        let store = Store::open(dir.path(), 1 << 30).unwrap();
-        store.insert_queued("b", "{}").unwrap();
-        store.set_state("b", State::Succeeded, None, None).unwrap();
+        let store = with_bake_b(dir.path(), 1 << 30);
         // One job of 40,000 frames, all done but one; one finished job of 100.
         let big = Job { id: "big".into(), bake: "b".into(), priority: 0, format: "png".into(), width: 8, height: 8 };
         let done = Job { id: "done".into(), bake: "b".into(), priority: 0, format: "png".into(), width: 16, height: 16 };
@@ -764,9 +776,7 @@ mod tests {
     fn eviction_spares_the_frames_of_an_unfinished_job() {
         let dir = tempfile::tempdir().unwrap();
         // Room for about two 1000-byte frames (each also keeps a 32-byte checksum).
-        let store = Store::open(dir.path(), 2_100).unwrap();
-        store.insert_queued("b", "{}").unwrap();
-        store.set_state("b", State::Succeeded, None, None).unwrap();
+        let store = with_bake_b(dir.path(), 2_100);
         let job = Job { id: "j".into(), bake: "b".into(), priority: 0, format: "png".into(), width: 8, height: 8 };
         store.insert_job(&job, 0..=2).unwrap();
         let key = |n| frame_key("b", n, "png", 8, 8);
@@ -800,9 +810,7 @@ mod tests {
     #[test]
     fn job_frames_come_highest_priority_first_then_oldest_job_then_frame_order() {
         let dir = tempfile::tempdir().unwrap();
-        let store = Store::open(dir.path(), 1 << 20).unwrap();
-        store.insert_queued("b", "{}").unwrap();
-        store.set_state("b", State::Succeeded, None, None).unwrap();
+        let store = with_bake_b(dir.path(), 1 << 20);
         let job = |id: &str, priority: i64| Job { id: id.into(), bake: "b".into(), priority, format: "png".into(), width: 8, height: 8 };
         // Submitted low, high, then another high: the two high jobs first (older first), each in
         // frame order, then the low one.

@@ -133,6 +133,12 @@ impl Mesh {
     }
 
     /// Area of triangle `t`.
+    /// Bytes of its positions, normals and triangles.
+    pub fn approximate_bytes(&self) -> u64 {
+        let v3 = std::mem::size_of::<Vec3>() as u64;
+        (self.positions.len() + self.normals.len()) as u64 * v3 + self.triangles.len() as u64 * 12
+    }
+
     pub fn area(&self, t: usize) -> f32 {
         let [a, b, c] = self.corners(t);
         0.5 * (b - a).cross(c - a).length()

@@ -26,6 +26,11 @@ pub struct Hair {
 }
 
 impl Hair {
+    /// Bytes of its points, widths and strand offsets.
+    pub fn approximate_bytes(&self) -> u64 {
+        self.points.len() as u64 * (std::mem::size_of::<Vec3>() as u64 + 4) + self.starts.len() as u64 * 4
+    }
+
     /// Builds a groom from per-strand CP lists with one width for every CP.
     pub fn from_strands(strands: &[Vec<Vec3>], width: f32) -> Self {
         let mut hair = Hair { starts: vec![0], ..Default::default() };

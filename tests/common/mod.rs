@@ -8,6 +8,15 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 /// Runs the `hairbake` binary in `dir`.
+/// Polls `done` every 20 ms until it holds; fails naming `what` if it does not within `within`.
+pub fn eventually(within: Duration, what: &str, mut done: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !done() {
+        assert!(start.elapsed() < within, "{what}");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 pub fn hairbake(args: &[&str], dir: &Path) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).current_dir(dir).output().expect("runs")
 }
