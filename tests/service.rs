@@ -161,7 +161,8 @@ fn the_frame_cache_keeps_to_its_cap_least_recently_used_first() {
     let one = frame_bytes();
     server.stop();
     let cap = one * 5 / 2;
-    let config = hairbake::service::Config { frame_cache_bytes: cap, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
+    // No frames in memory: every hit goes to disk.
+    let config = hairbake::service::Config { frame_cache_bytes: cap, hot_frame_bytes: 0, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
     let server = Server::start_with(config);
     // Which sizes are on disk (each frame's file is named by its key).
     let stored = |w: u32| dir.path().join("frames").join(format!("{}.png", hairbake::service::store::frame_key(&id, 0, "png", w, 24))).exists();
@@ -1127,7 +1128,7 @@ fn cached_frames_are_served_within_a_byte_budget_even_one_smaller_than_a_frame()
 #[test]
 fn a_cached_frame_replaced_by_a_directory_is_rendered_and_served_again() {
     let dir = tempfile::tempdir().unwrap();
-    let server = Server::start(dir.path());
+    let server = Server::start_with(hairbake::service::Config { hot_frame_bytes: 0, ..hairbake::service::Config::new(dir.path().to_path_buf()) });
     let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
     assert_eq!(server.wait(&id)["state"], "succeeded");
     let path = format!("/v1/bakes/{id}/frames/0?width=40&height=30");
@@ -1162,5 +1163,75 @@ fn finished_history_past_the_retention_time_is_forgotten_and_succeeded_bakes_sta
     let text = String::from_utf8(server.get("/metrics").body).unwrap();
     assert_eq!(metric(&text, r#"hairbake_collected_total{what="jobs"}"#), Some(1.0), "{text}");
     assert_eq!(server.get(&format!("/v1/bakes/{bake}")).body_json()["state"], "succeeded");
+    server.stop();
+}
+
+#[test]
+fn frames_answered_lately_come_from_memory_within_its_budget_and_never_for_a_bake_being_made_again() {
+    let dir = tempfile::tempdir().unwrap();
+    // No warm sessions, so that a broken bake file is found by the next render.
+    let server = Server::start_with(hairbake::service::Config { warm_bytes: 0, ..hairbake::service::Config::new(dir.path().to_path_buf()) });
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let frame = |w: u32| format!("/v1/bakes/{id}/frames/0?width={w}&height=24");
+    let first = server.get(&frame(32));
+    assert_eq!(first.status, 200);
+    // Gone from disk, the frame is still answered, from memory, byte for byte.
+    for entry in std::fs::read_dir(dir.path().join("frames")).unwrap().flatten() {
+        std::fs::remove_file(entry.path()).unwrap();
+    }
+    let again = server.get(&frame(32));
+    assert_eq!((again.status, &again.body, again.header("etag")), (200, &first.body, first.header("etag")));
+    let hot = metric(&String::from_utf8(server.get("/metrics").body).unwrap(), "hairbake_hot_frame_bytes");
+    assert_eq!(hot, Some(first.body.len() as f64));
+    // The bake file breaks: the next render finds it and the bake is made again (queued behind
+    // a slow one, which holds the worker). Until it is succeeded again, not even the frame in
+    // memory is served.
+    let slow = server.post_json("/v1/bakes", SLOW).body_json()["id"].as_str().unwrap().to_string();
+    wait_running(&server, &slow);
+    std::fs::write(dir.path().join(format!("bakes/{id}.hbake")), b"not a bake").unwrap();
+    server.get(&frame(33)).problem(409);
+    assert!(server.get(&frame(32)).problem(409).contains("is queued"));
+    assert_eq!(server.request("DELETE", &format!("/v1/bakes/{slow}"), &[], b"").status, 202);
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    assert_eq!(server.get(&frame(32)).body, first.body);
+    server.stop();
+
+    // A budget of two and a half frames keeps the last two answered.
+    let config = hairbake::service::Config { hot_frame_bytes: first.body.len() as u64 * 5 / 2, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
+    let server = Server::start_with(config);
+    let sizes: Vec<usize> = [32, 33, 34].iter().map(|&w| server.get(&frame(w)).body.len()).collect();
+    let hot = metric(&String::from_utf8(server.get("/metrics").body).unwrap(), "hairbake_hot_frame_bytes").unwrap();
+    assert_eq!(hot, (sizes[1] + sizes[2]) as f64, "frames of {sizes:?} bytes");
+    server.stop();
+}
+
+#[test]
+fn frames_carry_their_length_and_a_keep_alive_connection_serves_one_after_another() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let path = format!("/v1/bakes/{id}/frames/0?width=40&height=30");
+    let mut stream = TcpStream::connect(&server.addr).unwrap();
+    stream.set_read_timeout(Some(Duration::from_secs(30))).unwrap();
+    let mut bodies = Vec::new();
+    // Rendered, then from memory: the same bytes, framed by their length.
+    for _ in 0..3 {
+        write!(stream, "GET {path} HTTP/1.1\r\nHost: localhost\r\n\r\n").unwrap();
+        let mut raw = Vec::new();
+        let mut byte = [0u8; 1];
+        while !raw.ends_with(b"\r\n\r\n") {
+            stream.read_exact(&mut byte).unwrap();
+            raw.push(byte[0]);
+        }
+        let head = hairbake::service::client::parse(&raw).unwrap();
+        assert_eq!(head.status, 200);
+        let length: usize = head.header("content-length").expect("no Content-Length").parse().unwrap();
+        let mut body = vec![0u8; length];
+        stream.read_exact(&mut body).unwrap();
+        bodies.push(body);
+    }
+    assert!(bodies.iter().all(|b| b == &bodies[0] && b.starts_with(b"\x89PNG")));
     server.stop();
 }

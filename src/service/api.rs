@@ -301,10 +301,12 @@ async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
         out.push_str(&format!(
             "# HELP hairbake_event_streams Event streams open.\n# TYPE hairbake_event_streams gauge\nhairbake_event_streams {}\n\
              # HELP hairbake_warm_session_bytes Bytes of the sessions kept warm for their next frames.\n# TYPE hairbake_warm_session_bytes gauge\nhairbake_warm_session_bytes {}\n\
+             # HELP hairbake_hot_frame_bytes Bytes of the frames answered lately kept in memory.\n# TYPE hairbake_hot_frame_bytes gauge\nhairbake_hot_frame_bytes {}\n\
              # HELP hairbake_frame_store_failures_total Rendered frames served but not cached (a full disk).\n# TYPE hairbake_frame_store_failures_total counter\nhairbake_frame_store_failures_total {}\n\
              # HELP hairbake_state_write_retries_total State writes that failed and were retried.\n# TYPE hairbake_state_write_retries_total counter\nhairbake_state_write_retries_total {}\n",
             s.streams.load(Ordering::Relaxed),
             s.warm_bytes(),
+            s.hot_bytes(),
             load(&m.frame_store_failures),
             load(&m.state_write_retries)
         ));
@@ -1056,19 +1058,28 @@ async fn frame(
     if format != "png" && format != "exr" {
         return problem(StatusCode::BAD_REQUEST, "invalid format", format!("format must be png or exr, got {format:?}"));
     }
-    let (s2, id2) = (s.clone(), id.clone());
-    let record = match tokio::task::spawn_blocking(move || s2.store.get(&id2)).await {
-        Ok(Ok(Some(r))) => r,
-        Ok(Ok(None)) => return unknown(&id),
-        Ok(Err(e)) => return internal(e),
-        Err(e) => return internal(e),
-    };
-    if record.state != State::Succeeded {
-        return problem(StatusCode::CONFLICT, "bake not ready", format!("bake {id} is {}", record.state.as_str()));
-    }
-    let job: BakeJob = match serde_json::from_str(&record.request) {
-        Ok(j) => j,
-        Err(e) => return internal(e),
+    // A bake read as succeeded lately needs no database read and no parse.
+    let job = match s.ready(&id) {
+        Some(job) => job,
+        None => {
+            let (s2, id2) = (s.clone(), id.clone());
+            let seen = s.store.unsettled();
+            let record = match tokio::task::spawn_blocking(move || s2.store.get(&id2)).await {
+                Ok(Ok(Some(r))) => r,
+                Ok(Ok(None)) => return unknown(&id),
+                Ok(Err(e)) => return internal(e),
+                Err(e) => return internal(e),
+            };
+            if record.state != State::Succeeded {
+                return problem(StatusCode::CONFLICT, "bake not ready", format!("bake {id} is {}", record.state.as_str()));
+            }
+            let job: Arc<BakeJob> = match serde_json::from_str(&record.request) {
+                Ok(j) => Arc::new(j),
+                Err(e) => return internal(e),
+            };
+            s.keep_ready(&id, seen, job.clone());
+            job
+        }
     };
     let frames = shot_frames(&job);
     if n >= frames {
@@ -1085,6 +1096,27 @@ async fn frame(
         return (StatusCode::NOT_MODIFIED, [(header::ETAG, etag)]).into_response();
     }
     let content_type = if format == "png" { "image/png" } else { "image/x-exr" };
+    let name = format!("{key}.{format}");
+    let answer = |bytes: Bytes, held: tokio::sync::OwnedSemaphorePermit| {
+        let len = bytes.len();
+        // The budget is held until the body is handed to the connection.
+        let body = axum::body::Body::from_stream(futures_util::stream::once(async move {
+            let _held = held;
+            Ok::<_, std::convert::Infallible>(bytes)
+        }));
+        let headers = [(header::CONTENT_TYPE, content_type.to_string()), (header::CONTENT_LENGTH, len.to_string()), (header::ETAG, etag.clone())];
+        (StatusCode::OK, headers, body).into_response()
+    };
+    let kib_of = |len: u64| len.div_ceil(1024).clamp(1, u64::from(s.config.max_hit_kib.max(1))) as u32;
+    // A frame answered lately is in memory: no blocking pool, no file, no checksum.
+    if let Some(bytes) = s.hot_frame(&name) {
+        let Ok(held) = s.hit_budget.clone().try_acquire_many_owned(kib_of(bytes.len() as u64)) else {
+            return busy("cached frames being sent hold the server's memory budget for them");
+        };
+        s.store.frame_used(&key, &format);
+        s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
+        return answer(bytes, held);
+    }
     // A cached frame needs no render slot, but its bytes count against the budget of bytes
     // read for answers at once (KiB permits, taken before the file is read).
     // One trip to the blocking pool: the size, the budget, the read.
@@ -1106,12 +1138,9 @@ async fn frame(
         Hit::Busy => return busy("cached frames being sent hold the server's memory budget for them"),
         Hit::Bytes(bytes, held) => {
             s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
-            // The budget is held until the body is handed to the connection.
-            let body = axum::body::Body::from_stream(futures_util::stream::once(async move {
-                let _held = held;
-                Ok::<_, std::convert::Infallible>(Bytes::from(bytes))
-            }));
-            return (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], body).into_response();
+            let bytes = Bytes::from(bytes);
+            s.keep_hot(&name, bytes.clone());
+            return answer(bytes, held);
         }
         Hit::Miss => {}
     }
@@ -1136,7 +1165,11 @@ async fn frame(
     })
     .await;
     match rendered {
-        Ok(Ok(bytes)) => (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response(),
+        Ok(Ok(bytes)) => {
+            let bytes = Bytes::from(bytes);
+            s.keep_hot(&name, bytes.clone());
+            (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response()
+        }
         Ok(Err(e @ FrameError::Recomputing(_))) => problem(StatusCode::CONFLICT, "bake not ready", e.to_string()),
         Ok(Err(FrameError::Store(e))) => store_failure(e),
         Ok(Err(e)) => internal(e),

@@ -82,15 +82,23 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
         let (rps, p50, p99) = load(clients, per, &|_, _| frame(512))?;
         let _ = writeln!(md, "| cached frame | {clients} | {rps:.0} | {:.2} ms | {:.2} ms |", p50 * 1e3, p99 * 1e3);
     }
-    // Thumbnails at 64 clients, closed loop, with the load generator's own CPU share.
-    log("cached thumbnails, 64 clients");
+    // Thumbnails at 64 clients, closed loop, with the load generator's own CPU share: over
+    // keep-alive connections (as load tools and HTTP libraries with a pool send them), and
+    // with a new connection for every request.
     let thumb = format!("/v1/bakes/{id}/frames/0?width=160&height=120");
     get(&thumb)?;
+    log("cached thumbnails, 64 keep-alive connections");
     let cpu_before = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed);
     let t = Instant::now();
-    let (rps, p50, p99) = load(64, 40, &|_, _| thumb.clone())?;
+    let (rps, p50, p99) = keep_alive_load(&addr, &thumb, 64, 400)?;
     let share = client_share(cpu_before, t.elapsed().as_secs_f64());
-    let _ = writeln!(md, "| cached 160 x 120 thumbnail | 64 | {rps:.0} | {:.2} ms | {:.2} ms | (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+    let _ = writeln!(md, "| cached 160 x 120 thumbnail, keep-alive | 64 | {rps:.0} | {:.2} ms | {:.2} ms | (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+    log("cached thumbnails, 64 clients, a connection per request");
+    let cpu_before = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed);
+    let t = Instant::now();
+    let (rps, p50, p99) = load(64, 100, &|_, _| thumb.clone())?;
+    let share = client_share(cpu_before, t.elapsed().as_secs_f64());
+    let _ = writeln!(md, "| cached 160 x 120 thumbnail, a connection per request | 64 | {rps:.0} | {:.2} ms | {:.2} ms | (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
     // 1024 x 768 PNGs at an open-loop rate of 500 requests/s: latency from when each request
     // was due, so a server that falls behind is charged for the queue (no coordinated omission).
     log("cached 1024 x 768 frames, open loop at 500 requests/s");
@@ -102,8 +110,11 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
     let share = client_share(cpu_before, t.elapsed().as_secs_f64());
     let _ = writeln!(md, "| cached 1024 x 768, open loop at 500/s | 64 | {rps:.0} | {:.2} ms | {:.2} ms | (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
     // Re-shading: every request a frame size not seen before (the bake is warm).
+    // Resident memory is sampled after each round: re-shading at full concurrency twice must
+    // leave it where the first time did.
     let counter = std::sync::atomic::AtomicUsize::new(0);
-    for clients in [1usize, 8, 64] {
+    let mut resident = vec![("before re-shading".to_string(), sample_rss_kib())];
+    for (round, clients) in [1usize, 8, 64, 64].into_iter().enumerate() {
         log(&format!("re-shading, {clients} clients"));
         let per = (64 / clients).max(1);
         let next = |_: usize, _: usize| {
@@ -111,8 +122,12 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
             format!("/v1/bakes/{id}/frames/0?width={}&height=96", 128 + k)
         };
         let (rps, p50, p99) = load(clients, per, &next)?;
-        let _ = writeln!(md, "| re-shade (128 x 96) | {clients} | {rps:.1} | {:.0} ms | {:.0} ms |", p50 * 1e3, p99 * 1e3);
+        let again = if round == 3 { ", again" } else { "" };
+        let _ = writeln!(md, "| re-shade (128 x 96){again} | {clients} | {rps:.1} | {:.0} ms | {:.0} ms |", p50 * 1e3, p99 * 1e3);
+        resident.push((format!("after {clients} client(s){again}"), sample_rss_kib()));
     }
+    let resident: Vec<String> = resident.iter().map(|(when, kib)| format!("{} MiB {when}", kib / 1024)).collect();
+    let _ = writeln!(md, "\nResident memory of the process (server and clients): {}.", resident.join(", "));
     let _ = server.stop();
     let _ = std::fs::remove_dir_all(&dir);
     Ok(md)
@@ -177,6 +192,80 @@ fn open_loop(addr: &str, path: &str, rate: f64, total: usize, workers: usize) ->
     Ok(rate_and_percentiles(latencies, start.elapsed().as_secs_f64()))
 }
 
+/// `clients` keep-alive connections each sending `per_client` GETs of `path`, one after the
+/// other, all driven from one thread (a tokio current-thread runtime, as load tools such as
+/// wrk drive a server: no thread per client, no connect per request). Returns (requests/s,
+/// p50, p99).
+fn keep_alive_load(addr: &str, path: &str, clients: usize, per_client: usize) -> Result<(f64, f64, f64), BenchError> {
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_io().build().map_err(|e| BenchError::Message(format!("load runtime: {e}")))?;
+    let t = Instant::now();
+    let latencies = std::thread::scope(|s| {
+        s.spawn(|| {
+            let per_connection = (0..clients).map(|_| async {
+                let mut connection = KeepAlive::open(addr, path).await?;
+                let mut out = Vec::with_capacity(per_client);
+                for _ in 0..per_client {
+                    let t = Instant::now();
+                    let status = connection.get().await?;
+                    if status != 200 {
+                        return Err(BenchError::Message(format!("keep-alive load: HTTP {status}")));
+                    }
+                    out.push(t.elapsed().as_secs_f64());
+                }
+                Ok(out)
+            });
+            let all = runtime.block_on(futures_util::future::join_all(per_connection));
+            count_thread_cpu();
+            all.into_iter().collect::<Result<Vec<Vec<f64>>, BenchError>>()
+        })
+        .join()
+        .unwrap_or_else(|_| Err(BenchError::Message("load generator panicked".into())))
+    })?;
+    Ok(rate_and_percentiles(latencies.into_iter().flatten().collect(), t.elapsed().as_secs_f64()))
+}
+
+/// One keep-alive HTTP/1.1 connection sending the same GET again and again; it reads answers
+/// framed by `Content-Length` (the frame routes send it).
+struct KeepAlive {
+    stream: tokio::net::TcpStream,
+    request: Vec<u8>,
+    buf: Vec<u8>,
+}
+
+impl KeepAlive {
+    async fn open(addr: &str, path: &str) -> Result<KeepAlive, BenchError> {
+        let stream = tokio::net::TcpStream::connect(addr).await.map_err(|e| BenchError::Message(format!("connecting to {addr}: {e}")))?;
+        let _ = stream.set_nodelay(true);
+        let request = format!("GET {path} HTTP/1.1\r\nHost: {addr}\r\n\r\n").into_bytes();
+        Ok(KeepAlive { stream, request, buf: Vec::with_capacity(1 << 16) })
+    }
+
+    /// Sends the request and reads its whole answer; the status.
+    async fn get(&mut self) -> Result<u16, BenchError> {
+        use tokio::io::{AsyncReadExt, AsyncWriteExt};
+        let io = |e: std::io::Error| BenchError::Message(format!("keep-alive connection: {e}"));
+        self.stream.write_all(&self.request).await.map_err(io)?;
+        self.buf.clear();
+        let (status, total) = loop {
+            if let Some(end) = self.buf.windows(4).position(|w| w == b"\r\n\r\n") {
+                let response = super::client::parse(&self.buf[..end + 4]).map_err(|e| BenchError::Message(e.to_string()))?;
+                let length = response.header("content-length").and_then(|v| v.parse::<usize>().ok());
+                let length = length.ok_or_else(|| BenchError::Message("keep-alive load: an answer without Content-Length".into()))?;
+                break (response.status, end + 4 + length);
+            }
+            if self.stream.read_buf(&mut self.buf).await.map_err(io)? == 0 {
+                return Err(BenchError::Message("keep-alive load: the server closed the connection".into()));
+            }
+        };
+        while self.buf.len() < total {
+            if self.stream.read_buf(&mut self.buf).await.map_err(io)? == 0 {
+                return Err(BenchError::Message("keep-alive load: the server closed the connection mid-answer".into()));
+            }
+        }
+        Ok(status)
+    }
+}
+
 /// (requests a second over `wall`, p50, p99) of `latencies`, seconds; zeros for none.
 fn rate_and_percentiles(mut latencies: Vec<f64>, wall: f64) -> (f64, f64, f64) {
     if latencies.is_empty() {
@@ -203,11 +292,16 @@ struct Sample {
     stored_bytes: u64,
 }
 
-fn sample(dir: &std::path::Path, started: Instant) -> Sample {
-    let rss_kib = std::fs::read_to_string("/proc/self/status")
+/// This process's resident memory, KiB (0 where /proc is not there).
+fn sample_rss_kib() -> u64 {
+    std::fs::read_to_string("/proc/self/status")
         .ok()
         .and_then(|s| s.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()))
-        .unwrap_or(0);
+        .unwrap_or(0)
+}
+
+fn sample(dir: &std::path::Path, started: Instant) -> Sample {
+    let rss_kib = sample_rss_kib();
     let fds = std::fs::read_dir("/proc/self/fd").map_or(0, |d| d.count());
     let size = |p: std::path::PathBuf| std::fs::metadata(p).map_or(0, |m| m.len());
     let db_bytes = size(dir.join("hairbake.db")) + size(dir.join("hairbake.db-wal"));

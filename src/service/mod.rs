@@ -19,6 +19,7 @@ pub mod api;
 pub mod bench;
 pub mod client;
 pub mod listen;
+pub mod lru;
 pub mod store;
 
 use crate::pipeline::{BakeOptions, Planning, Session};
@@ -59,6 +60,8 @@ pub struct Config {
     /// Bytes the sessions kept warm for their next frames may hold (least recently used
     /// dropped first); a session over it is not kept.
     pub warm_bytes: u64,
+    /// Bytes of the frames answered lately kept in memory (least recently used dropped first).
+    pub hot_frame_bytes: u64,
     /// KiB of cached frames read and sent at once; beyond, 503 with `Retry-After`.
     pub max_hit_kib: u32,
     /// Pixels of the frame renders waiting and running at once; beyond, 503 with `Retry-After`
@@ -84,6 +87,7 @@ impl std::fmt::Debug for Config {
             .field("max_streams", &self.max_streams)
             .field("limits", &self.limits)
             .field("warm_bytes", &self.warm_bytes)
+            .field("hot_frame_bytes", &self.hot_frame_bytes)
             .field("max_hit_kib", &self.max_hit_kib)
             .field("max_render_pixels", &self.max_render_pixels)
             .field("retain", &self.retain)
@@ -135,6 +139,7 @@ impl Config {
             max_streams: 256,
             limits: listen::Limits::default(),
             warm_bytes: 1 << 30,
+            hot_frame_bytes: 256 << 20,
             max_hit_kib: 512 << 10,
             max_render_pixels: 4 * 4096 * 4096,
             retain: std::time::Duration::from_secs(30 * 24 * 3600),
@@ -168,7 +173,13 @@ pub struct Shared {
     pub metrics: Metrics,
     /// Recently used sessions (scene, plan, prefiltered environment, bake), by bake id: a
     /// re-shade then costs only the shading (bounded; cleared when full).
-    pub(crate) warm: Mutex<Warm>,
+    pub(crate) warm: Mutex<lru::Lru<Arc<Session>>>,
+    /// Frames answered lately, in memory (`Config::hot_frame_bytes`): a hit on one costs no
+    /// trip to the blocking pool, no file read and no checksum.
+    pub(crate) hot: Mutex<lru::Lru<axum::body::Bytes>>,
+    /// The parsed requests of bakes read as succeeded, by id, with `Store::unsettled` at the
+    /// time of reading: valid while it has not moved (bounded; cleared when full).
+    ready: Mutex<HashMap<String, (u64, Arc<BakeJob>)>>,
     /// Open event streams (capped at `Config::max_streams`).
     pub(crate) streams: AtomicUsize,
     /// KiB of cached frames being read and sent (`Config::max_hit_kib` permits).
@@ -220,13 +231,7 @@ impl Drop for Admitted {
 
 impl Shared {
     pub(crate) fn warm(&self, id: &str) -> Option<Arc<Session>> {
-        let mut warm = self.warm.lock().unwrap_or_else(|e| e.into_inner());
-        warm.clock += 1;
-        let clock = warm.clock;
-        warm.sessions.get_mut(id).map(|(used, _, s)| {
-            *used = clock;
-            s.clone()
-        })
+        self.warm.lock().unwrap_or_else(|e| e.into_inner()).get(id).cloned()
     }
 
     /// Keeps a session for the next frames of its bake, within `Config::warm_bytes`: the least
@@ -238,32 +243,54 @@ impl Shared {
             return;
         }
         let mut warm = self.warm.lock().unwrap_or_else(|e| e.into_inner());
-        warm.clock += 1;
-        let clock = warm.clock;
-        if let Some((_, old, _)) = warm.sessions.insert(id.to_string(), (clock, bytes, session)) {
-            warm.bytes -= old;
-        }
-        warm.bytes += bytes;
-        while warm.bytes > budget {
-            let Some(oldest) = warm.sessions.iter().min_by_key(|(_, (used, _, _))| *used).map(|(k, _)| k.clone()) else { break };
-            if let Some((_, b, _)) = warm.sessions.remove(&oldest) {
-                warm.bytes -= b;
-            }
-        }
+        warm.insert(id, bytes, session);
+        warm.shrink_to(budget);
     }
 
     /// Bytes of the warm sessions.
     pub(crate) fn warm_bytes(&self) -> u64 {
-        self.warm.lock().unwrap_or_else(|e| e.into_inner()).bytes
+        self.warm.lock().unwrap_or_else(|e| e.into_inner()).total()
     }
-}
 
-/// The warm sessions: per bake id its last use, its bytes and the session.
-#[derive(Default)]
-pub(crate) struct Warm {
-    sessions: HashMap<String, (u64, u64, Arc<Session>)>,
-    bytes: u64,
-    clock: u64,
+    /// A frame answered lately (`name` is `KEY.EXT`), from memory.
+    pub(crate) fn hot_frame(&self, name: &str) -> Option<axum::body::Bytes> {
+        self.hot.lock().unwrap_or_else(|e| e.into_inner()).get(name).cloned()
+    }
+
+    /// Keeps a frame just answered in memory, within `Config::hot_frame_bytes` (least recently
+    /// used dropped first; a frame larger than the budget is not kept).
+    pub(crate) fn keep_hot(&self, name: &str, bytes: axum::body::Bytes) {
+        let budget = self.config.hot_frame_bytes;
+        if bytes.len() as u64 > budget {
+            return;
+        }
+        let mut hot = self.hot.lock().unwrap_or_else(|e| e.into_inner());
+        hot.insert(name, bytes.len() as u64, bytes);
+        hot.shrink_to(budget);
+    }
+
+    /// Bytes of the frames kept in memory.
+    pub(crate) fn hot_bytes(&self) -> u64 {
+        self.hot.lock().unwrap_or_else(|e| e.into_inner()).total()
+    }
+
+    /// The request of bake `id` if it was read as succeeded and nothing since may have changed
+    /// that.
+    pub(crate) fn ready(&self, id: &str) -> Option<Arc<BakeJob>> {
+        let now = self.store.unsettled();
+        let ready = self.ready.lock().unwrap_or_else(|e| e.into_inner());
+        ready.get(id).filter(|(seen, _)| *seen == now).map(|(_, job)| job.clone())
+    }
+
+    /// Remembers bake `id` as succeeded with `job`, as read after `Store::unsettled` was `seen`.
+    pub(crate) fn keep_ready(&self, id: &str, seen: u64, job: Arc<BakeJob>) {
+        const MOST: usize = 4096;
+        let mut ready = self.ready.lock().unwrap_or_else(|e| e.into_inner());
+        if ready.len() >= MOST {
+            ready.clear();
+        }
+        ready.insert(id.to_string(), (seen, job));
+    }
 }
 
 /// Counters for `/metrics`.
@@ -685,7 +712,9 @@ async fn run_locked(
         running: Mutex::new(HashMap::new()),
         stopping: AtomicBool::new(false),
         metrics: Metrics::default(),
-        warm: Mutex::new(Warm::default()),
+        warm: Mutex::new(Default::default()),
+        hot: Mutex::new(Default::default()),
+        ready: Mutex::new(HashMap::new()),
         streams: AtomicUsize::new(0),
         hit_budget: Arc::new(tokio::sync::Semaphore::new(config_hit_kib)),
         render_pixels: Admission::new(config_render_pixels),

@@ -4,6 +4,7 @@
 //! a frame file is stored with its blake3 next to it and verified too, so a corrupt entry is
 //! recomputed, never served.
 
+use super::lru::Lru;
 use crate::fsutil::WriteError;
 use rusqlite::{Connection, OptionalExtension, params};
 use std::path::{Path, PathBuf};
@@ -201,9 +202,12 @@ pub struct Store {
     frame_cap: u64,
     /// The cached frames in order of last use, with their sizes: listed from the directory once,
     /// at open (by modification time, which a hit also moves), then kept up to date.
-    frame_index: Mutex<FrameIndex>,
+    frame_index: Mutex<Lru<()>>,
     /// Bumped on every write.
     pub changes: Changes,
+    /// Bumped after every write that may take a bake out of `succeeded` (or delete it): what
+    /// a caller read as succeeded before a bump may be stale after it (`unsettled`).
+    unsettled: std::sync::atomic::AtomicU64,
 }
 
 fn dir_bytes(dir: &Path) -> u64 {
@@ -278,8 +282,24 @@ impl Store {
             }
         }
         let bytes = dir_bytes(&root.join("bakes")) + dir_bytes(&root.join("frames"));
-        let frame_index = Mutex::new(FrameIndex::list(&root.join("frames")));
-        Ok(Store { db: Mutex::new(db), root: root.to_path_buf(), bytes: bytes.into(), frame_cap, frame_index, changes: Changes::default() })
+        let frame_index = Mutex::new(list_frames(&root.join("frames")));
+        Ok(Store { db: Mutex::new(db), root: root.to_path_buf(), bytes: bytes.into(), frame_cap, frame_index, changes: Changes::default(), unsettled: Default::default() })
+    }
+
+    /// How many writes so far may have taken a bake out of `succeeded`. A bake read as
+    /// succeeded after this returned `n` is still succeeded while it returns `n`.
+    pub fn unsettled(&self) -> u64 {
+        self.unsettled.load(std::sync::atomic::Ordering::SeqCst)
+    }
+
+    fn unsettle(&self) {
+        self.unsettled.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+    }
+
+    /// A cached frame was served from memory: it is now the most recently used on disk too
+    /// (in the index only; its modification time, the order at the next start, is not moved).
+    pub fn frame_used(&self, key: &str, ext: &str) {
+        self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).get(&format!("{key}.{ext}"));
     }
 
     fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
@@ -322,7 +342,12 @@ impl Store {
     pub fn set_state(&self, id: &str, state: State, error: Option<&str>, seconds: Option<f64>) -> Result<(), StoreError> {
         self.db()
             .execute("UPDATE bakes SET state = ?2, error = ?3, seconds = ?4, crashes = 0 WHERE id = ?1", params![id, state.as_str(), error, seconds])
-            .map(|_| self.changes.bump())
+            .map(|_| {
+                if state != State::Succeeded {
+                    self.unsettle();
+                }
+                self.changes.bump()
+            })
             .map_err(StoreError::from)
     }
 
@@ -442,6 +467,9 @@ impl Store {
             params![cutoff],
         )?;
         tx.commit()?;
+        if bakes > 0 {
+            self.unsettle();
+        }
         Ok(Collected { jobs: jobs as u64, frames: frames as u64, keys: keys as u64, bakes: bakes as u64 })
     }
 
@@ -466,6 +494,9 @@ impl Store {
             let n = db.execute(sql, params![id, f.as_str(), to.as_str()])?;
             if n == 1 {
                 drop(db);
+                if *f == State::Succeeded {
+                    self.unsettle();
+                }
                 self.changes.bump();
                 return Ok(true);
             }
@@ -527,22 +558,21 @@ impl Store {
     /// fit the cap. The order comes from the in-memory index, so nothing lists the directory.
     fn evict_frames(&self) {
         let mut index = self.frame_index.lock().unwrap_or_else(|e| e.into_inner());
-        if index.total <= self.frame_cap {
+        if index.total() <= self.frame_cap {
             return;
         }
         let pinned = self.pinned_frames().unwrap_or_default();
         // The least recently used unpinned frames whose bytes cover the excess, oldest first.
-        let mut excess = index.total - self.frame_cap;
+        let mut excess = index.total() - self.frame_cap;
         let victims: Vec<String> = index
-            .by_use
-            .values()
-            .filter(|name| !pinned.contains(name.split('.').next().unwrap_or("")))
-            .take_while(|name| {
+            .oldest_first()
+            .filter(|(name, _)| !pinned.contains(name.split('.').next().unwrap_or("")))
+            .take_while(|(_, len)| {
                 let more = excess > 0;
-                excess = excess.saturating_sub(index.by_name.get(name.as_str()).map_or(0, |e| e.1));
+                excess = excess.saturating_sub(*len);
                 more
             })
-            .cloned()
+            .map(|(name, _)| name.to_string())
             .collect();
         let dir = self.root.join("frames");
         for name in victims {
@@ -553,7 +583,7 @@ impl Store {
             };
             if gone {
                 let _ = std::fs::remove_file(checksum_path(&path));
-                if let Some(len) = index.remove(&name) {
+                if let Some((len, ())) = index.remove(&name) {
                     self.bytes.fetch_sub(len.min(self.bytes_stored()), std::sync::atomic::Ordering::Relaxed);
                 }
             }
@@ -621,7 +651,7 @@ impl Store {
             if let Ok(f) = std::fs::File::options().append(true).open(&path) {
                 let _ = f.set_modified(std::time::SystemTime::now());
             }
-            self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).used(&format!("{key}.{ext}"), bytes.len() as u64 + sum.len() as u64);
+            self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).insert(&format!("{key}.{ext}"), bytes.len() as u64 + sum.len() as u64, ());
             Some(bytes)
         } else {
             None
@@ -635,66 +665,38 @@ impl Store {
         crate::fsutil::write_atomic(&checksum_path(&path), blake3::hash(bytes).as_bytes())?;
         crate::fsutil::write_atomic(&path, bytes)?;
         self.bytes.fetch_add(bytes.len() as u64 + 32, std::sync::atomic::Ordering::Relaxed);
-        self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).used(&format!("{key}.{ext}"), bytes.len() as u64 + 32);
+        self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).insert(&format!("{key}.{ext}"), bytes.len() as u64 + 32, ());
         self.evict_frames();
         Ok(())
     }
 }
 
+/// The cached frames in `dir` by last use (their checksums counted with them), oldest
+/// modification first.
+fn list_frames(dir: &Path) -> Lru<()> {
+    let mut found: Vec<(std::time::SystemTime, String, u64)> = std::fs::read_dir(dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let name = e.file_name().to_str()?.to_string();
+            if name.ends_with(".b3") || name.starts_with('.') {
+                return None;
+            }
+            let m = e.metadata().ok()?;
+            let sum = std::fs::metadata(checksum_path(&e.path())).map_or(0, |m| m.len());
+            Some((m.modified().ok()?, name, m.len() + sum))
+        })
+        .collect();
+    found.sort();
+    let mut index = Lru::default();
+    for (_, name, len) in found {
+        index.insert(&name, len, ());
+    }
+    index
+}
+
 /// The checksum file of a stored frame: `KEY.EXT.b3` beside `KEY.EXT`.
-/// The cached frames by last use: a use counter per file name, and the names by counter.
-#[derive(Default)]
-struct FrameIndex {
-    by_name: std::collections::HashMap<String, (u64, u64)>,
-    by_use: std::collections::BTreeMap<u64, String>,
-    clock: u64,
-    /// Bytes of the frames and their checksums.
-    total: u64,
-}
-
-impl FrameIndex {
-    /// The frames in `dir` (their checksums counted with them), oldest modification first.
-    fn list(dir: &Path) -> FrameIndex {
-        let mut found: Vec<(std::time::SystemTime, String, u64)> = std::fs::read_dir(dir)
-            .into_iter()
-            .flatten()
-            .flatten()
-            .filter_map(|e| {
-                let name = e.file_name().to_str()?.to_string();
-                if name.ends_with(".b3") || name.starts_with('.') {
-                    return None;
-                }
-                let m = e.metadata().ok()?;
-                let sum = std::fs::metadata(checksum_path(&e.path())).map_or(0, |m| m.len());
-                Some((m.modified().ok()?, name, m.len() + sum))
-            })
-            .collect();
-        found.sort();
-        let mut index = FrameIndex::default();
-        for (_, name, len) in found {
-            index.used(&name, len);
-        }
-        index
-    }
-
-    /// `name` (of `len` bytes) was written or read: it is now the most recently used.
-    fn used(&mut self, name: &str, len: u64) {
-        self.remove(name);
-        self.clock += 1;
-        self.by_name.insert(name.to_string(), (self.clock, len));
-        self.by_use.insert(self.clock, name.to_string());
-        self.total += len;
-    }
-
-    /// Forgets `name`; its size if it was there.
-    fn remove(&mut self, name: &str) -> Option<u64> {
-        let (tick, len) = self.by_name.remove(name)?;
-        self.by_use.remove(&tick);
-        self.total -= len.min(self.total);
-        Some(len)
-    }
-}
-
 fn checksum_path(frame: &std::path::Path) -> PathBuf {
     let mut name = frame.as_os_str().to_owned();
     name.push(".b3");
