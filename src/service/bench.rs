@@ -92,13 +92,13 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
     let t = Instant::now();
     let (rps, p50, p99) = keep_alive_load(&addr, &thumb, 64, 400)?;
     let share = client_share(cpu_before, t.elapsed().as_secs_f64());
-    let _ = writeln!(md, "| cached 160 x 120 thumbnail, keep-alive | 64 | {rps:.0} | {:.2} ms | {:.2} ms | (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+    let _ = writeln!(md, "| cached 160 x 120 thumbnail, keep-alive | 64 | {rps:.0} | {:.2} ms | {:.2} ms (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
     log("cached thumbnails, 64 clients, a connection per request");
     let cpu_before = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed);
     let t = Instant::now();
     let (rps, p50, p99) = load(64, 100, &|_, _| thumb.clone())?;
     let share = client_share(cpu_before, t.elapsed().as_secs_f64());
-    let _ = writeln!(md, "| cached 160 x 120 thumbnail, a connection per request | 64 | {rps:.0} | {:.2} ms | {:.2} ms | (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+    let _ = writeln!(md, "| cached 160 x 120 thumbnail, a connection per request | 64 | {rps:.0} | {:.2} ms | {:.2} ms (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
     // 1024 x 768 PNGs at an open-loop rate of 500 requests/s: latency from when each request
     // was due, so a server that falls behind is charged for the queue (no coordinated omission).
     log("cached 1024 x 768 frames, open loop at 500 requests/s");
@@ -108,7 +108,7 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
     let t = Instant::now();
     let (rps, p50, p99) = open_loop(&addr, &big, 500.0, 1000, 64)?;
     let share = client_share(cpu_before, t.elapsed().as_secs_f64());
-    let _ = writeln!(md, "| cached 1024 x 768, open loop at 500/s | 64 | {rps:.0} | {:.2} ms | {:.2} ms | (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+    let _ = writeln!(md, "| cached 1024 x 768, open loop at 500/s | 64 | {rps:.0} | {:.2} ms | {:.2} ms (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
     // Re-shading: every request a frame size not seen before (the bake is warm).
     // Resident memory is sampled after each round: re-shading at full concurrency twice must
     // leave it where the first time did.

@@ -693,6 +693,19 @@ pub async fn run(
     run_locked(listener, config, lock, shutdown).await
 }
 
+/// Makes the allocator give every buffer of 1 MiB or more back to the system when it is
+/// freed (glibc's `M_MMAP_THRESHOLD`, which otherwise rises to the largest buffer freed so
+/// far). A render's large buffers are freed on whichever blocking and rayon threads ran it;
+/// kept in those threads' arenas, they made the resident memory of re-shading at 64 clients
+/// grow from 110 to 445 MiB over four rounds, against 54-69 MiB with this (see the README).
+fn return_large_buffers_to_the_system() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets a parameter of the allocator; any value is valid.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 1 << 20);
+    }
+}
+
 /// `run`, holding `--data` already; the hold ends when this returns.
 async fn run_locked(
     listener: tokio::net::TcpListener,
@@ -700,6 +713,7 @@ async fn run_locked(
     _lock: DataLock,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
+    return_large_buffers_to_the_system();
     let store = Store::open(&config.data, config.frame_cache_bytes)?;
     let recovered = store.recover()?;
     let (config_hit_kib, config_render_pixels) = (config.max_hit_kib.max(1) as usize, config.max_render_pixels);
