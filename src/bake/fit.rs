@@ -13,6 +13,7 @@
 //!   `mean_visibility(r)` (on it): a fraction in between gives h = r.
 
 use crate::occlusion::mean_visibility;
+use rayon::prelude::*;
 
 /// The tabulated model for one (rho, r).
 #[derive(Clone, Debug)]
@@ -71,7 +72,9 @@ impl HeightFit {
         }
         heights.sort_by(f32::total_cmp);
         heights.dedup();
-        let mut values: Vec<f32> = heights.iter().map(|&h| mean_visibility(h, rho, r)).collect();
+        // Each value is one quadrature (some 20 us): in parallel, the table costs half its time
+        // on two cores, and the values do not depend on the thread count.
+        let mut values: Vec<f32> = heights.par_iter().map(|&h| mean_visibility(h, rho, r)).collect();
         // Keep the table monotone against quadrature rounding (~1e-9).
         for i in 1..values.len() {
             values[i] = values[i].max(values[i - 1]);
@@ -80,17 +83,19 @@ impl HeightFit {
         // Fit the model's exact value at the midpoint of every grid step and measure how far the
         // model at the fitted height is from it: how well a fitted h_O reproduces a fraction.
         // (Errors in h_O itself are unbounded where the model is flat, and harmless there.)
-        let mut table_error = 0.0f32;
-        for i in 0..fit.heights.len() - 1 {
-            let (h0, h1) = (fit.heights[i], fit.heights[i + 1]);
-            if r > 0.0 && h0 < r && h1 >= r {
-                continue;
-            }
-            let mid = 0.5 * (h0 + h1);
-            let f = mean_visibility(mid, rho, r);
-            table_error = table_error.max((mean_visibility(fit.solve(f).h_o, rho, r) - f).abs());
-        }
-        fit.table_error = table_error;
+        let fit_ref = &fit;
+        fit.table_error = (0..fit.heights.len() - 1)
+            .into_par_iter()
+            .filter_map(|i| {
+                let (h0, h1) = (fit_ref.heights[i], fit_ref.heights[i + 1]);
+                if r > 0.0 && h0 < r && h1 >= r {
+                    return None;
+                }
+                let mid = 0.5 * (h0 + h1);
+                let f = mean_visibility(mid, rho, r);
+                Some((mean_visibility(fit_ref.solve(f).h_o, rho, r) - f).abs())
+            })
+            .reduce(|| 0.0f32, f32::max);
         fit
     }
 

@@ -290,6 +290,9 @@ struct Sample {
     fds: usize,
     db_bytes: u64,
     stored_bytes: u64,
+    /// The server's frames in memory and warm sessions (its `/metrics`), bytes.
+    hot_bytes: u64,
+    warm_bytes: u64,
 }
 
 /// This process's resident memory, KiB (0 where /proc is not there).
@@ -300,14 +303,17 @@ fn sample_rss_kib() -> u64 {
         .unwrap_or(0)
 }
 
-fn sample(dir: &std::path::Path, started: Instant) -> Sample {
+fn sample(dir: &std::path::Path, addr: &str, started: Instant) -> Sample {
     let rss_kib = sample_rss_kib();
     let fds = std::fs::read_dir("/proc/self/fd").map_or(0, |d| d.count());
     let size = |p: std::path::PathBuf| std::fs::metadata(p).map_or(0, |m| m.len());
     let db_bytes = size(dir.join("hairbake.db")) + size(dir.join("hairbake.db-wal"));
     let dir_bytes = |d: std::path::PathBuf| std::fs::read_dir(d).map_or(0, |e| e.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum::<u64>());
     let stored_bytes = dir_bytes(dir.join("bakes")) + dir_bytes(dir.join("frames")) + dir_bytes(dir.join("inputs"));
-    Sample { seconds: started.elapsed().as_secs_f64(), rss_kib, fds, db_bytes, stored_bytes }
+    let metrics = super::client::request(addr, "GET", "/metrics", &[], b"").map(|r| String::from_utf8_lossy(&r.body).into_owned()).unwrap_or_default();
+    let gauge = |name: &str| metrics.lines().find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse::<u64>().ok()).unwrap_or(0);
+    let (hot_bytes, warm_bytes) = (gauge("hairbake_hot_frame_bytes"), gauge("hairbake_warm_session_bytes"));
+    Sample { seconds: started.elapsed().as_secs_f64(), rss_kib, fds, db_bytes, stored_bytes, hot_bytes, warm_bytes }
 }
 
 /// `hairbake bench soak`: `clients` threads drive a server in this process (a fresh data
@@ -324,7 +330,7 @@ pub fn soak(duration: std::time::Duration, clients: usize, log: &dyn Fn(&str)) -
     let server = super::Spawned::start(config).map_err(|e| BenchError::Message(format!("starting the server: {e}")))?;
     let addr = server.addr.to_string();
     let started = Instant::now();
-    let mut samples = vec![sample(&dir, started)];
+    let mut samples = vec![sample(&dir, &addr, started)];
     let stop = AtomicBool::new(false);
     let statuses: std::sync::Mutex<std::collections::BTreeMap<u16, u64>> = Default::default();
     let requests = AtomicU64::new(0);
@@ -380,8 +386,17 @@ pub fn soak(duration: std::time::Duration, clients: usize, log: &dyn Fn(&str)) -
         let tenth = duration / 10;
         for i in 1..=10 {
             std::thread::sleep(tenth);
-            let now = sample(&dir, started);
-            log(&format!("{:.0} s: {} requests, RSS {} MiB, {} descriptors, database {} KiB", now.seconds, requests.load(Ordering::Relaxed), now.rss_kib / 1024, now.fds, now.db_bytes / 1024));
+            let now = sample(&dir, &addr, started);
+            log(&format!(
+                "{:.0} s: {} requests, RSS {} MiB (frames in memory {} MiB, warm sessions {} MiB), {} descriptors, database {} KiB",
+                now.seconds,
+                requests.load(Ordering::Relaxed),
+                now.rss_kib / 1024,
+                now.hot_bytes >> 20,
+                now.warm_bytes >> 20,
+                now.fds,
+                now.db_bytes / 1024
+            ));
             samples.push(now);
             if i == 10 {
                 stop.store(true, Ordering::Relaxed);
@@ -396,10 +411,11 @@ pub fn soak(duration: std::time::Duration, clients: usize, log: &dyn Fn(&str)) -
     let max_rss = samples.iter().map(|s| s.rss_kib).max().unwrap_or(0);
     let mut md = String::new();
     let _ = writeln!(md, "{clients} clients for {:.0} s against one server in this process (2 cores), {} requests.\n", duration.as_secs_f64(), requests.load(Ordering::Relaxed));
-    let _ = writeln!(md, "| at | RSS | open descriptors | database | bakes, frames, inputs |");
-    let _ = writeln!(md, "|---|---|---|---|---|");
+    let _ = writeln!(md, "| at | RSS | of which frames in memory, warm sessions | open descriptors | database | bakes, frames, inputs |");
+    let _ = writeln!(md, "|---|---|---|---|---|---|");
     for s in [samples[0], first, last] {
-        let _ = writeln!(md, "| {:.0} s | {} MiB | {} | {} KiB | {} KiB |", s.seconds, s.rss_kib / 1024, s.fds, s.db_bytes / 1024, s.stored_bytes / 1024);
+        let (rss, hot, warm) = (s.rss_kib / 1024, s.hot_bytes >> 20, s.warm_bytes >> 20);
+        let _ = writeln!(md, "| {:.0} s | {rss} MiB | {hot} MiB, {warm} MiB | {} | {} KiB | {} KiB |", s.seconds, s.fds, s.db_bytes / 1024, s.stored_bytes / 1024);
     }
     let _ = writeln!(md, "\nLargest RSS sampled: {} MiB. Answers by status: {}.", max_rss / 1024, statuses.lock().unwrap_or_else(|e| e.into_inner()).iter().map(|(s, n)| format!("{s}: {n}")).collect::<Vec<_>>().join(", "));
     let _ = server.stop();
