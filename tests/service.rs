@@ -1235,3 +1235,17 @@ fn frames_carry_their_length_and_a_keep_alive_connection_serves_one_after_anothe
     assert!(bodies.iter().all(|b| b == &bodies[0] && b.starts_with(b"\x89PNG")));
     server.stop();
 }
+
+#[test]
+fn made_up_methods_are_counted_as_one_and_cannot_grow_the_metrics() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    for k in 0..20 {
+        let r = server.request(&format!("BREW{k}"), "/healthz", &[], b"");
+        assert_eq!(r.status, 405, "{}", String::from_utf8_lossy(&r.body));
+    }
+    let text = String::from_utf8(server.get("/metrics").body).unwrap();
+    assert_eq!(metric(&text, r#"hairbake_requests_total{route="/healthz",method="other",status="405"}"#), Some(20.0), "{text}");
+    assert!(!text.to_ascii_lowercase().contains("brew"), "{text}");
+    server.stop();
+}

@@ -324,15 +324,18 @@ pub const LATENCY_BUCKETS: [f64; 13] = [0.001, 0.0025, 0.005, 0.01, 0.025, 0.05,
 /// Counts of answered requests, keyed by route pattern (`api::ROUTES`, or `other`).
 #[derive(Default)]
 pub struct Requests {
-    /// (route, method, status) -> requests.
-    pub by_status: std::collections::BTreeMap<(&'static str, String, u16), u64>,
+    /// (route, method, status) -> requests (a method HTTP does not define counts as `other`,
+    /// so that clients cannot grow the table with made-up methods).
+    pub by_status: std::collections::BTreeMap<(&'static str, &'static str, u16), u64>,
     /// route -> (count per bucket of `LATENCY_BUCKETS`, then beyond; sum of seconds).
     pub latency: std::collections::BTreeMap<&'static str, ([u64; 14], f64)>,
 }
 
 impl Requests {
     pub fn record(&mut self, route: &'static str, method: &str, status: u16, seconds: f64) {
-        *self.by_status.entry((route, method.to_ascii_lowercase(), status)).or_default() += 1;
+        const METHODS: [&str; 9] = ["get", "head", "post", "put", "delete", "connect", "options", "trace", "patch"];
+        let method = METHODS.into_iter().find(|m| m.eq_ignore_ascii_case(method)).unwrap_or("other");
+        *self.by_status.entry((route, method, status)).or_default() += 1;
         let (buckets, sum) = self.latency.entry(route).or_insert(([0; 14], 0.0));
         let i = LATENCY_BUCKETS.iter().position(|&b| seconds <= b).unwrap_or(LATENCY_BUCKETS.len());
         buckets[i] += 1;
