@@ -13,7 +13,7 @@ use glam::{Vec3, Vec3A};
 use crate::strands::Hair;
 use glam::UVec2;
 use obvhs::{
-    Boundable, BvhBuildParams, aabb::Aabb, bvh2::Bvh2, bvh2::builder::{build_bvh2, build_bvh2_from_tris}, cwbvh::CwBvh,
+    Boundable, BvhBuildParams, aabb::Aabb, bvh2::Bvh2, bvh2::builder::build_bvh2_from_tris, cwbvh::CwBvh,
     cwbvh::builder::build_cwbvh, ray::Ray, triangle::Triangle,
 };
 
@@ -216,30 +216,25 @@ impl Capsule {
 }
 
 /// Segments per chain of `HairBvh::for_few_rays`.
-pub const FEW_RAYS_CHAIN: usize = 4;
+pub const FEW_RAYS_CHAIN: usize = 3;
 
-/// A BVH over every hair segment, its leaves holding *chains*: runs of up to `chain`
-/// consecutive segments of one strand, boxed together.
+/// An 8-wide BVH (obvhs `CwBvh`) over every hair segment, its leaves holding *chains*: runs of
+/// up to `chain` consecutive segments of one strand, boxed together.
 ///
-/// - For many rays (a bake, `new`): chains of one in an 8-wide tree of medium build quality.
-/// - For a few rays (a calibration, `for_few_rays`): chains of `FEW_RAYS_CHAIN` in a binary tree
-///   of the fastest build, which skips the conversion to the wide layout. At the default 540,000
-///   segments it builds in 55 ms instead of 350 ms; a ray costs about twice as much, which pays
-///   below some 200,000 rays.
+/// - For many rays (a bake, `new`): chains of one, medium build quality.
+/// - For a few rays (a calibration, `for_few_rays`): chains of `FEW_RAYS_CHAIN`, the fastest
+///   build. At the default 540,000 segments it builds in about 130 ms instead of 350 ms, and a
+///   ray costs some 20 % more. (A binary tree of 4-segment chains built in 55 ms, but its scalar
+///   traversal made a calibration ray 2.5 times as dear: 0.92 core-seconds for the default
+///   groom's 81k calibration rays and build, against 0.55.)
 ///
 /// Either way a traversal visits every crossed segment, so the crossings found, and every
 /// transmittance, are the same whatever the tree.
 pub struct HairBvh {
-    bvh: Tree,
+    bvh: CwBvh,
     /// Segments in BVH order: BVH primitive `p` is the chain `ordered[starts[p]..starts[p + 1]]`.
     ordered: Vec<Capsule>,
     starts: Vec<u32>,
-}
-
-/// The tree over the chains.
-enum Tree {
-    Wide(CwBvh),
-    Binary(Bvh2),
 }
 
 /// A chain of segments as one BVH primitive (its box the union of theirs).
@@ -254,15 +249,15 @@ impl Boundable for Chain<'_> {
 impl HairBvh {
     /// The BVH for many rays (a bake).
     pub fn new(hair: &Hair) -> Self {
-        Self::build(hair, BvhBuildParams::medium_build(), 1, true)
+        Self::build(hair, BvhBuildParams::medium_build(), 1)
     }
 
     /// The BVH for a few rays (a calibration). Results equal `new`'s; only the speed differs.
     pub fn for_few_rays(hair: &Hair) -> Self {
-        Self::build(hair, BvhBuildParams::fastest_build(), FEW_RAYS_CHAIN, false)
+        Self::build(hair, BvhBuildParams::fastest_build(), FEW_RAYS_CHAIN)
     }
 
-    fn build(hair: &Hair, params: BvhBuildParams, chain: usize, wide: bool) -> Self {
+    fn build(hair: &Hair, params: BvhBuildParams, chain: usize) -> Self {
         let chain = chain.max(1);
         let mut capsules = Vec::with_capacity(hair.n_points());
         let mut chains = Vec::with_capacity(hair.n_points() / chain + hair.n_strands() + 1);
@@ -283,20 +278,13 @@ impl HairBvh {
             }
         }
         if capsules.is_empty() {
-            return HairBvh { bvh: Tree::Wide(CwBvh::default()), ordered: Vec::new(), starts: vec![0] };
+            return HairBvh { bvh: CwBvh::default(), ordered: Vec::new(), starts: vec![0] };
         }
         chains.push(capsules.len());
         let prims: Vec<Chain> = chains.windows(2).map(|w| Chain(&capsules[w[0]..w[1]])).collect();
         let mut build_time = std::time::Duration::ZERO;
-        let (bvh, order) = if wide {
-            let bvh = build_cwbvh(&prims, params, &mut build_time);
-            let order = bvh.primitive_indices.clone();
-            (Tree::Wide(bvh), order)
-        } else {
-            let bvh = build_bvh2(&prims, params, &mut build_time);
-            let order = bvh.primitive_indices.clone();
-            (Tree::Binary(bvh), order)
-        };
+        let bvh = build_cwbvh(&prims, params, &mut build_time);
+        let order = bvh.primitive_indices.clone();
         let mut ordered = Vec::with_capacity(capsules.len());
         let mut starts = Vec::with_capacity(prims.len() + 1);
         for &p in &order {
@@ -330,30 +318,16 @@ impl HairBvh {
             }
             true
         };
-        match &self.bvh {
-            Tree::Wide(bvh) => {
-                let mut state = bvh.new_traversal(ray.direction);
-                let mut node;
-                // The traverse! macro's own loop ignores a plain `break`: leave through the label.
-                'traversal: {
-                    obvhs::traverse!(bvh, node, state, node.intersect_ray(&ray, state.oct_inv4), {
-                        if !chain(state.primitive_id as usize) {
-                            break 'traversal;
-                        }
-                    });
+        let bvh = &self.bvh;
+        let mut state = bvh.new_traversal(ray.direction);
+        let mut node;
+        // The traverse! macro's own loop ignores a plain `break`: leave through the label.
+        'traversal: {
+            obvhs::traverse!(bvh, node, state, node.intersect_ray(&ray, state.oct_inv4), {
+                if !chain(state.primitive_id as usize) {
+                    break 'traversal;
                 }
-            }
-            Tree::Binary(bvh) => {
-                thread_local! {
-                    // One traversal stack per thread, reused: a ray allocates nothing.
-                    static STACK: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
-                }
-                let mut stack = STACK.with(|s| std::mem::take(&mut *s.borrow_mut()));
-                stack.clear();
-                let mut hit = obvhs::ray::RayHit::none();
-                bvh.ray_traverse_dynamic(&mut stack, ray, &mut hit, |node, _, _| (node.first_index..node.first_index + node.prim_count).all(|p| chain(p as usize)));
-                STACK.with(|s| *s.borrow_mut() = stack);
-            }
+            });
         }
     }
 
@@ -373,11 +347,7 @@ impl HairBvh {
                 .filter_map(|c| c.crossing(o, d, ray.tmin, ray.tmax))
                 .fold(f32::INFINITY, f32::min)
         };
-        let found = match &self.bvh {
-            Tree::Wide(bvh) => bvh.ray_traverse(ray, &mut hit, nearest),
-            Tree::Binary(bvh) => bvh.ray_traverse(ray, &mut hit, nearest),
-        };
-        found.then_some(hit.t)
+        self.bvh.ray_traverse(ray, &mut hit, nearest).then_some(hit.t)
     }
 }
 

@@ -163,11 +163,17 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         // The nearest skin point's normal, and the height through the traced fraction.
         let skin_bvh = SkinBvh::new(input.skin);
         let build = t.elapsed();
+        // The calibration's hair BVH builds on one core (obvhs builds trees of its size
+        // serially), so it is built beside the closest-point queries, which take what the other
+        // core leaves. `query` is the queries' own time as they ran; the calibration is the rest.
         let t = Instant::now();
-        let nearest = nearest_skin::nearest(input.hair, input.skin, &skin_bvh);
-        let query = t.elapsed();
-        let t = Instant::now();
-        let hair_bvh = crate::accel::HairBvh::for_few_rays(input.hair);
+        let (hair_bvh, (nearest, query)) = rayon::join(
+            || crate::accel::HairBvh::for_few_rays(input.hair),
+            || {
+                let t = Instant::now();
+                (nearest_skin::nearest(input.hair, input.skin, &skin_bvh), t.elapsed())
+            },
+        );
         let params = crate::bake::raytrace::Params {
             rays: calibrate::HEIGHT_RAYS,
             ao_radius: f32::INFINITY,
@@ -182,7 +188,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         let h_o = calibrate::calibrated_heights(&table, &fit, &x);
         info.calibration.height_cps = table.traced;
         skin = calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
-        let calibration = t.elapsed();
+        let calibration = t.elapsed().saturating_sub(query);
         progress(n_points, n_points);
         let attributes = Attributes { n_o, h_o };
         (attributes, BakeReport { calibration, ..report(build, query + calibration) })

@@ -49,11 +49,13 @@ pub mod cost {
     pub const BAKE_PER_RAY: f64 = 1.1e-6;
     /// Building the hair BVH, per strand segment (0.42 s for the default 540k segments).
     pub const HAIR_BVH_PER_SEGMENT: f64 = 0.8e-6;
-    /// Building the calibration's hair BVH (`HairBvh::for_few_rays`), per segment (55 ms for 540k).
-    pub const FEW_RAYS_BVH_PER_SEGMENT: f64 = 0.1e-6;
-    /// A calibration ray through that BVH (about three times a bake's: a looser tree, and skin
-    /// rays cross the whole layer; 0.25 s for the default skin's 49k rays).
-    pub const CALIBRATION_PER_RAY: f64 = 4e-6;
+    /// Building the calibration's hair BVH (`HairBvh::for_few_rays`), per segment: what it adds
+    /// to the time (140 ms for 540k on one core, beside the closest-point queries on the other:
+    /// some 70 ms more than the queries alone).
+    pub const FEW_RAYS_BVH_PER_SEGMENT: f64 = 0.13e-6;
+    /// A calibration ray through that BVH (about twice a bake's: skin rays cross the whole
+    /// layer; 0.21 s for the default groom's 81k skin and height rays).
+    pub const CALIBRATION_PER_RAY: f64 = 2.6e-6;
     /// Fitting the density (the scan and bisection of `calibrate::fit_density`) and tabulating
     /// the h_O fit for it, seconds.
     pub const DENSITY_FIT: f64 = 0.05;
