@@ -350,8 +350,12 @@ pub fn soak(duration: std::time::Duration, clients: usize, log: &dyn Fn(&str)) -
                         let r = match (iteration + c) % 8 {
                             0 | 1 => {
                                 let r = client::request(addr, "POST", "/v1/bakes", &json, bake(k).as_bytes())?;
+                                // The 40 bakes' ids, once each (a list of every answer's id grew the
+                                // process by some 20 bytes an answer, which the samples then showed).
                                 if let Some(id) = r.json().ok().and_then(|v| v["id"].as_str().map(str::to_string)) {
-                                    ids.push(id);
+                                    if !ids.contains(&id) {
+                                        ids.push(id);
+                                    }
                                 }
                                 r
                             }
