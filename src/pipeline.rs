@@ -82,9 +82,10 @@ pub struct BakeReport {
     pub skin_blocked: u64,
     pub fallback_normals: u64,
     pub table_error: f32,
-    /// Of `trace`, the calibration: for the skin source everything it adds (its hair BVH,
-    /// exposure, rays and fits); for a ray-traced bake what it adds to the bake's own rays (the
-    /// density fit, the refit of h_O and the skin's rays).
+    /// Of `trace`, the calibration: for the skin source everything it adds (its hair BVH, at its
+    /// whole build time though it is built beside the closest-point queries, then the exposure,
+    /// rays and fits); for a ray-traced bake what it adds to the bake's own rays (the density
+    /// fit, the refit of h_O and the skin's rays).
     pub calibration: Duration,
 }
 
@@ -165,15 +166,17 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         let build = t.elapsed();
         // The calibration's hair BVH builds on one core (obvhs builds trees of its size
         // serially), so it is built beside the closest-point queries, which take what the other
-        // core leaves. `query` is the queries' own time as they ran; the calibration is the rest.
+        // core leaves. The calibration is reported as the build's own time plus everything
+        // after the queries: more than it adds, as the build overlaps them.
         let t = Instant::now();
-        let (hair_bvh, (nearest, query)) = rayon::join(
-            || crate::accel::HairBvh::for_few_rays(input.hair),
+        let ((hair_bvh, bvh_time), nearest) = rayon::join(
             || {
                 let t = Instant::now();
-                (nearest_skin::nearest(input.hair, input.skin, &skin_bvh), t.elapsed())
+                (crate::accel::HairBvh::for_few_rays(input.hair), t.elapsed())
             },
+            || nearest_skin::nearest(input.hair, input.skin, &skin_bvh),
         );
+        let joined = t.elapsed();
         let params = crate::bake::raytrace::Params {
             rays: calibrate::HEIGHT_RAYS,
             ao_radius: f32::INFINITY,
@@ -188,10 +191,11 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         let h_o = calibrate::calibrated_heights(&table, &fit, &x);
         info.calibration.height_cps = table.traced;
         skin = calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
-        let calibration = t.elapsed().saturating_sub(query);
+        let trace = t.elapsed();
+        let calibration = (bvh_time + trace.saturating_sub(joined)).min(trace);
         progress(n_points, n_points);
         let attributes = Attributes { n_o, h_o };
-        (attributes, BakeReport { calibration, ..report(build, query + calibration) })
+        (attributes, BakeReport { calibration, ..report(build, trace) })
     } else if choice.source == Source::Skin {
         let (attributes, thickness, build, query) = skin_source_of(input);
         info.layer_thickness = thickness;

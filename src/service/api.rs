@@ -1165,7 +1165,9 @@ async fn frame(
     })
     .await;
     match rendered {
-        Ok(Ok(bytes)) => {
+        Ok(Ok(mut bytes)) => {
+            // Encoders grow their buffer by doubling: kept in memory, only the frame's bytes count.
+            bytes.shrink_to_fit();
             let bytes = Bytes::from(bytes);
             s.keep_hot(&name, bytes.clone());
             (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response()

@@ -197,7 +197,7 @@ fn open_loop(addr: &str, path: &str, rate: f64, total: usize, workers: usize) ->
 /// wrk drive a server: no thread per client, no connect per request). Returns (requests/s,
 /// p50, p99).
 fn keep_alive_load(addr: &str, path: &str, clients: usize, per_client: usize) -> Result<(f64, f64, f64), BenchError> {
-    let runtime = tokio::runtime::Builder::new_current_thread().enable_io().build().map_err(|e| BenchError::Message(format!("load runtime: {e}")))?;
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_io().enable_time().build().map_err(|e| BenchError::Message(format!("load runtime: {e}")))?;
     let t = Instant::now();
     let latencies = std::thread::scope(|s| {
         s.spawn(|| {
@@ -206,7 +206,10 @@ fn keep_alive_load(addr: &str, path: &str, clients: usize, per_client: usize) ->
                 let mut out = Vec::with_capacity(per_client);
                 for _ in 0..per_client {
                     let t = Instant::now();
-                    let status = connection.get().await?;
+                    // A server that stops answering ends the benchmark instead of hanging it.
+                    let status = tokio::time::timeout(std::time::Duration::from_secs(30), connection.get())
+                        .await
+                        .map_err(|_| BenchError::Message("keep-alive load: no answer within 30 s".into()))??;
                     if status != 200 {
                         return Err(BenchError::Message(format!("keep-alive load: HTTP {status}")));
                     }

@@ -700,7 +700,7 @@ pub async fn run(
 /// freed (glibc's `M_MMAP_THRESHOLD`, which otherwise rises to the largest buffer freed so
 /// far). A render's large buffers are freed on whichever blocking and rayon threads ran it;
 /// kept in those threads' arenas, they made the resident memory of re-shading at 64 clients
-/// grow from 110 to 445 MiB over four rounds, against 54-69 MiB with this (see the README).
+/// grow from 110 to 445 MiB over four rounds, against 32 to 74 MiB with this (see the README).
 fn return_large_buffers_to_the_system() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only sets a parameter of the allocator; any value is valid.

@@ -287,7 +287,8 @@ impl Store {
     }
 
     /// How many writes so far may have taken a bake out of `succeeded`. A bake read as
-    /// succeeded after this returned `n` is still succeeded while it returns `n`.
+    /// succeeded after this returned `n` is still succeeded while it returns `n` (but for the
+    /// moment between such a write and its bump, the same gap as between any read and its use).
     pub fn unsettled(&self) -> u64 {
         self.unsettled.load(std::sync::atomic::Ordering::SeqCst)
     }
@@ -298,8 +299,12 @@ impl Store {
 
     /// A cached frame was served from memory: it is now the most recently used on disk too
     /// (in the index only; its modification time, the order at the next start, is not moved).
+    /// Called on the async runtime, so it never waits: while an eviction holds the index (it
+    /// reads the database and deletes files), this use is not recorded.
     pub fn frame_used(&self, key: &str, ext: &str) {
-        self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).get(&format!("{key}.{ext}"));
+        if let Ok(mut index) = self.frame_index.try_lock() {
+            index.get(&format!("{key}.{ext}"));
+        }
     }
 
     fn db(&self) -> std::sync::MutexGuard<'_, Connection> {
