@@ -16,9 +16,15 @@ pub enum ObjError {
 }
 
 /// Parses OBJ text into a skin mesh. Material libraries are not read.
+///
+/// The file's normals and texture coordinates are dropped before tobj sees them (they are not
+/// used): a face may then name any normal or texture index, where tobj refused an index out of
+/// range, and multiplied a huge one past `usize` (a panic with overflow checks, found by
+/// fuzzing).
 pub fn parse(text: &[u8]) -> Result<Mesh, ObjError> {
     let options = tobj::LoadOptions { triangulate: true, single_index: false, ..Default::default() };
-    let (models, _) = tobj::load_obj_buf(&mut std::io::Cursor::new(text), &options, |_| {
+    let text = without_normals_and_texcoords(text);
+    let (models, _) = tobj::load_obj_buf(&mut std::io::Cursor::new(&text[..]), &options, |_| {
         Err(tobj::LoadError::GenericFailure)
     })?;
     let mut positions = Vec::new();
@@ -30,6 +36,24 @@ pub fn parse(text: &[u8]) -> Result<Mesh, ObjError> {
         triangles.extend(m.indices.chunks_exact(3).map(|c| [c[0] + base, c[1] + base, c[2] + base]));
     }
     Ok(Mesh::new(positions, triangles)?)
+}
+
+/// `text` without its `vn` and `vt` lines (borrowed when it has none). With no normal or texture
+/// data, tobj reads a face's `v/vt/vn` references for their positions only.
+fn without_normals_and_texcoords(text: &[u8]) -> std::borrow::Cow<'_, [u8]> {
+    let dropped = |line: &[u8]| {
+        let line = line.trim_ascii_start();
+        (line.starts_with(b"vn") || line.starts_with(b"vt")) && line.get(2).is_none_or(|c| c.is_ascii_whitespace())
+    };
+    if !text.split(|&b| b == b'\n').any(dropped) {
+        return std::borrow::Cow::Borrowed(text);
+    }
+    let mut kept = Vec::with_capacity(text.len());
+    for line in text.split(|&b| b == b'\n').filter(|l| !dropped(l)) {
+        kept.extend_from_slice(line);
+        kept.push(b'\n');
+    }
+    std::borrow::Cow::Owned(kept)
 }
 
 /// Writes a mesh as OBJ with its vertex normals.
@@ -73,6 +97,16 @@ mod tests {
                 assert!(a.dot(b) > 0.9, "triangle {t}");
             }
         }
+    }
+
+    #[test]
+    fn the_files_normals_and_texture_coordinates_are_ignored_even_out_of_range() {
+        // Normal 99 and texture coordinate 7 do not exist, and three times the last normal index
+        // is past usize: tobj refused the first and overflowed on the last.
+        let text = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nvt 0 0\nf 1//99 2//99 3//99\nf 1/7/1 3/7/1 2/7/6148914691236517206\n";
+        let mesh = parse(text).unwrap();
+        assert_eq!(mesh.triangles, vec![[0, 1, 2], [0, 2, 1]]);
+        assert_eq!(mesh.positions.len(), 3);
     }
 
     #[test]
