@@ -9,6 +9,13 @@ use std::time::{Duration, Instant};
 
 const SMALL: &str = r#"{"scene": "furry-torus", "strands": 300, "source": "skin"}"#;
 
+/// Submits `SMALL` to `server` and waits until it has succeeded; its id.
+fn baked(server: &Server) -> String {
+    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    id
+}
+
 #[test]
 fn submit_poll_and_fetch_frames_with_etags() {
     let dir = tempfile::tempdir().unwrap();
@@ -153,8 +160,7 @@ fn the_frame_cache_keeps_to_its_cap_least_recently_used_first() {
     // First learn how big one frame is (with its checksum); then restart with room for two and
     // a half, so that every third frame evicts one.
     let server = Server::start(dir.path());
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     let frame = |w: u32| format!("/v1/bakes/{id}/frames/0?width={w}&height=24");
     let first = server.get(&frame(30));
     assert_eq!(first.status, 200);
@@ -216,8 +222,7 @@ fn hostile_input_gets_the_right_problem() {
     server.get("/v1/nothing-here").problem(404);
 
     // Frames of a real bake: negative, huge, out-of-range numbers and bad formats.
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     assert!(server.get(&format!("/v1/bakes/{id}/frames/-1")).problem(400).contains("not a frame number"));
     assert!(server.get(&format!("/v1/bakes/{id}/frames/99999999999")).problem(400).contains("not a frame number"));
     assert!(server.get(&format!("/v1/bakes/{id}/frames/1")).problem(404).contains("1 frame"));
@@ -454,8 +459,7 @@ fn event_streams_are_capped_and_free_their_place_when_done() {
 fn a_stored_bake_without_the_calibration_is_made_again_not_served() {
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path());
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     // What a server from before the calibration stored: the same bake, uncalibrated.
     let scene = common::default_scene(300, 1024, 768);
     let session = hairbake::pipeline::Session::new(scene, &hairbake::pipeline::Planning::AsWritten);
@@ -486,8 +490,7 @@ fn an_idle_job_worker_waits_for_a_change_instead_of_polling() {
     std::thread::sleep(Duration::from_millis(1500));
     let idle = looks(&server);
     assert!((1..=2).contains(&idle), "an idle worker looked {idle} times in 1.5 s");
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    baked(&server);
     let start = Instant::now();
     while looks(&server) == idle {
         assert!(start.elapsed() < Duration::from_secs(4), "a finished bake did not wake the job worker");
@@ -502,8 +505,7 @@ fn service_frames_follow_the_plan_as_the_cli_render_does() {
     // (which follows the plan, calibration included): the same pixels; `--no-plan` differs.
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(&dir.path().join("data"));
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     let served = server.get(&format!("/v1/bakes/{id}/frames/0?format=png&width=40&height=30"));
     assert_eq!(served.status, 200);
     server.stop();
@@ -523,8 +525,7 @@ fn service_frames_follow_the_plan_as_the_cli_render_does() {
 fn delete_on_a_finished_bake_is_409_and_leaves_it_as_it_is() {
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path());
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     let r = server.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"");
     assert!(r.problem(409).contains("has succeeded"));
     assert_eq!(server.get(&format!("/v1/bakes/{id}")).body_json()["state"], "succeeded");
@@ -899,8 +900,7 @@ fn a_full_disk_serves_frames_uncached_says_not_ready_and_recovers_once_space_is_
         }
     };
     let server = Server::start(&data);
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     assert_eq!(server.get("/readyz").status, 200);
     let filler = fill(&data);
     // Not ready while nothing can be written.
@@ -985,8 +985,7 @@ fn metrics_count_requests_by_route_and_status_with_latency_and_the_warm_sessions
         assert_eq!(server.get("/healthz").status, 200);
     }
     server.get("/no/such/route").problem(404);
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30")).status, 200);
     let text = String::from_utf8(server.get("/metrics").body).unwrap();
     assert_eq!(metric(&text, r#"hairbake_requests_total{route="/healthz",method="get",status="200"}"#), Some(3.0), "{text}");
@@ -1002,8 +1001,7 @@ fn metrics_count_requests_by_route_and_status_with_latency_and_the_warm_sessions
     // With a budget smaller than one session, none is kept.
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start_with(hairbake::service::Config { warm_bytes: 1000, ..hairbake::service::Config::new(dir.path().to_path_buf()) });
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30")).status, 200);
     let text = String::from_utf8(server.get("/metrics").body).unwrap();
     assert_eq!(metric(&text, "hairbake_warm_session_bytes"), Some(0.0));
@@ -1111,8 +1109,7 @@ fn cached_frames_are_served_within_a_byte_budget_even_one_smaller_than_a_frame()
     let dir = tempfile::tempdir().unwrap();
     let config = hairbake::service::Config { max_hit_kib: 1, max_render_pixels: 100, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
     let server = Server::start_with(config);
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     // A render larger than the pixel budget runs alone; its cached copy is larger than the
     // byte budget and is still served, one at a time.
     let path = format!("/v1/bakes/{id}/frames/0?width=40&height=30");
@@ -1129,8 +1126,7 @@ fn cached_frames_are_served_within_a_byte_budget_even_one_smaller_than_a_frame()
 fn a_cached_frame_replaced_by_a_directory_is_rendered_and_served_again() {
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start_with(hairbake::service::Config { hot_frame_bytes: 0, ..hairbake::service::Config::new(dir.path().to_path_buf()) });
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     let path = format!("/v1/bakes/{id}/frames/0?width=40&height=30");
     let first = server.get(&path);
     assert_eq!(first.status, 200);
@@ -1171,8 +1167,7 @@ fn frames_answered_lately_come_from_memory_within_its_budget_and_never_for_a_bak
     let dir = tempfile::tempdir().unwrap();
     // No warm sessions, so that a broken bake file is found by the next render.
     let server = Server::start_with(hairbake::service::Config { warm_bytes: 0, ..hairbake::service::Config::new(dir.path().to_path_buf()) });
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     let frame = |w: u32| format!("/v1/bakes/{id}/frames/0?width={w}&height=24");
     let first = server.get(&frame(32));
     assert_eq!(first.status, 200);
@@ -1210,8 +1205,7 @@ fn frames_answered_lately_come_from_memory_within_its_budget_and_never_for_a_bak
 fn frames_carry_their_length_and_a_keep_alive_connection_serves_one_after_another() {
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path());
-    let id = server.post_json("/v1/bakes", SMALL).body_json()["id"].as_str().unwrap().to_string();
-    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let id = baked(&server);
     let path = format!("/v1/bakes/{id}/frames/0?width=40&height=30");
     let mut stream = TcpStream::connect(&server.addr).unwrap();
     stream.set_read_timeout(Some(Duration::from_secs(30))).unwrap();

@@ -1031,6 +1031,16 @@ pub(crate) fn shot_frames(job: &BakeJob) -> u32 {
     }
 }
 
+/// Why a cached frame gets 503: its bytes would not fit the budget of those being sent.
+const HIT_BUDGET_HELD: &str = "cached frames being sent hold the server's memory budget for them";
+
+/// The hit budget's permits for sending a cached frame of `len` bytes (a KiB each, at least one,
+/// at most the whole budget so that any frame can be sent alone), if they are free now.
+fn hit_permits(s: &Shared, len: u64) -> Option<tokio::sync::OwnedSemaphorePermit> {
+    let kib = len.div_ceil(1024).clamp(1, u64::from(s.config.max_hit_kib.max(1))) as u32;
+    s.hit_budget.clone().try_acquire_many_owned(kib).ok()
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct FrameQuery {
@@ -1107,11 +1117,10 @@ async fn frame(
         let headers = [(header::CONTENT_TYPE, content_type.to_string()), (header::CONTENT_LENGTH, len.to_string()), (header::ETAG, etag.clone())];
         (StatusCode::OK, headers, body).into_response()
     };
-    let kib_of = |len: u64| len.div_ceil(1024).clamp(1, u64::from(s.config.max_hit_kib.max(1))) as u32;
     // A frame answered lately is in memory: no blocking pool, no file, no checksum.
     if let Some(bytes) = s.hot_frame(&name) {
-        let Ok(held) = s.hit_budget.clone().try_acquire_many_owned(kib_of(bytes.len() as u64)) else {
-            return busy("cached frames being sent hold the server's memory budget for them");
+        let Some(held) = hit_permits(&s, bytes.len() as u64) else {
+            return busy(HIT_BUDGET_HELD);
         };
         s.store.frame_used(&key, &format);
         s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
@@ -1128,14 +1137,13 @@ async fn frame(
     let (s2, key2, format2) = (s.clone(), key.clone(), format.clone());
     let hit = tokio::task::spawn_blocking(move || {
         let Some(len) = s2.store.frame_len(&key2, &format2) else { return Hit::Miss };
-        let kib = len.div_ceil(1024).clamp(1, u64::from(s2.config.max_hit_kib.max(1))) as u32;
-        let Ok(held) = s2.hit_budget.clone().try_acquire_many_owned(kib) else { return Hit::Busy };
+        let Some(held) = hit_permits(&s2, len) else { return Hit::Busy };
         s2.store.frame(&key2, &format2).map_or(Hit::Miss, |bytes| Hit::Bytes(bytes, held))
     })
     .await
     .unwrap_or(Hit::Miss);
     match hit {
-        Hit::Busy => return busy("cached frames being sent hold the server's memory budget for them"),
+        Hit::Busy => return busy(HIT_BUDGET_HELD),
         Hit::Bytes(bytes, held) => {
             s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
             let bytes = Bytes::from(bytes);

@@ -85,30 +85,27 @@ pub fn service_ladder(strands: u32, log: &dyn Fn(&str)) -> Result<String, BenchE
     // Thumbnails at 64 clients, closed loop, with the load generator's own CPU share: over
     // keep-alive connections (as load tools and HTTP libraries with a pool send them), and
     // with a new connection for every request.
+    // One table row of a load run at 64 clients, with the clients' share of the cores.
+    let mut row_with_share = |what: &str, run: &dyn Fn() -> Result<(f64, f64, f64), BenchError>| -> Result<(), BenchError> {
+        let cpu_before = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed);
+        let t = Instant::now();
+        let (rps, p50, p99) = run()?;
+        let share = client_share(cpu_before, t.elapsed().as_secs_f64());
+        let _ = writeln!(md, "| {what} | 64 | {rps:.0} | {:.2} ms | {:.2} ms (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+        Ok(())
+    };
     let thumb = format!("/v1/bakes/{id}/frames/0?width=160&height=120");
     get(&thumb)?;
     log("cached thumbnails, 64 keep-alive connections");
-    let cpu_before = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed);
-    let t = Instant::now();
-    let (rps, p50, p99) = keep_alive_load(&addr, &thumb, 64, 400)?;
-    let share = client_share(cpu_before, t.elapsed().as_secs_f64());
-    let _ = writeln!(md, "| cached 160 x 120 thumbnail, keep-alive | 64 | {rps:.0} | {:.2} ms | {:.2} ms (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+    row_with_share("cached 160 x 120 thumbnail, keep-alive", &|| keep_alive_load(&addr, &thumb, 64, 400))?;
     log("cached thumbnails, 64 clients, a connection per request");
-    let cpu_before = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed);
-    let t = Instant::now();
-    let (rps, p50, p99) = load(64, 100, &|_, _| thumb.clone())?;
-    let share = client_share(cpu_before, t.elapsed().as_secs_f64());
-    let _ = writeln!(md, "| cached 160 x 120 thumbnail, a connection per request | 64 | {rps:.0} | {:.2} ms | {:.2} ms (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+    row_with_share("cached 160 x 120 thumbnail, a connection per request", &|| load(64, 100, &|_, _| thumb.clone()))?;
     // 1024 x 768 PNGs at an open-loop rate of 500 requests/s: latency from when each request
     // was due, so a server that falls behind is charged for the queue (no coordinated omission).
     log("cached 1024 x 768 frames, open loop at 500 requests/s");
     let big = format!("/v1/bakes/{id}/frames/0?width=1024&height=768");
     get(&big)?;
-    let cpu_before = CLIENT_CPU.load(std::sync::atomic::Ordering::Relaxed);
-    let t = Instant::now();
-    let (rps, p50, p99) = open_loop(&addr, &big, 500.0, 1000, 64)?;
-    let share = client_share(cpu_before, t.elapsed().as_secs_f64());
-    let _ = writeln!(md, "| cached 1024 x 768, open loop at 500/s | 64 | {rps:.0} | {:.2} ms | {:.2} ms (clients used {:.0} % of the 2 cores) |", p50 * 1e3, p99 * 1e3, 100.0 * share);
+    row_with_share("cached 1024 x 768, open loop at 500/s", &|| open_loop(&addr, &big, 500.0, 1000, 64))?;
     // Re-shading: every request a frame size not seen before (the bake is warm).
     // Resident memory is sampled after each round: re-shading at full concurrency twice must
     // leave it where the first time did.

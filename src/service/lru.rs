@@ -31,6 +31,17 @@ impl<V> Lru<V> {
         self.total += len;
     }
 
+    /// `insert`, then drops the least recently used entries until the total is within
+    /// `budget`; a value larger than the whole budget is not kept. Whether it was kept.
+    pub fn keep(&mut self, name: &str, len: u64, value: V, budget: u64) -> bool {
+        if len > budget {
+            return false;
+        }
+        self.insert(name, len, value);
+        self.shrink_to(budget);
+        true
+    }
+
     /// The value under `name`, which becomes the most recently used.
     pub fn get(&mut self, name: &str) -> Option<&V> {
         let (tick, _, value) = self.by_name.get_mut(name)?;

@@ -172,7 +172,8 @@ pub struct Shared {
     stopping: AtomicBool,
     pub metrics: Metrics,
     /// Recently used sessions (scene, plan, prefiltered environment, bake), by bake id: a
-    /// re-shade then costs only the shading (bounded; cleared when full).
+    /// re-shade then costs only the shading (`Config::warm_bytes`, least recently used
+    /// dropped first).
     pub(crate) warm: Mutex<lru::Lru<Arc<Session>>>,
     /// Frames answered lately, in memory (`Config::hot_frame_bytes`): a hit on one costs no
     /// trip to the blocking pool, no file read and no checksum.
@@ -238,13 +239,7 @@ impl Shared {
     /// recently used go first, and a session larger than the whole budget is not kept.
     pub(crate) fn keep_warm(&self, id: &str, session: Arc<Session>) {
         let bytes = session.approximate_bytes();
-        let budget = self.config.warm_bytes;
-        if bytes > budget {
-            return;
-        }
-        let mut warm = self.warm.lock().unwrap_or_else(|e| e.into_inner());
-        warm.insert(id, bytes, session);
-        warm.shrink_to(budget);
+        self.warm.lock().unwrap_or_else(|e| e.into_inner()).keep(id, bytes, session, self.config.warm_bytes);
     }
 
     /// Bytes of the warm sessions.
@@ -260,13 +255,8 @@ impl Shared {
     /// Keeps a frame just answered in memory, within `Config::hot_frame_bytes` (least recently
     /// used dropped first; a frame larger than the budget is not kept).
     pub(crate) fn keep_hot(&self, name: &str, bytes: axum::body::Bytes) {
-        let budget = self.config.hot_frame_bytes;
-        if bytes.len() as u64 > budget {
-            return;
-        }
-        let mut hot = self.hot.lock().unwrap_or_else(|e| e.into_inner());
-        hot.insert(name, bytes.len() as u64, bytes);
-        hot.shrink_to(budget);
+        let len = bytes.len() as u64;
+        self.hot.lock().unwrap_or_else(|e| e.into_inner()).keep(name, len, bytes, self.config.hot_frame_bytes);
     }
 
     /// Bytes of the frames kept in memory.

@@ -640,12 +640,12 @@ impl Store {
         self.root.join("bakes").join(format!("{id}.hbake"))
     }
 
-    /// A cached frame, if present and intact (its blake3 is stored beside it).
     /// The size of a cached frame's file, if it is cached.
     pub fn frame_len(&self, key: &str, ext: &str) -> Option<u64> {
         std::fs::metadata(self.root.join("frames").join(format!("{key}.{ext}"))).ok().filter(|m| m.is_file()).map(|m| m.len())
     }
 
+    /// A cached frame, if present and intact (its blake3 is stored beside it).
     pub fn frame(&self, key: &str, ext: &str) -> Option<Vec<u8>> {
         let path = self.root.join("frames").join(format!("{key}.{ext}"));
         let bytes = std::fs::read(&path).ok()?;
