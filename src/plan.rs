@@ -195,28 +195,50 @@ struct Texel {
     solid_angle: f32,
 }
 
-fn texels(env: &LatLong) -> Vec<Texel> {
-    (0..env.height)
-        .flat_map(|y| (0..env.width).map(move |x| (x, y)))
-        .map(|(x, y)| {
-            let solid_angle = env.texel_solid_angle(y);
-            Texel { dir: env.texel_direction(x, y), radiance: env.texels[y * env.width + x] * solid_angle, solid_angle }
-        })
-        .collect()
+/// The texels of a lat-long copy of the environment, row by row (`y * width + x`, as
+/// `LatLong`'s), so that a kernel that vanishes outside a cone visits only the texels that can
+/// fall inside it.
+struct Quadrature {
+    width: usize,
+    height: usize,
+    rotation: f32,
+    texels: Vec<Texel>,
 }
 
-/// `sum L k(r.w) dw / sum k(r.w) dw` over `texels`: the environment seen through the kernel `k`
-/// around `r`, normalised by the discrete kernel sum as the prefilter is (0 where `k` is 0).
-fn kernel_mean(texels: &[Texel], r: Vec3, kernel: impl Fn(f32) -> f32) -> Vec3 {
-    let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
-    for t in texels {
-        let k = kernel(r.dot(t.dir));
-        if k > 0.0 {
-            sum += t.radiance * k;
-            weight += t.solid_angle * k;
-        }
+impl Quadrature {
+    fn new(env: &LatLong) -> Self {
+        let texels = (0..env.height)
+            .flat_map(|y| (0..env.width).map(move |x| (x, y)))
+            .map(|(x, y)| {
+                let solid_angle = env.texel_solid_angle(y);
+                Texel { dir: env.texel_direction(x, y), radiance: env.texels[y * env.width + x] * solid_angle, solid_angle }
+            })
+            .collect();
+        Quadrature { width: env.width, height: env.height, rotation: env.rotation, texels }
     }
-    if weight > 0.0 { sum / weight } else { Vec3::ZERO }
+
+    /// `sum L k(r.w) dw / sum k(r.w) dw` over the texels where `k(r.w) > 0`: the environment
+    /// seen through the kernel `k` around unit `r`, normalised by the discrete kernel sum as the
+    /// prefilter is (0 where `k` is 0 everywhere). `k` must vanish wherever `r.w <= cos_cone`.
+    ///
+    /// Only the texels of `environment::cone_spans` are visited, in the order of the full sum:
+    /// the texels left out are ones whose term is skipped anyway, so the result is the full
+    /// sum's, bit for bit.
+    fn kernel_mean(&self, r: Vec3, cos_cone: f32, kernel: impl Fn(f32) -> f32) -> Vec3 {
+        let (w, h) = (self.width, self.height);
+        let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
+        let mut add = |range: std::ops::Range<usize>| {
+            for t in &self.texels[range] {
+                let k = kernel(r.dot(t.dir));
+                if k > 0.0 {
+                    sum += t.radiance * k;
+                    weight += t.solid_angle * k;
+                }
+            }
+        };
+        crate::environment::cone_spans(w, h, self.rotation, r.as_dvec3(), f64::from(cos_cone), &mut add);
+        if weight > 0.0 { sum / weight } else { Vec3::ZERO }
+    }
 }
 
 /// Shading normals of the converged method.
@@ -227,8 +249,8 @@ const CONVERGED_NORMALS: usize = 128;
 /// exactly over the texels of `diffuse_env` and `specular_env` (normalised by the discrete
 /// kernel sum, as the prefilter is) instead of looked up in cube maps.
 fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material, occlusion: &occlusion::Params, exponent: f32, probes: &[Probe]) -> Vec<(Vec3, Vec3)> {
-    let dt = texels(diffuse_env);
-    let st = texels(specular_env);
+    let dt = Quadrature::new(diffuse_env);
+    let st = Quadrature::new(specular_env);
     let cutoff = 1e-7f32.powf(1.0 / exponent.max(1e-3));
     let want_specular = material.specular != Vec3::ZERO;
     probes
@@ -248,13 +270,13 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
                 let n = a.cos() * u + a.sin() * w;
                 let vis = o.visibility(n);
                 if vis > 0.0 {
-                    diffuse += vis * kernel_mean(&dt, n, |c| c.max(0.0));
+                    diffuse += vis * dt.kernel_mean(n, 0.0, |c| c.max(0.0));
                 }
                 if want_specular {
                     let r = -v_t * t + v_perp_len * n;
                     let vis = o.visibility(r);
                     if vis > 0.0 {
-                        specular += vis * kernel_mean(&st, r, |c| if c > cutoff { c.powf(exponent) } else { 0.0 });
+                        specular += vis * st.kernel_mean(r, cutoff, |c| if c > cutoff { c.powf(exponent) } else { 0.0 });
                     }
                 }
             }
@@ -572,4 +594,46 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
         occlusion: occ,
     };
     (plan, env)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The full sum `Quadrature::kernel_mean` stands for: every texel, in order.
+    fn full_sum(q: &Quadrature, r: Vec3, kernel: impl Fn(f32) -> f32) -> Vec3 {
+        let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
+        for t in &q.texels {
+            let k = kernel(r.dot(t.dir));
+            if k > 0.0 {
+                sum += t.radiance * k;
+                weight += t.solid_angle * k;
+            }
+        }
+        if weight > 0.0 { sum / weight } else { Vec3::ZERO }
+    }
+
+    #[test]
+    fn culled_kernel_sums_are_the_full_sums_bit_for_bit() {
+        // A rough, rotated map with odd sizes, so that rows, wraps and poles all come up.
+        for (w, h, rotation) in [(256, 128, 0.0f32), (37, 19, 1.3), (192, 96, -2.9), (3, 2, 0.4)] {
+            let mut env = LatLong::from_fn(w, h, |d| Vec3::new(1.0 + d.x, 2.0 + d.y * d.z, 1.5 - d.z).abs() + Vec3::splat(0.01));
+            env.rotation = rotation;
+            for (i, t) in env.texels.iter_mut().enumerate() {
+                *t *= 1.0 + (splitmix(i as u64) >> 40) as f32 / (1u64 << 24) as f32;
+            }
+            let q = Quadrature::new(&env);
+            let mut dirs = fibonacci_directions(300);
+            dirs.extend([Vec3::Z, -Vec3::Z, Vec3::X, -Vec3::Y, Vec3::new(1e-4, 0.0, 1.0).normalize()]);
+            for exponent in [1.0f32, 10.0, 40.0, 400.0] {
+                let cutoff = 1e-7f32.powf(1.0 / exponent);
+                let phong = |c: f32| if c > cutoff { c.powf(exponent) } else { 0.0 };
+                for &r in &dirs {
+                    assert_eq!(q.kernel_mean(r, cutoff, phong), full_sum(&q, r, phong), "{w}x{h}, exponent {exponent}, r {r}");
+                    let cosine = |c: f32| c.max(0.0);
+                    assert_eq!(q.kernel_mean(r, 0.0, cosine), full_sum(&q, r, cosine), "{w}x{h}, cosine, r {r}");
+                }
+            }
+        }
+    }
 }

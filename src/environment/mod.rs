@@ -15,6 +15,60 @@ pub mod sky;
 use glam::Vec3;
 use std::f32::consts::{PI, TAU};
 
+/// Calls `visit` with the index ranges (row-major, `y * width + x`, ascending and disjoint) of
+/// the texels of a `width` x `height` lat-long layout rotated by `rotation` whose centres can lie
+/// within the cone of directions `w` with `r.w > cos_cone` about unit `r`: a superset of them,
+/// widened by a milliradian, a row each side and a texel each side of every row's span, so that
+/// a kernel that vanishes outside the cone, summed over these ranges in order, gives the sum
+/// over all texels term for term (the prefilter's and the planner's quadratures).
+///
+/// Row y (centre polar angle `theta_y`) meets the cone of half-angle `alpha` about
+/// `(theta_r, phi_r)` within the azimuths `|phi - phi_r| <= d` with
+/// `cos d = (cos alpha - cos theta_y cos theta_r) / (sin theta_y sin theta_r)`; rows with no
+/// solution are skipped, rows where every azimuth is inside are visited whole.
+pub fn cone_spans(width: usize, height: usize, rotation: f32, r: glam::DVec3, cos_cone: f64, mut visit: impl FnMut(std::ops::Range<usize>)) {
+    use std::f64::consts::{PI, TAU};
+    let (w, h) = (width, height);
+    if w == 0 || h == 0 {
+        return;
+    }
+    let alpha = cos_cone.clamp(-1.0, 1.0).acos() + 1e-3;
+    if alpha >= PI {
+        return visit(0..w * h);
+    }
+    let theta_r = r.z.clamp(-1.0, 1.0).acos();
+    let (sin_r, cos_r) = theta_r.sin_cos();
+    let phi_r = r.y.atan2(r.x);
+    let row_of = |theta: f64| theta / PI * h as f64 - 0.5;
+    let y_lo = (row_of(theta_r - alpha).floor() as i64 - 1).max(0) as usize;
+    let y_hi = (row_of(theta_r + alpha).ceil() as i64 + 1).clamp(0, h as i64 - 1) as usize;
+    // The cone centre's column, in [-0.5, w - 0.5), as `LatLong::texel_direction` places them.
+    let x_c = ((phi_r + PI + f64::from(rotation)) / TAU).rem_euclid(1.0) * w as f64 - 0.5;
+    let w_i = w as i64;
+    for y in y_lo..=y_hi {
+        let row = y * w;
+        let (sin_y, cos_y) = (PI * (y as f64 + 0.5) / h as f64).sin_cos();
+        let denominator = sin_y * sin_r;
+        let cos_half = if denominator > 1e-12 { (alpha.cos() - cos_y * cos_r) / denominator } else { -1.0 };
+        if cos_half > 1.0 {
+            continue;
+        }
+        let half = if cos_half <= -1.0 { w as f64 } else { cos_half.acos() * w as f64 / TAU + 1.0 };
+        let (lo, hi) = ((x_c - half).floor() as i64, (x_c + half).ceil() as i64);
+        if hi - lo + 1 >= w_i {
+            visit(row..row + w);
+        } else if lo < 0 {
+            visit(row..row + hi as usize + 1);
+            visit(row + (lo + w_i) as usize..row + w);
+        } else if hi >= w_i {
+            visit(row..row + (hi - w_i) as usize + 1);
+            visit(row + lo as usize..row + w);
+        } else {
+            visit(row + lo as usize..row + hi as usize + 1);
+        }
+    }
+}
+
 /// A lat-long radiance map.
 #[derive(Clone, Debug, PartialEq)]
 pub struct LatLong {
@@ -147,6 +201,41 @@ pub fn fast_atan2(y: f32, x: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cone_spans_hold_every_texel_in_the_cone_and_few_more() {
+        let dirs: Vec<Vec3> = crate::sampling::fibonacci_directions(200).into_iter().chain([Vec3::Z, -Vec3::Z, Vec3::new(0.0, 1e-5, -1.0).normalize()]).collect();
+        for (w, h, rotation) in [(64, 32, 0.0f32), (37, 19, 1.3), (8, 4, -2.9), (1, 1, 0.0)] {
+            let mut map = LatLong::constant(w, h, Vec3::ONE);
+            map.rotation = rotation;
+            for &r in &dirs {
+                for cos_cone in [-1.0f64, -0.3, 0.0, 0.5, 0.9, 0.999] {
+                    let mut seen = vec![false; w * h];
+                    let mut last = 0;
+                    crate::environment::cone_spans(w, h, rotation, r.as_dvec3(), cos_cone, |range| {
+                        assert!(range.start >= last && range.end <= w * h && range.start < range.end, "ranges ascend, disjoint, inside");
+                        last = range.end;
+                        range.for_each(|i| seen[i] = true);
+                    });
+                    let (mut inside, mut visited) = (0, 0);
+                    for y in 0..h {
+                        for x in 0..w {
+                            let c = f64::from(map.texel_direction(x, y).dot(r));
+                            if c > cos_cone {
+                                inside += 1;
+                                assert!(seen[y * w + x], "{w}x{h} rot {rotation}: texel ({x}, {y}) at cos {c} inside the cone {cos_cone} about {r} was left out");
+                            }
+                            visited += usize::from(seen[y * w + x]);
+                        }
+                    }
+                    // Not the whole map for a narrow cone on a fine map: it culls.
+                    if w >= 64 && cos_cone >= 0.9 {
+                        assert!(visited < w * h / 4, "{visited} of {} visited for {inside} inside", w * h);
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn fast_atan2_is_within_1e5_of_atan2() {

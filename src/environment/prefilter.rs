@@ -106,7 +106,7 @@ pub fn downsample(env: &LatLong, width: usize) -> LatLong {
 
 /// Output texel = sum over source texels of `kernel(cos) L dw`, over the sum of `kernel(cos) dw`,
 /// for every texel of a cube map of face `size`. `support` is the kernel's angular radius (it is
-/// 0 beyond): source rows farther than that in latitude from the output direction are skipped.
+/// 0 beyond): only the source texels within it are visited (`super::cone_spans`).
 fn convolve(src: &LatLong, size: usize, support: f64, kernel: impl Fn(f64) -> f64 + Sync) -> CubeMap {
     // Source directions in world space (the map's rotation applied), radiance x solid angle,
     // and solid angle.
@@ -121,27 +121,26 @@ fn convolve(src: &LatLong, size: usize, support: f64, kernel: impl Fn(f64) -> f6
             omega.push(w);
         }
     }
-    let row_step = std::f64::consts::PI / src.height as f64;
     let stride = size + 2;
+    let cos_support = support.cos();
     let texels: Vec<Vec3> = (0..6 * stride * stride)
         .into_par_iter()
         .map(|k| {
             let (face, j, i) = (k / (stride * stride), k / stride % stride, k % stride);
             let n = CubeMap::texel_direction(size, face, i, j).as_dvec3();
-            let theta = n.z.clamp(-1.0, 1.0).acos();
-            // Rows whose latitude band is within the support (a row of slack each side).
-            let lo = ((theta - support) / row_step - 1.0).floor().max(0.0) as usize;
-            let hi = (((theta + support) / row_step + 1.0).ceil().max(0.0) as usize).min(src.height);
-            let range = lo * src.width..hi * src.width;
             let mut acc = DVec3::ZERO;
             let mut norm = 0.0;
-            for ((d, l), w) in dirs[range.clone()].iter().zip(&power[range.clone()]).zip(&omega[range]) {
-                let k = kernel(n.dot(*d));
-                if k > 0.0 {
-                    acc += *l * k;
-                    norm += w * k;
+            // Only the texels that can fall within the support (`super::cone_spans`), in order:
+            // the sums are those over the whole map, term for term.
+            super::cone_spans(src.width, src.height, src.rotation, n, cos_support, |range| {
+                for ((d, l), w) in dirs[range.clone()].iter().zip(&power[range.clone()]).zip(&omega[range]) {
+                    let k = kernel(n.dot(*d));
+                    if k > 0.0 {
+                        acc += *l * k;
+                        norm += w * k;
+                    }
                 }
-            }
+            });
             if norm > 0.0 { (acc / norm).as_vec3() } else { Vec3::ZERO }
         })
         .collect();
