@@ -171,6 +171,10 @@ pub enum BenchCommand {
     /// ray-traced bake against the reference, over hair / skin / frame pixels, per strand count
     /// and lighting (the scene's, its sky without the sun, probes).
     Split(BenchSplitArgs),
+    /// The README's accuracy tables and `docs/`, regenerated: the ladder under the built-in sky
+    /// (with the animated frame) and under Grace Cathedral, and the split at 20,000 and 60,000
+    /// strands under the sky, the sky without its sun, Grace and Pisa (about 20 minutes).
+    Docs(BenchDocsArgs),
     /// The service under a mixed load for minutes (submits, cancels, frames, jobs): resident
     /// memory, open descriptors and the database's size at the start and the end.
     Soak(BenchSoakArgs),
@@ -186,7 +190,7 @@ pub struct BenchSoakArgs {
     pub clients: usize,
 }
 
-#[derive(Args)]
+#[derive(Args, Clone)]
 pub struct BenchSplitArgs {
     /// A scene JSON file, or the built-in `furry-torus`.
     #[arg(long, default_value = DEFAULT_SCENE)]
@@ -221,6 +225,27 @@ pub struct BenchSplitArgs {
 }
 
 #[derive(Args)]
+pub struct BenchDocsArgs {
+    /// Directory of the real probes: grace.hdr and pisa.hdr are read from it.
+    #[arg(long, default_value = "../shared/data/probes")]
+    pub probes: PathBuf,
+    /// The Markdown file whose `accuracy-default`, `accuracy-grace` and `split` blocks are
+    /// replaced.
+    #[arg(long, default_value = "README.md")]
+    pub readme: PathBuf,
+    /// Where the reports, plots and chosen images go.
+    #[arg(long, default_value = "docs")]
+    pub docs: PathBuf,
+    /// Scratch directory for the ladders' whole output.
+    #[arg(long, default_value = "out/docs")]
+    pub work: PathBuf,
+    /// Every step at a tiny size (3,000 strands, 64 x 48, few samples): a smoke test of the
+    /// command, not a measurement.
+    #[arg(long)]
+    pub quick: bool,
+}
+
+#[derive(Args, Clone)]
 pub struct BenchAccuracyArgs {
     /// The scene (the built-in one at 20000 strands unless --strands says otherwise).
     #[command(flatten)]
@@ -355,7 +380,7 @@ pub struct PlanCmdArgs {
     pub json: bool,
 }
 
-#[derive(Args)]
+#[derive(Args, Clone)]
 pub struct SceneArgs {
     /// A scene JSON file, or the built-in `furry-torus`.
     #[arg(long, default_value = DEFAULT_SCENE)]

@@ -74,6 +74,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench(BenchCommand::Accuracy(a)) => bench_accuracy(a),
         Command::Bench(BenchCommand::Split(a)) => bench_split(a),
+        Command::Bench(BenchCommand::Docs(a)) => bench_docs(a),
     }
 }
 
@@ -301,7 +302,17 @@ fn plan(a: PlanCmdArgs) -> Result<()> {
 }
 
 /// `bench accuracy`: runs the ladder, prints the table, writes plots, images and heat maps.
-fn bench_accuracy(mut a: BenchAccuracyArgs) -> Result<()> {
+fn bench_accuracy(a: BenchAccuracyArgs) -> Result<()> {
+    let out = a.out.clone();
+    let (_, report) = accuracy_ladder(a)?;
+    say!("{report}");
+    say!("wrote {}/accuracy.md, accuracy-*.png|svg, the rung images and heat/*.png", out.display());
+    Ok(())
+}
+
+/// Runs the ladder `a` asks for and writes its report into `a.out`; returns the ladder and the
+/// report's Markdown.
+fn accuracy_ladder(mut a: BenchAccuracyArgs) -> Result<(hairbake::measure::accuracy::Ladder, String)> {
     use hairbake::measure::accuracy;
     if a.scene.strands.is_none() && a.scene.scene == DEFAULT_SCENE {
         a.scene.strands = Some(20_000);
@@ -318,12 +329,29 @@ fn bench_accuracy(mut a: BenchAccuracyArgs) -> Result<()> {
     let config = if a.quick { config.quick() } else { config };
     let started = Instant::now();
     let ladder = accuracy::ladder(&scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
-    say!("{}", accuracy::write_report(&ladder, &scene, &a.scene.scene, a.truth_samples, &a.out)?);
-    say!("wrote {}/accuracy.md, accuracy-*.png|svg, the rung images and heat/*.png", a.out.display());
-    Ok(())
+    let report = accuracy::write_report(&ladder, &scene, &a.scene.scene, a.truth_samples, &a.out)?;
+    Ok((ladder, report))
 }
 
 fn bench_split(a: BenchSplitArgs) -> Result<()> {
+    use hairbake::measure::docs;
+    // The README's block is checked before the hours of work, not after.
+    let readme = a.readme.as_ref().map(|p| std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))).transpose()?;
+    if let Some(text) = &readme {
+        docs::splice(text, "split", "").with_context(|| format!("--readme {}", a.readme.as_ref().unwrap().display()))?;
+    }
+    let block = split_report(&a)?;
+    say!("{block}");
+    say!("wrote {}", a.out.join("accuracy-split.md").display());
+    if let (Some(p), Some(text)) = (&a.readme, &readme) {
+        hairbake::fsutil::write_atomic(p, docs::splice(text, "split", &block)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
+        say!("updated {}", p.display());
+    }
+    Ok(())
+}
+
+/// Runs the split `a` asks for and writes `a.out/accuracy-split.md`; returns the README's block.
+fn split_report(a: &BenchSplitArgs) -> Result<String> {
     use hairbake::measure::split::{self, Lighting};
     let args = SceneArgs { scene: a.scene.clone(), strands: None, environment: None };
     let (mut desc, base) = scene_desc(&args, Some(a.width), Some(a.height))?;
@@ -334,11 +362,6 @@ fn bench_split(a: BenchSplitArgs) -> Result<()> {
     }
     lightings.extend(a.probe.iter().cloned().map(Lighting::Probe));
     let config = split::Config { strands: a.strands.clone(), lightings, samples: a.samples, rays: a.rays };
-    // The README's block is checked before the hours of work, not after.
-    let readme = a.readme.as_ref().map(|p| std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))).transpose()?;
-    if let Some(text) = &readme {
-        split::splice(text, "").with_context(|| format!("--readme {}", a.readme.as_ref().unwrap().display()))?;
-    }
     let started = Instant::now();
     let cases = split::split(&desc, &base, &a.scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
     let command = format!("hairbake bench split --strands {} --samples {} --rays {} --width {} --height {}{}", a.strands.iter().map(u32::to_string).collect::<Vec<_>>().join(","), a.samples, a.rays, a.width, a.height, a.probe.iter().map(|p| format!(" --probe {}", p.display())).collect::<String>());
@@ -346,12 +369,86 @@ fn bench_split(a: BenchSplitArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let path = a.out.join("accuracy-split.md");
     hairbake::fsutil::write_atomic(&path, split::report(&block).as_bytes()).with_context(|| format!("writing {}", path.display()))?;
-    say!("{block}");
-    say!("wrote {}", path.display());
-    if let (Some(p), Some(text)) = (&a.readme, &readme) {
-        hairbake::fsutil::write_atomic(p, split::splice(text, &block)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
-        say!("updated {}", p.display());
+    Ok(block)
+}
+
+/// `bench docs`: both ladders and the split, their reports into `docs/`, their tables into the
+/// README's blocks. Every input and block is checked before the minutes of work; the README is
+/// written once, at the end.
+fn bench_docs(a: BenchDocsArgs) -> Result<()> {
+    use hairbake::measure::docs;
+    let started = Instant::now();
+    let readme = std::fs::read_to_string(&a.readme).with_context(|| format!("reading {}", a.readme.display()))?;
+    for block in ["accuracy-default", "accuracy-grace", "split"] {
+        docs::splice(&readme, block, "").with_context(|| format!("--readme {}", a.readme.display()))?;
     }
+    let probe = |name: &str| -> Result<PathBuf> {
+        let p = a.probes.join(name);
+        anyhow::ensure!(p.is_file(), "--probes {}: no {name} there (bench docs lights with grace.hdr and pisa.hdr)", a.probes.display());
+        Ok(p)
+    };
+    let (grace, pisa) = (probe("grace.hdr")?, probe("pisa.hdr")?);
+    std::fs::create_dir_all(&a.docs).with_context(|| format!("creating {}", a.docs.display()))?;
+    let copy = |from: PathBuf, to: &str| -> Result<()> {
+        let bytes = std::fs::read(&from).with_context(|| format!("reading {}", from.display()))?;
+        let to = a.docs.join(to);
+        hairbake::fsutil::write_atomic(&to, &bytes).with_context(|| format!("writing {}", to.display()))
+    };
+    let (strands, size, truth) = if a.quick { (Some(3000), (64, 48), 16) } else { (None, (320, 240), 128) };
+    let ladder_args = |environment: Option<PathBuf>, dir: &str, no_animation: bool| BenchAccuracyArgs {
+        scene: SceneArgs { scene: DEFAULT_SCENE.into(), strands, environment },
+        width: size.0,
+        height: size.1,
+        tessellation: 1,
+        truth_samples: truth,
+        no_animation,
+        quick: a.quick,
+        out: a.work.join(dir),
+    };
+    let mut text = readme.clone();
+    for (name, environment, no_animation, images) in [
+        ("default", None, false, &["reference", "seed-planned", "default-path"][..]),
+        ("grace", Some(grace.clone()), true, &[][..]),
+    ] {
+        let made = Instant::now();
+        let args = ladder_args(environment, name, no_animation);
+        let (work, command) = (args.out.clone(), format!("hairbake bench docs{}", if a.quick { " --quick" } else { "" }));
+        let (ladder, _) = accuracy_ladder(args)?;
+        copy(work.join("accuracy.md"), &format!("accuracy-{name}.md"))?;
+        for plot in ["still", "animated"].iter().take(ladder.references.len()) {
+            for ext in ["png", "svg"] {
+                copy(work.join(format!("accuracy-{plot}.{ext}")), &format!("accuracy-{name}-{plot}.{ext}"))?;
+            }
+        }
+        for rung in images {
+            copy(work.join(format!("{rung}.png")), &format!("accuracy-{name}-{rung}.png"))?;
+        }
+        for rung in images.iter().filter(|r| **r != "reference").chain(if images.is_empty() { &[][..] } else { &["seed-skin-source"][..] }) {
+            copy(work.join("heat").join(format!("{rung}.png")), &format!("accuracy-{name}-heat-{rung}.png"))?;
+        }
+        let mut block = String::new();
+        for (against, title) in ["Still frame", "Animated frame (twist 1 rad, frame 23)"].iter().enumerate().take(ladder.references.len()) {
+            block += &format!("{title}:\n\n{}\n", docs::ladder_table(&ladder, against));
+        }
+        block += &format!("Made by `{command}` ({:.0} s for this ladder); the full tables: docs/accuracy-{name}.md.\n", made.elapsed().as_secs_f64());
+        text = docs::splice(&text, &format!("accuracy-{name}"), &block)?;
+    }
+    let split = BenchSplitArgs {
+        scene: DEFAULT_SCENE.into(),
+        strands: if a.quick { vec![3000] } else { vec![20_000, 60_000] },
+        probe: vec![grace, pisa],
+        no_sunless: false,
+        width: if a.quick { 64 } else { 200 },
+        height: if a.quick { 48 } else { 150 },
+        samples: if a.quick { 2 } else { 16 },
+        rays: if a.quick { 8 } else { 64 },
+        out: a.docs.clone(),
+        readme: None,
+    };
+    let block = split_report(&split)?;
+    text = docs::splice(&text, "split", &block)?;
+    hairbake::fsutil::write_atomic(&a.readme, text.as_bytes()).with_context(|| format!("writing {}", a.readme.display()))?;
+    say!("updated {} and {} in {:.0} s", a.readme.display(), a.docs.display(), started.elapsed().as_secs_f64());
     Ok(())
 }
 

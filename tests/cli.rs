@@ -358,3 +358,65 @@ fn serve_refuses_timeouts_and_caps_it_cannot_honour() {
         assert!(!out.status.success() && err.contains(says), "{args:?}: {err}");
     }
 }
+
+/// A `width` x `height` Radiance probe: a dim sky with one bright texel.
+fn write_probe(path: &Path, width: u32, height: u32, bright: f32) {
+    let pixels: Vec<image::Rgb<f32>> = (0..width * height).map(|i| if i == width + 3 { image::Rgb([bright; 3]) } else { image::Rgb([0.5, 0.6, 0.8]) }).collect();
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    image::codecs::hdr::HdrEncoder::new(file).encode(&pixels, width as usize, height as usize).unwrap();
+}
+
+#[test]
+fn bench_docs_rewrites_every_block_and_its_docs_and_checks_its_inputs_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let probes = dir.path().join("probes");
+    std::fs::create_dir(&probes).unwrap();
+    write_probe(&probes.join("grace.hdr"), 32, 16, 400.0);
+    write_probe(&probes.join("pisa.hdr"), 32, 16, 40.0);
+    let block = |name: &str| format!("<!-- {name}:begin -->\nold\n<!-- {name}:end -->\n");
+    let readme = format!("intro\n{}middle\n{}{}end\n", block("accuracy-default"), block("accuracy-grace"), block("split"));
+    let args = ["bench", "docs", "--quick", "--probes", "probes", "--readme", "R.md", "--docs", "d", "--work", "w"];
+    // A missing block or probe is refused before any work, and nothing is written.
+    let missing = readme.replace("<!-- accuracy-grace:end -->\n", "");
+    std::fs::write(dir.path().join("R.md"), &missing).unwrap();
+    fails_with(&args, dir.path(), "no <!-- accuracy-grace:begin --> ... <!-- accuracy-grace:end --> block");
+    std::fs::write(dir.path().join("R.md"), &readme).unwrap();
+    let mut no_probes = args;
+    no_probes[4] = "nowhere";
+    fails_with(&no_probes, dir.path(), "--probes nowhere: no grace.hdr there");
+    assert!(!dir.path().join("d").exists() && !dir.path().join("w").exists());
+    assert_eq!(std::fs::read_to_string(dir.path().join("R.md")).unwrap(), readme);
+
+    let out = hairbake(&args, dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = std::fs::read_to_string(dir.path().join("R.md")).unwrap();
+    assert!(!text.contains("old") && text.starts_with("intro\n") && text.contains("middle\n") && text.ends_with("end\n"), "{text}");
+    let inside = |name: &str| {
+        let (b, e) = (format!("<!-- {name}:begin -->"), format!("<!-- {name}:end -->"));
+        text[text.find(&b).unwrap() + b.len()..text.find(&e).unwrap()].to_string()
+    };
+    let default = inside("accuracy-default");
+    assert!(default.contains("Still frame:") && default.contains("Animated frame") && default.contains("| **the default path: planned source, calibrated**"), "{default}");
+    let grace = inside("accuracy-grace");
+    assert!(grace.contains("Still frame:") && !grace.contains("Animated frame") && grace.contains("| reference"), "{grace}");
+    let split = inside("split");
+    for lighting in ["scene's", "sky, no sun", "grace", "pisa"] {
+        assert!(split.contains(&format!("| 3000 | {lighting} |")), "{lighting} missing:\n{split}");
+    }
+    for file in [
+        "accuracy-default.md",
+        "accuracy-default-still.png",
+        "accuracy-default-still.svg",
+        "accuracy-default-animated.svg",
+        "accuracy-default-reference.png",
+        "accuracy-default-default-path.png",
+        "accuracy-default-heat-seed-planned.png",
+        "accuracy-default-heat-seed-skin-source.png",
+        "accuracy-grace.md",
+        "accuracy-grace-still.png",
+        "accuracy-split.md",
+    ] {
+        assert!(dir.path().join("d").join(file).is_file(), "docs/{file} missing");
+    }
+    assert!(!dir.path().join("d/accuracy-grace-animated.png").exists());
+}

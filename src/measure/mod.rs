@@ -7,13 +7,16 @@
 //! - `animation`: rotated N_O against re-baking each frame (`bench animation`);
 //! - `split`: where the default path's error falls, hair / skin / frame, over grooms and
 //!   lightings (`bench split`);
-//! - `plot`: the error-against-time plots.
+//! - `plot`: the error-against-time plots;
+//! - `docs`: the README's generated blocks (`bench docs` runs all of the above that the README
+//!   and `docs/` show).
 //!
 //! The service's load benchmark (`bench service`) lives with the service (`service::bench`).
 
 pub mod accuracy;
 pub mod animation;
 pub mod bake;
+pub mod docs;
 pub mod plot;
 pub mod split;
 

@@ -246,23 +246,6 @@ pub fn details(cases: &[Case]) -> String {
     out
 }
 
-/// The markers of the block `splice` replaces.
-pub const BEGIN: &str = "<!-- split:begin -->";
-pub const END: &str = "<!-- split:end -->";
-
-/// A Markdown file without one well-formed split block.
-#[derive(Debug, thiserror::Error, PartialEq, Eq)]
-#[error("the file has no {BEGIN} ... {END} block to replace (each once, in that order)")]
-pub struct NoBlock;
-
-/// `text` with the block between `BEGIN` and `END` replaced by `block`.
-pub fn splice(text: &str, block: &str) -> Result<String, NoBlock> {
-    match (text.find(BEGIN), text.find(END)) {
-        (Some(b), Some(e)) if b < e && text.matches(BEGIN).count() == 1 && text.matches(END).count() == 1 => Ok(format!("{}{BEGIN}\n{block}{}", &text[..b], &text[e..])),
-        _ => Err(NoBlock),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -295,15 +278,5 @@ mod tests {
         let t = table(&cases);
         assert_eq!(t.lines().count(), 4, "{t}");
         assert!(t.contains("| 3000 | sky, no sun |") && t.contains("| 3000 | scene's |"), "{t}");
-    }
-
-    #[test]
-    fn splice_replaces_the_block_only() {
-        let text = format!("a\n{BEGIN}\nold\n{END}\nb\n");
-        assert_eq!(splice(&text, "new\n").unwrap(), format!("a\n{BEGIN}\nnew\n{END}\nb\n"));
-        assert_eq!(splice(&splice(&text, "x\n").unwrap(), "new\n").unwrap(), format!("a\n{BEGIN}\nnew\n{END}\nb\n"));
-        assert_eq!(splice("no block", ""), Err(NoBlock));
-        assert_eq!(splice(&format!("{END}{BEGIN}"), ""), Err(NoBlock));
-        assert_eq!(splice(&format!("{BEGIN}{END}{BEGIN}{END}"), ""), Err(NoBlock));
     }
 }
