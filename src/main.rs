@@ -336,15 +336,15 @@ fn accuracy_ladder(mut a: BenchAccuracyArgs) -> Result<(hairbake::measure::accur
 fn bench_split(a: BenchSplitArgs) -> Result<()> {
     use hairbake::measure::docs;
     // The README's block is checked before the hours of work, not after.
-    let readme = a.readme.as_ref().map(|p| std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))).transpose()?;
-    if let Some(text) = &readme {
-        docs::splice(text, "split", "").with_context(|| format!("--readme {}", a.readme.as_ref().unwrap().display()))?;
+    if let Some(p) = &a.readme {
+        let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        docs::splice(&text, "split", "").with_context(|| format!("--readme {}", p.display()))?;
     }
     let block = split_report(&a)?;
     say!("{block}");
     say!("wrote {}", a.out.join("accuracy-split.md").display());
-    if let (Some(p), Some(text)) = (&a.readme, &readme) {
-        hairbake::fsutil::write_atomic(p, docs::splice(text, "split", &block)?.as_bytes()).with_context(|| format!("writing {}", p.display()))?;
+    if let Some(p) = &a.readme {
+        splice_file(p, &[("split".into(), block)])?;
         say!("updated {}", p.display());
     }
     Ok(())
@@ -372,9 +372,19 @@ fn split_report(a: &BenchSplitArgs) -> Result<String> {
     Ok(block)
 }
 
+/// Replaces the blocks `(name, text)` of the Markdown file at `path` as it is now (read again:
+/// it may have been edited during the minutes of measuring), all or none.
+fn splice_file(path: &Path, blocks: &[(String, String)]) -> Result<()> {
+    let mut text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    for (name, block) in blocks {
+        text = hairbake::measure::docs::splice(&text, name, block).with_context(|| format!("{}", path.display()))?;
+    }
+    hairbake::fsutil::write_atomic(path, text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+}
+
 /// `bench docs`: both ladders and the split, their reports into `docs/`, their tables into the
 /// README's blocks. Every input and block is checked before the minutes of work; the README is
-/// written once, at the end.
+/// read again and written once, at the end.
 fn bench_docs(a: BenchDocsArgs) -> Result<()> {
     use hairbake::measure::docs;
     let started = Instant::now();
@@ -405,7 +415,7 @@ fn bench_docs(a: BenchDocsArgs) -> Result<()> {
         quick: a.quick,
         out: a.work.join(dir),
     };
-    let mut text = readme.clone();
+    let mut blocks = Vec::new();
     for (name, environment, no_animation, images) in [
         ("default", None, false, &["reference", "seed-planned", "default-path"][..]),
         ("grace", Some(grace.clone()), true, &[][..]),
@@ -431,7 +441,7 @@ fn bench_docs(a: BenchDocsArgs) -> Result<()> {
             block += &format!("{title}:\n\n{}\n", docs::ladder_table(&ladder, against));
         }
         block += &format!("Made by `{command}` ({:.0} s for this ladder); the full tables: docs/accuracy-{name}.md.\n", made.elapsed().as_secs_f64());
-        text = docs::splice(&text, &format!("accuracy-{name}"), &block)?;
+        blocks.push((format!("accuracy-{name}"), block));
     }
     let split = BenchSplitArgs {
         scene: DEFAULT_SCENE.into(),
@@ -445,9 +455,8 @@ fn bench_docs(a: BenchDocsArgs) -> Result<()> {
         out: a.docs.clone(),
         readme: None,
     };
-    let block = split_report(&split)?;
-    text = docs::splice(&text, "split", &block)?;
-    hairbake::fsutil::write_atomic(&a.readme, text.as_bytes()).with_context(|| format!("writing {}", a.readme.display()))?;
+    blocks.push(("split".into(), split_report(&split)?));
+    splice_file(&a.readme, &blocks)?;
     say!("updated {} and {} in {:.0} s", a.readme.display(), a.docs.display(), started.elapsed().as_secs_f64());
     Ok(())
 }
