@@ -415,14 +415,18 @@ fn bench_docs(a: BenchDocsArgs) -> Result<()> {
         quick: a.quick,
         out: a.work.join(dir),
     };
+    // Per ladder: its name, its probe, whether it has the animated frame, the rungs whose images
+    // and whose heat maps go into the docs.
+    let ladders = [
+        ("default", None, false, &["reference", "seed-planned", "default-path"][..], &["seed-planned", "default-path", "seed-skin-source"][..]),
+        ("grace", Some(grace.clone()), true, &[][..], &[][..]),
+    ];
+    let command = format!("hairbake bench docs{}", if a.quick { " --quick" } else { "" });
     let mut blocks = Vec::new();
-    for (name, environment, no_animation, images) in [
-        ("default", None, false, &["reference", "seed-planned", "default-path"][..]),
-        ("grace", Some(grace.clone()), true, &[][..]),
-    ] {
+    for (name, environment, no_animation, images, heat_maps) in ladders {
         let made = Instant::now();
         let args = ladder_args(environment, name, no_animation);
-        let (work, command) = (args.out.clone(), format!("hairbake bench docs{}", if a.quick { " --quick" } else { "" }));
+        let work = args.out.clone();
         let (ladder, _) = accuracy_ladder(args)?;
         copy(work.join("accuracy.md"), &format!("accuracy-{name}.md"))?;
         for plot in ["still", "animated"].iter().take(ladder.references.len()) {
@@ -433,14 +437,10 @@ fn bench_docs(a: BenchDocsArgs) -> Result<()> {
         for rung in images {
             copy(work.join(format!("{rung}.png")), &format!("accuracy-{name}-{rung}.png"))?;
         }
-        for rung in images.iter().filter(|r| **r != "reference").chain(if images.is_empty() { &[][..] } else { &["seed-skin-source"][..] }) {
+        for rung in heat_maps {
             copy(work.join("heat").join(format!("{rung}.png")), &format!("accuracy-{name}-heat-{rung}.png"))?;
         }
-        let mut block = String::new();
-        for (against, title) in ["Still frame", "Animated frame (twist 1 rad, frame 23)"].iter().enumerate().take(ladder.references.len()) {
-            block += &format!("{title}:\n\n{}\n", docs::ladder_table(&ladder, against));
-        }
-        block += &format!("Made by `{command}` ({:.0} s for this ladder); the full tables: docs/accuracy-{name}.md.\n", made.elapsed().as_secs_f64());
+        let block = format!("{}Made by `{command}` ({:.0} s for this ladder); the full tables: docs/accuracy-{name}.md.\n", docs::ladder_tables(&ladder), made.elapsed().as_secs_f64());
         blocks.push((format!("accuracy-{name}"), block));
     }
     let split = BenchSplitArgs {

@@ -225,7 +225,6 @@ impl Quadrature {
     /// the texels left out are ones whose term is skipped anyway, so the result is the full
     /// sum's, bit for bit.
     fn kernel_mean(&self, r: Vec3, cos_cone: f32, kernel: impl Fn(f32) -> f32) -> Vec3 {
-        let (w, h) = (self.width, self.height);
         let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
         let mut add = |range: std::ops::Range<usize>| {
             for t in &self.texels[range] {
@@ -236,7 +235,7 @@ impl Quadrature {
                 }
             }
         };
-        crate::environment::cone_spans(w, h, self.rotation, r.as_dvec3(), f64::from(cos_cone), &mut add);
+        crate::environment::cone_spans(self.width, self.height, self.rotation, r.as_dvec3(), f64::from(cos_cone), &mut add);
         if weight > 0.0 { sum / weight } else { Vec3::ZERO }
     }
 }

@@ -457,37 +457,67 @@ pub(crate) fn test_rung(name: &str, seconds: f64, rmse: f64) -> Rung {
     }
 }
 
+/// A rung as the tables show it against reference `against`: whether it is on the Pareto front,
+/// its speed-up against that reference, and its relative mean over the skin pixels.
+pub struct Row<'a> {
+    pub rung: &'a Rung,
+    pub front: bool,
+    pub speed_up: f64,
+    pub skin_mean: f64,
+}
+
+/// The rungs compared with reference `against`, in ladder order, as the tables show them.
+pub fn rows(ladder: &Ladder, against: usize) -> Vec<Row<'_>> {
+    let (reference, ref_seconds) = &ladder.references[against];
+    let front = pareto_front(&ladder.rungs, against);
+    ladder
+        .rungs
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.against == against)
+        .map(|(i, rung)| Row {
+            rung,
+            front: front.contains(&i),
+            speed_up: ref_seconds / rung.seconds.max(1e-9),
+            skin_mean: compare(&rung.image, reference, &ladder.skin_masks[against]).mean,
+        })
+        .collect()
+}
+
+/// The hair and skin pixels of reference `against`.
+pub fn pixel_counts(ladder: &Ladder, against: usize) -> (usize, usize) {
+    let count = |mask: &[bool]| mask.iter().filter(|&&m| m).count();
+    (count(&ladder.masks[against]), count(&ladder.skin_masks[against]))
+}
+
 /// The ladder as a Markdown table.
 pub fn table(ladder: &Ladder) -> String {
     use std::fmt::Write;
     let mut md = String::new();
     for (against, (_, ref_seconds)) in ladder.references.iter().enumerate() {
-        let front = pareto_front(&ladder.rungs, against);
         let _ = writeln!(
             md,
             "{}\n\n| rung | method | parameters | time | of which frame | speed-up vs reference | rel. RMSE | rel. mean | PSNR | worst 1 % | skin pixels: rel. mean |\n|---|---|---|---|---|---|---|---|---|---|---|",
             if against == 0 { "Still frame:" } else { "Animated frame:" }
         );
-        for (i, r) in ladder.rungs.iter().enumerate().filter(|(_, r)| r.against == against) {
+        for Row { rung: r, front, speed_up, skin_mean } in rows(ladder, against) {
             let _ = writeln!(
                 md,
-                "| {}{} | {} | {} | {:.2} s | {:.2} s | {:.0}x | {:.2} % | {:+.2} % | {:.1} dB | {:.1} % | {:+.2} % |",
+                "| {}{} | {} | {} | {:.2} s | {:.2} s | {speed_up:.0}x | {:.2} % | {:+.2} % | {:.1} dB | {:.1} % | {:+.2} % |",
                 r.name,
-                if front.contains(&i) { " *" } else { "" },
+                if front { " *" } else { "" },
                 r.method,
                 r.parameters,
                 r.seconds,
                 r.frame_seconds,
-                ref_seconds / r.seconds.max(1e-9),
                 100.0 * r.error.rmse,
                 100.0 * r.error.mean,
                 r.error.psnr_db,
                 100.0 * r.error.worst_1pct,
-                100.0 * compare(&r.image, &ladder.references[against].0, &ladder.skin_masks[against]).mean
+                100.0 * skin_mean
             );
         }
-        let pixels = ladder.masks[against].iter().filter(|&&m| m).count();
-        let skin = ladder.skin_masks[against].iter().filter(|&&m| m).count();
+        let (pixels, skin) = pixel_counts(ladder, against);
         let _ = writeln!(md, "\nReference: {ref_seconds:.1} s; {pixels} hair pixels (the errors), {skin} skin pixels (the last column). `*`: on the Pareto front of time and RMSE.\n");
     }
     let _ = writeln!(md, "Estimated noise of the reference itself: {:.2} % relative RMSE.", 100.0 * ladder.reference_noise);

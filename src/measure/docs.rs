@@ -1,10 +1,10 @@
 //! The README's generated blocks. `hairbake bench docs` runs the accuracy ladders (the built-in
 //! sky, a real probe) and the split of the error, writes their reports into `docs/`, and replaces
 //! each block of the README between `<!-- NAME:begin -->` and `<!-- NAME:end -->` (`splice`)
-//! with what it measured (`ladder_table`, `split::table`), so that no figure there is copied by
+//! with what it measured (`ladder_tables`, `split::table`), so that no figure there is copied by
 //! hand. The prose around the blocks says what they show, and is read again after a run.
 
-use super::accuracy::{Ladder, compare, pareto_front};
+use super::accuracy::{Ladder, Row, pixel_counts, rows};
 use std::fmt::Write;
 
 /// The markers of block `name`: `<!-- NAME:begin -->` and `<!-- NAME:end -->`.
@@ -29,33 +29,34 @@ pub fn splice(text: &str, name: &str, block: &str) -> Result<String, NoBlock> {
     }
 }
 
-/// The ladder's rungs compared with reference `against` (0: the still), as the README shows
-/// them: time (from the built scene to the image), time per further frame, speed-up against the
-/// reference, relative RMSE and mean over hair pixels, relative mean over skin pixels; `*` marks
-/// the Pareto front of time and RMSE. The full tables (PSNR, worst 1 %) are `accuracy::table`'s.
-pub fn ladder_table(ladder: &Ladder, against: usize) -> String {
-    let mut md = String::from("| rung | parameters | time | frame | vs reference | rel. RMSE | rel. mean | skin: rel. mean |\n|---|---|---|---|---|---|---|---|\n");
-    let Some((reference, ref_seconds)) = ladder.references.get(against) else { return md };
-    let front = pareto_front(&ladder.rungs, against);
-    for (i, r) in ladder.rungs.iter().enumerate().filter(|(_, r)| r.against == against) {
-        let bold = if r.name == "default-path" { "**" } else { "" };
-        let _ = writeln!(
-            md,
-            "| {bold}{}{bold}{} | {} | {:.2} s | {:.2} s | {:.0}x | {:.1} % | {:+.1} % | {:+.1} % |",
-            r.method,
-            if front.contains(&i) { " *" } else { "" },
-            r.parameters,
-            r.seconds,
-            r.frame_seconds,
-            ref_seconds / r.seconds.max(1e-9),
-            100.0 * r.error.rmse,
-            100.0 * r.error.mean,
-            100.0 * compare(&r.image, reference, &ladder.skin_masks[against]).mean
-        );
+/// The ladder's tables as the README shows them, one per reference (the still, then the
+/// animated frame if any), each under its title: time (from the built scene to the image), time
+/// per further frame, speed-up against the reference, relative RMSE and mean over hair pixels,
+/// relative mean over skin pixels; `*` marks the Pareto front of time and RMSE. The full tables
+/// (PSNR, worst 1 %) are `accuracy::table`'s.
+pub fn ladder_tables(ladder: &Ladder) -> String {
+    let mut md = String::new();
+    for (against, (_, ref_seconds)) in ladder.references.iter().enumerate() {
+        let title = if against == 0 { "Still frame" } else { "Animated frame (twist 1 rad, frame 23)" };
+        let _ = write!(md, "{title}:\n\n| rung | parameters | time | frame | vs reference | rel. RMSE | rel. mean | skin: rel. mean |\n|---|---|---|---|---|---|---|---|\n");
+        for Row { rung: r, front, speed_up, skin_mean } in rows(ladder, against) {
+            let bold = if r.name == "default-path" { "**" } else { "" };
+            let _ = writeln!(
+                md,
+                "| {bold}{}{bold}{} | {} | {:.2} s | {:.2} s | {speed_up:.0}x | {:.1} % | {:+.1} % | {:+.1} % |",
+                r.method,
+                if front { " *" } else { "" },
+                r.parameters,
+                r.seconds,
+                r.frame_seconds,
+                100.0 * r.error.rmse,
+                100.0 * r.error.mean,
+                100.0 * skin_mean
+            );
+        }
+        let (pixels, skin) = pixel_counts(ladder, against);
+        let _ = writeln!(md, "\nThe reference: {ref_seconds:.1} s; {pixels} hair and {skin} skin pixels; its own noise {:.1} % relative RMSE.\n", 100.0 * ladder.reference_noise);
     }
-    let pixels = ladder.masks[against].iter().filter(|&&m| m).count();
-    let skin = ladder.skin_masks[against].iter().filter(|&&m| m).count();
-    let _ = writeln!(md, "\nThe reference: {ref_seconds:.1} s; {pixels} hair and {skin} skin pixels; its own noise {:.1} % relative RMSE.", 100.0 * ladder.reference_noise);
     md
 }
 
