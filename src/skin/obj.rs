@@ -40,11 +40,12 @@ pub fn parse(text: &[u8]) -> Result<Mesh, ObjError> {
 
 /// `text` without its `vn` and `vt` lines (borrowed when it has none). With no normal or texture
 /// data, tobj reads a face's `v/vt/vn` references for their positions only.
+///
+/// A line's keyword is found as tobj finds it: lines split at `\n`, words at any Unicode white
+/// space (`str::split_whitespace`: a vertical tab or a no-break space after `vt` still makes a
+/// `vt` line). A line that is not UTF-8 is kept; tobj refuses the file for it.
 fn without_normals_and_texcoords(text: &[u8]) -> std::borrow::Cow<'_, [u8]> {
-    let dropped = |line: &[u8]| {
-        let line = line.trim_ascii_start();
-        (line.starts_with(b"vn") || line.starts_with(b"vt")) && line.get(2).is_none_or(|c| c.is_ascii_whitespace())
-    };
+    let dropped = |line: &[u8]| std::str::from_utf8(line).is_ok_and(|l| matches!(l.split_whitespace().next(), Some("vn" | "vt")));
     if !text.split(|&b| b == b'\n').any(dropped) {
         return std::borrow::Cow::Borrowed(text);
     }
@@ -107,6 +108,24 @@ mod tests {
         let mesh = parse(text).unwrap();
         assert_eq!(mesh.triangles, vec![[0, 1, 2], [0, 2, 1]]);
         assert_eq!(mesh.positions.len(), 3);
+    }
+
+    #[test]
+    fn a_texture_coordinate_line_is_one_whatever_white_space_follows_its_keyword() {
+        // tobj splits words at any Unicode white space: after a vertical tab or a no-break space
+        // `vt` is still its keyword, and the face's huge texture index overflowed its bounds
+        // check (found by CI's fuzz run, fuzz/regressions/obj/texcoord-after-vertical-tab).
+        for sep in ["\u{b}", "\u{a0}", "\t", "\r "] {
+            let text = format!("v 0 0 0\nv 1 0 0\nv 0 1 0\n  vt{sep}0.5 0.5\nvn{sep}0 0 1\nf 1/9223372036854775807 2/1 3/1\n");
+            let mesh = parse(text.as_bytes()).unwrap_or_else(|e| panic!("{sep:?}: {e}"));
+            assert_eq!(mesh.triangles, vec![[0, 1, 2]], "{sep:?}");
+        }
+        // The fuzzer's input itself: an answer, not a panic.
+        let _ = parse(include_bytes!("../../fuzz/regressions/obj/texcoord-after-vertical-tab"));
+        // A word that only starts with the keyword is not it (tobj skips the unknown line), and
+        // a line that is not UTF-8 is tobj's to refuse.
+        assert!(parse(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvtx 1\nf 1 2 3\n").is_ok());
+        assert!(parse(b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt \xff\nf 1 2 3\n").is_err());
     }
 
     #[test]
