@@ -106,6 +106,49 @@ fn ms(d: Duration) -> String {
     format!("{:.1} ms", d.as_secs_f64() * 1e3)
 }
 
+/// The plan cache of `render --bake F`: one environment plan in `F.plan`. A file of other
+/// inputs is replaced; one that is corrupt or unreadable is said so on stderr and replaced; one
+/// that cannot be written is said so, and the render goes on.
+struct PlanFile {
+    path: PathBuf,
+}
+
+impl PlanFile {
+    fn beside(bake: &Path) -> Self {
+        let mut name = bake.as_os_str().to_owned();
+        name.push(".plan");
+        PlanFile { path: name.into() }
+    }
+}
+
+impl hairbake::plan::cache::Cache for PlanFile {
+    fn get(&self, key: &hairbake::plan::cache::Key) -> Option<(hairbake::plan::EnvironmentPlan, hairbake::environment::prefilter::Prefiltered)> {
+        use hairbake::plan::cache::{DecodeError, decode};
+        let bytes = match std::fs::read(&self.path) {
+            Ok(bytes) => bytes,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
+            Err(e) => {
+                eprintln!("warning: plan cache {} unreadable ({e}): planning afresh", self.path.display());
+                return None;
+            }
+        };
+        match decode(&bytes, key) {
+            Ok(found) => Some(found),
+            Err(DecodeError::OtherKey) => None,
+            Err(e) => {
+                eprintln!("warning: plan cache {} ignored ({e}): planning afresh", self.path.display());
+                None
+            }
+        }
+    }
+
+    fn put(&self, key: &hairbake::plan::cache::Key, plan: &hairbake::plan::EnvironmentPlan, env: &hairbake::environment::prefilter::Prefiltered) {
+        if let Err(e) = hairbake::fsutil::write_atomic(&self.path, &hairbake::plan::cache::encode(key, plan, env)) {
+            eprintln!("warning: could not write the plan cache {}: {e}", self.path.display());
+        }
+    }
+}
+
 /// Reads a bake file into the session (checked against its scene); returns its header.
 fn load_bake(session: &mut Session, path: &Path) -> Result<bake_file::BakeInfo> {
     let bytes = std::fs::read(path).with_context(|| format!("reading bake {}", path.display()))?;
@@ -124,14 +167,19 @@ fn render(a: RenderArgs) -> Result<()> {
     let build = t.elapsed();
     let t = Instant::now();
     a.plan.overrides(&mut scene)?;
-    let mut session = Session::new(scene, &a.plan.planning(a.reference));
+    // With a bake, the environment half of the plan is kept beside it for the next re-shade.
+    let mut session = match &a.bake {
+        Some(bake) => Session::new_with(scene, &a.plan.planning(a.reference), &PlanFile::beside(bake)),
+        None => Session::new(scene, &a.plan.planning(a.reference)),
+    };
     session.environment();
     let planning = t.elapsed();
     if a.frames.is_some() || a.bake_frame.is_some() {
         return render_sequence(a, session, total);
     }
     if let Some(plan) = session.plan() {
-        say!("plan ({}, target {:.1} %): {}", ms(planning), 100.0 * plan.target_error, plan.line());
+        let cached = if plan.cached { ", environment half from the plan cache" } else { "" };
+        say!("plan ({}{cached}, target {:.1} %): {}", ms(planning), 100.0 * plan.target_error, plan.line());
     }
     let (s, view) = (session.scene(), session.view());
     say!("scene {}: {}", a.scene.scene, s.describe());

@@ -411,12 +411,18 @@ impl Session {
     /// Plans `scene` (or takes it as written) and applies the plan. A planned session has its
     /// environment prefiltered already (the planner chose it); one as written prefilters on
     /// first use.
-    pub fn new(mut scene: Scene, planning: &Planning) -> Session {
+    pub fn new(scene: Scene, planning: &Planning) -> Session {
+        Session::new_with(scene, planning, &plan::cache::None)
+    }
+
+    /// `new`, with the environment half of a plan taken from `cache` when it holds one for the
+    /// same environment and shading inputs (the plan is the same either way).
+    pub fn new_with(mut scene: Scene, planning: &Planning, cache: &dyn plan::cache::Cache) -> Session {
         let t = Instant::now();
         let env = OnceLock::new();
         let (plan, occlusion) = match planning {
             Planning::Plan(request) => {
-                let (plan, prefiltered) = plan::plan(&scene, request);
+                let (plan, prefiltered) = plan::plan_with(&scene, request, cache);
                 plan.apply(&mut scene);
                 let _ = env.set(prefiltered);
                 (Some(plan), None)

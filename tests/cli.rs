@@ -142,6 +142,29 @@ fn bake_inspect_and_render_with_the_bake() {
     let out = hairbake(&["render", "--strands", "300", "--width", "64", "--height", "48", "--bake", "b/fur.hbake", "--out", "f"], d);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("N_O, h_O from bake b/fur.hbake (Raytrace source)"));
+    // The environment half of the plan is kept beside the bake and reused, with the same frame;
+    // a corrupt cache is said so, planned afresh and replaced.
+    let first = std::fs::read(d.join("f.exr")).unwrap();
+    let render = |out: &str| hairbake(&["render", "--strands", "300", "--width", "64", "--height", "48", "--bake", "b/fur.hbake", "--out", out], d);
+    let plan_file = d.join("b/fur.hbake.plan");
+    assert!(plan_file.is_file(), "no plan cache beside the bake");
+    let out = render("g");
+    assert!(out.status.success() && String::from_utf8_lossy(&out.stdout).contains("environment half from the plan cache"), "{}", String::from_utf8_lossy(&out.stdout));
+    assert!(std::fs::read(d.join("g.exr")).unwrap() == first, "the frame from a cached plan differs");
+    let mut cache = std::fs::read(&plan_file).unwrap();
+    let mid = cache.len() / 2;
+    cache[mid] ^= 4;
+    std::fs::write(&plan_file, &cache).unwrap();
+    let out = render("h");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && stderr.contains("fur.hbake.plan ignored (checksum mismatch (corrupt)): planning afresh"), "{stderr}");
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("from the plan cache"));
+    assert!(std::fs::read(d.join("h.exr")).unwrap() == first);
+    assert!(render("i").status.success() && std::fs::read(d.join("i.exr")).unwrap() == first);
+    assert!(String::from_utf8_lossy(&render("j").stdout).contains("from the plan cache"), "the corrupt cache was not replaced");
+    // Another target is another plan: the file is replaced, not misread.
+    let out = hairbake(&["render", "--strands", "300", "--width", "64", "--height", "48", "--bake", "b/fur.hbake", "--target-error", "0.1", "--out", "k"], d);
+    assert!(out.status.success() && !String::from_utf8_lossy(&out.stdout).contains("from the plan cache") && out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));
     // A bake of another groom is refused.
     fails_with(&["render", "--strands", "301", "--bake", "b/fur.hbake"], d, "re-bake");
     // Corruptions are refused, each with its reason.

@@ -193,3 +193,57 @@ fn the_skin_source_claims_its_error_and_stays_within_it_of_a_ray_traced_bake() {
     let e = compare(&planned, &traced, &hair_mask(&scene));
     assert!(e.pixels > 200 && e.mean.abs() < claimed, "the skin source is {:+.1} % from the ray-traced bake, claimed {claimed}", 100.0 * e.mean);
 }
+
+#[test]
+fn a_cached_environment_plan_is_the_plan_made_afresh_and_its_key_follows_every_input() {
+    use hairbake::plan::cache::{Cache, Memory};
+    use hairbake::plan::{EnvironmentInputs, plan_with};
+    let scene = small("");
+    let request = Request::default();
+    let cache = Memory::new(4);
+    let (fresh, fresh_env) = plan_with(&scene, &request, &cache);
+    assert!(!fresh.cached);
+    assert_eq!(cache.len(), 1);
+    let (again, again_env) = plan_with(&scene, &request, &cache);
+    assert!(again.cached && again_env == fresh_env, "a second plan of the same scene is taken from the cache, maps bit for bit");
+    let settings = |p: &Plan| (p.source, p.inner_radius, p.specular, p.normals, p.diffuse_map_size, p.specular_map_size, p.estimated_error.to_bits());
+    assert_eq!(settings(&again), settings(&fresh));
+    // The choices read the same, but for saying where the environment half came from.
+    for (a, f) in again.choices.iter().zip(&fresh.choices) {
+        if a.effect == "environment prefilter" {
+            assert!(a.reason.ends_with(", reused from the plan cache)") && a.cost_seconds == 0.0, "{}", a.reason);
+        } else {
+            assert_eq!(a, f);
+        }
+    }
+    // Nothing was cached that a fresh plan without a cache would not compute.
+    let (uncached, uncached_env) = plan(&scene, &request);
+    assert_eq!((settings(&uncached), uncached_env), (settings(&fresh), fresh_env));
+
+    // The key: every input of the environment half moves it; what the half does not read does not.
+    let key = |s: &Scene, r: &Request| EnvironmentInputs::of(s, fresh.inner_radius, r).key();
+    let base = key(&scene, &request);
+    let changed = |what: &str, edit: &dyn Fn(&mut Scene)| {
+        let mut s = scene.clone();
+        edit(&mut s);
+        assert_ne!(key(&s, &request), base, "{what} must change the key");
+    };
+    changed("one texel's last bit", &|s| s.environment.texels[777].y = f32::from_bits(s.environment.texels[777].y.to_bits() ^ 1));
+    changed("the rotation", &|s| s.environment.rotation += 0.01);
+    changed("the specular colour", &|s| s.material.specular *= 0.5);
+    changed("rho", &|s| s.occlusion.rho += 0.125);
+    changed("the exponent", &|s| s.prefilter.exponent += 1.0);
+    changed("fixing the normals", &|s| s.fixed.normals = true);
+    changed("the tessellation", &|s| s.view.tessellation += 1);
+    assert_ne!(key(&scene, &Request { target_error: 0.2, ..request }), base, "the target must change the key");
+    assert_ne!(EnvironmentInputs::of(&scene, 0.0, &request).key(), base, "the inner sphere must change the key");
+    let mut other = scene.clone();
+    other.exposure *= 2.0;
+    other.skin_colour = Vec3::ONE;
+    assert_eq!(key(&other, &Request { reference: true, ..request }), base, "exposure, skin colour and the reference are not the environment half's");
+    // A scene planned from a cache holding another environment's plan is planned afresh.
+    let mut dark = scene.clone();
+    dark.environment.texels.iter_mut().for_each(|t| *t *= 0.5);
+    assert!(!plan_with(&dark, &request, &cache).0.cached);
+    assert!(cache.get(&base).is_some());
+}

@@ -997,6 +997,7 @@ fn metrics_count_requests_by_route_and_status_with_latency_and_the_warm_sessions
     // The session of the frame is kept, and its bytes counted.
     let warm = metric(&text, "hairbake_warm_session_bytes").unwrap();
     assert!(warm > 100_000.0, "{warm}");
+    assert_eq!(metric(&text, r#"hairbake_plan_cache_total{outcome="hit"}"#), Some(0.0));
     server.stop();
     // With a budget smaller than one session, none is kept.
     let dir = tempfile::tempdir().unwrap();
@@ -1005,6 +1006,12 @@ fn metrics_count_requests_by_route_and_status_with_latency_and_the_warm_sessions
     assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30")).status, 200);
     let text = String::from_utf8(server.get("/metrics").body).unwrap();
     assert_eq!(metric(&text, "hairbake_warm_session_bytes"), Some(0.0));
+    assert_eq!(metric(&text, r#"hairbake_plan_cache_total{outcome="miss"}"#), Some(1.0), "{text}");
+    // The next frame builds its session again, but takes its environment plan from memory.
+    assert_eq!(server.get(&format!("/v1/bakes/{id}/frames/0?width=41&height=30")).status, 200);
+    let text = String::from_utf8(server.get("/metrics").body).unwrap();
+    assert_eq!(metric(&text, r#"hairbake_plan_cache_total{outcome="hit"}"#), Some(1.0), "{text}");
+    assert_eq!(metric(&text, r#"hairbake_plan_cache_total{outcome="miss"}"#), Some(1.0));
     server.stop();
 }
 

@@ -278,6 +278,8 @@ async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
             "# HELP hairbake_queue_depth Bakes waiting.\n# TYPE hairbake_queue_depth gauge\nhairbake_queue_depth {}\n\
              # HELP hairbake_frame_cache_total Frame requests by cache outcome.\n# TYPE hairbake_frame_cache_total counter\n\
              hairbake_frame_cache_total{{outcome=\"hit\"}} {}\nhairbake_frame_cache_total{{outcome=\"miss\"}} {}\n\
+             # HELP hairbake_plan_cache_total Sessions planned by where their environment plan came from.\n# TYPE hairbake_plan_cache_total counter\n\
+             hairbake_plan_cache_total{{outcome=\"hit\"}} {}\nhairbake_plan_cache_total{{outcome=\"miss\"}} {}\n\
              # HELP hairbake_bake_seconds Time spent baking.\n# TYPE hairbake_bake_seconds summary\n\
              hairbake_bake_seconds_sum {}\nhairbake_bake_seconds_count {}\n\
              # HELP hairbake_frame_seconds Time spent rendering frames (cache misses).\n# TYPE hairbake_frame_seconds summary\n\
@@ -287,6 +289,8 @@ async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
             s.queue_depth(),
             load(&m.frame_cache_hits),
             load(&m.frame_cache_misses),
+            load(&m.plan_cache_hits),
+            load(&m.plan_cache_misses),
             load(&m.bake_micros) as f64 / 1e6,
             load(&m.bakes_timed),
             load(&m.frame_micros) as f64 / 1e6,
@@ -990,7 +994,9 @@ fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, Fra
         FrameError::Recomputing(e)
     };
     let bake = stored.and_then(|bytes| Ok(crate::pipeline::bake_for_scene(&bytes, &scene)?)).map_err(recompute)?;
-    let mut session = Session::new(scene, &Planning::Plan(crate::plan::Request::default()));
+    let mut session = Session::new_with(scene, &Planning::Plan(crate::plan::Request::default()), &shared.plans);
+    let counter = if session.plan().is_some_and(|p| p.cached) { &shared.metrics.plan_cache_hits } else { &shared.metrics.plan_cache_misses };
+    counter.fetch_add(1, Ordering::Relaxed);
     // A bake from before the calibration (or of other occlusion settings) is made again.
     session.check(&bake).map_err(|e| recompute(e.into()))?;
     session.adopt(bake, None);

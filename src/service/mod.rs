@@ -161,6 +161,9 @@ pub struct Progress {
 }
 
 /// Shared state of a server.
+/// Environment plans kept in memory (each a few hundred KiB at most: two small cube maps).
+const PLAN_CACHE_ENTRIES: usize = 16;
+
 pub struct Shared {
     pub config: Config,
     pub store: Store,
@@ -175,6 +178,10 @@ pub struct Shared {
     /// re-shade then costs only the shading (`Config::warm_bytes`, least recently used
     /// dropped first).
     pub(crate) warm: Mutex<lru::Lru<Arc<Session>>>,
+    /// The environment halves of the last few plans (probes and prefiltered maps): a session
+    /// built again for a bake whose session was dropped, or for another bake under the same
+    /// environment and shading, skips them.
+    pub(crate) plans: crate::plan::cache::Memory,
     /// Frames answered lately, in memory (`Config::hot_frame_bytes`): a hit on one costs no
     /// trip to the blocking pool, no file read and no checksum.
     pub(crate) hot: Mutex<lru::Lru<axum::body::Bytes>>,
@@ -288,6 +295,9 @@ impl Shared {
 pub struct Metrics {
     pub frame_cache_hits: AtomicU64,
     pub frame_cache_misses: AtomicU64,
+    /// Sessions whose environment plan came from `Shared::plans`, and ones planned afresh.
+    pub plan_cache_hits: AtomicU64,
+    pub plan_cache_misses: AtomicU64,
     /// Sum and count of bake and frame durations, microseconds.
     pub bake_micros: AtomicU64,
     pub bakes_timed: AtomicU64,
@@ -720,6 +730,7 @@ async fn run_locked(
         stopping: AtomicBool::new(false),
         metrics: Metrics::default(),
         warm: Mutex::new(Default::default()),
+        plans: crate::plan::cache::Memory::new(PLAN_CACHE_ENTRIES),
         hot: Mutex::new(Default::default()),
         ready: Mutex::new(HashMap::new()),
         streams: AtomicUsize::new(0),

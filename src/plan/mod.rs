@@ -41,6 +41,8 @@ use rayon::prelude::*;
 use serde::Serialize;
 use std::time::Instant;
 
+pub mod cache;
+
 /// Seconds per unit on the development machine (2 cores, all threads busy).
 pub mod cost {
     /// Skin source, per CP (0.62 s for the default 600k CPs).
@@ -123,6 +125,8 @@ pub struct Plan {
     pub target_error: f64,
     /// The probe error of the chosen prefilter and K.
     pub estimated_error: f64,
+    /// Whether the environment half came from a plan cache (its prefilter then cost nothing).
+    pub cached: bool,
     /// The occlusion half on its own (its choices are the first of `choices`).
     #[serde(skip)]
     pub occlusion: OcclusionPlan,
@@ -416,104 +420,128 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
     OcclusionPlan { source, inner_radius, calibrate, choices }
 }
 
+/// What the environment half of a plan reads: the environment, the shading inputs, the scene's
+/// fixed settings, the size of the shot and the target. Nothing else, so that its result can be
+/// kept under `key` (`cache`).
+pub struct EnvironmentInputs<'a> {
+    pub environment: &'a LatLong,
+    pub material: Material,
+    /// rho and the planned inner sphere.
+    pub occlusion: occlusion::Params,
+    /// The exponent, and the sizes when the scene fixes them.
+    pub prefilter: Params,
+    pub fixed: crate::scene::Fixed,
+    /// Frames of the shot and tessellated vertices per frame (the shading cost a K weighs).
+    pub frames: f64,
+    pub vertices: f64,
+    pub target_error: f64,
+}
+
+impl<'a> EnvironmentInputs<'a> {
+    /// The inputs of `scene` planned with inner sphere `inner_radius` for `request`.
+    pub fn of(scene: &'a Scene, inner_radius: f32, request: &Request) -> Self {
+        EnvironmentInputs {
+            environment: &scene.environment,
+            material: scene.material,
+            occlusion: occlusion::Params { rho: scene.occlusion.rho, inner_radius },
+            prefilter: scene.prefilter,
+            fixed: scene.fixed,
+            frames: scene.motion.as_ref().map_or(1, |m| m.n_frames()) as f64,
+            vertices: (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.view.tessellation as usize + scene.hair.n_strands()) as f64,
+            target_error: request.target_error,
+        }
+    }
+
+    /// A BLAKE3 hash of every input (the environment's texels bit for bit), with the cache
+    /// format's version: equal keys, equal environment plans.
+    pub fn key(&self) -> cache::Key {
+        let mut h = blake3::Hasher::new();
+        let env = self.environment;
+        // `Debug` prints every field, and f32/f64 in the shortest form that reads back exactly.
+        let head = format!(
+            "hairbake environment plan v{}\n{:?}\n{:?}\n{:?}\n{:?}\n{:?} {:?} {:?}\n{}x{} rotation {:?}\n",
+            cache::VERSION,
+            self.material,
+            self.occlusion,
+            self.prefilter,
+            self.fixed,
+            self.frames,
+            self.vertices,
+            self.target_error,
+            env.width,
+            env.height,
+            env.rotation
+        );
+        h.update(head.as_bytes());
+        let mut buf = Vec::with_capacity(12 * 4096);
+        for chunk in env.texels.chunks(4096) {
+            buf.clear();
+            for t in chunk {
+                for c in t.to_array() {
+                    buf.extend_from_slice(&c.to_le_bytes());
+                }
+            }
+            h.update(&buf);
+        }
+        *h.finalize().as_bytes()
+    }
+}
+
+/// A prefilter setting and K tried on the probes, with its error.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Trial {
+    pub normals: u32,
+    pub sizes: (usize, usize),
+    pub error: f64,
+}
+
+/// The environment half of a plan: what the probes measured and the prefilter sizes and K it
+/// chose. A function of its `EnvironmentInputs` alone (times aside, which are the first run's).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EnvironmentPlan {
+    /// Seconds the probes' converged sums took.
+    pub probe_seconds: f64,
+    /// The specular share of the radiance on the probes, in [0, 1].
+    pub specular_share: f64,
+    pub specular: bool,
+    /// The setting chosen.
+    pub chosen: Trial,
+    /// Seconds the chosen prefilter took.
+    pub prefilter_seconds: f64,
+    /// Every setting tried, in order.
+    pub evaluated: Vec<Trial>,
+}
+
 /// Plans `scene`. Returns the plan and the prefiltered environment it chose (reuse it: it is
 /// what `pipeline::prefilter` would compute for the planned scene).
 pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
+    plan_with(scene, request, &cache::None)
+}
+
+/// `plan`, with the environment half taken from `cache` when it holds one for the same inputs
+/// (and put there when not). The result is the same either way, `Plan::cached` aside.
+pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> (Plan, Prefiltered) {
     let mut choices = Vec::new();
     let n_cp = scene.hair.n_points() as f64;
-    let vertices = (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.view.tessellation as usize + scene.hair.n_strands()) as f64;
-    let frames = scene.motion.as_ref().map_or(1, |m| m.n_frames()) as f64;
-
     let occ = occlusion_with(scene, request.calibrate);
     let (source, inner_radius) = (occ.source, occ.inner_radius);
     choices.extend(occ.choices.iter().cloned());
 
-    // The environment: probes against the exact model integral.
-    let t = Instant::now();
-    let probes = probes();
-    let exponent = scene.prefilter.exponent;
-    let rho = scene.occlusion.rho;
-    let occlusion = occlusion::Params { rho, inner_radius };
-    let diffuse_env = prefilter::downsample(&scene.environment, 256);
-    let specular_env = prefilter::downsample(&scene.environment, 192);
-    let exact = converged(&diffuse_env, &specular_env, &scene.material, &occlusion, exponent, &probes);
-    let exact_total: Vec<Vec3> = exact.iter().map(|(d, s)| *d + *s).collect();
-    let probe_time = t.elapsed().as_secs_f64();
-
-    // Specular.
-    let has_specular = scene.material.specular != Vec3::ZERO;
-    let spec_share = {
-        let total: f64 = exact_total.iter().map(|&e| f64::from(luminance(e))).sum();
-        let spec: f64 = exact.iter().map(|(_, s)| f64::from(luminance(*s))).sum();
-        if total > 0.0 { spec / total } else { 0.0 }
+    let inputs = EnvironmentInputs::of(scene, inner_radius, request);
+    let key = inputs.key();
+    let (env_plan, env, cached) = match cache.get(&key) {
+        Some((p, e)) => (p, e, true),
+        None => {
+            let (p, e) = plan_environment(&inputs);
+            cache.put(&key, &p, &e);
+            (p, e, false)
+        }
     };
-    let specular = has_specular && spec_share >= 0.1 * request.target_error;
-    let material = Material { specular: if specular { scene.material.specular } else { Vec3::ZERO }, ..scene.material };
-    let exact_planned: Vec<Vec3> = exact.iter().map(|(d, s)| if specular { *d + *s } else { *d }).collect();
-
-    // Prefilter sizes and K, cheapest total first.
-    let per_k = if specular { cost::SHADE_PER_VERTEX_K } else { cost::SHADE_PER_VERTEX_K_DIFFUSE };
-    struct Candidate {
-        k: u32,
-        sizes: (usize, usize),
-        error: f64,
-        total: f64,
-        prefilter: f64,
-    }
-    let mut best: Option<(Candidate, Prefiltered)> = None;
-    let mut evaluated = Vec::new();
-    let scene_sizes = [(scene.prefilter.diffuse_size, scene.prefilter.specular_size)];
-    let scene_k = [scene.material.normals];
-    let sizes_list: &[(usize, usize)] = if scene.fixed.maps { &scene_sizes } else { &SIZES };
-    let ks: &[u32] = if scene.fixed.normals { &scene_k } else { &KS };
-    for &sizes in sizes_list {
-        let t = Instant::now();
-        let params = Params { diffuse_size: sizes.0, specular_size: sizes.1, exponent };
-        let env = prefilter::prefilter(&scene.environment, params);
-        let prefilter_time = t.elapsed().as_secs_f64();
-        let mut found = None;
-        for &k in ks {
-            let m = Material { normals: k, ..material };
-            let values: Vec<Vec3> = probes.iter().map(|p| shading::shade_hair(&env, &m, &occlusion, &p.point).total()).collect();
-            let error = relative_rms(&values, &exact_planned);
-            evaluated.push((k, sizes, error));
-            if error <= request.target_error {
-                found = Some(Candidate { k, sizes, error, total: prefilter_time + frames * vertices * f64::from(k) * per_k, prefilter: prefilter_time });
-                break;
-            }
-        }
-        let better = match (&found, &best) {
-            (Some(c), Some((b, _))) => c.total < b.total,
-            (Some(_), None) => true,
-            _ => false,
-        };
-        if better {
-            best = found.map(|c| (c, env));
-        } else if best.is_none() && sizes == sizes_list[sizes_list.len() - 1] {
-            // Nothing meets the target: the finest setting evaluated.
-            let error = evaluated.last().map_or(f64::INFINITY, |e| e.2);
-            let k = ks[ks.len() - 1];
-            best = Some((Candidate { k, sizes, error, total: prefilter_time + frames * vertices * f64::from(k) * per_k, prefilter: prefilter_time }, env));
-        }
-        // A lower bound on the next size's total: its prefilter (about 5x this one's: four
-        // times the texels, a wider working copy) and the smallest K that came within 1.5x of
-        // the target here (finer maps shave the error a little; they do not replace normals).
-        // Stop when even that costs more than the best plan so far.
-        if let Some((b, _)) = &best {
-            let k_lo = evaluated
-                .iter()
-                .filter(|e| e.1 == sizes && e.2 <= 1.5 * request.target_error)
-                .map(|e| e.0)
-                .min()
-                .unwrap_or(ks[ks.len() - 1]);
-            if prefilter_time * 5.0 + frames * vertices * f64::from(k_lo) * per_k >= b.total {
-                break;
-            }
-        }
-    }
-    let (chosen, env) = best.expect("the finest candidate is always evaluated or something met the target");
+    let (frames, vertices) = (inputs.frames, inputs.vertices);
+    let EnvironmentPlan { probe_seconds, specular_share: spec_share, specular, chosen, prefilter_seconds, ref evaluated } = env_plan;
+    let has_specular = scene.material.specular != Vec3::ZERO;
     let met = chosen.error <= request.target_error;
-    let shade_cost = frames * vertices * f64::from(chosen.k) * per_k;
+    let shade_cost = frames * vertices * f64::from(chosen.normals) * if specular { cost::SHADE_PER_VERTEX_K } else { cost::SHADE_PER_VERTEX_K_DIFFUSE };
     choices.push(Choice {
         effect: "specular".into(),
         decision: if specular { "on".into() } else { "off".into() },
@@ -524,31 +552,32 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
         } else {
             format!("only {:.2} % of the radiance on the probes (under a tenth of the target)", 100.0 * spec_share)
         },
-        cost_seconds: if specular { frames * vertices * f64::from(chosen.k) * (cost::SHADE_PER_VERTEX_K - cost::SHADE_PER_VERTEX_K_DIFFUSE) } else { 0.0 },
+        cost_seconds: if specular { frames * vertices * f64::from(chosen.normals) * (cost::SHADE_PER_VERTEX_K - cost::SHADE_PER_VERTEX_K_DIFFUSE) } else { 0.0 },
         tolerance: if has_specular && !specular { Some(spec_share) } else { None },
     });
     choices.push(Choice {
         effect: "environment prefilter".into(),
         decision: format!("maps {}/{}", chosen.sizes.0, chosen.sizes.1),
         reason: format!(
-            "{} the target {:.1} % with K = {} on 64 probes (error {:.2} %; probes took {})",
+            "{} the target {:.1} % with K = {} on 64 probes (error {:.2} %; probes took {}{})",
             if scene.fixed.maps { "set by the scene;" } else if met { "cheapest setting within" } else { "the finest setting tried; does not meet" },
             100.0 * request.target_error,
-            chosen.k,
+            chosen.normals,
             100.0 * chosen.error,
-            seconds(probe_time)
+            seconds(probe_seconds),
+            if cached { ", reused from the plan cache" } else { "" }
         ),
-        cost_seconds: chosen.prefilter,
+        cost_seconds: if cached { 0.0 } else { prefilter_seconds },
         tolerance: Some(2.0 * chosen.error),
     });
     choices.push(Choice {
         effect: "shading normals".into(),
-        decision: format!("K = {}", chosen.k),
+        decision: format!("K = {}", chosen.normals),
         reason: {
             let coarser: Vec<String> = evaluated
                 .iter()
-                .filter(|e| e.1 == chosen.sizes && e.0 < chosen.k)
-                .map(|e| format!("K = {}: {:.1} %", e.0, 100.0 * e.2))
+                .filter(|e| e.sizes == chosen.sizes && e.normals < chosen.normals)
+                .map(|e| format!("K = {}: {:.1} %", e.normals, 100.0 * e.error))
                 .collect();
             if scene.fixed.normals {
                 format!("set by the scene (error {:.2} %)", 100.0 * chosen.error)
@@ -584,15 +613,99 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
         inner_radius,
         specular,
         rotation,
-        normals: chosen.k,
+        normals: chosen.normals,
         diffuse_map_size: chosen.sizes.0,
         specular_map_size: chosen.sizes.1,
         reference: request.reference,
         target_error: request.target_error,
         estimated_error: chosen.error,
+        cached,
         occlusion: occ,
     };
     (plan, env)
+}
+
+/// The environment half: probes against the exact model integral, the specular decision, and
+/// the cheapest prefilter sizes and K within the target.
+pub fn plan_environment(inputs: &EnvironmentInputs) -> (EnvironmentPlan, Prefiltered) {
+    let t = Instant::now();
+    let probes = probes();
+    let exponent = inputs.prefilter.exponent;
+    let occlusion = inputs.occlusion;
+    let diffuse_env = prefilter::downsample(inputs.environment, 256);
+    let specular_env = prefilter::downsample(inputs.environment, 192);
+    let exact = converged(&diffuse_env, &specular_env, &inputs.material, &occlusion, exponent, &probes);
+    let exact_total: Vec<Vec3> = exact.iter().map(|(d, s)| *d + *s).collect();
+    let probe_seconds = t.elapsed().as_secs_f64();
+
+    // Specular.
+    let has_specular = inputs.material.specular != Vec3::ZERO;
+    let specular_share = {
+        let total: f64 = exact_total.iter().map(|&e| f64::from(luminance(e))).sum();
+        let spec: f64 = exact.iter().map(|(_, s)| f64::from(luminance(*s))).sum();
+        if total > 0.0 { spec / total } else { 0.0 }
+    };
+    let specular = has_specular && specular_share >= 0.1 * inputs.target_error;
+    let material = Material { specular: if specular { inputs.material.specular } else { Vec3::ZERO }, ..inputs.material };
+    let exact_planned: Vec<Vec3> = exact.iter().map(|(d, s)| if specular { *d + *s } else { *d }).collect();
+
+    // Prefilter sizes and K, cheapest total first.
+    let per_k = if specular { cost::SHADE_PER_VERTEX_K } else { cost::SHADE_PER_VERTEX_K_DIFFUSE };
+    let shading = |k: u32| inputs.frames * inputs.vertices * f64::from(k) * per_k;
+    // (trial, its total cost, its prefilter's seconds)
+    let mut best: Option<((Trial, f64, f64), Prefiltered)> = None;
+    let mut evaluated: Vec<Trial> = Vec::new();
+    let scene_sizes = [(inputs.prefilter.diffuse_size, inputs.prefilter.specular_size)];
+    let scene_k = [inputs.material.normals];
+    let sizes_list: &[(usize, usize)] = if inputs.fixed.maps { &scene_sizes } else { &SIZES };
+    let ks: &[u32] = if inputs.fixed.normals { &scene_k } else { &KS };
+    for &sizes in sizes_list {
+        let t = Instant::now();
+        let params = Params { diffuse_size: sizes.0, specular_size: sizes.1, exponent };
+        let env = prefilter::prefilter(inputs.environment, params);
+        let prefilter_time = t.elapsed().as_secs_f64();
+        let mut found = None;
+        for &k in ks {
+            let m = Material { normals: k, ..material };
+            let values: Vec<Vec3> = probes.iter().map(|p| shading::shade_hair(&env, &m, &occlusion, &p.point).total()).collect();
+            let trial = Trial { normals: k, sizes, error: relative_rms(&values, &exact_planned) };
+            evaluated.push(trial);
+            if trial.error <= inputs.target_error {
+                found = Some((trial, prefilter_time + shading(k), prefilter_time));
+                break;
+            }
+        }
+        let better = match (&found, &best) {
+            (Some(c), Some((b, _))) => c.1 < b.1,
+            (Some(_), None) => true,
+            _ => false,
+        };
+        if better {
+            best = found.map(|c| (c, env));
+        } else if best.is_none() && sizes == sizes_list[sizes_list.len() - 1] {
+            // Nothing meets the target: the finest setting evaluated.
+            let error = evaluated.last().map_or(f64::INFINITY, |e| e.error);
+            let k = ks[ks.len() - 1];
+            best = Some(((Trial { normals: k, sizes, error }, prefilter_time + shading(k), prefilter_time), env));
+        }
+        // A lower bound on the next size's total: its prefilter (about 5x this one's: four
+        // times the texels, a wider working copy) and the smallest K that came within 1.5x of
+        // the target here (finer maps shave the error a little; they do not replace normals).
+        // Stop when even that costs more than the best plan so far.
+        if let Some((b, _)) = &best {
+            let k_lo = evaluated
+                .iter()
+                .filter(|e| e.sizes == sizes && e.error <= 1.5 * inputs.target_error)
+                .map(|e| e.normals)
+                .min()
+                .unwrap_or(ks[ks.len() - 1]);
+            if prefilter_time * 5.0 + shading(k_lo) >= b.1 {
+                break;
+            }
+        }
+    }
+    let ((chosen, _, prefilter_seconds), env) = best.expect("the finest candidate is always evaluated or something met the target");
+    (EnvironmentPlan { probe_seconds, specular_share, specular, chosen, prefilter_seconds, evaluated }, env)
 }
 
 #[cfg(test)]
