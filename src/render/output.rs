@@ -20,22 +20,30 @@ fn finish(path: &Path, result: Result<(), crate::fsutil::WriteError>) -> Result<
     result.map_err(|e| OutputError::Write { path: path.display().to_string(), message: e.message })
 }
 
-/// The frame as the bytes of a linear RGBA OpenEXR file.
+/// The frame as the bytes of a linear RGBA OpenEXR file, compressed on the calling thread (the
+/// service's workers each encode their own frame).
 pub fn encode_exr(frame: &Frame) -> Result<Vec<u8>, OutputError> {
+    encode_exr_with(frame, false)
+}
+
+/// `encode_exr`, its 256 x 256 tiles compressed on a pool of the exr crate's own when
+/// `parallel` (a command with the machine to itself: half the time on 2 cores). The bytes are
+/// the same either way.
+pub fn encode_exr_with(frame: &Frame, parallel: bool) -> Result<Vec<u8>, OutputError> {
     use exr::prelude::*;
     // PIZ: lossless and several times smaller than the default RLE on noisy HDR hair.
     let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
         let p = frame.pixels[y * frame.width + x];
         (p[0], p[1], p[2], p[3])
     });
-    let layer = Layer::new((frame.width, frame.height), LayerAttributes::default(), Encoding::SMALL_FAST_LOSSLESS, channels);
+    // Tiles in increasing order: a parallel write then stores them as a sequential one does,
+    // not in the order they finished.
+    let encoding = Encoding { line_order: LineOrder::Increasing, ..Encoding::SMALL_FAST_LOSSLESS };
+    let layer = Layer::new((frame.width, frame.height), LayerAttributes::default(), encoding, channels);
     let mut out = std::io::Cursor::new(Vec::new());
-    // Non-parallel: the exr crate would otherwise take the global rayon pool from the renderer.
-    Image::from_layer(layer)
-        .write()
-        .non_parallel()
-        .to_buffered(&mut out)
-        .map_err(|e| OutputError::Encode { format: "EXR", message: e.to_string() })?;
+    let image = Image::from_layer(layer);
+    let written = if parallel { image.write().to_buffered(&mut out) } else { image.write().non_parallel().to_buffered(&mut out) };
+    written.map_err(|e| OutputError::Encode { format: "EXR", message: e.to_string() })?;
     Ok(out.into_inner())
 }
 
@@ -94,18 +102,30 @@ pub fn ensure_parent(path: &Path) -> Result<(), OutputError> {
     }
 }
 
-/// Writes `PREFIX.exr` and `PREFIX.png` (creating directories); returns their paths.
+/// Writes `PREFIX.exr` and `PREFIX.png` (creating directories); returns their paths. The two
+/// are encoded side by side, the EXR's tiles in parallel (for a command that has the machine).
 pub fn write_pair(frame: &Frame, prefix: &Path, exposure: f32) -> Result<(std::path::PathBuf, std::path::PathBuf), OutputError> {
     ensure_parent(prefix)?;
     let (exr, png) = (with_extension(prefix, "exr"), with_extension(prefix, "png"));
-    write_exr(frame, &exr)?;
-    write_png(frame, &png, exposure)?;
+    let (exr_bytes, png_bytes) = rayon::join(|| encode_exr_with(frame, true), || encode_png(frame, exposure));
+    finish(&exr, crate::fsutil::write_atomic(&exr, &exr_bytes?))?;
+    finish(&png, crate::fsutil::write_atomic(&png, &png_bytes?))?;
     Ok((exr, png))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn parallel_exr_bytes_are_the_sequential_ones() {
+        // Several 256 x 256 tiles, partial ones at the edges, varied values.
+        let (width, height) = (600, 300);
+        let pixels = (0..width * height).map(|i| [(i % 977) as f32 * 0.01, (i % 13) as f32, 1.0 / (1 + i % 7) as f32, if i % 5 == 0 { 0.0 } else { 1.0 }]).collect();
+        let frame = Frame { width, height, pixels };
+        let sequential = encode_exr(&frame).unwrap();
+        assert_eq!(encode_exr_with(&frame, true).unwrap(), sequential);
+    }
 
     #[test]
     fn exr_and_png_round_trip() {
