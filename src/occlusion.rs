@@ -127,10 +127,15 @@ impl Occluder {
     /// Visibility along `l`, which must be unit length (or zero: treated as perpendicular to N_O).
     #[inline]
     pub fn visibility(&self, l: Vec3) -> f32 {
-        let q = query_unit(self.n, self.h, l);
-        if blocked_by_inner_sphere(q, self.inner_radius) {
+        // `query_unit` and `blocked_by_inner_sphere`, with the distance of the ray's line from
+        // the centre (a cross product and a square root) formed only where the test reads it.
+        let mu = self.n.dot(l).max(-1.0).min(1.0);
+        let b = self.h * mu;
+        let r = self.inner_radius;
+        if r > 0.0 && (self.h < r || (b < 0.0 && self.h * self.n.cross(l).length().min(1.0) < r)) {
             return 0.0;
         }
+        let q = Query { h: self.h, b, s: 0.0 };
         // rho * t is at most f32::MAX * 2 = inf, never inf * 0 = NaN: t = 0 gives exactly 1.
         (-self.rho * distance_to_unit_sphere(q)).exp()
     }

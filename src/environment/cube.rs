@@ -87,10 +87,13 @@ impl CubeMap {
         // spans [1/2, size + 1/2] and the fetch reads texels up to size + 1 (the border). The
         // clamp only guards against rounding.
         let max = self.size as f32 + 0.5;
-        let fx = ((s * inv + 1.0) * half + 0.5).clamp(0.0, max);
-        let fy = ((t * inv + 1.0) * half + 0.5).clamp(0.0, max);
-        // Non-negative, so truncation is floor.
-        let (x0, y0) = (fx as usize, fy as usize);
+        // `max`/`min`, not `clamp` (which checks its bounds on every call); the values are
+        // finite here, so the result is the same.
+        let fx = ((s * inv + 1.0) * half + 0.5).max(0.0).min(max);
+        let fy = ((t * inv + 1.0) * half + 0.5).max(0.0).min(max);
+        // Non-negative, so truncation is floor; through i32, one instruction, where a cast to
+        // usize costs a dozen (the u64 conversion's range checks).
+        let (x0, y0) = (fx as i32 as usize, fy as i32 as usize);
         let (tx, ty) = (fx - x0 as f32, fy - y0 as f32);
         let stride = self.stride();
         let base = (face * stride + y0) * stride + x0;

@@ -11,7 +11,8 @@
 //!   background, `C += T a c, T *= 1 - a`, stopping when T < 1e-4.
 //!
 //! Every step is deterministic: bins are filled in segment order, fragments are pushed in bin
-//! order, and the per-tile sort by (pixel, depth) has no random state.
+//! order, and sorted by pixel (counting) and then by depth (stable, so equal depths keep that
+//! order).
 
 use glam::{Vec2, Vec3};
 use rayon::prelude::*;
@@ -62,6 +63,7 @@ pub struct Stats {
 
 const SUBSAMPLES: [(f32, f32); 4] = [(0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875)];
 
+#[derive(Clone, Copy)]
 struct Fragment {
     /// Pixel index within the tile (high 32 bits) and depth bits (low 32; positive floats order
     /// like their bits).
@@ -235,6 +237,8 @@ fn draw_tile(
         let Some((xs, ys)) = pixel_span(a.xy.min(b.xy) - pad, a.xy.max(b.xy) + pad, x0, y0, w, h) else {
             continue;
         };
+        // Every pixel of the box is tested (a per-row interval of the segment's band tests a
+        // tenth as many but measured slower: the test is cheaper than the interval's setup).
         for py in ys {
             for px in xs.clone() {
                 let c = Vec2::new(px as f32 + 0.5, py as f32 + 0.5) - a.xy;
@@ -280,25 +284,42 @@ fn draw_tile(
             }
         }
     }
-    // Fragments were pushed in a deterministic order and the unstable sort has no random state,
-    // so even fragments with equal keys (same pixel and depth) land in a deterministic order.
-    frags.sort_unstable_by_key(|f| f.key);
+    // By pixel first (a counting sort: each pixel's fragments in push order), then each pixel's
+    // few by depth with a stable sort, so that fragments with equal keys keep the deterministic
+    // order they were pushed in.
+    let mut starts = vec![0usize; TILE * TILE + 1];
+    for f in &frags {
+        starts[(f.key >> 32) as usize + 1] += 1;
+    }
+    for i in 1..starts.len() {
+        starts[i] += starts[i - 1];
+    }
+    let mut next = starts.clone();
+    let mut sorted = vec![Fragment { key: 0, colour: Vec3::ZERO, alpha: 0.0 }; frags.len()];
+    for f in frags {
+        let slot = &mut next[(f.key >> 32) as usize];
+        sorted[*slot] = f;
+        *slot += 1;
+    }
 
     let mut out = vec![[0.0; 4]; TILE * TILE];
-    let mut k = 0;
     for ly in 0..h {
         for lx in 0..w {
-            let pixel = (ly * TILE + lx) as u64;
+            let pixel = ly * TILE + lx;
+            let list = &mut sorted[starts[pixel]..starts[pixel + 1]];
+            list.sort_by_key(|f| f.key);
             let (mut c, mut transmit) = (Vec3::ZERO, 1.0f32);
-            while k < frags.len() && frags[k].key >> 32 == pixel {
-                if transmit > 1e-4 {
-                    let f = &frags[k];
-                    c += transmit * f.alpha * f.colour;
-                    transmit *= 1.0 - f.alpha;
+            for f in list.iter() {
+                if !(transmit > 1e-4) {
+                    break;
                 }
-                k += 1;
+                c += transmit * f.alpha * f.colour;
+                transmit *= 1.0 - f.alpha;
             }
-            c += transmit * background(x0 + lx, y0 + ly);
+            // Behind an opaque fragment the background adds exactly nothing.
+            if transmit > 0.0 {
+                c += transmit * background(x0 + lx, y0 + ly);
+            }
             out[ly * TILE + lx] = [c.x, c.y, c.z, 1.0 - transmit];
         }
     }
@@ -330,6 +351,19 @@ mod tests {
         assert_eq!(img[10 * 40 + 30], [1.0, 0.0, 0.0, 1.0]);
         assert_eq!(img[30 * 40 + 30], [0.0, 0.0, 0.0, 0.0]);
         assert!(stats.hair_fragments >= 80);
+    }
+
+    #[test]
+    fn fragments_at_equal_depth_composite_in_segment_order() {
+        // Two half-opaque strands on the same row at the same depth: the first listed is in front.
+        let half = |x, colour| HairVertex { opacity: 0.5, ..vertex(x, 5.5, 2.0, colour) };
+        let hair = [half(0.0, Vec3::X), half(40.0, Vec3::X), half(0.0, Vec3::Y), half(40.0, Vec3::Y)];
+        for (segments, front, back) in [([[0, 1], [2, 3]], 0, 1), ([[2, 3], [0, 1]], 1, 0)] {
+            let input = Input { width: 40, height: 10, hair: &hair, segments: &segments, skin: &[], triangles: &[] };
+            let (img, _) = draw(&input, &|_, _| Vec3::ZERO, &|_, _| {});
+            let p = img[5 * 40 + 20];
+            assert_eq!((p[front], p[back], p[3]), (0.5, 0.25, 0.75), "{segments:?}: {p:?}");
+        }
     }
 
     #[test]
