@@ -66,8 +66,9 @@ impl CubeMap {
         self.texels[(face * stride + j) * stride + i]
     }
 
-    /// Bilinear radiance along `dir` (any vector; zero or non-finite looks up +z).
-    #[inline]
+    /// Bilinear radiance along `dir` (any vector; zero or non-finite looks up +z). Inlined into
+    /// the shading loop (2K calls per hair sample).
+    #[inline(always)]
     pub fn lookup(&self, dir: Vec3) -> Vec3 {
         let d = if dir.is_finite() && dir != Vec3::ZERO { dir } else { Vec3::Z };
         let a = d.abs();
