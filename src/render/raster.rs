@@ -233,12 +233,15 @@ fn draw_tile(
             continue;
         }
         let inv_len = len2.sqrt().recip();
-        let pad = 0.5 * a.width.max(b.width) + 1.0;
+        // A pixel is drawn only if its centre is within half a pixel plus the widest half-width
+        // of the segment; `pixel_span` takes every pixel whose area meets the box, so a pad of
+        // the half-width plus half a pixel holds every such centre. Every pixel of the box is
+        // tested (a per-row interval of the segment's band, with the margins its rounding
+        // needs, measured slower: the test is cheaper than the interval's setup).
+        let pad = 0.5 * a.width.max(b.width) + 0.5;
         let Some((xs, ys)) = pixel_span(a.xy.min(b.xy) - pad, a.xy.max(b.xy) + pad, x0, y0, w, h) else {
             continue;
         };
-        // Every pixel of the box is tested (a per-row interval of the segment's band tests a
-        // tenth as many but measured slower: the test is cheaper than the interval's setup).
         for py in ys {
             for px in xs.clone() {
                 let c = Vec2::new(px as f32 + 0.5, py as f32 + 0.5) - a.xy;
