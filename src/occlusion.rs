@@ -31,13 +31,11 @@ impl Params {
     }
 }
 
-/// The geometry of one query, after clamping: height, `b = h mu` and the distance `s = h sin` of
-/// the ray's line from the centre.
+/// The geometry of one query, after clamping: height and `b = h mu`.
 #[derive(Clone, Copy, Debug)]
 struct Query {
     h: f32,
     b: f32,
-    s: f32,
 }
 
 /// Normalised occlusion normal and clamped height: a zero occlusion normal leaves the point
@@ -53,10 +51,7 @@ fn normal_and_height(n_o: Vec3, h_o: f32) -> (Vec3, f32) {
 #[inline]
 fn query_unit(n: Vec3, h: f32, l: Vec3) -> Query {
     let mu = n.dot(l).max(-1.0).min(1.0);
-    // |n x l| rather than sqrt(1 - mu^2): the latter has no correct digits when mu is near +-1,
-    // which is exactly where the inner-sphere silhouette test needs them.
-    let sin = n.cross(l).length().min(1.0);
-    Query { h, b: h * mu, s: h * sin }
+    Query { h, b: h * mu }
 }
 
 #[inline]
@@ -99,14 +94,6 @@ fn clamp_radius(r: f32) -> f32 {
     r.max(0.0).min(1.0)
 }
 
-#[inline]
-fn blocked_by_inner_sphere(q: Query, r: f32) -> bool {
-    // Blocked when the ray starts inside the skin, or heads inward (b < 0) with its line passing
-    // closer than r to the centre. The seed's `h^2 (1 - mu^2) < r^2` alone is the line test: a ray
-    // pointing away from the skin never meets it.
-    r > 0.0 && (q.h < r || (q.b < 0.0 && q.s < r))
-}
-
 /// The occlusion model of one shading point, prepared for many directions: the clamping and
 /// normalisation of [`visibility`] done once. `Occluder::new(n, h, rho, r).visibility(l)` equals
 /// `visibility(n, h, l, rho, r)` for unit `l`.
@@ -127,15 +114,17 @@ impl Occluder {
     /// Visibility along `l`, which must be unit length (or zero: treated as perpendicular to N_O).
     #[inline]
     pub fn visibility(&self, l: Vec3) -> f32 {
-        // `query_unit` and `blocked_by_inner_sphere`, with the distance of the ray's line from
-        // the centre (a cross product and a square root) formed only where the test reads it.
-        let mu = self.n.dot(l).max(-1.0).min(1.0);
-        let b = self.h * mu;
+        let q = query_unit(self.n, self.h, l);
+        // Blocked by the inner sphere when the ray starts inside the skin, or heads inward
+        // (b < 0) with its line passing closer than r to the centre: `h |n x l| < r`. The seed's
+        // `h^2 (1 - mu^2) < r^2` alone is the line test (a ray pointing away from the skin never
+        // meets it), and |n x l| rather than sqrt(1 - mu^2), which has no correct digits when mu
+        // is near +-1, exactly where the silhouette test needs them. The cross product is formed
+        // only where the test reads it.
         let r = self.inner_radius;
-        if r > 0.0 && (self.h < r || (b < 0.0 && self.h * self.n.cross(l).length().min(1.0) < r)) {
+        if r > 0.0 && (q.h < r || (q.b < 0.0 && q.h * self.n.cross(l).length().min(1.0) < r)) {
             return 0.0;
         }
-        let q = Query { h: self.h, b, s: 0.0 };
         // rho * t is at most f32::MAX * 2 = inf, never inf * 0 = NaN: t = 0 gives exactly 1.
         (-self.rho * distance_to_unit_sphere(q)).exp()
     }

@@ -341,8 +341,9 @@ impl FrameTimings {
     pub fn report(&self, write: Duration) -> String {
         let r = &self.render;
         format!(
-            "  tessellate + shade ({} vertices)   {}\n  rasterise ({} fragments)          {}\n  write EXR + PNG                        {}\n  frame (shade + rasterise)              {}",
+            "  tessellate + shade ({} vertices, {} shown and shaded)   {}\n  rasterise ({} fragments)          {}\n  write EXR + PNG                        {}\n  frame (shade + rasterise)              {}",
             r.hair_vertices,
+            r.shaded_vertices,
             ms(r.shade),
             r.hair_fragments,
             ms(r.raster),

@@ -1,5 +1,9 @@
-//! Drawing a frame: tessellate the strands, ask a `shading::Shader` for the colour of every
-//! tessellated point and skin vertex, and rasterise both (`raster`).
+//! Drawing a frame: tessellate the strands, rasterise them with the skin (`raster::cover`: the
+//! fragments that show in front of each pixel's opaque point), ask a `shading::Shader` for the
+//! colour of the skin vertices and of the tessellated points those fragments read (about half on
+//! the default frame: the rest are behind the skin or under denser fur), and composite
+//! (`raster::resolve`). Which fragments show never depends on colour, so the frame is the one
+//! shading every point would give, bit for bit.
 //!
 //! Each span between two CPs is split into `tessellation` pieces along the Catmull-Rom curve;
 //! N_O and h_O are interpolated linearly between the span's CPs (N_O renormalised). Shading is per
@@ -42,6 +46,8 @@ pub struct RenderStats {
     pub shade: Duration,
     pub raster: Duration,
     pub hair_vertices: u64,
+    /// Hair vertices shaded: those a visible fragment reads (the rest are hidden).
+    pub shaded_vertices: u64,
     pub hair_segments: u64,
     pub hair_fragments: u64,
     pub skin_pixels: u64,
@@ -93,27 +99,23 @@ pub fn draw(
 
     let start = Instant::now();
     let n_strands = geometry.hair.n_strands();
-    let done = AtomicU64::new(0);
-    let per_strand: Vec<Vec<Option<raster::HairVertex>>> = (0..n_strands)
-        .into_par_iter()
-        .map(|s| {
-            let v = strand_vertices(geometry, attributes, view.tessellation, shader, &proj, s);
-            let d = done.fetch_add(1, Ordering::Relaxed) + 1;
-            if d % 1024 == 0 || d == n_strands as u64 {
-                progress(Stage::Shade, d, n_strands as u64);
-            }
-            v
-        })
-        .collect();
+    let per_strand: Vec<Vec<Option<raster::HairVertex>>> =
+        (0..n_strands).into_par_iter().map(|s| strand_vertices(geometry, view.tessellation, &proj, s)).collect();
     let mut hair = Vec::new();
     let mut segments = Vec::new();
+    // Per strand, the range of its vertices in `hair`; per vertex, its index along the strand
+    // (counting vertices behind the near plane, as `HairSample::vertex` does).
+    let mut strand_starts = Vec::with_capacity(n_strands + 1);
+    let mut along = Vec::new();
     for strand in per_strand {
+        strand_starts.push(hair.len());
         let mut prev: Option<u32> = None;
-        for v in strand {
+        for (k, v) in strand.into_iter().enumerate() {
             match v {
                 Some(v) => {
                     let i = hair.len() as u32;
                     hair.push(v);
+                    along.push(k as u32);
                     if let Some(p) = prev {
                         segments.push([p, i]);
                     }
@@ -123,6 +125,7 @@ pub fn draw(
             }
         }
     }
+    strand_starts.push(hair.len());
     let skin: Vec<Option<raster::SkinVertex>> = geometry
         .skin
         .positions
@@ -139,10 +142,13 @@ pub fn draw(
         geometry.skin.triangles.iter().copied().filter(|t| t.iter().all(|&i| skin[i as usize].is_some())).collect();
     let skin: Vec<raster::SkinVertex> =
         skin.into_iter().map(|v| v.unwrap_or(raster::SkinVertex { xy: Vec2::ZERO, depth: 0.0, colour: Vec3::ZERO })).collect();
-    stats.shade = start.elapsed();
+    let tessellate = start.elapsed();
     stats.hair_vertices = hair.len() as u64;
     stats.hair_segments = segments.len() as u64;
 
+    // Cover first, then shade only the hair vertices whose colour a visible fragment reads:
+    // which fragments show depends on coverage and depth alone, so the frame is the one that
+    // shading every vertex would give.
     let start = Instant::now();
     let input = raster::Input {
         width: view.width,
@@ -157,69 +163,95 @@ pub fn draw(
         Background::Environment => environment.lookup(proj.ray(x as f32 + 0.5, y as f32 + 0.5)),
         Background::Black => Vec3::ZERO,
     };
-    let (pixels, raster_stats) = raster::draw(&input, &background, &|d, t| progress(Stage::Raster, d, t));
-    stats.raster = start.elapsed();
-    stats.hair_fragments = raster_stats.hair_fragments;
-    stats.skin_pixels = raster_stats.skin_pixels;
+    let coverage = raster::cover(&input, &|d, t| progress(Stage::Raster, d, t));
+    let covering = start.elapsed();
+
+    let start = Instant::now();
+    let needed = &coverage.needed;
+    let done = AtomicU64::new(0);
+    let colours: Vec<Vec<Vec3>> = (0..n_strands)
+        .into_par_iter()
+        .map(|s| {
+            let (first, last) = (strand_starts[s], strand_starts[s + 1]);
+            let mut out = vec![Vec3::ZERO; last - first];
+            if needed[first..last].iter().any(|&n| n) {
+                let fallback = strands::fallback_directions(&geometry.hair.points[geometry.hair.range(s)]);
+                for (k, colour) in out.iter_mut().enumerate() {
+                    if needed[first + k] {
+                        *colour = shader.hair(&sample(geometry, attributes, view.tessellation, &proj, s, &fallback, along[first + k] as usize));
+                    }
+                }
+            }
+            let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+            if d % 1024 == 0 || d == n_strands as u64 {
+                progress(Stage::Shade, d, n_strands as u64);
+            }
+            out
+        })
+        .collect();
+    let colours: Vec<Vec3> = colours.concat();
+    stats.shaded_vertices = needed.iter().filter(|&&n| n).count() as u64;
+    stats.shade = tessellate + start.elapsed();
+
+    let start = Instant::now();
+    let pixels = raster::resolve(&input, &coverage, &colours, &background);
+    stats.raster = covering + start.elapsed();
+    stats.hair_fragments = coverage.stats.hair_fragments;
+    stats.skin_pixels = coverage.stats.skin_pixels;
     (Frame { width: view.width, height: view.height, pixels }, stats)
 }
 
-/// Tessellated, projected and shaded vertices of strand `s`; `None` where a vertex is behind the
-/// near plane (which breaks the strand there).
-fn strand_vertices(
-    geometry: &Geometry,
-    attributes: &Attributes,
-    tessellation: u32,
-    shader: &dyn Shader,
-    proj: &camera::Projection,
-    s: usize,
-) -> Vec<Option<raster::HairVertex>> {
+/// The span and parameter of vertex `k` along a strand of `n_cps` CPs tessellated `steps` times
+/// (the last span also holds the tip).
+fn span_of(k: usize, n_cps: usize, steps: usize) -> (usize, f32) {
+    let i = (k / steps).min(n_cps - 2);
+    (i, (k - i * steps) as f32 / steps as f32)
+}
+
+/// Tessellated and projected vertices of strand `s`, in order along it; `None` where a vertex
+/// is behind the near plane (which breaks the strand there).
+fn strand_vertices(geometry: &Geometry, tessellation: u32, proj: &camera::Projection, s: usize) -> Vec<Option<raster::HairVertex>> {
     let range = geometry.hair.range(s);
-    let first = range.start;
     let cps = &geometry.hair.points[range.clone()];
     if cps.len() < 2 {
         return Vec::new();
     }
+    let widths = &geometry.hair.widths[range];
+    let steps = tessellation.max(1) as usize;
+    let n = (cps.len() - 1) * steps + 1;
+    // A strand just past the near plane can be wider than the image; no wider is drawn.
+    let max_width = (proj.width + proj.height) as f32;
+    (0..n)
+        .map(|k| {
+            let (i, t) = span_of(k, cps.len(), steps);
+            let p = strands::catmull_rom(&strands::span(cps, i), t);
+            let (x, y, depth) = proj.project(p)?;
+            let width = widths[i] + (widths[i + 1] - widths[i]) * t;
+            Some(raster::HairVertex { xy: Vec2::new(x, y), depth, width: (width * proj.focal / depth).min(max_width), opacity: geometry.opacity })
+        })
+        .collect()
+}
+
+/// The shading sample of vertex `k` along strand `s` (as `strand_vertices` placed it);
+/// `fallback` is `strands::fallback_directions` of the strand's CPs.
+fn sample(geometry: &Geometry, attributes: &Attributes, tessellation: u32, proj: &camera::Projection, s: usize, fallback: &[Vec3], k: usize) -> HairSample {
+    let range = geometry.hair.range(s);
+    let first = range.start;
+    let cps = &geometry.hair.points[range.clone()];
     let widths = &geometry.hair.widths[range.clone()];
-    let n_o = &attributes.n_o[range.clone()];
-    let h_o = &attributes.h_o[range];
-    let fallback = strands::fallback_directions(cps);
-    let steps = tessellation.max(1);
-    let mut out = Vec::with_capacity((cps.len() - 1) * steps as usize + 1);
-    for i in 0..cps.len() - 1 {
-        let span = strands::span(cps, i);
-        let last = i + 2 == cps.len();
-        let n_steps = if last { steps + 1 } else { steps };
-        for j in 0..n_steps {
-            let t = j as f32 / steps as f32;
-            let p = strands::catmull_rom(&span, t);
-            let Some((x, y, depth)) = proj.project(p) else {
-                out.push(None);
-                continue;
-            };
-            let sample = HairSample {
-                position: p,
-                tangent: strands::tangent(&span, t, fallback[i]),
-                view: (proj.eye - p).normalize_or(Vec3::Z),
-                n_o: strands::lerp_normal(n_o[i], n_o[i + 1], t),
-                h_o: h_o[i] + (h_o[i + 1] - h_o[i]) * t,
-                strand: s,
-                span_start: first + i,
-                vertex: out.len(),
-                width: widths[i] + (widths[i + 1] - widths[i]) * t,
-            };
-            let width = sample.width;
-            let colour = shader.hair(&sample);
-            // A strand just past the near plane can be wider than the image; no wider is drawn.
-            let max_width = (proj.width + proj.height) as f32;
-            out.push(Some(raster::HairVertex {
-                xy: Vec2::new(x, y),
-                depth,
-                width: (width * proj.focal / depth).min(max_width),
-                colour,
-                opacity: geometry.opacity,
-            }));
-        }
+    let (n_o, h_o) = (&attributes.n_o[range.clone()], &attributes.h_o[range]);
+    let (i, t) = span_of(k, cps.len(), tessellation.max(1) as usize);
+    let span = strands::span(cps, i);
+    let p = strands::catmull_rom(&span, t);
+    HairSample {
+        position: p,
+        tangent: strands::tangent(&span, t, fallback[i]),
+        view: (proj.eye - p).normalize_or(Vec3::Z),
+        n_o: strands::lerp_normal(n_o[i], n_o[i + 1], t),
+        h_o: h_o[i] + (h_o[i + 1] - h_o[i]) * t,
+        strand: s,
+        span_start: first + i,
+        vertex: k,
+        width: widths[i] + (widths[i + 1] - widths[i]) * t,
     }
-    out
 }

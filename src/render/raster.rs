@@ -28,8 +28,6 @@ pub struct HairVertex {
     pub depth: f32,
     /// Strand width in pixels.
     pub width: f32,
-    /// Radiance.
-    pub colour: Vec3,
     /// Opacity of the strand, [0,1].
     pub opacity: f32,
 }
@@ -63,22 +61,62 @@ pub struct Stats {
 
 const SUBSAMPLES: [(f32, f32); 4] = [(0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875)];
 
+/// What a fragment shows: a point at `t` along hair segment `segment` (its colour the lerp of
+/// the segment's vertex colours, known only once they are shaded), or skin of `colour`.
+#[derive(Clone, Copy)]
+struct Shows {
+    /// Index into `Input::segments`, or `SKIN`.
+    segment: u32,
+    t: f32,
+    colour: Vec3,
+    alpha: f32,
+}
+
+const SKIN: u32 = u32::MAX;
+
 #[derive(Clone, Copy)]
 struct Fragment {
     /// Pixel index within the tile (high 32 bits) and depth bits (low 32; positive floats order
     /// like their bits).
     key: u64,
-    colour: Vec3,
-    alpha: f32,
+    shows: Shows,
 }
 
-/// Rasterises and composites `input`; `background(x, y)` is the radiance behind pixel (x, y).
-/// Returns RGBA per pixel, row-major: RGB the composite, A the coverage of hair and skin.
+/// The fragments of one tile that show, per pixel front to back: those met while the pixel's
+/// transmission is still above 1e-4 (compositing stops there).
+struct TileCoverage {
+    /// Pixel `p`'s fragments are `shown[starts[p]..starts[p + 1]]` (p = ly * TILE + lx).
+    starts: Vec<u32>,
+    shown: Vec<Shows>,
+}
+
+/// What a frame covers before any hair is shaded: per tile, the fragments that show, and which
+/// hair vertices they read (the others need no colour). Which fragments show depends only on
+/// coverage and depth, never on colour, so shading only `needed` vertices and then `resolve`
+/// gives the frame that shading every vertex would.
+pub struct Coverage {
+    tiles: Vec<TileCoverage>,
+    tiles_x: usize,
+    /// Per vertex of `Input::hair`: whether a fragment that shows reads its colour.
+    pub needed: Vec<bool>,
+    pub stats: Stats,
+}
+
+/// Rasterises and composites `input` with the colour `hair_colours[i]` at hair vertex i;
+/// `background(x, y)` is the radiance behind pixel (x, y). Returns RGBA per pixel, row-major:
+/// RGB the composite, A the coverage of hair and skin. (`cover` then `resolve`.)
 pub fn draw(
     input: &Input,
+    hair_colours: &[Vec3],
     background: &(dyn Fn(usize, usize) -> Vec3 + Sync),
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> (Vec<[f32; 4]>, Stats) {
+    let coverage = cover(input, progress);
+    (resolve(input, &coverage, hair_colours, background), coverage.stats)
+}
+
+/// The first pass: every tile's fragments, sorted, cut where each pixel turns opaque.
+pub fn cover(input: &Input, progress: &(dyn Fn(u64, u64) + Sync)) -> Coverage {
     let tiles_x = input.width.div_ceil(TILE);
     let tiles_y = input.height.div_ceil(TILE);
     let n_tiles = tiles_x * tiles_y;
@@ -106,29 +144,77 @@ pub fn draw(
     let triangle_bins = bin(n_tiles, tiles_x, input.triangles, triangle_bounds);
 
     let done = std::sync::atomic::AtomicU64::new(0);
-    let tiles: Vec<(Vec<[f32; 4]>, Stats)> = (0..n_tiles)
+    let covered: Vec<(TileCoverage, Stats)> = (0..n_tiles)
         .into_par_iter()
         .map(|tile| {
-            let out = draw_tile(input, tile % tiles_x, tile / tiles_x, &segment_bins[tile], &triangle_bins[tile], background);
+            let out = cover_tile(input, tile % tiles_x, tile / tiles_x, &segment_bins[tile], &triangle_bins[tile]);
             let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress(d, n_tiles as u64);
             out
         })
         .collect();
-
-    let mut image = vec![[0.0; 4]; input.width * input.height];
     let mut stats = Stats::default();
-    for (tile, (pixels, s)) in tiles.into_iter().enumerate() {
+    let mut needed = vec![false; input.hair.len()];
+    let mut tiles = Vec::with_capacity(n_tiles);
+    for (tile, s) in covered {
         stats.hair_fragments += s.hair_fragments;
         stats.skin_pixels += s.skin_pixels;
-        let (tx, ty) = (tile % tiles_x * TILE, tile / tiles_x * TILE);
-        for ly in 0..TILE.min(input.height - ty) {
-            for lx in 0..TILE.min(input.width - tx) {
-                image[(ty + ly) * input.width + tx + lx] = pixels[ly * TILE + lx];
+        for f in tile.shown.iter().filter(|f| f.segment != SKIN) {
+            let [a, b] = input.segments[f.segment as usize];
+            needed[a as usize] = true;
+            needed[b as usize] = true;
+        }
+        tiles.push(tile);
+    }
+    Coverage { tiles, tiles_x, needed, stats }
+}
+
+/// The second pass: composites each pixel's fragments that show, front to back over the
+/// background, `C += T a c, T *= 1 - a`, with hair colours from `hair_colours` (read only at
+/// `coverage.needed` vertices).
+pub fn resolve(input: &Input, coverage: &Coverage, hair_colours: &[Vec3], background: &(dyn Fn(usize, usize) -> Vec3 + Sync)) -> Vec<[f32; 4]> {
+    let tiles_x = coverage.tiles_x;
+    let pixels: Vec<Vec<[f32; 4]>> = coverage
+        .tiles
+        .par_iter()
+        .enumerate()
+        .map(|(tile, cov)| {
+            let (x0, y0) = (tile % tiles_x * TILE, tile / tiles_x * TILE);
+            let (w, h) = (TILE.min(input.width - x0), TILE.min(input.height - y0));
+            let mut out = vec![[0.0; 4]; w * h];
+            for ly in 0..h {
+                for lx in 0..w {
+                    let pixel = ly * TILE + lx;
+                    let (mut c, mut transmit) = (Vec3::ZERO, 1.0f32);
+                    for f in &cov.shown[cov.starts[pixel] as usize..cov.starts[pixel + 1] as usize] {
+                        let colour = if f.segment == SKIN {
+                            f.colour
+                        } else {
+                            let [a, b] = input.segments[f.segment as usize];
+                            hair_colours[a as usize].lerp(hair_colours[b as usize], f.t)
+                        };
+                        c += transmit * f.alpha * colour;
+                        transmit *= 1.0 - f.alpha;
+                    }
+                    // Behind an opaque fragment the background adds exactly nothing.
+                    if transmit > 0.0 {
+                        c += transmit * background(x0 + lx, y0 + ly);
+                    }
+                    out[ly * w + lx] = [c.x, c.y, c.z, 1.0 - transmit];
+                }
             }
+            out
+        })
+        .collect();
+    let mut image = vec![[0.0; 4]; input.width * input.height];
+    for (tile, tile_pixels) in pixels.into_iter().enumerate() {
+        let (tx, ty) = (tile % tiles_x * TILE, tile / tiles_x * TILE);
+        let w = TILE.min(input.width - tx);
+        for (ly, row) in tile_pixels.chunks(w).enumerate() {
+            image[(ty + ly) * input.width + tx..(ty + ly) * input.width + tx + w].copy_from_slice(row);
         }
     }
-    (image, stats)
+    image
 }
 
 /// Lists, per tile, the items whose bounds touch it, in item order (a counting sort).
@@ -177,14 +263,7 @@ fn cross2(a: Vec2, b: Vec2) -> f32 {
     a.x * b.y - a.y * b.x
 }
 
-fn draw_tile(
-    input: &Input,
-    tx: usize,
-    ty: usize,
-    segments: &[u32],
-    triangles: &[u32],
-    background: &(dyn Fn(usize, usize) -> Vec3 + Sync),
-) -> (Vec<[f32; 4]>, Stats) {
+fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: &[u32]) -> (TileCoverage, Stats) {
     let (x0, y0) = (tx * TILE, ty * TILE);
     let (w, h) = (TILE.min(input.width - x0), TILE.min(input.height - y0));
     let mut stats = Stats::default();
@@ -259,7 +338,7 @@ fn draw_tile(
                 // Depth is not linear in screen space; its reciprocal is.
                 let z = 1.0 / (1.0 / a.depth + (1.0 / b.depth - 1.0 / a.depth) * t);
                 let pixel = ((py - y0) * TILE + (px - x0)) as u64;
-                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), colour: a.colour.lerp(b.colour, t), alpha });
+                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), shows: Shows { segment: s, t, colour: Vec3::ZERO, alpha } });
             }
         }
     }
@@ -283,7 +362,7 @@ fn draw_tile(
             if n > 0 {
                 stats.skin_pixels += 1;
                 let pixel = (ly * TILE + lx) as u64;
-                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), colour: c / n as f32, alpha: n as f32 / 4.0 });
+                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), shows: Shows { segment: SKIN, t: 0.0, colour: c / n as f32, alpha: n as f32 / 4.0 } });
             }
         }
     }
@@ -298,43 +377,46 @@ fn draw_tile(
         starts[i] += starts[i - 1];
     }
     let mut next = starts.clone();
-    let mut sorted = vec![Fragment { key: 0, colour: Vec3::ZERO, alpha: 0.0 }; frags.len()];
+    let empty = Fragment { key: 0, shows: Shows { segment: SKIN, t: 0.0, colour: Vec3::ZERO, alpha: 0.0 } };
+    let mut sorted = vec![empty; frags.len()];
     for f in frags {
         let slot = &mut next[(f.key >> 32) as usize];
         sorted[*slot] = f;
         *slot += 1;
     }
 
-    let mut out = vec![[0.0; 4]; TILE * TILE];
-    for ly in 0..h {
-        for lx in 0..w {
-            let pixel = ly * TILE + lx;
-            let list = &mut sorted[starts[pixel]..starts[pixel + 1]];
-            list.sort_by_key(|f| f.key);
-            let (mut c, mut transmit) = (Vec3::ZERO, 1.0f32);
-            for f in list.iter() {
-                if !(transmit > 1e-4) {
-                    break;
-                }
-                c += transmit * f.alpha * f.colour;
-                transmit *= 1.0 - f.alpha;
+    // Front to back, each pixel's fragments until its transmission falls to 1e-4.
+    let mut cov = TileCoverage { starts: Vec::with_capacity(TILE * TILE + 1), shown: Vec::new() };
+    for pixel in 0..TILE * TILE {
+        cov.starts.push(cov.shown.len() as u32);
+        let list = &mut sorted[starts[pixel]..starts[pixel + 1]];
+        list.sort_by_key(|f| f.key);
+        let mut transmit = 1.0f32;
+        for f in list.iter() {
+            if !(transmit > 1e-4) {
+                break;
             }
-            // Behind an opaque fragment the background adds exactly nothing.
-            if transmit > 0.0 {
-                c += transmit * background(x0 + lx, y0 + ly);
-            }
-            out[ly * TILE + lx] = [c.x, c.y, c.z, 1.0 - transmit];
+            cov.shown.push(f.shows);
+            transmit *= 1.0 - f.shows.alpha;
         }
     }
-    (out, stats)
+    cov.starts.push(cov.shown.len() as u32);
+    (cov, stats)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn vertex(x: f32, y: f32, depth: f32, colour: Vec3) -> HairVertex {
-        HairVertex { xy: Vec2::new(x, y), depth, width: 1.0, colour, opacity: 1.0 }
+    fn vertex(x: f32, y: f32, depth: f32, colour: Vec3) -> (HairVertex, Vec3) {
+        (HairVertex { xy: Vec2::new(x, y), depth, width: 1.0, opacity: 1.0 }, colour)
+    }
+
+    /// Draws `hair` (vertices with their colours) over `background`.
+    fn draw_coloured(hair: &[(HairVertex, Vec3)], segments: &[[u32; 2]], skin: &[SkinVertex], triangles: &[[u32; 3]], w: usize, h: usize, background: Vec3) -> (Vec<[f32; 4]>, Stats) {
+        let (vertices, colours): (Vec<HairVertex>, Vec<Vec3>) = hair.iter().copied().unzip();
+        let input = Input { width: w, height: h, hair: &vertices, segments, skin, triangles };
+        draw(&input, &colours, &|_, _| background, &|_, _| {})
     }
 
     #[test]
@@ -347,8 +429,7 @@ mod tests {
             vertex(10.5, 0.0, 1.0, green),
             vertex(10.5, 40.0, 1.0, green),
         ];
-        let input = Input { width: 40, height: 40, hair: &hair, segments: &[[0, 1], [2, 3]], skin: &[], triangles: &[] };
-        let (img, stats) = draw(&input, &|_, _| Vec3::ZERO, &|_, _| {});
+        let (img, stats) = draw_coloured(&hair, &[[0, 1], [2, 3]], &[], &[], 40, 40, Vec3::ZERO);
         // At the crossing, the nearer (green) strand wins completely.
         assert_eq!(img[10 * 40 + 10], [0.0, 1.0, 0.0, 1.0]);
         assert_eq!(img[10 * 40 + 30], [1.0, 0.0, 0.0, 1.0]);
@@ -359,25 +440,53 @@ mod tests {
     #[test]
     fn fragments_at_equal_depth_composite_in_segment_order() {
         // Two half-opaque strands on the same row at the same depth: the first listed is in front.
-        let half = |x, colour| HairVertex { opacity: 0.5, ..vertex(x, 5.5, 2.0, colour) };
+        let half = |x, colour| {
+            let (v, c) = vertex(x, 5.5, 2.0, colour);
+            (HairVertex { opacity: 0.5, ..v }, c)
+        };
         let hair = [half(0.0, Vec3::X), half(40.0, Vec3::X), half(0.0, Vec3::Y), half(40.0, Vec3::Y)];
         for (segments, front, back) in [([[0, 1], [2, 3]], 0, 1), ([[2, 3], [0, 1]], 1, 0)] {
-            let input = Input { width: 40, height: 10, hair: &hair, segments: &segments, skin: &[], triangles: &[] };
-            let (img, _) = draw(&input, &|_, _| Vec3::ZERO, &|_, _| {});
+            let (img, _) = draw_coloured(&hair, &segments, &[], &[], 40, 10, Vec3::ZERO);
             let p = img[5 * 40 + 20];
             assert_eq!((p[front], p[back], p[3]), (0.5, 0.25, 0.75), "{segments:?}: {p:?}");
         }
     }
 
     #[test]
+    fn only_the_vertices_of_fragments_that_show_are_needed_and_the_rest_are_never_read() {
+        // An opaque skin triangle over the left half at depth 1.5; strand 0 (vertices 0, 1)
+        // behind it at depth 2, strand 1 (2, 3) in front of it, strand 2 (4, 5) behind it but
+        // beyond its edge, where it shows.
+        let skin = [
+            SkinVertex { xy: Vec2::new(-1.0, -1.0), depth: 1.5, colour: Vec3::Z },
+            SkinVertex { xy: Vec2::new(20.0, -1.0), depth: 1.5, colour: Vec3::Z },
+            SkinVertex { xy: Vec2::new(-1.0, 80.0), depth: 1.5, colour: Vec3::Z },
+        ];
+        let v = |x: f32, y: f32, depth: f32| HairVertex { xy: Vec2::new(x, y), depth, width: 1.0, opacity: 1.0 };
+        let hair = [v(2.0, 3.5, 2.0), v(8.0, 3.5, 2.0), v(2.0, 6.5, 1.0), v(8.0, 6.5, 1.0), v(30.0, 3.5, 2.0), v(38.0, 3.5, 2.0)];
+        let segments = [[0, 1], [2, 3], [4, 5]];
+        let input = Input { width: 40, height: 40, hair: &hair, segments: &segments, skin: &skin, triangles: &[[0, 1, 2]] };
+        let coverage = cover(&input, &|_, _| {});
+        assert_eq!(coverage.needed, [false, false, true, true, true, true]);
+        // Colours at vertices nobody needs are never read: NaN there changes nothing.
+        let colours = [Vec3::NAN, Vec3::NAN, Vec3::X, Vec3::X, Vec3::Y, Vec3::Y];
+        let image = resolve(&input, &coverage, &colours, &|_, _| Vec3::ZERO);
+        assert!(image.iter().flatten().all(|c| c.is_finite()));
+        let all = resolve(&input, &coverage, &[Vec3::ONE, Vec3::ONE, Vec3::X, Vec3::X, Vec3::Y, Vec3::Y], &|_, _| Vec3::ZERO);
+        assert_eq!(image, all);
+        assert_eq!(image[3 * 40 + 5], [0.0, 0.0, 1.0, 1.0], "the skin hides strand 0");
+        assert_eq!(image[3 * 40 + 34], [0.0, 1.0, 0.0, 1.0]);
+    }
+
+    #[test]
     fn thin_hair_covers_in_proportion_to_width_and_joints_do_not_double() {
         let mut hair = Vec::new();
         for i in 0..=10 {
-            hair.push(HairVertex { width: 0.25, ..vertex(i as f32 * 4.0, 5.5, 1.0, Vec3::ONE) });
+            let (v, c) = vertex(i as f32 * 4.0, 5.5, 1.0, Vec3::ONE);
+            hair.push((HairVertex { width: 0.25, ..v }, c));
         }
         let segments: Vec<[u32; 2]> = (0..10).map(|i| [i, i + 1]).collect();
-        let input = Input { width: 40, height: 10, hair: &hair, segments: &segments, skin: &[], triangles: &[] };
-        let (img, _) = draw(&input, &|_, _| Vec3::ZERO, &|_, _| {});
+        let (img, _) = draw_coloured(&hair, &segments, &[], &[], 40, 10, Vec3::ZERO);
         for x in 0..40 {
             let a = img[5 * 40 + x][3];
             assert!((a - 0.25).abs() < 1e-6, "pixel {x}: {a}");
@@ -389,11 +498,10 @@ mod tests {
         let hair = [
             vertex(f32::INFINITY, 5.0, 1.0, Vec3::ONE),
             vertex(f32::NAN, 5.0, 1.0, Vec3::ONE),
-            HairVertex { width: f32::INFINITY, ..vertex(3.0, 3.0, 1.0, Vec3::ONE) },
+            (HairVertex { width: f32::INFINITY, ..vertex(3.0, 3.0, 1.0, Vec3::ONE).0 }, Vec3::ONE),
             vertex(6.0, 6.0, 1.0, Vec3::ONE),
         ];
-        let input = Input { width: 64, height: 64, hair: &hair, segments: &[[0, 3], [1, 3], [2, 3]], skin: &[], triangles: &[] };
-        let (img, stats) = draw(&input, &|_, _| Vec3::ZERO, &|_, _| {});
+        let (img, stats) = draw_coloured(&hair, &[[0, 3], [1, 3], [2, 3]], &[], &[], 64, 64, Vec3::ZERO);
         assert_eq!(stats.hair_fragments, 0);
         assert!(img.iter().flatten().all(|v| v.is_finite()));
     }
@@ -411,8 +519,7 @@ mod tests {
             vertex(0.0, 8.5, 1.0, Vec3::Y),
             vertex(20.0, 8.5, 1.0, Vec3::Y),
         ];
-        let input = Input { width: 40, height: 40, hair: &hair, segments: &[[0, 1], [2, 3]], skin: &skin, triangles: &[[0, 1, 2]] };
-        let (img, stats) = draw(&input, &|_, _| Vec3::ONE, &|_, _| {});
+        let (img, stats) = draw_coloured(&hair, &[[0, 1], [2, 3]], &skin, &[[0, 1, 2]], 40, 40, Vec3::ONE);
         assert_eq!(img[5 * 40 + 3], [0.0, 0.0, 1.0, 1.0]);
         assert_eq!(img[8 * 40 + 3], [0.0, 1.0, 0.0, 1.0]);
         // Outside the triangle, the background shows.
