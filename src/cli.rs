@@ -162,6 +162,9 @@ pub enum BenchCommand {
     Bake(BenchBakeArgs),
     /// Animation: rotated N_O against a re-bake of the frame, per deformer and amplitude.
     Animation(BenchAnimationArgs),
+    /// A re-shade's stages, side by side: the plan afresh against from the plan cache, shading and
+    /// rasterising, the output encoded sequentially against in parallel.
+    Frame(BenchFrameArgs),
     /// The service: cold, warm-bake and cached frames; throughput and latency under load.
     Service(BenchServiceArgs),
     /// What accuracy costs in time: the ladder from the reference renderer to the seed's method,
@@ -278,6 +281,20 @@ pub struct BenchServiceArgs {
     /// Strands of the built-in groom.
     #[arg(long, default_value_t = 20_000)]
     pub strands: u32,
+}
+
+#[derive(Args)]
+pub struct BenchFrameArgs {
+    #[command(flatten)]
+    pub scene: SceneArgs,
+    /// Runs of each variant (alternating).
+    #[arg(long, default_value_t = 4)]
+    pub runs: usize,
+    /// Image size (default: the scene's).
+    #[arg(long)]
+    pub width: Option<u32>,
+    #[arg(long)]
+    pub height: Option<u32>,
 }
 
 #[derive(Args)]

@@ -64,6 +64,11 @@ fn run(cli: Cli) -> Result<()> {
             say!("{}", hairbake::measure::animation::animation_ladder(&scene, &options, &log));
             Ok(())
         }
+        Command::Bench(BenchCommand::Frame(a)) => {
+            let scene = build(&a.scene, a.width, a.height)?;
+            say!("{}", hairbake::measure::frame::frame_ladder(&scene, a.runs, &log));
+            Ok(())
+        }
         Command::Bench(BenchCommand::Service(a)) => {
             say!("{}", hairbake::service::bench::service_ladder(a.strands, &log)?);
             Ok(())

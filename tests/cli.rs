@@ -358,6 +358,18 @@ fn the_bake_animation_and_service_benches_run_and_say_what_they_measure() {
         let errors: Vec<f64> = anim.lines().filter(|l| l.starts_with(&format!("| {deformer} |"))).map(|l| numbers(l)[1]).collect();
         assert!(errors.len() >= 3 && errors.windows(2).all(|w| w[1] > w[0]), "{deformer}: {errors:?}\n{anim}");
     }
+    // A re-shade's stages: every variant measured, the shaded points no more than those drawn,
+    // the parallel output's bytes the sequential ones.
+    let frame = run(&["bench", "frame", "--strands", "300", "--runs", "2", "--width", "64", "--height", "48"]);
+    for row in ["| plan | afresh", "| plan | environment half from the plan cache", "| tessellate + shade |", "| rasterise |", "| EXR + PNG encode | one after", "| EXR + PNG encode | side by side"] {
+        let line = frame.lines().find(|l| l.starts_with(row)).unwrap_or_else(|| panic!("no {row:?} in\n{frame}"));
+        assert!(numbers(line).iter().all(|v| v.is_finite()) && line.contains(" ms ("), "{line}");
+    }
+    let shade = frame.lines().find(|l| l.starts_with("| tessellate + shade |")).unwrap();
+    let counts: Vec<f64> = shade.split('|').nth(2).unwrap().split_whitespace().filter_map(|w| w.parse().ok()).collect();
+    let (shaded, drawn) = (counts[0], counts[1]);
+    assert!(shaded > 0.0 && shaded <= drawn && drawn == 300.0 * 9.0 * 2.0 + 300.0, "{shade}");
+    assert!(frame.contains("bytes equal the sequential ones"), "{frame}");
     // The service: the three paths and the loads, every figure a finite number.
     let service = run(&["bench", "service", "--strands", "300"]);
     for row in ["| warm bake: shade + encode |", "| frame cache |", "| cached frame | 64 |", "| re-shade (128 x 96) | 8 |"] {

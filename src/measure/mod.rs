@@ -5,6 +5,7 @@
 //! - `accuracy`: the ladder from the reference renderer to the seed's method (`bench accuracy`);
 //! - `bake`: the ray-traced bake's K, stride, AO radius and traversal (`bench bake`);
 //! - `animation`: rotated N_O against re-baking each frame (`bench animation`);
+//! - `frame`: a re-shade's stages, the plan cache and the parallel output (`bench frame`);
 //! - `split`: where the default path's error falls, hair / skin / frame, over grooms and
 //!   lightings (`bench split`);
 //! - `plot`: the error-against-time plots;
@@ -17,6 +18,7 @@ pub mod accuracy;
 pub mod animation;
 pub mod bake;
 pub mod docs;
+pub mod frame;
 pub mod plot;
 pub mod split;
 
