@@ -247,3 +247,32 @@ fn a_cached_environment_plan_is_the_plan_made_afresh_and_its_key_follows_every_i
     assert!(!plan_with(&dark, &request, &cache).0.cached);
     assert!(cache.get(&base).is_some());
 }
+
+#[test]
+fn a_plan_is_a_function_of_its_inputs_not_of_the_machines_load() {
+    // The prefilter's cost is estimated from the terms it sums, not timed: two plans of one
+    // scene make the same decisions at the same estimated costs (only the probes' measured time,
+    // reported in a reason, may differ).
+    let scene = small("");
+    let strip = |p: &Plan| -> Vec<(String, String, u64, Option<u64>)> {
+        p.choices.iter().map(|c| (c.effect.clone(), c.decision.clone(), c.cost_seconds.to_bits(), c.tolerance.map(f64::to_bits))).collect()
+    };
+    let (a, env_a) = plan(&scene, &Request::default());
+    let busy = std::thread::spawn(|| {
+        // Load the machine while the second plan runs.
+        let t = std::time::Instant::now();
+        let mut x = 0u64;
+        while t.elapsed() < std::time::Duration::from_millis(300) {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1);
+        }
+        x
+    });
+    let (b, env_b) = plan(&scene, &Request::default());
+    busy.join().unwrap();
+    assert_eq!(strip(&a), strip(&b));
+    assert!(env_a == env_b);
+    let prefilter = choice(&a, "environment prefilter");
+    let (d, s) = hairbake::environment::prefilter::terms(scene.environment.width, hairbake::environment::prefilter::Params { diffuse_size: a.diffuse_map_size, specular_size: a.specular_map_size, exponent: scene.prefilter.exponent });
+    let expect = d * hairbake::plan::cost::PREFILTER_DIFFUSE_TERM + s * hairbake::plan::cost::PREFILTER_SPECULAR_TERM;
+    assert_eq!(prefilter.cost_seconds, expect);
+}

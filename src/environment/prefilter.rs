@@ -62,20 +62,46 @@ impl Prefiltered {
     }
 }
 
-/// Prefilters `env` (see the module doc).
-pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
+/// The widths of the working copies `prefilter` convolves (diffuse, specular) for a map
+/// `env_width` texels wide: four source texels per output texel for the diffuse map (a coarser
+/// copy moves bright sources across the cosine kernel's horizon by a whole block, errors of 1-2 %
+/// on real probes), and four texels across the half-width of the specular kernel; never wider
+/// than the map.
+pub fn working_widths(env_width: usize, params: Params) -> (usize, usize) {
     let p = params.exponent.max(1e-3);
-    // Working resolutions: four source texels per output texel for the diffuse map (a coarser copy
-    // moves bright sources across the cosine kernel's horizon by a whole block, errors of 1-2 %
-    // on real probes), and four texels across the half-width of the specular kernel.
     let half_width_deg = if p <= 1.0 { 60.0 } else { 0.5f32.powf(1.0 / p).acos().to_degrees() };
     let spec_w = ((1440.0 / half_width_deg).ceil() as usize).next_power_of_two().clamp(128, 1024);
     let diffuse_w = (16 * params.diffuse_size.max(1)).clamp(128, 1024);
-    let diffuse_src = downsample(env, diffuse_w.min(env.width));
-    let specular_src = downsample(env, spec_w.min(env.width));
+    // As `downsample` rounds them.
+    let fit = |w: usize| if (w.max(2) & !1) >= env_width { env_width } else { w.max(2) & !1 };
+    (fit(diffuse_w), fit(spec_w))
+}
+
+/// The cosine below which the specular kernel's terms are dropped (under 1e-7 of the peak:
+/// cos^p < 1e-7 <=> cos < 1e-7^(1/p)).
+pub fn specular_cutoff(exponent: f32) -> f64 {
+    (1e-7f64).powf(1.0 / f64::from(exponent.max(1e-3)))
+}
+
+/// About how many kernel terms `prefilter` sums (diffuse, specular): per output texel, the
+/// working copy's texels within the kernel's support (a hemisphere; the specular cone). The
+/// planner's cost model, so that plans do not depend on a measured time.
+pub fn terms(env_width: usize, params: Params) -> (f64, f64) {
+    let (dw, sw) = working_widths(env_width, params);
+    let texels = |w: usize| (w * (w / 2).max(1)) as f64;
+    let outputs = |size: usize| (6 * (size.max(1) + 2) * (size.max(1) + 2)) as f64;
+    let cone = 0.5 * (1.0 - specular_cutoff(params.exponent));
+    (outputs(params.diffuse_size) * texels(dw) * 0.5, outputs(params.specular_size) * texels(sw) * cone)
+}
+
+/// Prefilters `env` (see the module doc).
+pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
+    let p = params.exponent.max(1e-3);
+    let (diffuse_w, spec_w) = working_widths(env.width, params);
+    let diffuse_src = downsample(env, diffuse_w);
+    let specular_src = downsample(env, spec_w);
     let diffuse = convolve(&diffuse_src, params.diffuse_size.max(1), std::f64::consts::FRAC_PI_2, |c| c.max(0.0));
-    // Terms below 1e-7 of the peak are dropped: cos^p < 1e-7 <=> cos < 1e-7^(1/p).
-    let cutoff = (1e-7f64).powf(1.0 / f64::from(p));
+    let cutoff = specular_cutoff(p);
     let specular = convolve(&specular_src, params.specular_size.max(1), cutoff.acos(), |c| {
         if c > cutoff { c.powf(f64::from(p)) } else { 0.0 }
     });

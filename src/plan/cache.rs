@@ -19,9 +19,9 @@ pub type Key = [u8; 32];
 
 /// The version of the key and the file layout; raise it when the planner's choices change, so
 /// that older entries miss.
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 
-const MAGIC: &[u8; 8] = b"HBPLAN\0\x01";
+const MAGIC: &[u8; 8] = b"HBPLAN\0\x02";
 
 /// The largest cube face side a cache file may claim (the planner's largest is 128).
 const MAX_FACE: u64 = 1024;

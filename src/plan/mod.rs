@@ -25,7 +25,8 @@
 //! - **Reference**: only when asked.
 //!
 //! Costs are estimates from per-unit times measured on the development machine (2 cores, see
-//! the README); the prefilter times are measured while planning.
+//! the README); the prefilter's from the number of kernel terms it sums (`prefilter::terms`), so
+//! that a plan, like a frame, is a function of its inputs and not of the machine's load.
 
 use crate::accel::SkinBvh;
 use crate::bake::Source;
@@ -61,6 +62,11 @@ pub mod cost {
     /// Fitting the density (the scan and bisection of `calibrate::fit_density`) and tabulating
     /// the h_O fit for it, seconds.
     pub const DENSITY_FIT: f64 = 0.05;
+    /// The prefilter, per kernel term (`prefilter::terms`): a cosine term, and a Phong term (a
+    /// power of a double). Fitted to the default sky at 8/16, 16/32 and 32/64 (68-91 ms, 0.27-0.31 s
+    /// and 1.53-1.58 s with both cores).
+    pub const PREFILTER_DIFFUSE_TERM: f64 = 1.0e-9;
+    pub const PREFILTER_SPECULAR_TERM: f64 = 10.5e-9;
     /// Shading, per tessellated vertex and shading normal (diffuse and specular lookups).
     pub const SHADE_PER_VERTEX_K: f64 = 65e-9;
     /// The same with the specular lookups skipped.
@@ -506,7 +512,7 @@ pub struct EnvironmentPlan {
     pub specular: bool,
     /// The setting chosen.
     pub chosen: Trial,
-    /// Seconds the chosen prefilter took.
+    /// The chosen prefilter's estimated seconds (`cost::PREFILTER_*_TERM`).
     pub prefilter_seconds: f64,
     /// Every setting tried, in order.
     pub evaluated: Vec<Trial>,
@@ -660,10 +666,12 @@ pub fn plan_environment(inputs: &EnvironmentInputs) -> (EnvironmentPlan, Prefilt
     let sizes_list: &[(usize, usize)] = if inputs.fixed.maps { &scene_sizes } else { &SIZES };
     let ks: &[u32] = if inputs.fixed.normals { &scene_k } else { &KS };
     for &sizes in sizes_list {
-        let t = Instant::now();
         let params = Params { diffuse_size: sizes.0, specular_size: sizes.1, exponent };
         let env = prefilter::prefilter(inputs.environment, params);
-        let prefilter_time = t.elapsed().as_secs_f64();
+        // Estimated, not measured: a plan is a function of its inputs (a measured time would make
+        // the choice of the sizes tried, and so possibly of the plan, depend on the machine's load).
+        let (diffuse_terms, specular_terms) = prefilter::terms(inputs.environment.width, params);
+        let prefilter_time = diffuse_terms * cost::PREFILTER_DIFFUSE_TERM + specular_terms * cost::PREFILTER_SPECULAR_TERM;
         let mut found = None;
         for &k in ks {
             let m = Material { normals: k, ..material };
@@ -689,7 +697,7 @@ pub fn plan_environment(inputs: &EnvironmentInputs) -> (EnvironmentPlan, Prefilt
             best = Some(((Trial { normals: k, sizes, error }, prefilter_time + shading(k), prefilter_time), env));
         }
         // A lower bound on the next size's total: its prefilter (about 5x this one's: four
-        // times the texels, a wider working copy) and the smallest K that came within 1.5x of
+        // times the texels, a wider working copy; estimated as well) and the smallest K that came within 1.5x of
         // the target here (finer maps shave the error a little; they do not replace normals).
         // Stop when even that costs more than the best plan so far.
         if let Some((b, _)) = &best {
