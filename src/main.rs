@@ -172,7 +172,11 @@ fn render(a: RenderArgs) -> Result<()> {
     let build = t.elapsed();
     let t = Instant::now();
     a.plan.overrides(&mut scene)?;
-    // With a bake, the environment half of the plan is kept beside it for the next re-shade.
+    // With a bake, the environment half of the plan is kept beside it for the next re-shade (a
+    // bake that is not there is said so first, leaving no plan file behind).
+    if let Some(bake) = &a.bake {
+        std::fs::metadata(bake).with_context(|| format!("reading bake {}", bake.display()))?;
+    }
     let mut session = match &a.bake {
         Some(bake) => Session::new_with(scene, &a.plan.planning(a.reference), &PlanFile::beside(bake)),
         None => Session::new(scene, &a.plan.planning(a.reference)),

@@ -162,6 +162,9 @@ fn bake_inspect_and_render_with_the_bake() {
     assert!(std::fs::read(d.join("h.exr")).unwrap() == first);
     assert!(render("i").status.success() && std::fs::read(d.join("i.exr")).unwrap() == first);
     assert!(String::from_utf8_lossy(&render("j").stdout).contains("from the plan cache"), "the corrupt cache was not replaced");
+    // A bake that is not there is refused before any plan file is written beside it.
+    fails_with(&["render", "--strands", "300", "--bake", "b/typo.hbake"], d, "reading bake b/typo.hbake");
+    assert!(!d.join("b/typo.hbake.plan").exists(), "a plan cache was left beside a missing bake");
     // Another target is another plan: the file is replaced, not misread.
     let out = hairbake(&["render", "--strands", "300", "--width", "64", "--height", "48", "--bake", "b/fur.hbake", "--target-error", "0.1", "--out", "k"], d);
     assert!(out.status.success() && !String::from_utf8_lossy(&out.stdout).contains("from the plan cache") && out.stderr.is_empty(), "{}", String::from_utf8_lossy(&out.stderr));

@@ -26,6 +26,9 @@ const MAGIC: &[u8; 8] = b"HBPLAN\0\x02";
 /// The largest cube face side a cache file may claim (the planner's largest is 128).
 const MAX_FACE: u64 = 1024;
 
+/// The largest K a file may hold (a scene's is at most 256).
+const MAX_NORMALS: u32 = 256;
+
 /// The most entries a file may list as tried (the planner tries at most 4 x 7).
 const MAX_TRIALS: u32 = 64;
 
@@ -33,6 +36,10 @@ const MAX_TRIALS: u32 = 64;
 pub trait Cache: Sync {
     fn get(&self, key: &Key) -> Option<(EnvironmentPlan, Prefiltered)>;
     fn put(&self, key: &Key, plan: &EnvironmentPlan, env: &Prefiltered);
+    /// Whether it keeps anything (else the key need not be computed).
+    fn enabled(&self) -> bool {
+        true
+    }
 }
 
 /// No cache: every plan is made afresh.
@@ -43,6 +50,9 @@ impl Cache for None {
         Option::None
     }
     fn put(&self, _: &Key, _: &EnvironmentPlan, _: &Prefiltered) {}
+    fn enabled(&self) -> bool {
+        false
+    }
 }
 
 /// The last `capacity` environment plans used, in memory (the most recently used last).
@@ -181,8 +191,18 @@ impl Reader<'_> {
     }
     fn trial(&mut self) -> Result<Trial, DecodeError> {
         let normals = self.u32()?;
+        if !(1..=MAX_NORMALS).contains(&normals) {
+            return Err(DecodeError::Invalid(format!("K = {normals} is outside 1..={MAX_NORMALS}")));
+        }
         let sizes = (self.face("a trial's diffuse")?, self.face("a trial's specular")?);
-        Ok(Trial { normals, sizes, error: self.f64()? })
+        Ok(Trial { normals, sizes, error: self.finite("a trial's error")? })
+    }
+    fn finite(&mut self, what: &str) -> Result<f64, DecodeError> {
+        let v = self.f64()?;
+        if !v.is_finite() || v < 0.0 {
+            return Err(DecodeError::Invalid(format!("{what} is {v} (not finite and non-negative)")));
+        }
+        Ok(v)
     }
 }
 
@@ -202,21 +222,27 @@ pub fn decode(bytes: &[u8], key: &Key) -> Result<(EnvironmentPlan, Prefiltered),
         return Err(DecodeError::Checksum);
     }
     let mut r = Reader { bytes: &bytes[MAGIC.len() + 32..body_end] };
-    let probe_seconds = r.f64()?;
-    let specular_share = r.f64()?;
+    let probe_seconds = r.finite("the probes' time")?;
+    let specular_share = r.finite("the specular share")?;
     let specular = match r.u8()? {
         0 => false,
         1 => true,
         b => return Err(DecodeError::Invalid(format!("specular flag {b}"))),
     };
     let chosen = r.trial()?;
-    let prefilter_seconds = r.f64()?;
+    let prefilter_seconds = r.finite("the prefilter's cost")?;
     let n = r.u32()?;
     if n > MAX_TRIALS {
         return Err(DecodeError::Invalid(format!("{n} trials (at most {MAX_TRIALS})")));
     }
     let evaluated = (0..n).map(|_| r.trial()).collect::<Result<Vec<_>, _>>()?;
     let params = Params { diffuse_size: r.face("the diffuse")?, specular_size: r.face("the specular")?, exponent: r.f32()? };
+    if !(params.exponent.is_finite() && params.exponent > 0.0) {
+        return Err(DecodeError::Invalid(format!("the exponent is {}", params.exponent)));
+    }
+    if chosen.sizes != (params.diffuse_size, params.specular_size) {
+        return Err(DecodeError::Invalid(format!("the chosen maps {:?} are not the stored {}/{}", chosen.sizes, params.diffuse_size, params.specular_size)));
+    }
     let mut maps = Vec::with_capacity(2);
     for (what, want) in [("diffuse", params.diffuse_size), ("specular", params.specular_size)] {
         let size = r.face(what)?;
@@ -283,6 +309,17 @@ mod tests {
         let sum = blake3::hash(&lying);
         lying.extend_from_slice(sum.as_bytes());
         assert_eq!(decode(&lying, &key), Err(DecodeError::Invalid("the specular map is 5 texels a side, its parameters say 6".into())));
+        // Well-formed files whose numbers make no plan: refused by name, never used.
+        let refused = |plan: &EnvironmentPlan, maps: &Prefiltered| match decode(&encode(&key, plan, maps), &key) {
+            Err(DecodeError::Invalid(why)) => why,
+            other => panic!("accepted: {other:?}"),
+        };
+        let huge_k = EnvironmentPlan { chosen: Trial { normals: u32::MAX, ..plan.chosen }, ..plan.clone() };
+        assert!(refused(&huge_k, &maps).contains("K = 4294967295"));
+        let other_maps = EnvironmentPlan { chosen: Trial { sizes: (8, 16), ..plan.chosen }, ..plan.clone() };
+        assert!(refused(&other_maps, &maps).contains("not the stored 4/6"));
+        let nan = EnvironmentPlan { specular_share: f64::NAN, ..plan.clone() };
+        assert!(refused(&nan, &maps).contains("the specular share is NaN"));
     }
 
     #[test]

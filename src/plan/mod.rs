@@ -459,14 +459,16 @@ impl<'a> EnvironmentInputs<'a> {
     }
 
     /// A BLAKE3 hash of every input (the environment's texels bit for bit), with the cache
-    /// format's version: equal keys, equal environment plans.
+    /// format's version and a hash of the planner's sources at build time (`build.rs`): equal
+    /// keys, equal environment plans, whatever build made the entry.
     pub fn key(&self) -> cache::Key {
         let mut h = blake3::Hasher::new();
         let env = self.environment;
         // `Debug` prints every field, and f32/f64 in the shortest form that reads back exactly.
         let head = format!(
-            "hairbake environment plan v{}\n{:?}\n{:?}\n{:?}\n{:?}\n{:?} {:?} {:?}\n{}x{} rotation {:?}\n",
+            "hairbake environment plan v{} sources {}\n{:?}\n{:?}\n{:?}\n{:?}\n{:?} {:?} {:?}\n{}x{} rotation {:?}\n",
             cache::VERSION,
+            env!("HAIRBAKE_PLANNER_SOURCES"),
             self.material,
             self.occlusion,
             self.prefilter,
@@ -534,7 +536,8 @@ pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> 
     choices.extend(occ.choices.iter().cloned());
 
     let inputs = EnvironmentInputs::of(scene, inner_radius, request);
-    let key = inputs.key();
+    // No key (a hash of every texel) where nothing is cached.
+    let key = if cache.enabled() { inputs.key() } else { [0; 32] };
     let (env_plan, env, cached) = match cache.get(&key) {
         Some((p, e)) => (p, e, true),
         None => {

@@ -161,7 +161,8 @@ pub struct Progress {
 }
 
 /// Shared state of a server.
-/// Environment plans kept in memory (each a few hundred KiB at most: two small cube maps).
+/// Environment plans kept in memory (each two cube maps: 40 KiB at the default 8/16, 1.5 MiB at
+/// the largest the planner picks, 64/128, so at most some 25 MiB, outside `warm_bytes`).
 const PLAN_CACHE_ENTRIES: usize = 16;
 
 pub struct Shared {
