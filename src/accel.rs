@@ -55,6 +55,49 @@ impl SkinBvh {
         SkinBvh { bvh, ordered }
     }
 
+    /// Whether some point of the skin lies within `max_distance` of `p`: exactly what
+    /// `closest_point(p, max_distance).is_some()` says, but the search stops at the first
+    /// triangle close enough instead of looking for the nearest (the planner's roots-on-skin test).
+    pub fn within(&self, p: Vec3, max_distance: f32) -> bool {
+        let nodes = &self.bvh.nodes;
+        if nodes.is_empty() || !p.is_finite() {
+            return false;
+        }
+        let q = Vec3A::from(p);
+        let bound = if max_distance.is_finite() { max_distance * max_distance } else { f32::INFINITY };
+        thread_local! {
+            static STACK: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
+        }
+        let mut stack = STACK.with(|s| std::mem::take(&mut *s.borrow_mut()));
+        stack.clear();
+        if box_distance2(nodes[0].aabb(), q) <= bound {
+            stack.push(0);
+        }
+        let mut found = false;
+        'search: while let Some(index) = stack.pop() {
+            let node = &nodes[index as usize];
+            if node.is_leaf() {
+                for k in node.first_index..node.first_index + node.prim_count {
+                    let tri = &self.ordered[k as usize];
+                    let bary = closest_on_triangle(q, tri);
+                    let point = tri.v0 * bary.x + tri.v1 * bary.y + tri.v2 * bary.z;
+                    if point.distance_squared(q) <= bound {
+                        found = true;
+                        break 'search;
+                    }
+                }
+            } else {
+                for child in [node.first_index, node.first_index + 1] {
+                    if box_distance2(nodes[child as usize].aabb(), q) <= bound {
+                        stack.push(child);
+                    }
+                }
+            }
+        }
+        STACK.with(|s| *s.borrow_mut() = stack);
+        found
+    }
+
     /// The nearest point of the skin to `p` within `max_distance` (use `f32::INFINITY` for no
     /// bound), or `None` if nothing is that close. Ties go to the lower triangle index, so the
     /// answer does not depend on traversal order.
@@ -421,6 +464,25 @@ fn nearest_on_edges(p: Vec3A, a: Vec3A, b: Vec3A, c: Vec3A) -> Vec3 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn within_says_what_the_closest_point_search_says() {
+        let mesh = Mesh::torus(1.0, 0.3, 24, 12);
+        let bvh = SkinBvh::new(&mesh);
+        let mut agree = (0, 0);
+        for i in 0..4000u64 {
+            let h = |k: u64| (crate::sampling::splitmix(i * 31 + k) >> 40) as f32 / (1u64 << 24) as f32;
+            let p = Vec3::new(3.0 * h(1) - 1.5, 3.0 * h(2) - 1.5, h(3) - 0.5);
+            for d in [0.0, 1e-3, 0.01, 0.05, 0.2, 1.0, f32::INFINITY, f32::NAN, -0.05] {
+                let within = bvh.within(p, d);
+                assert_eq!(within, bvh.closest_point(p, d).is_some(), "{p} within {d}");
+                if within { agree.0 += 1 } else { agree.1 += 1 }
+            }
+        }
+        assert!(agree.0 > 1000 && agree.1 > 1000, "both answers come up: {agree:?}");
+        assert!(!bvh.within(Vec3::NAN, 1.0));
+        assert!(!SkinBvh::new(&Mesh { positions: vec![], normals: vec![], triangles: vec![] }).within(Vec3::ZERO, 1.0));
+    }
 
     /// The distance from `p` to the mesh, in f64 and without `closest_on_triangle`: per
     /// triangle, the foot of the perpendicular on its plane when it falls inside (same side of

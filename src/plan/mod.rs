@@ -350,7 +350,7 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
         .into_par_iter()
         .filter(|&s| {
             let root = scene.hair.strand(s)[0];
-            bvh.closest_point(root, 0.01 * radius.max(1e-6)).is_some()
+            bvh.within(root, 0.01 * radius.max(1e-6))
         })
         .count();
     let rooted = n_strands > 0 && on_skin * 2 >= n_strands;
