@@ -59,49 +59,24 @@ impl SkinBvh {
     /// `closest_point(p, max_distance).is_some()` says, but the search stops at the first
     /// triangle close enough instead of looking for the nearest (the planner's roots-on-skin test).
     pub fn within(&self, p: Vec3, max_distance: f32) -> bool {
-        let nodes = &self.bvh.nodes;
-        if nodes.is_empty() || !p.is_finite() {
-            return false;
-        }
-        let q = Vec3A::from(p);
-        let bound = if max_distance.is_finite() { max_distance * max_distance } else { f32::INFINITY };
-        thread_local! {
-            static STACK: std::cell::RefCell<Vec<u32>> = const { std::cell::RefCell::new(Vec::new()) };
-        }
-        let mut stack = STACK.with(|s| std::mem::take(&mut *s.borrow_mut()));
-        stack.clear();
-        if box_distance2(nodes[0].aabb(), q) <= bound {
-            stack.push(0);
-        }
-        let mut found = false;
-        'search: while let Some(index) = stack.pop() {
-            let node = &nodes[index as usize];
-            if node.is_leaf() {
-                for k in node.first_index..node.first_index + node.prim_count {
-                    let tri = &self.ordered[k as usize];
-                    let bary = closest_on_triangle(q, tri);
-                    let point = tri.v0 * bary.x + tri.v1 * bary.y + tri.v2 * bary.z;
-                    if point.distance_squared(q) <= bound {
-                        found = true;
-                        break 'search;
-                    }
-                }
-            } else {
-                for child in [node.first_index, node.first_index + 1] {
-                    if box_distance2(nodes[child as usize].aabb(), q) <= bound {
-                        stack.push(child);
-                    }
-                }
-            }
-        }
-        STACK.with(|s| *s.borrow_mut() = stack);
-        found
+        self.search(p, max_distance, true).is_some()
     }
 
     /// The nearest point of the skin to `p` within `max_distance` (use `f32::INFINITY` for no
     /// bound), or `None` if nothing is that close. Ties go to the lower triangle index, so the
     /// answer does not depend on traversal order.
     pub fn closest_point(&self, p: Vec3, max_distance: f32) -> Option<SkinPoint> {
+        let (slot, bary, d2) = self.search(p, max_distance, false)?;
+        let tri = &self.ordered[slot as usize];
+        let triangle = self.bvh.primitive_indices[slot as usize];
+        let point = Vec3::from(tri.v0 * bary.x + tri.v1 * bary.y + tri.v2 * bary.z);
+        Some(SkinPoint { triangle, bary, point, distance: d2.sqrt() })
+    }
+
+    /// The best-first descent of `closest_point`: the slot in `ordered`, barycentrics and squared
+    /// distance of the nearest triangle within `max_distance` (ties to the lower triangle index),
+    /// or with `first`, of the first one found within it.
+    fn search(&self, p: Vec3, max_distance: f32, first: bool) -> Option<(u32, Vec3, f32)> {
         let nodes = &self.bvh.nodes;
         if nodes.is_empty() || !p.is_finite() {
             return None;
@@ -117,7 +92,7 @@ impl SkinBvh {
         let mut stack = STACK.with(|s| std::mem::take(&mut *s.borrow_mut()));
         stack.clear();
         stack.push((0, box_distance2(nodes[0].aabb(), q)));
-        while let Some((index, d2)) = stack.pop() {
+        'search: while let Some((index, d2)) = stack.pop() {
             if d2 > best_d2 {
                 continue;
             }
@@ -136,6 +111,9 @@ impl SkinBvh {
                     if better {
                         best_d2 = d2;
                         best = Some((prim, k, bary));
+                        if first {
+                            break 'search;
+                        }
                     }
                 }
             } else {
@@ -153,12 +131,7 @@ impl SkinBvh {
             }
         }
         STACK.with(|s| *s.borrow_mut() = stack);
-        best.map(|(_, slot, bary)| {
-            let tri = &self.ordered[slot as usize];
-            let triangle = self.bvh.primitive_indices[slot as usize];
-            let point = Vec3::from(tri.v0 * bary.x + tri.v1 * bary.y + tri.v2 * bary.z);
-            SkinPoint { triangle, bary, point, distance: best_d2.sqrt() }
-        })
+        best.map(|(_, slot, bary)| (slot, bary, best_d2))
     }
 }
 

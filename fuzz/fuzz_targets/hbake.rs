@@ -2,13 +2,11 @@
 //! made right (so the fuzzer reaches the checks behind it); what decodes encodes back to a file
 //! that decodes to the same bake.
 #![no_main]
+#[path = "checksum.rs"]
+mod checksum;
+
 libfuzzer_sys::fuzz_target!(|data: &[u8]| {
-    let mut fixed = data.to_vec();
-    if fixed.len() >= 32 {
-        let body = fixed.len() - 32;
-        let sum = *blake3::hash(&fixed[..body]).as_bytes();
-        fixed[body..].copy_from_slice(&sum);
-    }
+    let fixed = checksum::made_right(data);
     for bytes in [data, &fixed[..]] {
         if let Ok(bake) = hairbake::bake::file::decode(bytes, None) {
             let again = hairbake::bake::file::encode(&bake);

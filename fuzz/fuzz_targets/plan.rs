@@ -2,13 +2,11 @@
 //! bytes carry, as they come and with their trailing checksum made right (so the fuzzer reaches
 //! the checks behind it); what decodes encodes back to the same bytes.
 #![no_main]
+#[path = "checksum.rs"]
+mod checksum;
+
 libfuzzer_sys::fuzz_target!(|data: &[u8]| {
-    let mut fixed = data.to_vec();
-    if fixed.len() >= 32 {
-        let body = fixed.len() - 32;
-        let sum = *blake3::hash(&fixed[..body]).as_bytes();
-        fixed[body..].copy_from_slice(&sum);
-    }
+    let fixed = checksum::made_right(data);
     for bytes in [data, &fixed[..]] {
         let mut key = [0u8; 32];
         if bytes.len() >= 40 {

@@ -674,7 +674,7 @@ pub fn plan_environment(inputs: &EnvironmentInputs) -> (EnvironmentPlan, Prefilt
         // Estimated, not measured: a plan is a function of its inputs (a measured time would make
         // the choice of the sizes tried, and so possibly of the plan, depend on the machine's load).
         let (diffuse_terms, specular_terms) = prefilter::terms(inputs.environment.width, params);
-        let prefilter_time = diffuse_terms * cost::PREFILTER_DIFFUSE_TERM + specular_terms * cost::PREFILTER_SPECULAR_TERM;
+        let prefilter_cost = diffuse_terms * cost::PREFILTER_DIFFUSE_TERM + specular_terms * cost::PREFILTER_SPECULAR_TERM;
         let mut found = None;
         for &k in ks {
             let m = Material { normals: k, ..material };
@@ -682,7 +682,7 @@ pub fn plan_environment(inputs: &EnvironmentInputs) -> (EnvironmentPlan, Prefilt
             let trial = Trial { normals: k, sizes, error: relative_rms(&values, &exact_planned) };
             evaluated.push(trial);
             if trial.error <= inputs.target_error {
-                found = Some((trial, prefilter_time + shading(k), prefilter_time));
+                found = Some((trial, prefilter_cost + shading(k), prefilter_cost));
                 break;
             }
         }
@@ -697,7 +697,7 @@ pub fn plan_environment(inputs: &EnvironmentInputs) -> (EnvironmentPlan, Prefilt
             // Nothing meets the target: the finest setting evaluated.
             let error = evaluated.last().map_or(f64::INFINITY, |e| e.error);
             let k = ks[ks.len() - 1];
-            best = Some(((Trial { normals: k, sizes, error }, prefilter_time + shading(k), prefilter_time), env));
+            best = Some(((Trial { normals: k, sizes, error }, prefilter_cost + shading(k), prefilter_cost), env));
         }
         // A lower bound on the next size's total: its prefilter (about 5x this one's: four
         // times the texels, a wider working copy; estimated as well) and the smallest K that came within 1.5x of
@@ -710,7 +710,7 @@ pub fn plan_environment(inputs: &EnvironmentInputs) -> (EnvironmentPlan, Prefilt
                 .map(|e| e.normals)
                 .min()
                 .unwrap_or(ks[ks.len() - 1]);
-            if prefilter_time * 5.0 + shading(k_lo) >= b.1 {
+            if prefilter_cost * 5.0 + shading(k_lo) >= b.1 {
                 break;
             }
         }
