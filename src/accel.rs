@@ -17,6 +17,37 @@ use obvhs::{
     cwbvh::builder::build_cwbvh, ray::Ray, triangle::Triangle,
 };
 
+/// The indices of `points` in Z order (Morton code of each point quantised to 21 bits per axis
+/// in the points' bounding box; ties in index order; non-finite points count as the box's lower
+/// corner). Queries made in this order visit nearby BVH nodes one after another, so they find
+/// them in cache: the same answers, in less time.
+pub fn morton_order(points: &[Vec3]) -> Vec<u32> {
+    let (lo, hi) = points
+        .iter()
+        .filter(|p| p.is_finite())
+        .fold((Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)), |(a, b), &p| (a.min(p), b.max(p)));
+    let scale = (hi - lo).max(Vec3::splat(f32::MIN_POSITIVE));
+    // The 21 low bits of v, two zero bits after each.
+    let spread = |v: u32| {
+        let mut x = u64::from(v) & 0x1f_ffff;
+        x = (x | x << 32) & 0x001f_0000_0000_ffff;
+        x = (x | x << 16) & 0x001f_0000_ff00_00ff;
+        x = (x | x << 8) & 0x100f_00f0_0f00_f00f;
+        x = (x | x << 4) & 0x10c3_0c30_c30c_30c3;
+        (x | x << 2) & 0x1249_2492_4924_9249
+    };
+    let mut keyed: Vec<(u64, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| {
+            let u = if p.is_finite() { ((p - lo) / scale).clamp(Vec3::ZERO, Vec3::ONE) * 2_097_151.0 } else { Vec3::ZERO };
+            (spread(u.x as u32) | spread(u.y as u32) << 1 | spread(u.z as u32) << 2, i as u32)
+        })
+        .collect();
+    keyed.sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
 /// The nearest skin point to a query.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SkinPoint {
@@ -437,6 +468,25 @@ fn nearest_on_edges(p: Vec3A, a: Vec3A, b: Vec3A, c: Vec3A) -> Vec3 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn morton_order_interleaves_x_then_y_then_z() {
+        // The corners of a cube in index order z, y, x (binary zyx), listed shuffled: Z order is
+        // their binary order. Non-finite points go first, as the lower corner, in index order.
+        let corners: Vec<Vec3> = (0..8).map(|c| Vec3::new((c & 1) as f32, ((c >> 1) & 1) as f32, (c >> 2) as f32)).collect();
+        let shuffled = [5usize, 2, 7, 0, 3, 6, 1, 4];
+        let mut points: Vec<Vec3> = shuffled.iter().map(|&c| corners[c]).collect();
+        let order: Vec<usize> = morton_order(&points).into_iter().map(|i| shuffled[i as usize]).collect();
+        assert_eq!(order, (0..8).collect::<Vec<_>>());
+        // Finer: x = 0.5 (bit 20 of x) comes after every point with x < 0.5 in the same octant
+        // of y and z, but before y = 0.5.
+        points = vec![Vec3::new(0.0, 0.5, 0.0), Vec3::new(0.5, 0.0, 0.0), Vec3::ZERO, Vec3::ONE];
+        assert_eq!(morton_order(&points), vec![2, 1, 0, 3]);
+        points.extend([Vec3::NAN, Vec3::new(f32::INFINITY, 0.0, 0.0)]);
+        assert_eq!(morton_order(&points), vec![2, 4, 5, 1, 0, 3]);
+        assert!(morton_order(&[]).is_empty());
+        assert_eq!(morton_order(&[Vec3::NAN]), vec![0]);
+    }
 
     #[test]
     fn within_says_what_the_closest_point_search_says() {

@@ -122,10 +122,15 @@ pub fn bake_points(
         skin_blocked: u64,
         fallback: bool,
     }
-    let results: Vec<Option<Cp>> = points
+    // Traced in the Z order of the CPs (`accel::morton_order`), so that rays traced one after
+    // another cross the same BVH nodes and strands, in cache; each result goes back to its
+    // place in `points`.
+    let order = crate::accel::morton_order(&points.iter().map(|&i| hair.points.get(i as usize).copied().unwrap_or(Vec3::ZERO)).collect::<Vec<_>>());
+    let traced: Vec<Option<Cp>> = order
         .par_iter()
         .with_min_len(64)
-        .map(|&i| {
+        .map(|&slot| points[slot as usize])
+        .map(|i| {
             let i = i as usize;
             if cancel.load(Ordering::Relaxed) {
                 return None;
@@ -194,6 +199,10 @@ pub fn bake_points(
             Some(Cp { n_o, h_o: solved.h_o, fraction, bent, moment, residual: solved.residual, crossings, skin_blocked, fallback })
         })
         .collect();
+    let mut results: Vec<Option<Cp>> = (0..points.len()).map(|_| None).collect();
+    for (&slot, cp) in order.iter().zip(traced) {
+        results[slot as usize] = cp;
+    }
     if cancel.load(Ordering::Relaxed) || results.iter().any(Option::is_none) {
         return Err(Cancelled);
     }
