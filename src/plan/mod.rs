@@ -248,6 +248,49 @@ impl Quadrature {
         crate::environment::cone_spans(self.width, self.height, self.rotation, r.as_dvec3(), f64::from(cos_cone), &mut add);
         if weight > 0.0 { sum / weight } else { Vec3::ZERO }
     }
+
+    /// `kernel_mean(n_k, 0, |c| c.max(0))` for the `N = CONVERGED_NORMALS` normals
+    /// `n_k = cos a_k u + sin a_k w`, `a_k = 2 pi k / N` (`u`, `w` orthonormal), all at once.
+    ///
+    /// A texel at azimuth `phi` about `u x w` (x = u.w_texel, y = w.w_texel) has
+    /// `n_k . w = x cos a_k + y sin a_k`, positive for `phi` within a quarter turn of `a_k`. As
+    /// a quarter turn is `N / 4` steps of the normals, that set is exactly the sectors
+    /// `[a_j, a_j+1)` for `j` in `k - N/4 .. k + N/4`; so each texel adds `L x`, `L y`, `x dw`
+    /// and `y dw` to its sector (one pass over the map, in f64), and each normal sums half of
+    /// the sectors: the same sums as `kernel_mean`'s, in another order, for N times less work.
+    /// (A texel that rounding puts in the neighbouring sector lies within an ulp of the
+    /// boundary, where its term is zero to that precision.)
+    fn cosine_means_around(&self, u: Vec3, w: Vec3) -> Vec<Vec3> {
+        const N: usize = CONVERGED_NORMALS;
+        let step = std::f32::consts::TAU / N as f32;
+        let mut sectors = vec![(glam::DVec3::ZERO, glam::DVec3::ZERO, 0.0f64, 0.0f64); N];
+        for t in &self.texels {
+            let (x, y) = (u.dot(t.dir), w.dot(t.dir));
+            let j = ((y.atan2(x) / step).floor() as i64).rem_euclid(N as i64) as usize;
+            let (l, a) = (t.radiance.as_dvec3(), f64::from(t.solid_angle));
+            let s = &mut sectors[j];
+            s.0 += l * f64::from(x);
+            s.1 += l * f64::from(y);
+            s.2 += a * f64::from(x);
+            s.3 += a * f64::from(y);
+        }
+        (0..N)
+            .map(|k| {
+                let a = step * k as f32;
+                let (c, s) = (f64::from(a.cos()), f64::from(a.sin()));
+                let (mut lx, mut ly, mut ax, mut ay) = (glam::DVec3::ZERO, glam::DVec3::ZERO, 0.0, 0.0);
+                for j in k + 3 * N / 4..k + 5 * N / 4 {
+                    let sector = &sectors[j % N];
+                    lx += sector.0;
+                    ly += sector.1;
+                    ax += sector.2;
+                    ay += sector.3;
+                }
+                let weight = c * ax + s * ay;
+                if weight > 0.0 { ((c * lx + s * ly) / weight).as_vec3() } else { Vec3::ZERO }
+            })
+            .collect()
+    }
 }
 
 /// Shading normals of the converged method.
@@ -262,6 +305,7 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
     let st = Quadrature::new(specular_env);
     let cutoff = 1e-7f32.powf(1.0 / exponent.max(1e-3));
     let want_specular = material.specular != Vec3::ZERO;
+    let integer_exponent = (exponent.fract() == 0.0 && (1.0..=4096.0).contains(&exponent)).then_some(exponent as i32);
     probes
         .par_iter()
         .map(|p| {
@@ -274,18 +318,23 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
             let w = t.cross(u);
             let o = occlusion.occluder(p.point.n_o, p.point.h_o);
             let (mut diffuse, mut specular) = (Vec3::ZERO, Vec3::ZERO);
-            for k in 0..CONVERGED_NORMALS {
+            let cosine_means = dt.cosine_means_around(u, w);
+            for (k, &cosine_mean) in cosine_means.iter().enumerate() {
                 let a = std::f32::consts::TAU * k as f32 / CONVERGED_NORMALS as f32;
                 let n = a.cos() * u + a.sin() * w;
                 let vis = o.visibility(n);
                 if vis > 0.0 {
-                    diffuse += vis * dt.kernel_mean(n, 0.0, |c| c.max(0.0));
+                    diffuse += vis * cosine_mean;
                 }
                 if want_specular {
                     let r = -v_t * t + v_perp_len * n;
                     let vis = o.visibility(r);
                     if vis > 0.0 {
-                        specular += vis * st.kernel_mean(r, cutoff, |c| if c > cutoff { c.powf(exponent) } else { 0.0 });
+                        specular += vis * match integer_exponent {
+                            // The same kernel by repeated squaring, for the usual whole exponent.
+                            Some(e) => st.kernel_mean(r, cutoff, |c| if c > cutoff { c.powi(e) } else { 0.0 }),
+                            None => st.kernel_mean(r, cutoff, |c| if c > cutoff { c.powf(exponent) } else { 0.0 }),
+                        };
                     }
                 }
             }
@@ -755,6 +804,43 @@ mod tests {
                     assert_eq!(q.kernel_mean(r, cutoff, phong), full_sum(&q, r, phong), "{w}x{h}, exponent {exponent}, r {r}");
                     let cosine = |c: f32| c.max(0.0);
                     assert_eq!(q.kernel_mean(r, 0.0, cosine), full_sum(&q, r, cosine), "{w}x{h}, cosine, r {r}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_cosine_means_around_a_circle_are_the_full_sums() {
+        // Every normal of the circle against the full sum over the texels, on rough rotated maps,
+        // for frames in general position and along the axes (texels on sector boundaries).
+        for (w, h, rotation) in [(256, 128, 0.0f32), (37, 19, 1.3), (64, 32, -2.9)] {
+            let mut env = LatLong::from_fn(w, h, |d| Vec3::new(1.0 + d.x, 2.0 + d.y * d.z, 1.5 - d.z).abs() + Vec3::splat(0.01));
+            env.rotation = rotation;
+            for (i, t) in env.texels.iter_mut().enumerate() {
+                *t *= 1.0 + 4.0 * (splitmix(i as u64) >> 40) as f32 / (1u64 << 24) as f32;
+            }
+            let q = Quadrature::new(&env);
+            let mut tangents = fibonacci_directions(12);
+            tangents.extend([Vec3::Z, Vec3::X, -Vec3::Y]);
+            for t in tangents {
+                let u = t.any_orthonormal_vector();
+                let v = t.cross(u);
+                let means = q.cosine_means_around(u, v);
+                assert_eq!(means.len(), CONVERGED_NORMALS);
+                for (k, got) in means.iter().enumerate() {
+                    let a = std::f32::consts::TAU * k as f32 / CONVERGED_NORMALS as f32;
+                    let n = a.cos() * u + a.sin() * v;
+                    // In f64 (the f32 sum of `full_sum` is itself off by up to 1e-4 on 32k texels).
+                    let (mut sum, mut weight) = (glam::DVec3::ZERO, 0.0f64);
+                    for texel in &q.texels {
+                        let c = f64::from(n.dot(texel.dir));
+                        if c > 0.0 {
+                            sum += texel.radiance.as_dvec3() * c;
+                            weight += f64::from(texel.solid_angle) * c;
+                        }
+                    }
+                    let expect = (sum / weight).as_vec3();
+                    assert!((*got - expect).abs().max_element() <= 2e-6 * expect.max_element(), "{w}x{h}, t {t}, k {k}: {got} vs {expect}");
                 }
             }
         }
