@@ -102,9 +102,15 @@ pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
     let specular_src = downsample(env, spec_w);
     let diffuse = convolve(&diffuse_src, params.diffuse_size.max(1), std::f64::consts::FRAC_PI_2, |c| c.max(0.0));
     let cutoff = specular_cutoff(p);
-    let specular = convolve(&specular_src, params.specular_size.max(1), cutoff.acos(), |c| {
-        if c > cutoff { c.powf(f64::from(p)) } else { 0.0 }
-    });
+    let support = cutoff.acos();
+    let specular = if p.fract() == 0.0 && (1.0..=4096.0).contains(&p) {
+        // A whole exponent (the usual case) by repeated squaring, several times faster than
+        // `powf`; within a few f64 ulps of it, far under the f32 the maps are stored in.
+        let e = p as i32;
+        convolve(&specular_src, params.specular_size.max(1), support, |c| if c > cutoff { c.powi(e) } else { 0.0 })
+    } else {
+        convolve(&specular_src, params.specular_size.max(1), support, |c| if c > cutoff { c.powf(f64::from(p)) } else { 0.0 })
+    };
     Prefiltered { diffuse, specular, params }
 }
 
