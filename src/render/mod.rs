@@ -99,11 +99,17 @@ pub fn draw(
 
     let start = Instant::now();
     let n_strands = geometry.hair.n_strands();
+    // Strands are drawn in the Z order of their roots (`accel::morton_order`), so that the
+    // segments a screen tile meets sit near each other in `hair`, and in cache (groom order
+    // spreads neighbours over the whole array). Position j of `hair`'s strands is strand
+    // `order[j]`. Fragments at exactly equal depth composite in this order.
+    let roots: Vec<Vec3> = (0..n_strands).map(|s| geometry.hair.strand(s).first().copied().unwrap_or(Vec3::ZERO)).collect();
+    let order = crate::accel::morton_order(&roots);
     let per_strand: Vec<Vec<Option<raster::HairVertex>>> =
-        (0..n_strands).into_par_iter().map(|s| strand_vertices(geometry, view.tessellation, &proj, s)).collect();
+        order.par_iter().map(|&s| strand_vertices(geometry, view.tessellation, &proj, s as usize)).collect();
     let mut hair = Vec::new();
     let mut segments = Vec::new();
-    // Per strand, the range of its vertices in `hair`; per vertex, its index along the strand
+    // Per position in `order`, the range of its strand's vertices in `hair`; per vertex, its index along the strand
     // (counting vertices behind the near plane, as `HairSample::vertex` does).
     let mut strand_starts = Vec::with_capacity(n_strands + 1);
     let mut along = Vec::new();
@@ -171,8 +177,9 @@ pub fn draw(
     let done = AtomicU64::new(0);
     let colours: Vec<Vec<Vec3>> = (0..n_strands)
         .into_par_iter()
-        .map(|s| {
-            let (first, last) = (strand_starts[s], strand_starts[s + 1]);
+        .map(|j| {
+            let s = order[j] as usize;
+            let (first, last) = (strand_starts[j], strand_starts[j + 1]);
             let mut out = vec![Vec3::ZERO; last - first];
             if needed[first..last].iter().any(|&n| n) {
                 let fallback = strands::fallback_directions(&geometry.hair.points[geometry.hair.range(s)]);
