@@ -215,6 +215,12 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         };
         let stride = options.stride.max(1) as usize;
         let mut out = crate::bake::raytrace::bake_strided(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, stride, progress, cancel)?;
+        if stride == 1 {
+            // Neighbours on a strand share their rays (the noise of twice the rays; strided
+            // bakes interpolate instead).
+            let fit = crate::bake::fit::HeightFit::shared(params.occlusion.rho, params.occlusion.inner_radius);
+            crate::bake::raytrace::filter_along_strands(&input.hair.starts, &mut out, 1, &fit);
+        }
         let t_calibration = Instant::now();
         if options.calibrate {
             // The density from the bake's own moments; every h_O refitted to its fraction with it.

@@ -5,7 +5,9 @@
 //! ray-traced frames (calibrated and not) when the h_O table gained steps just above the skin
 //! (`bake::fit`), the calibrated skin-source frame when its heights were keyed by exposure, both
 //! calibrated frames when the calibration's rays were cut to a third (skin visibility smoothed over
-//! triangles). Each hash is the blake3 of a frame's f32 pixels (RGBA,
+//! triangles), the ray-traced frames (calibrated and not) when the bake began to average each
+//! CP's bent vector and fraction with its strand neighbours' (`raytrace::filter_along_strands`).
+//! Each hash is the blake3 of a frame's f32 pixels (RGBA,
 //! little-endian, row-major), recorded with the code of commit 7d91397 through the old API
 //! (`plan::plan` + `Plan::apply`, `pipeline::skin_source` or `pipeline::bake`, `render::render`,
 //! `pipeline::Shot`, `reference::render`) on x86_64 Linux. The renderer's arithmetic is plain
@@ -47,7 +49,7 @@ fn the_planned_still_on_the_skin_source_is_the_recorded_frame() {
 
 #[test]
 fn the_planned_still_on_a_ray_traced_bake_is_the_recorded_frame() {
-    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, false), "8285aa75262ba55c067f98c36424266077ded63727d98723f0bdfe2076c3aa75");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, false), "b7d08e532ebffcbb5637f428c9d4830c45d9839984fa0cb0a51272848859e3f0");
 }
 
 #[test]
@@ -61,7 +63,7 @@ fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
 #[test]
 fn the_calibrated_frames_are_the_recorded_frames() {
     assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "f0e181c7bc279890fcb4c88fee1673c7c3e5a566a947b045d585fcb66ea6d8f5");
-    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "9688721e3663f5e4aec4142f970d5ba6add3c8f7d9c00cac81e9536e932225ee");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "75cf120cef5f97e5b292c185cd9fe9644d4cf24af83004a28c44bac757b80667");
 }
 
 #[test]

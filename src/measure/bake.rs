@@ -146,6 +146,38 @@ pub fn bake_ladder(scene: &Scene, sample: usize, reference_k: u32, log: &dyn Fn(
         );
     }
 
+    // Filtering along strands (the bake's estimator unchanged, then each CP's bent vector and
+    // fraction averaged with its neighbours'), against a high-K reference on the same strands.
+    let fsub: Vec<usize> = (0..scene.hair.n_strands()).step_by(40).collect();
+    let fcps: Vec<u32> = fsub.iter().flat_map(|&s| scene.hair.range(s).map(|i| i as u32)).collect();
+    let fstarts: Vec<u32> = std::iter::once(0).chain(fsub.iter().scan(0u32, |end, &s| {
+        *end += scene.hair.range(s).len() as u32;
+        Some(*end)
+    })).collect();
+    log(&format!("filter reference: K = 1024 on {} CPs", fcps.len()));
+    let fref = bake_these(&Params { rays: 1024, ..base }, &fcps);
+    let _ = writeln!(
+        md,
+        "\nFiltering along strands (every 40th strand, {} CPs; errors against K = 1024 on them): each CP's bent vector and \
+         fraction averaged with its strand neighbours' (weights 1 2 1, or 1 2 3 2 1; cut at the ends), N_O and h_O from \
+         the averages:\n",
+        fcps.len()
+    );
+    let _ = writeln!(md, "| K | filter | time | mean N_O error | mean abs h_O error |");
+    let _ = writeln!(md, "|---|---|---|---|---|");
+    let fit = crate::bake::fit::HeightFit::shared(base.occlusion.rho, base.occlusion.inner_radius);
+    for k in [32u32, 64, 128] {
+        log(&format!("filter, K = {k}"));
+        let (out, secs) = timed(&Params { rays: k, ..base }, &fcps);
+        for radius in [0usize, 1, 2] {
+            let mut filtered = out.clone();
+            raytrace::filter_along_strands(&fstarts, &mut filtered, radius, &fit);
+            let (angle, dh) = super::attribute_errors(&filtered.attributes, &fref.attributes);
+            let label = ["none", "1 2 1", "1 2 3 2 1"][radius];
+            let _ = writeln!(md, "| {k} | {label} | {secs:.3} s | {angle:.2} deg | {dh:.4} |");
+        }
+    }
+
     let _ = writeln!(md, "\nAO radius (K = 64; hair beyond the radius is not traced, the skin always is):\n");
     let _ = writeln!(md, "| AO radius | time (sample) | speed-up | mean N_O error | mean abs h_O error |");
     let _ = writeln!(md, "|---|---|---|---|---|");
