@@ -68,20 +68,23 @@ pub struct SkinBvh {
     /// Triangles in BVH leaf order (`ordered[i]` is mesh triangle `bvh.primitive_indices[i]`), so a
     /// leaf's triangles sit together in memory.
     ordered: Vec<Triangle>,
-    /// The same tree with every second level collapsed, for point queries: four children's boxes
-    /// per node, whose distances to a point are one SIMD computation (root: node 0).
+    /// The same tree collapsed to up to four children per node (`collapse`), for point queries:
+    /// the children's boxes side by side, whose distances to a point are one SIMD computation
+    /// (root: node 0).
     wide: Vec<Node4>,
 }
 
-/// A node of the 4-wide tree `SkinBvh` searches for points: its children's boxes lane by lane
-/// (an empty lane has an empty box, at infinite distance), and per child either a node index
-/// (`count` 0) or a leaf's run of `count` triangles from slot `child` of `ordered`.
+/// A node of the 4-wide tree `SkinBvh` searches for points: its children's boxes lane by lane,
+/// and per child either a node index (`count` 0) or a leaf's run of `count` triangles from slot
+/// `child` of `ordered`. Only the first `lanes` lanes hold children (the rest have empty boxes,
+/// and are never followed).
 #[derive(Clone, Copy)]
 struct Node4 {
     lo: [glam::Vec4; 3],
     hi: [glam::Vec4; 3],
     child: [u32; 4],
     count: [u32; 4],
+    lanes: u32,
 }
 
 impl Node4 {
@@ -103,10 +106,10 @@ fn collapse(bvh: &Bvh2) -> Vec<Node4> {
     if nodes.is_empty() {
         return wide;
     }
-    let empty = Node4 { lo: [glam::Vec4::INFINITY; 3], hi: [glam::Vec4::NEG_INFINITY; 3], child: [0; 4], count: [0; 4] };
-    // (binary node, the wide node and lane it fills); the root fills lane 0 of a root whose
-    // other lanes stay empty, unless it is itself a leaf.
-    wide.push(empty);
+    let empty = Node4 { lo: [glam::Vec4::INFINITY; 3], hi: [glam::Vec4::NEG_INFINITY; 3], child: [0; 4], count: [0; 4], lanes: 0 };
+    // (binary node, the wide node and lane it fills); the binary root fills the one lane of
+    // wide node 0.
+    wide.push(Node4 { lanes: 1, ..empty });
     let mut pending: Vec<(u32, usize, usize)> = vec![(0, 0, 0)];
     let area = |i: u32| {
         let e = nodes[i as usize].aabb().max - nodes[i as usize].aabb().min;
@@ -134,7 +137,7 @@ fn collapse(bvh: &Bvh2) -> Vec<Node4> {
             children.insert(k, first);
         }
         let me = wide.len();
-        wide.push(empty);
+        wide.push(Node4 { lanes: children.len() as u32, ..empty });
         (wide[parent].child[lane], wide[parent].count[lane]) = (me as u32, 0);
         for (lane, &c) in children.iter().enumerate() {
             pending.push((c, me, lane));
@@ -228,7 +231,7 @@ impl SkinBvh {
             // The children within reach, pushed farthest first so the nearest is searched first.
             let mut near = [(0u32, 0u32, 0.0f32); 4];
             let mut n = 0;
-            for lane in 0..4 {
+            for lane in 0..node.lanes as usize {
                 if d[lane] <= best_d2 {
                     let mut j = n;
                     while j > 0 && near[j - 1].2 < d[lane] {
@@ -553,8 +556,8 @@ mod tests {
         let mut points: Vec<Vec3> = shuffled.iter().map(|&c| corners[c]).collect();
         let order: Vec<usize> = morton_order(&points).into_iter().map(|i| shuffled[i as usize]).collect();
         assert_eq!(order, (0..8).collect::<Vec<_>>());
-        // Finer: x = 0.5 (bit 20 of x) comes after every point with x < 0.5 in the same octant
-        // of y and z, but before y = 0.5.
+        // Finer: x = 0.5 (quantised to 2^20 - 1, all of x's bits below 20) comes after x = 0 but
+        // before y = 0.5, whose bits interleave one place higher.
         points = vec![Vec3::new(0.0, 0.5, 0.0), Vec3::new(0.5, 0.0, 0.0), Vec3::ZERO, Vec3::ONE];
         assert_eq!(morton_order(&points), vec![2, 1, 0, 3]);
         points.extend([Vec3::NAN, Vec3::new(f32::INFINITY, 0.0, 0.0)]);
@@ -622,6 +625,16 @@ mod tests {
             let hit = bvh.closest_point(p, f32::INFINITY).unwrap();
             let expect = brute_force(&mesh, p);
             assert!((hit.distance - expect).abs() < 1e-5, "{p}: {} vs {expect}", hit.distance);
+            // The same triangle as every triangle's own test, ties to the lowest index.
+            let q = Vec3A::from(p);
+            let d2 = |t: usize| {
+                let [a, b, c] = mesh.corners(t).map(Vec3A::from);
+                let tri = Triangle { v0: a, v1: b, v2: c };
+                let w = closest_on_triangle(q, &tri);
+                (a * w.x + b * w.y + c * w.z).distance_squared(q)
+            };
+            let argmin = (0..mesh.triangles.len()).fold(0, |best, t| if d2(t) < d2(best) { t } else { best });
+            assert_eq!(hit.triangle as usize, argmin, "{p}");
             assert!((mesh.point(hit.triangle as usize, hit.bary).distance(p) - expect).abs() < 1e-5);
         }
     }
@@ -638,8 +651,13 @@ mod tests {
         let one = Mesh { positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y], normals: vec![Vec3::Z; 3], triangles: vec![[0, 1, 2]] };
         let hit = SkinBvh::new(&one).closest_point(Vec3::new(0.25, 0.25, 2.0), f32::INFINITY).unwrap();
         assert_eq!((hit.triangle, hit.distance), (0, 2.0));
-        let twice = Mesh { triangles: vec![[0, 1, 2], [0, 1, 2], [0, 1, 2]], ..one };
+        let twice = Mesh { triangles: vec![[0, 1, 2], [0, 1, 2], [0, 1, 2]], ..one.clone() };
         assert_eq!(SkinBvh::new(&twice).closest_point(Vec3::new(0.25, 0.25, -1.0), f32::INFINITY).unwrap().triangle, 0);
+        // A point so far that every squared distance overflows: still an answer, and no endless
+        // descent (the search must never follow a node's unused lanes).
+        let far = Vec3::new(1e20, 0.0, 0.0);
+        assert!(bvh.closest_point(far, f32::INFINITY).is_some());
+        assert!(SkinBvh::new(&one).closest_point(far, f32::INFINITY).is_some());
     }
 
     #[test]

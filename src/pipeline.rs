@@ -217,7 +217,10 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         let mut out = crate::bake::raytrace::bake_strided(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, stride, progress, cancel)?;
         if stride == 1 {
             // Neighbours on a strand share their rays (the noise of twice the rays; strided
-            // bakes interpolate instead).
+            // bakes interpolate instead). The density fit below then pairs each CP's filtered
+            // fraction (less noisy, so the model's moment at it is less biased) with its own
+            // traced moment; `fallback_normals` still counts the CPs whose own rays gave no
+            // direction.
             let fit = crate::bake::fit::HeightFit::shared(params.occlusion.rho, params.occlusion.inner_radius);
             crate::bake::raytrace::filter_along_strands(&input.hair.starts, &mut out, 1, &fit);
         }

@@ -238,7 +238,8 @@ pub fn bake_points(
 /// CP); an `out` of another size is left as it is, as is everything at radius 0.
 pub fn filter_along_strands(starts: &[u32], out: &mut Output, radius: usize, fit: &HeightFit) {
     let n = starts.last().map_or(0, |&e| e as usize);
-    if radius == 0 || out.fraction.len() != n || out.bent.len() != n || out.attributes.len() != n {
+    let sizes = [out.fraction.len(), out.bent.len(), out.attributes.n_o.len(), out.attributes.h_o.len(), out.residual.len()];
+    if radius == 0 || starts.first() != Some(&0) || sizes.iter().any(|&len| len != n) {
         return;
     }
     let (bent, fraction) = (out.bent.clone(), out.fraction.clone());
@@ -379,6 +380,11 @@ mod tests {
         assert_eq!(out, untouched);
         filter_along_strands(&starts[..3], &mut out, 1, &fit);
         assert_eq!(out, untouched, "another size: left as it is");
+        let mut short = Output { residual: vec![0.0; 5], ..out.clone() };
+        filter_along_strands(&starts, &mut short, 1, &fit);
+        assert_eq!(short.bent, untouched.bent, "a short residual: left as it is");
+        filter_along_strands(&[1, 6], &mut out, 1, &fit);
+        assert_eq!(out, untouched, "strands not from 0: left as it is");
         filter_along_strands(&starts, &mut out, 1, &fit);
         // Interior (1 2 1) / 4; ends (2 1) / 3; a strand of one CP is its own mean.
         let expect_bent = [(2.0 * bent[0] + bent[1]) / 3.0, (bent[0] + 2.0 * bent[1] + bent[2]) / 4.0, (bent[1] + 2.0 * bent[2]) / 3.0, bent[3], (2.0 * bent[4] + bent[5]) / 3.0, (bent[4] + 2.0 * bent[5]) / 3.0];

@@ -105,7 +105,8 @@ pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
     let support = cutoff.acos();
     let specular = if p.fract() == 0.0 && (1.0..=4096.0).contains(&p) {
         // A whole exponent (the usual case) by repeated squaring, several times faster than
-        // `powf`; within a few f64 ulps of it, far under the f32 the maps are stored in.
+        // `powf`; within about p/2 f64 ulps of it (the squarings' roundings), far under the f32
+        // the maps are stored in.
         let e = p as i32;
         convolve(&specular_src, params.specular_size.max(1), support, |c| if c > cutoff { c.powi(e) } else { 0.0 })
     } else {

@@ -160,7 +160,7 @@ pub fn bake_ladder(scene: &Scene, sample: usize, reference_k: u32, log: &dyn Fn(
         md,
         "\nFiltering along strands (every 40th strand, {} CPs; errors against K = 1024 on them): each CP's bent vector and \
          fraction averaged with its strand neighbours' (weights 1 2 1, or 1 2 3 2 1; cut at the ends), N_O and h_O from \
-         the averages:\n",
+         the averages (the time includes the filter's):\n",
         fcps.len()
     );
     let _ = writeln!(md, "| K | filter | time | mean N_O error | mean abs h_O error |");
@@ -171,10 +171,12 @@ pub fn bake_ladder(scene: &Scene, sample: usize, reference_k: u32, log: &dyn Fn(
         let (out, secs) = timed(&Params { rays: k, ..base }, &fcps);
         for radius in [0usize, 1, 2] {
             let mut filtered = out.clone();
+            let t = Instant::now();
             raytrace::filter_along_strands(&fstarts, &mut filtered, radius, &fit);
+            let filter_secs = t.elapsed().as_secs_f64();
             let (angle, dh) = super::attribute_errors(&filtered.attributes, &fref.attributes);
             let label = ["none", "1 2 1", "1 2 3 2 1"][radius];
-            let _ = writeln!(md, "| {k} | {label} | {secs:.3} s | {angle:.2} deg | {dh:.4} |");
+            let _ = writeln!(md, "| {k} | {label} | {:.3} s | {angle:.2} deg | {dh:.4} |", secs + filter_secs);
         }
     }
 
