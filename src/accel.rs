@@ -718,6 +718,48 @@ mod tests {
     }
 
     #[test]
+    fn hostile_meshes_and_points_give_the_brute_force_triangle() {
+        // Random soups of 1-60 triangles at scales from 1e-6 to 1e15 (degenerate ones among
+        // them), queried from points at those scales: the search names the triangle every
+        // triangle's own test names (ties to the lowest index), bounded or not. At 1e20, where
+        // squared distances overflow to infinity (and some to NaN), it still ends.
+        let mut seed = 99u64;
+        let mut next = move || {
+            seed = crate::sampling::splitmix(seed);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for case in 0..300 {
+            let scale = [1e-6f32, 1.0, 1e3, 1e15, 1e20][case % 5];
+            let coordinate = |next: &mut dyn FnMut() -> f64| ((next() * 2.0 - 1.0) as f32) * scale * if next() < 0.1 { 0.0 } else { 1.0 };
+            let n = 1 + case % 60;
+            let positions: Vec<Vec3> = (0..3 * n).map(|_| Vec3::new(coordinate(&mut next), coordinate(&mut next), coordinate(&mut next))).collect();
+            let triangles: Vec<[u32; 3]> = (0..n as u32).map(|t| [3 * t, 3 * t + 1, if next() < 0.1 { 3 * t } else { 3 * t + 2 }]).collect();
+            let mesh = Mesh { normals: vec![Vec3::Z; positions.len()], positions, triangles };
+            let bvh = SkinBvh::new(&mesh);
+            for _ in 0..8 {
+                let p = Vec3::new(coordinate(&mut next), coordinate(&mut next), coordinate(&mut next)) * 2.0;
+                let q = Vec3A::from(p);
+                let d2 = |t: usize| {
+                    let [a, b, c] = mesh.corners(t).map(Vec3A::from);
+                    let w = closest_on_triangle(q, &Triangle { v0: a, v1: b, v2: c });
+                    (a * w.x + b * w.y + c * w.z).distance_squared(q)
+                };
+                if scale > 1e15 {
+                    let _ = bvh.closest_point(p, f32::INFINITY);
+                    continue;
+                }
+                let argmin = (0..n).fold(0, |best, t| if d2(t) < d2(best) { t } else { best });
+                let hit = bvh.closest_point(p, f32::INFINITY).expect("a finite point always has a nearest triangle");
+                assert_eq!(hit.triangle as usize, argmin, "case {case}, {p}");
+                let bound = d2(argmin).sqrt();
+                if bound.is_finite() {
+                    assert_eq!(bvh.closest_point(p, bound * 1.001).map(|h| h.triangle as usize), Some(argmin), "case {case}, {p}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn degenerate_triangles_give_finite_weights() {
         let z = Vec3A::ZERO;
         for tri in [
