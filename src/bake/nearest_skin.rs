@@ -66,8 +66,7 @@ pub fn nearest(hair: &Hair, mesh: &Mesh, bvh: &SkinBvh) -> Vec<(Vec3, f32)> {
     // Strands in the Z order of their roots: strands queried one after another sit near each
     // other and find the same BVH nodes and triangles in cache (a third less time than the
     // groom's own order at 60,000 strands, whose roots a low-discrepancy sequence spreads).
-    let roots: Vec<Vec3> = (0..hair.n_strands()).map(|s| hair.strand(s).first().copied().unwrap_or(Vec3::ZERO)).collect();
-    let order = crate::accel::morton_order(&roots);
+    let order = crate::accel::morton_order(&hair.roots());
     let mut out = vec![(Vec3::Z, 0.0f32); hair.n_points()];
     let per_strand: Vec<Vec<(Vec3, f32)>> = order
         .par_iter()

@@ -102,16 +102,15 @@ pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
     let specular_src = downsample(env, spec_w);
     let diffuse = convolve(&diffuse_src, params.diffuse_size.max(1), std::f64::consts::FRAC_PI_2, |c| c.max(0.0));
     let cutoff = specular_cutoff(p);
-    let support = cutoff.acos();
-    let specular = if p.fract() == 0.0 && (1.0..=4096.0).contains(&p) {
-        // A whole exponent (the usual case) by repeated squaring, several times faster than
-        // `powf`; within about p/2 f64 ulps of it (the squarings' roundings), far under the f32
-        // the maps are stored in.
-        let e = p as i32;
-        convolve(&specular_src, params.specular_size.max(1), support, |c| if c > cutoff { c.powi(e) } else { 0.0 })
-    } else {
-        convolve(&specular_src, params.specular_size.max(1), support, |c| if c > cutoff { c.powf(f64::from(p)) } else { 0.0 })
-    };
+    // A whole exponent (the usual case) by repeated squaring, several times faster than `powf`;
+    // within about p/2 f64 ulps of it (the squarings' roundings), far under the f32 the maps are
+    // stored in.
+    let whole = (p.fract() == 0.0 && (1.0..=4096.0).contains(&p)).then_some(p as i32);
+    let specular = convolve(&specular_src, params.specular_size.max(1), cutoff.acos(), |c| match (c > cutoff, whole) {
+        (false, _) => 0.0,
+        (true, Some(e)) => c.powi(e),
+        (true, None) => c.powf(f64::from(p)),
+    });
     Prefiltered { diffuse, specular, params }
 }
 

@@ -305,7 +305,14 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
     let st = Quadrature::new(specular_env);
     let cutoff = 1e-7f32.powf(1.0 / exponent.max(1e-3));
     let want_specular = material.specular != Vec3::ZERO;
-    let integer_exponent = (exponent.fract() == 0.0 && (1.0..=256.0).contains(&exponent)).then_some(exponent as i32);
+    // A whole exponent (the usual case) by repeated squaring: within p/2 f32 ulps of `powf`,
+    // under 2e-5 for p <= 256.
+    let whole = (exponent.fract() == 0.0 && (1.0..=256.0).contains(&exponent)).then_some(exponent as i32);
+    let phong = |c: f32| match (c > cutoff, whole) {
+        (false, _) => 0.0,
+        (true, Some(e)) => c.powi(e),
+        (true, None) => c.powf(exponent),
+    };
     probes
         .par_iter()
         .map(|p| {
@@ -330,12 +337,7 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
                     let r = -v_t * t + v_perp_len * n;
                     let vis = o.visibility(r);
                     if vis > 0.0 {
-                        specular += vis * match integer_exponent {
-                            // The same kernel by repeated squaring, for the usual whole exponent
-                            // (within p/2 f32 ulps of `powf`, under 2e-5 for p <= 256).
-                            Some(e) => st.kernel_mean(r, cutoff, |c| if c > cutoff { c.powi(e) } else { 0.0 }),
-                            None => st.kernel_mean(r, cutoff, |c| if c > cutoff { c.powf(exponent) } else { 0.0 }),
-                        };
+                        specular += vis * st.kernel_mean(r, cutoff, phong);
                     }
                 }
             }

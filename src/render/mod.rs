@@ -103,8 +103,7 @@ pub fn draw(
     // segments a screen tile meets sit near each other in `hair`, and in cache (groom order
     // spreads neighbours over the whole array). Position j of `hair`'s strands is strand
     // `order[j]`. Fragments at exactly equal depth composite in this order.
-    let roots: Vec<Vec3> = (0..n_strands).map(|s| geometry.hair.strand(s).first().copied().unwrap_or(Vec3::ZERO)).collect();
-    let order = crate::accel::morton_order(&roots);
+    let order = crate::accel::morton_order(&geometry.hair.roots());
     let per_strand: Vec<Vec<Option<raster::HairVertex>>> =
         order.par_iter().map(|&s| strand_vertices(geometry, view.tessellation, &proj, s as usize)).collect();
     let mut hair = Vec::new();

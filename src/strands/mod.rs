@@ -74,6 +74,11 @@ impl Hair {
         self.starts.partition_point(|&s| s as usize <= i) - 1
     }
 
+    /// The first CP of every strand (the origin for a strand without CPs).
+    pub fn roots(&self) -> Vec<Vec3> {
+        (0..self.n_strands()).map(|s| self.strand(s).first().copied().unwrap_or(Vec3::ZERO)).collect()
+    }
+
     /// Axis-aligned bounds of all CPs (`None` for an empty groom).
     pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
         let first = *self.points.first()?;
