@@ -435,7 +435,10 @@ impl HairBvh {
         if self.ordered.is_empty() {
             return;
         }
-        let (o, d) = (Vec3A::from(origin), Vec3A::from(dir));
+        // `+ 0.0` turns a -0.0 component into +0.0: obvhs's 8-wide box test takes the side of a
+        // zero component from `< 0.0` but its inverse from `signum`, so a ray written as
+        // (-1, -0, -0) missed every box.
+        let (o, d) = (Vec3A::from(origin), Vec3A::from(dir) + Vec3A::ZERO);
         let ray = Ray::new(o, d, tmin, tmax);
         // Visits the crossings of primitive (chain) `p`; false once `visit` asked to stop.
         let mut chain = |p: usize| {
@@ -467,7 +470,7 @@ impl HairBvh {
         if self.ordered.is_empty() {
             return None;
         }
-        let (o, d) = (Vec3A::from(origin), Vec3A::from(dir));
+        let (o, d) = (Vec3A::from(origin), Vec3A::from(dir) + Vec3A::ZERO);
         let ray = Ray::new(o, d, tmin, tmax);
         let mut hit = obvhs::ray::RayHit::none();
         let nearest = |ray: &Ray, p: usize| {
@@ -697,6 +700,15 @@ mod tests {
                     assert!((t - (1.0 + 0.1 * k as f32)).abs() < 1e-4);
                 }
             }
+            // The same along -y written with negative zeros, (-0, -1, -0), from the other side.
+            let mut back = Vec::new();
+            bvh.for_each_crossing(Vec3::new(1.0, 2.0, 0.0), -Vec3::Y, 0.0, 10.0, |c, _| {
+                back.push(c.strand);
+                true
+            });
+            back.sort_unstable();
+            assert_eq!(back, (0..10).collect::<Vec<u32>>());
+            assert!(bvh.first_crossing(Vec3::new(1.0, 2.0, 0.0), -Vec3::Y, 0.0, 10.0, |_| false).is_some());
             // Stopping early visits fewer.
             let mut n = 0;
             bvh.for_each_crossing(Vec3::new(0.25, -1.0, 0.0), Vec3::Y, 0.0, 10.0, |_, _| {
