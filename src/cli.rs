@@ -181,6 +181,43 @@ pub enum BenchCommand {
     /// The service under a mixed load for minutes (submits, cancels, frames, jobs): resident
     /// memory, open descriptors and the database's size at the start and the end.
     Soak(BenchSoakArgs),
+    /// The whole commands a user times (re-shade, first frame, ray-traced bakes, a probe-lit
+    /// frame), alternated in one run, beside Blender Cycles rendering the same scene.
+    Speed(BenchSpeedArgs),
+}
+
+#[derive(Args)]
+pub struct BenchSpeedArgs {
+    /// Alternating rounds of every command.
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..=100))]
+    pub runs: u32,
+    /// Strands of the built-in groom (the smaller ray-traced bake has a sixth of them).
+    #[arg(long, default_value_t = 60_000, value_parser = clap::value_parser!(u32).range(1..=2_000_000))]
+    pub strands: u32,
+    /// Image size (default: the scene's, 1024 x 768).
+    #[arg(long, requires = "height")]
+    pub width: Option<u32>,
+    #[arg(long, requires = "width")]
+    pub height: Option<u32>,
+    /// The probe of the lit frame and of Cycles' render (left out if the file is missing).
+    #[arg(long, default_value = "../shared/data/probes/grace.hdr")]
+    pub probe: PathBuf,
+    /// Blender's executable (Cycles is left out, with a note, where it does not run).
+    #[arg(long, default_value = "blender")]
+    pub blender: PathBuf,
+    /// Leave Cycles out.
+    #[arg(long)]
+    pub no_cycles: bool,
+    /// Cycles' samples per pixel.
+    #[arg(long, default_value_t = 16, value_parser = clap::value_parser!(u32).range(1..=65536))]
+    pub cycles_samples: u32,
+    /// Scratch directory (bakes, frames, the exported groom).
+    #[arg(long, default_value = "out/speed")]
+    pub work: PathBuf,
+    /// Also replace the block between `<!-- speed:begin -->` and `<!-- speed:end -->` in this
+    /// Markdown file (the README) with the report.
+    #[arg(long)]
+    pub readme: Option<PathBuf>,
 }
 
 #[derive(Args)]

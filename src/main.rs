@@ -77,6 +77,7 @@ fn run(cli: Cli) -> Result<()> {
             say!("{}", hairbake::service::bench::soak(std::time::Duration::from_secs_f64(a.minutes.max(0.0) * 60.0), a.clients.max(1), &log)?);
             Ok(())
         }
+        Command::Bench(BenchCommand::Speed(a)) => bench_speed(a),
         Command::Bench(BenchCommand::Accuracy(a)) => bench_accuracy(a),
         Command::Bench(BenchCommand::Split(a)) => bench_split(a),
         Command::Bench(BenchCommand::Docs(a)) => bench_docs(a),
@@ -388,6 +389,31 @@ fn accuracy_ladder(mut a: BenchAccuracyArgs) -> Result<(hairbake::measure::accur
     let ladder = accuracy::ladder(&scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
     let report = accuracy::write_report(&ladder, &scene, &a.scene.scene, a.truth_samples, &a.out)?;
     Ok((ladder, report))
+}
+
+fn bench_speed(a: BenchSpeedArgs) -> Result<()> {
+    use hairbake::measure::{docs, speed};
+    if let Some(p) = &a.readme {
+        let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        docs::splice(&text, "speed", "").with_context(|| format!("--readme {}", p.display()))?;
+    }
+    let settings = speed::Settings {
+        exe: std::env::current_exe().context("finding this binary")?,
+        runs: a.runs,
+        strands: a.strands,
+        size: a.width.zip(a.height),
+        probe: a.probe,
+        blender: (!a.no_cycles).then_some(a.blender),
+        cycles_samples: a.cycles_samples,
+        work: a.work,
+    };
+    let report = speed::measure(&settings, &|what| eprintln!("[bench speed] {what}"))?;
+    say!("{report}");
+    if let Some(p) = &a.readme {
+        splice_file(p, &[("speed".into(), report)])?;
+        say!("updated {}", p.display());
+    }
+    Ok(())
 }
 
 fn bench_split(a: BenchSplitArgs) -> Result<()> {

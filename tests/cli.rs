@@ -458,3 +458,37 @@ fn bench_docs_rewrites_every_block_and_its_docs_and_checks_its_inputs_first() {
     }
     assert!(!dir.path().join("d/accuracy-grace-animated.png").exists());
 }
+
+#[test]
+fn bench_speed_times_every_command_and_says_what_it_left_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let small = ["--runs", "1", "--strands", "300", "--width", "32", "--height", "24"];
+    let speed = |extra: &[&str]| {
+        let args: Vec<&str> = ["bench", "speed"].iter().copied().chain(small).chain(extra.iter().copied()).collect();
+        let out = hairbake(&args, dir.path());
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8_lossy(&out.stdout).to_string()
+    };
+    let rows = |report: &str| report.lines().filter(|l| l.starts_with("| ") && l.ends_with(" s |")).count();
+    // No probe: the four hairbake commands, and the lit frame and Cycles named as left out.
+    let report = speed(&["--probe", "missing.hdr"]);
+    assert_eq!(rows(&report), 4, "{report}");
+    assert!(report.contains("re-shade") && report.contains("50 strands") && report.contains("300 strands"), "{report}");
+    assert!(report.contains("left out: no probe at missing.hdr") && report.contains(" cores; 1 alternating rounds"), "{report}");
+    // A probe (a small frame of our own, 2:1) but no Blender: the lit frame runs, Cycles is named.
+    let out = hairbake(&["render", "--strands", "300", "--width", "64", "--height", "32", "--out", "probe"], dir.path());
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report = speed(&["--probe", "probe.exr", "--blender", "no/such/blender"]);
+    assert_eq!(rows(&report), 5, "{report}");
+    assert!(report.contains("lit by probe.exr") && report.contains("Cycles left out: `no/such/blender` does not run here"), "{report}");
+    // With Blender installed, Cycles renders the same scene and the ratio is printed.
+    if hairbake::measure::speed::blender_version(Path::new("blender")).is_none() {
+        eprintln!("skipped: Blender is not installed (apt-get install blender), so Cycles was not run");
+        return;
+    }
+    let report = speed(&["--probe", "probe.exr", "--cycles-samples", "1", "--work", "with-cycles"]);
+    assert_eq!(rows(&report), 6, "{report}");
+    assert!(report.contains("Cycles (CPU), 1 samples") && report.contains("Cycles / hairbake"), "{report}");
+    let png = image::open(dir.path().join("with-cycles/cycles.png")).unwrap();
+    assert_eq!((png.width(), png.height()), (32, 24));
+}

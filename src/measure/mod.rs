@@ -8,6 +8,8 @@
 //! - `frame`: a re-shade's stages, the plan cache and the parallel output (`bench frame`);
 //! - `split`: where the default path's error falls, hair / skin / frame, over grooms and
 //!   lightings (`bench split`);
+//! - `speed`: the whole commands side by side, and Blender Cycles on the same scene (`bench
+//!   speed`);
 //! - `plot`: the error-against-time plots;
 //! - `docs`: the README's generated blocks (`bench docs` runs all of the above that the README
 //!   and `docs/` show).
@@ -20,6 +22,7 @@ pub mod bake;
 pub mod docs;
 pub mod frame;
 pub mod plot;
+pub mod speed;
 pub mod split;
 
 use crate::bake::Attributes;
