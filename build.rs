@@ -23,9 +23,37 @@ const PLANNER_SOURCES: [&str; 8] = [
     "src/sampling.rs",
 ];
 
+/// The sources outside these make no bake and no frame: the service's bake ids and frame keys
+/// carry a hash of all the others (`service::CODE`), so a stored bake or frame made by other
+/// code is never served for a new request.
+const NOT_CORE: [&str; 4] = ["src/service", "src/measure", "src/main.rs", "src/cli.rs"];
+
+/// Every `.rs` file under `dir`, sorted.
+fn sources(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    let mut paths: Vec<_> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    paths.sort();
+    for p in paths {
+        if p.is_dir() {
+            sources(&p, out);
+        } else if p.extension().is_some_and(|e| e == "rs") {
+            out.push(p);
+        }
+    }
+}
+
 fn main() {
     println!("cargo::rustc-check-cfg=cfg(shared_data)");
     println!("cargo::rerun-if-changed=build.rs");
+    println!("cargo::rerun-if-changed=src");
+    let mut core = Vec::new();
+    sources(Path::new("src"), &mut core);
+    let mut hasher = std::hash::DefaultHasher::new();
+    for path in core.iter().filter(|p| !NOT_CORE.iter().any(|n| p.starts_with(n))) {
+        path.to_string_lossy().replace('\\', "/").hash(&mut hasher);
+        std::fs::read(path).unwrap_or_default().hash(&mut hasher);
+    }
+    println!("cargo::rustc-env=HAIRBAKE_CORE_SOURCES={:016x}", hasher.finish());
     let mut hasher = std::hash::DefaultHasher::new();
     for path in PLANNER_SOURCES {
         println!("cargo::rerun-if-changed={path}");

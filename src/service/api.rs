@@ -526,7 +526,7 @@ fn normalise_with(body: &[u8], c: &super::Config, store: Option<&super::store::S
     let Some(source) = Source::parse(&source) else {
         return Err(unprocessable(format!("source: must be auto, skin or raytrace, got {source:?}")));
     };
-    Ok(BakeJob { scene, rays, source, inputs })
+    Ok(BakeJob { scene, rays, source, inputs, code: super::CODE.to_string() })
 }
 
 /// The file references of a scene, with the field each sits in.

@@ -11,7 +11,8 @@
 //!
 //! CPU work never runs on the async workers: bakes run one at a time on a dedicated worker
 //! thread (each bake is itself parallel over rayon), frames on tokio's blocking pool. A bake's id
-//! is the blake3 of its normalised request, so identical requests share one bake. Accepted bakes
+//! is the blake3 of its normalised request (with `CODE`, the hash of the sources that bake and
+//! draw), so identical requests share one bake. Accepted bakes
 //! are in the database before the response is sent; after a crash, `run` puts bakes that were
 //! running back on the queue, so an accepted bake is never lost and a finished one never redone.
 
@@ -410,6 +411,12 @@ impl Shared {
     }
 }
 
+/// A hash of the sources that make bakes and frames (every module but the service, the
+/// measurements and the binary's; `build.rs`): part of every bake id and frame key, so that a
+/// store filled by another build never answers a new request with a bake or frame that build made
+/// (its bakes are still valid, but the bake and the renderer change between versions).
+pub const CODE: &str = env!("HAIRBAKE_CORE_SOURCES");
+
 /// The normalised request a bake id is the hash of.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct BakeJob {
@@ -420,6 +427,9 @@ pub struct BakeJob {
     /// changed on disk makes a new bake id, never a stale bake or frame.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub inputs: Vec<String>,
+    /// `CODE` of the build that accepted the request (empty in records stored before it was kept).
+    #[serde(default)]
+    pub code: String,
 }
 
 impl BakeJob {
@@ -836,6 +846,29 @@ impl Spawned {
 impl Drop for Spawned {
     fn drop(&mut self) {
         let _ = self.finish();
+    }
+}
+
+#[cfg(test)]
+mod id_tests {
+    use super::{BakeJob, CODE, Config};
+
+    #[test]
+    fn a_bake_id_and_a_frame_key_change_with_the_code_that_makes_them() {
+        let job = super::api::normalise_request(br#"{"scene": {"hair": {"groom": {"strands": 100}}}}"#, &Config::new(std::env::temp_dir().join("hairbake-id-test"))).unwrap();
+        assert_eq!(job.code, CODE);
+        assert!(CODE.len() == 16 && CODE.chars().all(|c| c.is_ascii_hexdigit()), "{CODE}");
+        let other = BakeJob { code: "another build".into(), ..job.clone() };
+        assert_ne!(job.id(), other.id());
+        assert_eq!(job.id(), job.clone().id());
+        // A record stored before the field existed still reads, with no code.
+        let mut old: serde_json::Value = serde_json::to_value(&job).unwrap();
+        old.as_object_mut().unwrap().remove("code");
+        let back: BakeJob = serde_json::from_value(old).unwrap();
+        assert_eq!(back.code, "");
+        // A frame key covers the code too: the same frame of the same bake under another build
+        // is another key (`store::frame_key` hashes `CODE` with the frame's own parameters).
+        assert_ne!(super::store::frame_key("b", 1, "png", 8, 8), crate::bake::file::hex(blake3::hash(b"b/1/png/8x8").as_bytes()));
     }
 }
 

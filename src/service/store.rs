@@ -96,9 +96,10 @@ impl Changes {
     }
 }
 
-/// The cache key of frame `n` of bake `id` as `format` at `w` x `h`.
+/// The cache key of frame `n` of bake `id` as `format` at `w` x `h`, drawn by this build's code
+/// (`service::CODE`: a frame cached by another build is not served).
 pub fn frame_key(id: &str, n: u32, format: &str, w: u32, h: u32) -> String {
-    crate::bake::file::hex(blake3::hash(format!("{id}/{n}/{format}/{w}x{h}").as_bytes()).as_bytes())
+    crate::bake::file::hex(blake3::hash(format!("{id}/{n}/{format}/{w}x{h}/{}", super::CODE).as_bytes()).as_bytes())
 }
 
 /// A render-farm job: frames of one bake in one format and size.
