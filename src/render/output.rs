@@ -69,14 +69,42 @@ pub fn srgb_encode(linear: f32) -> f32 {
     if v <= 0.003_130_8 { 12.92 * v } else { 1.055 * v.powf(1.0 / 2.4) - 0.055 }
 }
 
-/// The 8-bit sRGB preview of a frame, exposure in stops.
+/// The 8-bit sRGB code of a linear value: `srgb_encode(v) * 255` rounded (NaN and values below 0
+/// give 0, above 1 give 255).
+pub fn srgb8(linear: f32) -> u8 {
+    (srgb_encode(linear) * 255.0 + 0.5) as u8
+}
+
+/// `thresholds[k - 1]`, k in 1..=255: the least f32 whose `srgb8` is at least k. `srgb8` never
+/// decreases (each step of it is monotone, rounding included), so the code of v is the number
+/// of thresholds at or below v: eight comparisons instead of a `powf`, and the same byte.
+fn srgb8_thresholds() -> &'static [f32; 255] {
+    static TABLE: std::sync::OnceLock<[f32; 255]> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        let mut t = [0.0f32; 255];
+        for (i, slot) in t.iter_mut().enumerate() {
+            let k = i as u8 + 1;
+            // Bisection on the bit patterns of [0, 1] (non-negative floats order as their bits).
+            let (mut lo, mut hi) = (0u32, 1.0f32.to_bits());
+            while lo < hi {
+                let mid = lo + (hi - lo) / 2;
+                if srgb8(f32::from_bits(mid)) >= k { hi = mid } else { lo = mid + 1 }
+            }
+            *slot = f32::from_bits(lo);
+        }
+        t
+    })
+}
+
+/// The 8-bit sRGB preview of a frame, exposure in stops: `srgb8(v 2^exposure)` per channel.
 pub fn to_srgb8(frame: &Frame, exposure: f32) -> Vec<u8> {
     let scale = exposure.exp2();
+    let thresholds = srgb8_thresholds();
     frame
         .pixels
         .iter()
         .flat_map(|p| [p[0], p[1], p[2]])
-        .map(|v| (srgb_encode(v * scale) * 255.0 + 0.5) as u8)
+        .map(|v| thresholds.partition_point(|&t| t <= v * scale) as u8)
         .collect()
 }
 
@@ -116,6 +144,32 @@ pub fn write_pair(frame: &Frame, prefix: &Path, exposure: f32) -> Result<(std::p
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_srgb_table_gives_the_formulas_byte_for_every_value() {
+        let table = srgb8_thresholds();
+        let by_table = |v: f32| table.partition_point(|&t| t <= v) as u8;
+        // Around every threshold (where an off-by-one would show), on a sweep of [0, 1.2]'s bit
+        // patterns, and at the values the formula clamps.
+        let mut checked = 0;
+        for &t in table.iter() {
+            for d in -8i32..=8 {
+                let v = f32::from_bits((t.to_bits() as i32 + d).max(0) as u32);
+                assert_eq!(by_table(v), srgb8(v), "{v:e} (threshold {t:e})");
+                checked += 1;
+            }
+        }
+        for bits in (0..1.2f32.to_bits()).step_by(997) {
+            let v = f32::from_bits(bits);
+            assert_eq!(by_table(v), srgb8(v), "{v:e}");
+            checked += 1;
+        }
+        for v in [f32::NAN, -f32::NAN, f32::NEG_INFINITY, -1.0, -0.0, 0.0, f32::MIN_POSITIVE, 1.0, 1.0 + f32::EPSILON, 7.5, f32::INFINITY] {
+            assert_eq!(by_table(v), srgb8(v), "{v:e}");
+        }
+        assert!(checked > 1_000_000);
+        assert_eq!((srgb8(0.0), srgb8(1.0), srgb8(f32::NAN)), (0, 255, 0));
+    }
 
     #[test]
     fn parallel_exr_bytes_are_the_sequential_ones() {
