@@ -20,6 +20,25 @@ impl WriteError {
     }
 }
 
+/// The bytes of `path`, at most `limit` of them: a longer file, or an endless one (a device
+/// such as `/dev/zero`, whose metadata says 0 bytes), is an `InvalidData` error after reading at
+/// most `limit + 1` bytes, never an unbounded read.
+pub fn read_limited(path: &Path, limit: u64) -> std::io::Result<Vec<u8>> {
+    use std::io::Read;
+    let file = std::fs::File::open(path)?;
+    let hint = file.metadata().map(|m| m.len()).unwrap_or(0);
+    let too_long = || std::io::Error::new(std::io::ErrorKind::InvalidData, format!("longer than the limit of {limit} bytes"));
+    if hint > limit {
+        return Err(too_long());
+    }
+    let mut bytes = Vec::with_capacity(hint as usize);
+    file.take(limit.saturating_add(1)).read_to_end(&mut bytes)?;
+    if bytes.len() as u64 > limit {
+        return Err(too_long());
+    }
+    Ok(bytes)
+}
+
 /// Whether an I/O error means no space is left (disk or quota full).
 pub fn is_storage_full(e: &std::io::Error) -> bool {
     use std::io::ErrorKind;
@@ -93,6 +112,14 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
         write_atomic(&path, b"new").unwrap();
         assert_eq!(std::fs::read(&path).unwrap(), b"new");
+        // Bounded reads: a file at the limit reads, one byte more does not, nor an endless device.
+        assert_eq!(read_limited(&path, 3).unwrap(), b"new");
+        let e = read_limited(&path, 2).unwrap_err();
+        assert!(e.kind() == std::io::ErrorKind::InvalidData && e.to_string().contains("limit of 2 bytes"), "{e}");
+        if Path::new("/dev/zero").exists() {
+            let e = read_limited(Path::new("/dev/zero"), 1 << 20).unwrap_err();
+            assert!(e.to_string().contains("limit of 1048576 bytes"), "{e}");
+        }
     }
 
     #[test]

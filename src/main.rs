@@ -14,6 +14,10 @@ use hairbake::scene::{self, DEFAULT_SCENE};
 use hairbake::service::client;
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::{Path, PathBuf};
+
+/// The most bytes the binary reads from a bake or plan file (a bake of the largest groom a scene
+/// allows is under a gigabyte): a longer or endless file is an error, not an unbounded read.
+const MAX_READ_BYTES: u64 = 2 * 1024 * 1024 * 1024;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
@@ -130,7 +134,7 @@ impl PlanFile {
 impl hairbake::plan::cache::Cache for PlanFile {
     fn get(&self, key: &hairbake::plan::cache::Key) -> Option<(hairbake::plan::EnvironmentPlan, hairbake::environment::prefilter::Prefiltered)> {
         use hairbake::plan::cache::{DecodeError, decode};
-        let bytes = match std::fs::read(&self.path) {
+        let bytes = match hairbake::fsutil::read_limited(&self.path, MAX_READ_BYTES) {
             Ok(bytes) => bytes,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return None,
             Err(e) => {
@@ -157,11 +161,23 @@ impl hairbake::plan::cache::Cache for PlanFile {
 
 /// Reads a bake file into the session (checked against its scene); returns its header.
 fn load_bake(session: &mut Session, path: &Path) -> Result<bake_file::BakeInfo> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading bake {}", path.display()))?;
+    let bytes = hairbake::fsutil::read_limited(path, MAX_READ_BYTES).with_context(|| format!("reading bake {}", path.display()))?;
     session.load_bake(&bytes).with_context(|| format!("bake {}", path.display()))
 }
 
+/// Refuses an output path that names a directory: `out/` (a frame prefix would make hidden
+/// files, `out/.exr`), or for a file written under that very name (`prefix: false`) one that
+/// exists as a directory (the write would fail late, in the operating system's words).
+fn not_a_directory(flag: &str, path: &Path, example: &str, prefix: bool) -> Result<()> {
+    let text = path.to_string_lossy();
+    if (!prefix && path.is_dir()) || text.ends_with('/') || text.ends_with(std::path::MAIN_SEPARATOR) || path.file_name().is_none() {
+        bail!("{flag} {}: names a directory; give a file name in it, e.g. {}", path.display(), Path::new(text.trim_end_matches('/')).join(example).display());
+    }
+    Ok(())
+}
+
 fn render(a: RenderArgs) -> Result<()> {
+    not_a_directory("--out", &a.out, "frame", true)?;
     let total = Instant::now();
     let (mut desc, base) = scene_desc(&a.scene, a.width, a.height)?;
     if let Some(arg) = &a.animation {
@@ -299,6 +315,7 @@ fn render_sequence(a: RenderArgs, mut session: Session, total: Instant) -> Resul
 }
 
 fn bake(a: BakeArgs) -> Result<()> {
+    not_a_directory("--out", &a.out, "groom.hbake", false)?;
     let total = Instant::now();
     if let Some(r) = a.ao_radius.filter(|r| r.is_nan() || *r <= 0.0) {
         bail!("--ao-radius must be a positive distance, got {r}");
@@ -317,7 +334,7 @@ fn bake(a: BakeArgs) -> Result<()> {
 }
 
 fn inspect(a: InspectArgs) -> Result<()> {
-    let bytes = std::fs::read(&a.file).with_context(|| format!("reading {}", a.file.display()))?;
+    let bytes = hairbake::fsutil::read_limited(&a.file, MAX_READ_BYTES).with_context(|| format!("reading {}", a.file.display()))?;
     let bake = bake_file::decode(&bytes, None).with_context(|| format!("bake {}", a.file.display()))?;
     if a.json {
         use std::io::Write;
@@ -332,6 +349,13 @@ fn inspect(a: InspectArgs) -> Result<()> {
 }
 
 fn export(a: ExportArgs) -> Result<()> {
+    not_a_directory("--hair", &a.hair, "groom.hair", false)?;
+    if let Some(skin) = &a.skin {
+        not_a_directory("--skin", skin, "skin.obj", false)?;
+        if skin == &a.hair {
+            bail!("--hair and --skin are both {}: the skin would overwrite the groom", skin.display());
+        }
+    }
     let scene = build(&a.scene, None, None)?;
     let file = hairbake::strands::cyhair::HairFile { hair: scene.hair.clone(), transparency: None, colors: None, info: format!("hairbake export of {}", a.scene.scene) };
     let bytes = hairbake::strands::cyhair::encode(&file)?;

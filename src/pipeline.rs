@@ -283,6 +283,8 @@ pub enum BakeMismatch {
     File(#[from] BakeFileError),
     #[error("the bake has {bake} strands / {bake_points} control points but the scene has {scene} / {scene_points}: re-bake")]
     Layout { bake: usize, bake_points: usize, scene: usize, scene_points: usize },
+    #[error("strand {strand} has {bake} control points in the bake and {scene} in the scene: re-bake")]
+    StrandLength { strand: usize, bake: usize, scene: usize },
     #[error("the bake's control point {0} is not where the scene's is (the groom changed): re-bake")]
     Moved(usize),
     #[error("the bake traced strands of opacity {bake}, the scene's are {scene}: re-bake")]
@@ -301,6 +303,13 @@ pub enum BakeMismatch {
 /// the CP positions and (for a ray-traced bake) the strand opacity it traced.
 pub fn bake_for_scene(bytes: &[u8], scene: &Scene) -> Result<Bake, BakeMismatch> {
     let bake = crate::bake::file::decode(bytes, Some(&scene.bake_hash))?;
+    if bake.starts != scene.hair.starts && bake.starts.len() == scene.hair.starts.len() && bake.positions.len() == scene.hair.n_points() {
+        // The same totals, strands of other lengths: name the first that differs.
+        let length = |starts: &[u32], s: usize| (starts[s + 1] - starts[s]) as usize;
+        if let Some(s) = (0..scene.hair.n_strands()).find(|&s| length(&bake.starts, s) != length(&scene.hair.starts, s)) {
+            return Err(BakeMismatch::StrandLength { strand: s, bake: length(&bake.starts, s), scene: length(&scene.hair.starts, s) });
+        }
+    }
     if bake.starts != scene.hair.starts {
         return Err(BakeMismatch::Layout {
             bake: bake.starts.len().saturating_sub(1),
@@ -604,7 +613,15 @@ impl Session {
     pub fn frame(&self, frame: Option<u32>, view: &View, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, FrameTimings) {
         let (pose, timings) = self.pose(frame);
         let s = &self.scene;
-        let skin_visibility = (!self.skin_visibility.is_empty()).then_some(self.skin_visibility.as_slice());
+        // Without strands nothing occludes the skin: it sees the whole sky, not the model's
+        // visibility of a point inside a sphere of hair that is not there.
+        let unoccluded;
+        let skin_visibility = if s.hair.n_strands() == 0 {
+            unoccluded = vec![1.0f32; pose.skin.positions.len()];
+            Some(unoccluded.as_slice())
+        } else {
+            (!self.skin_visibility.is_empty()).then_some(self.skin_visibility.as_slice())
+        };
         let shader = Prefiltering { env: self.environment(), material: s.material, occlusion: s.occlusion, skin_colour: s.skin_colour, skin_visibility };
         let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress);
         (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, render })

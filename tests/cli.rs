@@ -105,6 +105,11 @@ fn bad_input_gets_a_clear_error() {
     // An output directory that cannot be created (its parent is a file).
     std::fs::write(d.join("blocker"), b"").unwrap();
     fails_with(&["render", "--out", "blocker/x/frame", "--strands", "10", "--width", "8", "--height", "8"], d, "blocker/x");
+    // Outputs that name a directory, and an export whose two files are one.
+    std::fs::create_dir(d.join("dir")).unwrap();
+    fails_with(&["render", "--out", "dir/", "--strands", "10", "--width", "8", "--height", "8"], d, "--out dir/: names a directory; give a file name in it, e.g. dir/frame");
+    fails_with(&["bake", "--out", "dir", "--strands", "10"], d, "--out dir: names a directory");
+    fails_with(&["export", "--strands", "10", "--hair", "same", "--skin", "same"], d, "--hair and --skin are both same");
 }
 
 #[test]
@@ -491,4 +496,27 @@ fn bench_speed_times_every_command_and_says_what_it_left_out() {
     assert!(report.contains("Cycles (CPU), 1 samples") && report.contains("Cycles / hairbake"), "{report}");
     let png = image::open(dir.path().join("with-cycles/cycles.png")).unwrap();
     assert_eq!((png.width(), png.height()), (32, 24));
+}
+
+#[test]
+fn strands_without_length_and_repeated_faces_are_left_out_and_said_so() {
+    // 3,000 strands of ten CPs at one point, and 50,000 copies of one skin face: each made every
+    // ray or closest-point search near them test all of them (a render that never ended).
+    let dir = tempfile::tempdir().unwrap();
+    let o = hairbake::glam::Vec3::new(0.0, 0.0, 0.0);
+    let mut strands = vec![vec![o; 10]; 3000];
+    strands.push(vec![o, hairbake::glam::Vec3::new(0.0, 0.0, 0.5)]);
+    let file = hairbake::strands::cyhair::HairFile { hair: hairbake::strands::Hair::from_strands(&strands, 0.01), transparency: None, colors: None, info: String::new() };
+    std::fs::write(dir.path().join("point.hair"), hairbake::strands::cyhair::encode(&file).unwrap()).unwrap();
+    let mut obj = String::from("v -1 -1 0\nv 1 -1 0\nv 0 1 0\n");
+    obj += &"f 1 2 3\n".repeat(50_000);
+    std::fs::write(dir.path().join("one.obj"), obj).unwrap();
+    std::fs::write(dir.path().join("scene.json"), r#"{"hair": {"file": {"path": "point.hair"}}, "skin": {"obj": {"path": "one.obj"}}, "image": {"width": 48, "height": 36}}"#).unwrap();
+    for source in ["skin", "raytrace"] {
+        let out = hairbake(&["render", "--scene", "scene.json", "--source", source, "--out", "f"], dir.path());
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(stdout.contains("1 strands, 2 control points") && stdout.contains("left out 3000 strands without length"), "{stdout}");
+        assert!(stdout.contains("skin 1 triangles") && stdout.contains("left out 49999 skin faces"), "{stdout}");
+    }
 }

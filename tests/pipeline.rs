@@ -216,3 +216,35 @@ fn the_frame_loop_traces_no_rays() {
         }
     }
 }
+
+#[test]
+fn bare_skin_is_as_bright_as_skin_under_a_single_strand() {
+    // Without strands nothing occludes the skin; the model's visibility inside a sphere of hair
+    // (exp(-rho (1 - r)), 0.30 by default) made the bare torus 6x too dark. Under one strand the
+    // calibration traces the skin's shadow on itself too (the torus's hole), which the bare
+    // skin's visibility of 1 leaves out: about 5 % brighter.
+    let mean_skin = |strands: u32| {
+        let session = Session::new(small_default(strands), &Planning::Plan(Default::default()));
+        let (bake, _) = session.bake(&Default::default(), None, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+        let mut session = session;
+        session.load_bake(&hairbake::bake::file::encode(&bake)).unwrap();
+        let (frame, _) = session.frame(None, &session.view(), &|_, _, _| {});
+        let covered: Vec<f64> = frame.pixels.iter().filter(|p| p[3] > 0.99).map(|p| f64::from(p[0] + p[1] + p[2])).collect();
+        covered.iter().sum::<f64>() / covered.len() as f64
+    };
+    let (bare, one) = (mean_skin(0), mean_skin(1));
+    assert!(bare >= one && bare < 1.08 * one, "bare skin {bare}, under one strand {one}");
+}
+
+#[test]
+fn a_bake_whose_strands_have_other_lengths_names_the_first_one() {
+    // Same totals, one CP moved from strand 3 to strand 4 (a damaged or crafted file whose hash
+    // still matches): the error names the strand, not two equal totals.
+    let scene = small_default(20);
+    let session = Session::new(scene.clone(), &Planning::AsWritten);
+    let (mut bake, _) = session.bake(&Default::default(), None, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+    bake.starts[4] -= 1;
+    let e = hairbake::pipeline::bake_for_scene(&hairbake::bake::file::encode(&bake), &scene).unwrap_err();
+    let n = scene.hair.range(3).len();
+    assert_eq!(e.to_string(), format!("strand 3 has {} control points in the bake and {n} in the scene: re-bake", n - 1));
+}

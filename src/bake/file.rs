@@ -97,6 +97,8 @@ pub enum BakeFileError {
     BadValue(usize),
     #[error("the calibration's {0} {1} is out of its range")]
     BadCalibration(&'static str, f32),
+    #[error("the header's {0} {1} is out of its range")]
+    BadHeader(&'static str, f32),
     #[error("baked from a different scene (scene hash {found}, the scene's is {expected}): re-bake")]
     SceneMismatch { found: String, expected: String },
 }
@@ -294,6 +296,22 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
             model_moment: f32_at(bytes, 116),
         },
     };
+    // The header's numbers within the ranges a bake can have (a crafted file with a NaN density
+    // would otherwise shade with it).
+    let i = &info;
+    for (what, v, ok) in [
+        ("rho", i.rho, i.rho >= 0.0 && i.rho <= 1e6),
+        ("inner radius", i.inner_radius, (0.0..=1.0).contains(&i.inner_radius)),
+        ("AO radius", i.ao_radius, i.ao_radius >= 0.0),
+        ("opacity", i.opacity, (0.0..=1.0).contains(&i.opacity)),
+        ("layer thickness", i.layer_thickness, i.layer_thickness >= 0.0 && i.layer_thickness.is_finite()),
+        ("mean residual", i.mean_residual, i.mean_residual >= 0.0 && i.mean_residual.is_finite()),
+        ("largest residual", i.max_residual, i.max_residual >= 0.0 && i.max_residual.is_finite()),
+    ] {
+        if !ok {
+            return Err(BakeFileError::BadHeader(what, v));
+        }
+    }
     let c = &info.calibration;
     for (what, v, range) in [("skin visibility", c.skin_visibility, 0.0..=1.0), ("traced first moment", c.traced_moment, -1.0..=1.0), ("model first moment", c.model_moment, -1.0..=1.0)] {
         if !range.contains(&v) {
@@ -387,6 +405,20 @@ mod tests {
         b.info.calibration.skin_visibility = 1.5;
         b.info.calibration.skin_points = 8;
         assert_eq!(decode(&encode(&b), None), Err(BakeFileError::BadCalibration("skin visibility", 1.5)));
+        // Header numbers out of their ranges (NaN included) are refused, naming the field.
+        for (field, value) in [("rho", f32::NAN), ("rho", -1.0), ("inner radius", 1.5), ("AO radius", -1.0), ("opacity", f32::INFINITY), ("mean residual", f32::NAN)] {
+            let mut h = sample();
+            match field {
+                "rho" => h.info.rho = value,
+                "inner radius" => h.info.inner_radius = value,
+                "AO radius" => h.info.ao_radius = value,
+                "opacity" => h.info.opacity = value,
+                _ => h.info.mean_residual = value,
+            }
+            let e = decode(&encode(&h), None).unwrap_err();
+            assert!(matches!(e, BakeFileError::BadHeader(f, _) if f == field), "{field} {value}: {e}");
+            assert!(e.to_string().contains(field), "{e}");
+        }
         b.info.calibration.skin_visibility = 0.5;
         b.info.calibration.model_moment = f32::NAN;
         let e = decode(&encode(&b), None).unwrap_err();

@@ -84,12 +84,18 @@ fn error(source_name: &str, path: &str, message: impl Into<String>) -> SceneErro
 
 /// Parses a scene description from JSON text, naming the field of any type error.
 pub fn parse(text: &str, source_name: &str) -> Result<SceneDesc, SceneError> {
+    // A scene is one JSON object and nothing after it: serde's derived structs would also take
+    // an array of their fields in order (`[]` as every default).
+    if !text.trim_start().starts_with('{') {
+        return Err(error(source_name, "", "a scene is a JSON object ({...})"));
+    }
     let mut de = serde_json::Deserializer::from_str(text);
     let desc: SceneDesc = serde_path_to_error::deserialize(&mut de).map_err(|e| {
         let path = e.path().to_string();
         let path = if path == "." { String::new() } else { path };
         error(source_name, &path, e.into_inner().to_string())
     })?;
+    de.end().map_err(|e| error(source_name, "", format!("text after the scene's object: {e}")))?;
     validate(&desc).map_err(|errors| SceneError { source_name: source_name.into(), errors })?;
     Ok(desc)
 }
@@ -111,11 +117,7 @@ pub fn load(arg: &str) -> Result<(SceneDesc, PathBuf), SceneError> {
 /// The bytes of `path` (at most `MAX_FILE_BYTES`), errors naming it `written` (the path as the
 /// scene wrote it, which the writer can fix, and which shows no directory of a server's own).
 fn read_limited(path: &Path, written: &str) -> Result<Vec<u8>, String> {
-    let meta = std::fs::metadata(path).map_err(|e| format!("cannot read {written}: {e}"))?;
-    if meta.len() > limits::MAX_FILE_BYTES {
-        return Err(format!("{written} is {} bytes, more than the limit of {}", meta.len(), limits::MAX_FILE_BYTES));
-    }
-    std::fs::read(path).map_err(|e| format!("cannot read {written}: {e}"))
+    crate::fsutil::read_limited(path, limits::MAX_FILE_BYTES).map_err(|e| format!("cannot read {written}: {e}"))
 }
 
 struct Checker {
@@ -312,12 +314,23 @@ pub struct Scene {
     pub motion: Option<crate::skin::deform::SkinMotion>,
     /// Settings the scene fixes (the planner leaves them as they are).
     pub fixed: Fixed,
+    /// What the build left out of the files it read.
+    pub dropped: Dropped,
+}
+
+/// Input a scene build leaves out, as it changes nothing drawn: strands without length
+/// (`Hair::with_length`) and skin faces that name a vertex twice or repeat another
+/// (`skin::obj::parse_counted`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Dropped {
+    pub strands: usize,
+    pub faces: usize,
 }
 
 impl Scene {
     /// One line for people: strands, control points, skin triangles, environment and image sizes.
     pub fn describe(&self) -> String {
-        format!(
+        let mut line = format!(
             "{} strands, {} control points, skin {} triangles, environment {}x{}, image {}x{}",
             self.hair.n_strands(),
             self.hair.n_points(),
@@ -326,7 +339,14 @@ impl Scene {
             self.environment.height,
             self.view.width,
             self.view.height
-        )
+        );
+        if self.dropped.strands > 0 {
+            line += &format!("; left out {} strands without length", self.dropped.strands);
+        }
+        if self.dropped.faces > 0 {
+            line += &format!("; left out {} skin faces naming a vertex twice or repeating another", self.dropped.faces);
+        }
+        line
     }
 }
 
@@ -353,13 +373,15 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         hasher.update(&(bytes.len() as u64).to_le_bytes());
         hasher.update(bytes);
     };
+    let mut dropped = Dropped::default();
     let skin = match &d.skin {
         SkinDesc::Torus(t) => Mesh::torus(t.major_radius, t.minor_radius, t.segments_u, t.segments_v),
         SkinDesc::Obj(f) => {
             let path = resolve(base, &f.path);
             let bytes = read_limited(&path, &f.path).map_err(|m| fail("skin.obj.path", m))?;
             hash_file(&bytes);
-            let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail("skin.obj.path", format!("{}: {e}", f.path)))?;
+            let (mesh, faces) = crate::skin::obj::parse_counted(&bytes).map_err(|e| fail("skin.obj.path", format!("{}: {e}", f.path)))?;
+            dropped.faces = faces;
             if let Some(i) = mesh.positions.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
                 return Err(fail("skin.obj.path", format!("{}: vertex {i} is farther than {:e} from the origin", f.path, limits::MAX_COORDINATE)));
             }
@@ -383,6 +405,8 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             file.hair
         }
     };
+    let (hair, no_length) = hair.with_length();
+    dropped.strands = no_length;
     let bake_hash = *hasher.finalize().as_bytes();
     let motion = match &d.animation {
         None => None,
@@ -398,6 +422,10 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
                 let path = resolve(base, p);
                 let bytes = read_limited(&path, p).map_err(|m| fail(&field, m))?;
                 let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail(&field, format!("{}: {e}", p)))?;
+                if mesh.positions.len() == skin.positions.len() && mesh.triangles.len() == skin.triangles.len() && mesh.triangles != skin.triangles {
+                    let t = mesh.triangles.iter().zip(&skin.triangles).position(|(a, b)| a != b).unwrap_or(0);
+                    return Err(fail(&field, format!("frame file {p}: face {t} joins vertices {:?}, the skin's face {t} {:?}: a sequence must keep the skin's topology", mesh.triangles[t].map(|v| v + 1), skin.triangles[t].map(|v| v + 1))));
+                }
                 if mesh.positions.len() != skin.positions.len() || mesh.triangles != skin.triangles {
                     return Err(fail(
                         &field,
@@ -462,6 +490,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         fixed: Fixed { normals: s.normals.is_some(), maps: s.diffuse_map_size.is_some() || s.specular_map_size.is_some() },
         bake_hash,
         motion,
+        dropped,
     })
 }
 
@@ -534,6 +563,16 @@ mod tests {
         assert_eq!(e.errors[0].path, "image.tessellation");
         let e = parse(r#"{"image": {"width": 5"#, "t").unwrap_err();
         assert!(e.to_string().contains("EOF while parsing"), "{e}");
+        // One object and nothing else: not an array of fields, not text after the object.
+        for text in ["[]", r#"[{"torus": {}}]"#, "  7", ""] {
+            let e = parse(text, "t").unwrap_err();
+            assert!(e.to_string().contains("a scene is a JSON object"), "{text:?}: {e}");
+        }
+        for text in ["{} garbage", r#"{"camera": {}}xyz"#, "{}{}"] {
+            let e = parse(text, "t").unwrap_err();
+            assert!(e.to_string().contains("text after the scene's object"), "{text:?}: {e}");
+        }
+        assert!(parse("  {}\n\n", "t").is_ok());
     }
 
     #[test]

@@ -22,6 +22,15 @@ pub enum ObjError {
 /// range, and multiplied a huge one past `usize` (a panic with overflow checks, found by
 /// fuzzing).
 pub fn parse(text: &[u8]) -> Result<Mesh, ObjError> {
+    parse_counted(text).map(|(mesh, _)| mesh)
+}
+
+/// `parse`, and how many faces it left out: a triangle that names one vertex twice (no area,
+/// whatever the positions), and a repeat of a triangle already read (the same three vertices in
+/// the same cyclic order; the other winding is kept, once). Neither changes what the skin covers, but thousands of them at one place made
+/// every closest-point search there test them all. Decided by the indices alone, so every frame
+/// of an OBJ sequence drops the same faces and keeps the skin's topology.
+pub fn parse_counted(text: &[u8]) -> Result<(Mesh, usize), ObjError> {
     let options = tobj::LoadOptions { triangulate: true, single_index: false, ..Default::default() };
     let text = without_normals_and_texcoords(text);
     let (models, _) = tobj::load_obj_buf(&mut std::io::Cursor::new(&text[..]), &options, |_| {
@@ -35,7 +44,15 @@ pub fn parse(text: &[u8]) -> Result<Mesh, ObjError> {
         positions.extend(m.positions.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])));
         triangles.extend(m.indices.chunks_exact(3).map(|c| [c[0] + base, c[1] + base, c[2] + base]));
     }
-    Ok(Mesh::new(positions, triangles)?)
+    let read = triangles.len();
+    let mut seen = std::collections::HashSet::with_capacity(read);
+    triangles.retain(|&[a, b, c]| {
+        // The same face whichever corner it starts from; the other winding is another face.
+        let key = if a <= b && a <= c { [a, b, c] } else if b <= c { [b, c, a] } else { [c, a, b] };
+        a != b && b != c && a != c && seen.insert(key)
+    });
+    let dropped = read - triangles.len();
+    Ok((Mesh::new(positions, triangles)?, dropped))
 }
 
 /// `text` without its `vn` and `vt` lines (borrowed when it has none). With no normal or texture
@@ -134,6 +151,18 @@ mod tests {
         let m = parse(text).unwrap();
         assert_eq!(m.triangles.len(), 2);
         assert!(m.normals.iter().all(|n| n.distance(Vec3::Z) < 1e-6));
+    }
+
+    #[test]
+    fn faces_naming_a_vertex_twice_and_repeated_faces_are_left_out() {
+        let mut text = String::from("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n");
+        for _ in 0..1000 {
+            text += "f 1 2 3\nf 3 1 2\nf 3 2 1\nf 1 1 1\nf 2 2 4\n";
+        }
+        let (mesh, dropped) = parse_counted(text.as_bytes()).unwrap();
+        assert_eq!(mesh.triangles, vec![[0, 1, 2], [1, 3, 2], [2, 1, 0]]);
+        assert_eq!(dropped, 4999);
+        assert_eq!(parse(text.as_bytes()).unwrap().triangles.len(), 3);
     }
 
     #[test]

@@ -75,6 +75,27 @@ impl Hair {
     }
 
     /// The first CP of every strand (the origin for a strand without CPs).
+    /// The strands that have a length, and how many were left out: a strand of one CP, or whose
+    /// every segment is point-like (`|b - a|^2 <= f32::MIN_POSITIVE`, as the capsule test has it),
+    /// draws nothing and stops no light along its length, but a few thousand of them at one
+    /// place made every ray there test all their segments (a bake that never ended).
+    pub fn with_length(self) -> (Hair, usize) {
+        let has_length = |s: usize| self.strand(s).windows(2).any(|w| (w[1] - w[0]).length_squared() > f32::MIN_POSITIVE);
+        let keep: Vec<usize> = (0..self.n_strands()).filter(|&s| has_length(s)).collect();
+        let dropped = self.n_strands() - keep.len();
+        if dropped == 0 {
+            return (self, 0);
+        }
+        let mut hair = Hair { starts: vec![0], ..Default::default() };
+        for s in keep {
+            let r = self.range(s);
+            hair.points.extend_from_slice(&self.points[r.clone()]);
+            hair.widths.extend_from_slice(&self.widths[r]);
+            hair.starts.push(hair.points.len() as u32);
+        }
+        (hair, dropped)
+    }
+
     pub fn roots(&self) -> Vec<Vec3> {
         (0..self.n_strands()).map(|s| self.strand(s).first().copied().unwrap_or(Vec3::ZERO)).collect()
     }
@@ -173,6 +194,17 @@ pub fn lerp_normal(a: Vec3, b: Vec3, t: f32) -> Vec3 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn strands_without_length_are_left_out_and_the_rest_kept_as_they_were() {
+        let o = Vec3::ZERO;
+        let hair = Hair::from_strands(&[vec![o, Vec3::X], vec![o; 5], vec![Vec3::ONE], vec![Vec3::Y, Vec3::Y, Vec3::Y * 2.0], vec![o, Vec3::splat(1e-30)]], 0.01);
+        let (kept, dropped) = hair.clone().with_length();
+        assert_eq!(dropped, 3);
+        assert_eq!(kept, Hair::from_strands(&[vec![o, Vec3::X], vec![Vec3::Y, Vec3::Y, Vec3::Y * 2.0]], 0.01));
+        let (same, none) = kept.clone().with_length();
+        assert_eq!((same, none), (kept, 0));
+    }
 
     #[test]
     fn curve_passes_through_control_points() {
