@@ -45,13 +45,24 @@ fn sources(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
 fn main() {
     println!("cargo::rustc-check-cfg=cfg(shared_data)");
     println!("cargo::rerun-if-changed=build.rs");
-    println!("cargo::rerun-if-changed=src");
-    let mut core = Vec::new();
-    sources(Path::new("src"), &mut core);
+    let mut all = Vec::new();
+    sources(Path::new("src"), &mut all);
+    let core: Vec<_> = all.into_iter().filter(|p| !NOT_CORE.iter().any(|n| p.starts_with(n))).collect();
     let mut hasher = std::hash::DefaultHasher::new();
-    for path in core.iter().filter(|p| !NOT_CORE.iter().any(|n| p.starts_with(n))) {
+    // The locked versions of the dependencies make bakes and frames too (obvhs's traversal,
+    // exr's encoder).
+    for path in core.iter().map(|p| p.as_path()).chain([Path::new("Cargo.lock")]) {
+        println!("cargo::rerun-if-changed={}", path.display());
         path.to_string_lossy().replace('\\', "/").hash(&mut hasher);
         std::fs::read(path).unwrap_or_default().hash(&mut hasher);
+    }
+    // A new file in a core directory (its listing changes; the binary's and the service's own
+    // files do not rebuild the library).
+    let mut dirs: Vec<_> = core.iter().filter_map(|p| p.parent()).collect();
+    dirs.sort();
+    dirs.dedup();
+    for dir in dirs {
+        println!("cargo::rerun-if-changed={}", dir.display());
     }
     println!("cargo::rustc-env=HAIRBAKE_CORE_SOURCES={:016x}", hasher.finish());
     let mut hasher = std::hash::DefaultHasher::new();

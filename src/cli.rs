@@ -104,7 +104,9 @@ impl ServerArg {
 pub fn read_token(file: Option<&std::path::Path>) -> Result<Option<String>> {
     Ok(match file {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading --token-file {}", p.display()))?;
+            // A token is short: a file beyond 64 KiB (or an endless one) is not one.
+            let bytes = hairbake::fsutil::read_limited(p, 64 * 1024).with_context(|| format!("reading --token-file {}", p.display()))?;
+            let text = String::from_utf8(bytes).with_context(|| format!("reading --token-file {}: not UTF-8", p.display()))?;
             Some(text.lines().next().unwrap_or("").trim().to_string())
         }
         None => std::env::var("HAIRBAKE_TOKEN").ok().map(|t| t.trim().to_string()),

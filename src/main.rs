@@ -591,7 +591,8 @@ fn submit(a: SubmitArgs) -> Result<()> {
     let scene: serde_json::Value = if a.scene == DEFAULT_SCENE {
         serde_json::Value::String(a.scene.clone())
     } else {
-        let text = std::fs::read_to_string(&a.scene).with_context(|| format!("reading {}", a.scene))?;
+        let bytes = hairbake::fsutil::read_limited(Path::new(&a.scene), MAX_READ_BYTES).with_context(|| format!("reading {}", a.scene))?;
+        let text = String::from_utf8(bytes).with_context(|| format!("reading {}: not UTF-8", a.scene))?;
         serde_json::from_str(&text).with_context(|| format!("{} is not JSON", a.scene))?
     };
     let request = client::BakeRequest { scene, strands: a.strands, rays: a.rays, source: a.source };

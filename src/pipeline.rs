@@ -613,10 +613,11 @@ impl Session {
     pub fn frame(&self, frame: Option<u32>, view: &View, progress: &(dyn Fn(Stage, u64, u64) + Sync)) -> (Frame, FrameTimings) {
         let (pose, timings) = self.pose(frame);
         let s = &self.scene;
-        // Without strands nothing occludes the skin: it sees the whole sky, not the model's
-        // visibility of a point inside a sphere of hair that is not there.
+        // Without strands nothing occludes the skin: unless a bake traced its visibility (its
+        // shadow on itself), it sees the whole sky, not the model's visibility of a point inside
+        // a sphere of hair that is not there.
         let unoccluded;
-        let skin_visibility = if s.hair.n_strands() == 0 {
+        let skin_visibility = if s.hair.n_strands() == 0 && self.skin_visibility.is_empty() {
             unoccluded = vec![1.0f32; pose.skin.positions.len()];
             Some(unoccluded.as_slice())
         } else {

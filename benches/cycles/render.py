@@ -136,12 +136,12 @@ def build_world(probe):
     nodes, links = world.node_tree.nodes, world.node_tree.links
     env = nodes.new("ShaderNodeTexEnvironment")
     env.image = bpy.data.images.load(probe)
-    # hairbake's lat-long has u = (atan2(y, x) + pi) / 2 pi; Blender's, atan2(y, -x) / 2 pi + 1/2:
-    # the direction mirrored in x maps one onto the other.
+    # hairbake's lat-long has u = 1/2 + atan2(y, x) / 2 pi; Cycles', 1/2 - atan2(y, x) / 2 pi:
+    # the direction mirrored in y maps one onto the other.
     coords = nodes.new("ShaderNodeTexCoord")
     mapping = nodes.new("ShaderNodeMapping")
     mapping.vector_type = "VECTOR"
-    mapping.inputs["Scale"].default_value = (-1.0, 1.0, 1.0)
+    mapping.inputs["Scale"].default_value = (1.0, -1.0, 1.0)
     links.new(coords.outputs["Generated"], mapping.inputs["Vector"])
     links.new(mapping.outputs["Vector"], env.inputs["Vector"])
     links.new(env.outputs["Color"], nodes["Background"].inputs["Color"])

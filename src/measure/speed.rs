@@ -42,6 +42,8 @@ pub enum SpeedError {
     Start { what: String, program: String, source: std::io::Error },
     #[error("{what} failed ({status}): {stderr}")]
     Failed { what: String, status: std::process::ExitStatus, stderr: String },
+    #[error("{what} ended without writing {path}")]
+    NoImage { what: String, path: PathBuf },
     #[error("writing {path}: {source}")]
     Write { path: PathBuf, source: fsutil::WriteError },
 }
@@ -152,8 +154,10 @@ pub fn measure(s: &Settings, progress: &dyn Fn(&str)) -> Result<String, SpeedErr
                 steps.push(Step {
                     name: format!("{version} Cycles (CPU), {} samples, the same strands, skin, probe and camera", s.cycles_samples),
                     program: blender.to_path_buf(),
+                    // `--python-exit-code 1`: a script that raises fails the command (Blender
+                    // exits 0 after a Python error otherwise, and its time would count).
                     args: vec![
-                        "-b".into(), "--factory-startup".into(), "-P".into(), path(&script), "--".into(),
+                        "-b".into(), "--factory-startup".into(), "--python-exit-code".into(), "1".into(), "-P".into(), path(&script), "--".into(),
                         "--hair".into(), w("groom.hair"), "--skin".into(), w("skin.obj"), "--probe".into(), path(&probe),
                         "--out".into(), w("cycles"), "--samples".into(), s.cycles_samples.to_string(),
                         "--width".into(), width.to_string(), "--height".into(), height.to_string(),
@@ -169,10 +173,17 @@ pub fn measure(s: &Settings, progress: &dyn Fn(&str)) -> Result<String, SpeedErr
         notes.push(format!("the lit frame and Cycles left out: no probe at {}", s.probe.display()));
     }
 
+    let image = work.join("cycles.png");
     for round in 0..s.runs.max(1) {
-        for step in &mut steps {
+        for (k, step) in steps.iter_mut().enumerate() {
             progress(&format!("run {} of {}: {}", round + 1, s.runs.max(1), step.name));
+            if Some(k) == cycles {
+                let _ = std::fs::remove_file(&image);
+            }
             let seconds = run(&step.name, &step.program, &step.args)?;
+            if Some(k) == cycles && !image.is_file() {
+                return Err(SpeedError::NoImage { what: step.name.clone(), path: image.clone() });
+            }
             step.seconds.push(seconds);
         }
     }

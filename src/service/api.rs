@@ -617,9 +617,10 @@ async fn submit(
             let Some(key) = key.to_str().ok().filter(|k| !k.is_empty() && k.len() <= 255) else {
                 return problem(StatusCode::BAD_REQUEST, "invalid Idempotency-Key", "must be 1 to 255 visible ASCII characters".into());
             };
-            match s.store.idempotent(key, &id) {
-                Ok(bound) if bound != id => {
-                    return problem(StatusCode::UNPROCESSABLE_ENTITY, "Idempotency-Key reused", format!("key {key:?} was used for another request (bake {bound})"));
+            let request = job.request_id();
+            match s.store.idempotent(key, &request) {
+                Ok(bound) if bound != request => {
+                    return problem(StatusCode::UNPROCESSABLE_ENTITY, "Idempotency-Key reused", format!("key {key:?} was used for another request"));
                 }
                 Ok(_) => {}
                 Err(e) => return store_failure(e),

@@ -412,7 +412,7 @@ impl Shared {
 }
 
 /// A hash of the sources that make bakes and frames (every module but the service, the
-/// measurements and the binary's; `build.rs`): part of every bake id and frame key, so that a
+/// measurements and the binary's) and of `Cargo.lock` (`build.rs`): part of every bake id and frame key, so that a
 /// store filled by another build never answers a new request with a bake or frame that build made
 /// (its bakes are still valid, but the bake and the renderer change between versions).
 pub const CODE: &str = env!("HAIRBAKE_CORE_SOURCES");
@@ -427,8 +427,9 @@ pub struct BakeJob {
     /// changed on disk makes a new bake id, never a stale bake or frame.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub inputs: Vec<String>,
-    /// `CODE` of the build that accepted the request (empty in records stored before it was kept).
-    #[serde(default)]
+    /// `CODE` of the build that accepted the request (empty in records stored before it was kept,
+    /// and then not written, so their ids read back the same).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
     pub code: String,
 }
 
@@ -436,6 +437,12 @@ impl BakeJob {
     pub fn id(&self) -> String {
         let json = serde_json::to_vec(self).expect("serialises");
         crate::bake::file::hex(blake3::hash(&json).as_bytes())
+    }
+
+    /// The id of the request alone, whatever build accepted it: what an Idempotency-Key binds
+    /// to, so that a client retrying after an upgrade is not told it reused its key.
+    pub fn request_id(&self) -> String {
+        BakeJob { code: String::new(), ..self.clone() }.id()
     }
 
     pub fn options(&self) -> BakeOptions {
@@ -861,14 +868,21 @@ mod id_tests {
         let other = BakeJob { code: "another build".into(), ..job.clone() };
         assert_ne!(job.id(), other.id());
         assert_eq!(job.id(), job.clone().id());
-        // A record stored before the field existed still reads, with no code.
-        let mut old: serde_json::Value = serde_json::to_value(&job).unwrap();
-        old.as_object_mut().unwrap().remove("code");
-        let back: BakeJob = serde_json::from_value(old).unwrap();
-        assert_eq!(back.code, "");
+        // Without a code the request serialises as it did before the field existed (no "code"
+        // key), so a record stored then reads back with the id it was stored under, and that is
+        // the request's own id, whatever the build.
+        let bare = BakeJob { code: String::new(), ..job.clone() };
+        let json = serde_json::to_string(&bare).unwrap();
+        assert!(!json.contains("\"code\"") && serde_json::to_string(&job).unwrap().contains("\"code\""), "{json}");
+        let back: BakeJob = serde_json::from_str(&json).unwrap();
+        assert_eq!((back.code.as_str(), back.id()), ("", bare.id()));
+        assert_eq!(job.request_id(), bare.id());
+        assert_eq!(job.request_id(), other.request_id());
         // A frame key covers the code too: the same frame of the same bake under another build
-        // is another key (`store::frame_key` hashes `CODE` with the frame's own parameters).
-        assert_ne!(super::store::frame_key("b", 1, "png", 8, 8), crate::bake::file::hex(blake3::hash(b"b/1/png/8x8").as_bytes()));
+        // is another key.
+        use super::store::frame_key_for;
+        assert_ne!(frame_key_for("b", 1, "png", 8, 8, "one build"), frame_key_for("b", 1, "png", 8, 8, "another"));
+        assert_eq!(super::store::frame_key("b", 1, "png", 8, 8), frame_key_for("b", 1, "png", 8, 8, CODE));
     }
 }
 

@@ -99,7 +99,12 @@ impl Changes {
 /// The cache key of frame `n` of bake `id` as `format` at `w` x `h`, drawn by this build's code
 /// (`service::CODE`: a frame cached by another build is not served).
 pub fn frame_key(id: &str, n: u32, format: &str, w: u32, h: u32) -> String {
-    crate::bake::file::hex(blake3::hash(format!("{id}/{n}/{format}/{w}x{h}/{}", super::CODE).as_bytes()).as_bytes())
+    frame_key_for(id, n, format, w, h, super::CODE)
+}
+
+/// `frame_key` as a build of `code` makes it.
+pub fn frame_key_for(id: &str, n: u32, format: &str, w: u32, h: u32, code: &str) -> String {
+    crate::bake::file::hex(blake3::hash(format!("{id}/{n}/{format}/{w}x{h}/{code}").as_bytes()).as_bytes())
 }
 
 /// A render-farm job: frames of one bake in one format and size.
@@ -479,7 +484,8 @@ impl Store {
         Ok(Collected { jobs: jobs as u64, frames: frames as u64, keys: keys as u64, bakes: bakes as u64 })
     }
 
-    /// Binds an Idempotency-Key to a bake id, or returns the id it is already bound to.
+    /// Binds an Idempotency-Key to a request (`BakeJob::request_id`), or returns the request it is
+    /// already bound to.
     pub fn idempotent(&self, key: &str, id: &str) -> Result<String, StoreError> {
         let db = self.db();
         db.execute("INSERT OR IGNORE INTO idempotency (key, id, created) VALUES (?1, ?2, ?3)", params![key, id, now_nanos()])?;

@@ -74,7 +74,6 @@ impl Hair {
         self.starts.partition_point(|&s| s as usize <= i) - 1
     }
 
-    /// The first CP of every strand (the origin for a strand without CPs).
     /// The strands that have a length, and how many were left out: a strand of one CP, or whose
     /// every segment is point-like (`|b - a|^2 <= f32::MIN_POSITIVE`, as the capsule test has it),
     /// draws nothing and stops no light along its length, but a few thousand of them at one
@@ -96,6 +95,7 @@ impl Hair {
         (hair, dropped)
     }
 
+    /// The first CP of every strand (the origin for a strand without CPs).
     pub fn roots(&self) -> Vec<Vec3> {
         (0..self.n_strands()).map(|s| self.strand(s).first().copied().unwrap_or(Vec3::ZERO)).collect()
     }
