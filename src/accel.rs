@@ -614,6 +614,20 @@ mod tests {
             .fold(f64::INFINITY, f64::min) as f32
     }
 
+    /// Squared distance from `p` to mesh triangle `t` by the closest-point test alone.
+    fn triangle_distance2(mesh: &Mesh, t: usize, p: Vec3) -> f32 {
+        let q = Vec3A::from(p);
+        let [a, b, c] = mesh.corners(t).map(Vec3A::from);
+        let w = closest_on_triangle(q, &Triangle { v0: a, v1: b, v2: c });
+        (a * w.x + b * w.y + c * w.z).distance_squared(q)
+    }
+
+    /// The triangle every triangle's own test finds nearest to `p`, ties to the lowest index.
+    fn nearest_by_every_triangle(mesh: &Mesh, p: Vec3) -> usize {
+        let d2 = |t: usize| triangle_distance2(mesh, t, p);
+        (0..mesh.triangles.len()).fold(0, |best, t| if d2(t) < d2(best) { t } else { best })
+    }
+
     #[test]
     fn closest_point_matches_brute_force() {
         let mesh = Mesh::torus(1.0, 0.35, 24, 12);
@@ -629,14 +643,7 @@ mod tests {
             let expect = brute_force(&mesh, p);
             assert!((hit.distance - expect).abs() < 1e-5, "{p}: {} vs {expect}", hit.distance);
             // The same triangle as every triangle's own test, ties to the lowest index.
-            let q = Vec3A::from(p);
-            let d2 = |t: usize| {
-                let [a, b, c] = mesh.corners(t).map(Vec3A::from);
-                let tri = Triangle { v0: a, v1: b, v2: c };
-                let w = closest_on_triangle(q, &tri);
-                (a * w.x + b * w.y + c * w.z).distance_squared(q)
-            };
-            let argmin = (0..mesh.triangles.len()).fold(0, |best, t| if d2(t) < d2(best) { t } else { best });
+            let argmin = nearest_by_every_triangle(&mesh, p);
             assert_eq!(hit.triangle as usize, argmin, "{p}");
             assert!((mesh.point(hit.triangle as usize, hit.bary).distance(p) - expect).abs() < 1e-5);
         }
@@ -750,20 +757,14 @@ mod tests {
             let bvh = SkinBvh::new(&mesh);
             for _ in 0..8 {
                 let p = Vec3::new(coordinate(&mut next), coordinate(&mut next), coordinate(&mut next)) * 2.0;
-                let q = Vec3A::from(p);
-                let d2 = |t: usize| {
-                    let [a, b, c] = mesh.corners(t).map(Vec3A::from);
-                    let w = closest_on_triangle(q, &Triangle { v0: a, v1: b, v2: c });
-                    (a * w.x + b * w.y + c * w.z).distance_squared(q)
-                };
                 if scale > 1e15 {
                     let _ = bvh.closest_point(p, f32::INFINITY);
                     continue;
                 }
-                let argmin = (0..n).fold(0, |best, t| if d2(t) < d2(best) { t } else { best });
+                let argmin = nearest_by_every_triangle(&mesh, p);
                 let hit = bvh.closest_point(p, f32::INFINITY).expect("a finite point always has a nearest triangle");
                 assert_eq!(hit.triangle as usize, argmin, "case {case}, {p}");
-                let bound = d2(argmin).sqrt();
+                let bound = triangle_distance2(&mesh, argmin, p).sqrt();
                 if bound.is_finite() {
                     assert_eq!(bvh.closest_point(p, bound * 1.001).map(|h| h.triangle as usize), Some(argmin), "case {case}, {p}");
                 }

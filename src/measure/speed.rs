@@ -56,6 +56,12 @@ struct Step {
     seconds: Vec<f64>,
 }
 
+impl Step {
+    fn new(name: String, program: &Path, args: Vec<String>) -> Step {
+        Step { name, program: program.to_path_buf(), args, seconds: Vec::new() }
+    }
+}
+
 fn run(what: &str, program: &Path, args: &[String]) -> Result<f64, SpeedError> {
     let t = Instant::now();
     let out = Command::new(program)
@@ -116,20 +122,10 @@ pub fn measure(s: &Settings, progress: &dyn Fn(&str)) -> Result<String, SpeedErr
 
     let small = (s.strands / 6).max(1);
     let mut steps = vec![
-        Step { name: "re-shade: `render --bake F` (plan cached)".into(), program: s.exe.clone(), args: reshade, seconds: Vec::new() },
-        Step { name: "first frame: `render` (default path, calibrated)".into(), program: s.exe.clone(), args: with(&["render", "--out", &w("first")], &scene), seconds: Vec::new() },
-        Step {
-            name: format!("`bake --source raytrace --rays 64`, {small} strands"),
-            program: s.exe.clone(),
-            args: vec!["bake".into(), "--source".into(), "raytrace".into(), "--rays".into(), "64".into(), "--strands".into(), small.to_string(), "--out".into(), w("small.hbake")],
-            seconds: Vec::new(),
-        },
-        Step {
-            name: format!("`bake --source raytrace --rays 64`, {} strands", s.strands),
-            program: s.exe.clone(),
-            args: with(&["bake", "--source", "raytrace", "--rays", "64", "--out", &w("full.hbake")], &sizeless),
-            seconds: Vec::new(),
-        },
+        Step::new("re-shade: `render --bake F` (plan cached)".into(), &s.exe, reshade),
+        Step::new("first frame: `render` (default path, calibrated)".into(), &s.exe, with(&["render", "--out", &w("first")], &scene)),
+        Step::new(format!("`bake --source raytrace --rays 64`, {small} strands"), &s.exe, with(&["bake", "--source", "raytrace", "--rays", "64", "--strands", &small.to_string(), "--out", &w("small.hbake")], &[])),
+        Step::new(format!("`bake --source raytrace --rays 64`, {} strands", s.strands), &s.exe, with(&["bake", "--source", "raytrace", "--rays", "64", "--out", &w("full.hbake")], &sizeless)),
     ];
     let probe_name = s.probe.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
     let mut lit = None;
@@ -137,33 +133,28 @@ pub fn measure(s: &Settings, progress: &dyn Fn(&str)) -> Result<String, SpeedErr
     let mut blender_line = None;
     if s.probe.is_file() {
         lit = Some(steps.len());
-        steps.push(Step {
-            name: format!("lit by {probe_name}: `render --environment` (first frame)"),
-            program: s.exe.clone(),
-            args: with(&["render", "--environment", &path(&probe), "--out", &w("probe")], &scene),
-            seconds: Vec::new(),
-        });
+        steps.push(Step::new(format!("lit by {probe_name}: `render --environment` (first frame)"), &s.exe, with(&["render", "--environment", &path(&probe), "--out", &w("probe")], &scene)));
         match s.blender.as_deref().map(|b| (b, blender_version(b))) {
             Some((blender, Some(version))) => {
                 progress("set-up: the groom and skin for Cycles");
                 run("hairbake export", &s.exe, &with(&["export", "--hair", &w("groom.hair"), "--skin", &w("skin.obj")], &sizeless))?;
                 let script = work.join("cycles.py");
                 fsutil::write_atomic(&script, CYCLES_SCRIPT.as_bytes()).map_err(|source| SpeedError::Write { path: script.clone(), source })?;
-                let (width, height) = s.size.unwrap_or((1024, 768));
+                // The built-in scene's camera and image, from the scene description's defaults.
+                let image = crate::scene::desc::ImageDesc::default();
+                let (width, height) = s.size.unwrap_or((image.width, image.height));
+                let camera = crate::scene::desc::CameraDesc::default();
+                let triple = |v: [f32; 3]| format!("{},{},{}", v[0], v[1], v[2]);
                 cycles = Some(steps.len());
-                steps.push(Step {
-                    name: format!("{version} Cycles (CPU), {} samples, the same strands, skin, probe and camera", s.cycles_samples),
-                    program: blender.to_path_buf(),
-                    // `--python-exit-code 1`: a script that raises fails the command (Blender
-                    // exits 0 after a Python error otherwise, and its time would count).
-                    args: vec![
-                        "-b".into(), "--factory-startup".into(), "--python-exit-code".into(), "1".into(), "-P".into(), path(&script), "--".into(),
-                        "--hair".into(), w("groom.hair"), "--skin".into(), w("skin.obj"), "--probe".into(), path(&probe),
-                        "--out".into(), w("cycles"), "--samples".into(), s.cycles_samples.to_string(),
-                        "--width".into(), width.to_string(), "--height".into(), height.to_string(),
-                    ],
-                    seconds: Vec::new(),
-                });
+                // `--python-exit-code 1`: a script that raises fails the command (Blender exits 0
+                // after a Python error otherwise, and its time would count).
+                let args = with(&["-b", "--factory-startup", "--python-exit-code", "1", "-P", &path(&script), "--"], &[])
+                    .into_iter()
+                    .chain(with(&["--hair", &w("groom.hair"), "--skin", &w("skin.obj"), "--probe", &path(&probe), "--out", &w("cycles")], &[]))
+                    .chain(with(&["--samples", &s.cycles_samples.to_string(), "--width", &width.to_string(), "--height", &height.to_string()], &[]))
+                    .chain(with(&["--eye", &triple(camera.eye), "--target", &triple(camera.target), "--fov", &camera.fov_deg.to_string()], &[]))
+                    .collect();
+                steps.push(Step::new(format!("{version} Cycles (CPU), {} samples, the same strands, skin, probe and camera", s.cycles_samples), blender, args));
                 blender_line = Some(version);
             }
             Some((blender, None)) => notes.push(format!("Cycles left out: `{}` does not run here (install Blender, or pass --blender)", blender.display())),

@@ -422,22 +422,16 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
                 let path = resolve(base, p);
                 let bytes = read_limited(&path, p).map_err(|m| fail(&field, m))?;
                 let mesh = crate::skin::obj::parse(&bytes).map_err(|e| fail(&field, format!("{}: {e}", p)))?;
-                if mesh.positions.len() == skin.positions.len() && mesh.triangles.len() == skin.triangles.len() && mesh.triangles != skin.triangles {
-                    let t = mesh.triangles.iter().zip(&skin.triangles).position(|(a, b)| a != b).unwrap_or(0);
-                    return Err(fail(&field, format!("frame file {p}: face {t} joins vertices {:?}, the skin's face {t} {:?}: a sequence must keep the skin's topology", mesh.triangles[t].map(|v| v + 1), skin.triangles[t].map(|v| v + 1))));
-                }
                 if mesh.positions.len() != skin.positions.len() || mesh.triangles != skin.triangles {
-                    return Err(fail(
-                        &field,
-                        format!(
-                            "frame file {} has {} vertices and {} faces, the skin {} and {}: a sequence must keep the skin's topology",
-                            p,
-                            mesh.positions.len(),
-                            mesh.triangles.len(),
-                            skin.positions.len(),
-                            skin.triangles.len()
-                        ),
-                    ));
+                    let counts = (mesh.positions.len(), mesh.triangles.len());
+                    // With the same counts, the first face that differs; else the counts.
+                    let what = match mesh.triangles.iter().zip(&skin.triangles).position(|(a, b)| a != b) {
+                        Some(t) if counts == (skin.positions.len(), skin.triangles.len()) => {
+                            format!(": face {t} joins vertices {:?}, the skin's face {t} {:?}", mesh.triangles[t].map(|v| v + 1), skin.triangles[t].map(|v| v + 1))
+                        }
+                        _ => format!(" has {} vertices and {} faces, the skin {} and {}", counts.0, counts.1, skin.positions.len(), skin.triangles.len()),
+                    };
+                    return Err(fail(&field, format!("frame file {p}{what}: a sequence must keep the skin's topology")));
                 }
                 frames.push(mesh);
             }
