@@ -582,18 +582,17 @@ pub(crate) fn confine(root: &std::path::Path, path: &str, max_bytes: u64) -> Res
     Ok((bytes, hash))
 }
 
-fn bake_json(id: &str, state: State, shared: &Shared, error: Option<&str>, seconds: Option<f64>, plan: Option<&str>) -> serde_json::Value {
+fn bake_json(r: &super::store::Record, shared: &Shared) -> serde_json::Value {
     // The occlusion plan the bake followed, recorded when it ran.
-    let plan = plan.and_then(|p| serde_json::from_str::<serde_json::Value>(p).ok());
-    let progress = match state {
+    let plan = r.plan.as_deref().and_then(|p| serde_json::from_str::<serde_json::Value>(p).ok());
+    let fraction = |done: u64, total: u64| if total == 0 { 0.0 } else { done as f64 / total as f64 };
+    let progress = match r.state {
         State::Succeeded => 1.0,
-        State::Running => shared.progress(id).map_or(0.0, |p| {
-            let total = p.total.load(Ordering::Relaxed);
-            if total == 0 { 0.0 } else { p.done.load(Ordering::Relaxed) as f64 / total as f64 }
-        }),
+        // Live where this process runs it; else as its worker last renewed its lease.
+        State::Running => shared.progress(&r.id).map_or(fraction(r.done, r.total), |p| fraction(p.done.load(Ordering::Relaxed), p.total.load(Ordering::Relaxed))),
         _ => 0.0,
     };
-    serde_json::json!({ "id": id, "state": state.as_str(), "progress": progress, "error": error, "seconds": seconds, "plan": plan })
+    serde_json::json!({ "id": r.id, "state": r.state.as_str(), "progress": progress, "error": r.error, "seconds": r.seconds, "plan": plan })
 }
 
 async fn submit(
@@ -629,7 +628,7 @@ async fn submit(
         match accept(&s, &job, &id) {
             Ok(record) => {
                 let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
-                let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds, record.plan.as_deref());
+                let body = bake_json(&record, &s);
                 let location = format!("/v1/bakes/{id}");
                 (status, [(header::LOCATION, location), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response()
             }
@@ -639,41 +638,17 @@ async fn submit(
     .await
 }
 
-/// Records and queues a bake unless it exists (re-queues a failed or canceled one).
+/// Records and queues a bake unless it exists (re-queues a failed or canceled one), in one step
+/// of the records, so that concurrent submissions on any node never overfill the queue.
 fn accept(s: &Shared, job: &BakeJob, id: &str) -> Result<super::store::Record, Response> {
     let request = serde_json::to_string(job).expect("serialises");
-    let queue_full = |s: &Shared| {
+    let (record, submitted) = s.store.submit(id, &request, s.config.queue_capacity as u64).map_err(store_failure)?;
+    if submitted == super::store::Submitted::Full {
         let mut r = problem(StatusCode::TOO_MANY_REQUESTS, "queue full", format!("{} bakes are waiting", s.queue_depth()));
         r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("30"));
-        r
-    };
-    let mut existing = s.store.get(id).map_err(store_failure)?;
-    // A running bake a DELETE is stopping, asked for again: it is queued again when it stops.
-    // If it stopped meanwhile, its final state is stored: read it again.
-    if existing.as_ref().is_some_and(|r| r.state == State::Running) && !s.resubmit_running(id) {
-        existing = s.store.get(id).map_err(store_failure)?;
+        return Err(r);
     }
-    let needs_queue = existing.as_ref().is_none_or(|r| matches!(r.state, State::Failed | State::Canceled));
-    // Room is taken before anything is recorded, so a refused request leaves nothing behind.
-    if needs_queue && !s.reserve(id) {
-        return Err(queue_full(s));
-    }
-    let (record, inserted) = s.store.insert_queued(id, &request).map_err(|e| {
-        if needs_queue {
-            s.release(id);
-        }
-        store_failure(e)
-    })?;
-    if inserted {
-        s.enqueue(id);
-    } else if matches!(s.store.transition(id, &[State::Failed, State::Canceled], State::Queued), Ok(true)) {
-        // A failed or canceled bake asked for again is retried.
-        s.enqueue(id);
-    } else if needs_queue && !matches!(s.store.get(id).ok().flatten().map(|r| r.state), Some(State::Queued)) {
-        // Someone else moved it on first (and it is not waiting): the place is not needed.
-        s.release(id);
-    }
-    Ok(s.store.get(id).ok().flatten().unwrap_or(record))
+    Ok(record)
 }
 
 #[derive(Deserialize)]
@@ -844,7 +819,7 @@ async fn status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
             return unknown(&id);
         }
         match s.store.get(&id) {
-            Ok(Some(r)) => axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds, r.plan.as_deref())).into_response(),
+            Ok(Some(r)) => axum::Json(bake_json(&r, &s)).into_response(),
             Ok(None) => unknown(&id),
             Err(e) => internal(e),
         }
@@ -887,7 +862,7 @@ async fn events(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
             changes.borrow_and_update();
             let (s2, id2) = (s.clone(), id.clone());
             let record = tokio::task::spawn_blocking(move || s2.store.get(&id2)).await.ok()?.ok().flatten()?;
-            let body = bake_json(&id, record.state, &s, record.error.as_deref(), record.seconds, record.plan.as_deref()).to_string();
+            let body = bake_json(&record, &s).to_string();
             let terminal = !matches!(record.state, State::Queued | State::Running);
             if body != last || terminal {
                 let event = Event::default().event("progress").data(body.clone());
@@ -932,18 +907,19 @@ async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
                 format!("bake {id} has {}: there is nothing to cancel, and it stays as it is", r.state.as_str()),
             ),
             Ok(Some(r)) => {
-                // Queued: cancel it before the worker claims it; if the worker got there first, it
-                // is running, and its bake is stopped instead.
-                if matches!(s.store.transition(&id, &[State::Queued], State::Canceled), Ok(true)) {
-                    // Its message is still in the worker's channel (skipped there): its place is free.
-                    s.release(&id);
-                } else if let Some(p) = s.progress(&id) {
-                    p.resubmitted.store(false, Ordering::SeqCst);
-                    p.user_cancel.store(true, Ordering::SeqCst);
-                    p.cancel.store(true, Ordering::SeqCst);
+                // Queued: canceled at once. Running: its worker is asked to stop (at once if it
+                // runs here, at its next lease renewal elsewhere) and it ends canceled.
+                match s.store.cancel(&id) {
+                    Ok(Some(super::store::Cancel::Stopping)) => {
+                        if let Some(p) = s.progress(&id) {
+                            p.cancel.store(true, Ordering::SeqCst);
+                        }
+                    }
+                    Ok(_) => {}
+                    Err(e) => return store_failure(e),
                 }
                 let r = s.store.get(&id).ok().flatten().unwrap_or(r);
-                (StatusCode::ACCEPTED, axum::Json(bake_json(&id, r.state, &s, r.error.as_deref(), r.seconds, r.plan.as_deref()))).into_response()
+                (StatusCode::ACCEPTED, axum::Json(bake_json(&r, &s))).into_response()
             }
             Ok(None) => unknown(&id),
             Err(e) => internal(e),
@@ -989,9 +965,7 @@ fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, Fra
     // Checked before planning: a bake that cannot serve costs no plan.
     let stored = std::fs::read(shared.store.bake_path(id)).map_err(Unreadable::Read);
     let recompute = |e: Unreadable| {
-        if shared.store.transition(id, &[State::Succeeded], State::Queued).is_ok_and(|moved| moved) {
-            shared.enqueue(id);
-        }
+        let _ = shared.store.recompute(id);
         FrameError::Recomputing(e)
     };
     let bake = stored.and_then(|bytes| Ok(crate::pipeline::bake_for_scene(&bytes, &scene)?)).map_err(recompute)?;

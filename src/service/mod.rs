@@ -2,7 +2,8 @@
 //! The only place that knows HTTP and async.
 //!
 //! - `api`: the routes (`/v1/bakes`, frames, health) and their RFC 9457 problem documents.
-//! - `store`: SQLite records and the content-addressed files.
+//! - `records`: the queue of record (SQLite by default, PostgreSQL for many nodes), leases.
+//! - `store`: the records and the content-addressed files.
 //! - `client`: the small blocking HTTP client of the CLI and the benchmark.
 //! - `bench`: `hairbake bench service`, the cache-reuse and load benchmark.
 //!
@@ -12,15 +13,18 @@
 //! CPU work never runs on the async workers: bakes run one at a time on a dedicated worker
 //! thread (each bake is itself parallel over rayon), frames on tokio's blocking pool. A bake's id
 //! is the blake3 of its normalised request (with `CODE`, the hash of the sources that bake and
-//! draw), so identical requests share one bake. Accepted bakes
-//! are in the database before the response is sent; after a crash, `run` puts bakes that were
-//! running back on the queue, so an accepted bake is never lost and a finished one never redone.
+//! draw), so identical requests share one bake. Accepted bakes are in the records before the
+//! response is sent, and the records are the queue: workers claim bakes and job frames there
+//! under a lease they renew (`records`), so work whose worker died goes back to the queue; a
+//! server alone on SQLite expires its last life's leases at start. An accepted bake is never
+//! lost and a finished one never redone.
 
 pub mod api;
 pub mod bench;
 pub mod client;
 pub mod listen;
 pub mod lru;
+pub mod records;
 pub mod store;
 
 use crate::pipeline::{BakeOptions, Planning, Session};
@@ -28,7 +32,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
-use store::{FrameState, State, Store, StoreError};
+use store::{BakeClaim, BakeOutcome, FrameState, Renewal, Store, StoreError};
 
 /// Limits and places of a server.
 #[derive(Clone)]
@@ -71,6 +75,11 @@ pub struct Config {
     /// Finished jobs, Idempotency-Keys and failed or canceled bakes older than this are
     /// forgotten (`Store::collect`, at start and every hour).
     pub retain: std::time::Duration,
+    /// Where the records live: SQLite in `data` (the default) or PostgreSQL.
+    pub database: store::Database,
+    /// How long a claim on a bake or frame lasts without a renewal (renewed every third of it):
+    /// a worker killed or frozen for longer loses its work to another.
+    pub lease: std::time::Duration,
 }
 
 impl std::fmt::Debug for Config {
@@ -92,6 +101,11 @@ impl std::fmt::Debug for Config {
             .field("max_hit_kib", &self.max_hit_kib)
             .field("max_render_pixels", &self.max_render_pixels)
             .field("retain", &self.retain)
+            .field("database", &match &self.database {
+                store::Database::Sqlite => "sqlite".to_string(),
+                store::Database::Postgres(url) => records::postgres::redacted(url),
+            })
+            .field("lease", &self.lease)
             // The token itself is never printed.
             .field("token", &self.token.as_ref().map(|_| "<redacted>"))
             .finish()
@@ -144,21 +158,20 @@ impl Config {
             max_hit_kib: 512 << 10,
             max_render_pixels: 4 * 4096 * 4096,
             retain: std::time::Duration::from_secs(30 * 24 * 3600),
+            database: store::Database::Sqlite,
+            lease: std::time::Duration::from_secs(30),
         }
     }
 }
 
-/// Progress of the running bake.
+/// Progress of a bake this process runs.
 #[derive(Default)]
 pub struct Progress {
     pub done: AtomicU64,
     pub total: AtomicU64,
-    /// Stops the bake (a user's DELETE, or shutdown).
+    /// Stops the bake (a DELETE, shutdown, or a lost lease); whether it then ends canceled or
+    /// queued again is the records' decision (`BakeOutcome::Stopped`).
     pub cancel: AtomicBool,
-    /// Set with `cancel` by a user's DELETE: the bake ends canceled, not queued again.
-    pub user_cancel: AtomicBool,
-    /// Set by a submission of the same bake after that DELETE: it ends queued again instead.
-    pub resubmitted: AtomicBool,
 }
 
 /// Shared state of a server.
@@ -169,11 +182,10 @@ const PLAN_CACHE_ENTRIES: usize = 16;
 pub struct Shared {
     pub config: Config,
     pub store: Store,
-    queue: std::sync::mpsc::Sender<String>,
-    /// Ids sent to the worker and still waiting: counted once each, released when the worker
-    /// takes them or a DELETE cancels them first.
-    queued: Mutex<std::collections::HashSet<String>>,
-    running: Mutex<HashMap<String, Arc<Progress>>>,
+    /// This process's name in the records' leases: host, pid and start time.
+    pub owner: String,
+    /// The bakes this process runs, with the claims they run under.
+    running: Mutex<HashMap<String, (BakeClaim, Arc<Progress>)>>,
     stopping: AtomicBool,
     pub metrics: Metrics,
     /// Recently used sessions (scene, plan, prefiltered environment, bake), by bake id: a
@@ -346,68 +358,33 @@ impl Requests {
 }
 
 impl Shared {
-    /// Takes a place in the queue for `id` if there is room (or it has one already): the check
-    /// and the count in one step, so concurrent submissions cannot overfill it.
-    pub(crate) fn reserve(&self, id: &str) -> bool {
-        let mut queued = self.queued.lock().unwrap_or_else(|e| e.into_inner());
-        if queued.contains(id) {
-            return true;
-        }
-        if queued.len() >= self.config.queue_capacity {
-            return false;
-        }
-        queued.insert(id.to_string());
-        true
-    }
-
-    /// Gives back `id`'s place (it was canceled while waiting, or never sent).
-    pub(crate) fn release(&self, id: &str) {
-        self.queued.lock().unwrap_or_else(|e| e.into_inner()).remove(id);
-    }
-
-    /// Sends a recorded bake to the worker (callers `reserve` first; recovered bakes at start
-    /// are counted whatever the capacity).
-    pub(crate) fn enqueue(&self, id: &str) {
-        self.queued.lock().unwrap_or_else(|e| e.into_inner()).insert(id.to_string());
-        let _ = self.queue.send(id.to_string());
-    }
-
     pub fn stopping(&self) -> bool {
         self.stopping.load(Ordering::SeqCst)
     }
 
-    /// Stops taking work: the running bake is cancelled (and queued again), the worker leaves.
+    /// Stops taking work: the running bake is stopped (and queued again), the workers leave.
     fn stop(&self) {
         self.stopping.store(true, Ordering::SeqCst);
-        for p in self.running.lock().unwrap_or_else(|e| e.into_inner()).values() {
+        for (_, p) in self.running.lock().unwrap_or_else(|e| e.into_inner()).values() {
             p.cancel.store(true, Ordering::SeqCst);
         }
-        let _ = self.queue.send(String::new());
-        // Wakes the job worker and the event streams.
+        // Wakes the workers and the event streams.
         self.store.changes.bump();
     }
 
-    pub fn queue_depth(&self) -> usize {
-        self.queued.lock().unwrap_or_else(|e| e.into_inner()).len()
+    /// Bakes waiting (0 if the records cannot say).
+    pub fn queue_depth(&self) -> u64 {
+        self.store.queued().unwrap_or(0)
     }
 
-    /// A submission of bake `id` while it runs: if a DELETE is stopping it, it is queued again
-    /// when it stops (true); false if it is not running (any more: its final state is stored).
-    pub(crate) fn resubmit_running(&self, id: &str) -> bool {
-        let running = self.running.lock().unwrap_or_else(|e| e.into_inner());
-        match running.get(id) {
-            Some(p) => {
-                if p.user_cancel.load(Ordering::SeqCst) {
-                    p.resubmitted.store(true, Ordering::SeqCst);
-                }
-                true
-            }
-            None => false,
-        }
-    }
-
+    /// The progress of bake `id` if this process runs it.
     pub fn progress(&self, id: &str) -> Option<Arc<Progress>> {
-        self.running.lock().unwrap_or_else(|e| e.into_inner()).get(id).cloned()
+        self.running.lock().unwrap_or_else(|e| e.into_inner()).get(id).map(|(_, p)| p.clone())
+    }
+
+    /// Nanoseconds from now to the end of a lease taken now.
+    fn lease_end(&self) -> i64 {
+        store::now_nanos().saturating_add(self.config.lease.as_nanos().min(i64::MAX as u128) as i64)
     }
 }
 
@@ -467,71 +444,81 @@ fn record_state(shared: &Shared, write: impl Fn() -> Result<(), StoreError>) -> 
     }
 }
 
-/// Runs queued bakes until the sender side closes or the server stops.
-fn worker(shared: Arc<Shared>, jobs: std::sync::mpsc::Receiver<String>) {
-    while let Ok(id) = jobs.recv() {
-        // Checked first: the wake-up sent at shutdown was never counted in the depth.
-        if shared.stopping.load(Ordering::SeqCst) {
-            break;
-        }
-        shared.release(&id);
-        let Ok(Some(record)) = shared.store.get(&id) else { continue };
+/// Claims queued bakes from the records and runs them, one at a time, until the server stops.
+fn worker(shared: Arc<Shared>) {
+    while !shared.stopping() {
+        // Read before looking, so a change made after the look still wakes the wait.
+        let seen = shared.store.changes.current();
+        let claim = match shared.store.claim_bake(&shared.owner, store::now_nanos(), shared.lease_end()) {
+            Ok(Some(claim)) => claim,
+            Ok(None) => {
+                shared.store.changes.wait_past(seen, shared.store.poll_interval());
+                continue;
+            }
+            Err(_) => {
+                // The records are out of reach (a full disk, a database restarting): try again later.
+                shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+                continue;
+            }
+        };
+        let id = claim.id.clone();
         let progress = Arc::new(Progress::default());
-        shared.running.lock().unwrap_or_else(|e| e.into_inner()).insert(id.clone(), progress.clone());
+        shared.running.lock().unwrap_or_else(|e| e.into_inner()).insert(id.clone(), (claim.clone(), progress.clone()));
         // Registered first, then checked: a shutdown either sees this bake or stops it here.
         if shared.stopping() {
-            shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
-            break;
-        }
-        // Claim it: only a queued bake runs (a DELETE may have canceled it, or it was queued
-        // twice and is already done).
-        if !matches!(shared.store.transition(&id, &[State::Queued], State::Running), Ok(true)) {
-            shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
-            continue;
+            progress.cancel.store(true, Ordering::SeqCst);
         }
         let start = std::time::Instant::now();
         // A panic in a bake fails that bake, not the worker.
-        let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_bake(&shared, &id, &record.request, &progress)))
-            .unwrap_or_else(|_| Err(BakeEnd::Failed("the bake panicked (a bug: please report it)".into())));
-        let seconds = Some(start.elapsed().as_secs_f64());
+        let result = if progress.cancel.load(Ordering::SeqCst) {
+            Err(BakeEnd::Stopped)
+        } else {
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| run_bake(&shared, &id, &claim.request, &progress)))
+                .unwrap_or_else(|_| Err(BakeEnd::Failed("the bake panicked (a bug: please report it)".into())))
+        };
+        let seconds = start.elapsed().as_secs_f64();
         shared.metrics.bake_micros.fetch_add(start.elapsed().as_micros() as u64, Ordering::Relaxed);
         shared.metrics.bakes_timed.fetch_add(1, Ordering::Relaxed);
-        // The final state is decided and stored under the running set's lock, so that a
-        // submission of the same bake (`resubmit_running`) either flags it before this reads the
-        // flag, or finds it gone and its final state stored.
-        let mut running = shared.running.lock().unwrap_or_else(|e| e.into_inner());
-        loop {
-            let (state, error, seconds) = match &result {
-                Ok(()) => (State::Succeeded, None, seconds),
-                // Canceled, then asked for again while it was stopping: it runs again.
-                Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) && progress.resubmitted.load(Ordering::SeqCst) => (State::Queued, None, None),
-                Err(BakeEnd::Stopped) if progress.user_cancel.load(Ordering::SeqCst) => (State::Canceled, None, seconds),
-                // Stopped by shutdown: back to the queue, resumed by the next start.
-                Err(BakeEnd::Stopped) => (State::Queued, None, None),
-                Err(BakeEnd::Failed(e)) => (State::Failed, Some(e.as_str()), seconds),
-            };
-            match shared.store.set_state(&id, state, error, seconds) {
-                Ok(()) => {
-                    if state == State::Queued && !shared.stopping() {
-                        shared.enqueue(&id);
-                    }
-                    break;
-                }
-                // Not stored on a full disk: the bake still shows as running, and the write is
-                // retried with the lock released (status reads go on), the decision made again
-                // each time. Unstored at shutdown (or for another reason), it stays `running`
-                // in the database and `recover` queues it.
-                Err(e) if e.storage_full() && !shared.stopping() => shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed),
-                Err(_) => break,
-            };
-            drop(running);
-            let seen = shared.store.changes.current();
-            shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
-            running = shared.running.lock().unwrap_or_else(|e| e.into_inner());
-        }
+        let outcome = match result {
+            Ok(()) => BakeOutcome::Succeeded { seconds },
+            // Canceled by a DELETE (unless asked for again meanwhile), or stopped by shutdown or
+            // a lost lease: the records decide which from the cancel request they hold.
+            Err(BakeEnd::Stopped) => BakeOutcome::Stopped { seconds },
+            Err(BakeEnd::Failed(error)) => BakeOutcome::Failed { error, seconds },
+        };
+        // On a full disk the final state is retried (1 s apart) while the bake still shows as
+        // running; unstored at shutdown it stays running with this process's lease, which the
+        // next start (SQLite) or another worker (PostgreSQL, once it expires) takes back.
+        record_state(&shared, || shared.store.finish_bake(&claim, &outcome).map(|_| ()));
         // Only now, with the final state stored: a status read in between would otherwise see a
         // running bake without its progress and report 0 after 1 (event streams went backwards).
-        running.remove(&id);
+        shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
+    }
+}
+
+/// Renews this process's leases every third of a lease, and records the progress of its bakes;
+/// a bake whose lease was lost, or that a DELETE on any node asks to stop, is stopped.
+fn lease_keeper(shared: Arc<Shared>) {
+    let every = (shared.config.lease / 3).clamp(std::time::Duration::from_millis(10), std::time::Duration::from_secs(10));
+    let mut next = std::time::Instant::now() + every;
+    while !shared.stopping() {
+        let seen = shared.store.changes.current();
+        let now = std::time::Instant::now();
+        if now < next {
+            shared.store.changes.wait_past(seen, next - now);
+            continue;
+        }
+        next = now + every;
+        let until = shared.lease_end();
+        let _ = shared.store.renew(&shared.owner, until);
+        let running: Vec<(BakeClaim, Arc<Progress>)> = shared.running.lock().unwrap_or_else(|e| e.into_inner()).values().cloned().collect();
+        for (claim, progress) in running {
+            let (done, total) = (progress.done.load(Ordering::Relaxed), progress.total.load(Ordering::Relaxed));
+            match shared.store.renew_bake(&claim, until, done, total) {
+                Ok(Renewal::Held { cancel: false }) | Err(_) => {}
+                Ok(Renewal::Held { cancel: true } | Renewal::Lost) => progress.cancel.store(true, Ordering::SeqCst),
+            }
+        }
     }
 }
 
@@ -541,25 +528,30 @@ fn job_worker(shared: Arc<Shared>) {
         // Read before looking, so a change made after the look still wakes the wait.
         let seen = shared.store.changes.current();
         shared.metrics.job_worker_looks.fetch_add(1, Ordering::Relaxed);
-        let Ok(Some((job, n))) = shared.store.next_job_frame() else {
-            // Woken by any write (a finished bake, a new job, shutdown); the timeout only
-            // bounds the damage of a missed wake-up.
-            shared.store.changes.wait_past(seen, std::time::Duration::from_secs(5));
-            continue;
+        let claim = match shared.store.claim_frame(&shared.owner, store::now_nanos(), shared.lease_end()) {
+            Ok(Some(claim)) => claim,
+            Ok(None) => {
+                // Woken by any write (a finished bake, a new job, shutdown); the timeout only
+                // bounds the damage of a missed wake-up (and, on a shared database, of writes
+                // other processes made).
+                shared.store.changes.wait_past(seen, shared.store.poll_interval());
+                continue;
+            }
+            Err(_) => {
+                // Nothing can be recorded (a full disk): wait for a change instead of spinning.
+                shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
+                shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+                continue;
+            }
         };
-        if shared.store.set_job_frame(&job.id, n, FrameState::Running, None).is_err() {
-            // Nothing can be recorded (a full disk): wait for a change instead of spinning.
-            shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
-            shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
-            continue;
-        }
+        let job = &claim.job;
         let request = shared.store.get(&job.bake).ok().flatten().map(|r| r.request);
         let Some(bake_job) = request.and_then(|r| serde_json::from_str::<BakeJob>(&r).ok()) else {
-            record_state(&shared, || shared.store.set_job_frame(&job.id, n, FrameState::Failed, Some("the bake's request is unreadable")));
+            record_state(&shared, || shared.store.finish_frame(&claim, FrameState::Failed, Some("the bake's request is unreadable")).map(|_| ()));
             continue;
         };
         let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            api::frame_bytes(&shared, &job.bake, &bake_job, n, &job.format, job.width, job.height)
+            api::frame_bytes(&shared, &job.bake, &bake_job, claim.frame, &job.format, job.width, job.height)
         }))
         .unwrap_or(Err(api::FrameError::Panicked));
         let (state, error) = match result {
@@ -568,8 +560,8 @@ fn job_worker(shared: Arc<Shared>) {
             Err(api::FrameError::Recomputing(_)) => (FrameState::Pending, None),
             Err(e) => (FrameState::Failed, Some(e.to_string())),
         };
-        // Unstored at shutdown, the frame stays `running`; `recover` makes it pending again.
-        record_state(&shared, || shared.store.set_job_frame(&job.id, n, state, error.as_deref()));
+        // Unstored at shutdown, the frame stays `running` under this process's lease.
+        record_state(&shared, || shared.store.finish_frame(&claim, state, error.as_deref()).map(|_| ()));
     }
 }
 
@@ -703,6 +695,13 @@ pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std:
     served
 }
 
+/// This process's name in the records' leases: host, pid and start time (unique across the
+/// processes sharing a database, and across restarts of one).
+fn owner_name() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "host".into());
+    format!("{host}:{}:{}", std::process::id(), store::now_nanos())
+}
+
 /// Serves on `listener` until `shutdown` resolves; then stops the worker, leaving an unfinished
 /// bake queued for the next start.
 pub async fn run(
@@ -735,15 +734,17 @@ async fn run_locked(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
     return_large_buffers_to_the_system();
-    let store = Store::open(&config.data, config.frame_cache_bytes)?;
-    let recovered = store.recover()?;
+    let store = Store::open_with(&config.data, config.frame_cache_bytes, &config.database)?;
+    // Alone on its records (SQLite in a locked `--data`), a server knows that every lease in
+    // them is its last life's: those runs were interrupted, and go back to the queue now.
+    if config.database == store::Database::Sqlite {
+        store.reap(i64::MAX)?;
+    }
     let (config_hit_kib, config_render_pixels) = (config.max_hit_kib.max(1) as usize, config.max_render_pixels);
-    let (tx, rx) = std::sync::mpsc::channel();
     let shared = Arc::new(Shared {
         config,
         store,
-        queue: tx,
-        queued: Mutex::new(Default::default()),
+        owner: owner_name(),
         running: Mutex::new(HashMap::new()),
         stopping: AtomicBool::new(false),
         metrics: Metrics::default(),
@@ -755,19 +756,11 @@ async fn run_locked(
         hit_budget: Arc::new(tokio::sync::Semaphore::new(config_hit_kib)),
         render_pixels: Admission::new(config_render_pixels),
     });
-    for id in &recovered {
-        shared.enqueue(id);
-    }
-    let worker_shared = shared.clone();
-    let worker_thread = std::thread::Builder::new()
-        .name("hairbake-bake".into())
-        .spawn(move || worker(worker_shared, rx))
-        .map_err(ServiceError::Thread)?;
-    let jobs_shared = shared.clone();
-    let jobs_thread = std::thread::Builder::new()
-        .name("hairbake-jobs".into())
-        .spawn(move || job_worker(jobs_shared))
-        .map_err(ServiceError::Thread)?;
+    let spawn = |name: &str, f: fn(Arc<Shared>)| {
+        let s = shared.clone();
+        std::thread::Builder::new().name(name.into()).spawn(move || f(s)).map_err(ServiceError::Thread)
+    };
+    let threads = [spawn("hairbake-bake", worker)?, spawn("hairbake-jobs", job_worker)?, spawn("hairbake-leases", lease_keeper)?];
     // The history nothing needs any more, forgotten at start and every hour after.
     let collector = {
         let shared = shared.clone();
@@ -800,7 +793,15 @@ async fn run_locked(
     listen::serve(listener, app, shared.config.limits, signal).await;
     collector.abort();
     shared.stop();
-    let _ = tokio::task::spawn_blocking(move || (worker_thread.join(), jobs_thread.join())).await;
+    let done = shared.clone();
+    let _ = tokio::task::spawn_blocking(move || {
+        for t in threads {
+            let _ = t.join();
+        }
+        // A clean stop hands back what it still holds (nothing counted as a crash).
+        let _ = done.store.release(&done.owner);
+    })
+    .await;
     Ok(())
 }
 
