@@ -35,8 +35,12 @@ pub enum Command {
     /// Decide which effects the scene calls for and which it can skip, with reasons, estimated
     /// costs and claimed errors (what `render` and `bake` then do).
     Plan(PlanCmdArgs),
-    /// Serve the bake API over HTTP (queues bakes, serves shaded frames).
+    /// Serve the bake API over HTTP (queues bakes, serves shaded frames); runs the workers too
+    /// unless --workers 0.
     Serve(ServeArgs),
+    /// Run bake and job workers alone, without HTTP, on records shared with `serve` nodes
+    /// (--database postgres://...) and a shared store.
+    Worker(WorkerArgs),
     /// Submit a bake to a server and print its id (for render-farm scripts).
     Submit(SubmitArgs),
     /// Print a bake's state on a server as JSON.
@@ -48,18 +52,50 @@ pub enum Command {
     Bench(BenchCommand),
 }
 
+/// Where records and files live, and how long a claim lasts: the flags `serve` and `worker` share.
+#[derive(Args)]
+pub struct FarmArgs {
+    /// Where the records (the queue of bakes, jobs and frames) live: `sqlite`, in --data, for one
+    /// server alone; or a postgres://USER@HOST/DB URL that many API nodes and workers share.
+    #[arg(long, env = "HAIRBAKE_DATABASE", default_value = "sqlite")]
+    pub database: String,
+    /// Where the bakes, the copies of request inputs and the cached frames live: file:///DIR, a
+    /// directory every process of a farm can reach (default: inside --data).
+    #[arg(long, env = "HAIRBAKE_STORE", value_parser = store_parser)]
+    pub store: Option<PathBuf>,
+    /// Seconds a worker's claim on a bake or frame lasts without renewal (renewed every third of
+    /// it): a worker killed or frozen longer loses its work to another.
+    #[arg(long, env = "HAIRBAKE_LEASE", default_value_t = 30.0, value_parser = seconds_parser)]
+    pub lease: f64,
+}
+
+#[derive(Args)]
+pub struct WorkerArgs {
+    /// Directory of this worker's own files (its lock; created if needed).
+    #[arg(long, env = "HAIRBAKE_DATA", default_value = "hairbake-worker-data")]
+    pub data: PathBuf,
+    #[command(flatten)]
+    pub farm: FarmArgs,
+}
+
 #[derive(Args)]
 pub struct ServeArgs {
     /// Address to listen on. Beyond loopback a token is required.
-    #[arg(long, default_value = "127.0.0.1:8080")]
+    #[arg(long, env = "HAIRBAKE_ADDR", default_value = "127.0.0.1:8080")]
     pub addr: std::net::SocketAddr,
     /// File whose first line is the bearer token that POST and DELETE requests must carry
     /// (also read from $HAIRBAKE_TOKEN). Required to listen beyond loopback.
-    #[arg(long)]
+    #[arg(long, env = "HAIRBAKE_TOKEN_FILE")]
     pub token_file: Option<PathBuf>,
     /// Directory of the database, bakes and cached frames (created if needed).
-    #[arg(long, default_value = "hairbake-data")]
+    #[arg(long, env = "HAIRBAKE_DATA", default_value = "hairbake-data")]
     pub data: PathBuf,
+    #[command(flatten)]
+    pub farm: FarmArgs,
+    /// Bake and job workers in this process: 1, or 0 for the API alone (workers run elsewhere
+    /// as `hairbake worker`; frames asked for over HTTP are still rendered here).
+    #[arg(long, env = "HAIRBAKE_WORKERS", default_value_t = 1, value_parser = clap::value_parser!(u32).range(0..=1))]
+    pub workers: u32,
     /// Directory whose files requested scenes may reference (skin OBJ, cyHair, environment
     /// maps, OBJ sequences); nothing outside it is read. Without it, file references are refused.
     #[arg(long)]
@@ -606,6 +642,20 @@ pub fn scene_desc(a: &SceneArgs, width: Option<u32>, height: Option<u32>) -> Res
 }
 
 /// A duration in seconds: finite, above 0 and at most a day.
+/// A store location: file:///DIR (an absolute directory).
+fn store_parser(text: &str) -> Result<PathBuf, String> {
+    if let Some(path) = text.strip_prefix("file://") {
+        if !path.starts_with('/') {
+            return Err(format!("{text}: a file store is file:///ABSOLUTE/DIR"));
+        }
+        return Ok(PathBuf::from(path));
+    }
+    if text.starts_with("s3://") {
+        return Err(format!("{text}: S3 stores are not in this build yet; use file:///DIR on a filesystem every process reaches"));
+    }
+    Err(format!("{text}: expected file:///DIR"))
+}
+
 fn seconds_parser(text: &str) -> Result<f64, String> {
     let s: f64 = text.parse().map_err(|_| format!("{text:?} is not a number of seconds"))?;
     if s.is_finite() && s > 0.0 && s <= 86_400.0 { Ok(s) } else { Err(format!("{text}: must be above 0 and at most 86400 seconds")) }

@@ -50,6 +50,7 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Serve(a) => serve(a),
+        Command::Worker(a) => worker(a),
         Command::Submit(a) => submit(a),
         Command::Status(a) => {
             let authority = client::authority(&a.server.server)?;
@@ -577,13 +578,37 @@ fn serve(a: ServeArgs) -> Result<()> {
         shutdown_deadline: std::time::Duration::from_secs_f64(a.shutdown_deadline),
     };
     let retain = std::time::Duration::from_secs_f64(a.retain_days * 86_400.0);
-    let config = hairbake::service::Config { token, files: a.files.clone(), limits, retain, ..hairbake::service::Config::new(a.data.clone()) };
+    let config = hairbake::service::Config {
+        token,
+        files: a.files.clone(),
+        limits,
+        retain,
+        workers: a.workers > 0,
+        ..farm_config(a.data.clone(), &a.farm)?
+    };
     config.check(a.addr)?;
     let open = if config.token.is_some() { "need the bearer token" } else { "are open (loopback only)" };
     Ok(hairbake::service::serve(a.addr, config, |addr| {
         say!("hairbake serving on http://{addr} (data in {})", a.data.display());
         say!("mutating requests {open}");
     })?)
+}
+
+/// The service configuration of `data` and the farm flags. (The database is parsed here, not by
+/// clap, whose message would repeat the value, password and all.)
+fn farm_config(data: PathBuf, a: &FarmArgs) -> Result<hairbake::service::Config> {
+    let database = a.database.parse().map_err(|e: String| anyhow::anyhow!("--database {e}"))?;
+    Ok(hairbake::service::Config {
+        database,
+        files_root: a.store.clone(),
+        lease: std::time::Duration::from_secs_f64(a.lease),
+        ..hairbake::service::Config::new(data)
+    })
+}
+
+fn worker(a: WorkerArgs) -> Result<()> {
+    let config = farm_config(a.data.clone(), &a.farm)?;
+    Ok(hairbake::service::work(config, |owner| say!("hairbake worker {owner} running (data in {})", a.data.display()))?)
 }
 
 fn submit(a: SubmitArgs) -> Result<()> {

@@ -1163,8 +1163,11 @@ fn finished_history_past_the_retention_time_is_forgotten_and_succeeded_bakes_sta
     let config = hairbake::service::Config { retain: Duration::ZERO, ..hairbake::service::Config::new(dir.path().to_path_buf()) };
     let server = Server::start_with(config);
     common::eventually(Duration::from_secs(30), "the finished job was never collected", || server.get(&format!("/v1/jobs/{id}")).status == 404);
-    let text = String::from_utf8(server.get("/metrics").body).unwrap();
-    assert_eq!(metric(&text, r#"hairbake_collected_total{what="jobs"}"#), Some(1.0), "{text}");
+    // Counted just after the records forgot it: wait for the count too.
+    common::eventually(Duration::from_secs(30), "the collection was never counted", || {
+        let text = String::from_utf8(server.get("/metrics").body).unwrap();
+        metric(&text, r#"hairbake_collected_total{what="jobs"}"#) == Some(1.0)
+    });
     assert_eq!(server.get(&format!("/v1/bakes/{bake}")).body_json()["state"], "succeeded");
     server.stop();
 }

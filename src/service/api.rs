@@ -298,6 +298,11 @@ async fn metrics(AxState(s): AxState<Arc<Shared>>) -> Response {
             s.store.bytes_stored(),
             load(&m.job_worker_looks)
         ));
+        let (bakes, frames) = s.store.leases(&s.owner).unwrap_or_default();
+        out.push_str(&format!(
+            "# HELP hairbake_leases Work this process holds under a lease, by kind.\n# TYPE hairbake_leases gauge\n\
+             hairbake_leases{{kind=\"bake\"}} {bakes}\nhairbake_leases{{kind=\"frame\"}} {frames}\n"
+        ));
         out.push_str("# HELP hairbake_job_frames Job frames by state.\n# TYPE hairbake_job_frames gauge\n");
         for (state, n) in s.store.job_frame_counts().unwrap_or_default() {
             out.push_str(&format!("hairbake_job_frames{{state=\"{state}\"}} {n}\n"));

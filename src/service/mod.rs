@@ -80,6 +80,12 @@ pub struct Config {
     /// How long a claim on a bake or frame lasts without a renewal (renewed every third of it):
     /// a worker killed or frozen for longer loses its work to another.
     pub lease: std::time::Duration,
+    /// Directory of the bakes, inputs and cached frames, shared by every process of a farm
+    /// (None: inside `data`). Content-addressed and written once, atomically.
+    pub files_root: Option<PathBuf>,
+    /// Whether this process runs the bake and job workers (`hairbake serve --workers 0`: the API
+    /// alone; frames asked for over HTTP are still rendered here).
+    pub workers: bool,
 }
 
 impl std::fmt::Debug for Config {
@@ -106,6 +112,8 @@ impl std::fmt::Debug for Config {
                 store::Database::Postgres(url) => records::postgres::redacted(url),
             })
             .field("lease", &self.lease)
+            .field("files_root", &self.files_root)
+            .field("workers", &self.workers)
             // The token itself is never printed.
             .field("token", &self.token.as_ref().map(|_| "<redacted>"))
             .finish()
@@ -160,6 +168,8 @@ impl Config {
             retain: std::time::Duration::from_secs(30 * 24 * 3600),
             database: store::Database::Sqlite,
             lease: std::time::Duration::from_secs(30),
+            files_root: None,
+            workers: true,
         }
     }
 }
@@ -630,6 +640,8 @@ pub enum ServiceError {
     Locked { dir: String, holder: String },
     #[error("locking --data {dir}: {source}")]
     Lock { dir: String, source: std::io::Error },
+    #[error("a worker needs records that other processes share: --database postgres://USER@HOST/DB (SQLite in --data is one server's own)")]
+    WorkerNeedsSharedRecords,
 }
 
 /// The exclusive hold of one server on its `--data` directory: an advisory lock on `DIR/lock`
@@ -666,6 +678,22 @@ impl DataLock {
 
 /// `hairbake serve`: serves on `addr` until Ctrl-C or SIGTERM, on a runtime of its own; `ready`
 /// is told the bound address (port 0 picks one) before the first request is taken.
+/// Resolves on SIGTERM or Ctrl-C.
+async fn terminated() {
+    let ctrl_c = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut term) => tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} },
+            Err(_) => {
+                let _ = ctrl_c.await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = ctrl_c.await;
+}
+
 pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std::net::SocketAddr)) -> Result<(), ServiceError> {
     // Before anything listens: a second server on the same directory is refused at once.
     let lock = DataLock::acquire(&config.data)?;
@@ -673,26 +701,79 @@ pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std:
     let served = runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(addr).await.map_err(|source| ServiceError::Bind { addr, source })?;
         ready(listener.local_addr().map_err(ServiceError::Serve)?);
-        let shutdown = async {
-            let ctrl_c = tokio::signal::ctrl_c();
-            #[cfg(unix)]
-            {
-                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                    Ok(mut term) => tokio::select! { _ = ctrl_c => {}, _ = term.recv() => {} },
-                    Err(_) => {
-                        let _ = ctrl_c.await;
-                    }
-                }
-            }
-            #[cfg(not(unix))]
-            let _ = ctrl_c.await;
-        };
-        run_locked(listener, config, lock, shutdown).await
+        run_locked(listener, config, lock, terminated()).await
     });
     // Past the drain deadline nothing waits: a render still running on the blocking pool is
     // abandoned (its frame was never stored; the next request renders it again).
     runtime.shutdown_timeout(std::time::Duration::from_secs(1));
     served
+}
+
+/// Opens the store and starts the worker threads of `config` (none but the lease keeper without
+/// `config.workers`).
+fn start(config: Config) -> Result<(Arc<Shared>, Vec<std::thread::JoinHandle<()>>), ServiceError> {
+    let files = config.files_root.clone().unwrap_or_else(|| config.data.clone());
+    let store = Store::open_with(&files, config.frame_cache_bytes, &config.database, &config.data)?;
+    // Alone on its records (SQLite in a locked `--data`), a server knows that every lease in
+    // them is its last life's: those runs were interrupted, and go back to the queue now.
+    if config.database == store::Database::Sqlite {
+        store.reap(i64::MAX)?;
+    }
+    let (config_hit_kib, config_render_pixels) = (config.max_hit_kib.max(1) as usize, config.max_render_pixels);
+    let workers = config.workers;
+    let shared = Arc::new(Shared {
+        config,
+        store,
+        owner: owner_name(),
+        running: Mutex::new(HashMap::new()),
+        stopping: AtomicBool::new(false),
+        metrics: Metrics::default(),
+        warm: Mutex::new(Default::default()),
+        plans: crate::plan::cache::Memory::new(PLAN_CACHE_ENTRIES),
+        hot: Mutex::new(Default::default()),
+        ready: Mutex::new(HashMap::new()),
+        streams: AtomicUsize::new(0),
+        hit_budget: Arc::new(tokio::sync::Semaphore::new(config_hit_kib)),
+        render_pixels: Admission::new(config_render_pixels),
+    });
+    let spawn = |name: &str, f: fn(Arc<Shared>)| {
+        let s = shared.clone();
+        std::thread::Builder::new().name(name.into()).spawn(move || f(s)).map_err(ServiceError::Thread)
+    };
+    let mut threads = vec![spawn("hairbake-leases", lease_keeper)?];
+    if workers {
+        threads.push(spawn("hairbake-bake", worker)?);
+        threads.push(spawn("hairbake-jobs", job_worker)?);
+    }
+    Ok((shared, threads))
+}
+
+/// Stops the workers of `start` and waits for them, then hands back the leases still held.
+fn finish(shared: &Shared, threads: Vec<std::thread::JoinHandle<()>>) {
+    shared.stop();
+    for t in threads {
+        let _ = t.join();
+    }
+    // A clean stop hands back what it still holds (nothing counted as a crash).
+    let _ = shared.store.release(&shared.owner);
+}
+
+/// Runs the workers alone, without HTTP (`hairbake worker`), until SIGTERM or Ctrl-C: then the
+/// running bake is stopped and queued again, the frame being rendered finished, and every lease
+/// handed back. Needs records that other processes share (PostgreSQL). `ready` gets the
+/// worker's name in the leases once it runs.
+pub fn work(config: Config, ready: impl FnOnce(&str)) -> Result<(), ServiceError> {
+    if config.database == store::Database::Sqlite {
+        return Err(ServiceError::WorkerNeedsSharedRecords);
+    }
+    let _lock = DataLock::acquire(&config.data)?;
+    return_large_buffers_to_the_system();
+    let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(ServiceError::Serve)?;
+    let (shared, threads) = start(Config { workers: true, ..config })?;
+    ready(&shared.owner);
+    runtime.block_on(terminated());
+    finish(&shared, threads);
+    Ok(())
 }
 
 /// This process's name in the records' leases: host, pid and start time (unique across the
@@ -734,33 +815,7 @@ async fn run_locked(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServiceError> {
     return_large_buffers_to_the_system();
-    let store = Store::open_with(&config.data, config.frame_cache_bytes, &config.database)?;
-    // Alone on its records (SQLite in a locked `--data`), a server knows that every lease in
-    // them is its last life's: those runs were interrupted, and go back to the queue now.
-    if config.database == store::Database::Sqlite {
-        store.reap(i64::MAX)?;
-    }
-    let (config_hit_kib, config_render_pixels) = (config.max_hit_kib.max(1) as usize, config.max_render_pixels);
-    let shared = Arc::new(Shared {
-        config,
-        store,
-        owner: owner_name(),
-        running: Mutex::new(HashMap::new()),
-        stopping: AtomicBool::new(false),
-        metrics: Metrics::default(),
-        warm: Mutex::new(Default::default()),
-        plans: crate::plan::cache::Memory::new(PLAN_CACHE_ENTRIES),
-        hot: Mutex::new(Default::default()),
-        ready: Mutex::new(HashMap::new()),
-        streams: AtomicUsize::new(0),
-        hit_budget: Arc::new(tokio::sync::Semaphore::new(config_hit_kib)),
-        render_pixels: Admission::new(config_render_pixels),
-    });
-    let spawn = |name: &str, f: fn(Arc<Shared>)| {
-        let s = shared.clone();
-        std::thread::Builder::new().name(name.into()).spawn(move || f(s)).map_err(ServiceError::Thread)
-    };
-    let threads = [spawn("hairbake-bake", worker)?, spawn("hairbake-jobs", job_worker)?, spawn("hairbake-leases", lease_keeper)?];
+    let (shared, threads) = start(config)?;
     // The history nothing needs any more, forgotten at start and every hour after.
     let collector = {
         let shared = shared.clone();
@@ -794,14 +849,7 @@ async fn run_locked(
     collector.abort();
     shared.stop();
     let done = shared.clone();
-    let _ = tokio::task::spawn_blocking(move || {
-        for t in threads {
-            let _ = t.join();
-        }
-        // A clean stop hands back what it still holds (nothing counted as a crash).
-        let _ = done.store.release(&done.owner);
-    })
-    .await;
+    let _ = tokio::task::spawn_blocking(move || finish(&done, threads)).await;
     Ok(())
 }
 

@@ -79,17 +79,17 @@ impl Store {
     /// Opens (creating if needed) the store in `root` with its records in SQLite there, keeping
     /// frames to `frame_cap` bytes.
     pub fn open(root: &Path, frame_cap: u64) -> Result<Store, StoreError> {
-        Store::open_with(root, frame_cap, &Database::Sqlite)
+        Store::open_with(root, frame_cap, &Database::Sqlite, root)
     }
 
-    /// `open` with the records in `database`.
-    pub fn open_with(root: &Path, frame_cap: u64, database: &Database) -> Result<Store, StoreError> {
+    /// `open` with the records in `database` (SQLite: in `data`), the files in `root`.
+    pub fn open_with(root: &Path, frame_cap: u64, database: &Database, data: &Path) -> Result<Store, StoreError> {
         for dir in [root.to_path_buf(), root.join("bakes"), root.join("frames"), root.join("inputs")] {
             std::fs::create_dir_all(&dir).map_err(|e| StoreError::open(format!("creating {}", dir.display()), e))?;
         }
         let changes = Arc::new(Changes::default());
         let records: Box<dyn Records> = match database {
-            Database::Sqlite => Box::new(super::records::sqlite::Sqlite::open(&root.join("hairbake.db"), changes.clone())?),
+            Database::Sqlite => Box::new(super::records::sqlite::Sqlite::open(&data.join("hairbake.db"), changes.clone())?),
             Database::Postgres(url) => Box::new(super::records::postgres::Postgres::open(url, changes.clone())?),
         };
         // Temporary files of writes a crash interrupted are never under a final name: drop them.

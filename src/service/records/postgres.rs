@@ -80,16 +80,14 @@ impl Postgres {
             config.connect_timeout(std::time::Duration::from_secs(10));
         }
         config.application_name("hairbake");
-        let mut first = Connection { config: config.clone(), client: None };
-        first.client().map_err(|e| StoreError::open(format!("connecting to {label}"), e))?;
-        migrate(first.client()?).map_err(|e| StoreError::open(format!("migrating {label}"), e))?;
+        // Every client is made, used and dropped on its own thread, never on the caller's
+        // (which may be one of the service's runtime).
         let (tx, rx) = mpsc::channel::<Task>();
         let rx = Arc::new(Mutex::new(rx));
         let mut threads = Vec::new();
-        let mut first = Some(first);
         for i in 0..CONNECTIONS {
             let rx = rx.clone();
-            let mut connection = first.take().unwrap_or(Connection { config: config.clone(), client: None });
+            let mut connection = Connection { config: config.clone(), client: None };
             let thread = std::thread::Builder::new()
                 .name(format!("hairbake-pg{i}"))
                 .spawn(move || {
@@ -104,7 +102,10 @@ impl Postgres {
                 .map_err(|e| StoreError::open("starting a database thread", e))?;
             threads.push(thread);
         }
-        Ok(Postgres { tasks: Mutex::new(Some(tx)), threads: Mutex::new(threads), changes, config })
+        let db = Postgres { tasks: Mutex::new(Some(tx)), threads: Mutex::new(threads), changes, config };
+        db.call(|_| Ok(())).map_err(|e| StoreError::open(format!("connecting to {label}"), e))?;
+        db.call(migrate).map_err(|e| StoreError::open(format!("migrating {label}"), e))?;
+        Ok(db)
     }
 
     /// Runs `f` on a connection thread and waits for its answer.

@@ -1,0 +1,163 @@
+//! Many processes on one queue of record: API nodes (`serve --workers 0`) and workers
+//! (`hairbake worker`) sharing a PostgreSQL database and a file store. A worker killed with
+//! `kill -9` mid-bake, or frozen with SIGSTOP past its lease, loses the bake to another, which
+//! finishes it byte for byte as one uninterrupted worker would; a late completion from the frozen
+//! one is refused; a second API node answers for bakes submitted to the first.
+//!
+//! Needs a PostgreSQL server: `HAIRBAKE_TEST_POSTGRES` names one (`.ci/run` starts it); without
+//! it every test here skips with a message.
+
+mod common;
+
+use common::{Http, ResponseExt};
+use std::io::BufRead;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A database of its own on the server `HAIRBAKE_TEST_POSTGRES` names: its URL, and a guard
+/// that drops it.
+fn database() -> Option<(String, impl Drop)> {
+    let Ok(url) = std::env::var("HAIRBAKE_TEST_POSTGRES") else {
+        eprintln!("skipped: HAIRBAKE_TEST_POSTGRES is not set (.ci/run starts a PostgreSQL server on loopback and sets it)");
+        return None;
+    };
+    struct Guard(String, String);
+    impl Drop for Guard {
+        fn drop(&mut self) {
+            if let Ok(mut c) = postgres::Client::connect(&self.0, postgres::NoTls) {
+                let _ = c.batch_execute(&format!("DROP DATABASE IF EXISTS {} WITH (FORCE)", self.1));
+            }
+        }
+    }
+    let name = format!("hairbake_farm_{}_{}", std::process::id(), std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().subsec_nanos());
+    postgres::Client::connect(&url, postgres::NoTls).expect("connecting to HAIRBAKE_TEST_POSTGRES").batch_execute(&format!("CREATE DATABASE {name}")).unwrap();
+    let (base, _) = url.rsplit_once('/').expect("a URL naming a database");
+    Some((format!("{base}/{name}"), Guard(url, name)))
+}
+
+/// Starts `hairbake ARGS` and waits for its first line on stdout.
+fn start(args: &[&str]) -> (Child, String) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    (child, line)
+}
+
+/// An API node without workers.
+fn api(data: &Path, db: &str, store: &Path) -> (Child, Http) {
+    let store = format!("file://{}", store.display());
+    let (child, line) = start(&["serve", "--addr", "127.0.0.1:0", "--workers", "0", "--lease", "2", "--database", db, "--store", &store, "--data", data.to_str().unwrap()]);
+    let addr = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).expect("address line").to_string();
+    (child, Http { addr })
+}
+
+fn worker(data: &Path, db: &str, store: &Path) -> Child {
+    let store = format!("file://{}", store.display());
+    let (child, line) = start(&["worker", "--lease", "2", "--database", db, "--store", &store, "--data", data.to_str().unwrap()]);
+    assert!(line.contains("worker") && line.contains("running"), "{line}");
+    child
+}
+
+fn bake_state(api: &Http, id: &str) -> String {
+    api.get(&format!("/v1/bakes/{id}")).body_json()["state"].as_str().unwrap().to_string()
+}
+
+fn wait_for(what: &str, limit: Duration, mut done: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !done() {
+        assert!(start.elapsed() < limit, "{what}: not within {limit:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn signal(child: &Child, sig: &str) {
+    assert!(Command::new("kill").args([sig, &child.id().to_string()]).status().unwrap().success());
+}
+
+/// The bake the request below makes, uninterrupted, through the library.
+fn uninterrupted() -> Vec<u8> {
+    let scene = common::default_scene(3000, 1024, 768);
+    let options = hairbake::pipeline::BakeOptions { source: hairbake::bake::Source::Raytrace, rays: 128, ..Default::default() };
+    let session = hairbake::pipeline::Session::new(scene, &hairbake::pipeline::Planning::Occlusion);
+    let (bake, _) = session.bake(&options, None, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+    hairbake::bake::file::encode(&bake)
+}
+
+const REQUEST: &str = r#"{"scene": "furry-torus", "strands": 3000, "rays": 128, "source": "raytrace"}"#;
+
+#[test]
+fn a_bake_outlives_a_killed_and_a_frozen_worker_and_any_api_node_answers_for_it() {
+    let Some((db, _guard)) = database() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let (store, a, b) = (dir.path().join("store"), dir.path().join("a"), dir.path().join("b"));
+    let (mut node_a, http_a) = api(&a, &db, &store);
+    let (mut node_b, http_b) = api(&b, &db, &store);
+    let mut w1 = worker(&dir.path().join("w1"), &db, &store);
+
+    let r = http_a.request("POST", "/v1/bakes", &[("Content-Type", "application/json")], REQUEST.as_bytes());
+    assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
+    let id = r.body_json()["id"].as_str().unwrap().to_string();
+    // The same request on the other node is the same bake, not a second one.
+    let again = http_b.request("POST", "/v1/bakes", &[("Content-Type", "application/json")], REQUEST.as_bytes());
+    assert_eq!(again.body_json()["id"], id.as_str());
+
+    // The first worker claims it and is killed without warning.
+    wait_for("running on worker 1", Duration::from_secs(30), || bake_state(&http_b, &id) == "running");
+    std::thread::sleep(Duration::from_millis(300));
+    w1.kill().unwrap();
+    w1.wait().unwrap();
+    // The second claims it once the lease (2 s) expires, and is frozen while it bakes.
+    let mut w2 = worker(&dir.path().join("w2"), &db, &store);
+    let mut client = postgres::Client::connect(&db, postgres::NoTls).unwrap();
+    let attempt = |c: &mut postgres::Client| -> i64 { c.query_one("SELECT attempt FROM bakes WHERE id = $1", &[&id]).unwrap().get(0) };
+    wait_for("claimed again", Duration::from_secs(30), || attempt(&mut client) == 2);
+    std::thread::sleep(Duration::from_millis(300));
+    signal(&w2, "-STOP");
+    // A third finishes it after the frozen one's lease expires.
+    let mut w3 = worker(&dir.path().join("w3"), &db, &store);
+    wait_for("succeeded", Duration::from_secs(180), || bake_state(&http_a, &id) == "succeeded");
+    assert_eq!(attempt(&mut client), 3);
+    let finished = std::fs::read(store.join(format!("bakes/{id}.hbake"))).unwrap();
+    // Thawed, the frozen worker finds its lease lost: its late completion changes nothing.
+    signal(&w2, "-CONT");
+    std::thread::sleep(Duration::from_secs(3));
+    let v = http_b.get(&format!("/v1/bakes/{id}")).body_json();
+    assert_eq!((v["state"].as_str(), v["progress"].as_f64()), (Some("succeeded"), Some(1.0)), "{v}");
+    assert_eq!(attempt(&mut client), 3, "nobody claimed it again");
+    assert!(std::fs::read(store.join(format!("bakes/{id}.hbake"))).unwrap() == finished);
+    assert!(finished == uninterrupted(), "the bake differs from an uninterrupted one");
+
+    // A job submitted to one node renders on the worker, and its frame is served by the other.
+    let job = format!(r#"{{"bake": {REQUEST}, "first": 0, "last": 0, "width": 64, "height": 48}}"#);
+    let r = http_a.request("POST", "/v1/jobs", &[("Content-Type", "application/json")], job.as_bytes());
+    assert!(matches!(r.status, 200 | 201 | 202), "{}", String::from_utf8_lossy(&r.body));
+    let job_id = r.body_json()["id"].as_str().unwrap().to_string();
+    wait_for("the job's frames", Duration::from_secs(60), || {
+        let v = http_b.get(&format!("/v1/jobs/{job_id}")).body_json();
+        v["frames"].as_array().is_some_and(|f| f.iter().all(|f| f["state"] == "done"))
+    });
+    let r = http_b.get(&format!("/v1/bakes/{id}/frames/0?format=png&width=64&height=48"));
+    assert_eq!(r.status, 200);
+    assert!(r.body.starts_with(b"\x89PNG"));
+    let metrics = String::from_utf8(http_a.get("/metrics").body).unwrap();
+    assert!(metrics.contains("hairbake_leases{kind=\"bake\"} 0"), "an API node without workers holds no lease");
+
+    for child in [&mut w2, &mut w3, &mut node_a, &mut node_b] {
+        child.kill().unwrap();
+        child.wait().unwrap();
+    }
+}
+
+#[test]
+fn a_worker_refuses_records_of_its_own_and_a_bad_database_is_named() {
+    let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["worker", "--data", "/nonexistent/w"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("a worker needs records that other processes share"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--database", "mysql://u:pw@h/db"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("expected `sqlite` or a postgres://") && !err.contains("pw"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--store", "s3://bucket/x"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("S3 stores are not in this build yet"), "{err}");
+}
