@@ -57,7 +57,7 @@ pub enum Command {
 pub struct FarmArgs {
     /// Where the records (the queue of bakes, jobs and frames) live: `sqlite`, in --data, for one
     /// server alone; or a postgres://USER@HOST/DB URL that many API nodes and workers share.
-    #[arg(long, env = "HAIRBAKE_DATABASE", default_value = "sqlite")]
+    #[arg(long, env = "HAIRBAKE_DATABASE", hide_env_values = true, default_value = "sqlite")]
     pub database: String,
     /// Where the bakes, the copies of request inputs and the cached frames live: file:///DIR, a
     /// directory every process of a farm can reach (default: inside --data).
@@ -222,6 +222,24 @@ pub enum BenchCommand {
     /// The whole commands a user times (re-shade, first frame, ray-traced bakes, a probe-lit
     /// frame), alternated in one run, beside Blender Cycles rendering the same scene.
     Speed(BenchSpeedArgs),
+    /// The queue of record and scale-out: claim latency with 100,000 frames queued (SQLite and
+    /// PostgreSQL side by side), then with real processes on PostgreSQL the time from a worker's
+    /// kill -9 to its bake running elsewhere, and job frames per second with 1, 2 and 3 workers.
+    Farm(BenchFarmArgs),
+}
+
+#[derive(Args)]
+pub struct BenchFarmArgs {
+    /// A PostgreSQL server to measure on (a database of its own is made there and dropped);
+    /// without it, SQLite alone.
+    #[arg(long)]
+    pub database: Option<String>,
+    /// Strands of the bent torus the job frames show.
+    #[arg(long, default_value_t = 20_000, value_parser = clap::value_parser!(u32).range(1..=500_000))]
+    pub strands: u32,
+    /// Frames of the job per row.
+    #[arg(long, default_value_t = 24, value_parser = clap::value_parser!(u32).range(1..=10_000))]
+    pub frames: u32,
 }
 
 #[derive(Args)]

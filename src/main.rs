@@ -83,6 +83,10 @@ fn run(cli: Cli) -> Result<()> {
             Ok(())
         }
         Command::Bench(BenchCommand::Speed(a)) => bench_speed(a),
+        Command::Bench(BenchCommand::Farm(a)) => {
+            say!("{}", hairbake::service::farm_bench::farm_ladder(a.database.as_deref(), a.strands, a.frames, &log)?);
+            Ok(())
+        }
         Command::Bench(BenchCommand::Accuracy(a)) => bench_accuracy(a),
         Command::Bench(BenchCommand::Split(a)) => bench_split(a),
         Command::Bench(BenchCommand::Docs(a)) => bench_docs(a),

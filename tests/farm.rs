@@ -36,23 +36,33 @@ fn database() -> Option<(String, impl Drop)> {
     Some((format!("{base}/{name}"), Guard(url, name)))
 }
 
+/// A child process, killed when dropped (so that a failing test leaves none behind).
+struct Proc(Child);
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// Starts `hairbake ARGS` and waits for its first line on stdout.
-fn start(args: &[&str]) -> (Child, String) {
+fn start(args: &[&str]) -> (Proc, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(args).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().unwrap();
     let mut line = String::new();
     std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-    (child, line)
+    (Proc(child), line)
 }
 
 /// An API node without workers.
-fn api(data: &Path, db: &str, store: &Path) -> (Child, Http) {
+fn api(data: &Path, db: &str, store: &Path) -> (Proc, Http) {
     let store = format!("file://{}", store.display());
     let (child, line) = start(&["serve", "--addr", "127.0.0.1:0", "--workers", "0", "--lease", "2", "--database", db, "--store", &store, "--data", data.to_str().unwrap()]);
     let addr = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).expect("address line").to_string();
     (child, Http { addr })
 }
 
-fn worker(data: &Path, db: &str, store: &Path) -> Child {
+fn worker(data: &Path, db: &str, store: &Path) -> Proc {
     let store = format!("file://{}", store.display());
     let (child, line) = start(&["worker", "--lease", "2", "--database", db, "--store", &store, "--data", data.to_str().unwrap()]);
     assert!(line.contains("worker") && line.contains("running"), "{line}");
@@ -71,8 +81,8 @@ fn wait_for(what: &str, limit: Duration, mut done: impl FnMut() -> bool) {
     }
 }
 
-fn signal(child: &Child, sig: &str) {
-    assert!(Command::new("kill").args([sig, &child.id().to_string()]).status().unwrap().success());
+fn signal(child: &Proc, sig: &str) {
+    assert!(Command::new("kill").args([sig, &child.0.id().to_string()]).status().unwrap().success());
 }
 
 /// The bake the request below makes, uninterrupted, through the library.
@@ -91,9 +101,9 @@ fn a_bake_outlives_a_killed_and_a_frozen_worker_and_any_api_node_answers_for_it(
     let Some((db, _guard)) = database() else { return };
     let dir = tempfile::tempdir().unwrap();
     let (store, a, b) = (dir.path().join("store"), dir.path().join("a"), dir.path().join("b"));
-    let (mut node_a, http_a) = api(&a, &db, &store);
-    let (mut node_b, http_b) = api(&b, &db, &store);
-    let mut w1 = worker(&dir.path().join("w1"), &db, &store);
+    let (_node_a, http_a) = api(&a, &db, &store);
+    let (_node_b, http_b) = api(&b, &db, &store);
+    let w1 = worker(&dir.path().join("w1"), &db, &store);
 
     let r = http_a.request("POST", "/v1/bakes", &[("Content-Type", "application/json")], REQUEST.as_bytes());
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
@@ -105,21 +115,22 @@ fn a_bake_outlives_a_killed_and_a_frozen_worker_and_any_api_node_answers_for_it(
     // The first worker claims it and is killed without warning.
     wait_for("running on worker 1", Duration::from_secs(30), || bake_state(&http_b, &id) == "running");
     std::thread::sleep(Duration::from_millis(300));
-    w1.kill().unwrap();
-    w1.wait().unwrap();
+    drop(w1);
     // The second claims it once the lease (2 s) expires, and is frozen while it bakes.
-    let mut w2 = worker(&dir.path().join("w2"), &db, &store);
+    let w2 = worker(&dir.path().join("w2"), &db, &store);
     let mut client = postgres::Client::connect(&db, postgres::NoTls).unwrap();
     let attempt = |c: &mut postgres::Client| -> i64 { c.query_one("SELECT attempt FROM bakes WHERE id = $1", &[&id]).unwrap().get(0) };
     wait_for("claimed again", Duration::from_secs(30), || attempt(&mut client) == 2);
     std::thread::sleep(Duration::from_millis(300));
     signal(&w2, "-STOP");
     // A third finishes it after the frozen one's lease expires.
-    let mut w3 = worker(&dir.path().join("w3"), &db, &store);
+    let _w3 = worker(&dir.path().join("w3"), &db, &store);
     wait_for("succeeded", Duration::from_secs(180), || bake_state(&http_a, &id) == "succeeded");
     assert_eq!(attempt(&mut client), 3);
     let finished = std::fs::read(store.join(format!("bakes/{id}.hbake"))).unwrap();
-    // Thawed, the frozen worker finds its lease lost: its late completion changes nothing.
+    // Thawed, the frozen worker finds its lease lost (its next renewal stops its bake) and its
+    // late completion changes nothing. (That a completion with a stale attempt is refused while
+    // the new attempt still runs is `records::conformance`'s.)
     signal(&w2, "-CONT");
     std::thread::sleep(Duration::from_secs(3));
     let v = http_b.get(&format!("/v1/bakes/{id}")).body_json();
@@ -140,13 +151,6 @@ fn a_bake_outlives_a_killed_and_a_frozen_worker_and_any_api_node_answers_for_it(
     let r = http_b.get(&format!("/v1/bakes/{id}/frames/0?format=png&width=64&height=48"));
     assert_eq!(r.status, 200);
     assert!(r.body.starts_with(b"\x89PNG"));
-    let metrics = String::from_utf8(http_a.get("/metrics").body).unwrap();
-    assert!(metrics.contains("hairbake_leases{kind=\"bake\"} 0"), "an API node without workers holds no lease");
-
-    for child in [&mut w2, &mut w3, &mut node_a, &mut node_b] {
-        child.kill().unwrap();
-        child.wait().unwrap();
-    }
 }
 
 #[test]
@@ -160,4 +164,20 @@ fn a_worker_refuses_records_of_its_own_and_a_bad_database_is_named() {
     let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--store", "s3://bucket/x"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("S3 stores are not in this build yet"), "{err}");
+    // Configurations that cannot work are refused before anything starts.
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("d");
+    let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--addr", "127.0.0.1:0", "--workers", "0", "--data"]).arg(&data).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--workers 0 with SQLite records: nothing would run the bakes"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_hairbake"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--database", "postgres://farm:pw@127.0.0.1:1/hb", "--data"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("needs --store file:///DIR") && !err.contains("pw"), "{err}");
+    // The password in the environment is not shown by --help.
+    let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--help"]).env("HAIRBAKE_DATABASE", "postgres://farm:s3cret@h/db").output().unwrap();
+    assert!(!String::from_utf8_lossy(&out.stdout).contains("s3cret"));
 }

@@ -587,8 +587,13 @@ fn canceled_bakes_do_not_count_as_queued() {
         }
         let metrics = String::from_utf8(server.get("/metrics").body).unwrap();
         assert!(metrics.contains("hairbake_queue_depth 0\n"), "round {round}:\n{metrics}");
+        // The running bake is this server's, under a lease.
+        assert!(metrics.contains("hairbake_leases{kind=\"bake\"} 1\n"), "round {round}:\n{metrics}");
     }
     server.request("DELETE", &format!("/v1/bakes/{slow}"), &[], b"");
+    common::eventually(Duration::from_secs(30), "the canceled bake's lease was never given back", || {
+        String::from_utf8(server.get("/metrics").body).unwrap().contains("hairbake_leases{kind=\"bake\"} 0\n")
+    });
     server.stop();
 }
 

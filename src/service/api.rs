@@ -905,29 +905,30 @@ async fn cancel(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) -> Res
         if !valid_id(&id) {
             return unknown(&id);
         }
-        match s.store.get(&id) {
-            Ok(Some(r)) if matches!(r.state, State::Succeeded | State::Failed) => problem(
+        // Decided in one step of the records: queued is canceled at once; running, its worker is
+        // asked to stop (at once if it runs here, at its next lease renewal elsewhere) and it
+        // ends canceled; ended is left as it is.
+        use super::store::Cancel;
+        match s.store.cancel(&id) {
+            Ok(Some(Cancel::Ended(state))) => problem(
                 StatusCode::CONFLICT,
                 "bake already ended",
-                format!("bake {id} has {}: there is nothing to cancel, and it stays as it is", r.state.as_str()),
+                format!("bake {id} has {}: there is nothing to cancel, and it stays as it is", state.as_str()),
             ),
-            Ok(Some(r)) => {
-                // Queued: canceled at once. Running: its worker is asked to stop (at once if it
-                // runs here, at its next lease renewal elsewhere) and it ends canceled.
-                match s.store.cancel(&id) {
-                    Ok(Some(super::store::Cancel::Stopping)) => {
-                        if let Some(p) = s.progress(&id) {
-                            p.cancel.store(true, Ordering::SeqCst);
-                        }
-                    }
-                    Ok(_) => {}
-                    Err(e) => return store_failure(e),
+            Ok(Some(outcome)) => {
+                if outcome == Cancel::Stopping
+                    && let Some(p) = s.progress(&id)
+                {
+                    p.cancel.store(true, Ordering::SeqCst);
                 }
-                let r = s.store.get(&id).ok().flatten().unwrap_or(r);
-                (StatusCode::ACCEPTED, axum::Json(bake_json(&r, &s))).into_response()
+                match s.store.get(&id) {
+                    Ok(Some(r)) => (StatusCode::ACCEPTED, axum::Json(bake_json(&r, &s))).into_response(),
+                    Ok(None) => unknown(&id),
+                    Err(e) => internal(e),
+                }
             }
             Ok(None) => unknown(&id),
-            Err(e) => internal(e),
+            Err(e) => store_failure(e),
         }
     })
     .await

@@ -5,7 +5,8 @@
 //! - `records`: the queue of record (SQLite by default, PostgreSQL for many nodes), leases.
 //! - `store`: the records and the content-addressed files.
 //! - `client`: the small blocking HTTP client of the CLI and the benchmark.
-//! - `bench`: `hairbake bench service`, the cache-reuse and load benchmark.
+//! - `bench`: `hairbake bench service`, the cache-reuse and load benchmark; `farm_bench`:
+//!   `hairbake bench farm`, claim latency and scale-out over real processes.
 //!
 //! Bakes and frames go through the library's one recipe (`pipeline::Session`); nothing here
 //! plans, chooses a source or poses on its own.
@@ -22,6 +23,7 @@
 pub mod api;
 pub mod bench;
 pub mod client;
+pub mod farm_bench;
 pub mod listen;
 pub mod lru;
 pub mod records;
@@ -32,7 +34,7 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
-use store::{BakeClaim, BakeOutcome, FrameState, Renewal, Store, StoreError};
+use store::{BakeClaim, BakeOutcome, FrameClaim, FrameState, Renewal, Store, StoreError};
 
 /// Limits and places of a server.
 #[derive(Clone)]
@@ -196,7 +198,11 @@ pub struct Shared {
     pub owner: String,
     /// The bakes this process runs, with the claims they run under.
     running: Mutex<HashMap<String, (BakeClaim, Arc<Progress>)>>,
+    /// The job frames this process renders, by their claims.
+    frames: Mutex<Vec<FrameClaim>>,
     stopping: AtomicBool,
+    /// Stops the lease keeper (after the workers, in `finish`).
+    keeper_stop: AtomicBool,
     pub metrics: Metrics,
     /// Recently used sessions (scene, plan, prefiltered environment, bake), by bake id: a
     /// re-shade then costs only the shading (`Config::warm_bytes`, least recently used
@@ -437,14 +443,17 @@ impl BakeJob {
     }
 }
 
-/// Stores a state change; on a full disk retries it (1 s apart, waking early on any change)
-/// until it is stored or the server stops, so that a frame is not left `running` in the
-/// database once space is back, nor a worker spinning. Returns whether it was stored.
+/// Stores a state change, retrying it 1 s apart (waking early on any change): on a full disk
+/// until it is stored or the server stops, so that a frame is not left `running` once space is
+/// back, nor a worker spinning; on any other failure (a database restarting, a connection reset)
+/// for a lease's time, past which the claim is lost anyway and the work runs elsewhere. Returns
+/// whether it was stored.
 fn record_state(shared: &Shared, write: impl Fn() -> Result<(), StoreError>) -> bool {
+    let give_up = std::time::Instant::now() + shared.config.lease;
     loop {
         match write() {
             Ok(()) => return true,
-            Err(e) if e.storage_full() && !shared.stopping() => {
+            Err(e) if !shared.stopping() && (e.storage_full() || std::time::Instant::now() < give_up) => {
                 shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
                 let seen = shared.store.changes.current();
                 shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
@@ -506,12 +515,14 @@ fn worker(shared: Arc<Shared>) {
     }
 }
 
-/// Renews this process's leases every third of a lease, and records the progress of its bakes;
-/// a bake whose lease was lost, or that a DELETE on any node asks to stop, is stopped.
+/// Renews the leases of the work this process knows it holds every third of a lease, and
+/// records the progress of its bakes; a bake whose lease was lost, or that a DELETE on any node
+/// asks to stop, is stopped. It runs until `finish` has joined the workers and handed their
+/// leases back, so that a frame still rendering at shutdown keeps its claim.
 fn lease_keeper(shared: Arc<Shared>) {
     let every = (shared.config.lease / 3).clamp(std::time::Duration::from_millis(10), std::time::Duration::from_secs(10));
     let mut next = std::time::Instant::now() + every;
-    while !shared.stopping() {
+    while !shared.keeper_stop.load(Ordering::SeqCst) {
         let seen = shared.store.changes.current();
         let now = std::time::Instant::now();
         if now < next {
@@ -520,7 +531,6 @@ fn lease_keeper(shared: Arc<Shared>) {
         }
         next = now + every;
         let until = shared.lease_end();
-        let _ = shared.store.renew(&shared.owner, until);
         let running: Vec<(BakeClaim, Arc<Progress>)> = shared.running.lock().unwrap_or_else(|e| e.into_inner()).values().cloned().collect();
         for (claim, progress) in running {
             let (done, total) = (progress.done.load(Ordering::Relaxed), progress.total.load(Ordering::Relaxed));
@@ -528,6 +538,11 @@ fn lease_keeper(shared: Arc<Shared>) {
                 Ok(Renewal::Held { cancel: false }) | Err(_) => {}
                 Ok(Renewal::Held { cancel: true } | Renewal::Lost) => progress.cancel.store(true, Ordering::SeqCst),
             }
+        }
+        let frames: Vec<FrameClaim> = shared.frames.lock().unwrap_or_else(|e| e.into_inner()).clone();
+        for claim in frames {
+            // A frame whose lease was lost renders on; its finish is refused.
+            let _ = shared.store.renew_frame(&claim, until);
         }
     }
 }
@@ -555,9 +570,22 @@ fn job_worker(shared: Arc<Shared>) {
             }
         };
         let job = &claim.job;
-        let request = shared.store.get(&job.bake).ok().flatten().map(|r| r.request);
+        shared.frames.lock().unwrap_or_else(|e| e.into_inner()).push(claim.clone());
+        let done = |state: FrameState, error: Option<&str>| {
+            record_state(&shared, || shared.store.finish_frame(&claim, state, error).map(|_| ()));
+            shared.frames.lock().unwrap_or_else(|e| e.into_inner()).retain(|c| c != &claim);
+        };
+        let request = match shared.store.get(&job.bake) {
+            Ok(record) => record.map(|r| r.request),
+            Err(_) => {
+                // The records are out of reach for a moment: the frame goes back, untouched.
+                done(FrameState::Pending, None);
+                shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+                continue;
+            }
+        };
         let Some(bake_job) = request.and_then(|r| serde_json::from_str::<BakeJob>(&r).ok()) else {
-            record_state(&shared, || shared.store.finish_frame(&claim, FrameState::Failed, Some("the bake's request is unreadable")).map(|_| ()));
+            done(FrameState::Failed, Some("the bake's request is unreadable"));
             continue;
         };
         let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
@@ -570,8 +598,9 @@ fn job_worker(shared: Arc<Shared>) {
             Err(api::FrameError::Recomputing(_)) => (FrameState::Pending, None),
             Err(e) => (FrameState::Failed, Some(e.to_string())),
         };
-        // Unstored at shutdown, the frame stays `running` under this process's lease.
-        record_state(&shared, || shared.store.finish_frame(&claim, state, error.as_deref()).map(|_| ()));
+        // Unstored at shutdown, the frame stays `running` under this process's lease, which the
+        // stop hands back.
+        done(state, error.as_deref());
     }
 }
 
@@ -591,7 +620,8 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
     let session = Session::new(scene, &Planning::Occlusion);
     let choices = session.occlusion_plan().map(|o| o.choices.as_slice()).unwrap_or_default();
     let plan = serde_json::to_string(choices).expect("serialises");
-    shared.store.set_plan(id, &plan).map_err(|e| BakeEnd::Failed(format!("recording the plan: {e}")))?;
+    // The plan is for people reading the status: a failure to record it does not stop the bake.
+    let _ = shared.store.set_plan(id, &plan);
     let (bake, _) = session.bake(
         &job.options(),
         None,
@@ -642,6 +672,10 @@ pub enum ServiceError {
     Lock { dir: String, source: std::io::Error },
     #[error("a worker needs records that other processes share: --database postgres://USER@HOST/DB (SQLite in --data is one server's own)")]
     WorkerNeedsSharedRecords,
+    #[error("--workers 0 with SQLite records: nothing would run the bakes (an API node alone needs --database postgres://USER@HOST/DB, shared with workers)")]
+    NoWorkers,
+    #[error("--database postgres://... needs --store file:///DIR, a directory every process of the farm reaches (bakes made by one are served by the others)")]
+    NoSharedStore,
 }
 
 /// The exclusive hold of one server on its `--data` directory: an advisory lock on `DIR/lock`
@@ -711,7 +745,12 @@ pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std:
 
 /// Opens the store and starts the worker threads of `config` (none but the lease keeper without
 /// `config.workers`).
-fn start(config: Config) -> Result<(Arc<Shared>, Vec<std::thread::JoinHandle<()>>), ServiceError> {
+fn start(config: Config) -> Result<(Arc<Shared>, Threads), ServiceError> {
+    match (&config.database, config.workers, &config.files_root) {
+        (store::Database::Sqlite, false, _) => return Err(ServiceError::NoWorkers),
+        (store::Database::Postgres(_), _, None) => return Err(ServiceError::NoSharedStore),
+        _ => {}
+    }
     let files = config.files_root.clone().unwrap_or_else(|| config.data.clone());
     let store = Store::open_with(&files, config.frame_cache_bytes, &config.database, &config.data)?;
     // Alone on its records (SQLite in a locked `--data`), a server knows that every lease in
@@ -726,7 +765,9 @@ fn start(config: Config) -> Result<(Arc<Shared>, Vec<std::thread::JoinHandle<()>
         store,
         owner: owner_name(),
         running: Mutex::new(HashMap::new()),
+        frames: Mutex::new(Vec::new()),
         stopping: AtomicBool::new(false),
+        keeper_stop: AtomicBool::new(false),
         metrics: Metrics::default(),
         warm: Mutex::new(Default::default()),
         plans: crate::plan::cache::Memory::new(PLAN_CACHE_ENTRIES),
@@ -740,22 +781,33 @@ fn start(config: Config) -> Result<(Arc<Shared>, Vec<std::thread::JoinHandle<()>
         let s = shared.clone();
         std::thread::Builder::new().name(name.into()).spawn(move || f(s)).map_err(ServiceError::Thread)
     };
-    let mut threads = vec![spawn("hairbake-leases", lease_keeper)?];
+    let keeper = spawn("hairbake-leases", lease_keeper)?;
+    let mut workers_threads = Vec::new();
     if workers {
-        threads.push(spawn("hairbake-bake", worker)?);
-        threads.push(spawn("hairbake-jobs", job_worker)?);
+        workers_threads.push(spawn("hairbake-bake", worker)?);
+        workers_threads.push(spawn("hairbake-jobs", job_worker)?);
     }
-    Ok((shared, threads))
+    Ok((shared, Threads { keeper, workers: workers_threads }))
 }
 
-/// Stops the workers of `start` and waits for them, then hands back the leases still held.
-fn finish(shared: &Shared, threads: Vec<std::thread::JoinHandle<()>>) {
+/// The threads `start` started.
+struct Threads {
+    keeper: std::thread::JoinHandle<()>,
+    workers: Vec<std::thread::JoinHandle<()>>,
+}
+
+/// Stops the workers of `start` and waits for them, hands back the leases still held, then
+/// stops the lease keeper.
+fn finish(shared: &Shared, threads: Threads) {
     shared.stop();
-    for t in threads {
+    for t in threads.workers {
         let _ = t.join();
     }
     // A clean stop hands back what it still holds (nothing counted as a crash).
     let _ = shared.store.release(&shared.owner);
+    shared.keeper_stop.store(true, Ordering::SeqCst);
+    shared.store.changes.bump();
+    let _ = threads.keeper.join();
 }
 
 /// Runs the workers alone, without HTTP (`hairbake worker`), until SIGTERM or Ctrl-C: then the

@@ -82,9 +82,10 @@ impl Store {
         Store::open_with(root, frame_cap, &Database::Sqlite, root)
     }
 
-    /// `open` with the records in `database` (SQLite: in `data`), the files in `root`.
+    /// `open` with the records in `database` (SQLite: in `data`), the files in `root` (shared with
+    /// other processes when it is not `data`).
     pub fn open_with(root: &Path, frame_cap: u64, database: &Database, data: &Path) -> Result<Store, StoreError> {
-        for dir in [root.to_path_buf(), root.join("bakes"), root.join("frames"), root.join("inputs")] {
+        for dir in [data.to_path_buf(), root.to_path_buf(), root.join("bakes"), root.join("frames"), root.join("inputs")] {
             std::fs::create_dir_all(&dir).map_err(|e| StoreError::open(format!("creating {}", dir.display()), e))?;
         }
         let changes = Arc::new(Changes::default());
@@ -93,9 +94,15 @@ impl Store {
             Database::Postgres(url) => Box::new(super::records::postgres::Postgres::open(url, changes.clone())?),
         };
         // Temporary files of writes a crash interrupted are never under a final name: drop them.
+        // A store of this process alone (inside its locked `--data`) drops them all; a shared
+        // one only those an hour old, so that another process's write in flight is left alone.
+        let shared = root != data;
+        let stale = |entry: &std::fs::DirEntry| {
+            !shared || entry.metadata().and_then(|m| m.modified()).is_ok_and(|t| t.elapsed().is_ok_and(|age| age > std::time::Duration::from_secs(3600)))
+        };
         for dir in [root.join("bakes"), root.join("frames"), root.join("inputs")] {
             for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
-                if entry.file_name().to_string_lossy().starts_with('.') {
+                if entry.file_name().to_string_lossy().starts_with('.') && stale(&entry) {
                     let _ = std::fs::remove_file(entry.path());
                 }
             }
@@ -351,6 +358,21 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path().join("frames")).unwrap().count(), 0);
         assert_eq!(std::fs::read_dir(dir.path().join("bakes")).unwrap().count(), 0);
         assert_eq!(store.bytes_stored(), 0);
+    }
+
+    #[test]
+    fn a_shared_store_leaves_the_fresh_temporary_files_of_other_writers() {
+        let dir = tempfile::tempdir().unwrap();
+        let (store, data) = (dir.path().join("store"), dir.path().join("data"));
+        drop(Store::open_with(&store, 1 << 20, &Database::Sqlite, &data).unwrap());
+        let fresh = store.join("bakes/.x.hbake.tmp1.0");
+        let old = store.join("bakes/.y.hbake.tmp2.0");
+        std::fs::write(&fresh, b"half").unwrap();
+        std::fs::write(&old, b"half").unwrap();
+        let f = std::fs::File::options().append(true).open(&old).unwrap();
+        f.set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(7200)).unwrap();
+        drop(Store::open_with(&store, 1 << 20, &Database::Sqlite, &data).unwrap());
+        assert!(fresh.exists() && !old.exists());
     }
 
     #[test]

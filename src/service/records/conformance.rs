@@ -108,7 +108,7 @@ pub fn work_whose_worker_keeps_dying_fails_after_max_crashes(db: &dyn Records) {
     assert_eq!(r.state, State::Failed);
     assert!(r.error.as_deref().unwrap().contains(&format!("{MAX_CRASHES} times in a row")), "{r:?}");
     assert_eq!(db.claim_bake("w", t, t + SECOND).unwrap(), None);
-    // A run that ends without a crash starts the count again.
+    // A run that ends starts the count again; a clean stop neither counts nor resets it.
     db.submit("a", "{}", 10).unwrap();
     for _ in 1..MAX_CRASHES {
         db.claim_bake("w", t, t + SECOND).unwrap().unwrap();
@@ -118,8 +118,19 @@ pub fn work_whose_worker_keeps_dying_fails_after_max_crashes(db: &dyn Records) {
     let claim = db.claim_bake("w", t, t + SECOND).unwrap().unwrap();
     assert_eq!(db.finish_bake(&claim, &BakeOutcome::Stopped { seconds: 0.0 }).unwrap(), Some(State::Queued));
     db.claim_bake("w", t, t + SECOND).unwrap().unwrap();
-    db.reap(t + 2 * SECOND).unwrap();
-    assert_eq!(state(db, "a"), State::Queued, "the count was reset by the clean stop");
+    t += 2 * SECOND;
+    db.reap(t).unwrap();
+    assert_eq!(state(db, "a"), State::Failed, "the clean stop kept the count");
+    db.submit("a", "{}", 10).unwrap();
+    let claim = db.claim_bake("w", t, t + SECOND).unwrap().unwrap();
+    db.finish_bake(&claim, &BakeOutcome::Failed { error: "x".into(), seconds: 0.0 }).unwrap();
+    db.submit("a", "{}", 10).unwrap();
+    for _ in 1..MAX_CRASHES {
+        db.claim_bake("w", t, t + SECOND).unwrap().unwrap();
+        t += 2 * SECOND;
+        db.reap(t).unwrap();
+    }
+    assert_eq!(state(db, "a"), State::Queued, "asked for again, it starts the count again");
 }
 
 pub fn renewed_leases_are_kept_and_released_ones_count_no_crash(db: &dyn Records) {
@@ -130,7 +141,8 @@ pub fn renewed_leases_are_kept_and_released_ones_count_no_crash(db: &dyn Records
     let bake = db.claim_bake("w", t, t + SECOND).unwrap().unwrap();
     let frame = db.claim_frame("w", t, t + SECOND).unwrap().unwrap();
     assert_eq!(db.leases("w").unwrap(), (1, 1));
-    db.renew("w", t + 100 * SECOND).unwrap();
+    assert_eq!(db.renew_bake(&bake, t + 100 * SECOND, 0, 0).unwrap(), Renewal::Held { cancel: false });
+    assert!(db.renew_frame(&frame, t + 100 * SECOND).unwrap());
     assert_eq!(db.claim_bake("w2", t + 50 * SECOND, t + 60 * SECOND).unwrap(), None);
     let other = db.claim_frame("w2", t + 50 * SECOND, t + 60 * SECOND).unwrap().unwrap();
     assert_eq!(other.frame, 1, "frame 0 is still w's");
@@ -139,6 +151,7 @@ pub fn renewed_leases_are_kept_and_released_ones_count_no_crash(db: &dyn Records
     assert_eq!(state(db, "a"), State::Queued);
     assert_eq!(db.job_frames("j").unwrap()[0].1, FrameState::Pending);
     assert!(!db.finish_frame(&frame, FrameState::Done, None).unwrap(), "a released frame is no longer w's to finish");
+    assert!(!db.renew_frame(&frame, t + 300 * SECOND).unwrap(), "nor to renew");
     assert_eq!(db.finish_bake(&bake, &BakeOutcome::Succeeded { seconds: 1.0 }).unwrap(), None);
     // Released, it took no crash: MAX_CRASHES expiries are still needed to fail it.
     let mut t = t + 200 * SECOND;

@@ -71,7 +71,8 @@ pub fn now_nanos() -> i64 {
 }
 
 /// Ends of a worker in a row (a crash, `kill -9`, a lease lost) during one bake or frame after
-/// which it fails instead of going back to the queue.
+/// which it fails instead of going back to the queue. A clean stop neither counts nor resets it;
+/// a run that ends (succeeded, failed, done) resets it.
 pub const MAX_CRASHES: u32 = 3;
 
 /// The error of a bake whose workers ended `MAX_CRASHES` times in a row while running it.
@@ -364,8 +365,11 @@ pub trait Records: Send + Sync {
     /// false (nothing changed) if its lease was lost.
     fn finish_frame(&self, claim: &FrameClaim, state: FrameState, error: Option<&str>) -> Result<bool, StoreError>;
 
-    /// Renews every lease `owner` holds (bakes and frames) until `lease_until`.
-    fn renew(&self, owner: &str, lease_until: i64) -> Result<(), StoreError>;
+    /// Renews the lease of a claimed frame until `lease_until`; false if it was lost. (Renewals
+    /// name the claims a worker knows it holds, never all of an owner's: a claim whose answer was
+    /// lost, or a finish that could not be stored, is then left to expire instead of being held
+    /// for ever.)
+    fn renew_frame(&self, claim: &FrameClaim, lease_until: i64) -> Result<bool, StoreError>;
 
     /// Hands back every lease `owner` holds (a clean stop): its running bakes are queued again
     /// (canceled where a DELETE asked for it) and its running frames pending, no crash counted.

@@ -53,16 +53,25 @@ pub struct Postgres {
     config: ::postgres::Config,
 }
 
-/// `url` without its password, for messages.
+/// `url` without its password, for messages: the password of `USER:PASSWORD@` and the value of
+/// any `password` parameter (`?password=...`, or `password=...` in a key=value string).
 pub fn redacted(url: &str) -> String {
-    match (url.find("://"), url.rfind('@')) {
+    let mut out = match (url.find("://"), url.rfind('@')) {
         (Some(scheme), Some(at)) if at > scheme => {
             let user = &url[scheme + 3..at];
             let user = user.split(':').next().unwrap_or("");
             format!("{}{user}{}", &url[..scheme + 3], &url[at..])
         }
         _ => url.to_string(),
+    };
+    let mut from = 0;
+    while let Some(i) = out[from..].to_ascii_lowercase().find("password=").map(|i| i + from) {
+        let start = i + "password=".len();
+        let end = out[start..].find(['&', ' ']).map_or(out.len(), |e| start + e);
+        out.replace_range(start..end, "<redacted>");
+        from = start + "<redacted>".len();
     }
+    out
 }
 
 impl Postgres {
@@ -78,6 +87,12 @@ impl Postgres {
     pub fn open_config(mut config: ::postgres::Config, label: &str, changes: Arc<Changes>) -> Result<Postgres, StoreError> {
         if config.get_connect_timeout().is_none() {
             config.connect_timeout(std::time::Duration::from_secs(10));
+        }
+        // As libpq does: a password not in the URL may come from PGPASSWORD (a Secret's, say).
+        if config.get_password().is_none()
+            && let Ok(password) = std::env::var("PGPASSWORD")
+        {
+            config.password(password);
         }
         config.application_name("hairbake");
         // Every client is made, used and dropped on its own thread, never on the caller's
@@ -235,7 +250,8 @@ impl Records for Postgres {
         let (record, submitted) = self.call(move |c| {
             let mut tx = c.transaction()?;
             tx.execute("SELECT pg_advisory_xact_lock($1)", &[&SUBMIT_LOCK])?;
-            let state: Option<State> = tx.query_opt("SELECT state FROM bakes WHERE id = $1", &[&id])?.map(|r| State::parse(r.get(0)));
+            // The row locked: a finish, a reap or a collection of this bake waits for the decision.
+            let state: Option<State> = tx.query_opt("SELECT state FROM bakes WHERE id = $1 FOR UPDATE", &[&id])?.map(|r| State::parse(r.get(0)));
             let submitted = match state {
                 None | Some(State::Failed | State::Canceled) if queued_on(&mut tx)? >= capacity => Submitted::Full,
                 None => {
@@ -352,10 +368,12 @@ impl Records for Postgres {
             BakeOutcome::Failed { error, seconds } => ("'failed'", Some(error.clone()), *seconds),
             BakeOutcome::Stopped { seconds } => ("CASE WHEN cancel THEN 'canceled' ELSE 'queued' END", None, *seconds),
         };
+        // A run that ended starts the crash count again; a stopped one leaves it.
+        let crashes = if matches!(outcome, BakeOutcome::Stopped { .. }) { "crashes" } else { "0" };
         let sql = format!(
             "UPDATE bakes SET state = {state}, error = $3::TEXT,
                  seconds = CASE WHEN {state} = 'queued' THEN NULL ELSE $4::DOUBLE PRECISION END,
-                 crashes = 0, owner = NULL, lease_until = NULL, cancel = FALSE
+                 crashes = {crashes}, owner = NULL, lease_until = NULL, cancel = FALSE
              WHERE id = $1 AND attempt = $2 AND state = 'running' RETURNING state"
         );
         let claim = claim.clone();
@@ -469,13 +487,15 @@ impl Records for Postgres {
         Ok(n == 1)
     }
 
-    fn renew(&self, owner: &str, lease_until: i64) -> Result<(), StoreError> {
-        let owner = owner.to_string();
-        self.call(move |c| {
-            c.execute("UPDATE bakes SET lease_until = $2 WHERE owner = $1 AND state = 'running'", &[&owner, &lease_until])?;
-            c.execute("UPDATE job_frames SET lease_until = $2 WHERE owner = $1 AND state = 'running'", &[&owner, &lease_until])?;
-            Ok(())
-        })
+    fn renew_frame(&self, claim: &FrameClaim, lease_until: i64) -> Result<bool, StoreError> {
+        let (job, frame, attempt) = (claim.job.id.clone(), claim.frame as i64, claim.attempt);
+        let n = self.call(move |c| {
+            Ok(c.execute(
+                "UPDATE job_frames SET lease_until = $4 WHERE job = $1 AND frame = $2 AND attempt = $3 AND state = 'running'",
+                &[&job, &frame, &attempt, &lease_until],
+            )?)
+        })?;
+        Ok(n == 1)
     }
 
     fn release(&self, owner: &str) -> Result<(), StoreError> {
@@ -615,6 +635,8 @@ mod tests {
         assert_eq!(redacted("postgres://farm:s3cret@db.example:5432/hb"), "postgres://farm@db.example:5432/hb");
         assert_eq!(redacted("postgres://farm@db/hb"), "postgres://farm@db/hb");
         assert_eq!(redacted("host=db user=farm"), "host=db user=farm");
+        assert_eq!(redacted("postgres://farm@db/hb?password=s3cret&sslmode=disable"), "postgres://farm@db/hb?password=<redacted>&sslmode=disable");
+        assert_eq!(redacted("host=db password=s3cret user=farm"), "host=db password=<redacted> user=farm");
     }
 
     #[test]

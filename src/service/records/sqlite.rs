@@ -259,13 +259,15 @@ impl Records for Sqlite {
             BakeOutcome::Failed { error, seconds } => ("'failed'", Some(error.as_str()), *seconds),
             BakeOutcome::Stopped { seconds } => ("CASE WHEN cancel = 1 THEN 'canceled' ELSE 'queued' END", None, *seconds),
         };
+        // A run that ended starts the crash count again; a stopped one leaves it.
+        let crashes = if matches!(outcome, BakeOutcome::Stopped { .. }) { "crashes" } else { "0" };
         let stored: Option<String> = self
             .db()
             .query_row(
                 &format!(
                     "UPDATE bakes SET state = {state}, error = ?3,
                          seconds = CASE WHEN {state} = 'queued' THEN NULL ELSE ?4 END,
-                         crashes = 0, owner = NULL, lease_until = NULL, cancel = 0
+                         crashes = {crashes}, owner = NULL, lease_until = NULL, cancel = 0
                      WHERE id = ?1 AND attempt = ?2 AND state = 'running' RETURNING state"
                 ),
                 params![claim.id, claim.attempt, error, seconds],
@@ -374,12 +376,12 @@ impl Records for Sqlite {
         Ok(n == 1)
     }
 
-    fn renew(&self, owner: &str, lease_until: i64) -> Result<(), StoreError> {
-        self.write(|tx| {
-            tx.execute("UPDATE bakes SET lease_until = ?2 WHERE owner = ?1 AND state = 'running'", params![owner, lease_until])?;
-            tx.execute("UPDATE job_frames SET lease_until = ?2 WHERE owner = ?1 AND state = 'running'", params![owner, lease_until])?;
-            Ok(())
-        })
+    fn renew_frame(&self, claim: &FrameClaim, lease_until: i64) -> Result<bool, StoreError> {
+        let n = self.db().execute(
+            "UPDATE job_frames SET lease_until = ?4 WHERE job = ?1 AND frame = ?2 AND attempt = ?3 AND state = 'running'",
+            params![claim.job.id, claim.frame, claim.attempt, lease_until],
+        )?;
+        Ok(n == 1)
     }
 
     fn release(&self, owner: &str) -> Result<(), StoreError> {

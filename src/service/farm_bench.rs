@@ -1,0 +1,231 @@
+//! `hairbake bench farm`: what the queue of record costs and what scale-out buys, side by side in
+//! one run. Claim latency of a job frame with 100,000 frames queued, SQLite beside PostgreSQL;
+//! then, on PostgreSQL, real processes (`serve --workers 0` and `hairbake worker`, this binary):
+//! the time from a worker's `kill -9` to its bake running on another, and job frames per second
+//! with 1, 2 and 3 workers.
+
+use super::bench::BenchError;
+use super::records::{BakeOutcome, FrameState, Job, Records, now_nanos};
+use std::fmt::Write;
+use std::io::BufRead;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Frames queued for the claim-latency rows.
+const QUEUED: u32 = 100_000;
+/// Claims timed per backend.
+const CLAIMS: usize = 200;
+
+fn message(e: impl std::fmt::Display) -> BenchError {
+    BenchError::Message(e.to_string())
+}
+
+/// Median and 99th percentile of `xs`, milliseconds.
+fn percentiles(mut xs: Vec<f64>) -> (f64, f64) {
+    xs.sort_by(f64::total_cmp);
+    let at = |q: f64| xs[((xs.len() - 1) as f64 * q).round() as usize] * 1e3;
+    (at(0.5), at(0.99))
+}
+
+/// Fills `db` with one succeeded bake and `QUEUED` pending frames, then times `CLAIMS` claims
+/// (each finished at once): (seconds to queue them, median and p99 claim milliseconds).
+fn claim_latency(db: &dyn Records) -> Result<(f64, f64, f64), BenchError> {
+    db.submit("bench", "{}", 1).map_err(message)?;
+    let claim = db.claim_bake("bench", now_nanos(), i64::MAX).map_err(message)?.ok_or_else(|| message("no bake to claim"))?;
+    db.finish_bake(&claim, &BakeOutcome::Succeeded { seconds: 0.0 }).map_err(message)?;
+    let t = Instant::now();
+    for j in 0..QUEUED / 10_000 {
+        let job = Job { id: format!("job{j:02}"), bake: "bench".into(), priority: 0, format: "png".into(), width: 8, height: 8 };
+        db.insert_job(&job, 0..=9_999).map_err(message)?;
+    }
+    let queued = t.elapsed().as_secs_f64();
+    let mut times = Vec::with_capacity(CLAIMS);
+    for _ in 0..CLAIMS {
+        let t = Instant::now();
+        let c = db.claim_frame("bench", now_nanos(), i64::MAX).map_err(message)?.ok_or_else(|| message("no frame to claim"))?;
+        times.push(t.elapsed().as_secs_f64());
+        db.finish_frame(&c, FrameState::Done, None).map_err(message)?;
+    }
+    let (median, p99) = percentiles(times);
+    Ok((queued, median, p99))
+}
+
+/// A database of its own on the server `url` names, dropped with the guard.
+struct BenchDatabase {
+    admin: String,
+    name: String,
+    url: String,
+}
+
+impl BenchDatabase {
+    fn create(database_url: &str) -> Result<BenchDatabase, BenchError> {
+        let url = database_url;
+        let name = format!("hairbake_bench_{}", std::process::id());
+        let mut c = postgres::Client::connect(url, postgres::NoTls).map_err(|e| message(format!("connecting to {}: {e}", super::records::postgres::redacted(url))))?;
+        // Two statements: CREATE DATABASE cannot share a query string (an implicit transaction).
+        c.batch_execute(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)")).map_err(message)?;
+        c.batch_execute(&format!("CREATE DATABASE {name}")).map_err(message)?;
+        let (path, query) = url.split_once('?').map_or((url, None), |(p, q)| (p, Some(q)));
+        let (base, _) = path.rsplit_once('/').ok_or_else(|| message("--database: a URL naming a database"))?;
+        let url = format!("{base}/{name}{}", query.map_or(String::new(), |q| format!("?{q}")));
+        Ok(BenchDatabase { admin: database_url.to_string(), url, name })
+    }
+}
+
+impl Drop for BenchDatabase {
+    fn drop(&mut self) {
+        if let Ok(mut c) = postgres::Client::connect(&self.admin, postgres::NoTls) {
+            let _ = c.batch_execute(&format!("DROP DATABASE IF EXISTS {} WITH (FORCE)", self.name));
+        }
+    }
+}
+
+/// A child process of this binary, killed when dropped.
+struct Process(Child);
+
+impl Drop for Process {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Starts `hairbake ARGS` and returns it with its first line on stdout.
+fn start(args: &[String]) -> Result<(Process, String), BenchError> {
+    let exe = std::env::current_exe().map_err(message)?;
+    let mut child = Command::new(exe).args(args).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().map_err(message)?;
+    let mut line = String::new();
+    std::io::BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line).map_err(message)?;
+    Ok((Process(child), line))
+}
+
+pub fn farm_ladder(database: Option<&str>, strands: u32, frames: u32, log: &dyn Fn(&str)) -> Result<String, BenchError> {
+    let mut md = String::new();
+    let dir = std::env::temp_dir().join(format!("hairbake-bench-farm-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).map_err(message)?;
+
+    log("claim latency, SQLite");
+    let sqlite = super::records::sqlite::Sqlite::open(&dir.join("claims.db"), Default::default()).map_err(message)?;
+    let sqlite_row = claim_latency(&sqlite)?;
+    let pg = match database {
+        Some(url) => {
+            log("claim latency, PostgreSQL");
+            let db = BenchDatabase::create(url)?;
+            let records = super::records::postgres::Postgres::open(&db.url, Default::default()).map_err(message)?;
+            let row = claim_latency(&records)?;
+            drop(records);
+            Some((db, row))
+        }
+        None => None,
+    };
+    let _ = writeln!(md, "Claim of the next job frame (and its finish) with {QUEUED} frames pending, {CLAIMS} claims, this machine:\n");
+    let _ = writeln!(md, "| records | queueing {QUEUED} frames | claim, median | claim, p99 |");
+    let _ = writeln!(md, "|---|---|---|---|");
+    let row = |name: &str, (queued, median, p99): (f64, f64, f64)| format!("| {name} | {queued:.2} s | {median:.2} ms | {p99:.2} ms |");
+    let _ = writeln!(md, "{}", row("SQLite (WAL, synchronous=FULL)", sqlite_row));
+    match &pg {
+        Some((_, r)) => {
+            let _ = writeln!(md, "{}", row("PostgreSQL 15 on loopback", *r));
+        }
+        None => {
+            let _ = writeln!(md, "| PostgreSQL | not measured: no --database | | |");
+        }
+    }
+    let Some((db, _)) = pg else { return Ok(md) };
+    // A fresh database for the processes (the claims above filled the first).
+    drop(db);
+    let db = BenchDatabase::create(database.expect("some"))?;
+    let store = format!("file://{}", dir.join("store").display());
+    let lease = 2.0;
+    let farm = |data: &str| -> Vec<String> {
+        ["--database", &db.url, "--store", &store, "--lease", &format!("{lease}"), "--data", &dir.join(data).display().to_string()]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let mut args = vec!["serve".to_string(), "--addr".into(), "127.0.0.1:0".into(), "--workers".into(), "0".into()];
+    args.extend(farm("api"));
+    let (_api, line) = start(&args)?;
+    let addr = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).ok_or_else(|| message(format!("the API node said {line:?}")))?.to_string();
+    let worker = |n: usize| -> Result<Process, BenchError> {
+        let mut args = vec!["worker".to_string()];
+        args.extend(farm(&format!("worker{n}")));
+        Ok(start(&args)?.0)
+    };
+    let post = |path: &str, body: &str| -> Result<serde_json::Value, BenchError> {
+        Ok(super::client::request(&addr, "POST", path, &[("Content-Type", "application/json")], body.as_bytes())?.json()?)
+    };
+    let get = |path: &str| -> Result<serde_json::Value, BenchError> { Ok(super::client::request(&addr, "GET", path, &[], b"")?.json()?) };
+    let records = super::records::postgres::Postgres::open(&db.url, Default::default()).map_err(message)?;
+
+    log("a worker's death");
+    let bake = format!(
+        r#"{{"scene": {{"hair": {{"groom": {{"strands": {strands}}}}}, "animation": {{"deform": {{"deformer": "bend", "amplitude": 0.5, "frames": {frames}}}}}}}, "rays": 64, "source": "raytrace"}}"#
+    );
+    let id = post("/v1/bakes", &bake)?["id"].as_str().unwrap_or_default().to_string();
+    let first = worker(1)?;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let attempt = |records: &dyn Records| records.get(&id).ok().flatten().map_or(0, |r| r.attempt);
+    while attempt(&records) < 1 {
+        if Instant::now() > deadline {
+            return Err(message("the first worker never claimed the bake"));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    let second = worker(2)?;
+    drop(first);
+    let killed = Instant::now();
+    while attempt(&records) < 2 {
+        if Instant::now() > deadline {
+            return Err(message("the bake never ran again"));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let failover = killed.elapsed().as_secs_f64();
+    while get(&format!("/v1/bakes/{id}"))?["state"] != "succeeded" {
+        if Instant::now() > deadline + Duration::from_secs(300) {
+            return Err(message("the bake never finished"));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    drop(second);
+    let _ = writeln!(
+        md,
+        "\nA worker killed with `kill -9` while baking: its bake ran again on another worker (already running) {failover:.2} s later (lease {lease} s, renewed every {:.2} s; the wait is what was left of the lease plus one look for work).\n",
+        lease / 3.0
+    );
+
+    let _ = writeln!(md, "| workers | {frames} job frames of the bent torus ({strands} strands), 320 x 240 PNG | frames per second | against 1 worker |");
+    let _ = writeln!(md, "|---|---|---|---|");
+    let mut one = 0.0;
+    for k in 1..=3usize {
+        log(&format!("job frames, {k} workers"));
+        let workers = (0..k).map(|n| worker(10 * k + n)).collect::<Result<Vec<_>, _>>()?;
+        // A size of its own per row: no frame comes from the cache of an earlier row.
+        let job = format!(r#"{{"bake": {bake}, "first": 0, "last": {}, "width": {}, "height": 240}}"#, frames - 1, 320 + k);
+        let t = Instant::now();
+        let job_id = post("/v1/jobs", &job)?["id"].as_str().unwrap_or_default().to_string();
+        loop {
+            let v = get(&format!("/v1/jobs/{job_id}"))?;
+            if v["state"] == "succeeded" {
+                break;
+            }
+            if v["state"] == "failed" || t.elapsed() > Duration::from_secs(1800) {
+                return Err(message(format!("job ended {}", v["state"])));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let seconds = t.elapsed().as_secs_f64();
+        drop(workers);
+        let fps = frames as f64 / seconds;
+        if k == 1 {
+            one = fps;
+        }
+        let _ = writeln!(md, "| {k} | {seconds:.2} s | {fps:.2} | {:.2}x |", fps / one);
+    }
+    drop(records);
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(md)
+}
