@@ -19,7 +19,8 @@ use std::sync::Arc;
 use std::sync::mpsc;
 
 /// The versioned migrations, in order: (version, file's text).
-const MIGRATIONS: [(i32, &str); 1] = [(1, include_str!("migrations/postgres/0001_records.sql"))];
+const MIGRATIONS: [(i32, &str); 2] =
+    [(1, include_str!("migrations/postgres/0001_records.sql")), (2, include_str!("migrations/postgres/0002_claim_index.sql"))];
 
 /// Connections (and their threads) per process.
 const CONNECTIONS: usize = 4;
@@ -453,13 +454,19 @@ impl Records for Postgres {
                 &[],
             )? > 0;
             let row = c.query_opt(
-                "WITH next AS (
-                     SELECT f.job, f.frame FROM job_frames f JOIN jobs j ON j.id = f.job JOIN bakes b ON b.id = j.bake
-                     WHERE f.state = 'pending' AND b.state = 'succeeded'
-                     ORDER BY j.priority DESC, j.created, f.frame LIMIT 1
+                // The first job in priority order whose bake succeeded and that has a pending
+                // frame, then its first pending frame no other claim holds: both through
+                // indexes, so a claim costs the jobs it walks past, not the frames queued.
+                "WITH next_job AS (
+                     SELECT j.id FROM jobs j JOIN bakes b ON b.id = j.bake
+                     WHERE b.state = 'succeeded' AND EXISTS (SELECT 1 FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
+                     ORDER BY j.priority DESC, j.created LIMIT 1),
+                 next AS (
+                     SELECT f.job, f.frame FROM job_frames f
+                     WHERE f.state = 'pending' AND f.job = (SELECT id FROM next_job) ORDER BY f.frame LIMIT 1
                      FOR UPDATE OF f SKIP LOCKED)
                  UPDATE job_frames f SET state = 'running', attempt = f.attempt + 1, owner = $1, lease_until = $2, error = NULL
-                 FROM next WHERE f.job = next.job AND f.frame = next.frame
+                 FROM next WHERE f.job = next.job AND f.frame = next.frame AND f.state = 'pending'
                  RETURNING f.job, f.frame, f.attempt",
                 &[&owner, &lease_until],
             )?;

@@ -13,8 +13,11 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// The versioned migrations, in order: (version, file's text).
-const MIGRATIONS: [(u32, &str); 2] =
-    [(1, include_str!("migrations/sqlite/0001_records.sql")), (2, include_str!("migrations/sqlite/0002_leases.sql"))];
+const MIGRATIONS: [(u32, &str); 3] = [
+    (1, include_str!("migrations/sqlite/0001_records.sql")),
+    (2, include_str!("migrations/sqlite/0002_leases.sql")),
+    (3, include_str!("migrations/sqlite/0003_claim_index.sql")),
+];
 
 /// Columns that databases made before versioned migrations may lack (added before migration 1).
 const LEGACY_COLUMNS: [(&str, &str, &str); 3] = [
@@ -341,12 +344,16 @@ impl Records for Sqlite {
                    (SELECT j.id FROM jobs j JOIN bakes b ON b.id = j.bake WHERE b.state IN ('failed', 'canceled'))",
                 [],
             )? > 0;
+            // The first job in priority order whose bake succeeded and that has a pending frame,
+            // then its first pending frame: both through indexes, so a claim costs the jobs it
+            // walks past, not the frames queued.
             let next = tx
                 .query_row(
-                    "SELECT j.id, j.bake, j.priority, j.format, j.width, j.height, f.frame
-                     FROM job_frames f JOIN jobs j ON j.id = f.job JOIN bakes b ON b.id = j.bake
-                     WHERE f.state = 'pending' AND b.state = 'succeeded'
-                     ORDER BY j.priority DESC, j.created, f.frame LIMIT 1",
+                    "SELECT j.id, j.bake, j.priority, j.format, j.width, j.height,
+                            (SELECT MIN(f.frame) FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
+                     FROM jobs j JOIN bakes b ON b.id = j.bake
+                     WHERE b.state = 'succeeded' AND EXISTS (SELECT 1 FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
+                     ORDER BY j.priority DESC, j.created LIMIT 1",
                     [],
                     |r| Ok((job_row(r)?, r.get::<_, u32>(6)?)),
                 )
