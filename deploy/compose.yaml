@@ -50,7 +50,7 @@ services:
 
   worker:
     <<: *hairbake
-    command: ["worker"]
+    command: ["worker", "--metrics-addr", "0.0.0.0:9090"]
     deploy:
       replicas: 2
 

@@ -38,7 +38,7 @@ pub enum Command {
     /// Serve the bake API over HTTP (queues bakes, serves shaded frames); runs the workers too
     /// unless --workers 0.
     Serve(ServeArgs),
-    /// Run bake and job workers alone, without HTTP, on records shared with `serve` nodes
+    /// Run bake and job workers alone, without the API, on records shared with `serve` nodes
     /// (--database postgres://...) and a shared store.
     Worker(WorkerArgs),
     /// Submit a bake to a server and print its id (for render-farm scripts).
@@ -76,6 +76,9 @@ pub struct WorkerArgs {
     pub data: PathBuf,
     #[command(flatten)]
     pub farm: FarmArgs,
+    /// Serve this worker's /metrics (its leases among them) and /healthz here; nothing else.
+    #[arg(long, env = "HAIRBAKE_METRICS_ADDR")]
+    pub metrics_addr: Option<std::net::SocketAddr>,
 }
 
 #[derive(Args)]

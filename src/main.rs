@@ -612,7 +612,10 @@ fn farm_config(data: PathBuf, a: &FarmArgs) -> Result<hairbake::service::Config>
 
 fn worker(a: WorkerArgs) -> Result<()> {
     let config = farm_config(a.data.clone(), &a.farm)?;
-    Ok(hairbake::service::work(config, |owner| say!("hairbake worker {owner} running (data in {})", a.data.display()))?)
+    Ok(hairbake::service::work(config, a.metrics_addr, |owner, metrics| match metrics {
+        Some(addr) => say!("hairbake worker {owner} running (data in {}; metrics on http://{addr}/metrics)", a.data.display()),
+        None => say!("hairbake worker {owner} running (data in {})", a.data.display()),
+    })?)
 }
 
 fn submit(a: SubmitArgs) -> Result<()> {

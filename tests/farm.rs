@@ -181,3 +181,126 @@ fn a_worker_refuses_records_of_its_own_and_a_bad_database_is_named() {
     let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--help"]).env("HAIRBAKE_DATABASE", "postgres://farm:s3cret@h/db").output().unwrap();
     assert!(!String::from_utf8_lossy(&out.stdout).contains("s3cret"));
 }
+
+/// The bake of `strands` strands of the bent torus (3 frames), skin source, as one uninterrupted
+/// worker makes it, through the library.
+fn small_bake(strands: u32) -> Vec<u8> {
+    let scene = common::default_animated(strands, 1024, 768, common::deform(hairbake::skin::deform::Deformer::Bend, 0.5, 3));
+    let options = hairbake::pipeline::BakeOptions { source: hairbake::bake::Source::Skin, ..Default::default() };
+    let session = hairbake::pipeline::Session::new(scene, &hairbake::pipeline::Planning::Occlusion);
+    let (bake, _) = session.bake(&options, None, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+    hairbake::bake::file::encode(&bake)
+}
+
+fn small_request(strands: u32) -> String {
+    format!(
+        r#"{{"scene": {{"hair": {{"groom": {{"strands": {strands}}}}}, "animation": {{"deform": {{"deformer": "bend", "amplitude": 0.5, "frames": 3}}}}}}, "source": "skin"}}"#
+    )
+}
+
+#[test]
+fn a_hundred_bakes_and_their_frames_end_once_each_through_a_killed_and_a_frozen_worker() {
+    let started = Instant::now();
+    a_hundred_bakes_body();
+    eprintln!("100 bakes and frames through a killed and a frozen worker: {:?}", started.elapsed());
+}
+
+fn a_hundred_bakes_body() {
+    let Some((db, _guard)) = database() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let (_node, http) = api(&dir.path().join("a"), &db, &store);
+    let w1 = worker(&dir.path().join("w1"), &db, &store);
+    let w2 = worker(&dir.path().join("w2"), &db, &store);
+    let _w3 = worker(&dir.path().join("w3"), &db, &store);
+    // 100 bakes, each with a job of one of its 3 frames.
+    let mut ids = Vec::new();
+    let mut jobs = Vec::new();
+    for k in 0..100u32 {
+        let strands = 100 + k;
+        let job = format!(r#"{{"bake": {}, "first": {n}, "last": {n}, "width": 48, "height": 36}}"#, small_request(strands), n = k % 3);
+        // As a farm's client does: a full queue (429, 64 bakes waiting) is retried a moment later.
+        let r = loop {
+            let r = http.request("POST", "/v1/jobs", &[("Content-Type", "application/json")], job.as_bytes());
+            if r.status != 429 {
+                break r;
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        };
+        assert!(matches!(r.status, 200 | 201 | 202), "{}", String::from_utf8_lossy(&r.body));
+        let v = r.body_json();
+        ids.push((strands, v["bake"].as_str().unwrap().to_string()));
+        jobs.push(v["id"].as_str().unwrap().to_string());
+    }
+    let mut client = postgres::Client::connect(&db, postgres::NoTls).unwrap();
+    let count = |c: &mut postgres::Client, sql: &str| -> i64 { c.query_one(sql, &[]).unwrap().get(0) };
+    // Once some bakes are done, one worker is killed and another frozen past its lease (2 s).
+    wait_for("a tenth of the bakes", Duration::from_secs(120), || count(&mut client, "SELECT COUNT(*) FROM bakes WHERE state = 'succeeded'") >= 10);
+    drop(w1);
+    signal(&w2, "-STOP");
+    std::thread::sleep(Duration::from_secs(3));
+    signal(&w2, "-CONT");
+    wait_for("every job", Duration::from_secs(600), || {
+        count(&mut client, "SELECT COUNT(*) FROM job_frames WHERE state = 'done'") == 100
+            || count(&mut client, "SELECT COUNT(*) FROM job_frames WHERE state = 'failed'") > 0
+    });
+    assert_eq!(count(&mut client, "SELECT COUNT(*) FROM bakes WHERE state = 'succeeded'"), 100);
+    assert_eq!(count(&mut client, "SELECT COUNT(*) FROM job_frames WHERE state <> 'done'"), 0);
+    assert_eq!(count(&mut client, "SELECT COUNT(*) FROM bakes WHERE owner IS NOT NULL OR lease_until IS NOT NULL"), 0, "no lease left behind");
+    // As the client sees them: every job done, every bake succeeded and byte for byte what one
+    // worker makes, every frame served.
+    for job in &jobs {
+        assert_eq!(http.get(&format!("/v1/jobs/{job}")).body_json()["state"], "succeeded", "job {job}");
+    }
+    // Every bake is stored; every tenth (the library's bake costs as much as the worker's) is
+    // compared byte for byte.
+    for (strands, id) in &ids {
+        assert!(store.join(format!("bakes/{id}.hbake")).is_file(), "bake of {strands} strands");
+    }
+    for (strands, id) in ids.iter().step_by(10) {
+        let stored = std::fs::read(store.join(format!("bakes/{id}.hbake"))).unwrap();
+        assert!(stored == small_bake(*strands), "bake of {strands} strands differs from one worker's");
+    }
+    let (_, id) = &ids[56];
+    let r = http.get(&format!("/v1/bakes/{id}/frames/2?format=png&width=48&height=36"));
+    assert_eq!(r.status, 200);
+}
+
+#[test]
+fn a_worker_stopped_with_sigterm_hands_its_bake_back_uncounted() {
+    let Some((db, _guard)) = database() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let (_node, http) = api(&dir.path().join("a"), &db, &store);
+    let store_url = format!("file://{}", store.display());
+    let w1_data = dir.path().join("w1");
+    let (w1, line) = start(&["worker", "--lease", "2", "--database", &db, "--store", &store_url, "--data", w1_data.to_str().unwrap(), "--metrics-addr", "127.0.0.1:0"]);
+    let metrics = Http { addr: line.split("http://").nth(1).and_then(|r| r.split('/').next()).expect("the metrics address").to_string() };
+    let slow = r#"{"scene": "furry-torus", "strands": 20000, "rays": 256, "source": "raytrace"}"#;
+    let id = http.request("POST", "/v1/bakes", &[("Content-Type", "application/json")], slow.as_bytes()).body_json()["id"].as_str().unwrap().to_string();
+    wait_for("running", Duration::from_secs(30), || bake_state(&http, &id) == "running");
+    // The worker's own metrics show the lease it holds; the API node's show none.
+    let text = String::from_utf8(metrics.get("/metrics").body).unwrap();
+    assert!(text.contains("hairbake_leases{kind=\"bake\"} 1\n"), "{text}");
+    assert!(String::from_utf8(http.get("/metrics").body).unwrap().contains("hairbake_leases{kind=\"bake\"} 0\n"));
+    assert_eq!(metrics.get("/v1/bakes").status, 404, "a worker serves nothing but its health and metrics");
+    signal(&w1, "-TERM");
+    let mut w1 = w1;
+    let start = Instant::now();
+    let status = loop {
+        if let Some(status) = w1.0.try_wait().unwrap() {
+            break status;
+        }
+        assert!(start.elapsed() < Duration::from_secs(20), "the worker did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert!(status.success(), "{status:?}");
+    let mut client = postgres::Client::connect(&db, postgres::NoTls).unwrap();
+    let row = client.query_one("SELECT state, attempt, crashes, owner FROM bakes WHERE id = $1", &[&id]).unwrap();
+    let (state, attempt, crashes, owner): (String, i64, i32, Option<String>) = (row.get(0), row.get(1), row.get(2), row.get(3));
+    assert_eq!((state.as_str(), attempt, crashes, owner), ("queued", 1, 0, None), "handed back at once, no crash counted");
+    // Another worker takes it straight away (no lease to wait out).
+    let _w2 = worker(&dir.path().join("w2"), &db, &store);
+    wait_for("claimed again", Duration::from_secs(10), || client.query_one("SELECT attempt FROM bakes WHERE id = $1", &[&id]).unwrap().get::<_, i64>(0) == 2);
+    http.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"");
+}

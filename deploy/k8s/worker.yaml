@@ -27,7 +27,7 @@ spec:
       containers:
         - name: worker
           image: hairbake:latest
-          args: ["worker"]
+          args: ["worker", "--metrics-addr", "0.0.0.0:9090"]
           envFrom:
             - configMapRef:
                 name: hairbake
@@ -37,6 +37,14 @@ spec:
                 secretKeyRef:
                   name: hairbake
                   key: pgpassword
+          ports:
+            - name: metrics
+              containerPort: 9090
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: metrics
+            periodSeconds: 10
           resources:
             requests:
               cpu: "2"

@@ -810,20 +810,32 @@ fn finish(shared: &Shared, threads: Threads) {
     let _ = threads.keeper.join();
 }
 
-/// Runs the workers alone, without HTTP (`hairbake worker`), until SIGTERM or Ctrl-C: then the
-/// running bake is stopped and queued again, the frame being rendered finished, and every lease
-/// handed back. Needs records that other processes share (PostgreSQL). `ready` gets the
-/// worker's name in the leases once it runs.
-pub fn work(config: Config, ready: impl FnOnce(&str)) -> Result<(), ServiceError> {
+/// Runs the workers alone (`hairbake worker`) until SIGTERM or Ctrl-C: then the running bake is
+/// stopped and queued again, the frame being rendered finished, and every lease handed back.
+/// Needs records that other processes share (PostgreSQL). With `metrics`, serves `/metrics` and
+/// `/healthz` there (nothing else). `ready` gets the worker's name in the leases and the metrics
+/// address once it runs.
+pub fn work(config: Config, metrics: Option<std::net::SocketAddr>, ready: impl FnOnce(&str, Option<std::net::SocketAddr>)) -> Result<(), ServiceError> {
     if config.database == store::Database::Sqlite {
         return Err(ServiceError::WorkerNeedsSharedRecords);
     }
     let _lock = DataLock::acquire(&config.data)?;
     return_large_buffers_to_the_system();
     let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(ServiceError::Serve)?;
+    let listener = match metrics {
+        Some(addr) => Some(runtime.block_on(tokio::net::TcpListener::bind(addr)).map_err(|source| ServiceError::Bind { addr, source })?),
+        None => None,
+    };
+    let bound = listener.as_ref().and_then(|l| l.local_addr().ok());
     let (shared, threads) = start(Config { workers: true, ..config })?;
-    ready(&shared.owner);
-    runtime.block_on(terminated());
+    ready(&shared.owner, bound);
+    let limits = shared.config.limits;
+    runtime.block_on(async {
+        match listener {
+            Some(listener) => listen::serve(listener, api::worker_app(shared.clone()), limits, terminated()).await,
+            None => terminated().await,
+        }
+    });
     finish(&shared, threads);
     Ok(())
 }
