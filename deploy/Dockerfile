@@ -14,7 +14,9 @@ COPY benches benches
 RUN cargo build --release --locked --bin hairbake && strip target/release/hairbake
 
 FROM debian:bookworm-slim
-RUN useradd --system --uid 10001 --home-dir /var/lib/hairbake --create-home hairbake
+RUN useradd --system --uid 10001 --home-dir /var/lib/hairbake --create-home hairbake \
+    && mkdir /store && chown hairbake:hairbake /store
+# /store is the shared store's mount point: a new named volume there takes its owner.
 COPY --from=build /src/target/release/hairbake /usr/local/bin/hairbake
 USER hairbake
 WORKDIR /var/lib/hairbake

@@ -1,6 +1,8 @@
 # A small farm on one host: PostgreSQL (the queue of record), one API node, two workers, and one
 # volume as the shared store every process reaches. From the repository root:
-#   echo "a-token-of-at-least-16-characters" > deploy/token && chmod 600 deploy/token
+#   echo "a-token-of-at-least-16-characters" > deploy/token && chmod 644 deploy/token
+# (compose mounts a file secret with its owner and mode on the host, and the containers run as
+# uid 10001: keep the file in a directory only you can enter instead of making it 0600).
 #   docker compose -f deploy/compose.yaml up --build
 # then POST bakes to http://localhost:8080 with `Authorization: Bearer <token>`.
 name: hairbake

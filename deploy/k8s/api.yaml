@@ -23,6 +23,8 @@ spec:
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
+        # The token file and the store's volume readable and writable by that user's group.
+        fsGroup: 10001
       containers:
         - name: api
           image: hairbake:latest
@@ -73,7 +75,7 @@ spec:
             items:
               - key: token
                 path: token
-                mode: 0400
+                mode: 0440
         - name: data
           emptyDir: {}
 ---

@@ -24,6 +24,8 @@ spec:
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
+        # The token file and the store's volume readable and writable by that user's group.
+        fsGroup: 10001
       containers:
         - name: worker
           image: hairbake:latest

@@ -41,13 +41,13 @@ pub const ROUTES: &[(&str, &[&str])] = &[
     ("/v1/jobs/{id}", &["get"]),
 ];
 
-/// The router, testable without a socket.
 /// The routes of a worker alone (`hairbake worker --metrics-addr`): its health and its metrics
 /// (its leases among them).
 pub fn worker_app(shared: Arc<Shared>) -> Router {
     Router::new().route("/healthz", get(|| async { "ok\n" })).route("/metrics", get(metrics)).with_state(shared)
 }
 
+/// The router, testable without a socket.
 pub fn app(shared: Arc<Shared>) -> Router {
     let limit = shared.config.max_body;
     let body = (shared.config.limits.body_timeout, limit);

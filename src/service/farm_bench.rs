@@ -27,16 +27,17 @@ fn percentiles(mut xs: Vec<f64>) -> (f64, f64) {
     (at(0.5), at(0.99))
 }
 
-/// Fills `db` with one succeeded bake and `QUEUED` pending frames, then times `CLAIMS` claims
-/// (each finished at once): (seconds to queue them, median and p99 claim milliseconds).
-fn claim_latency(db: &dyn Records) -> Result<(f64, f64, f64), BenchError> {
+/// Fills `db` with one succeeded bake and `QUEUED` pending frames in `jobs` jobs, then times
+/// `CLAIMS` claims (each finished at once): (seconds to queue them, median and p99 claim
+/// milliseconds).
+fn claim_latency(db: &dyn Records, jobs: u32) -> Result<(f64, f64, f64), BenchError> {
     db.submit("bench", "{}", 1).map_err(message)?;
     let claim = db.claim_bake("bench", now_nanos(), i64::MAX).map_err(message)?.ok_or_else(|| message("no bake to claim"))?;
     db.finish_bake(&claim, &BakeOutcome::Succeeded { seconds: 0.0 }).map_err(message)?;
     let t = Instant::now();
-    for j in 0..QUEUED / 10_000 {
-        let job = Job { id: format!("job{j:02}"), bake: "bench".into(), priority: 0, format: "png".into(), width: 8, height: 8 };
-        db.insert_job(&job, 0..=9_999).map_err(message)?;
+    for j in 0..jobs {
+        let job = Job { id: format!("job{j:05}"), bake: "bench".into(), priority: 0, format: "png".into(), width: 8, height: 8 };
+        db.insert_job(&job, 0..=QUEUED / jobs - 1).map_err(message)?;
     }
     let queued = t.elapsed().as_secs_f64();
     let mut times = Vec::with_capacity(CLAIMS);
@@ -96,7 +97,13 @@ fn start(args: &[String]) -> Result<(Process, String), BenchError> {
     let mut child = Command::new(exe).args(args).stdout(Stdio::piped()).stderr(Stdio::null()).spawn().map_err(message)?;
     let mut line = String::new();
     std::io::BufReader::new(child.stdout.take().expect("piped")).read_line(&mut line).map_err(message)?;
-    Ok((Process(child), line))
+    let mut process = Process(child);
+    if line.is_empty() {
+        // It ended before saying it runs (its errors went nowhere: say how it ended).
+        let status = process.0.wait().map_err(message)?;
+        return Err(message(format!("hairbake {} ended before it ran ({status}); run it by hand to see why", args.first().map_or("", |a| a.as_str()))));
+    }
+    Ok((process, line))
 }
 
 pub fn farm_ladder(database: Option<&str>, strands: u32, frames: u32, log: &dyn Fn(&str)) -> Result<String, BenchError> {
@@ -105,33 +112,38 @@ pub fn farm_ladder(database: Option<&str>, strands: u32, frames: u32, log: &dyn 
     let _ = std::fs::remove_dir_all(&dir);
     std::fs::create_dir_all(&dir).map_err(message)?;
 
-    log("claim latency, SQLite");
-    let sqlite = super::records::sqlite::Sqlite::open(&dir.join("claims.db"), Default::default()).map_err(message)?;
-    let sqlite_row = claim_latency(&sqlite)?;
-    let pg = match database {
-        Some(url) => {
-            log("claim latency, PostgreSQL");
-            let db = BenchDatabase::create(url)?;
-            let records = super::records::postgres::Postgres::open(&db.url, Default::default()).map_err(message)?;
-            let row = claim_latency(&records)?;
-            drop(records);
-            Some((db, row))
-        }
-        None => None,
-    };
-    let _ = writeln!(md, "Claim of the next job frame (and its finish) with {QUEUED} frames pending, {CLAIMS} claims, this machine:\n");
-    let _ = writeln!(md, "| records | queueing {QUEUED} frames | claim, median | claim, p99 |");
-    let _ = writeln!(md, "|---|---|---|---|");
-    let row = |name: &str, (queued, median, p99): (f64, f64, f64)| format!("| {name} | {queued:.2} s | {median:.2} ms | {p99:.2} ms |");
-    let _ = writeln!(md, "{}", row("SQLite (WAL, synchronous=FULL)", sqlite_row));
-    match &pg {
-        Some((_, r)) => {
-            let _ = writeln!(md, "{}", row("PostgreSQL 15 on loopback", *r));
-        }
-        None => {
-            let _ = writeln!(md, "| PostgreSQL | not measured: no --database | | |");
+    let mut rows = Vec::new();
+    let mut kept = None;
+    for jobs in [10, 1_000] {
+        log(&format!("claim latency, SQLite, {jobs} jobs"));
+        let sqlite = super::records::sqlite::Sqlite::open(&dir.join(format!("claims{jobs}.db")), Default::default()).map_err(message)?;
+        rows.push((format!("SQLite (WAL, synchronous=FULL), {jobs} jobs"), Some(claim_latency(&sqlite, jobs)?)));
+        match database {
+            Some(url) => {
+                log(&format!("claim latency, PostgreSQL, {jobs} jobs"));
+                let db = BenchDatabase::create(url)?;
+                let records = super::records::postgres::Postgres::open(&db.url, Default::default()).map_err(message)?;
+                rows.push((format!("PostgreSQL 15 on loopback, {jobs} jobs"), Some(claim_latency(&records, jobs)?)));
+                drop(records);
+                kept = Some(db);
+            }
+            None => rows.push(("PostgreSQL: not measured, no --database".into(), None)),
         }
     }
+    let _ = writeln!(md, "Claim of the next job frame (and its finish) with {QUEUED} frames pending, {CLAIMS} claims, this machine:\n");
+    let _ = writeln!(md, "| records, jobs the frames are in | queueing {QUEUED} frames | claim, median | claim, p99 |");
+    let _ = writeln!(md, "|---|---|---|---|");
+    for (name, row) in rows {
+        match row {
+            Some((queued, median, p99)) => {
+                let _ = writeln!(md, "| {name} | {queued:.2} s | {median:.2} ms | {p99:.2} ms |");
+            }
+            None => {
+                let _ = writeln!(md, "| {name} | | | |");
+            }
+        }
+    }
+    let pg = kept.map(|db| (db, ()));
     let Some((db, _)) = pg else { return Ok(md) };
     // A fresh database for the processes (the claims above filled the first).
     drop(db);

@@ -578,9 +578,12 @@ fn job_worker(shared: Arc<Shared>) {
         let request = match shared.store.get(&job.bake) {
             Ok(record) => record.map(|r| r.request),
             Err(_) => {
-                // The records are out of reach for a moment: the frame goes back, untouched.
+                // The records are out of reach for a moment: the frame goes back, untouched, and
+                // the worker waits a second (its own hand-back bumped the change counter, so
+                // waiting on that would return at once).
                 done(FrameState::Pending, None);
-                shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+                let now = shared.store.changes.current();
+                shared.store.changes.wait_past(now, std::time::Duration::from_secs(1));
                 continue;
             }
         };
@@ -830,10 +833,16 @@ pub fn work(config: Config, metrics: Option<std::net::SocketAddr>, ready: impl F
     let (shared, threads) = start(Config { workers: true, ..config })?;
     ready(&shared.owner, bound);
     let limits = shared.config.limits;
+    // On the signal the workers stop at once; the metrics still answer while they finish.
+    let stopper = shared.clone();
+    let signal = async move {
+        terminated().await;
+        stopper.stop();
+    };
     runtime.block_on(async {
         match listener {
-            Some(listener) => listen::serve(listener, api::worker_app(shared.clone()), limits, terminated()).await,
-            None => terminated().await,
+            Some(listener) => listen::serve(listener, api::worker_app(shared.clone()), limits, signal).await,
+            None => signal.await,
         }
     });
     finish(&shared, threads);

@@ -19,8 +19,11 @@ use std::sync::Arc;
 use std::sync::mpsc;
 
 /// The versioned migrations, in order: (version, file's text).
-const MIGRATIONS: [(i32, &str); 2] =
-    [(1, include_str!("migrations/postgres/0001_records.sql")), (2, include_str!("migrations/postgres/0002_claim_index.sql"))];
+const MIGRATIONS: [(i32, &str); 3] = [
+    (1, include_str!("migrations/postgres/0001_records.sql")),
+    (2, include_str!("migrations/postgres/0002_claim_index.sql")),
+    (3, include_str!("migrations/postgres/0003_jobs_order.sql")),
+];
 
 /// Connections (and their threads) per process.
 const CONNECTIONS: usize = 4;
@@ -453,23 +456,38 @@ impl Records for Postgres {
                    (SELECT j.id FROM jobs j JOIN bakes b ON b.id = j.bake WHERE b.state IN ('failed', 'canceled'))",
                 &[],
             )? > 0;
-            let row = c.query_opt(
-                // The first job in priority order whose bake succeeded and that has a pending
-                // frame, then its first pending frame no other claim holds: both through
-                // indexes, so a claim costs the jobs it walks past, not the frames queued.
-                "WITH next_job AS (
-                     SELECT j.id FROM jobs j JOIN bakes b ON b.id = j.bake
-                     WHERE b.state = 'succeeded' AND EXISTS (SELECT 1 FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
-                     ORDER BY j.priority DESC, j.created LIMIT 1),
-                 next AS (
-                     SELECT f.job, f.frame FROM job_frames f
-                     WHERE f.state = 'pending' AND f.job = (SELECT id FROM next_job) ORDER BY f.frame LIMIT 1
-                     FOR UPDATE OF f SKIP LOCKED)
-                 UPDATE job_frames f SET state = 'running', attempt = f.attempt + 1, owner = $1, lease_until = $2, error = NULL
-                 FROM next WHERE f.job = next.job AND f.frame = next.frame AND f.state = 'pending'
-                 RETURNING f.job, f.frame, f.attempt",
-                &[&owner, &lease_until],
-            )?;
+            // The first job in priority order whose bake succeeded and that has a pending frame,
+            // then its first pending frame no other claim holds: both through indexes, so a
+            // claim costs the jobs it walks past, not the frames queued. A job whose pending
+            // frames other workers hold at this moment is passed over and the next one tried.
+            let mut passed: Vec<String> = Vec::new();
+            let row = loop {
+                let Some(job) = c.query_opt(
+                    "SELECT j.id FROM jobs j JOIN bakes b ON b.id = j.bake
+                     WHERE b.state = 'succeeded' AND NOT (j.id = ANY($1))
+                       AND EXISTS (SELECT 1 FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
+                     ORDER BY j.priority DESC, j.created, j.id LIMIT 1",
+                    &[&passed],
+                )?
+                else {
+                    break None;
+                };
+                let job: String = job.get(0);
+                let row = c.query_opt(
+                    "WITH next AS (
+                         SELECT f.job, f.frame FROM job_frames f
+                         WHERE f.state = 'pending' AND f.job = $3 ORDER BY f.frame LIMIT 1
+                         FOR UPDATE SKIP LOCKED)
+                     UPDATE job_frames f SET state = 'running', attempt = f.attempt + 1, owner = $1, lease_until = $2, error = NULL
+                     FROM next WHERE f.job = next.job AND f.frame = next.frame AND f.state = 'pending'
+                     RETURNING f.job, f.frame, f.attempt",
+                    &[&owner, &lease_until, &job],
+                )?;
+                if row.is_some() || passed.len() >= 64 {
+                    break row;
+                }
+                passed.push(job);
+            };
             let Some(row) = row else { return Ok((None, changed)) };
             let (job_id, frame, attempt): (String, i64, i64) = (row.get(0), row.get(1), row.get(2));
             let job = c.query_one("SELECT id, bake, priority, format, width, height FROM jobs WHERE id = $1", &[&job_id])?;

@@ -13,10 +13,11 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// The versioned migrations, in order: (version, file's text).
-const MIGRATIONS: [(u32, &str); 3] = [
+const MIGRATIONS: [(u32, &str); 4] = [
     (1, include_str!("migrations/sqlite/0001_records.sql")),
     (2, include_str!("migrations/sqlite/0002_leases.sql")),
     (3, include_str!("migrations/sqlite/0003_claim_index.sql")),
+    (4, include_str!("migrations/sqlite/0004_jobs_order.sql")),
 ];
 
 /// Columns that databases made before versioned migrations may lack (added before migration 1).
@@ -353,7 +354,7 @@ impl Records for Sqlite {
                             (SELECT MIN(f.frame) FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
                      FROM jobs j JOIN bakes b ON b.id = j.bake
                      WHERE b.state = 'succeeded' AND EXISTS (SELECT 1 FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
-                     ORDER BY j.priority DESC, j.created LIMIT 1",
+                     ORDER BY j.priority DESC, j.created, j.id LIMIT 1",
                     [],
                     |r| Ok((job_row(r)?, r.get::<_, u32>(6)?)),
                 )
