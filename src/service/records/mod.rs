@@ -273,6 +273,26 @@ pub enum BakeOutcome {
     Stopped { seconds: f64 },
 }
 
+impl BakeOutcome {
+    /// The SQL of the state it stores (`stopped`: the dialect's expression for a stopped run,
+    /// canceled if a DELETE asked for it, else queued), its error, its seconds, and the SQL of
+    /// the crash count after it (a run that ended starts it again; a stopped one leaves it).
+    pub(crate) fn columns<'a>(&'a self, stopped: &'a str) -> (&'a str, Option<&'a str>, f64, &'static str) {
+        match self {
+            BakeOutcome::Succeeded { seconds } => ("'succeeded'", None, *seconds, "0"),
+            BakeOutcome::Failed { error, seconds } => ("'failed'", Some(error.as_str()), *seconds, "0"),
+            BakeOutcome::Stopped { seconds } => (stopped, None, *seconds, "crashes"),
+        }
+    }
+}
+
+impl Record {
+    /// A bake as `submit` records it: queued, never run.
+    pub(crate) fn queued(id: &str, request: &str) -> Record {
+        Record { id: id.into(), request: request.into(), state: State::Queued, error: None, seconds: None, plan: None, done: 0, total: 0, attempt: 0 }
+    }
+}
+
 /// What a renewal of a bake's lease found.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Renewal {

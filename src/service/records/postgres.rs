@@ -274,17 +274,7 @@ impl Records for Postgres {
             };
             let record = tx.query_opt(RECORD, &[&id])?.as_ref().map(record_row);
             tx.commit()?;
-            let record = record.unwrap_or(Record {
-                id: id.clone(),
-                request: request.clone(),
-                state: State::Queued,
-                error: None,
-                seconds: None,
-                plan: None,
-                done: 0,
-                total: 0,
-                attempt: 0,
-            });
+            let record = record.unwrap_or_else(|| Record::queued(&id, &request));
             Ok((record, submitted))
         })?;
         if submitted != Submitted::Full {
@@ -367,13 +357,8 @@ impl Records for Postgres {
     }
 
     fn finish_bake(&self, claim: &BakeClaim, outcome: &BakeOutcome) -> Result<Option<State>, StoreError> {
-        let (state, error, seconds) = match outcome {
-            BakeOutcome::Succeeded { seconds } => ("'succeeded'", None, *seconds),
-            BakeOutcome::Failed { error, seconds } => ("'failed'", Some(error.clone()), *seconds),
-            BakeOutcome::Stopped { seconds } => ("CASE WHEN cancel THEN 'canceled' ELSE 'queued' END", None, *seconds),
-        };
-        // A run that ended starts the crash count again; a stopped one leaves it.
-        let crashes = if matches!(outcome, BakeOutcome::Stopped { .. }) { "crashes" } else { "0" };
+        let (state, error, seconds, crashes) = outcome.columns("CASE WHEN cancel THEN 'canceled' ELSE 'queued' END");
+        let error = error.map(str::to_string);
         let sql = format!(
             "UPDATE bakes SET state = {state}, error = $3::TEXT,
                  seconds = CASE WHEN {state} = 'queued' THEN NULL ELSE $4::DOUBLE PRECISION END,

@@ -179,10 +179,7 @@ impl Records for Sqlite {
         match record {
             Some(r) => Ok((r, submitted)),
             // Full for a bake never recorded: what it would have been.
-            None => Ok((
-                Record { id: id.into(), request: request.into(), state: State::Queued, error: None, seconds: None, plan: None, done: 0, total: 0, attempt: 0 },
-                submitted,
-            )),
+            None => Ok((Record::queued(id, request), submitted)),
         }
     }
 
@@ -258,13 +255,7 @@ impl Records for Sqlite {
     }
 
     fn finish_bake(&self, claim: &BakeClaim, outcome: &BakeOutcome) -> Result<Option<State>, StoreError> {
-        let (state, error, seconds) = match outcome {
-            BakeOutcome::Succeeded { seconds } => ("'succeeded'", None, *seconds),
-            BakeOutcome::Failed { error, seconds } => ("'failed'", Some(error.as_str()), *seconds),
-            BakeOutcome::Stopped { seconds } => ("CASE WHEN cancel = 1 THEN 'canceled' ELSE 'queued' END", None, *seconds),
-        };
-        // A run that ended starts the crash count again; a stopped one leaves it.
-        let crashes = if matches!(outcome, BakeOutcome::Stopped { .. }) { "crashes" } else { "0" };
+        let (state, error, seconds, crashes) = outcome.columns("CASE WHEN cancel = 1 THEN 'canceled' ELSE 'queued' END");
         let stored: Option<String> = self
             .db()
             .query_row(
