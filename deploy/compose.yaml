@@ -1,5 +1,6 @@
-# A small farm on one host: PostgreSQL (the queue of record), one API node, two workers, and one
-# volume as the shared store every process reaches. From the repository root:
+# A small farm on one host: PostgreSQL (the queue of record), one API node, two workers, and
+# MinIO as the S3-compatible shared store (bakes, input copies, frames) every process reaches;
+# each hairbake container caches what it reads from it in its own --data. From the repository root:
 #   echo "a-token-of-at-least-16-characters" > deploy/token && chmod 644 deploy/token
 # (compose mounts a file secret with its owner and mode on the host, and the containers run as
 # uid 10001: keep the file in a directory only you can enter instead of making it 0600).
@@ -16,13 +17,19 @@ x-hairbake: &hairbake
   stop_grace_period: 30s
   environment: &env
     HAIRBAKE_DATABASE: postgres://hairbake:hairbake@postgres:5432/hairbake
-    HAIRBAKE_STORE: file:///store
+    HAIRBAKE_STORE: s3://hairbake/farm
     HAIRBAKE_LEASE: "30"
-  volumes:
-    - store:/store
+    # The S3 settings of the store, read as the AWS tools read them.
+    AWS_ENDPOINT_URL: http://objects:9000
+    AWS_ALLOW_HTTP: "true"
+    AWS_REGION: us-east-1
+    AWS_ACCESS_KEY_ID: hairbake
+    AWS_SECRET_ACCESS_KEY: hairbake-objects
   depends_on:
     postgres:
       condition: service_healthy
+    bucket:
+      condition: service_completed_successfully
 
 services:
   postgres:
@@ -38,6 +45,28 @@ services:
       interval: 2s
       timeout: 2s
       retries: 30
+
+  objects:
+    image: minio/minio
+    command: ["server", "/data"]
+    environment:
+      MINIO_ROOT_USER: hairbake
+      MINIO_ROOT_PASSWORD: hairbake-objects
+    volumes:
+      - objects:/data
+    healthcheck:
+      test: ["CMD", "mc", "ready", "local"]
+      interval: 2s
+      timeout: 2s
+      retries: 30
+
+  # Makes the bucket once, then exits.
+  bucket:
+    image: minio/mc
+    entrypoint: ["sh", "-c", "mc alias set farm http://objects:9000 hairbake hairbake-objects && mc mb --ignore-existing farm/hairbake"]
+    depends_on:
+      objects:
+        condition: service_healthy
 
   api:
     <<: *hairbake
@@ -62,4 +91,4 @@ secrets:
 
 volumes:
   pgdata:
-  store:
+  objects:

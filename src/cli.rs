@@ -59,10 +59,17 @@ pub struct FarmArgs {
     /// server alone; or a postgres://USER@HOST/DB URL that many API nodes and workers share.
     #[arg(long, env = "HAIRBAKE_DATABASE", hide_env_values = true, default_value = "sqlite")]
     pub database: String,
-    /// Where the bakes, the copies of request inputs and the cached frames live: file:///DIR, a
-    /// directory every process of a farm can reach (default: inside --data).
+    /// Where the bakes, the copies of request inputs and the frames live for every process of a
+    /// farm: file:///DIR (a directory all reach) or s3://BUCKET/PREFIX (S3 settings from the
+    /// usual AWS_* variables: AWS_ENDPOINT_URL, AWS_REGION, AWS_ACCESS_KEY_ID,
+    /// AWS_SECRET_ACCESS_KEY, AWS_ALLOW_HTTP). Each process caches it in --data/cache.
+    /// Default: the files are inside --data, this server's alone.
     #[arg(long, env = "HAIRBAKE_STORE", value_parser = store_parser)]
-    pub store: Option<PathBuf>,
+    pub store: Option<hairbake::service::store::Location>,
+    /// MiB of files kept on local disk: the frame cache; with --store, everything cached from
+    /// the shared store (least recently used evicted first).
+    #[arg(long, env = "HAIRBAKE_CACHE_MIB", default_value_t = 2048, value_parser = clap::value_parser!(u64).range(1..=1 << 30))]
+    pub cache_mib: u64,
     /// Seconds a worker's claim on a bake or frame lasts without renewal (renewed every third of
     /// it): a worker killed or frozen longer loses its work to another.
     #[arg(long, env = "HAIRBAKE_LEASE", default_value_t = 30.0, value_parser = seconds_parser)]
@@ -79,6 +86,9 @@ pub struct WorkerArgs {
     /// Serve this worker's /metrics (its leases among them) and /healthz here; nothing else.
     #[arg(long, env = "HAIRBAKE_METRICS_ADDR")]
     pub metrics_addr: Option<std::net::SocketAddr>,
+    /// Bakes and job frames run at once (each bake already uses every core).
+    #[arg(long, env = "HAIRBAKE_CONCURRENCY", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=64))]
+    pub concurrency: u32,
 }
 
 #[derive(Args)]
@@ -663,18 +673,9 @@ pub fn scene_desc(a: &SceneArgs, width: Option<u32>, height: Option<u32>) -> Res
 }
 
 /// A duration in seconds: finite, above 0 and at most a day.
-/// A store location: file:///DIR (an absolute directory).
-fn store_parser(text: &str) -> Result<PathBuf, String> {
-    if let Some(path) = text.strip_prefix("file://") {
-        if !path.starts_with('/') {
-            return Err(format!("{text}: a file store is file:///ABSOLUTE/DIR"));
-        }
-        return Ok(PathBuf::from(path));
-    }
-    if text.starts_with("s3://") {
-        return Err(format!("{text}: S3 stores are not in this build yet; use file:///DIR on a filesystem every process reaches"));
-    }
-    Err(format!("{text}: expected file:///DIR"))
+/// A store location: file:///DIR (an absolute directory) or s3://BUCKET/PREFIX.
+fn store_parser(text: &str) -> Result<hairbake::service::store::Location, String> {
+    text.parse()
 }
 
 fn seconds_parser(text: &str) -> Result<f64, String> {

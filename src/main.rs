@@ -604,14 +604,15 @@ fn farm_config(data: PathBuf, a: &FarmArgs) -> Result<hairbake::service::Config>
     let database = a.database.parse().map_err(|e: String| anyhow::anyhow!("--database {e}"))?;
     Ok(hairbake::service::Config {
         database,
-        files_root: a.store.clone(),
+        store: a.store.clone(),
+        frame_cache_bytes: a.cache_mib << 20,
         lease: std::time::Duration::from_secs_f64(a.lease),
         ..hairbake::service::Config::new(data)
     })
 }
 
 fn worker(a: WorkerArgs) -> Result<()> {
-    let config = farm_config(a.data.clone(), &a.farm)?;
+    let config = hairbake::service::Config { concurrency: a.concurrency as usize, ..farm_config(a.data.clone(), &a.farm)? };
     Ok(hairbake::service::work(config, a.metrics_addr, |owner, metrics| match metrics {
         Some(addr) => say!("hairbake worker {owner} running (data in {}; metrics on http://{addr}/metrics)", a.data.display()),
         None => say!("hairbake worker {owner} running (data in {})", a.data.display()),

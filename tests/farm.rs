@@ -4,6 +4,9 @@
 //! finishes it byte for byte as one uninterrupted worker would; a late completion from the frozen
 //! one is refused; a second API node answers for bakes submitted to the first.
 //!
+//! The hundred bakes run on the loopback S3 of `.ci/s3` where `HAIRBAKE_TEST_S3` names it (else
+//! on a file store), and their frames are compared with those of one server alone.
+//!
 //! Needs a PostgreSQL server: `HAIRBAKE_TEST_POSTGRES` names one (`.ci/run` starts it); without
 //! it every test here skips with a message.
 
@@ -54,17 +57,25 @@ fn start(args: &[&str]) -> (Proc, String) {
     (Proc(child), line)
 }
 
+/// The URL of the file store in `dir`.
+fn file_store(dir: &Path) -> String {
+    format!("file://{}", dir.display())
+}
+
+/// The object `name` of the shared store at `url`, if it has one.
+fn stored(url: &str, name: &str) -> Option<Vec<u8>> {
+    hairbake::service::objects::Objects::open(&url.parse().unwrap()).unwrap().get(name).unwrap()
+}
+
 /// An API node without workers.
-fn api(data: &Path, db: &str, store: &Path) -> (Proc, Http) {
-    let store = format!("file://{}", store.display());
-    let (child, line) = start(&["serve", "--addr", "127.0.0.1:0", "--workers", "0", "--lease", "2", "--database", db, "--store", &store, "--data", data.to_str().unwrap()]);
+fn api(data: &Path, db: &str, store: &str) -> (Proc, Http) {
+    let (child, line) = start(&["serve", "--addr", "127.0.0.1:0", "--workers", "0", "--lease", "2", "--database", db, "--store", store, "--data", data.to_str().unwrap()]);
     let addr = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).expect("address line").to_string();
     (child, Http { addr })
 }
 
-fn worker(data: &Path, db: &str, store: &Path) -> Proc {
-    let store = format!("file://{}", store.display());
-    let (child, line) = start(&["worker", "--lease", "2", "--database", db, "--store", &store, "--data", data.to_str().unwrap()]);
+fn worker(data: &Path, db: &str, store: &str) -> Proc {
+    let (child, line) = start(&["worker", "--lease", "2", "--database", db, "--store", store, "--data", data.to_str().unwrap()]);
     assert!(line.contains("worker") && line.contains("running"), "{line}");
     child
 }
@@ -100,10 +111,11 @@ const REQUEST: &str = r#"{"scene": "furry-torus", "strands": 3000, "rays": 128, 
 fn a_bake_outlives_a_killed_and_a_frozen_worker_and_any_api_node_answers_for_it() {
     let Some((db, _guard)) = database() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let (store, a, b) = (dir.path().join("store"), dir.path().join("a"), dir.path().join("b"));
-    let (_node_a, http_a) = api(&a, &db, &store);
-    let (_node_b, http_b) = api(&b, &db, &store);
-    let w1 = worker(&dir.path().join("w1"), &db, &store);
+    let (store_dir, a, b) = (dir.path().join("store"), dir.path().join("a"), dir.path().join("b"));
+    let store = &file_store(&store_dir);
+    let (_node_a, http_a) = api(&a, &db, store);
+    let (_node_b, http_b) = api(&b, &db, store);
+    let w1 = worker(&dir.path().join("w1"), &db, store);
 
     let r = http_a.request("POST", "/v1/bakes", &[("Content-Type", "application/json")], REQUEST.as_bytes());
     assert_eq!(r.status, 202, "{}", String::from_utf8_lossy(&r.body));
@@ -117,17 +129,17 @@ fn a_bake_outlives_a_killed_and_a_frozen_worker_and_any_api_node_answers_for_it(
     std::thread::sleep(Duration::from_millis(300));
     drop(w1);
     // The second claims it once the lease (2 s) expires, and is frozen while it bakes.
-    let w2 = worker(&dir.path().join("w2"), &db, &store);
+    let w2 = worker(&dir.path().join("w2"), &db, store);
     let mut client = postgres::Client::connect(&db, postgres::NoTls).unwrap();
     let attempt = |c: &mut postgres::Client| -> i64 { c.query_one("SELECT attempt FROM bakes WHERE id = $1", &[&id]).unwrap().get(0) };
     wait_for("claimed again", Duration::from_secs(30), || attempt(&mut client) == 2);
     std::thread::sleep(Duration::from_millis(300));
     signal(&w2, "-STOP");
     // A third finishes it after the frozen one's lease expires.
-    let _w3 = worker(&dir.path().join("w3"), &db, &store);
+    let _w3 = worker(&dir.path().join("w3"), &db, store);
     wait_for("succeeded", Duration::from_secs(180), || bake_state(&http_a, &id) == "succeeded");
     assert_eq!(attempt(&mut client), 3);
-    let finished = std::fs::read(store.join(format!("bakes/{id}.hbake"))).unwrap();
+    let finished = std::fs::read(store_dir.join(format!("bakes/{id}.hbake"))).unwrap();
     // Thawed, the frozen worker finds its lease lost (its next renewal stops its bake) and its
     // late completion changes nothing. (That a completion with a stale attempt is refused while
     // the new attempt still runs is `records::conformance`'s.)
@@ -136,7 +148,7 @@ fn a_bake_outlives_a_killed_and_a_frozen_worker_and_any_api_node_answers_for_it(
     let v = http_b.get(&format!("/v1/bakes/{id}")).body_json();
     assert_eq!((v["state"].as_str(), v["progress"].as_f64()), (Some("succeeded"), Some(1.0)), "{v}");
     assert_eq!(attempt(&mut client), 3, "nobody claimed it again");
-    assert!(std::fs::read(store.join(format!("bakes/{id}.hbake"))).unwrap() == finished);
+    assert!(std::fs::read(store_dir.join(format!("bakes/{id}.hbake"))).unwrap() == finished);
     assert!(finished == uninterrupted(), "the bake differs from an uninterrupted one");
 
     // A job submitted to one node renders on the worker, and its frame is served by the other.
@@ -161,9 +173,9 @@ fn a_worker_refuses_records_of_its_own_and_a_bad_database_is_named() {
     let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--database", "mysql://u:pw@h/db"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("expected `sqlite` or a postgres://") && !err.contains("pw"), "{err}");
-    let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--store", "s3://bucket/x"]).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--store", "gs://bucket/x"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("S3 stores are not in this build yet"), "{err}");
+    assert!(!out.status.success() && err.contains("gs://bucket/x: expected file:///DIR or s3://BUCKET/PREFIX"), "{err}");
     // Configurations that cannot work are refused before anything starts.
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("d");
@@ -176,7 +188,7 @@ fn a_worker_refuses_records_of_its_own_and_a_bad_database_is_named() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(!out.status.success() && err.contains("needs --store file:///DIR") && !err.contains("pw"), "{err}");
+    assert!(!out.status.success() && err.contains("needs --store file:///DIR or s3://BUCKET/PREFIX") && !err.contains("pw"), "{err}");
     // The password in the environment is not shown by --help.
     let out = Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["serve", "--help"]).env("HAIRBAKE_DATABASE", "postgres://farm:s3cret@h/db").output().unwrap();
     assert!(!String::from_utf8_lossy(&out.stdout).contains("s3cret"));
@@ -208,11 +220,16 @@ fn a_hundred_bakes_and_their_frames_end_once_each_through_a_killed_and_a_frozen_
 fn a_hundred_bakes_body() {
     let Some((db, _guard)) = database() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let store = dir.path().join("store");
-    let (_node, http) = api(&dir.path().join("a"), &db, &store);
-    let w1 = worker(&dir.path().join("w1"), &db, &store);
-    let w2 = worker(&dir.path().join("w2"), &db, &store);
-    let _w3 = worker(&dir.path().join("w3"), &db, &store);
+    // On the loopback S3 where there is one (the file store is the test above's).
+    let store = &match hairbake::service::objects::test_location() {
+        Some(s3) => s3.to_string(),
+        None => file_store(&dir.path().join("store")),
+    };
+    eprintln!("100 bakes on the store {store}");
+    let (_node, http) = api(&dir.path().join("a"), &db, store);
+    let w1 = worker(&dir.path().join("w1"), &db, store);
+    let w2 = worker(&dir.path().join("w2"), &db, store);
+    let _w3 = worker(&dir.path().join("w3"), &db, store);
     // 100 bakes, each with a job of one of its 3 frames.
     let mut ids = Vec::new();
     let mut jobs = Vec::new();
@@ -255,24 +272,39 @@ fn a_hundred_bakes_body() {
     // Every bake is stored; every tenth (the library's bake costs as much as the worker's) is
     // compared byte for byte.
     for (strands, id) in &ids {
-        assert!(store.join(format!("bakes/{id}.hbake")).is_file(), "bake of {strands} strands");
+        assert!(stored(store, &format!("bakes/{id}.hbake")).is_some(), "bake of {strands} strands");
     }
     for (strands, id) in ids.iter().step_by(10) {
-        let stored = std::fs::read(store.join(format!("bakes/{id}.hbake"))).unwrap();
-        assert!(stored == small_bake(*strands), "bake of {strands} strands differs from one worker's");
+        let bake = stored(store, &format!("bakes/{id}.hbake")).unwrap();
+        assert!(bake == small_bake(*strands), "bake of {strands} strands differs from one worker's");
     }
-    let (_, id) = &ids[56];
-    let r = http.get(&format!("/v1/bakes/{id}/frames/2?format=png&width=48&height=36"));
-    assert_eq!(r.status, 200);
+    // Every tenth job's frame, as the farm serves it (rendered by whichever worker), is byte for
+    // byte the frame of one server alone (SQLite, its own worker) given the same job.
+    let lone_dir = dir.path().join("lone");
+    let (_lone, lone_line) = start(&["serve", "--addr", "127.0.0.1:0", "--data", lone_dir.to_str().unwrap()]);
+    let lone = Http { addr: lone_line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).expect("address line").to_string() };
+    for k in (0..100u32).step_by(10) {
+        let (strands, id) = &ids[k as usize];
+        let n = k % 3;
+        let job = format!(r#"{{"bake": {}, "first": {n}, "last": {n}, "width": 48, "height": 36}}"#, small_request(*strands));
+        let r = lone.request("POST", "/v1/jobs", &[("Content-Type", "application/json")], job.as_bytes());
+        assert!(matches!(r.status, 200 | 201 | 202), "{}", String::from_utf8_lossy(&r.body));
+        assert_eq!(r.body_json()["bake"], id.as_str(), "the same bake id alone as on the farm");
+        let lone_job = r.body_json()["id"].as_str().unwrap().to_string();
+        wait_for("the lone server's job", Duration::from_secs(60), || lone.get(&format!("/v1/jobs/{lone_job}")).body_json()["state"] == "succeeded");
+        let frame = format!("/v1/bakes/{id}/frames/{n}?format=png&width=48&height=36");
+        let (farm, alone) = (http.get(&frame), lone.get(&frame));
+        assert_eq!((farm.status, alone.status), (200, 200));
+        assert!(farm.body == alone.body, "frame {n} of the bake of {strands} strands differs from one server's");
+    }
 }
 
 #[test]
 fn a_worker_stopped_with_sigterm_hands_its_bake_back_uncounted() {
     let Some((db, _guard)) = database() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let store = dir.path().join("store");
-    let (_node, http) = api(&dir.path().join("a"), &db, &store);
-    let store_url = format!("file://{}", store.display());
+    let store_url = file_store(&dir.path().join("store"));
+    let (_node, http) = api(&dir.path().join("a"), &db, &store_url);
     let w1_data = dir.path().join("w1");
     let (w1, line) = start(&["worker", "--lease", "2", "--database", &db, "--store", &store_url, "--data", w1_data.to_str().unwrap(), "--metrics-addr", "127.0.0.1:0"]);
     let metrics = Http { addr: line.split("http://").nth(1).and_then(|r| r.split('/').next()).expect("the metrics address").to_string() };
@@ -300,7 +332,33 @@ fn a_worker_stopped_with_sigterm_hands_its_bake_back_uncounted() {
     let (state, attempt, crashes, owner): (String, i64, i32, Option<String>) = (row.get(0), row.get(1), row.get(2), row.get(3));
     assert_eq!((state.as_str(), attempt, crashes, owner), ("queued", 1, 0, None), "handed back at once, no crash counted");
     // Another worker takes it straight away (no lease to wait out).
-    let _w2 = worker(&dir.path().join("w2"), &db, &store);
+    let _w2 = worker(&dir.path().join("w2"), &db, &store_url);
     wait_for("claimed again", Duration::from_secs(10), || client.query_one("SELECT attempt FROM bakes WHERE id = $1", &[&id]).unwrap().get::<_, i64>(0) == 2);
     http.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"");
+}
+
+#[test]
+fn a_worker_with_concurrency_two_holds_two_bakes_at_once() {
+    let Some((db, _guard)) = database() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let store = &file_store(&dir.path().join("store"));
+    let (_node, http) = api(&dir.path().join("a"), &db, store);
+    let data = dir.path().join("w");
+    let (_w, line) = start(&["worker", "--lease", "2", "--concurrency", "2", "--database", &db, "--store", store, "--data", data.to_str().unwrap()]);
+    assert!(line.contains("running"), "{line}");
+    let ids: Vec<String> = [20000, 20001]
+        .iter()
+        .map(|strands| {
+            let slow = format!(r#"{{"scene": "furry-torus", "strands": {strands}, "rays": 256, "source": "raytrace"}}"#);
+            http.request("POST", "/v1/bakes", &[("Content-Type", "application/json")], slow.as_bytes()).body_json()["id"].as_str().unwrap().to_string()
+        })
+        .collect();
+    wait_for("both running", Duration::from_secs(30), || ids.iter().all(|id| bake_state(&http, id) == "running"));
+    let mut client = postgres::Client::connect(&db, postgres::NoTls).unwrap();
+    let owners: Vec<Option<String>> = client.query("SELECT DISTINCT owner FROM bakes", &[]).unwrap().iter().map(|r| r.get(0)).collect();
+    assert_eq!(owners.len(), 1, "one worker holds both: {owners:?}");
+    assert!(owners[0].is_some());
+    for id in &ids {
+        http.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"");
+    }
 }

@@ -239,6 +239,15 @@ fn f32_at(b: &[u8], at: usize) -> f32 {
     f32::from_le_bytes(b[at..at + 4].try_into().unwrap())
 }
 
+/// Whether `bytes` end with the checksum of the rest (what a copy fetched from a shared store
+/// is checked by before it is kept; `decode` checks everything else).
+pub fn intact(bytes: &[u8]) -> bool {
+    bytes.len() >= HEADER_LEN + CHECKSUM_LEN && {
+        let body_end = bytes.len() - CHECKSUM_LEN;
+        blake3::hash(&bytes[..body_end]).as_bytes() == &bytes[body_end..]
+    }
+}
+
 /// Decodes and checks a bake; with `expected_scene`, also that it was baked from that scene.
 /// Checks, in order: length, magic, version, source, the length the counts imply, the
 /// checksum, the strand offsets, every value, and the scene hash.

@@ -959,8 +959,8 @@ pub enum FrameError {
 /// Why a stored bake could not be used.
 #[derive(Debug, thiserror::Error)]
 pub enum Unreadable {
-    #[error("{0}")]
-    Read(std::io::Error),
+    #[error("the bake file is missing")]
+    Missing,
     #[error(transparent)]
     Mismatch(#[from] crate::pipeline::BakeMismatch),
 }
@@ -973,9 +973,12 @@ fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, Fra
     if let Some(session) = shared.warm(id) {
         return Ok(session);
     }
+    let inputs = shared.store.fetch_inputs(&job.scene)?;
     let scene = crate::scene::build(&job.scene, shared.store.root(), id)?;
-    // Checked before planning: a bake that cannot serve costs no plan.
-    let stored = std::fs::read(shared.store.bake_path(id)).map_err(Unreadable::Read);
+    drop(inputs);
+    // Checked before planning: a bake that cannot serve costs no plan. (A store out of reach
+    // is an error of its own: only a bake missing or damaged is made again.)
+    let stored = shared.store.bake(id)?.ok_or(Unreadable::Missing);
     let recompute = |e: Unreadable| {
         let _ = shared.store.recompute(id);
         FrameError::Recomputing(e)

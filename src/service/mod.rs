@@ -26,6 +26,7 @@ pub mod client;
 pub mod farm_bench;
 pub mod listen;
 pub mod lru;
+pub mod objects;
 pub mod records;
 pub mod store;
 
@@ -51,7 +52,8 @@ pub struct Config {
     pub max_frame_side: u32,
     /// Bearer token every mutating request (POST, DELETE) must carry, if set. Never logged.
     pub token: Option<String>,
-    /// Cached frames are evicted, least recently used first, beyond this many bytes.
+    /// Bytes of files kept on local disk: cached frames (evicted least recently used first
+    /// beyond it); with a shared `store`, everything cached from it.
     pub frame_cache_bytes: u64,
     /// Directory that file references in requested scenes must stay inside (relative paths
     /// start there; no `..`, no absolute path or symlink leading out). None: files refused.
@@ -82,12 +84,16 @@ pub struct Config {
     /// How long a claim on a bake or frame lasts without a renewal (renewed every third of it):
     /// a worker killed or frozen for longer loses its work to another.
     pub lease: std::time::Duration,
-    /// Directory of the bakes, inputs and cached frames, shared by every process of a farm
-    /// (None: inside `data`). Content-addressed and written once, atomically.
-    pub files_root: Option<PathBuf>,
+    /// The shared tier of the bakes, inputs and frames that every process of a farm reads
+    /// (`objects`: a directory or an S3 bucket; None: the files are inside `data` alone).
+    /// Content-addressed, written whole.
+    pub store: Option<store::Location>,
     /// Whether this process runs the bake and job workers (`hairbake serve --workers 0`: the API
     /// alone; frames asked for over HTTP are still rendered here).
     pub workers: bool,
+    /// Bakes and job frames this process's workers run at once (each bake still uses every
+    /// core through rayon: more than one pays off only where a bake leaves cores idle).
+    pub concurrency: usize,
 }
 
 impl std::fmt::Debug for Config {
@@ -114,8 +120,9 @@ impl std::fmt::Debug for Config {
                 store::Database::Postgres(url) => records::postgres::redacted(url),
             })
             .field("lease", &self.lease)
-            .field("files_root", &self.files_root)
+            .field("store", &self.store.as_ref().map(|s| s.to_string()))
             .field("workers", &self.workers)
+            .field("concurrency", &self.concurrency)
             // The token itself is never printed.
             .field("token", &self.token.as_ref().map(|_| "<redacted>"))
             .finish()
@@ -170,8 +177,9 @@ impl Config {
             retain: std::time::Duration::from_secs(30 * 24 * 3600),
             database: store::Database::Sqlite,
             lease: std::time::Duration::from_secs(30),
-            files_root: None,
+            store: None,
             workers: true,
+            concurrency: 1,
         }
     }
 }
@@ -599,6 +607,14 @@ fn job_worker(shared: Arc<Shared>) {
             Ok(_) => (FrameState::Done, None),
             // The bake was unreadable and is being recomputed: the frame waits for it.
             Err(api::FrameError::Recomputing(_)) => (FrameState::Pending, None),
+            // The store is out of reach for a moment (the shared tier, a full disk): the frame
+            // goes back, and this worker waits a second before it looks again.
+            Err(api::FrameError::Store(_)) => {
+                done(FrameState::Pending, None);
+                let now = shared.store.changes.current();
+                shared.store.changes.wait_past(now, std::time::Duration::from_secs(1));
+                continue;
+            }
             Err(e) => (FrameState::Failed, Some(e.to_string())),
         };
         // Unstored at shutdown, the frame stays `running` under this process's lease, which the
@@ -618,7 +634,9 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
     let job: BakeJob = serde_json::from_str(request).map_err(|e| BakeEnd::Failed(format!("stored request unreadable: {e}")))?;
     // Input paths are relative to the store (its copies of the files a request named), so that
     // errors never show the server's own directories.
+    let inputs = shared.store.fetch_inputs(&job.scene).map_err(|e| BakeEnd::Failed(format!("fetching the inputs: {e}")))?;
     let scene = crate::scene::build(&job.scene, shared.store.root(), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
+    drop(inputs);
     // The occlusion half of the plan, as the CLI's bake: the inner sphere, and the source for auto.
     let session = Session::new(scene, &Planning::Occlusion);
     let choices = session.occlusion_plan().map(|o| o.choices.as_slice()).unwrap_or_default();
@@ -677,7 +695,7 @@ pub enum ServiceError {
     WorkerNeedsSharedRecords,
     #[error("--workers 0 with SQLite records: nothing would run the bakes (an API node alone needs --database postgres://USER@HOST/DB, shared with workers)")]
     NoWorkers,
-    #[error("--database postgres://... needs --store file:///DIR, a directory every process of the farm reaches (bakes made by one are served by the others)")]
+    #[error("--database postgres://... needs --store file:///DIR or s3://BUCKET/PREFIX, a store every process of the farm reaches (bakes made by one are served by the others)")]
     NoSharedStore,
 }
 
@@ -749,20 +767,19 @@ pub fn serve(addr: std::net::SocketAddr, config: Config, ready: impl FnOnce(std:
 /// Opens the store and starts the worker threads of `config` (none but the lease keeper without
 /// `config.workers`).
 fn start(config: Config) -> Result<(Arc<Shared>, Threads), ServiceError> {
-    match (&config.database, config.workers, &config.files_root) {
+    match (&config.database, config.workers, &config.store) {
         (store::Database::Sqlite, false, _) => return Err(ServiceError::NoWorkers),
         (store::Database::Postgres(_), _, None) => return Err(ServiceError::NoSharedStore),
         _ => {}
     }
-    let files = config.files_root.clone().unwrap_or_else(|| config.data.clone());
-    let store = Store::open_with(&files, config.frame_cache_bytes, &config.database, &config.data)?;
+    let store = Store::open_with(&config.data, config.frame_cache_bytes, &config.database, config.store.as_ref())?;
     // Alone on its records (SQLite in a locked `--data`), a server knows that every lease in
     // them is its last life's: those runs were interrupted, and go back to the queue now.
     if config.database == store::Database::Sqlite {
         store.reap(i64::MAX)?;
     }
     let (config_hit_kib, config_render_pixels) = (config.max_hit_kib.max(1) as usize, config.max_render_pixels);
-    let workers = config.workers;
+    let (workers, concurrency) = (config.workers, config.concurrency.max(1));
     let shared = Arc::new(Shared {
         config,
         store,
@@ -787,8 +804,10 @@ fn start(config: Config) -> Result<(Arc<Shared>, Threads), ServiceError> {
     let keeper = spawn("hairbake-leases", lease_keeper)?;
     let mut workers_threads = Vec::new();
     if workers {
-        workers_threads.push(spawn("hairbake-bake", worker)?);
-        workers_threads.push(spawn("hairbake-jobs", job_worker)?);
+        for k in 0..concurrency {
+            workers_threads.push(spawn(&format!("hairbake-bake-{k}"), worker)?);
+            workers_threads.push(spawn(&format!("hairbake-jobs-{k}"), job_worker)?);
+        }
     }
     Ok((shared, Threads { keeper, workers: workers_threads }))
 }

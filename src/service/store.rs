@@ -5,6 +5,7 @@
 //! verified too, so a corrupt entry is recomputed, never served.
 
 use super::lru::Lru;
+pub use super::objects::{Location, Objects};
 pub use super::records::{
     BakeClaim, BakeOutcome, Cancel, Changes, Collected, FrameClaim, FrameState, Job, MAX_CRASHES, Record, Records, Renewal, State, StoreError,
     Submitted, now_nanos,
@@ -49,16 +50,27 @@ impl std::str::FromStr for Database {
 }
 
 /// The records and the file store. Derefs to the records (`Records`).
+///
+/// The files live in two tiers. The local tier (`root`) holds every file this process reads:
+/// without a shared tier it is the whole store, in `--data` (frames evicted beyond the cap,
+/// bakes and inputs never); with one (`--store`, `objects`) it is a cache of it in
+/// `--data/cache`, everything in it evicted least recently used first beyond the cap, and
+/// every miss fetched from the shared tier and verified before it is kept.
 pub struct Store {
     records: Box<dyn Records>,
     root: PathBuf,
-    /// Bytes of bakes and frames on disk (kept as files come and go).
+    shared: Option<Objects>,
+    /// Bytes of the local tier's files (kept as files come and go).
     bytes: std::sync::atomic::AtomicU64,
-    /// Frames are evicted, least recently used first, beyond this many bytes. Bakes never are.
-    frame_cap: u64,
-    /// The cached frames in order of last use, with their sizes: listed from the directory once,
-    /// at open (by modification time, which a hit also moves), then kept up to date.
-    frame_index: Mutex<Lru<()>>,
+    /// Evictable files are evicted, least recently used first, beyond this many bytes.
+    cap: u64,
+    /// The evictable files (names relative to `root`: `frames/KEY.EXT`, with a shared tier also
+    /// `bakes/ID.hbake` and `inputs/HASH.EXT`) in order of last use, with their sizes: listed
+    /// from the directories once, at open (by modification time, which a use also moves), then
+    /// kept up to date.
+    index: Mutex<Lru<()>>,
+    /// Inputs a scene being built reads: never evicted meanwhile (`Store::fetch_inputs`).
+    in_use: Mutex<std::collections::HashMap<String, usize>>,
     /// Bumped on every write.
     pub changes: Arc<Changes>,
 }
@@ -75,41 +87,73 @@ fn dir_bytes(dir: &Path) -> u64 {
     std::fs::read_dir(dir).map_or(0, |entries| entries.flatten().filter_map(|e| e.metadata().ok()).map(|m| m.len()).sum())
 }
 
+/// The inputs (store-relative `inputs/...` paths) a stored scene reads.
+pub fn input_names(scene: &crate::scene::desc::SceneDesc) -> Vec<String> {
+    let mut scene = scene.clone();
+    let mut names: Vec<String> = super::api::file_refs(&mut scene).into_iter().map(|(_, p)| p.clone()).filter(|p| p.starts_with("inputs/")).collect();
+    names.sort();
+    names.dedup();
+    names
+}
+
+/// Inputs held in the local tier until this is dropped (`Store::fetch_inputs`).
+pub struct InUse<'a> {
+    store: &'a Store,
+    names: Vec<String>,
+}
+
+impl Drop for InUse<'_> {
+    fn drop(&mut self) {
+        let mut in_use = self.store.in_use.lock().unwrap_or_else(|e| e.into_inner());
+        for name in &self.names {
+            if let Some(n) = in_use.get_mut(name) {
+                *n -= 1;
+                if *n == 0 {
+                    in_use.remove(name);
+                }
+            }
+        }
+    }
+}
+
 impl Store {
     /// Opens (creating if needed) the store in `root` with its records in SQLite there, keeping
     /// frames to `frame_cap` bytes.
     pub fn open(root: &Path, frame_cap: u64) -> Result<Store, StoreError> {
-        Store::open_with(root, frame_cap, &Database::Sqlite, root)
+        Store::open_with(root, frame_cap, &Database::Sqlite, None)
     }
 
-    /// `open` with the records in `database` (SQLite: in `data`), the files in `root` (shared with
-    /// other processes when it is not `data`).
-    pub fn open_with(root: &Path, frame_cap: u64, database: &Database, data: &Path) -> Result<Store, StoreError> {
-        for dir in [data.to_path_buf(), root.to_path_buf(), root.join("bakes"), root.join("frames"), root.join("inputs")] {
+    /// `open` with the records in `database` (SQLite: in `data`) and, with `shared`, the files
+    /// in that shared tier, cached in `data/cache` up to `cap` bytes.
+    pub fn open_with(data: &Path, cap: u64, database: &Database, shared: Option<&Location>) -> Result<Store, StoreError> {
+        let root = if shared.is_some() { data.join("cache") } else { data.to_path_buf() };
+        for dir in [data.to_path_buf(), root.clone(), root.join("bakes"), root.join("frames"), root.join("inputs")] {
             std::fs::create_dir_all(&dir).map_err(|e| StoreError::open(format!("creating {}", dir.display()), e))?;
         }
+        let shared = shared.map(Objects::open).transpose()?;
         let changes = Arc::new(Changes::default());
         let records: Box<dyn Records> = match database {
             Database::Sqlite => Box::new(super::records::sqlite::Sqlite::open(&data.join("hairbake.db"), changes.clone())?),
             Database::Postgres(url) => Box::new(super::records::postgres::Postgres::open(url, changes.clone())?),
         };
-        // Temporary files of writes a crash interrupted are never under a final name: drop them.
-        // A store of this process alone (inside its locked `--data`) drops them all; a shared
-        // one only those an hour old, so that another process's write in flight is left alone.
-        let shared = root != data;
-        let stale = |entry: &std::fs::DirEntry| {
-            !shared || entry.metadata().and_then(|m| m.modified()).is_ok_and(|t| t.elapsed().is_ok_and(|age| age > std::time::Duration::from_secs(3600)))
-        };
+        // Temporary files of writes a crash interrupted are never under a final name: drop them
+        // (the local tier is this process's alone, inside its locked `--data`).
         for dir in [root.join("bakes"), root.join("frames"), root.join("inputs")] {
             for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
-                if entry.file_name().to_string_lossy().starts_with('.') && stale(&entry) {
+                if entry.file_name().to_string_lossy().starts_with('.') {
                     let _ = std::fs::remove_file(entry.path());
                 }
             }
         }
-        let bytes = dir_bytes(&root.join("bakes")) + dir_bytes(&root.join("frames"));
-        let frame_index = Mutex::new(list_frames(&root.join("frames")));
-        Ok(Store { records, root: root.to_path_buf(), bytes: bytes.into(), frame_cap, frame_index, changes })
+        let evictable: &[&str] = if shared.is_some() { &["bakes", "frames", "inputs"] } else { &["frames"] };
+        let index = list_files(&root, evictable);
+        let bytes = index.total() + if shared.is_some() { 0 } else { dir_bytes(&root.join("bakes")) };
+        Ok(Store { records, root, shared, bytes: bytes.into(), cap, index: Mutex::new(index), in_use: Mutex::default(), changes })
+    }
+
+    /// The shared tier, if there is one.
+    pub fn shared(&self) -> Option<&Location> {
+        self.shared.as_ref().map(Objects::location)
     }
 
     /// How many writes so far may have taken a bake out of `succeeded` (`Changes::unsettled`).
@@ -122,39 +166,107 @@ impl Store {
     /// Called on the async runtime, so it never waits: while an eviction holds the index (it
     /// reads the database and deletes files), this use is not recorded.
     pub fn frame_used(&self, key: &str, ext: &str) {
-        if let Ok(mut index) = self.frame_index.try_lock() {
-            index.get(&format!("{key}.{ext}"));
+        if let Ok(mut index) = self.index.try_lock() {
+            index.get(&format!("frames/{key}.{ext}"));
         }
     }
 
-    /// Bytes of bakes and frames stored.
+    /// Bytes of the files in the local tier.
     pub fn bytes_stored(&self) -> u64 {
         self.bytes.load(std::sync::atomic::Ordering::Relaxed)
     }
 
-    /// Writes a bake file atomically and counts it.
+    fn add_bytes(&self, added: u64, removed: u64) {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.bytes.fetch_add(added, Relaxed);
+        self.bytes.fetch_sub(removed.min(self.bytes_stored()), Relaxed);
+    }
+
+    /// Counts `name` (of `len` bytes, in the local tier) as the most recently used evictable
+    /// file, then evicts beyond the cap.
+    fn indexed(&self, name: &str, len: u64) {
+        let old = {
+            let mut index = self.index.lock().unwrap_or_else(|e| e.into_inner());
+            let old = index.remove(name).map_or(0, |(len, ())| len);
+            index.insert(name, len, ());
+            old
+        };
+        self.add_bytes(len, old);
+        self.evict();
+    }
+
+    /// Writes a local file atomically.
+    fn put_local(&self, name: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        Ok(crate::fsutil::write_atomic(&self.root.join(name), bytes)?)
+    }
+
+    /// Writes a bake: to the shared tier first (other processes read it there once its record
+    /// says succeeded), then to the local one (a cache of it there, so a failure is no failure).
     pub fn put_bake(&self, id: &str, bytes: &[u8]) -> Result<(), StoreError> {
-        let path = self.bake_path(id);
-        let old = std::fs::metadata(&path).map_or(0, |m| m.len());
-        crate::fsutil::write_atomic(&path, bytes)?;
-        self.bytes.fetch_add(bytes.len() as u64, std::sync::atomic::Ordering::Relaxed);
-        self.bytes.fetch_sub(old.min(self.bytes_stored()), std::sync::atomic::Ordering::Relaxed);
+        let name = format!("bakes/{id}.hbake");
+        match &self.shared {
+            Some(shared) => {
+                shared.put(&name, bytes)?;
+                if self.put_local(&name, bytes).is_ok() {
+                    self.indexed(&name, bytes.len() as u64);
+                }
+            }
+            None => {
+                let old = std::fs::metadata(self.root.join(&name)).map_or(0, |m| m.len());
+                self.put_local(&name, bytes)?;
+                self.add_bytes(bytes.len() as u64, old);
+            }
+        }
         Ok(())
     }
 
-    /// Evicts cached frames, least recently used first (sparing `pinned_frames`), until they
-    /// fit the cap. The order comes from the in-memory index, so nothing lists the directory.
-    fn evict_frames(&self) {
-        let mut index = self.frame_index.lock().unwrap_or_else(|e| e.into_inner());
-        if index.total() <= self.frame_cap {
+    /// The bytes of bake `id`'s file, `None` if it has none. From the local tier, or else (or
+    /// when the local copy is damaged) the shared one, whose copy is kept locally when intact.
+    /// (Whatever comes back is checked again by its decoder.)
+    pub fn bake(&self, id: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        let name = format!("bakes/{id}.hbake");
+        let local = std::fs::read(self.root.join(&name)).ok();
+        let Some(shared) = &self.shared else { return Ok(local) };
+        if let Some(bytes) = local.filter(|b| crate::bake::file::intact(b)) {
+            self.touch(&name);
+            return Ok(Some(bytes));
+        }
+        let fetched = shared.get(&name)?;
+        if let Some(bytes) = fetched.as_ref().filter(|b| crate::bake::file::intact(b))
+            && self.put_local(&name, bytes).is_ok()
+        {
+            self.indexed(&name, bytes.len() as u64);
+        }
+        Ok(fetched)
+    }
+
+    /// A local file was used: it is now the most recently used.
+    fn touch(&self, name: &str) {
+        if let Ok(f) = std::fs::File::options().append(true).open(self.root.join(name)) {
+            let _ = f.set_modified(std::time::SystemTime::now());
+        }
+        self.index.lock().unwrap_or_else(|e| e.into_inner()).get(name);
+    }
+
+    /// Evicts evictable files, least recently used first (sparing the inputs in use and,
+    /// without a shared tier, `pinned_frames`), until they fit the cap. The order comes from the
+    /// in-memory index, so nothing lists the directory.
+    fn evict(&self) {
+        let mut index = self.index.lock().unwrap_or_else(|e| e.into_inner());
+        if index.total() <= self.cap {
             return;
         }
-        let pinned = self.pinned_frames().unwrap_or_default();
-        // The least recently used unpinned frames whose bytes cover the excess, oldest first.
-        let mut excess = index.total() - self.frame_cap;
+        // A job's frames are kept for it where no shared tier keeps them.
+        let pinned = if self.shared.is_none() { self.pinned_frames().unwrap_or_default() } else { Default::default() };
+        let in_use: std::collections::HashSet<String> = self.in_use.lock().unwrap_or_else(|e| e.into_inner()).keys().cloned().collect();
+        let spared = |name: &str| {
+            in_use.contains(name) || name.strip_prefix("frames/").is_some_and(|f| pinned.contains(f.split('.').next().unwrap_or("")))
+        };
+        // The least recently used unspared files whose bytes cover the excess, oldest first.
+        let mut excess = index.total() - self.cap;
         let victims: Vec<String> = index
             .oldest_first()
-            .filter(|(name, _)| !pinned.contains(name.split('.').next().unwrap_or("")))
+            .filter(|(name, _)| !spared(name))
             .take_while(|(_, len)| {
                 let more = excess > 0;
                 excess = excess.saturating_sub(*len);
@@ -162,17 +274,18 @@ impl Store {
             })
             .map(|(name, _)| name.to_string())
             .collect();
-        let dir = self.root.join("frames");
         for name in victims {
-            let path = dir.join(&name);
+            let path = self.root.join(&name);
             let gone = match std::fs::remove_file(&path) {
                 Ok(()) => true,
                 Err(e) => e.kind() == std::io::ErrorKind::NotFound,
             };
             if gone {
-                let _ = std::fs::remove_file(checksum_path(&path));
+                if name.starts_with("frames/") {
+                    let _ = std::fs::remove_file(checksum_path(&path));
+                }
                 if let Some((len, ())) = index.remove(&name) {
-                    self.bytes.fetch_sub(len.min(self.bytes_stored()), std::sync::atomic::Ordering::Relaxed);
+                    self.add_bytes(0, len);
                 }
             }
         }
@@ -186,78 +299,125 @@ impl Store {
     }
 
     /// Keeps the bytes of a file a request names, content-addressed: `inputs/<hash>.<ext>`
-    /// (relative to the store's root, as the bake reads it), written once. A bake reads this
-    /// copy, never the original, so a file changed after the submission cannot reach a bake
-    /// under the old content's id.
+    /// (relative to the store's root, as the bake reads it), written once (in the shared tier
+    /// too, if there is one). A bake reads this copy, never the original, so a file changed
+    /// after the submission cannot reach a bake under the old content's id.
     pub fn put_input(&self, hash: &str, ext: &str, bytes: &[u8]) -> Result<String, StoreError> {
         let name = if ext.is_empty() { format!("inputs/{hash}") } else { format!("inputs/{hash}.{ext}") };
-        let path = self.root.join(&name);
-        if !path.is_file() {
-            crate::fsutil::write_atomic(&path, bytes)?;
+        if let Some(shared) = &self.shared
+            && !shared.exists(&name)?
+        {
+            shared.put(&name, bytes)?;
+        }
+        if !self.root.join(&name).is_file() {
+            self.put_local(&name, bytes)?;
+            if self.shared.is_some() {
+                self.indexed(&name, bytes.len() as u64);
+            }
         }
         Ok(name)
     }
 
-    /// The directory the stored requests' input paths are relative to.
+    /// Brings the inputs `scene` reads into the local tier (from the shared one, each checked
+    /// against the hash in its name) and keeps them there until the answer is dropped: build
+    /// the scene from `root()` meanwhile. An input the shared tier lacks is left missing, for
+    /// the scene's build to name.
+    pub fn fetch_inputs(&self, scene: &crate::scene::desc::SceneDesc) -> Result<InUse<'_>, StoreError> {
+        let names = input_names(scene);
+        {
+            let mut in_use = self.in_use.lock().unwrap_or_else(|e| e.into_inner());
+            for name in &names {
+                *in_use.entry(name.clone()).or_default() += 1;
+            }
+        }
+        let held = InUse { store: self, names };
+        let Some(shared) = &self.shared else { return Ok(held) };
+        for name in &held.names {
+            if self.root.join(name).is_file() {
+                self.touch(name);
+                continue;
+            }
+            let Some(bytes) = shared.get(name)? else { continue };
+            let stem = name.trim_start_matches("inputs/").split('.').next().unwrap_or("");
+            if crate::bake::file::hex(blake3::hash(&bytes).as_bytes()) != stem {
+                return Err(StoreError::Objects(format!("{}: {name} does not match its hash (damaged in the shared store)", shared.location())));
+            }
+            self.put_local(name, &bytes)?;
+            self.indexed(name, bytes.len() as u64);
+        }
+        Ok(held)
+    }
+
+    /// The directory the stored requests' input paths are relative to (after `fetch_inputs`).
     pub fn root(&self) -> &std::path::Path {
         &self.root
     }
 
-    pub fn bake_path(&self, id: &str) -> PathBuf {
-        self.root.join("bakes").join(format!("{id}.hbake"))
-    }
-
-    /// The size of a cached frame's file, if it is cached.
+    /// The size of a frame's file in the local tier, if it is there.
     pub fn frame_len(&self, key: &str, ext: &str) -> Option<u64> {
         std::fs::metadata(self.root.join("frames").join(format!("{key}.{ext}"))).ok().filter(|m| m.is_file()).map(|m| m.len())
     }
 
-    /// A cached frame, if present and intact (its blake3 is stored beside it).
+    /// A stored frame, if present and intact (its blake3 is stored beside it): from the local
+    /// tier, or else the shared one (then kept locally).
     pub fn frame(&self, key: &str, ext: &str) -> Option<Vec<u8>> {
-        let path = self.root.join("frames").join(format!("{key}.{ext}"));
-        let bytes = std::fs::read(&path).ok()?;
-        let sum = std::fs::read(checksum_path(&path)).ok()?;
-        if blake3::hash(&bytes).as_bytes()[..] == sum[..] {
-            // Used: move it to the back of the eviction order (in memory, and on disk for the
-            // next start).
-            if let Ok(f) = std::fs::File::options().append(true).open(&path) {
-                let _ = f.set_modified(std::time::SystemTime::now());
-            }
-            self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).insert(&format!("{key}.{ext}"), bytes.len() as u64 + sum.len() as u64, ());
-            Some(bytes)
-        } else {
-            None
+        let name = format!("frames/{key}.{ext}");
+        let path = self.root.join(&name);
+        let local = std::fs::read(&path).ok().zip(std::fs::read(checksum_path(&path)).ok());
+        if let Some((bytes, sum)) = local
+            && blake3::hash(&bytes).as_bytes()[..] == sum[..]
+        {
+            self.touch(&name);
+            return Some(bytes);
         }
+        let shared = self.shared.as_ref()?;
+        let sum = shared.get(&format!("{name}.b3")).ok()??;
+        let bytes = shared.get(&name).ok()??;
+        if blake3::hash(&bytes).as_bytes()[..] != sum[..] {
+            return None;
+        }
+        if self.put_local_frame(&name, &bytes).is_ok() {
+            self.indexed(&name, bytes.len() as u64 + 32);
+        }
+        Some(bytes)
     }
 
-    /// Stores a frame (checksum first, then the frame: a frame without a matching checksum is
-    /// never served).
-    pub fn put_frame(&self, key: &str, ext: &str, bytes: &[u8]) -> Result<(), StoreError> {
-        let path = self.root.join("frames").join(format!("{key}.{ext}"));
+    /// Writes a frame and its checksum locally (checksum first, then the frame: a frame
+    /// without a matching checksum is never served).
+    fn put_local_frame(&self, name: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        let path = self.root.join(name);
         crate::fsutil::write_atomic(&checksum_path(&path), blake3::hash(bytes).as_bytes())?;
         crate::fsutil::write_atomic(&path, bytes)?;
-        self.bytes.fetch_add(bytes.len() as u64 + 32, std::sync::atomic::Ordering::Relaxed);
-        self.frame_index.lock().unwrap_or_else(|e| e.into_inner()).insert(&format!("{key}.{ext}"), bytes.len() as u64 + 32, ());
-        self.evict_frames();
+        Ok(())
+    }
+
+    /// Stores a frame, in the shared tier too if there is one (checksum first there as well).
+    pub fn put_frame(&self, key: &str, ext: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        let name = format!("frames/{key}.{ext}");
+        if let Some(shared) = &self.shared {
+            shared.put(&format!("{name}.b3"), blake3::hash(bytes).as_bytes())?;
+            shared.put(&name, bytes)?;
+        }
+        self.put_local_frame(&name, bytes)?;
+        self.indexed(&name, bytes.len() as u64 + 32);
         Ok(())
     }
 }
 
-/// The cached frames in `dir` by last use (their checksums counted with them), oldest
-/// modification first.
-fn list_frames(dir: &Path) -> Lru<()> {
-    let mut found: Vec<(std::time::SystemTime, String, u64)> = std::fs::read_dir(dir)
-        .into_iter()
-        .flatten()
-        .flatten()
-        .filter_map(|e| {
+/// The files of `dirs` under `root` by last use (frames with their checksums counted with
+/// them), oldest modification first, named relative to `root`.
+fn list_files(root: &Path, dirs: &[&str]) -> Lru<()> {
+    let mut found: Vec<(std::time::SystemTime, String, u64)> = dirs
+        .iter()
+        .flat_map(|dir| std::fs::read_dir(root.join(dir)).into_iter().flatten().flatten().map(move |e| (dir, e)))
+        .filter_map(|(dir, e)| {
             let name = e.file_name().to_str()?.to_string();
             if name.ends_with(".b3") || name.starts_with('.') {
                 return None;
             }
             let m = e.metadata().ok()?;
             let sum = std::fs::metadata(checksum_path(&e.path())).map_or(0, |m| m.len());
-            Some((m.modified().ok()?, name, m.len() + sum))
+            Some((m.modified().ok()?, format!("{dir}/{name}"), m.len() + sum))
         })
         .collect();
     found.sort();
@@ -360,19 +520,132 @@ mod tests {
         assert_eq!(store.bytes_stored(), 0);
     }
 
+    /// The shared tiers the tests run on: a directory, and the loopback S3 of `.ci/s3` when
+    /// there is one (`objects::test_location`).
+    fn tiers(dir: &Path) -> Vec<Location> {
+        std::iter::once(Location::File(dir.join("tier"))).chain(super::super::objects::test_location()).collect()
+    }
+
+    /// Two processes' stores (data `a` and `b` in `dir`) on the shared tier `at`, caching `cap`
+    /// bytes each, and the tier itself, to look at and to damage.
+    fn two_on(dir: &Path, at: &Location, cap: u64) -> (Store, Store, Objects) {
+        let a = Store::open_with(&dir.join("a"), cap, &Database::Sqlite, Some(at)).unwrap();
+        let b = Store::open_with(&dir.join("b"), cap, &Database::Sqlite, Some(at)).unwrap();
+        (a, b, Objects::open(at).unwrap())
+    }
+
+    /// Bytes that pass as a bake file's (`bake::file::intact`: its blake3 at the end).
+    fn bake_bytes(tag: u8) -> Vec<u8> {
+        let mut bytes = vec![tag; 400];
+        let sum = *blake3::hash(&bytes).as_bytes();
+        bytes.extend(sum);
+        bytes
+    }
+
+    /// A scene that reads the input `name` (as its skin).
+    fn reading(name: &str) -> crate::scene::desc::SceneDesc {
+        crate::scene::desc::SceneDesc { skin: crate::scene::desc::SkinDesc::Obj(crate::scene::desc::FileRef { path: name.into() }), ..Default::default() }
+    }
+
     #[test]
-    fn a_shared_store_leaves_the_fresh_temporary_files_of_other_writers() {
+    fn a_shared_tier_serves_one_process_what_another_stored() {
         let dir = tempfile::tempdir().unwrap();
-        let (store, data) = (dir.path().join("store"), dir.path().join("data"));
-        drop(Store::open_with(&store, 1 << 20, &Database::Sqlite, &data).unwrap());
-        let fresh = store.join("bakes/.x.hbake.tmp1.0");
-        let old = store.join("bakes/.y.hbake.tmp2.0");
-        std::fs::write(&fresh, b"half").unwrap();
-        std::fs::write(&old, b"half").unwrap();
-        let f = std::fs::File::options().append(true).open(&old).unwrap();
-        f.set_modified(std::time::SystemTime::now() - std::time::Duration::from_secs(7200)).unwrap();
-        drop(Store::open_with(&store, 1 << 20, &Database::Sqlite, &data).unwrap());
-        assert!(fresh.exists() && !old.exists());
+        for (k, at) in tiers(dir.path()).iter().enumerate() {
+            let dir = dir.path().join(k.to_string());
+            let (a, b, tier) = two_on(&dir, at, 1 << 20);
+            let bake = bake_bytes(1);
+            a.put_bake("x", &bake).unwrap();
+            a.put_frame("k", "png", b"frame").unwrap();
+            let input = a.put_input(&crate::bake::file::hex(blake3::hash(b"obj").as_bytes()), "obj", b"obj").unwrap();
+            // The tier keeps the store's layout.
+            assert_eq!(tier.get("bakes/x.hbake").unwrap(), Some(bake.clone()), "{at}");
+            assert_eq!(tier.get("frames/k.png.b3").unwrap(), Some(blake3::hash(b"frame").as_bytes().to_vec()));
+            assert_eq!(tier.get(&input).unwrap(), Some(b"obj".to_vec()));
+            // The other process reads each from the tier, then from its own cache.
+            assert_eq!(b.bake("x").unwrap(), Some(bake.clone()));
+            assert_eq!(b.frame("k", "png"), Some(b"frame".to_vec()));
+            assert_eq!(std::fs::read(dir.join("b/cache/bakes/x.hbake")).unwrap(), bake);
+            assert_eq!(b.frame_len("k", "png"), Some(5));
+            assert!(!b.root().join(&input).exists());
+            let held = b.fetch_inputs(&reading(&input)).unwrap();
+            assert_eq!(std::fs::read(b.root().join(&input)).unwrap(), b"obj");
+            drop(held);
+            // What neither stored is missing, not an error.
+            assert_eq!(b.bake("y").unwrap(), None);
+            assert_eq!(b.frame("other", "png"), None);
+            assert_eq!(b.bytes_stored(), bake.len() as u64 + 5 + 32 + 3);
+        }
+    }
+
+    #[test]
+    fn a_damaged_copy_is_fetched_again_and_a_damaged_object_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        for (k, at) in tiers(dir.path()).iter().enumerate() {
+            let dir = dir.path().join(k.to_string());
+            let (a, b, tier) = two_on(&dir, at, 1 << 20);
+            let bake = bake_bytes(2);
+            a.put_bake("x", &bake).unwrap();
+            // A's own copy damaged: read again from the tier, and the copy repaired.
+            let local = dir.join("a/cache/bakes/x.hbake");
+            let mut bad = bake.clone();
+            bad[40] ^= 1;
+            std::fs::write(&local, &bad).unwrap();
+            assert_eq!(a.bake("x").unwrap(), Some(bake.clone()), "{at}");
+            assert_eq!(std::fs::read(&local).unwrap(), bake);
+            // Damaged in the tier: handed back as it is (its decoder names the damage), never cached.
+            tier.put("bakes/x.hbake", &bad).unwrap();
+            assert_eq!(b.bake("x").unwrap(), Some(bad));
+            assert!(!dir.join("b/cache/bakes/x.hbake").exists());
+            // A frame whose checksum does not match is not served.
+            a.put_frame("k", "png", b"frame").unwrap();
+            tier.put("frames/k.png", b"frame!").unwrap();
+            assert_eq!(b.frame("k", "png"), None);
+            // An input whose bytes do not match the hash in its name is refused, naming it.
+            let input = a.put_input(&crate::bake::file::hex(blake3::hash(b"obj").as_bytes()), "obj", b"obj").unwrap();
+            tier.put(&input, b"jbo").unwrap();
+            let e = b.fetch_inputs(&reading(&input)).err().expect("refused").to_string();
+            assert!(e.contains(&input) && e.contains("does not match its hash"), "{e}");
+        }
+    }
+
+    #[test]
+    fn the_local_tier_is_capped_and_refetches_what_it_evicted_but_spares_inputs_in_use() {
+        let dir = tempfile::tempdir().unwrap();
+        for (k, at) in tiers(dir.path()).iter().enumerate() {
+            let dir = dir.path().join(k.to_string());
+            let (a, b, _) = two_on(&dir, at, 2_500);
+            let input = a.put_input(&crate::bake::file::hex(blake3::hash(&[7u8; 1000]).as_bytes()), "obj", &[7u8; 1000]).unwrap();
+            let held = b.fetch_inputs(&reading(&input)).unwrap();
+            for k in 0..4u8 {
+                a.put_frame(&format!("f{k}"), "png", &[k; 1000]).unwrap();
+                assert_eq!(b.frame(&format!("f{k}"), "png"), Some(vec![k; 1000]), "{at}");
+                assert!(b.bytes_stored() <= 2_500, "{} bytes cached", b.bytes_stored());
+                assert!(b.root().join(&input).is_file(), "the input in use stayed");
+            }
+            drop(held);
+            // No longer in use, the input is the least recently used and goes first.
+            b.frame("f0", "png").unwrap();
+            assert!(!b.root().join(&input).exists());
+            // Every frame is still served: evicted ones from the tier again.
+            for k in 0..4u8 {
+                assert_eq!(b.frame(&format!("f{k}"), "png"), Some(vec![k; 1000]));
+            }
+            assert!(b.bytes_stored() <= 2_500);
+            // A restart lists what the cache holds.
+            let held_bytes = b.bytes_stored();
+            drop(b);
+            let b = Store::open_with(&dir.join("b"), 2_500, &Database::Sqlite, Some(at)).unwrap();
+            assert_eq!(b.bytes_stored(), held_bytes);
+        }
+    }
+
+    #[test]
+    fn a_shared_tier_out_of_reach_fails_at_open_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("plain-file");
+        std::fs::write(&file, b"x").unwrap();
+        let e = Store::open_with(&dir.path().join("a"), 1 << 20, &Database::Sqlite, Some(&Location::File(file.clone()))).err().expect("refused").to_string();
+        assert!(e.contains(&file.display().to_string()), "{e}");
     }
 
     #[test]

@@ -38,6 +38,9 @@ pub enum StoreError {
     UnknownJob(String),
     #[error("record {0} vanished")]
     Vanished(String),
+    /// The shared tier of the file store (`objects`) failed or is out of reach.
+    #[error("{0}")]
+    Objects(String),
 }
 
 impl StoreError {
