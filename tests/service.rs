@@ -1258,3 +1258,35 @@ fn made_up_methods_are_counted_as_one_and_cannot_grow_the_metrics() {
     assert!(!text.to_ascii_lowercase().contains("brew"), "{text}");
     server.stop();
 }
+
+#[test]
+fn a_server_on_a_shared_store_serves_from_it_after_losing_its_cache_and_is_unready_without_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (data, tier) = (dir.path().join("data"), dir.path().join("tier"));
+    let config = || hairbake::service::Config { store: Some(hairbake::service::store::Location::File(tier.clone())), ..hairbake::service::Config::new(data.clone()) };
+    let server = Server::start_with(config());
+    let id = baked(&server);
+    let path = format!("/v1/bakes/{id}/frames/0?width=40&height=30");
+    let first = server.get(&path);
+    assert_eq!(first.status, 200);
+    assert!(tier.join(format!("bakes/{id}.hbake")).is_file(), "the bake is in the shared store");
+    assert!(data.join("cache/bakes").join(format!("{id}.hbake")).is_file(), "and cached locally");
+    // Without the shared store the server is not ready, and says which store.
+    std::fs::rename(&tier, dir.path().join("tier-away")).unwrap();
+    std::fs::write(&tier, b"not a directory").unwrap();
+    let detail = server.get("/readyz").problem(503);
+    assert!(detail.contains("the shared store is out of reach") && detail.contains(&tier.display().to_string()), "{detail}");
+    std::fs::remove_file(&tier).unwrap();
+    std::fs::rename(dir.path().join("tier-away"), &tier).unwrap();
+    assert_eq!(server.get("/readyz").status, 200);
+    server.stop();
+    // Its cache lost, the server fetches the bake and the frame from the shared store again.
+    std::fs::remove_dir_all(data.join("cache")).unwrap();
+    let server = Server::start_with(config());
+    assert_eq!(server.get(&format!("/v1/bakes/{id}")).body_json()["state"], "succeeded");
+    let again = server.get(&path);
+    assert_eq!(again.status, 200);
+    assert!(again.body == first.body, "the same frame");
+    assert!(data.join("cache/frames").read_dir().unwrap().count() > 0, "cached locally again");
+    server.stop();
+}

@@ -359,6 +359,9 @@ async fn readyz(AxState(s): AxState<Arc<Shared>>) -> Response {
         if let Err(e) = s.store.get("") {
             return problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e.to_string());
         }
+        if let Err(e) = s.store.probe_shared() {
+            return problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", format!("the shared store is out of reach: {e}"));
+        }
         let probe = s.config.data.join(".readyz");
         let written = crate::fsutil::write_atomic(&probe, b"ready\n");
         let _ = std::fs::remove_file(&probe);

@@ -123,16 +123,20 @@ impl Objects {
             })
             .map_err(|e| StoreError::open("starting the object store's thread", e))?;
         let objects = Objects { store, prefix, location: location.clone(), jobs };
-        // Reachable, writable and readable with these credentials (a read alone would not do:
-        // S3 answers a missing bucket's objects as missing).
-        let probe = format!("probes/{}", super::records::now_nanos());
-        let checked = objects.put("probes/last", probe.as_bytes()).and_then(|()| objects.get("probes/last"));
-        match checked {
-            Ok(Some(_)) => {}
-            Ok(None) => return Err(StoreError::Objects(format!("opening {location}: an object just written cannot be read back"))),
-            Err(e) => return Err(StoreError::Objects(format!("opening {location}: {e}"))),
-        }
+        objects.probe().map_err(|e| StoreError::Objects(format!("opening {e}")))?;
         Ok(objects)
+    }
+
+    /// Checks the tier is reachable, writable and readable with these credentials (a read
+    /// alone would not do: S3 answers a missing bucket's objects as missing) by writing and
+    /// reading back `probes/last`.
+    pub fn probe(&self) -> Result<(), StoreError> {
+        let written = format!("hairbake probe {}", super::records::now_nanos());
+        match self.put("probes/last", written.as_bytes()).and_then(|()| self.get("probes/last")) {
+            Ok(Some(_)) => Ok(()),
+            Ok(None) => Err(StoreError::Objects(format!("{}: an object just written cannot be read back", self.location))),
+            Err(e) => Err(e),
+        }
     }
 
     /// Where the tier is, as given.

@@ -156,6 +156,11 @@ impl Store {
         self.shared.as_ref().map(Objects::location)
     }
 
+    /// Checks the shared tier, if any, takes a write and reads it back (`Objects::probe`).
+    pub fn probe_shared(&self) -> Result<(), StoreError> {
+        self.shared.as_ref().map_or(Ok(()), Objects::probe)
+    }
+
     /// How many writes so far may have taken a bake out of `succeeded` (`Changes::unsettled`).
     pub fn unsettled(&self) -> u64 {
         self.changes.unsettled()
