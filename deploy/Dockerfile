@@ -14,6 +14,8 @@ COPY benches benches
 RUN cargo build --release --locked --bin hairbake && strip target/release/hairbake
 
 FROM debian:bookworm-slim
+# The CA certificates verify an S3 store's TLS (rustls reads the system's roots).
+RUN apt-get update && apt-get install -y --no-install-recommends ca-certificates && rm -rf /var/lib/apt/lists/*
 RUN useradd --system --uid 10001 --home-dir /var/lib/hairbake --create-home hairbake \
     && mkdir /store && chown hairbake:hairbake /store
 # /store is the shared store's mount point: a new named volume there takes its owner.

@@ -253,6 +253,10 @@ pub struct BenchFarmArgs {
     /// Frames of the job per row.
     #[arg(long, default_value_t = 24, value_parser = clap::value_parser!(u32).range(1..=10_000))]
     pub frames: u32,
+    /// An S3 store (s3://BUCKET/PREFIX, with the AWS_* settings) to measure beside the file
+    /// store: the 2-worker row again with the farm's files there.
+    #[arg(long, value_parser = store_parser)]
+    pub s3: Option<hairbake::service::store::Location>,
 }
 
 #[derive(Args)]

@@ -84,7 +84,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench(BenchCommand::Speed(a)) => bench_speed(a),
         Command::Bench(BenchCommand::Farm(a)) => {
-            say!("{}", hairbake::service::farm_bench::farm_ladder(a.database.as_deref(), a.strands, a.frames, &log)?);
+            say!("{}", hairbake::service::farm_bench::farm_ladder(a.database.as_deref(), a.s3.as_ref(), a.strands, a.frames, &log)?);
             Ok(())
         }
         Command::Bench(BenchCommand::Accuracy(a)) => bench_accuracy(a),

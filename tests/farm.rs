@@ -296,6 +296,9 @@ fn a_hundred_bakes_body() {
         let (farm, alone) = (http.get(&frame), lone.get(&frame));
         assert_eq!((farm.status, alone.status), (200, 200));
         assert!(farm.body == alone.body, "frame {n} of the bake of {strands} strands differs from one server's");
+        // What the API node served is what a worker stored (not a render of its own).
+        let key = hairbake::service::store::frame_key(id, n, "png", 48, 36);
+        assert!(stored(store, &format!("frames/{key}.png")).is_some_and(|b| b == farm.body), "frame {n} of {strands} strands: not the stored one");
     }
 }
 
@@ -355,9 +358,9 @@ fn a_worker_with_concurrency_two_holds_two_bakes_at_once() {
         .collect();
     wait_for("both running", Duration::from_secs(30), || ids.iter().all(|id| bake_state(&http, id) == "running"));
     let mut client = postgres::Client::connect(&db, postgres::NoTls).unwrap();
-    let owners: Vec<Option<String>> = client.query("SELECT DISTINCT owner FROM bakes", &[]).unwrap().iter().map(|r| r.get(0)).collect();
-    assert_eq!(owners.len(), 1, "one worker holds both: {owners:?}");
-    assert!(owners[0].is_some());
+    let owners: Vec<Option<String>> = client.query("SELECT owner FROM bakes WHERE state = 'running'", &[]).unwrap().iter().map(|r| r.get(0)).collect();
+    assert_eq!(owners.len(), 2, "both still running: {owners:?}");
+    assert!(owners[0].is_some() && owners[0] == owners[1], "one worker holds both: {owners:?}");
     for id in &ids {
         http.request("DELETE", &format!("/v1/bakes/{id}"), &[], b"");
     }

@@ -1278,15 +1278,25 @@ fn a_server_on_a_shared_store_serves_from_it_after_losing_its_cache_and_is_unrea
     assert!(detail.contains("the shared store is out of reach") && detail.contains(&tier.display().to_string()), "{detail}");
     std::fs::remove_file(&tier).unwrap();
     std::fs::rename(dir.path().join("tier-away"), &tier).unwrap();
-    assert_eq!(server.get("/readyz").status, 200);
+    // (The probe's answer is kept for 10 s.)
+    common::eventually(Duration::from_secs(30), "never ready again", || server.get("/readyz").status == 200);
     server.stop();
-    // Its cache lost, the server fetches the bake and the frame from the shared store again.
+    // Its cache lost, the server (now with a token) serves the frame the shared store holds as
+    // a cache hit: open to anyone, not rendered, the bake not even read.
     std::fs::remove_dir_all(data.join("cache")).unwrap();
-    let server = Server::start_with(config());
+    let server = Server::start_with(hairbake::service::Config { token: Some("a-token-of-at-least-16".into()), ..config() });
     assert_eq!(server.get(&format!("/v1/bakes/{id}")).body_json()["state"], "succeeded");
     let again = server.get(&path);
     assert_eq!(again.status, 200);
     assert!(again.body == first.body, "the same frame");
+    let metrics = String::from_utf8(server.get("/metrics").body).unwrap();
+    assert!(metrics.contains("hairbake_frame_cache_total{outcome=\"hit\"} 1\n"), "{metrics}");
     assert!(data.join("cache/frames").read_dir().unwrap().count() > 0, "cached locally again");
+    assert_eq!(data.join("cache/bakes").read_dir().unwrap().count(), 0, "the bake was not needed");
+    // Another frame is rendered from the bake fetched from the shared store (with the token).
+    let other = server.request("GET", &format!("/v1/bakes/{id}/frames/0?width=41&height=30"), &[("Authorization", "Bearer a-token-of-at-least-16")], b"");
+    assert_eq!(other.status, 200);
+    assert!(data.join("cache/bakes").join(format!("{id}.hbake")).is_file());
+    assert_eq!(server.get(&format!("/v1/bakes/{id}")).body_json()["state"], "succeeded", "not baked again");
     server.stop();
 }

@@ -260,8 +260,14 @@ fn busy(detail: &str) -> Response {
 }
 
 /// A store failure: 507 with `Retry-After` when the disk is full (it passes once space is freed;
-/// nothing was recorded), otherwise 500.
+/// nothing was recorded), 503 with `Retry-After` when the shared store is out of reach for now,
+/// otherwise 500.
 fn store_failure(e: StoreError) -> Response {
+    if e.transient() && !e.storage_full() {
+        let mut r = problem(StatusCode::SERVICE_UNAVAILABLE, "store unavailable", format!("the shared store is out of reach: {e}; retry shortly"));
+        r.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("5"));
+        return r;
+    }
     if !e.storage_full() {
         return internal(e);
     }
@@ -360,6 +366,7 @@ async fn readyz(AxState(s): AxState<Arc<Shared>>) -> Response {
             return problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", e.to_string());
         }
         if let Err(e) = s.store.probe_shared() {
+            // (Checked at most every 10 s: probes come often, and each is a write and a read.)
             return problem(StatusCode::SERVICE_UNAVAILABLE, "not ready", format!("the shared store is out of reach: {e}"));
         }
         let probe = s.config.data.join(".readyz");
@@ -522,7 +529,13 @@ fn normalise_with(body: &[u8], c: &super::Config, store: Option<&super::store::S
                     return Err(unprocessable(format!("{field}: file references are not accepted here")));
                 };
                 let stored = store.put_input(&hash, &ext.to_ascii_lowercase(), &bytes).map_err(|e| {
-                    let status = if e.storage_full() { StatusCode::INSUFFICIENT_STORAGE } else { StatusCode::INTERNAL_SERVER_ERROR };
+                    let status = if e.storage_full() {
+                        StatusCode::INSUFFICIENT_STORAGE
+                    } else if e.transient() {
+                        StatusCode::SERVICE_UNAVAILABLE
+                    } else {
+                        StatusCode::INTERNAL_SERVER_ERROR
+                    };
                     (status, format!("{field}: keeping a copy of the file: {e}"))
                 })?;
                 seen.insert(path.clone(), (stored.clone(), hash.clone()));
@@ -999,10 +1012,12 @@ fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, Fra
 }
 
 /// The bytes of frame `n` of bake `id` (succeeded) as `format` at `w` x `h`: from the frame
-/// cache, or rendered from the stored bake and cached. Blocking; CPU-heavy on a miss.
-pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, format: &str, w: u32, h: u32) -> Result<Vec<u8>, FrameError> {
+/// cache, or rendered from the stored bake and cached. Blocking; CPU-heavy on a miss. With
+/// `must_store` (a job's frame, which others will fetch from the store), a frame that cannot be
+/// stored is an error; else it is still answered.
+pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, format: &str, w: u32, h: u32, must_store: bool) -> Result<Vec<u8>, FrameError> {
     let key = frame_key(id, n, format, w, h);
-    if let Some(bytes) = shared.store.frame(&key, format) {
+    if let Some(bytes) = shared.store.frame(&key, format)? {
         shared.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
         return Ok(bytes);
     }
@@ -1014,8 +1029,11 @@ pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, form
     let exposure = session.scene().exposure;
     let out = if format == "png" { crate::render::output::encode_png(&frame, exposure)? } else { crate::render::output::encode_exr(&frame)? };
     // A frame that cannot be cached (a full disk) is still served; the next request renders it again.
-    if shared.store.put_frame(&key, format, &out).is_err() {
+    if let Err(e) = shared.store.put_frame(&key, format, &out) {
         shared.metrics.frame_store_failures.fetch_add(1, Ordering::Relaxed);
+        if must_store {
+            return Err(e.into());
+        }
     }
     shared.metrics.frame_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
     shared.metrics.frames_timed.fetch_add(1, Ordering::Relaxed);
@@ -1128,21 +1146,32 @@ async fn frame(
     // A cached frame needs no render slot, but its bytes count against the budget of bytes
     // read for answers at once (KiB permits, taken before the file is read).
     // One trip to the blocking pool: the size, the budget, the read.
+    // (With a shared store, a frame another process stored there is a hit too.)
     enum Hit {
         Miss,
         Busy,
+        Failed(StoreError),
         Bytes(Vec<u8>, tokio::sync::OwnedSemaphorePermit),
     }
     let (s2, key2, format2) = (s.clone(), key.clone(), format.clone());
     let hit = tokio::task::spawn_blocking(move || {
-        let Some(len) = s2.store.frame_len(&key2, &format2) else { return Hit::Miss };
+        let len = match s2.store.frame_len(&key2, &format2) {
+            Ok(Some(len)) => len,
+            Ok(None) => return Hit::Miss,
+            Err(e) => return Hit::Failed(e),
+        };
         let Some(held) = hit_permits(&s2, len) else { return Hit::Busy };
-        s2.store.frame(&key2, &format2).map_or(Hit::Miss, |bytes| Hit::Bytes(bytes, held))
+        match s2.store.frame(&key2, &format2) {
+            Ok(Some(bytes)) => Hit::Bytes(bytes, held),
+            Ok(None) => Hit::Miss,
+            Err(e) => Hit::Failed(e),
+        }
     })
     .await
     .unwrap_or(Hit::Miss);
     match hit {
         Hit::Busy => return busy(HIT_BUDGET_HELD),
+        Hit::Failed(e) => return store_failure(e),
         Hit::Bytes(bytes, held) => {
             s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
             let bytes = Bytes::from(bytes);
@@ -1168,7 +1197,7 @@ async fn frame(
     let shared = s.clone();
     let rendered = tokio::task::spawn_blocking(move || {
         let _permit = permit;
-        frame_bytes(&shared, &id, &job, n, &format, w, h)
+        frame_bytes(&shared, &id, &job, n, &format, w, h, false)
     })
     .await;
     match rendered {

@@ -2,7 +2,7 @@
 //! one run. Claim latency of a job frame with 100,000 frames queued, SQLite beside PostgreSQL;
 //! then, on PostgreSQL, real processes (`serve --workers 0` and `hairbake worker`, this binary):
 //! the time from a worker's `kill -9` to its bake running on another, and job frames per second
-//! with 1, 2 and 3 workers.
+//! with 1, 2 and 3 workers on a file store (and, with `--s3`, with 2 workers on that S3 store).
 
 use super::bench::BenchError;
 use super::records::{BakeOutcome, FrameState, Job, Records, now_nanos};
@@ -59,9 +59,10 @@ struct BenchDatabase {
 }
 
 impl BenchDatabase {
-    fn create(database_url: &str) -> Result<BenchDatabase, BenchError> {
+    /// A database named for this process and `tag`.
+    fn create(database_url: &str, tag: &str) -> Result<BenchDatabase, BenchError> {
         let url = database_url;
-        let name = format!("hairbake_bench_{}", std::process::id());
+        let name = format!("hairbake_bench_{}{tag}", std::process::id());
         let mut c = postgres::Client::connect(url, postgres::NoTls).map_err(|e| message(format!("connecting to {}: {e}", super::records::postgres::redacted(url))))?;
         // Two statements: CREATE DATABASE cannot share a query string (an implicit transaction).
         c.batch_execute(&format!("DROP DATABASE IF EXISTS {name} WITH (FORCE)")).map_err(message)?;
@@ -106,7 +107,7 @@ fn start(args: &[String]) -> Result<(Process, String), BenchError> {
     Ok((process, line))
 }
 
-pub fn farm_ladder(database: Option<&str>, strands: u32, frames: u32, log: &dyn Fn(&str)) -> Result<String, BenchError> {
+pub fn farm_ladder(database: Option<&str>, s3: Option<&super::store::Location>, strands: u32, frames: u32, log: &dyn Fn(&str)) -> Result<String, BenchError> {
     let mut md = String::new();
     let dir = std::env::temp_dir().join(format!("hairbake-bench-farm-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -121,7 +122,7 @@ pub fn farm_ladder(database: Option<&str>, strands: u32, frames: u32, log: &dyn 
         match database {
             Some(url) => {
                 log(&format!("claim latency, PostgreSQL, {jobs} jobs"));
-                let db = BenchDatabase::create(url)?;
+                let db = BenchDatabase::create(url, "")?;
                 let records = super::records::postgres::Postgres::open(&db.url, Default::default()).map_err(message)?;
                 rows.push((format!("PostgreSQL 15 on loopback, {jobs} jobs"), Some(claim_latency(&records, jobs)?)));
                 drop(records);
@@ -147,15 +148,16 @@ pub fn farm_ladder(database: Option<&str>, strands: u32, frames: u32, log: &dyn 
     let Some((db, _)) = pg else { return Ok(md) };
     // A fresh database for the processes (the claims above filled the first).
     drop(db);
-    let db = BenchDatabase::create(database.expect("some"))?;
+    let db = BenchDatabase::create(database.expect("some"), "")?;
     let store = format!("file://{}", dir.join("store").display());
     let lease = 2.0;
-    let farm = |data: &str| -> Vec<String> {
-        ["--database", &db.url, "--store", &store, "--lease", &format!("{lease}"), "--data", &dir.join(data).display().to_string()]
+    let farm_on = |db: &str, store: &str, data: &str| -> Vec<String> {
+        ["--database", db, "--store", store, "--lease", &format!("{lease}"), "--data", &dir.join(data).display().to_string()]
             .iter()
             .map(|s| s.to_string())
             .collect()
     };
+    let farm = |data: &str| farm_on(&db.url, &store, data);
     let mut args = vec!["serve".to_string(), "--addr".into(), "127.0.0.1:0".into(), "--workers".into(), "0".into()];
     args.extend(farm("api"));
     let (_api, line) = start(&args)?;
@@ -209,9 +211,9 @@ pub fn farm_ladder(database: Option<&str>, strands: u32, frames: u32, log: &dyn 
         lease / 3.0
     );
 
-    let _ = writeln!(md, "| workers | {frames} job frames of the bent torus ({strands} strands), 320 x 240 PNG | frames per second | against 1 worker |");
+    let _ = writeln!(md, "| workers, store | {frames} job frames of the bent torus ({strands} strands), 320 x 240 PNG | frames per second | against 1 worker |");
     let _ = writeln!(md, "|---|---|---|---|");
-    let mut one = 0.0;
+    let (mut one, mut two) = (0.0, 0.0);
     for k in 1..=3usize {
         log(&format!("job frames, {k} workers"));
         let workers = (0..k).map(|n| worker(10 * k + n)).collect::<Result<Vec<_>, _>>()?;
@@ -235,9 +237,63 @@ pub fn farm_ladder(database: Option<&str>, strands: u32, frames: u32, log: &dyn 
         if k == 1 {
             one = fps;
         }
-        let _ = writeln!(md, "| {k} | {seconds:.2} s | {fps:.2} | {:.2}x |", fps / one);
+        if k == 2 {
+            two = fps;
+        }
+        let _ = writeln!(md, "| {k}, file | {seconds:.2} s | {fps:.2} | {:.2}x |", fps / one);
     }
     drop(records);
+    if let Some(s3) = s3 {
+        // A farm of its own (records and store agree): its bake made first, untimed.
+        log("job frames, 2 workers on S3");
+        let db3 = BenchDatabase::create(database.expect("some"), "_s3")?;
+        // A prefix of its own: nothing an earlier run left there is served from the cache.
+        let own = format!("bench-{}-{}", std::process::id(), now_nanos());
+        let s3 = match s3 {
+            super::store::Location::S3 { bucket, prefix } if !prefix.is_empty() => format!("s3://{bucket}/{prefix}/{own}"),
+            super::store::Location::S3 { bucket, .. } => format!("s3://{bucket}/{own}"),
+            other => return Err(message(format!("--s3 {other}: not an S3 store"))),
+        };
+        let mut args = vec!["serve".to_string(), "--addr".into(), "127.0.0.1:0".into(), "--workers".into(), "0".into()];
+        args.extend(farm_on(&db3.url, &s3, "api-s3"));
+        let (_api3, line) = start(&args)?;
+        let addr3 = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).ok_or_else(|| message(format!("the API node said {line:?}")))?.to_string();
+        let workers = (0..2)
+            .map(|n| {
+                let mut args = vec!["worker".to_string()];
+                args.extend(farm_on(&db3.url, &s3, &format!("worker-s3-{n}")));
+                Ok(start(&args)?.0)
+            })
+            .collect::<Result<Vec<_>, BenchError>>()?;
+        let ask = |method: &str, path: &str, body: &str| -> Result<serde_json::Value, BenchError> {
+            Ok(super::client::request(&addr3, method, path, &[("Content-Type", "application/json")], body.as_bytes())?.json()?)
+        };
+        let id = ask("POST", "/v1/bakes", &bake)?["id"].as_str().unwrap_or_default().to_string();
+        let t = Instant::now();
+        while ask("GET", &format!("/v1/bakes/{id}"), "")?["state"] != "succeeded" {
+            if t.elapsed() > Duration::from_secs(600) {
+                return Err(message("the bake on S3 never finished"));
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let job = format!(r#"{{"bake": {bake}, "first": 0, "last": {}, "width": 324, "height": 240}}"#, frames - 1);
+        let t = Instant::now();
+        let job_id = ask("POST", "/v1/jobs", &job)?["id"].as_str().unwrap_or_default().to_string();
+        loop {
+            let v = ask("GET", &format!("/v1/jobs/{job_id}"), "")?;
+            if v["state"] == "succeeded" {
+                break;
+            }
+            if v["state"] == "failed" || t.elapsed() > Duration::from_secs(1800) {
+                return Err(message(format!("job on S3 ended {}", v["state"])));
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let seconds = t.elapsed().as_secs_f64();
+        drop(workers);
+        let fps = frames as f64 / seconds;
+        let _ = writeln!(md, "| 2, S3 ({s3}) | {seconds:.2} s | {fps:.2} | {:.2}x ({:.2}x the file store's) |", fps / one, fps / two);
+    }
     let _ = std::fs::remove_dir_all(&dir);
     Ok(md)
 }

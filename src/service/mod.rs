@@ -506,11 +506,12 @@ fn worker(shared: Arc<Shared>) {
         let seconds = start.elapsed().as_secs_f64();
         shared.metrics.bake_micros.fetch_add(start.elapsed().as_micros() as u64, Ordering::Relaxed);
         shared.metrics.bakes_timed.fetch_add(1, Ordering::Relaxed);
+        let unavailable = matches!(result, Err(BakeEnd::Unavailable));
         let outcome = match result {
             Ok(()) => BakeOutcome::Succeeded { seconds },
             // Canceled by a DELETE (unless asked for again meanwhile), or stopped by shutdown or
             // a lost lease: the records decide which from the cancel request they hold.
-            Err(BakeEnd::Stopped) => BakeOutcome::Stopped { seconds },
+            Err(BakeEnd::Stopped | BakeEnd::Unavailable) => BakeOutcome::Stopped { seconds },
             Err(BakeEnd::Failed(error)) => BakeOutcome::Failed { error, seconds },
         };
         // On a full disk the final state is retried (1 s apart) while the bake still shows as
@@ -520,6 +521,11 @@ fn worker(shared: Arc<Shared>) {
         // Only now, with the final state stored: a status read in between would otherwise see a
         // running bake without its progress and report 0 after 1 (event streams went backwards).
         shared.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&id);
+        if unavailable {
+            // Not at once again: the store was out of reach a moment ago.
+            let now = shared.store.changes.current();
+            shared.store.changes.wait_past(now, std::time::Duration::from_secs(1));
+        }
     }
 }
 
@@ -600,16 +606,17 @@ fn job_worker(shared: Arc<Shared>) {
             continue;
         };
         let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
-            api::frame_bytes(&shared, &job.bake, &bake_job, claim.frame, &job.format, job.width, job.height)
+            api::frame_bytes(&shared, &job.bake, &bake_job, claim.frame, &job.format, job.width, job.height, true)
         }))
         .unwrap_or(Err(api::FrameError::Panicked));
         let (state, error) = match result {
             Ok(_) => (FrameState::Done, None),
             // The bake was unreadable and is being recomputed: the frame waits for it.
             Err(api::FrameError::Recomputing(_)) => (FrameState::Pending, None),
-            // The store is out of reach for a moment (the shared tier, a full disk): the frame
-            // goes back, and this worker waits a second before it looks again.
-            Err(api::FrameError::Store(_)) => {
+            // The store is out of reach for now (the shared tier, a full disk): the frame goes
+            // back, and this worker waits a second before it looks again. (A failure that
+            // waiting cannot mend fails the frame, below.)
+            Err(api::FrameError::Store(e)) if e.transient() => {
                 done(FrameState::Pending, None);
                 let now = shared.store.changes.current();
                 shared.store.changes.wait_past(now, std::time::Duration::from_secs(1));
@@ -627,6 +634,8 @@ fn job_worker(shared: Arc<Shared>) {
 enum BakeEnd {
     /// Cancelled: by a user's DELETE, or by shutdown (then queued again).
     Stopped,
+    /// The shared store was out of reach: queued again, and this worker waits a moment.
+    Unavailable,
     Failed(String),
 }
 
@@ -634,7 +643,9 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
     let job: BakeJob = serde_json::from_str(request).map_err(|e| BakeEnd::Failed(format!("stored request unreadable: {e}")))?;
     // Input paths are relative to the store (its copies of the files a request named), so that
     // errors never show the server's own directories.
-    let inputs = shared.store.fetch_inputs(&job.scene).map_err(|e| BakeEnd::Failed(format!("fetching the inputs: {e}")))?;
+    // A shared store out of reach stops the bake (queued again, tried once it answers); a
+    // damaged input fails it.
+    let inputs = shared.store.fetch_inputs(&job.scene).map_err(|e| if e.transient() { BakeEnd::Unavailable } else { BakeEnd::Failed(format!("fetching the inputs: {e}")) })?;
     let scene = crate::scene::build(&job.scene, shared.store.root(), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
     drop(inputs);
     // The occlusion half of the plan, as the CLI's bake: the inner sphere, and the source for auto.
@@ -658,12 +669,12 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
     )
     .map_err(|_| BakeEnd::Stopped)?;
     let bytes = crate::bake::file::encode(&bake);
-    // On a full disk the bake is kept in memory and stored once space is freed (never baked
-    // twice); a shutdown meanwhile queues it again.
+    // On a full disk, or with the shared store out of reach, the bake is kept in memory and
+    // stored once it can be (never baked twice); a shutdown meanwhile queues it again.
     loop {
         match shared.store.put_bake(id, &bytes) {
             Ok(()) => return Ok(()),
-            Err(e) if e.storage_full() => {
+            Err(e) if e.transient() => {
                 shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
                 if shared.stopping() || progress.cancel.load(Ordering::SeqCst) {
                     return Err(BakeEnd::Stopped);

@@ -7,8 +7,11 @@
 //!   `AWS_SESSION_TOKEN`, `AWS_ALLOW_HTTP` for a plain-HTTP endpoint).
 //!
 //! Names are the store's relative paths (`bakes/<id>.hbake`, `inputs/<blake3>.<ext>`,
-//! `frames/<key>.<ext>` and its `.b3`); every object is content-addressed, so writing one again
-//! writes the same bytes, and a reader verifies what it gets (`store`).
+//! `frames/<key>.<ext>` and its `.b3`): named by the content (inputs) or by everything that
+//! makes it (bakes, frames: the same name is the same bytes from this build's deterministic
+//! code), so writing one again writes the same bytes; a reader verifies what it gets (`store`).
+//! An object is written whole (a reader sees the old one or the new, never a part); the
+//! directory tier syncs each write to disk before it counts as written.
 //!
 //! `object_store` is async, while the store is called from worker threads, from the blocking
 //! pool and now and then from a runtime thread. So calls run on a runtime of this module's own,
@@ -74,6 +77,18 @@ impl std::fmt::Display for Location {
 
 type Job = Pin<Box<dyn Future<Output = ()> + Send>>;
 
+/// `e` as a store error: those that waiting cannot mend (refused credentials, a bad path, an
+/// operation the service does not offer) are permanent, the rest (network, server errors,
+/// timeouts past the client's retries) transient.
+fn classify(location: &Location, e: object_store::Error) -> StoreError {
+    use object_store::Error as E;
+    let permanent = matches!(
+        e,
+        E::PermissionDenied { .. } | E::Unauthenticated { .. } | E::InvalidPath { .. } | E::NotSupported { .. } | E::NotImplemented { .. } | E::UnknownConfigurationKey { .. }
+    );
+    StoreError::Objects { message: format!("{location}: {e}"), permanent }
+}
+
 /// The shared tier, open. Every call blocks its caller until the object store answers.
 pub struct Objects {
     store: Arc<dyn ObjectStore>,
@@ -89,15 +104,17 @@ impl std::fmt::Debug for Objects {
 }
 
 impl Objects {
-    /// Opens the tier at `location` (a directory is created; a bucket must exist, and is
-    /// checked by one read, so that a wrong endpoint or key fails at start, not at the first
-    /// bake).
+    /// Opens the tier at `location` (a directory is created; a bucket must exist) and probes
+    /// it (`probe`), so that a wrong endpoint, key or bucket fails at start, not at the first
+    /// bake.
     pub fn open(location: &Location) -> Result<Objects, StoreError> {
-        let fail = |e: object_store::Error| StoreError::Objects(format!("opening {location}: {e}"));
+        let fail = |e: object_store::Error| StoreError::damaged(format!("opening {location}: {e}"));
         let (store, prefix): (Arc<dyn ObjectStore>, String) = match location {
             Location::File(dir) => {
                 std::fs::create_dir_all(dir).map_err(|e| StoreError::open(format!("creating {}", dir.display()), e))?;
-                (Arc::new(object_store::local::LocalFileSystem::new_with_prefix(dir).map_err(fail)?), String::new())
+                // Synced, as `fsutil::write_atomic` syncs: a bake recorded as stored survives
+                // the machine's crash.
+                (Arc::new(object_store::local::LocalFileSystem::new_with_prefix(dir).map_err(fail)?.with_fsync(true)), String::new())
             }
             Location::S3 { bucket, prefix } => {
                 // TLS through rustls with ring, set once per process: aws-lc (rustls' default)
@@ -111,10 +128,20 @@ impl Objects {
             }
         };
         let (jobs, mut queue) = tokio::sync::mpsc::unbounded_channel::<Job>();
-        let runtime = tokio::runtime::Builder::new_current_thread().enable_all().build().map_err(|e| StoreError::open("starting the object store's runtime", e))?;
+        // The runtime is made and dropped on its own thread, never in the caller's (a runtime
+        // dropped inside another panics). Two worker threads: signing and TLS cost CPU.
+        let (built_tx, built) = std::sync::mpsc::sync_channel(1);
         std::thread::Builder::new()
             .name("hairbake-objects".into())
             .spawn(move || {
+                let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).thread_name("hairbake-objects").enable_all().build() {
+                    Ok(r) => r,
+                    Err(e) => {
+                        let _ = built_tx.send(Err(e));
+                        return;
+                    }
+                };
+                let _ = built_tx.send(Ok(()));
                 runtime.block_on(async move {
                     while let Some(job) = queue.recv().await {
                         tokio::spawn(job);
@@ -122,8 +149,12 @@ impl Objects {
                 });
             })
             .map_err(|e| StoreError::open("starting the object store's thread", e))?;
+        built.recv().map_err(|e| StoreError::open("starting the object store's runtime", e))?.map_err(|e| StoreError::open("starting the object store's runtime", e))?;
         let objects = Objects { store, prefix, location: location.clone(), jobs };
-        objects.probe().map_err(|e| StoreError::Objects(format!("opening {e}")))?;
+        objects.probe().map_err(|e| match e {
+            StoreError::Objects { message, permanent } => StoreError::Objects { message: format!("opening {message}"), permanent },
+            other => other,
+        })?;
         Ok(objects)
     }
 
@@ -134,7 +165,7 @@ impl Objects {
         let written = format!("hairbake probe {}", super::records::now_nanos());
         match self.put("probes/last", written.as_bytes()).and_then(|()| self.get("probes/last")) {
             Ok(Some(_)) => Ok(()),
-            Ok(None) => Err(StoreError::Objects(format!("{}: an object just written cannot be read back", self.location))),
+            Ok(None) => Err(StoreError::damaged(format!("{}: an object just written cannot be read back", self.location))),
             Err(e) => Err(e),
         }
     }
@@ -148,16 +179,17 @@ impl Objects {
         if self.prefix.is_empty() { ObjectPath::from(name) } else { ObjectPath::from(format!("{}/{name}", self.prefix)) }
     }
 
-    /// Runs `f` on the tier's runtime and waits for its answer.
+    /// Runs `f` on the tier's runtime and waits for its answer. (Never called from that
+    /// runtime's own threads, which would wait for themselves.)
     fn call<T: Send + 'static>(&self, f: impl Future<Output = Result<T, object_store::Error>> + Send + 'static) -> Result<T, StoreError> {
+        debug_assert!(std::thread::current().name() != Some("hairbake-objects"), "a call from the objects runtime would deadlock");
+        let stopped = || StoreError::damaged(format!("{}: the object store's thread has stopped", self.location));
         let (tx, rx) = std::sync::mpsc::sync_channel(1);
         let job: Job = Box::pin(async move {
             let _ = tx.send(f.await);
         });
-        self.jobs.send(job).map_err(|_| StoreError::Objects(format!("{}: the object store's thread has stopped", self.location)))?;
-        rx.recv()
-            .map_err(|_| StoreError::Objects(format!("{}: the object store's thread has stopped", self.location)))?
-            .map_err(|e| StoreError::Objects(format!("{}: {e}", self.location)))
+        self.jobs.send(job).map_err(|_| stopped())?;
+        rx.recv().map_err(|_| stopped())?.map_err(|e| classify(&self.location, e))
     }
 
     /// The object `name`, or `None` when there is none. Refuses objects over `MAX_OBJECT_BYTES`.
@@ -166,21 +198,21 @@ impl Objects {
         let got = self.call(async move {
             match store.get(&path).await {
                 Ok(r) if r.meta.size > MAX_OBJECT_BYTES => Ok(Err(r.meta.size)),
-                Ok(r) => r.bytes().await.map(|b| Ok(Some(b.to_vec()))),
+                Ok(r) => r.bytes().await.map(|b| Ok(Some(Vec::from(b)))),
                 Err(object_store::Error::NotFound { .. }) => Ok(Ok(None)),
                 Err(e) => Err(e),
             }
         })?;
-        got.map_err(|size| StoreError::Objects(format!("{}: {name} is {size} bytes, over the limit of {MAX_OBJECT_BYTES}", self.location)))
+        got.map_err(|size| StoreError::damaged(format!("{}: {name} is {size} bytes, over the limit of {MAX_OBJECT_BYTES}", self.location)))
     }
 
-    /// Whether the object `name` exists.
-    pub fn exists(&self, name: &str) -> Result<bool, StoreError> {
+    /// The size of the object `name`, `None` when there is none.
+    pub fn size(&self, name: &str) -> Result<Option<u64>, StoreError> {
         let (store, path) = (self.store.clone(), self.path(name));
         self.call(async move {
             match store.head(&path).await {
-                Ok(_) => Ok(true),
-                Err(object_store::Error::NotFound { .. }) => Ok(false),
+                Ok(meta) => Ok(Some(meta.size)),
+                Err(object_store::Error::NotFound { .. }) => Ok(None),
                 Err(e) => Err(e),
             }
         })
@@ -236,10 +268,10 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let objects = Objects::open(&Location::File(dir.path().join("tier"))).unwrap();
         assert_eq!(objects.get("bakes/x.hbake").unwrap(), None);
-        assert!(!objects.exists("bakes/x.hbake").unwrap());
+        assert_eq!(objects.size("bakes/x.hbake").unwrap(), None);
         objects.put("bakes/x.hbake", b"bytes").unwrap();
         assert_eq!(objects.get("bakes/x.hbake").unwrap(), Some(b"bytes".to_vec()));
-        assert!(objects.exists("bakes/x.hbake").unwrap());
+        assert_eq!(objects.size("bakes/x.hbake").unwrap(), Some(5));
         // The layout is the store's: another process reads the directory as files.
         assert_eq!(std::fs::read(dir.path().join("tier/bakes/x.hbake")).unwrap(), b"bytes");
     }
@@ -251,7 +283,7 @@ mod tests {
         assert_eq!(objects.get("bakes/x.hbake").unwrap(), None);
         objects.put("bakes/x.hbake", b"bytes").unwrap();
         assert_eq!(objects.get("bakes/x.hbake").unwrap(), Some(b"bytes".to_vec()));
-        assert!(objects.exists("bakes/x.hbake").unwrap() && !objects.exists("bakes/y.hbake").unwrap());
+        assert_eq!((objects.size("bakes/x.hbake").unwrap(), objects.size("bakes/y.hbake").unwrap()), (Some(5), None));
         // Another prefix in the same bucket is another store.
         let other = test_location().unwrap();
         assert_eq!(Objects::open(&other).unwrap().get("bakes/x.hbake").unwrap(), None);
@@ -262,7 +294,7 @@ mod tests {
         let Some(Location::S3 { prefix, .. }) = test_location() else { return };
         let location = Location::S3 { bucket: "no-such-bucket-here".into(), prefix };
         let e = Objects::open(&location).unwrap_err().to_string();
-        assert!(e.contains("opening s3://no-such-bucket-here/"), "{e}");
+        assert!(e.contains("opening s3://no-such-bucket-here/") && e.contains("NoSuchBucket"), "{e}");
     }
 
     #[test]
@@ -270,12 +302,16 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let objects = Arc::new(Objects::open(&Location::File(dir.path().to_path_buf())).unwrap());
         let rt = tokio::runtime::Builder::new_current_thread().build().unwrap();
+        let other = dir.path().join("other");
         let o = objects.clone();
         rt.block_on(async move {
             o.put("inputs/a", b"1").unwrap();
             assert_eq!(o.get("inputs/a").unwrap(), Some(b"1".to_vec()));
         });
-        // Dropped inside a runtime too.
-        rt.block_on(async move { drop(objects) });
+        // Opened and dropped inside a runtime too (its own runtime lives on its own thread).
+        rt.block_on(async move {
+            drop(objects);
+            drop(Objects::open(&Location::File(other)).unwrap());
+        });
     }
 }

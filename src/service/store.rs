@@ -1,8 +1,9 @@
 //! Durable state of the service: the records (`records`: SQLite in `DIR/hairbake.db` by default,
-//! or PostgreSQL), bake files and rendered frames as content-addressed files (`bakes/<id>.hbake`,
-//! `frames/<etag>.<ext>`), each written atomically (`fsutil`). Bake files carry their own
-//! checksum and are verified on every read; a frame file is stored with its blake3 next to it and
-//! verified too, so a corrupt entry is recomputed, never served.
+//! or PostgreSQL), bake files, input copies and rendered frames as named files (`bakes/<id>.hbake`,
+//! `inputs/<blake3>.<ext>`, `frames/<key>.<ext>`), locally each written atomically (`fsutil`),
+//! in a shared tier each written whole (`objects`). Bake files carry their own checksum and are
+//! verified on every read; a frame file is stored with its blake3 next to it and verified too,
+//! an input by the hash in its name, so a corrupt entry is recomputed, never served.
 
 use super::lru::Lru;
 pub use super::objects::{Location, Objects};
@@ -49,6 +50,9 @@ impl std::str::FromStr for Database {
     }
 }
 
+/// How long a probe of the shared tier answers for (`Store::probe_shared`).
+const PROBE_EVERY: std::time::Duration = std::time::Duration::from_secs(10);
+
 /// The records and the file store. Derefs to the records (`Records`).
 ///
 /// The files live in two tiers. The local tier (`root`) holds every file this process reads:
@@ -71,6 +75,8 @@ pub struct Store {
     index: Mutex<Lru<()>>,
     /// Inputs a scene being built reads: never evicted meanwhile (`Store::fetch_inputs`).
     in_use: Mutex<std::collections::HashMap<String, usize>>,
+    /// The last probe of the shared tier, and when (`probe_shared`).
+    probed: Mutex<Option<(std::time::Instant, Result<(), String>)>>,
     /// Bumped on every write.
     pub changes: Arc<Changes>,
 }
@@ -148,7 +154,7 @@ impl Store {
         let evictable: &[&str] = if shared.is_some() { &["bakes", "frames", "inputs"] } else { &["frames"] };
         let index = list_files(&root, evictable);
         let bytes = index.total() + if shared.is_some() { 0 } else { dir_bytes(&root.join("bakes")) };
-        Ok(Store { records, root, shared, bytes: bytes.into(), cap, index: Mutex::new(index), in_use: Mutex::default(), changes })
+        Ok(Store { records, root, shared, bytes: bytes.into(), cap, index: Mutex::new(index), in_use: Mutex::default(), probed: Mutex::default(), changes })
     }
 
     /// The shared tier, if there is one.
@@ -156,9 +162,19 @@ impl Store {
         self.shared.as_ref().map(Objects::location)
     }
 
-    /// Checks the shared tier, if any, takes a write and reads it back (`Objects::probe`).
-    pub fn probe_shared(&self) -> Result<(), StoreError> {
-        self.shared.as_ref().map_or(Ok(()), Objects::probe)
+    /// Checks the shared tier, if any, takes a write and reads it back (`Objects::probe`), at
+    /// most once in `PROBE_EVERY` (the answer is kept meanwhile: readiness probes come often).
+    pub fn probe_shared(&self) -> Result<(), String> {
+        let Some(shared) = &self.shared else { return Ok(()) };
+        let mut last = self.probed.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((at, answer)) = &*last
+            && at.elapsed() < PROBE_EVERY
+        {
+            return answer.clone();
+        }
+        let answer = shared.probe().map_err(|e| e.to_string());
+        *last = Some((std::time::Instant::now(), answer.clone()));
+        answer
     }
 
     /// How many writes so far may have taken a bake out of `succeeded` (`Changes::unsettled`).
@@ -183,8 +199,7 @@ impl Store {
 
     fn add_bytes(&self, added: u64, removed: u64) {
         use std::sync::atomic::Ordering::Relaxed;
-        self.bytes.fetch_add(added, Relaxed);
-        self.bytes.fetch_sub(removed.min(self.bytes_stored()), Relaxed);
+        let _ = self.bytes.fetch_update(Relaxed, Relaxed, |b| Some((b + added).saturating_sub(removed)));
     }
 
     /// Counts `name` (of `len` bytes, in the local tier) as the most recently used evictable
@@ -230,7 +245,13 @@ impl Store {
     /// (Whatever comes back is checked again by its decoder.)
     pub fn bake(&self, id: &str) -> Result<Option<Vec<u8>>, StoreError> {
         let name = format!("bakes/{id}.hbake");
-        let local = std::fs::read(self.root.join(&name)).ok();
+        // Only a file that is not there is missing; any other failure to read is an error
+        // (never a reason to bake again).
+        let local = match std::fs::read(self.root.join(&name)) {
+            Ok(bytes) => Some(bytes),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => return Err(StoreError::open(format!("reading {name}"), e)),
+        };
         let Some(shared) = &self.shared else { return Ok(local) };
         if let Some(bytes) = local.filter(|b| crate::bake::file::intact(b)) {
             self.touch(&name);
@@ -309,12 +330,12 @@ impl Store {
     /// after the submission cannot reach a bake under the old content's id.
     pub fn put_input(&self, hash: &str, ext: &str, bytes: &[u8]) -> Result<String, StoreError> {
         let name = if ext.is_empty() { format!("inputs/{hash}") } else { format!("inputs/{hash}.{ext}") };
-        if let Some(shared) = &self.shared
-            && !shared.exists(&name)?
-        {
-            shared.put(&name, bytes)?;
-        }
+        // Once per process: a local copy means this process stored it (or fetched and checked
+        // it) already. (No HEAD first: without list rights S3 answers a missing key 403.)
         if !self.root.join(&name).is_file() {
+            if let Some(shared) = &self.shared {
+                shared.put(&name, bytes)?;
+            }
             self.put_local(&name, bytes)?;
             if self.shared.is_some() {
                 self.indexed(&name, bytes.len() as u64);
@@ -330,6 +351,9 @@ impl Store {
     pub fn fetch_inputs(&self, scene: &crate::scene::desc::SceneDesc) -> Result<InUse<'_>, StoreError> {
         let names = input_names(scene);
         {
+            // Pinned under the index's lock, which an eviction holds from its choice to its
+            // deletions: an input is either gone before the check below or kept after it.
+            let _index = self.index.lock().unwrap_or_else(|e| e.into_inner());
             let mut in_use = self.in_use.lock().unwrap_or_else(|e| e.into_inner());
             for name in &names {
                 *in_use.entry(name.clone()).or_default() += 1;
@@ -345,7 +369,7 @@ impl Store {
             let Some(bytes) = shared.get(name)? else { continue };
             let stem = name.trim_start_matches("inputs/").split('.').next().unwrap_or("");
             if crate::bake::file::hex(blake3::hash(&bytes).as_bytes()) != stem {
-                return Err(StoreError::Objects(format!("{}: {name} does not match its hash (damaged in the shared store)", shared.location())));
+                return Err(StoreError::damaged(format!("{}: {name} does not match its hash (damaged in the shared store)", shared.location())));
             }
             self.put_local(name, &bytes)?;
             self.indexed(name, bytes.len() as u64);
@@ -358,14 +382,19 @@ impl Store {
         &self.root
     }
 
-    /// The size of a frame's file in the local tier, if it is there.
-    pub fn frame_len(&self, key: &str, ext: &str) -> Option<u64> {
-        std::fs::metadata(self.root.join("frames").join(format!("{key}.{ext}"))).ok().filter(|m| m.is_file()).map(|m| m.len())
+    /// The size of a stored frame, if there is one: in the local tier, or else the shared one.
+    pub fn frame_len(&self, key: &str, ext: &str) -> Result<Option<u64>, StoreError> {
+        let name = format!("frames/{key}.{ext}");
+        if let Some(len) = std::fs::metadata(self.root.join(&name)).ok().filter(|m| m.is_file()).map(|m| m.len()) {
+            return Ok(Some(len));
+        }
+        self.shared.as_ref().map_or(Ok(None), |shared| shared.size(&name))
     }
 
     /// A stored frame, if present and intact (its blake3 is stored beside it): from the local
-    /// tier, or else the shared one (then kept locally).
-    pub fn frame(&self, key: &str, ext: &str) -> Option<Vec<u8>> {
+    /// tier, or else the shared one (then kept locally). A shared tier out of reach is an error,
+    /// not a miss.
+    pub fn frame(&self, key: &str, ext: &str) -> Result<Option<Vec<u8>>, StoreError> {
         let name = format!("frames/{key}.{ext}");
         let path = self.root.join(&name);
         let local = std::fs::read(&path).ok().zip(std::fs::read(checksum_path(&path)).ok());
@@ -373,18 +402,19 @@ impl Store {
             && blake3::hash(&bytes).as_bytes()[..] == sum[..]
         {
             self.touch(&name);
-            return Some(bytes);
+            return Ok(Some(bytes));
         }
-        let shared = self.shared.as_ref()?;
-        let sum = shared.get(&format!("{name}.b3")).ok()??;
-        let bytes = shared.get(&name).ok()??;
+        let Some(shared) = &self.shared else { return Ok(None) };
+        let Some(sum) = shared.get(&format!("{name}.b3"))? else { return Ok(None) };
+        let Some(bytes) = shared.get(&name)? else { return Ok(None) };
         if blake3::hash(&bytes).as_bytes()[..] != sum[..] {
-            return None;
+            // Damaged, or half of two renders written at once: rendered (and written) again.
+            return Ok(None);
         }
         if self.put_local_frame(&name, &bytes).is_ok() {
             self.indexed(&name, bytes.len() as u64 + 32);
         }
-        Some(bytes)
+        Ok(Some(bytes))
     }
 
     /// Writes a frame and its checksum locally (checksum first, then the frame: a frame
@@ -417,11 +447,11 @@ fn list_files(root: &Path, dirs: &[&str]) -> Lru<()> {
         .flat_map(|dir| std::fs::read_dir(root.join(dir)).into_iter().flatten().flatten().map(move |e| (dir, e)))
         .filter_map(|(dir, e)| {
             let name = e.file_name().to_str()?.to_string();
-            if name.ends_with(".b3") || name.starts_with('.') {
+            if (*dir == "frames" && name.ends_with(".b3")) || name.starts_with('.') {
                 return None;
             }
             let m = e.metadata().ok()?;
-            let sum = std::fs::metadata(checksum_path(&e.path())).map_or(0, |m| m.len());
+            let sum = if *dir == "frames" { std::fs::metadata(checksum_path(&e.path())).map_or(0, |m| m.len()) } else { 0 };
             Some((m.modified().ok()?, format!("{dir}/{name}"), m.len() + sum))
         })
         .collect();
@@ -475,8 +505,8 @@ mod tests {
         // Other frames come and go; the job's two stay although they are the oldest.
         for other in 0..4u8 {
             store.put_frame(&format!("other{other}"), "png", &[other; 1000]).unwrap();
-            assert_eq!(store.frame(&key(0), "png"), Some(vec![0; 1000]), "after other frame {other}");
-            assert_eq!(store.frame(&key(1), "png"), Some(vec![1; 1000]));
+            assert_eq!(store.frame(&key(0), "png").unwrap(), Some(vec![0; 1000]), "after other frame {other}");
+            assert_eq!(store.frame(&key(1), "png").unwrap(), Some(vec![1; 1000]));
         }
         // Finished, the job's frames are ordinary entries again and the oldest go first.
         store.put_frame(&key(2), "png", &[2; 1000]).unwrap();
@@ -486,9 +516,9 @@ mod tests {
         // Frame 2 came while 0 and 1 were pinned and filled the cap: it was evicted at once.
         // Now least recently used first: 0 (read just before 1) goes, 1 and the late frame
         // stay, each with its checksum, and nothing else is left on disk.
-        let kept: Vec<u32> = (0..3).filter(|&n| store.frame(&key(n), "png").is_some()).collect();
+        let kept: Vec<u32> = (0..3).filter(|&n| store.frame(&key(n), "png").unwrap().is_some()).collect();
         assert_eq!(kept, vec![1], "the job's frames kept");
-        assert!(store.frame("late", "png").is_some());
+        assert!(store.frame("late", "png").unwrap().is_some());
         let mut names: Vec<String> = std::fs::read_dir(dir.path().join("frames")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
         names.sort();
         assert_eq!(names, vec![format!("{}.png", key(1)), format!("{}.png.b3", key(1)), "late.png".into(), "late.png.b3".into()]);
@@ -505,12 +535,12 @@ mod tests {
         store.put_frame("b", "png", &[2; 1000]).unwrap();
         pause();
         // Reading a makes b the least recently used, though a was written first.
-        assert!(store.frame("a", "png").is_some());
+        assert!(store.frame("a", "png").unwrap().is_some());
         pause();
         store.put_frame("c", "png", &[3; 1000]).unwrap();
-        assert!(store.frame("b", "png").is_none(), "b was the least recently used");
-        assert_eq!(store.frame("a", "png"), Some(vec![1; 1000]));
-        assert_eq!(store.frame("c", "png"), Some(vec![3; 1000]));
+        assert!(store.frame("b", "png").unwrap().is_none(), "b was the least recently used");
+        assert_eq!(store.frame("a", "png").unwrap(), Some(vec![1; 1000]));
+        assert_eq!(store.frame("c", "png").unwrap(), Some(vec![3; 1000]));
     }
 
     #[test]
@@ -568,16 +598,16 @@ mod tests {
             assert_eq!(tier.get(&input).unwrap(), Some(b"obj".to_vec()));
             // The other process reads each from the tier, then from its own cache.
             assert_eq!(b.bake("x").unwrap(), Some(bake.clone()));
-            assert_eq!(b.frame("k", "png"), Some(b"frame".to_vec()));
+            assert_eq!(b.frame("k", "png").unwrap(), Some(b"frame".to_vec()));
             assert_eq!(std::fs::read(dir.join("b/cache/bakes/x.hbake")).unwrap(), bake);
-            assert_eq!(b.frame_len("k", "png"), Some(5));
+            assert_eq!(b.frame_len("k", "png").unwrap(), Some(5));
             assert!(!b.root().join(&input).exists());
             let held = b.fetch_inputs(&reading(&input)).unwrap();
             assert_eq!(std::fs::read(b.root().join(&input)).unwrap(), b"obj");
             drop(held);
             // What neither stored is missing, not an error.
             assert_eq!(b.bake("y").unwrap(), None);
-            assert_eq!(b.frame("other", "png"), None);
+            assert_eq!(b.frame("other", "png").unwrap(), None);
             assert_eq!(b.bytes_stored(), bake.len() as u64 + 5 + 32 + 3);
         }
     }
@@ -604,7 +634,7 @@ mod tests {
             // A frame whose checksum does not match is not served.
             a.put_frame("k", "png", b"frame").unwrap();
             tier.put("frames/k.png", b"frame!").unwrap();
-            assert_eq!(b.frame("k", "png"), None);
+            assert_eq!(b.frame("k", "png").unwrap(), None);
             // An input whose bytes do not match the hash in its name is refused, naming it.
             let input = a.put_input(&crate::bake::file::hex(blake3::hash(b"obj").as_bytes()), "obj", b"obj").unwrap();
             tier.put(&input, b"jbo").unwrap();
@@ -623,17 +653,17 @@ mod tests {
             let held = b.fetch_inputs(&reading(&input)).unwrap();
             for k in 0..4u8 {
                 a.put_frame(&format!("f{k}"), "png", &[k; 1000]).unwrap();
-                assert_eq!(b.frame(&format!("f{k}"), "png"), Some(vec![k; 1000]), "{at}");
+                assert_eq!(b.frame(&format!("f{k}"), "png").unwrap(), Some(vec![k; 1000]), "{at}");
                 assert!(b.bytes_stored() <= 2_500, "{} bytes cached", b.bytes_stored());
                 assert!(b.root().join(&input).is_file(), "the input in use stayed");
             }
             drop(held);
             // No longer in use, the input is the least recently used and goes first.
-            b.frame("f0", "png").unwrap();
+            b.frame("f0", "png").unwrap().unwrap();
             assert!(!b.root().join(&input).exists());
             // Every frame is still served: evicted ones from the tier again.
             for k in 0..4u8 {
-                assert_eq!(b.frame(&format!("f{k}"), "png"), Some(vec![k; 1000]));
+                assert_eq!(b.frame(&format!("f{k}"), "png").unwrap(), Some(vec![k; 1000]));
             }
             assert!(b.bytes_stored() <= 2_500);
             // A restart lists what the cache holds.
@@ -642,6 +672,27 @@ mod tests {
             let b = Store::open_with(&dir.join("b"), 2_500, &Database::Sqlite, Some(at)).unwrap();
             assert_eq!(b.bytes_stored(), held_bytes);
         }
+    }
+
+    #[test]
+    fn a_shared_tier_out_of_reach_is_an_error_for_now_not_a_miss() {
+        let dir = tempfile::tempdir().unwrap();
+        let at = Location::File(dir.path().join("tier"));
+        let (a, b, _) = two_on(dir.path(), &at, 1 << 20);
+        a.put_bake("x", &bake_bytes(3)).unwrap();
+        a.put_frame("k", "png", b"frame").unwrap();
+        // The tier's directory replaced by a file: every read and write fails.
+        std::fs::rename(dir.path().join("tier"), dir.path().join("away")).unwrap();
+        std::fs::write(dir.path().join("tier"), b"not a directory").unwrap();
+        for e in [b.bake("x").unwrap_err(), b.frame("k", "png").unwrap_err(), b.put_bake("y", &bake_bytes(4)).unwrap_err()] {
+            assert!(e.transient() && e.to_string().contains(&dir.path().join("tier").display().to_string()), "{e}");
+        }
+        assert!(b.probe_shared().is_err());
+        // Back, it answers again (the bake and frame were never taken for missing).
+        std::fs::remove_file(dir.path().join("tier")).unwrap();
+        std::fs::rename(dir.path().join("away"), dir.path().join("tier")).unwrap();
+        assert_eq!(b.bake("x").unwrap(), Some(bake_bytes(3)));
+        assert_eq!(b.frame("k", "png").unwrap(), Some(b"frame".to_vec()));
     }
 
     #[test]

@@ -38,9 +38,10 @@ pub enum StoreError {
     UnknownJob(String),
     #[error("record {0} vanished")]
     Vanished(String),
-    /// The shared tier of the file store (`objects`) failed or is out of reach.
-    #[error("{0}")]
-    Objects(String),
+    /// The shared tier of the file store (`objects`) failed: out of reach for now (a network
+    /// error, a server error, a timeout), or for good (refused credentials, a damaged object).
+    #[error("{message}")]
+    Objects { message: String, permanent: bool },
 }
 
 impl StoreError {
@@ -52,6 +53,17 @@ impl StoreError {
             StoreError::Postgres(e) => e.code() == Some(&::postgres::error::SqlState::DISK_FULL),
             _ => false,
         }
+    }
+
+    /// Whether the failure may pass by itself (a full disk, a shared store out of reach): the
+    /// work is kept or handed back and tried again, not failed.
+    pub fn transient(&self) -> bool {
+        self.storage_full() || matches!(self, StoreError::Objects { permanent: false, .. })
+    }
+
+    /// A shared-store failure that waiting will not mend.
+    pub(crate) fn damaged(message: String) -> StoreError {
+        StoreError::Objects { message, permanent: true }
     }
 
     pub(crate) fn open(context: impl Into<String>, source: impl std::error::Error + Send + Sync + 'static) -> StoreError {
