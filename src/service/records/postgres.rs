@@ -447,10 +447,15 @@ impl Records for Postgres {
             // frames other workers hold at this moment is passed over and the next one tried.
             let mut passed: Vec<String> = Vec::new();
             let row = loop {
+                // Walked in the claim index's order, with the bake and a pending frame looked up
+                // per job by scalar subqueries the planner cannot turn into joins: as a join (or
+                // EXISTS, a semi-join) a table fresh from a big job, not yet analysed, was
+                // planned from the bake and sorted all its jobs (16 ms at 1,000 jobs against 0.3).
                 let Some(job) = c.query_opt(
-                    "SELECT j.id FROM jobs j JOIN bakes b ON b.id = j.bake
-                     WHERE b.state = 'succeeded' AND NOT (j.id = ANY($1))
-                       AND EXISTS (SELECT 1 FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
+                    "SELECT j.id FROM jobs j
+                     WHERE NOT (j.id = ANY($1))
+                       AND (SELECT b.state FROM bakes b WHERE b.id = j.bake) = 'succeeded'
+                       AND (SELECT f.frame FROM job_frames f WHERE f.job = j.id AND f.state = 'pending' LIMIT 1) IS NOT NULL
                      ORDER BY j.priority DESC, j.created, j.id LIMIT 1",
                     &[&passed],
                 )?

@@ -338,13 +338,16 @@ impl Records for Sqlite {
             )? > 0;
             // The first job in priority order whose bake succeeded and that has a pending frame,
             // then its first pending frame: both through indexes, so a claim costs the jobs it
-            // walks past, not the frames queued.
+            // walks past, not the frames queued. The jobs are walked in their claim index's
+            // order and the bake looked up per job (a join would start from the bake and sort
+            // all its jobs: 1.2 ms at 1,000 jobs against 0.01).
             let next = tx
                 .query_row(
                     "SELECT j.id, j.bake, j.priority, j.format, j.width, j.height,
                             (SELECT MIN(f.frame) FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
-                     FROM jobs j JOIN bakes b ON b.id = j.bake
-                     WHERE b.state = 'succeeded' AND EXISTS (SELECT 1 FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
+                     FROM jobs j
+                     WHERE (SELECT b.state FROM bakes b WHERE b.id = j.bake) = 'succeeded'
+                       AND EXISTS (SELECT 1 FROM job_frames f WHERE f.job = j.id AND f.state = 'pending')
                      ORDER BY j.priority DESC, j.created, j.id LIMIT 1",
                     [],
                     |r| Ok((job_row(r)?, r.get::<_, u32>(6)?)),
