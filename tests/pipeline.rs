@@ -248,3 +248,38 @@ fn a_bake_whose_strands_have_other_lengths_names_the_first_one() {
     let n = scene.hair.range(3).len();
     assert_eq!(e.to_string(), format!("strand 3 has {} control points in the bake and {n} in the scene: re-bake", n - 1));
 }
+
+#[test]
+#[cfg_attr(not(shared_data), ignore = "needs ../shared/data/probes/, absent here")]
+fn lights_taken_out_of_real_probes_and_their_residuals_integrate_to_the_probe() {
+    use hairbake::environment::lights::{ExtractOptions, extract};
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/probes");
+    let mut probes: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.path()).filter(|p| p.extension().is_some_and(|e| e == "hdr" || e == "exr")).collect();
+    probes.sort();
+    assert!(!probes.is_empty());
+    let integral = |m: &hairbake::environment::LatLong| {
+        let mut s = glam::DVec3::ZERO;
+        for y in 0..m.height {
+            for x in 0..m.width {
+                s += m.texels[y * m.width + x].as_dvec3() * f64::from(m.texel_solid_angle(y));
+            }
+        }
+        s
+    };
+    for path in probes {
+        let env = load::load(&path).unwrap();
+        let (lights, residual) = extract(&env, &ExtractOptions::default());
+        let shares: Vec<String> = lights.iter().map(|l| format!("{:.1} % in {:.4} sr", 100.0 * l.share, l.solid_angle)).collect();
+        eprintln!("{}: {} light(s) {shares:?}", path.file_name().unwrap().to_string_lossy(), lights.len());
+        let (before, after) = (integral(&env), integral(&residual) + lights.iter().map(|l| l.power).sum::<glam::DVec3>());
+        for c in 0..3 {
+            assert!((before[c] - after[c]).abs() <= 1e-9 * before[c], "{}: channel {c}", path.display());
+        }
+        for l in &lights {
+            assert!(l.solid_angle <= 0.05 && l.share >= 0.05 && l.direction.is_normalized(), "{l:?}");
+        }
+        if lights.is_empty() {
+            assert!(residual == env, "{}: nothing taken, the residual is the probe", path.display());
+        }
+    }
+}

@@ -8,6 +8,7 @@
 //! faces +x when `rotation` is 0. Radiance is linear RGB in the file's units.
 
 pub mod cube;
+pub mod lights;
 pub mod load;
 pub mod prefilter;
 pub mod sky;

@@ -1,0 +1,307 @@
+//! Bright compact regions of an environment as area lights, and the residual environment they
+//! leave: the seed's future work ("extract the brightest areas of the IBL texture into
+//! directional lights ... and apply our method to the residual texture"), so that a sun can be
+//! shadowed while the smooth rest is lit by the virtual-sphere model, where it is good.
+//!
+//! Threshold and connected components, weighted by solid angle:
+//! 1. With texel luminance `Y_t` and solid angle `Omega_t` (sr), the map's mean luminance is
+//!    `M = sum Y_t Omega_t / sum Omega_t`. Candidates are texels with `Y_t > contrast * M`.
+//! 2. Candidates joined by an edge or a corner (wrapping in phi) form components.
+//! 3. A component's fill `F` is the solid-angle mean radiance of the non-candidate texels
+//!    around it (the sky behind the light; zero if it has none). Each of its texels keeps
+//!    `min(L_t, F)` per channel in the residual; the light carries the rest, per channel
+//!    `P = sum (L_t - min(L_t, F)) Omega_t` (W/m^2/sr times sr: the irradiance it gives a surface
+//!    facing it), so lights plus residual integrate to the original exactly.
+//! 4. A component becomes a light only if it is compact (solid angle at most `max_solid_angle`)
+//!    and carries a real share of the map's light (luminance of `P` at least `min_share` of
+//!    `sum Y_t Omega_t`); others stay in the residual as they are.
+//!
+//! Each light is a cone: its direction the power-weighted mean of its texels' directions, its
+//! solid angle theirs summed, its radiance `P / Omega` (so an area light, not a delta: glints
+//! keep their width). Where nothing qualifies the residual is the original, bit for bit.
+
+use super::{LatLong, luminance};
+use glam::{DVec3, Vec3};
+
+/// When a region counts as a light.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ExtractOptions {
+    /// A candidate texel is this many times brighter than the map's mean luminance.
+    pub contrast: f32,
+    /// Largest solid angle of a light, sr (0.05 sr: a cone of 7.2 degrees half-angle).
+    pub max_solid_angle: f32,
+    /// Smallest share of the map's light (luminance-weighted, over the sphere) a light carries.
+    pub min_share: f32,
+    /// Most lights kept (the largest shares first).
+    pub max_lights: usize,
+}
+
+impl Default for ExtractOptions {
+    fn default() -> Self {
+        ExtractOptions { contrast: 8.0, max_solid_angle: 0.05, min_share: 0.05, max_lights: 4 }
+    }
+}
+
+/// An area light taken out of an environment.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Light {
+    /// Unit direction towards the light's centre (world frame: the map's rotation applied).
+    pub direction: Vec3,
+    /// Solid angle, sr.
+    pub solid_angle: f32,
+    /// Mean radiance over the solid angle above the residual's fill, linear RGB.
+    pub radiance: Vec3,
+    /// `radiance * solid_angle` per channel, in f64 as summed.
+    pub power: DVec3,
+    /// Share of the map's light (luminance), in (0, 1].
+    pub share: f32,
+    /// Texels it was made of.
+    pub texels: usize,
+}
+
+impl Light {
+    /// Half-angle of the cone with this solid angle, radians: `acos(1 - Omega / 2 pi)`.
+    pub fn angular_radius(&self) -> f32 {
+        (1.0 - f64::from(self.solid_angle) / std::f64::consts::TAU).clamp(-1.0, 1.0).acos() as f32
+    }
+}
+
+/// The lights of `map` and the residual map (same size and rotation).
+pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, LatLong) {
+    let (w, h) = (map.width, map.height);
+    let omega: Vec<f64> = (0..h).map(|y| f64::from(map.texel_solid_angle(y))).collect();
+    let lum: Vec<f64> = map.texels.iter().map(|&c| f64::from(luminance(c))).collect();
+    let (mut total, mut area) = (0.0f64, 0.0f64);
+    for y in 0..h {
+        for x in 0..w {
+            // Negative or non-finite radiance is not light (loaders refuse it; be safe here).
+            total += lum[y * w + x].max(0.0) * omega[y];
+        }
+        area += omega[y] * w as f64;
+    }
+    if !(total > 0.0 && total.is_finite() && area > 0.0) {
+        return (Vec::new(), map.clone());
+    }
+    let threshold = f64::from(options.contrast) * total / area;
+    let candidate: Vec<bool> = lum.iter().map(|&y| y.is_finite() && y > threshold).collect();
+
+    // Components by flood fill over the 8 neighbours, phi wrapping.
+    let mut label = vec![usize::MAX; w * h];
+    let mut components: Vec<Vec<usize>> = Vec::new();
+    let neighbours = |i: usize, out: &mut Vec<usize>| {
+        out.clear();
+        let (x, y) = ((i % w) as isize, (i / w) as isize);
+        for dy in -1..=1isize {
+            let ny = y + dy;
+            if ny < 0 || ny >= h as isize {
+                continue;
+            }
+            for dx in -1..=1isize {
+                if dx == 0 && dy == 0 {
+                    continue;
+                }
+                let nx = (x + dx).rem_euclid(w as isize);
+                let j = ny as usize * w + nx as usize;
+                if j != i && !out.contains(&j) {
+                    out.push(j);
+                }
+            }
+        }
+    };
+    let mut around = Vec::with_capacity(8);
+    for start in 0..w * h {
+        if !candidate[start] || label[start] != usize::MAX {
+            continue;
+        }
+        let id = components.len();
+        let mut members = vec![start];
+        label[start] = id;
+        let mut next = 0;
+        while next < members.len() {
+            neighbours(members[next], &mut around);
+            next += 1;
+            for &j in &around {
+                if candidate[j] && label[j] == usize::MAX {
+                    label[j] = id;
+                    members.push(j);
+                }
+            }
+        }
+        components.push(members);
+    }
+
+    // Each component's fill, power and shape; the compact ones with a real share become lights.
+    struct Found {
+        members: Vec<usize>,
+        fill: Vec3,
+        light: Light,
+    }
+    let mut found: Vec<Found> = Vec::new();
+    for members in components {
+        let solid_angle: f64 = members.iter().map(|&i| omega[i / w]).sum();
+        if solid_angle > f64::from(options.max_solid_angle) {
+            continue;
+        }
+        // The ring: non-candidate neighbours, each once.
+        let mut ring: Vec<usize> = Vec::new();
+        for &i in &members {
+            neighbours(i, &mut around);
+            ring.extend(around.iter().copied().filter(|&j| !candidate[j]));
+        }
+        ring.sort_unstable();
+        ring.dedup();
+        let (mut sum, mut weight) = (DVec3::ZERO, 0.0f64);
+        for &j in &ring {
+            sum += map.texels[j].as_dvec3().max(DVec3::ZERO) * omega[j / w];
+            weight += omega[j / w];
+        }
+        let fill = if weight > 0.0 { (sum / weight).as_vec3() } else { Vec3::ZERO };
+        let (mut power, mut centre) = (DVec3::ZERO, DVec3::ZERO);
+        for &i in &members {
+            let l = map.texels[i];
+            // In f64 from the two f32 values, so that what the light takes is exactly what the
+            // residual's texel (that f32 `min`) no longer holds.
+            let above = (l.as_dvec3() - l.min(fill).as_dvec3()) * omega[i / w];
+            power += above;
+            let [r, g, b] = super::LUMINANCE_WEIGHTS;
+            centre += map.texel_direction(i % w, i / w).as_dvec3() * (r * above.x + g * above.y + b * above.z);
+        }
+        let [r, g, b] = super::LUMINANCE_WEIGHTS;
+        let share = (r * power.x + g * power.y + b * power.z) / total;
+        if !(share >= f64::from(options.min_share)) || centre.length_squared() == 0.0 {
+            continue;
+        }
+        let light = Light {
+            direction: centre.normalize().as_vec3(),
+            solid_angle: solid_angle as f32,
+            radiance: (power / solid_angle).as_vec3(),
+            power,
+            share: share as f32,
+            texels: members.len(),
+        };
+        found.push(Found { members, fill, light });
+    }
+    if found.is_empty() {
+        return (Vec::new(), map.clone());
+    }
+    found.sort_by(|a, b| b.light.share.total_cmp(&a.light.share));
+    found.truncate(options.max_lights);
+    let mut residual = map.clone();
+    for f in &found {
+        for &i in &f.members {
+            residual.texels[i] = map.texels[i].min(f.fill);
+        }
+    }
+    (found.into_iter().map(|f| f.light).collect(), residual)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::environment::sky::Sky;
+
+    /// Per channel, in f64: the integral of `map` over the sphere, sum L Omega.
+    fn integral(map: &LatLong) -> DVec3 {
+        let mut sum = DVec3::ZERO;
+        for y in 0..map.height {
+            for x in 0..map.width {
+                sum += map.texels[y * map.width + x].as_dvec3() * f64::from(map.texel_solid_angle(y));
+            }
+        }
+        sum
+    }
+
+    /// Lights plus residual give back the original's integral, per channel, to f64 rounding.
+    fn assert_conserved(map: &LatLong, lights: &[Light], residual: &LatLong) {
+        let (before, after) = (integral(map), integral(residual) + lights.iter().map(|l| l.power).sum::<DVec3>());
+        for c in 0..3 {
+            assert!((before[c] - after[c]).abs() <= 1e-9 * before[c].abs().max(1e-30), "channel {c}: {} vs {}", before[c], after[c]);
+        }
+    }
+
+    fn sunny(sun_direction: Vec3, sun_radius_deg: f32, sun: f32) -> Sky {
+        Sky {
+            zenith: Vec3::new(0.3, 0.5, 1.0),
+            horizon: Vec3::new(0.9, 0.9, 1.0),
+            ground: Vec3::splat(0.2),
+            sun_direction: sun_direction.normalize(),
+            sun_radius: sun_radius_deg.to_radians(),
+            sun_radiance: Vec3::new(1.0, 0.95, 0.8) * sun,
+        }
+    }
+
+    #[test]
+    fn a_sun_becomes_one_light_where_it_is_with_its_size_and_the_energy_is_kept() {
+        let dir = Vec3::new(0.4, -0.3, 0.6).normalize();
+        let sky = sunny(dir, 3.0, 2000.0);
+        let map = sky.render(512, 256);
+        let (lights, residual) = extract(&map, &ExtractOptions::default());
+        assert_eq!(lights.len(), 1, "{lights:?}");
+        let l = lights[0];
+        // Within half a texel (0.35 degrees) of the sun's centre, its cone as wide as the disc.
+        assert!(l.direction.dot(dir).clamp(-1.0, 1.0).acos().to_degrees() < 0.35, "{:?} vs {dir:?}", l.direction);
+        let disc = std::f32::consts::TAU * (1.0 - 3.0f32.to_radians().cos());
+        assert!((l.solid_angle / disc - 1.0).abs() < 0.25, "{} sr against the disc's {disc}", l.solid_angle);
+        assert!((l.angular_radius().to_degrees() - 3.0).abs() < 0.4, "{}", l.angular_radius().to_degrees());
+        assert!(l.share > 0.5 && l.share <= 1.0, "{}", l.share);
+        assert_conserved(&map, &lights, &residual);
+        // The residual is the sky without its sun: no texel over the threshold is left, and it
+        // holds the light of the sky alone but for the sun's anti-aliased rim.
+        let mean = luminance(map.mean());
+        let brightest = residual.texels.iter().map(|&c| luminance(c)).fold(0.0, f32::max);
+        assert!(brightest <= 8.0 * mean, "{brightest} against the threshold {}", 8.0 * mean);
+        let alone = integral(&sunny(dir, 0.0, 0.0).render(512, 256));
+        let left = integral(&residual);
+        assert!((left.y / alone.y - 1.0).abs() < 0.02, "{} against the sky's {}", left.y, alone.y);
+    }
+
+    #[test]
+    fn a_sun_across_the_seam_is_one_light_and_two_suns_are_two() {
+        // phi = pi sits on the map's seam (x = 0 and x = W - 1 meet there).
+        let seam = Vec3::new(-1.0, 0.001, 0.3).normalize();
+        let map = sunny(seam, 2.0, 3000.0).render(256, 128);
+        let (lights, residual) = extract(&map, &ExtractOptions::default());
+        assert_eq!(lights.len(), 1, "{lights:?}");
+        assert!(lights[0].direction.dot(seam) > 0.999);
+        assert_conserved(&map, &lights, &residual);
+        let (a, b) = (Vec3::new(0.5, 0.5, 0.7).normalize(), Vec3::new(-0.3, 0.8, 0.2).normalize());
+        let sa = sunny(a, 2.0, 3000.0);
+        let cos_b = 2.0f32.to_radians().cos();
+        let map = LatLong::from_fn(256, 128, |d| sa.radiance(d) + if d.dot(b) >= cos_b { Vec3::splat(2000.0) } else { Vec3::ZERO });
+        let (lights, residual) = extract(&map, &ExtractOptions::default());
+        assert_eq!(lights.len(), 2, "{lights:?}");
+        // The brighter first.
+        assert!(lights[0].direction.dot(a) > 0.999 && lights[1].direction.dot(b) > 0.999, "{lights:?}");
+        assert!(lights[0].share > lights[1].share);
+        assert_conserved(&map, &lights, &residual);
+    }
+
+    #[test]
+    fn where_nothing_qualifies_the_residual_is_the_original_bit_for_bit() {
+        let overcast = sunny(Vec3::Z, 0.0, 0.0).render(128, 64);
+        let dim_spot = sunny(Vec3::X, 1.0, 3.0).render(128, 64);
+        // A bright half sky is not compact.
+        let half = LatLong::from_fn(128, 64, |d| if d.x > 0.0 { Vec3::splat(100.0) } else { Vec3::splat(0.1) });
+        for (name, map) in [("overcast", overcast), ("dim spot", dim_spot), ("half", half), ("black", LatLong::constant(8, 4, Vec3::ZERO)), ("1 texel", LatLong::constant(1, 1, Vec3::ONE))] {
+            let (lights, residual) = extract(&map, &ExtractOptions::default());
+            assert!(lights.is_empty(), "{name}: {lights:?}");
+            assert!(residual.texels.iter().zip(&map.texels).all(|(a, b)| a.to_array().map(f32::to_bits) == b.to_array().map(f32::to_bits)), "{name}");
+        }
+    }
+
+    #[test]
+    fn a_small_bright_light_on_black_keeps_nothing_behind_and_a_rotated_map_moves_it() {
+        let mut map = LatLong::constant(64, 32, Vec3::ZERO);
+        map.texels[10 * 64 + 20] = Vec3::new(50.0, 40.0, 30.0);
+        let (lights, residual) = extract(&map, &ExtractOptions::default());
+        assert_eq!(lights.len(), 1);
+        assert!(residual.texels.iter().all(|&c| c == Vec3::ZERO), "a black sky behind it");
+        assert_eq!(lights[0].radiance, Vec3::new(50.0, 40.0, 30.0));
+        assert!(lights[0].direction.dot(map.texel_direction(20, 10)) > 0.99999);
+        assert_conserved(&map, &lights, &residual);
+        map.rotation = 0.7;
+        let (turned, _) = extract(&map, &ExtractOptions::default());
+        assert!(turned[0].direction.dot(map.texel_direction(20, 10)) > 0.99999);
+        assert!(turned[0].direction.dot(lights[0].direction) < 0.99);
+    }
+}
