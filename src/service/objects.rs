@@ -24,6 +24,9 @@ use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
 
+/// The object that marks a tier as a farm's store (`Objects::check_marker`).
+pub const MARKER: &str = "hairbake-store";
+
 /// No object larger is read (a bake of the largest groom the limits allow is far smaller):
 /// a foreign or damaged object cannot make a reader allocate without bound.
 pub const MAX_OBJECT_BYTES: u64 = 1 << 31;
@@ -204,6 +207,45 @@ impl Objects {
             }
         })?;
         got.map_err(|size| StoreError::damaged(format!("{}: {name} is {size} bytes, over the limit of {MAX_OBJECT_BYTES}", self.location)))
+    }
+
+    /// Whether any object's name starts with `prefix` (a directory's worth, such as `bakes/`).
+    pub fn any_under(&self, prefix: &str) -> Result<bool, StoreError> {
+        use futures_util::StreamExt;
+        let (store, path) = (self.store.clone(), self.path(prefix.trim_end_matches('/')));
+        self.call(async move {
+            match store.list(Some(&path)).next().await {
+                None => Ok(false),
+                Some(Ok(_)) => Ok(true),
+                Some(Err(object_store::Error::NotFound { .. })) => Ok(false),
+                Some(Err(e)) => Err(e),
+            }
+        })
+    }
+
+    /// Checks the tier is the farm's store, by its marker object (`MARKER`): present, it is;
+    /// absent from a tier that holds bakes (a store from before the marker), or from one the
+    /// records say nothing was stored in yet, it is written; absent while the records list
+    /// succeeded bakes and the tier holds none, the tier is refused (an NFS share not mounted
+    /// leaves an empty directory; a wrong bucket or prefix is empty too), so that a wrong store
+    /// never makes every bake look missing and be made again.
+    pub fn check_marker(&self, records_hold_bakes: bool) -> Result<(), StoreError> {
+        if self.size(MARKER)?.is_some() {
+            return Ok(());
+        }
+        if records_hold_bakes && !self.any_under("bakes/")? {
+            return Err(StoreError::damaged(format!(
+                "{}: no {MARKER} and no bakes here, yet the records list succeeded bakes: is this the farm's store (mounted; the right bucket and prefix)?",
+                self.location
+            )));
+        }
+        self.put(MARKER, b"hairbake store 1\n")
+    }
+
+    /// Whether the marker is still there (a tier that lost it since it was opened: unmounted,
+    /// emptied, or repointed).
+    pub fn marked(&self) -> Result<bool, StoreError> {
+        Ok(self.size(MARKER)?.is_some())
     }
 
     /// The size of the object `name`, `None` when there is none.

@@ -142,6 +142,11 @@ impl Store {
             Database::Sqlite => Box::new(super::records::sqlite::Sqlite::open(&data.join("hairbake.db"), changes.clone())?),
             Database::Postgres(url) => Box::new(super::records::postgres::Postgres::open(url, changes.clone())?),
         };
+        // The shared tier must be the one these records were kept with.
+        if let Some(shared) = &shared {
+            let succeeded = records.counts()?.iter().any(|(state, n)| state == "succeeded" && *n > 0);
+            shared.check_marker(succeeded)?;
+        }
         // Temporary files of writes a crash interrupted are never under a final name: drop them
         // (the local tier is this process's alone, inside its locked `--data`).
         for dir in [root.join("bakes"), root.join("frames"), root.join("inputs")] {
@@ -262,6 +267,14 @@ impl Store {
             && self.put_local(&name, bytes).is_ok()
         {
             self.indexed(&name, bytes.len() as u64);
+        }
+        // Missing only if the tier is still the farm's store: one that lost its marker was
+        // unmounted or repointed, and every bake would look missing.
+        if fetched.is_none() && !shared.marked()? {
+            return Err(StoreError::Objects {
+                message: format!("{}: its {} marker is gone (unmounted, emptied or repointed?): a bake missing from it is not taken as lost", shared.location(), super::objects::MARKER),
+                permanent: false,
+            });
         }
         Ok(fetched)
     }
@@ -693,6 +706,33 @@ mod tests {
         std::fs::rename(dir.path().join("away"), dir.path().join("tier")).unwrap();
         assert_eq!(b.bake("x").unwrap(), Some(bake_bytes(3)));
         assert_eq!(b.frame("k", "png").unwrap(), Some(b"frame".to_vec()));
+    }
+
+    #[test]
+    fn a_tier_that_is_not_the_records_store_is_refused_and_one_that_loses_its_marker_loses_no_bake() {
+        let dir = tempfile::tempdir().unwrap();
+        let (data, tier) = (dir.path().join("a"), dir.path().join("tier"));
+        let at = Location::File(tier.clone());
+        let store = Store::open_with(&data, 1 << 20, &Database::Sqlite, Some(&at)).unwrap();
+        assert!(tier.join("hairbake-store").is_file(), "a new store is marked");
+        store.submit("b", "{}", 1).unwrap();
+        let claim = store.claim_bake("test", now_nanos(), i64::MAX).unwrap().unwrap();
+        store.put_bake("b", &bake_bytes(5)).unwrap();
+        store.finish_bake(&claim, &BakeOutcome::Succeeded { seconds: 0.0 }).unwrap();
+        // The marker gone at run time: a bake missing from the tier is an error for now, not lost.
+        std::fs::remove_file(tier.join("hairbake-store")).unwrap();
+        let e = store.bake("other").unwrap_err();
+        assert!(e.transient() && e.to_string().contains("marker is gone"), "{e}");
+        drop(store);
+        // Reopened on an empty directory (the share not mounted): refused, naming it.
+        let empty = Location::File(dir.path().join("empty"));
+        let e = Store::open_with(&data, 1 << 20, &Database::Sqlite, Some(&empty)).err().expect("refused").to_string();
+        assert!(e.contains("is this the farm's store") && e.contains(&dir.path().join("empty").display().to_string()), "{e}");
+        // On the real tier, which holds bakes (a store from before the marker), it is marked again.
+        let store = Store::open_with(&data, 1 << 20, &Database::Sqlite, Some(&at)).unwrap();
+        assert!(tier.join("hairbake-store").is_file());
+        assert_eq!(store.bake("b").unwrap(), Some(bake_bytes(5)));
+        assert_eq!(store.bake("other").unwrap(), None);
     }
 
     #[test]
