@@ -107,6 +107,32 @@ fn start(args: &[String]) -> Result<(Process, String), BenchError> {
     Ok((process, line))
 }
 
+/// Starts an API node alone (`serve --workers 0`) with `farm` flags; it and its address.
+fn start_api(farm: Vec<String>) -> Result<(Process, String), BenchError> {
+    let mut args = vec!["serve".to_string(), "--addr".into(), "127.0.0.1:0".into(), "--workers".into(), "0".into()];
+    args.extend(farm);
+    let (api, line) = start(&args)?;
+    let addr = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).ok_or_else(|| message(format!("the API node said {line:?}")))?.to_string();
+    Ok((api, addr))
+}
+
+/// Submits `job` to the API node at `addr` and waits for it to succeed: the seconds it took.
+fn time_job(addr: &str, job: &str) -> Result<f64, BenchError> {
+    let t = Instant::now();
+    let posted: serde_json::Value = super::client::request(addr, "POST", "/v1/jobs", &[("Content-Type", "application/json")], job.as_bytes())?.json()?;
+    let job_id = posted["id"].as_str().unwrap_or_default().to_string();
+    loop {
+        let v: serde_json::Value = super::client::request(addr, "GET", &format!("/v1/jobs/{job_id}"), &[], b"")?.json()?;
+        if v["state"] == "succeeded" {
+            return Ok(t.elapsed().as_secs_f64());
+        }
+        if v["state"] == "failed" || t.elapsed() > Duration::from_secs(1800) {
+            return Err(message(format!("job ended {}", v["state"])));
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
 pub fn farm_ladder(database: Option<&str>, s3: Option<&super::store::Location>, strands: u32, frames: u32, log: &dyn Fn(&str)) -> Result<String, BenchError> {
     let mut md = String::new();
     let dir = std::env::temp_dir().join(format!("hairbake-bench-farm-{}", std::process::id()));
@@ -158,10 +184,7 @@ pub fn farm_ladder(database: Option<&str>, s3: Option<&super::store::Location>, 
             .collect()
     };
     let farm = |data: &str| farm_on(&db.url, &store, data);
-    let mut args = vec!["serve".to_string(), "--addr".into(), "127.0.0.1:0".into(), "--workers".into(), "0".into()];
-    args.extend(farm("api"));
-    let (_api, line) = start(&args)?;
-    let addr = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).ok_or_else(|| message(format!("the API node said {line:?}")))?.to_string();
+    let (_api, addr) = start_api(farm("api"))?;
     let worker = |n: usize| -> Result<Process, BenchError> {
         let mut args = vec!["worker".to_string()];
         args.extend(farm(&format!("worker{n}")));
@@ -219,19 +242,7 @@ pub fn farm_ladder(database: Option<&str>, s3: Option<&super::store::Location>, 
         let workers = (0..k).map(|n| worker(10 * k + n)).collect::<Result<Vec<_>, _>>()?;
         // A size of its own per row: no frame comes from the cache of an earlier row.
         let job = format!(r#"{{"bake": {bake}, "first": 0, "last": {}, "width": {}, "height": 240}}"#, frames - 1, 320 + k);
-        let t = Instant::now();
-        let job_id = post("/v1/jobs", &job)?["id"].as_str().unwrap_or_default().to_string();
-        loop {
-            let v = get(&format!("/v1/jobs/{job_id}"))?;
-            if v["state"] == "succeeded" {
-                break;
-            }
-            if v["state"] == "failed" || t.elapsed() > Duration::from_secs(1800) {
-                return Err(message(format!("job ended {}", v["state"])));
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let seconds = t.elapsed().as_secs_f64();
+        let seconds = time_job(&addr, &job)?;
         drop(workers);
         let fps = frames as f64 / seconds;
         if k == 1 {
@@ -254,10 +265,7 @@ pub fn farm_ladder(database: Option<&str>, s3: Option<&super::store::Location>, 
             super::store::Location::S3 { bucket, .. } => format!("s3://{bucket}/{own}"),
             other => return Err(message(format!("--s3 {other}: not an S3 store"))),
         };
-        let mut args = vec!["serve".to_string(), "--addr".into(), "127.0.0.1:0".into(), "--workers".into(), "0".into()];
-        args.extend(farm_on(&db3.url, &s3, "api-s3"));
-        let (_api3, line) = start(&args)?;
-        let addr3 = line.split("http://").nth(1).and_then(|r| r.split_whitespace().next()).ok_or_else(|| message(format!("the API node said {line:?}")))?.to_string();
+        let (_api3, addr3) = start_api(farm_on(&db3.url, &s3, "api-s3"))?;
         let workers = (0..2)
             .map(|n| {
                 let mut args = vec!["worker".to_string()];
@@ -277,19 +285,7 @@ pub fn farm_ladder(database: Option<&str>, s3: Option<&super::store::Location>, 
             std::thread::sleep(Duration::from_millis(50));
         }
         let job = format!(r#"{{"bake": {bake}, "first": 0, "last": {}, "width": 324, "height": 240}}"#, frames - 1);
-        let t = Instant::now();
-        let job_id = ask("POST", "/v1/jobs", &job)?["id"].as_str().unwrap_or_default().to_string();
-        loop {
-            let v = ask("GET", &format!("/v1/jobs/{job_id}"), "")?;
-            if v["state"] == "succeeded" {
-                break;
-            }
-            if v["state"] == "failed" || t.elapsed() > Duration::from_secs(1800) {
-                return Err(message(format!("job on S3 ended {}", v["state"])));
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let seconds = t.elapsed().as_secs_f64();
+        let seconds = time_job(&addr3, &job)?;
         drop(workers);
         let fps = frames as f64 / seconds;
         let _ = writeln!(md, "| 2, S3 ({s3}) | {seconds:.2} s | {fps:.2} | {:.2}x ({:.2}x the file store's) |", fps / one, fps / two);
