@@ -17,7 +17,9 @@ use crate::environment::prefilter::{self, Prefiltered};
 use crate::plan::{self, OcclusionPlan, Plan};
 use crate::render::{self, Frame, Geometry, RenderStats, Stage, View};
 use crate::scene::Scene;
+use crate::environment::lights::Light;
 use crate::shading::Prefiltering;
+use crate::shading::lights::{Lit, Shadows};
 use crate::shading::reference::{self, EnvSampler, Lighting, Reference};
 use crate::skin::Mesh;
 use crate::strands::Hair;
@@ -346,6 +348,8 @@ pub struct FrameTimings {
     pub deform: Duration,
     /// Moving the strands and rotating N_O.
     pub rotate: Duration,
+    /// Building the lights' shadowing BVHs of the frame (zero without lights).
+    pub shadows: Duration,
     pub render: RenderStats,
 }
 
@@ -358,22 +362,24 @@ impl FrameTimings {
     /// fragments) and the frame's total, one per line; `write` is the time its files took.
     pub fn report(&self, write: Duration) -> String {
         let r = &self.render;
+        let shadows = if self.shadows.is_zero() { String::new() } else { format!("  lights' shadow BVHs                    {}\n", ms(self.shadows)) };
         format!(
-            "  tessellate + shade ({} vertices, {} shown and shaded)   {}\n  rasterise ({} fragments)          {}\n  write EXR + PNG                        {}\n  frame (shade + rasterise)              {}",
+            "{shadows}  tessellate + shade ({} vertices, {} shown and shaded)   {}\n  rasterise ({} fragments)          {}\n  write EXR + PNG                        {}\n  frame (shade + rasterise)              {}",
             r.hair_vertices,
             r.shaded_vertices,
             ms(r.shade),
             r.hair_fragments,
             ms(r.raster),
             ms(write),
-            ms(r.shade + r.raster)
+            ms(self.shadows + r.shade + r.raster)
         )
     }
 
     /// A frame of a sequence on one line.
     pub fn line(&self, write: Duration) -> String {
         let r = &self.render;
-        format!("deform {}, rotate {}, shade {}, rasterise {}, write {}", ms(self.deform), ms(self.rotate), ms(r.shade), ms(r.raster), ms(write))
+        let shadows = if self.shadows.is_zero() { String::new() } else { format!(", shadow BVHs {}", ms(self.shadows)) };
+        format!("deform {}, rotate {}{shadows}, shade {}, rasterise {}, write {}", ms(self.deform), ms(self.rotate), ms(r.shade), ms(r.raster), ms(write))
     }
 }
 
@@ -399,6 +405,9 @@ pub struct Session {
     baked: Option<Baked>,
     /// The calibrated skin visibility per vertex of the bake in use (empty for none).
     skin_visibility: Vec<f32>,
+    /// The shadowed lights taken out of the environment (`env` is then the residual's
+    /// prefilter); empty: the seed's method on the whole environment.
+    lights: Vec<Light>,
 }
 
 impl Session {
@@ -439,11 +448,13 @@ impl Session {
     pub fn new_with(mut scene: Scene, planning: &Planning, cache: &dyn plan::cache::Cache) -> Session {
         let t = Instant::now();
         let env = OnceLock::new();
+        let mut lights = Vec::new();
         let (plan, occlusion) = match planning {
             Planning::Plan(request) => {
                 let (plan, prefiltered) = plan::plan_with(&scene, request, cache);
                 plan.apply(&mut scene);
                 let _ = env.set(prefiltered);
+                lights = plan.lights.clone();
                 (Some(plan), None)
             }
             Planning::Occlusion => {
@@ -451,15 +462,27 @@ impl Session {
                 scene.occlusion.inner_radius = occlusion.inner_radius;
                 (None, Some(occlusion))
             }
-            Planning::AsWritten => (None, None),
+            Planning::AsWritten => {
+                // As written, lights only where the scene asks for them (a planned scene says).
+                if scene.lights == crate::scene::desc::LightsDesc::On {
+                    let (found, residual, _) = plan::lights(&scene, 1.0, 0.0);
+                    if let Some(residual) = residual {
+                        let _ = env.set(crate::environment::prefilter::prefilter(&residual, scene.prefilter));
+                    }
+                    lights = found;
+                }
+                (None, None)
+            }
         };
-        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new() }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights }
     }
 
     /// A session of `scene` as written whose environment is already prefiltered (`env` must be
-    /// `prefilter(&scene)`; measurements reuse one across variants of a scene).
+    /// `prefilter(&scene)`, or the residual's for a scene with lights on, as a plan returns it;
+    /// measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
-        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new() }
+        let lights = if scene.lights == crate::scene::desc::LightsDesc::On { plan::lights(&scene, 1.0, 0.0).0 } else { Vec::new() };
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights }
     }
 
     /// The scene as planned.
@@ -482,7 +505,13 @@ impl Session {
         self.planning
     }
 
-    /// The prefiltered environment (computed on first use for a session as written).
+    /// The shadowed lights the frames are shaded with (empty: none).
+    pub fn lights(&self) -> &[Light] {
+        &self.lights
+    }
+
+    /// The prefiltered environment the seed's method shades with: the whole map's, or the
+    /// residual's when there are lights (computed on first use for a session as written).
     pub fn environment(&self) -> &Prefiltered {
         self.env.get_or_init(|| prefilter(&self.scene))
     }
@@ -624,8 +653,17 @@ impl Session {
             (!self.skin_visibility.is_empty()).then_some(self.skin_visibility.as_slice())
         };
         let shader = Prefiltering { env: self.environment(), material: s.material, occlusion: s.occlusion, skin_colour: s.skin_colour, skin_visibility };
-        let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress);
-        (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, render })
+        if self.lights.is_empty() {
+            let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress);
+            return (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, shadows: Duration::ZERO, render });
+        }
+        // The lights' shadows through this frame's strands and skin.
+        let t = Instant::now();
+        let shadows = Shadows::new(&pose.hair, &pose.skin, s.hair_opacity);
+        let shadows_time = t.elapsed();
+        let lit = Lit { residual: shader, lights: &self.lights, shadows: &shadows, exponent: s.prefilter.exponent };
+        let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &lit, progress);
+        (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, shadows: shadows_time, render })
     }
 
     /// Frame `frame` through `view` by the reference integrals (`shading::reference`): traced

@@ -228,13 +228,13 @@ fn plan_prints_a_table_and_json_and_render_follows_it() {
     let out = hairbake(&["plan", "--strands", "500"], dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let table = String::from_utf8_lossy(&out.stdout);
-    for effect in ["occlusion source", "inner sphere (skin)", "calibration", "specular", "environment prefilter", "shading normals", "rotation step", "reference"] {
+    for effect in ["occlusion source", "inner sphere (skin)", "calibration", "specular", "environment prefilter", "shading normals", "lights", "rotation step", "reference"] {
         assert!(table.contains(&format!("| {effect} |")), "{effect} missing:\n{table}");
     }
     let out = hairbake(&["plan", "--strands", "500", "--json"], dir.path());
     let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let k = plan["normals"].as_u64().unwrap();
-    assert_eq!(plan["choices"].as_array().unwrap().len(), 8);
+    assert_eq!(plan["choices"].as_array().unwrap().len(), 9);
     // render follows the plan and says so; --normals overrides it; --no-plan plans nothing.
     let out = hairbake(&["render", "--strands", "500", "--width", "64", "--height", "48", "--out", "f"], dir.path());
     let text = String::from_utf8_lossy(&out.stdout);
@@ -439,7 +439,7 @@ fn bench_docs_rewrites_every_block_and_its_docs_and_checks_its_inputs_first() {
         text[text.find(&b).unwrap() + b.len()..text.find(&e).unwrap()].to_string()
     };
     let default = inside("accuracy-default");
-    assert!(default.contains("Still frame:") && default.contains("Animated frame") && default.contains("| **the default path: planned source, calibrated**"), "{default}");
+    assert!(default.contains("Still frame:") && default.contains("Animated frame") && default.contains("| **the default path: planned source, calibrated, lights + residual**"), "{default}");
     let grace = inside("accuracy-grace");
     assert!(grace.contains("Still frame:") && !grace.contains("Animated frame") && grace.contains("| reference"), "{grace}");
     let split = inside("split");

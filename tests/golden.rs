@@ -35,7 +35,9 @@ fn hash(f: &Frame) -> String {
 /// without calibration), baked at rest from `source` with `rays`.
 fn planned_frame(animation: Option<hairbake::scene::desc::AnimationDesc>, source: Source, rays: u32, frame: Option<u32>, calibrate: bool) -> String {
     let request = hairbake::plan::Request { calibrate, ..Default::default() };
-    let mut session = Session::new(common::default_animated(3000, 128, 96, animation), &Planning::Plan(request));
+    // The seed's method alone: the built-in sky's sun left to the virtual sphere, as it was then.
+    let scene = hairbake::scene::Scene { lights: hairbake::scene::desc::LightsDesc::Off, ..common::default_animated(3000, 128, 96, animation) };
+    let mut session = Session::new(scene, &Planning::Plan(request));
     let options = BakeOptions { source, rays, ..Default::default() };
     let (bake, _) = session.bake(&options, None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
     session.adopt(bake, None);

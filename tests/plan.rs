@@ -117,16 +117,23 @@ fn the_reference_only_when_asked() {
 
 const CONSTANT_SKY: &str = r#""environment": {"sky": {"zenith": [0.5, 0.5, 0.5], "horizon": [0.5, 0.5, 0.5], "ground": [0.5, 0.5, 0.5], "sun_radius_deg": 0}}"#;
 const SMALL_SUN: &str = r#""environment": {"sky": {"sun_radius_deg": 1.0, "sun_radiance": [4000, 3600, 3000]}}"#;
+/// The seed's method alone: the sun left to the virtual sphere.
+const NO_LIGHTS: &str = r#""shading": {"lights": "off"}"#;
 
 #[test]
 fn a_constant_sky_needs_little_and_a_small_bright_sun_more() {
     let request = Request::default();
     let (flat, _) = plan(&small(CONSTANT_SKY), &request);
-    let (sun, _) = plan(&small(SMALL_SUN), &request);
+    let (sun, _) = plan(&small(&format!("{SMALL_SUN}, {NO_LIGHTS}")), &request);
     assert!(flat.estimated_error <= request.target_error && sun.estimated_error <= request.target_error, "{}\n{}", flat.table(), sun.table());
-    // The README's figures: K = 2 and maps 8/16 for the constant sky, K = 16 for the sun.
+    // The README's figures: K = 2 and maps 8/16 for the constant sky, K = 16 for the sun left to
+    // the seed's method.
     assert_eq!((flat.normals, flat.diffuse_map_size, flat.specular_map_size), (2, 8, 16), "{}", flat.table());
     assert_eq!(sun.normals, 16, "{}", sun.table());
+    // With the sun a shadowed light, the seed's method shades the smooth residual: fewer normals.
+    let (lit, _) = plan(&small(SMALL_SUN), &request);
+    assert_eq!(lit.lights.len(), 1, "{}", lit.table());
+    assert!(lit.normals < sun.normals && lit.estimated_error <= request.target_error, "{}", lit.table());
 }
 
 const GRACE: &str = r#""environment": {"file": {"path": "../shared/data/probes/grace.hdr"}}"#;
@@ -134,7 +141,7 @@ const GRACE: &str = r#""environment": {"file": {"path": "../shared/data/probes/g
 #[test]
 #[cfg_attr(not(shared_data), ignore = "needs ../shared/data/probes/grace.hdr, absent here")]
 fn the_grace_probe_plans_sixteen_normals() {
-    let (p, _) = plan(&small(GRACE), &Request::default());
+    let (p, _) = plan(&small(&format!("{GRACE}, {NO_LIGHTS}")), &Request::default());
     assert_eq!(p.normals, 16, "{}", p.table());
     assert!(p.estimated_error <= Request::default().target_error, "{}", p.table());
 }
@@ -198,7 +205,8 @@ fn the_skin_source_claims_its_error_and_stays_within_it_of_a_ray_traced_bake() {
 fn a_cached_environment_plan_is_the_plan_made_afresh_and_its_key_follows_every_input() {
     use hairbake::plan::cache::{Cache, Memory};
     use hairbake::plan::{EnvironmentInputs, plan_with};
-    let scene = small("");
+    // Lights off: the key of the whole map (with lights on it is the residual's, below).
+    let scene = small(NO_LIGHTS);
     let request = Request::default();
     let cache = Memory::new(4);
     let (fresh, fresh_env) = plan_with(&scene, &request, &cache);
@@ -246,6 +254,11 @@ fn a_cached_environment_plan_is_the_plan_made_afresh_and_its_key_follows_every_i
     dark.environment.texels.iter_mut().for_each(|t| *t *= 0.5);
     assert!(!plan_with(&dark, &request, &cache).0.cached);
     assert!(cache.get(&base).is_some());
+    // With the sun a light the environment half is the residual's: another entry.
+    let lit = Scene { lights: hairbake::scene::desc::LightsDesc::Auto, ..scene.clone() };
+    let (p, _) = plan_with(&lit, &request, &cache);
+    assert!(!p.cached && !p.lights.is_empty(), "{}", p.table());
+    assert!(plan_with(&lit, &request, &cache).0.cached);
 }
 
 #[test]

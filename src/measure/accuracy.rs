@@ -356,16 +356,47 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
     let t_frame = Instant::now();
     let (image, _) = default.frame(None, &view, &quiet);
     let (d, p) = (default.scene(), default.scene().prefilter);
+    let lit = !default.lights().is_empty();
     rungs.push(Rung {
         name: "default-path".into(),
-        method: "the default path: planned source, calibrated".into(),
-        parameters: format!("{:?} source, K={}, maps {}/{}", default.bake_options(&options).source, d.material.normals, p.diffuse_size, p.specular_size),
+        method: if lit { "the default path: planned source, calibrated, lights + residual".into() } else { "the default path: planned source, calibrated".into() },
+        parameters: format!(
+            "{:?} source, K={}, maps {}/{}{}",
+            default.bake_options(&options).source,
+            d.material.normals,
+            p.diffuse_size,
+            p.specular_size,
+            if lit { format!(", {} shadowed lights", default.lights().len()) } else { String::new() }
+        ),
         seconds: t.elapsed().as_secs_f64(),
         frame_seconds: t_frame.elapsed().as_secs_f64(),
         error: compare(&image, &truth.0, &mask),
         image,
         against: 0,
     });
+    if lit {
+        // The same path with the lights left to the virtual sphere: the seed's method alone.
+        log("the default path without lights");
+        let t = Instant::now();
+        let mut alone = scene.clone();
+        alone.lights = crate::scene::desc::LightsDesc::Off;
+        let mut session = Session::new(alone, &Planning::Plan(crate::plan::Request::default()));
+        let (bake, _) = session.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
+        session.adopt(bake, None);
+        let t_frame = Instant::now();
+        let (image, _) = session.frame(None, &view, &quiet);
+        let (d, p) = (session.scene(), session.scene().prefilter);
+        rungs.push(Rung {
+            name: "default-path-no-lights".into(),
+            method: "the default path, lights off: the seed's method on the whole map".into(),
+            parameters: format!("{:?} source, K={}, maps {}/{}", session.bake_options(&options).source, d.material.normals, p.diffuse_size, p.specular_size),
+            seconds: t.elapsed().as_secs_f64(),
+            frame_seconds: t_frame.elapsed().as_secs_f64(),
+            error: compare(&image, &truth.0, &mask),
+            image,
+            against: 0,
+        });
+    }
 
     let mut references = vec![truth];
     let mut masks = vec![mask];
@@ -414,6 +445,25 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
                 parameters: format!("{label} at frame 23, twist {amplitude}"),
                 seconds: t.elapsed().as_secs_f64(),
                 frame_seconds,
+                error: compare(&image, &truth.0, &mask),
+                image,
+                against: 1,
+            });
+        }
+        if lit {
+            // The rest bake rotated, shaded with the lights shadowed through the frame's strands.
+            log("animated frame: rotated N_O (ray-traced), lights + residual");
+            let lit_scene = Scene { lights: crate::scene::desc::LightsDesc::On, ..shot.scene().clone() };
+            let mut lit_shot = Session::new(lit_scene, &Planning::AsWritten);
+            let t = Instant::now();
+            lit_shot.adopt(calibrated[1].clone(), None);
+            let (image, _) = lit_shot.frame(frame, &view, &quiet);
+            rungs.push(Rung {
+                name: "rotated-raytrace-lights".into(),
+                method: "animated frame: N_O rotated from the calibrated rest bake, lights + residual".into(),
+                parameters: format!("{bake_name} at rest, twist {amplitude}, frame 23, {} shadowed lights", lit_shot.lights().len()),
+                seconds: t.elapsed().as_secs_f64(),
+                frame_seconds: t.elapsed().as_secs_f64(),
                 error: compare(&image, &truth.0, &mask),
                 image,
                 against: 1,

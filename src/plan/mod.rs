@@ -22,6 +22,15 @@
 //!   less than the sum of both). The target is about this discretisation only: the
 //!   virtual-sphere model's own error against the ray-traced reference is what
 //!   `bench accuracy` measures.
+//! - **Lights**: the environment's compact bright regions (`environment::lights::extract`: a
+//!   sun, a window) become area lights shadowed by one traced ray per shading point and light,
+//!   through the frame's own strands and skin, with the seed's method on the residual map (the
+//!   prefilter, K and specular are then planned on the residual). Regions of at most 0.05 sr
+//!   over 8x the mean luminance carrying 1 % of the map's light are lights (the four largest);
+//!   the planner turns them on where one of them carries 5 %, and claims their share as its error
+//!   where it leaves them to the virtual sphere, which cannot shadow them. The scene may force
+//!   it on or off; `Plan::apply` writes the decision into the scene (`on` or `off`), so a session
+//!   of the planned scene as written shades the same lights.
 //! - **Reference**: only when asked.
 //!
 //! Costs are estimates from per-unit times measured on the development machine (2 cores, see
@@ -31,6 +40,7 @@
 use crate::accel::SkinBvh;
 use crate::bake::Source;
 use crate::environment::LatLong;
+use crate::environment::lights::{ExtractOptions, Light, extract};
 use crate::environment::prefilter::{self, Params, Prefiltered};
 use crate::occlusion;
 use crate::environment::luminance;
@@ -75,6 +85,71 @@ pub mod cost {
     pub const ROTATE_PER_CP: f64 = 40e-9;
     /// Reference, per sample of a tessellated vertex (three rays through the hair).
     pub const REFERENCE_PER_SAMPLE: f64 = 3.4e-6;
+    /// A light's shadow ray, per tessellated vertex and frame (`shading::lights`).
+    pub const SHADOW_RAY: f64 = 1.0e-6;
+}
+
+/// What counts as a light once lights are on: at most 0.05 sr, 8x the mean luminance, 1 % of
+/// the light, the four largest.
+pub const LIGHTS: ExtractOptions = ExtractOptions { contrast: 8.0, max_solid_angle: 0.05, min_share: 0.01, max_lights: 4 };
+
+/// The share of the light one region must carry for the planner to turn lights on.
+pub const TURN_ON_SHARE: f32 = 0.05;
+
+/// The lights decision: the lights (empty: off), the residual map the seed's method shades (when
+/// there are lights) and the choice as the plan shows it. `frames` x `vertices` shading points.
+pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<LatLong>, Choice) {
+    use crate::scene::desc::LightsDesc;
+    let forced = scene.lights == LightsDesc::On;
+    let (found, residual) = extract(&scene.environment, &LIGHTS);
+    let share: f64 = found.iter().map(|l| f64::from(l.share)).sum();
+    let listed = found
+        .iter()
+        .map(|l| format!("{:.1} % in {:.1} deg", 100.0 * l.share, l.angular_radius().to_degrees()))
+        .collect::<Vec<_>>()
+        .join(", ");
+    let segments = scene.hair.n_points().saturating_sub(scene.hair.n_strands()) as f64;
+    let cost = frames * (segments * cost::HAIR_BVH_PER_SEGMENT + vertices * found.len() as f64 * cost::SHADOW_RAY);
+    if scene.lights == LightsDesc::Off {
+        let choice = Choice {
+            effect: "lights".into(),
+            decision: "off".into(),
+            reason: if found.is_empty() { "set by the scene".into() } else { format!("set by the scene; the virtual sphere lights {listed} unshadowed") },
+            cost_seconds: 0.0,
+            tolerance: (!found.is_empty()).then_some(share),
+        };
+        return (Vec::new(), None, choice);
+    }
+    if found.is_empty() {
+        let reason = if forced {
+            "set by the scene, but no compact region (<= 0.05 sr, 8x the mean) carries 1 % of the light: the seed's method on the whole map".into()
+        } else {
+            "no compact region (<= 0.05 sr, 8x the mean) carries 5 % of the light: the seed's method on the whole map".into()
+        };
+        return (Vec::new(), None, Choice { effect: "lights".into(), decision: "off".into(), reason, cost_seconds: 0.0, tolerance: None });
+    }
+    if !forced && !found.iter().any(|l| l.share >= TURN_ON_SHARE) {
+        let choice = Choice {
+            effect: "lights".into(),
+            decision: "off".into(),
+            reason: format!("no compact region carries 5 % of the light ({listed}): left to the virtual sphere, unshadowed"),
+            cost_seconds: 0.0,
+            tolerance: Some(share),
+        };
+        return (Vec::new(), None, choice);
+    }
+    let choice = Choice {
+        effect: "lights".into(),
+        decision: format!("on, {} shadowed", found.len()),
+        reason: format!(
+            "{}{listed} of the light in compact regions the virtual sphere cannot shadow ({:.1} % together): a traced shadow ray per point and light, the seed's method on the rest",
+            if forced { "set by the scene; " } else { "" },
+            100.0 * share
+        ),
+        cost_seconds: cost,
+        tolerance: None,
+    };
+    (found, Some(residual), choice)
 }
 
 /// The default target: a per-point relative RMS of 25 % on the probes. Image differences are
@@ -136,6 +211,12 @@ pub struct Plan {
     /// The occlusion half on its own (its choices are the first of `choices`).
     #[serde(skip)]
     pub occlusion: OcclusionPlan,
+    /// The shadowed lights (empty: the seed's method alone on the whole environment); the
+    /// prefilter is then the residual map's.
+    #[serde(skip)]
+    pub lights: Vec<Light>,
+    /// Their share of the environment's light, in [0, 1].
+    pub light_share: f64,
 }
 
 impl Plan {
@@ -148,6 +229,7 @@ impl Plan {
         scene.material.normals = self.normals;
         scene.prefilter.diffuse_size = self.diffuse_map_size;
         scene.prefilter.specular_size = self.specular_map_size;
+        scene.lights = if self.lights.is_empty() { crate::scene::desc::LightsDesc::Off } else { crate::scene::desc::LightsDesc::On };
     }
 
     /// The plan's decisions on one line.
@@ -587,7 +669,11 @@ pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> 
     let (source, inner_radius) = (occ.source, occ.inner_radius);
     choices.extend(occ.choices.iter().cloned());
 
-    let inputs = EnvironmentInputs::of(scene, inner_radius, request);
+    let mut inputs = EnvironmentInputs::of(scene, inner_radius, request);
+    let (lights, residual, light_choice) = self::lights(scene, inputs.frames, inputs.vertices);
+    if let Some(residual) = &residual {
+        inputs.environment = residual;
+    }
     // No key (a hash of every texel) where nothing is cached.
     let key = if cache.enabled() { inputs.key() } else { [0; 32] };
     let (env_plan, env, cached) = match cache.get(&key) {
@@ -652,6 +738,8 @@ pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> 
         tolerance: Some(2.0 * chosen.error),
     });
 
+    choices.push(light_choice);
+
     // Rotation.
     let rotation = scene.motion.is_some();
     choices.push(Choice {
@@ -682,6 +770,8 @@ pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> 
         estimated_error: chosen.error,
         cached,
         occlusion: occ,
+        light_share: lights.iter().map(|l| f64::from(l.share)).sum(),
+        lights,
     };
     (plan, env)
 }

@@ -316,6 +316,20 @@ pub struct ShadingDesc {
     pub diffuse_map_size: Option<u32>,
     /// Face size of the prefiltered specular cube map, texels.
     pub specular_map_size: Option<u32>,
+    /// The environment's compact bright regions (a sun, a window) as shadowed area lights, the
+    /// seed's method on the rest: `auto` (the planner's choice: on where such a light carries a
+    /// real share of the light), `on` or `off` (the seed's method on the whole environment).
+    pub lights: LightsDesc,
+}
+
+/// Whether bright compact regions of the environment become shadowed lights.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum LightsDesc {
+    #[default]
+    Auto,
+    On,
+    Off,
 }
 
 impl Default for ShadingDesc {
@@ -329,6 +343,7 @@ impl Default for ShadingDesc {
             skin: [0.45, 0.3, 0.25],
             diffuse_map_size: None,
             specular_map_size: None,
+            lights: LightsDesc::Auto,
         }
     }
 }

@@ -314,6 +314,8 @@ pub struct Scene {
     pub motion: Option<crate::skin::deform::SkinMotion>,
     /// Settings the scene fixes (the planner leaves them as they are).
     pub fixed: Fixed,
+    /// Whether the environment's compact bright regions are shadowed lights (`auto`: planned).
+    pub lights: LightsDesc,
     /// What the build left out of the files it read.
     pub dropped: Dropped,
 }
@@ -482,6 +484,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             exponent: s.specular_exponent,
         },
         fixed: Fixed { normals: s.normals.is_some(), maps: s.diffuse_map_size.is_some() || s.specular_map_size.is_some() },
+        lights: s.lights,
         bake_hash,
         motion,
         dropped,

@@ -27,6 +27,7 @@
 //! `Prefiltering` is the seed's method above, `reference::Reference` its measuring stick (Monte
 //! Carlo against the full environment).
 
+pub mod lights;
 pub mod prefiltering;
 pub mod reference;
 

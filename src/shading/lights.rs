@@ -1,0 +1,230 @@
+//! The lights taken out of the environment (`environment::lights`), each an area light shadowed
+//! by a traced ray, beside the seed's method on the residual map: the seed's future work, for the
+//! compact bright regions (a sun, a window) its virtual sphere cannot shadow.
+//!
+//! A light is a cone of half-angle `alpha` about unit `l` carrying `P` (per channel, the radiance
+//! above the residual times the solid angle, W/m^2). Its part of the reference integrals
+//! (`shading::reference`) with the visibility taken at the cone's centre:
+//!
+//! - hair diffuse: `(c_d / pi^2) P E[sin(T, w)]`, the mean over the cone approximated by
+//!   `sqrt(E[sin^2])`, exact in closed form: `E[(T.w)^2] = m (T.l)^2 + (1 - m)(1 - (T.l)^2) / 2`,
+//!   `m = E[cos^2 theta] = (1 + c + c^2) / 3`, `c = cos alpha` (w uniform in solid angle);
+//! - hair specular: `c_s P q_s'(l)`, `q_s` (`reference::cone_phong`) with the Phong lobe widened by
+//!   the disc: the lobe `cos^p` is close to a Gaussian of variance `1/p` per axis, the disc's
+//!   is `alpha^2 / 4`, so the light is the lobe of exponent `p' = 1 / (1/p + alpha^2 / 4)` at its
+//!   centre (glints as wide as the light, not a delta's);
+//! - skin: `(c_skin / pi) P max(0, n.l)`.
+//!
+//! Each term is multiplied by the transmittance from the point towards `l` (`Shadows`), through
+//! the current frame's strands and skin by the bake's own `bake::transmittance`, so that the
+//! lights and the reference agree on what a strand blocks; the rules of the reference apply (a
+//! hair point skips its own span and its two neighbours and starts a strand width away; a skin
+//! vertex ignores the surface within the contact distance).
+
+use super::{HairRadiance, HairSample, Material, Prefiltering, Shader};
+use crate::accel::{HairBvh, SkinBvh};
+use crate::bake::transmittance;
+use crate::environment::lights::Light;
+use crate::skin::Mesh;
+use crate::strands::Hair;
+use glam::Vec3;
+use std::f32::consts::PI;
+
+/// `E[sin(T, w)]` over the cone of unit axis `l` and `cos alpha = c` (w uniform in solid angle),
+/// as `sqrt(E[sin^2])` (module doc).
+pub fn mean_sine(t: Vec3, l: Vec3, c: f32) -> f32 {
+    let m = (1.0 + c + c * c) / 3.0;
+    let tl2 = t.dot(l).powi(2).min(1.0);
+    let cos2 = m * tl2 + (1.0 - m) * (1.0 - tl2) * 0.5;
+    (1.0 - cos2).max(0.0).sqrt()
+}
+
+/// The Phong exponent of the lobe `cos^p` widened by a disc of angular radius `alpha` radians.
+pub fn widened_exponent(p: f32, alpha: f32) -> f32 {
+    let p = p.max(1e-3);
+    1.0 / (1.0 / p + 0.25 * alpha * alpha)
+}
+
+/// The unshadowed Kajiya-Kay terms of `light` at a hair point of unit tangent `t` seen from unit
+/// direction `v`, with Phong exponent `exponent` (module doc).
+pub fn light_hair(light: &Light, material: &Material, exponent: f32, t: Vec3, v: Vec3) -> HairRadiance {
+    let power = light.power.as_vec3();
+    let alpha = light.angular_radius();
+    let l = light.direction;
+    let diffuse = if material.diffuse != Vec3::ZERO { material.diffuse * power * (mean_sine(t, l, alpha.cos()) / (PI * PI)) } else { Vec3::ZERO };
+    let specular = if material.specular != Vec3::ZERO {
+        material.specular * power * super::reference::cone_phong(t, v, l, widened_exponent(exponent, alpha))
+    } else {
+        Vec3::ZERO
+    };
+    HairRadiance { diffuse, specular }
+}
+
+/// The unshadowed light `light` gives a Lambertian skin of albedo `albedo` and unit normal `n`.
+pub fn light_skin(light: &Light, albedo: Vec3, n: Vec3) -> Vec3 {
+    albedo * light.power.as_vec3() * (n.dot(light.direction).max(0.0) / PI)
+}
+
+/// What shadows the lights in one frame: BVHs of its strands and skin (built per frame: the
+/// strands move), the strand opacity and the skin's contact distance.
+pub struct Shadows {
+    hair: HairBvh,
+    skin: SkinBvh,
+    opacity: f32,
+    contact: f32,
+}
+
+impl Shadows {
+    /// The shadowing geometry of a frame's `hair` and `skin`, strands of opacity `opacity`.
+    pub fn new(hair: &Hair, skin: &Mesh, opacity: f32) -> Shadows {
+        let extent = skin.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
+        Shadows { hair: HairBvh::new(hair), skin: SkinBvh::new(skin), opacity, contact: transmittance::skin_contact(extent) }
+    }
+
+    /// Transmittance from hair sample `s` along unit `d`.
+    pub fn from_hair(&self, s: &HairSample, d: Vec3) -> f32 {
+        let (own, start) = (s.strand as u32, s.span_start as u32);
+        let skip = |strand: u32, index: u32| strand == own && index + 1 >= start && index <= start + 1;
+        let tmin = s.width.max(1e-6);
+        let ray = transmittance::Ray { origin: s.position, dir: d, tmin, tmax: f32::INFINITY };
+        transmittance::through_skin_and_hair(&self.skin, &self.hair, ray, tmin, self.opacity, skip)
+    }
+
+    /// Transmittance from the skin point `position` along unit `d`.
+    pub fn from_skin(&self, position: Vec3, d: Vec3) -> f32 {
+        let ray = transmittance::Ray { origin: position, dir: d, tmin: self.contact, tmax: f32::INFINITY };
+        transmittance::through_skin_and_hair(&self.skin, &self.hair, ray, self.contact, self.opacity, |_, _| false)
+    }
+}
+
+/// The seed's method on the residual map plus the shadowed lights.
+pub struct Lit<'a> {
+    /// The seed's shader, its environment the residual's prefilter.
+    pub residual: Prefiltering<'a>,
+    pub lights: &'a [Light],
+    pub shadows: &'a Shadows,
+    /// The Phong exponent of the specular kernel.
+    pub exponent: f32,
+}
+
+impl Shader for Lit<'_> {
+    fn hair(&self, s: &HairSample) -> Vec3 {
+        let mut c = self.residual.hair(s);
+        let (t, v) = (s.tangent.normalize_or(Vec3::Z), s.view.normalize_or(Vec3::Z));
+        for light in self.lights {
+            let lit = light_hair(light, &self.residual.material, self.exponent, t, v).total();
+            if lit.max_element() > 0.0 {
+                let through = self.shadows.from_hair(s, light.direction);
+                if through > 0.0 {
+                    c += lit * through;
+                }
+            }
+        }
+        c
+    }
+
+    fn skin(&self, index: usize, position: Vec3, n: Vec3) -> Vec3 {
+        let mut c = self.residual.skin(index, position, n);
+        for light in self.lights {
+            let lit = light_skin(light, self.residual.skin_colour, n);
+            if lit.max_element() > 0.0 {
+                let through = self.shadows.from_skin(position, light.direction);
+                if through > 0.0 {
+                    c += lit * through;
+                }
+            }
+        }
+        c
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::DVec3;
+
+    /// A cone light of half-angle `alpha_deg` about `l` with radiance `radiance`.
+    fn cone(l: Vec3, alpha_deg: f32, radiance: Vec3) -> Light {
+        let solid_angle = std::f32::consts::TAU * (1.0 - alpha_deg.to_radians().cos());
+        Light { direction: l.normalize(), solid_angle, radiance, power: (radiance * solid_angle).as_dvec3(), share: 1.0, texels: 1 }
+    }
+
+    /// In f64, by quadrature over the cone (uniform in cos theta and phi): the integral of
+    /// `L f(w)` over the light's cone.
+    fn over_cone(light: &Light, f: impl Fn(Vec3) -> f64) -> DVec3 {
+        let l = light.direction;
+        let (a, b) = l.any_orthonormal_pair();
+        let c = f64::from(light.angular_radius()).cos();
+        let (nt, np) = (200, 400);
+        let mut sum = 0.0f64;
+        for i in 0..nt {
+            let cos_t = 1.0 - (1.0 - c) * (i as f64 + 0.5) / nt as f64;
+            let sin_t = (1.0 - cos_t * cos_t).sqrt();
+            for j in 0..np {
+                let phi = std::f64::consts::TAU * (j as f64 + 0.5) / np as f64;
+                let w = (a.as_dvec3() * (sin_t * phi.cos()) + b.as_dvec3() * (sin_t * phi.sin()) + l.as_dvec3() * cos_t).as_vec3();
+                sum += f(w);
+            }
+        }
+        let omega = std::f64::consts::TAU * (1.0 - c);
+        light.radiance.as_dvec3() * (sum / (nt * np) as f64 * omega)
+    }
+
+    #[test]
+    fn the_diffuse_of_a_light_is_the_kajiya_kay_integral_over_its_cone() {
+        let material = Material { diffuse: Vec3::new(0.6, 0.5, 0.4), specular: Vec3::ZERO, normals: 8 };
+        for alpha in [0.25f32, 2.5, 7.0] {
+            let light = cone(Vec3::new(0.3, -0.5, 0.8), alpha, Vec3::new(400.0, 300.0, 200.0));
+            for t in [Vec3::X, Vec3::new(0.2, 0.9, -0.3).normalize(), light.direction, (light.direction + Vec3::splat(0.02)).normalize()] {
+                let got = light_hair(&light, &material, 20.0, t, Vec3::Y).diffuse.as_dvec3();
+                let sine = |w: Vec3| f64::from(1.0 - w.dot(t).powi(2)).max(0.0).sqrt();
+                let expect = over_cone(&light, sine) * material.diffuse.as_dvec3() / std::f64::consts::PI.powi(2);
+                // sqrt(E[sin^2]) for E[sin]: exact off the axis; along it (a tangent inside the
+                // light's cone), within 1 % of the light's largest diffuse (T across l).
+                let scale = (light.power * material.diffuse.as_dvec3() / std::f64::consts::PI.powi(2)).max_element();
+                let tol = if t.dot(light.direction) > 0.99 { 0.01 * scale } else { 2e-3 * expect.max_element() };
+                assert!((got - expect).abs().max_element() <= tol, "alpha {alpha}, t {t}: {got} vs {expect}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_specular_of_a_light_is_the_cone_phong_lobe_integrated_over_its_disc() {
+        let material = Material { diffuse: Vec3::ZERO, specular: Vec3::splat(0.5), normals: 8 };
+        let t = Vec3::new(0.1, 0.2, 1.0).normalize();
+        let v = Vec3::new(1.0, 0.3, -0.2).normalize();
+        for (alpha, p) in [(0.5f32, 20.0f32), (2.5, 20.0), (2.5, 100.0), (7.0, 40.0)] {
+            // A light on the cone of mirror directions (the glint) and one off it.
+            let on = (-v.dot(t) * t - (v - v.dot(t) * t)).normalize();
+            for l in [on, (on + 0.15 * t.cross(on)).normalize()] {
+                let light = cone(l, alpha, Vec3::splat(100.0));
+                let got = light_hair(&light, &material, p, t, v).specular.x as f64;
+                let expect = over_cone(&light, |w| f64::from(super::super::reference::cone_phong(t, v, w, p))).x * 0.5;
+                assert!((got / expect - 1.0).abs() < 0.05, "alpha {alpha}, p {p}, l {l}: {got} vs {expect}");
+            }
+        }
+    }
+
+    #[test]
+    fn skin_facing_away_gets_nothing_and_facing_gets_its_cosine() {
+        let light = cone(Vec3::Z, 1.0, Vec3::splat(1000.0));
+        assert_eq!(light_skin(&light, Vec3::ONE, -Vec3::Z), Vec3::ZERO);
+        let n = Vec3::new(0.0, 0.6, 0.8);
+        let got = light_skin(&light, Vec3::splat(0.5), n);
+        let expect = 0.5 * light.power.x as f32 * 0.8 / PI;
+        assert!((got.x - expect).abs() <= 1e-5 * expect);
+    }
+
+    #[test]
+    fn a_strand_between_the_point_and_the_light_shadows_it_by_its_opacity() {
+        // One strand along x at z = 1 above a skin point at the origin, a light straight up.
+        let hair = Hair::from_strands(&[vec![Vec3::new(-1.0, 0.0, 1.0), Vec3::new(1.0, 0.0, 1.0)]], 0.05);
+        let skin = crate::skin::Mesh::torus(10.0, 0.5, 8, 6);
+        let shadows = Shadows::new(&hair, &skin, 0.85);
+        // Away from the torus (whose tube lies at radius 10 in the z = 0 plane).
+        assert!((shadows.from_skin(Vec3::ZERO, Vec3::Z) - 0.15).abs() < 1e-6);
+        assert_eq!(shadows.from_skin(Vec3::ZERO, Vec3::new(0.0, 0.6, 0.8)), 1.0);
+        // The torus's tube blocks a ray aimed into it.
+        assert_eq!(shadows.from_skin(Vec3::new(5.0, 0.3, 0.1), Vec3::X), 0.0);
+    }
+}

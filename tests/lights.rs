@@ -1,0 +1,114 @@
+//! The environment's compact bright regions as shadowed lights (issue 16), on whole frames: the
+//! planner's decision, and frames against the traced reference where the seed's method alone is
+//! wrong (a sun behind the torus, a low sun across it).
+
+mod common;
+
+use hairbake::measure::accuracy::{compare, hair_mask};
+use hairbake::pipeline::{BakeOptions, Planning, Session};
+use hairbake::plan::Request;
+use hairbake::render::Frame;
+use hairbake::scene::desc::*;
+use hairbake::shading::reference::{Options, Visibility};
+use std::sync::atomic::AtomicBool;
+
+/// The built-in scene (`strands`, `width` x `height`) under the built-in sky with its sun at
+/// (`elevation`, `azimuth`) degrees, `radius` degrees wide, `radiance` bright, lights as `lights`.
+fn sunlit(strands: u32, width: u32, height: u32, sun: (f32, f32, f32, f32), lights: LightsDesc) -> hairbake::scene::Scene {
+    let mut desc = common::default_desc(strands, width, height, None);
+    let EnvironmentDesc::Sky(sky) = &mut desc.environment else { unreachable!("the built-in scene has the built-in sky") };
+    (sky.sun_elevation_deg, sky.sun_azimuth_deg, sky.sun_radius_deg) = (sun.0, sun.1, sun.2);
+    sky.sun_radiance = [sun.3, 0.9 * sun.3, 0.75 * sun.3];
+    desc.shading.lights = lights;
+    // The sun behind the torus is in view through its hole: the hair pixels' error is the hair's.
+    desc.image.background = Background::Black;
+    hairbake::scene::build(&desc, std::path::Path::new("."), "test").unwrap()
+}
+
+/// The default path's frame: planned, baked as planned (calibrated), shaded.
+fn default_path(scene: hairbake::scene::Scene) -> (Session, Frame) {
+    let mut session = Session::new(scene, &Planning::Plan(Request::default()));
+    let (bake, _) = session.bake(&BakeOptions::default(), None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
+    session.adopt(bake, None);
+    let frame = session.frame(None, &session.view(), &|_, _, _| {}).0;
+    (session, frame)
+}
+
+fn reference(scene: &hairbake::scene::Scene, samples: u32) -> Frame {
+    let session = Session::new(scene.clone(), &Planning::AsWritten);
+    session.reference(None, &session.view(), &Options { samples, seed: 7, visibility: Visibility::Traced }, &|_, _, _| {}).0
+}
+
+/// Direction (elevation, azimuth) in degrees of the unit vector `d`.
+fn angles(d: glam::Vec3) -> (f32, f32) {
+    (d.z.asin().to_degrees(), d.y.atan2(d.x).to_degrees())
+}
+
+#[test]
+fn the_planner_shadows_a_sun_only_where_it_carries_light_and_the_scene_can_force_it() {
+    let sunny = Session::new(sunlit(500, 64, 48, (35.0, -120.0, 2.5, 450.0), LightsDesc::Auto), &Planning::Plan(Request::default()));
+    let plan = sunny.plan().unwrap();
+    let choice = plan.choices.iter().find(|c| c.effect == "lights").expect("a lights decision");
+    assert_eq!(choice.decision, "on, 1 shadowed", "{choice:?}");
+    assert_eq!(sunny.lights().len(), 1);
+    assert!(plan.light_share > 0.05 && plan.light_share < 1.0, "{}", plan.light_share);
+    let (elevation, azimuth) = angles(sunny.lights()[0].direction);
+    assert!((elevation - 35.0).abs() < 0.5 && (azimuth + 120.0).abs() < 0.5, "{elevation} {azimuth}");
+    // No sun: the seed's method on the whole map, exactly as before.
+    let overcast = Session::new(sunlit(500, 64, 48, (35.0, -120.0, 0.0, 450.0), LightsDesc::Auto), &Planning::Plan(Request::default()));
+    assert!(overcast.lights().is_empty());
+    assert_eq!(overcast.plan().unwrap().choices.iter().find(|c| c.effect == "lights").unwrap().decision, "off");
+    // Forced off: no lights, and the decision claims the sun's share as its error.
+    let off = Session::new(sunlit(500, 64, 48, (35.0, -120.0, 2.5, 450.0), LightsDesc::Off), &Planning::Plan(Request::default()));
+    assert!(off.lights().is_empty());
+    let choice = off.plan().unwrap().choices.iter().find(|c| c.effect == "lights").unwrap();
+    assert_eq!(choice.tolerance, Some(plan.light_share), "{choice:?}");
+    // A faint sun (well under 5 % of the light) is left to the virtual sphere unless forced on.
+    let faint = sunlit(500, 64, 48, (35.0, -120.0, 1.0, 100.0), LightsDesc::Auto);
+    let left = Session::new(faint.clone(), &Planning::Plan(Request::default()));
+    assert!(left.lights().is_empty());
+    let choice = left.plan().unwrap().choices.iter().find(|c| c.effect == "lights").unwrap();
+    let claimed = choice.tolerance.expect("leaving a light to the virtual sphere claims its share");
+    assert!(claimed > 0.01 && claimed < 0.05, "{choice:?}");
+    let forced = Session::new(hairbake::scene::Scene { lights: LightsDesc::On, ..faint }, &Planning::Plan(Request::default()));
+    assert_eq!(forced.lights().len(), 1);
+    // As written, lights only where the scene asks.
+    assert!(Session::new(sunlit(500, 64, 48, (35.0, -120.0, 2.5, 450.0), LightsDesc::Auto), &Planning::AsWritten).lights().is_empty());
+    assert_eq!(Session::new(sunlit(500, 64, 48, (35.0, -120.0, 2.5, 450.0), LightsDesc::On), &Planning::AsWritten).lights().len(), 1);
+}
+
+#[test]
+fn a_sun_behind_the_torus_darkens_the_near_side_as_the_reference_does() {
+    // The camera looks from (0, -3.6, 1.5) at the torus: the sun straight behind it, along
+    // (target - eye), carrying three times the sky's irradiance.
+    let (elevation, azimuth) = angles(glam::Vec3::new(0.0, 3.6, -1.6).normalize());
+    let sun = (elevation, azimuth, 2.0, 1500.0);
+    let (w, h) = (160, 120);
+    let lit = sunlit(4000, w, h, sun, LightsDesc::Auto);
+    let mask = hair_mask(&lit);
+    let truth = reference(&lit, 32);
+    let (session, with_lights) = default_path(lit.clone());
+    assert_eq!(session.lights().len(), 1, "the sun is a light");
+    let (_, alone) = default_path(hairbake::scene::Scene { lights: LightsDesc::Off, ..lit });
+    let (e_lit, e_alone) = (compare(&with_lights, &truth, &mask), compare(&alone, &truth, &mask));
+
+
+    eprintln!("sun behind: lights + residual rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}", e_lit.mean, e_lit.rmse, e_alone.mean, e_alone.rmse);
+    assert!(e_lit.mean.abs() <= 0.05, "lights + residual: {e_lit:?}");
+    assert!(e_alone.mean > e_lit.mean.abs() + 0.05, "the seed alone is brighter: {e_alone:?}");
+}
+
+#[test]
+fn a_low_sun_across_the_torus_is_within_five_percent_of_the_reference() {
+    let sun = (15.0, 20.0, 1.5, 3000.0);
+    let lit = sunlit(4000, 160, 120, sun, LightsDesc::Auto);
+    let mask = hair_mask(&lit);
+    let truth = reference(&lit, 32);
+    let (session, with_lights) = default_path(lit.clone());
+    assert_eq!(session.lights().len(), 1);
+    let (_, alone) = default_path(hairbake::scene::Scene { lights: LightsDesc::Off, ..lit });
+    let (e_lit, e_alone) = (compare(&with_lights, &truth, &mask), compare(&alone, &truth, &mask));
+    eprintln!("low sun: lights + residual rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}", e_lit.mean, e_lit.rmse, e_alone.mean, e_alone.rmse);
+    assert!(e_lit.mean.abs() <= 0.05, "lights + residual: {e_lit:?}");
+    assert!(e_lit.rmse < e_alone.rmse, "{e_lit:?} against {e_alone:?}");
+}
