@@ -164,6 +164,11 @@ impl SkinBvh {
         SkinBvh { bvh, ordered, wide }
     }
 
+    /// Triangles in the tree.
+    pub fn n_triangles(&self) -> usize {
+        self.ordered.len()
+    }
+
     /// Whether some point of the skin lies within `max_distance` of `p`: exactly what
     /// `closest_point(p, max_distance).is_some()` says, but the search stops at the first
     /// triangle close enough instead of looking for the nearest (the planner's roots-on-skin test).

@@ -348,7 +348,8 @@ pub struct FrameTimings {
     pub deform: Duration,
     /// Moving the strands and rotating N_O.
     pub rotate: Duration,
-    /// Building the lights' shadowing BVHs of the frame (zero without lights).
+    /// Building the lights' shadowing BVHs of the frame (zero without lights, and for a still
+    /// whose session built them for an earlier frame).
     pub shadows: Duration,
     pub render: RenderStats,
 }
@@ -408,6 +409,9 @@ pub struct Session {
     /// The shadowed lights taken out of the environment (`env` is then the residual's
     /// prefilter); empty: the seed's method on the whole environment.
     lights: Vec<Light>,
+    /// The lights' shadowing geometry of the rest pose, built on the first frame that needs it
+    /// (a still's every frame; a posed frame builds its own).
+    rest_shadows: OnceLock<Shadows>,
 }
 
 impl Session {
@@ -424,6 +428,9 @@ impl Session {
         }
         if let Some(env) = self.env.get() {
             total += (env.diffuse.texels.len() + env.specular.texels.len()) as u64 * v3;
+        }
+        if let Some(shadows) = self.rest_shadows.get() {
+            total += shadows.approximate_bytes();
         }
         if let Some(b) = self.binding.get() {
             total += b.roots.len() as u64 * (4 + v3);
@@ -474,7 +481,7 @@ impl Session {
                 (None, None)
             }
         };
-        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, rest_shadows: OnceLock::new() }
     }
 
     /// A session of `scene` as written whose environment is already prefiltered (`env` must be
@@ -482,7 +489,7 @@ impl Session {
     /// measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
         let lights = if scene.lights == crate::scene::desc::LightsDesc::On { plan::lights(&scene, 1.0, 0.0).0 } else { Vec::new() };
-        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights }
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, rest_shadows: OnceLock::new() }
     }
 
     /// The scene as planned.
@@ -657,11 +664,19 @@ impl Session {
             let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress);
             return (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, shadows: Duration::ZERO, render });
         }
-        // The lights' shadows through this frame's strands and skin.
+        // The lights' shadows through this frame's strands and skin (the rest pose's kept).
         let t = Instant::now();
-        let shadows = Shadows::new(&pose.hair, &pose.skin, s.hair_opacity);
-        let shadows_time = t.elapsed();
-        let lit = Lit { residual: shader, lights: &self.lights, shadows: &shadows, exponent: s.prefilter.exponent };
+        let posed;
+        let mut built = true;
+        let shadows = if matches!((&pose.hair, &pose.skin), (Cow::Borrowed(_), Cow::Borrowed(_))) {
+            built = self.rest_shadows.get().is_none();
+            self.rest_shadows.get_or_init(|| Shadows::new(&s.hair, &s.skin, s.hair_opacity))
+        } else {
+            posed = Shadows::new(&pose.hair, &pose.skin, s.hair_opacity);
+            &posed
+        };
+        let shadows_time = if built { t.elapsed() } else { Duration::ZERO };
+        let lit = Lit { residual: shader, lights: &self.lights, shadows, exponent: s.prefilter.exponent };
         let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &lit, progress);
         (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, shadows: shadows_time, render })
     }

@@ -68,6 +68,16 @@ fn the_calibrated_frames_are_the_recorded_frames() {
     assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "75cf120cef5f97e5b292c185cd9fe9644d4cf24af83004a28c44bac757b80667");
 }
 
+/// The default path under the built-in sky with its sun a shadowed light (issue 16).
+#[test]
+fn the_planned_frame_with_the_sun_as_a_light_is_the_recorded_frame() {
+    let mut session = Session::new(common::default_scene(3000, 128, 96), &Planning::Plan(Default::default()));
+    assert_eq!(session.lights().len(), 1);
+    let (bake, _) = session.bake(&BakeOptions::default(), None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
+    session.adopt(bake, None);
+    assert_eq!(hash(&session.frame(None, &session.view(), &|_, _, _| {}).0), "9181b7748d1723b92d36d89c8efd832af70020d717fd8d6498fa2751382f13f1");
+}
+
 #[test]
 fn the_traced_reference_is_the_recorded_frame() {
     let session = Session::new(common::default_scene(1000, 64, 48), &Planning::AsWritten);

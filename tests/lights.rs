@@ -112,3 +112,29 @@ fn a_low_sun_across_the_torus_is_within_five_percent_of_the_reference() {
     assert!(e_lit.mean.abs() <= 0.05, "lights + residual: {e_lit:?}");
     assert!(e_lit.rmse < e_alone.rmse, "{e_lit:?} against {e_alone:?}");
 }
+
+#[test]
+fn an_animated_frame_is_shadowed_by_its_own_pose() {
+    // The shot's frame 23 against a still made of that frame's posed skin, strands and N_O: the
+    // same image bit for bit only if the shot's shadows were traced through the posed strands.
+    let scene = hairbake::scene::Scene { lights: LightsDesc::On, ..common::default_animated(2000, 96, 72, common::deform(Deformer::Twist, 1.0, 24)) };
+    let mut shot = Session::new(scene.clone(), &Planning::AsWritten);
+    assert_eq!(shot.lights().len(), 1);
+    let options = BakeOptions { source: hairbake::bake::Source::Skin, ..Default::default() };
+    let (bake, _) = shot.bake(&options, None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
+    shot.use_bake(bake.attributes, None);
+    let moving = shot.frame(Some(23), &shot.view(), &|_, _, _| {});
+    assert!(moving.1.shadows > std::time::Duration::ZERO, "a posed frame builds its own shadows");
+    let (pose, _) = shot.pose(Some(23));
+    let posed = hairbake::scene::Scene { skin: pose.skin.into_owned(), hair: pose.hair.into_owned(), motion: None, ..scene.clone() };
+    let mut still = Session::new(posed, &Planning::AsWritten);
+    still.use_bake(pose.attributes.into_owned(), None);
+    let fixed = still.frame(None, &still.view(), &|_, _, _| {}).0;
+    assert!(moving.0.pixels == fixed.pixels, "the shot's frame 23 is the posed still");
+    // And a still builds its shadows once: the second frame reuses them.
+    let again = still.frame(None, &still.view(), &|_, _, _| {});
+    assert_eq!(again.1.shadows, std::time::Duration::ZERO);
+    assert!(again.0.pixels == fixed.pixels);
+    let rest = shot.frame(None, &shot.view(), &|_, _, _| {}).0;
+    assert!(rest.pixels != fixed.pixels);
+}

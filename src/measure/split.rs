@@ -57,7 +57,7 @@ pub struct Config {
 }
 
 /// The methods compared, in table order.
-pub const METHODS: [&str; 3] = ["default path (planned, calibrated)", "default path, uncalibrated", "ray-traced bake, calibrated"];
+pub const METHODS: [&str; 4] = ["default path (planned, calibrated)", "default path, uncalibrated", "ray-traced bake, calibrated", "default path, lights off"];
 
 /// One method's errors in one case.
 #[derive(Clone, Debug)]
@@ -165,7 +165,15 @@ pub fn split(desc: &SceneDesc, base: &Path, name: &str, config: &Config, log: &d
         };
         let uncalibrated = crate::plan::Request { calibrate: false, ..Default::default() };
         log(&format!("{label}: the bakes"));
-        let bakes = [(bake(Default::default(), Source::Auto), Default::default()), (bake(uncalibrated, Source::Auto), uncalibrated), (bake(Default::default(), Source::Raytrace), Default::default())];
+        let default = bake(Default::default(), Source::Auto);
+        // (bake, plan request, lights forced off): the last is the default path with the
+        // environment's lights left to the virtual sphere, the seed's method alone.
+        let bakes = [
+            (default.clone(), Default::default(), false),
+            (bake(uncalibrated, Source::Auto), uncalibrated, false),
+            (bake(Default::default(), Source::Raytrace), Default::default(), false),
+            (default, Default::default(), true),
+        ];
         for (l, scene) in scenes[g].iter().enumerate() {
             let lighting = config.lightings[l].name();
             log(&format!("{label}, {lighting}: reference, 2 x {} samples", config.samples));
@@ -183,7 +191,11 @@ pub fn split(desc: &SceneDesc, base: &Path, name: &str, config: &Config, log: &d
             let halves = compare(&a, &b, &hair);
             let cells = bakes
                 .iter()
-                .map(|((bake, bake_seconds), request)| {
+                .map(|((bake, bake_seconds), request, lights_off)| {
+                    let mut scene = scene.clone();
+                    if *lights_off {
+                        scene.lights = crate::scene::desc::LightsDesc::Off;
+                    }
                     let mut session = Session::new(scene.clone(), &Planning::Plan(*request));
                     session.adopt(bake.clone(), None);
                     let t = Instant::now();
@@ -215,7 +227,7 @@ pub fn table(cases: &[Case]) -> String {
     for m in METHODS {
         out += &format!(" {m}: hair / skin / frame |");
     }
-    out += " hair RMSE (calibrated / uncalibrated / ray-traced) | truth's noise (mean / RMSE) |\n|---|---|";
+    out += " hair RMSE (calibrated / uncalibrated / ray-traced / lights off) | truth's noise (mean / RMSE) |\n|---|---|";
     out += &"---|".repeat(METHODS.len() + 2);
     out += "\n";
     for c in cases {

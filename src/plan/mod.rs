@@ -105,7 +105,7 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
     let share: f64 = found.iter().map(|l| f64::from(l.share)).sum();
     let listed = found
         .iter()
-        .map(|l| format!("{:.1} % in {:.1} deg", 100.0 * l.share, l.angular_radius().to_degrees()))
+        .map(|l| format!("{:.1} % in a {:.1}-degree cone", 100.0 * l.share, l.angular_radius().to_degrees()))
         .collect::<Vec<_>>()
         .join(", ");
     let segments = scene.hair.n_points().saturating_sub(scene.hair.n_strands()) as f64;
@@ -142,8 +142,9 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
         effect: "lights".into(),
         decision: format!("on, {} shadowed", found.len()),
         reason: format!(
-            "{}{listed} of the light in compact regions the virtual sphere cannot shadow ({:.1} % together): a traced shadow ray per point and light, the seed's method on the rest",
+            "{}{} the virtual sphere cannot shadow carry {:.1} % of the light ({listed}): a traced shadow ray per point and light, the seed's method on the residual",
             if forced { "set by the scene; " } else { "" },
+            if found.len() == 1 { "1 compact region".to_string() } else { format!("{} compact regions", found.len()) },
             100.0 * share
         ),
         cost_seconds: cost,

@@ -15,20 +15,37 @@
 //!   centre (glints as wide as the light, not a delta's);
 //! - skin: `(c_skin / pi) P max(0, n.l)`.
 //!
-//! Each term is multiplied by the transmittance from the point towards `l` (`Shadows`), through
-//! the current frame's strands and skin by the bake's own `bake::transmittance`, so that the
-//! lights and the reference agree on what a strand blocks; the rules of the reference apply (a
-//! hair point skips its own span and its two neighbours and starts a strand width away; a skin
-//! vertex ignores the surface within the contact distance).
+//! Each term is multiplied by the transmittance from the point towards the light (`Shadows`),
+//! through the current frame's strands and skin by the bake's own `bake::transmittance`, so that
+//! the lights and the reference agree on what a strand blocks; the rules of the reference apply
+//! (a hair point skips its own span and its two neighbours and starts a strand width away; a skin
+//! vertex ignores the surface within the contact distance). The transmittance is the mean over
+//! the light's cone, so shadows have their penumbra: a hair point traces one ray to a point of
+//! the cone drawn from a hash of the point (a pixel averages many), a skin vertex
+//! `SKIN_SHADOW_RAYS` stratified over it (a vertex stands for the skin around it).
 
 use super::{HairRadiance, HairSample, Material, Prefiltering, Shader};
 use crate::accel::{HairBvh, SkinBvh};
 use crate::bake::transmittance;
 use crate::environment::lights::Light;
+use crate::sampling::{splitmix, uniforms};
 use crate::skin::Mesh;
 use crate::strands::Hair;
 use glam::Vec3;
 use std::f32::consts::PI;
+
+/// Shadow rays per skin vertex and light.
+pub const SKIN_SHADOW_RAYS: u32 = 8;
+
+/// The direction of the light's cone (axis `l`, `cos alpha = c`) for uniforms `u`, `v` in [0,1):
+/// uniform in solid angle.
+pub fn in_cone(l: Vec3, c: f32, u: f32, v: f32) -> Vec3 {
+    let cos_t = 1.0 - u * (1.0 - c);
+    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+    let (a, b) = l.any_orthonormal_pair();
+    let (s, co) = (std::f32::consts::TAU * v).sin_cos();
+    (cos_t * l + sin_t * (co * a + s * b)).normalize_or(l)
+}
 
 /// `E[sin(T, w)]` over the cone of unit axis `l` and `cos alpha = c` (w uniform in solid angle),
 /// as `sqrt(E[sin^2])` (module doc).
@@ -81,6 +98,33 @@ impl Shadows {
         Shadows { hair: HairBvh::new(hair), skin: SkinBvh::new(skin), opacity, contact: transmittance::skin_contact(extent) }
     }
 
+    /// The bytes of its BVHs, roughly (a capsule and its share of the tree per segment, a
+    /// triangle and its share per skin triangle).
+    pub fn approximate_bytes(&self) -> u64 {
+        self.hair.n_segments() as u64 * 80 + self.skin.n_triangles() as u64 * 96
+    }
+
+    /// Mean transmittance from hair sample `s` towards `light`: one ray to a point of its cone
+    /// drawn from a hash of the sample.
+    pub fn hair_to(&self, s: &HairSample, light: &Light) -> f32 {
+        let key = splitmix(((s.strand as u64) << 24) ^ s.vertex as u64 ^ 0x6C69_6768_7473);
+        let r = uniforms(key, 0);
+        self.from_hair(s, in_cone(light.direction, light.angular_radius().cos(), r[0], r[1]))
+    }
+
+    /// Mean transmittance from skin vertex `index` at `position` towards `light`, over
+    /// `SKIN_SHADOW_RAYS` rays stratified over its cone.
+    pub fn skin_to(&self, index: usize, position: Vec3, light: &Light) -> f32 {
+        let c = light.angular_radius().cos();
+        let key = splitmix(index as u64 ^ 0x736B_696E_7368);
+        let mut sum = 0.0;
+        for j in 0..SKIN_SHADOW_RAYS {
+            let r = uniforms(key, j);
+            sum += self.from_skin(position, in_cone(light.direction, c, r[0], r[1]));
+        }
+        sum / SKIN_SHADOW_RAYS as f32
+    }
+
     /// Transmittance from hair sample `s` along unit `d`.
     pub fn from_hair(&self, s: &HairSample, d: Vec3) -> f32 {
         let (own, start) = (s.strand as u32, s.span_start as u32);
@@ -114,7 +158,7 @@ impl Shader for Lit<'_> {
         for light in self.lights {
             let lit = light_hair(light, &self.residual.material, self.exponent, t, v).total();
             if lit.max_element() > 0.0 {
-                let through = self.shadows.from_hair(s, light.direction);
+                let through = self.shadows.hair_to(s, light);
                 if through > 0.0 {
                     c += lit * through;
                 }
@@ -128,7 +172,7 @@ impl Shader for Lit<'_> {
         for light in self.lights {
             let lit = light_skin(light, self.residual.skin_colour, n);
             if lit.max_element() > 0.0 {
-                let through = self.shadows.from_skin(position, light.direction);
+                let through = self.shadows.skin_to(index, position, light);
                 if through > 0.0 {
                     c += lit * through;
                 }
@@ -203,6 +247,24 @@ mod tests {
                 assert!((got / expect - 1.0).abs() < 0.05, "alpha {alpha}, p {p}, l {l}: {got} vs {expect}");
             }
         }
+    }
+
+    #[test]
+    fn directions_in_the_cone_are_inside_it_and_uniform_in_solid_angle() {
+        let l = Vec3::new(0.2, -0.4, 0.9).normalize();
+        let c = 3.0f32.to_radians().cos();
+        let n = 4000;
+        let (mut inner, mut mean) = (0, Vec3::ZERO);
+        for j in 0..n {
+            let r = uniforms(99, j);
+            let d = in_cone(l, c, r[0], r[1]);
+            assert!(d.dot(l) >= c - 1e-6 && (d.length() - 1.0).abs() < 1e-5, "{d}");
+            // Half the solid angle lies within cos theta >= (1 + c) / 2.
+            inner += usize::from(d.dot(l) >= 0.5 * (1.0 + c));
+            mean += d;
+        }
+        assert!((inner as f32 / n as f32 - 0.5).abs() < 0.02, "{inner} of {n}");
+        assert!(mean.normalize().dot(l) > 0.99999, "centred on the axis");
     }
 
     #[test]
