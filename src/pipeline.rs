@@ -429,8 +429,10 @@ impl Session {
         if let Some(env) = self.env.get() {
             total += (env.diffuse.texels.len() + env.specular.texels.len()) as u64 * v3;
         }
-        if let Some(shadows) = self.rest_shadows.get() {
-            total += shadows.approximate_bytes();
+        if !self.lights.is_empty() {
+            // The rest pose's shadow BVHs, once a frame has built them (counted before, so that
+            // a warm session is not undercounted after its first frame).
+            total += self.rest_shadows.get().map_or_else(|| Shadows::estimate_bytes(&s.hair, &s.skin), Shadows::approximate_bytes);
         }
         if let Some(b) = self.binding.get() {
             total += b.roots.len() as u64 * (4 + v3);
@@ -668,7 +670,9 @@ impl Session {
         let t = Instant::now();
         let posed;
         let mut built = true;
-        let shadows = if matches!((&pose.hair, &pose.skin), (Cow::Borrowed(_), Cow::Borrowed(_))) {
+        // The scene's own geometry, not a shot's borrowed pose of its bake frame.
+        let rest = std::ptr::eq(&*pose.hair, &s.hair) && std::ptr::eq(&*pose.skin, &s.skin);
+        let shadows = if rest {
             built = self.rest_shadows.get().is_none();
             self.rest_shadows.get_or_init(|| Shadows::new(&s.hair, &s.skin, s.hair_opacity))
         } else {
@@ -676,7 +680,7 @@ impl Session {
             &posed
         };
         let shadows_time = if built { t.elapsed() } else { Duration::ZERO };
-        let lit = Lit { residual: shader, lights: &self.lights, shadows, exponent: s.prefilter.exponent };
+        let lit = Lit::new(shader, &self.lights, shadows, s.prefilter.exponent);
         let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &lit, progress);
         (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, shadows: shadows_time, render })
     }

@@ -75,7 +75,7 @@ fn the_planned_frame_with_the_sun_as_a_light_is_the_recorded_frame() {
     assert_eq!(session.lights().len(), 1);
     let (bake, _) = session.bake(&BakeOptions::default(), None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
     session.adopt(bake, None);
-    assert_eq!(hash(&session.frame(None, &session.view(), &|_, _, _| {}).0), "9181b7748d1723b92d36d89c8efd832af70020d717fd8d6498fa2751382f13f1");
+    assert_eq!(hash(&session.frame(None, &session.view(), &|_, _, _| {}).0), "5da19935e3562732a073f84630015de70a314f9784bd34f7d1688b0ff0456c59");
 }
 
 #[test]

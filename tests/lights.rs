@@ -116,25 +116,35 @@ fn a_low_sun_across_the_torus_is_within_five_percent_of_the_reference() {
 #[test]
 fn an_animated_frame_is_shadowed_by_its_own_pose() {
     // The shot's frame 23 against a still made of that frame's posed skin, strands and N_O: the
-    // same image bit for bit only if the shot's shadows were traced through the posed strands.
+    // same image bit for bit only if the shot's shadows were traced through the posed strands;
+    // for a bake rotated from the rest pose, and for one made at frame 23 itself (whose pose the
+    // shot keeps and lends out).
     let scene = hairbake::scene::Scene { lights: LightsDesc::On, ..common::default_animated(2000, 96, 72, common::deform(Deformer::Twist, 1.0, 24)) };
     let mut shot = Session::new(scene.clone(), &Planning::AsWritten);
     assert_eq!(shot.lights().len(), 1);
     let options = BakeOptions { source: hairbake::bake::Source::Skin, ..Default::default() };
-    let (bake, _) = shot.bake(&options, None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
-    shot.use_bake(bake.attributes, None);
-    let moving = shot.frame(Some(23), &shot.view(), &|_, _, _| {});
-    assert!(moving.1.shadows > std::time::Duration::ZERO, "a posed frame builds its own shadows");
-    let (pose, _) = shot.pose(Some(23));
-    let posed = hairbake::scene::Scene { skin: pose.skin.into_owned(), hair: pose.hair.into_owned(), motion: None, ..scene.clone() };
-    let mut still = Session::new(posed, &Planning::AsWritten);
-    still.use_bake(pose.attributes.into_owned(), None);
-    let fixed = still.frame(None, &still.view(), &|_, _, _| {}).0;
-    assert!(moving.0.pixels == fixed.pixels, "the shot's frame 23 is the posed still");
-    // And a still builds its shadows once: the second frame reuses them.
-    let again = still.frame(None, &still.view(), &|_, _, _| {});
-    assert_eq!(again.1.shadows, std::time::Duration::ZERO);
-    assert!(again.0.pixels == fixed.pixels);
-    let rest = shot.frame(None, &shot.view(), &|_, _, _| {}).0;
-    assert!(rest.pixels != fixed.pixels);
+    let never = AtomicBool::new(false);
+    let rest_frame = |shot: &Session| shot.frame(None, &shot.view(), &|_, _, _| {}).0;
+    let posed_still = |shot: &Session| {
+        let (pose, _) = shot.pose(Some(23));
+        let posed = hairbake::scene::Scene { skin: pose.skin.into_owned(), hair: pose.hair.into_owned(), motion: None, ..scene.clone() };
+        let mut still = Session::new(posed, &Planning::AsWritten);
+        still.use_bake(pose.attributes.into_owned(), None);
+        still
+    };
+    for bake_frame in [None, Some(23)] {
+        let (bake, _) = shot.bake(&options, bake_frame, &|_, _| {}, &never).unwrap();
+        shot.use_bake(bake.attributes, bake_frame);
+        let moving = shot.frame(Some(23), &shot.view(), &|_, _, _| {});
+        assert!(moving.1.shadows > std::time::Duration::ZERO, "a posed frame builds its own shadows");
+        let still = posed_still(&shot);
+        let fixed = still.frame(None, &still.view(), &|_, _, _| {});
+        assert!(fixed.1.shadows > std::time::Duration::ZERO);
+        assert!(moving.0.pixels == fixed.0.pixels, "baked at {bake_frame:?}: the shot's frame 23 is the posed still");
+        // A still builds its shadows once: the second frame reuses them.
+        let again = still.frame(None, &still.view(), &|_, _, _| {});
+        assert_eq!(again.1.shadows, std::time::Duration::ZERO);
+        assert!(again.0.pixels == fixed.0.pixels);
+        assert!(rest_frame(&shot).pixels != fixed.0.pixels);
+    }
 }

@@ -89,11 +89,15 @@ fn specular_only_where_its_weight_is_not_zero() {
     let c = choice(&p, "specular");
     assert!(!p.specular && c.tolerance.is_none() && c.cost_seconds == 0.0, "{}", p.table());
     // A trace of specular: skipped, within the share it claims.
-    let faint = small(r#""shading": {"specular": [0.0004, 0.0004, 0.0004]}"#);
+    // (Left to the seed's method: with the sun a light its glints keep the specular on.)
+    let faint = small(r#""shading": {"specular": [0.0004, 0.0004, 0.0004], "lights": "off"}"#);
     let (diff, p) = planned_and_forced(&faint, &request, |s| s.material.specular = Vec3::splat(0.0004));
     let claimed = choice(&p, "specular").tolerance.expect("an approximation claims a tolerance");
     assert!(!p.specular, "{}", p.table());
     assert!(diff > 0.0 && diff < claimed, "forcing specular on changed the image by {diff}, claimed {claimed}");
+    let lit = small(r#""shading": {"specular": [0.0004, 0.0004, 0.0004]}"#);
+    let (p, _) = plan(&lit, &request);
+    assert!(p.specular && choice(&p, "specular").reason.starts_with("the lights' glints"), "{}", p.table());
 }
 
 #[test]

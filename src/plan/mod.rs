@@ -109,7 +109,8 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
         .collect::<Vec<_>>()
         .join(", ");
     let segments = scene.hair.n_points().saturating_sub(scene.hair.n_strands()) as f64;
-    let cost = frames * (segments * cost::HAIR_BVH_PER_SEGMENT + vertices * found.len() as f64 * cost::SHADOW_RAY);
+    let skin_rays = scene.skin.positions.len() as f64 * f64::from(crate::shading::lights::SKIN_SHADOW_RAYS);
+    let cost = frames * (segments * cost::HAIR_BVH_PER_SEGMENT + (vertices + skin_rays) * found.len() as f64 * cost::SHADOW_RAY);
     if scene.lights == LightsDesc::Off {
         let choice = Choice {
             effect: "lights".into(),
@@ -576,6 +577,9 @@ pub struct EnvironmentInputs<'a> {
     pub frames: f64,
     pub vertices: f64,
     pub target_error: f64,
+    /// Whether shadowed lights shade beside the seed's method (`environment` is then the
+    /// residual): their glints keep the specular on.
+    pub lights: bool,
 }
 
 impl<'a> EnvironmentInputs<'a> {
@@ -590,6 +594,7 @@ impl<'a> EnvironmentInputs<'a> {
             frames: scene.motion.as_ref().map_or(1, |m| m.n_frames()) as f64,
             vertices: (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.view.tessellation as usize + scene.hair.n_strands()) as f64,
             target_error: request.target_error,
+            lights: false,
         }
     }
 
@@ -601,7 +606,7 @@ impl<'a> EnvironmentInputs<'a> {
         let env = self.environment;
         // `Debug` prints every field, and f32/f64 in the shortest form that reads back exactly.
         let head = format!(
-            "hairbake environment plan v{} sources {}\n{:?}\n{:?}\n{:?}\n{:?}\n{:?} {:?} {:?}\n{}x{} rotation {:?}\n",
+            "hairbake environment plan v{} sources {}\n{:?}\n{:?}\n{:?}\n{:?}\n{:?} {:?} {:?} lights {:?}\n{}x{} rotation {:?}\n",
             cache::VERSION,
             env!("HAIRBAKE_PLANNER_SOURCES"),
             self.material,
@@ -611,6 +616,7 @@ impl<'a> EnvironmentInputs<'a> {
             self.frames,
             self.vertices,
             self.target_error,
+            self.lights,
             env.width,
             env.height,
             env.rotation
@@ -674,6 +680,7 @@ pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> 
     let (lights, residual, light_choice) = self::lights(scene, inputs.frames, inputs.vertices);
     if let Some(residual) = &residual {
         inputs.environment = residual;
+        inputs.lights = true;
     }
     // No key (a hash of every texel) where nothing is cached.
     let key = if cache.enabled() { inputs.key() } else { [0; 32] };
@@ -695,6 +702,8 @@ pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> 
         decision: if specular { "on".into() } else { "off".into() },
         reason: if !has_specular {
             "its colour is zero".into()
+        } else if specular && spec_share < 0.1 * request.target_error {
+            format!("the lights' glints (the residual's share on the probes is only {:.2} %)", 100.0 * spec_share)
         } else if specular {
             format!("{:.1} % of the radiance on the probes", 100.0 * spec_share)
         } else {
@@ -797,7 +806,8 @@ pub fn plan_environment(inputs: &EnvironmentInputs) -> (EnvironmentPlan, Prefilt
         let spec: f64 = exact.iter().map(|(_, s)| f64::from(luminance(*s))).sum();
         if total > 0.0 { spec / total } else { 0.0 }
     };
-    let specular = has_specular && specular_share >= 0.1 * inputs.target_error;
+    // The lights' glints are not in the residual's share: with lights the specular stays on.
+    let specular = has_specular && (specular_share >= 0.1 * inputs.target_error || inputs.lights);
     let material = Material { specular: if specular { inputs.material.specular } else { Vec3::ZERO }, ..inputs.material };
     let exact_planned: Vec<Vec3> = exact.iter().map(|(d, s)| if specular { *d + *s } else { *d }).collect();
 

@@ -319,6 +319,9 @@ pub struct ShadingDesc {
     /// The environment's compact bright regions (a sun, a window) as shadowed area lights, the
     /// seed's method on the rest: `auto` (the planner's choice: on where such a light carries a
     /// real share of the light), `on` or `off` (the seed's method on the whole environment).
+    /// Not written when `auto`, so that a request's normalised form (and its id) reads as it
+    /// did before the field existed.
+    #[serde(skip_serializing_if = "LightsDesc::is_auto")]
     pub lights: LightsDesc,
 }
 
@@ -330,6 +333,12 @@ pub enum LightsDesc {
     Auto,
     On,
     Off,
+}
+
+impl LightsDesc {
+    pub fn is_auto(&self) -> bool {
+        *self == LightsDesc::Auto
+    }
 }
 
 impl Default for ShadingDesc {

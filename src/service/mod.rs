@@ -1026,6 +1026,10 @@ mod id_tests {
         let bare = BakeJob { code: String::new(), ..job.clone() };
         let json = serde_json::to_string(&bare).unwrap();
         assert!(!json.contains("\"code\"") && serde_json::to_string(&job).unwrap().contains("\"code\""), "{json}");
+        // Likewise a scene's lights left to the planner (the field came later).
+        assert!(!json.contains("\"lights\""), "{json}");
+        let off = super::api::normalise_request(br#"{"scene": {"shading": {"lights": "off"}}}"#, &Config::new(std::env::temp_dir().join("hairbake-id-test"))).unwrap();
+        assert!(serde_json::to_string(&off).unwrap().contains("\"lights\":\"off\""));
         let back: BakeJob = serde_json::from_str(&json).unwrap();
         assert_eq!((back.code.as_str(), back.id()), ("", bare.id()));
         assert_eq!(job.request_id(), bare.id());

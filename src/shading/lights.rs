@@ -10,9 +10,12 @@
 //!   `sqrt(E[sin^2])`, exact in closed form: `E[(T.w)^2] = m (T.l)^2 + (1 - m)(1 - (T.l)^2) / 2`,
 //!   `m = E[cos^2 theta] = (1 + c + c^2) / 3`, `c = cos alpha` (w uniform in solid angle);
 //! - hair specular: `c_s P q_s'(l)`, `q_s` (`reference::cone_phong`) with the Phong lobe widened by
-//!   the disc: the lobe `cos^p` is close to a Gaussian of variance `1/p` per axis, the disc's
-//!   is `alpha^2 / 4`, so the light is the lobe of exponent `p' = 1 / (1/p + alpha^2 / 4)` at its
-//!   centre (glints as wide as the light, not a delta's);
+//!   the disc. Averaged around Kajiya-Kay's cone, the lobe `cos^p` is a ridge across which it
+//!   falls like a Gaussian of variance `1/p`; across it, a disc of radius `alpha` spreads as the
+//!   semicircle law. The light is the lobe of the exponent `p'` whose ridge has the peak of that
+//!   Gaussian averaged over the disc (`widened_exponent`, by quadrature once per light; the same
+//!   integral either way): glints as wide as the light, not a delta's, `p' -> 1 / (1/p + alpha^2
+//!   / 4)` for a light narrower than the lobe and `8 / (pi alpha^2)` for a wider one;
 //! - skin: `(c_skin / pi) P max(0, n.l)`.
 //!
 //! Each term is multiplied by the transmittance from the point towards the light (`Shadows`),
@@ -35,7 +38,7 @@ use glam::Vec3;
 use std::f32::consts::PI;
 
 /// Shadow rays per skin vertex and light.
-pub const SKIN_SHADOW_RAYS: u32 = 8;
+pub const SKIN_SHADOW_RAYS: u32 = 4;
 
 /// The direction of the light's cone (axis `l`, `cos alpha = c`) for uniforms `u`, `v` in [0,1):
 /// uniform in solid angle.
@@ -56,21 +59,39 @@ pub fn mean_sine(t: Vec3, l: Vec3, c: f32) -> f32 {
     (1.0 - cos2).max(0.0).sqrt()
 }
 
-/// The Phong exponent of the lobe `cos^p` widened by a disc of angular radius `alpha` radians.
+/// The Phong exponent of the lobe `cos^p` widened by a disc of angular radius `alpha` radians
+/// (module doc): with `s^2 = 1/p`, the peak `m = E[g_s(x)]` of the normal density `g_s` averaged
+/// over `x = alpha sin(theta)`, theta of density `(2/pi) cos^2(theta)` on `[-pi/2, pi/2]` (the
+/// semicircle law; midpoint rule, 512 points), gives `p' = 2 pi m^2`. `p` for a point.
 pub fn widened_exponent(p: f32, alpha: f32) -> f32 {
-    let p = p.max(1e-3);
-    1.0 / (1.0 / p + 0.25 * alpha * alpha)
+    let p = f64::from(p.max(1e-3));
+    let alpha = f64::from(alpha);
+    if alpha * alpha * p < 1e-9 {
+        return p as f32;
+    }
+    let n = 512;
+    let mut m = 0.0f64;
+    for i in 0..n {
+        let theta = std::f64::consts::PI * ((i as f64 + 0.5) / n as f64 - 0.5);
+        let x = alpha * theta.sin();
+        m += theta.cos().powi(2) * (-0.5 * p * x * x).exp();
+    }
+    // (2/pi) dtheta = (2/pi)(pi/n); g_s(x) = sqrt(p / 2pi) exp(-p x^2 / 2).
+    let m = m * 2.0 / n as f64 * (p / std::f64::consts::TAU).sqrt();
+    (std::f64::consts::TAU * m * m) as f32
 }
 
 /// The unshadowed Kajiya-Kay terms of `light` at a hair point of unit tangent `t` seen from unit
-/// direction `v`, with Phong exponent `exponent` (module doc).
-pub fn light_hair(light: &Light, material: &Material, exponent: f32, t: Vec3, v: Vec3) -> HairRadiance {
-    let power = light.power.as_vec3();
+/// direction `v`; `widened` is the specular exponent widened by the light
+/// (`widened_exponent(p, light.angular_radius())`, module doc).
+pub fn light_hair(light: &Light, material: &Material, widened: f32, t: Vec3, v: Vec3) -> HairRadiance {
+    // Finite even for a map near f32's range (an infinite power times a zero term is NaN).
+    let power = light.power.as_vec3().min(Vec3::splat(f32::MAX));
     let alpha = light.angular_radius();
     let l = light.direction;
     let diffuse = if material.diffuse != Vec3::ZERO { material.diffuse * power * (mean_sine(t, l, alpha.cos()) / (PI * PI)) } else { Vec3::ZERO };
     let specular = if material.specular != Vec3::ZERO {
-        material.specular * power * super::reference::cone_phong(t, v, l, widened_exponent(exponent, alpha))
+        material.specular * power * super::reference::cone_phong(t, v, l, widened)
     } else {
         Vec3::ZERO
     };
@@ -79,7 +100,7 @@ pub fn light_hair(light: &Light, material: &Material, exponent: f32, t: Vec3, v:
 
 /// The unshadowed light `light` gives a Lambertian skin of albedo `albedo` and unit normal `n`.
 pub fn light_skin(light: &Light, albedo: Vec3, n: Vec3) -> Vec3 {
-    albedo * light.power.as_vec3() * (n.dot(light.direction).max(0.0) / PI)
+    albedo * light.power.as_vec3().min(Vec3::splat(f32::MAX)) * (n.dot(light.direction).max(0.0) / PI)
 }
 
 /// What shadows the lights in one frame: BVHs of its strands and skin (built per frame: the
@@ -102,6 +123,11 @@ impl Shadows {
     /// triangle and its share per skin triangle).
     pub fn approximate_bytes(&self) -> u64 {
         self.hair.n_segments() as u64 * 80 + self.skin.n_triangles() as u64 * 96
+    }
+
+    /// `approximate_bytes` of the shadows `new` would build for `hair` and `skin`.
+    pub fn estimate_bytes(hair: &Hair, skin: &Mesh) -> u64 {
+        hair.n_points().saturating_sub(hair.n_strands()) as u64 * 80 + skin.triangles.len() as u64 * 96
     }
 
     /// Mean transmittance from hair sample `s` towards `light`: one ray to a point of its cone
@@ -144,19 +170,27 @@ impl Shadows {
 /// The seed's method on the residual map plus the shadowed lights.
 pub struct Lit<'a> {
     /// The seed's shader, its environment the residual's prefilter.
-    pub residual: Prefiltering<'a>,
-    pub lights: &'a [Light],
-    pub shadows: &'a Shadows,
-    /// The Phong exponent of the specular kernel.
-    pub exponent: f32,
+    residual: Prefiltering<'a>,
+    lights: &'a [Light],
+    shadows: &'a Shadows,
+    /// Each light's widened specular exponent.
+    widened: Vec<f32>,
+}
+
+impl<'a> Lit<'a> {
+    /// `residual` plus `lights` shadowed by `shadows`, the specular kernel's exponent `exponent`.
+    pub fn new(residual: Prefiltering<'a>, lights: &'a [Light], shadows: &'a Shadows, exponent: f32) -> Self {
+        let widened = lights.iter().map(|l| widened_exponent(exponent, l.angular_radius())).collect();
+        Lit { residual, lights, shadows, widened }
+    }
 }
 
 impl Shader for Lit<'_> {
     fn hair(&self, s: &HairSample) -> Vec3 {
         let mut c = self.residual.hair(s);
         let (t, v) = (s.tangent.normalize_or(Vec3::Z), s.view.normalize_or(Vec3::Z));
-        for light in self.lights {
-            let lit = light_hair(light, &self.residual.material, self.exponent, t, v).total();
+        for (light, &widened) in self.lights.iter().zip(&self.widened) {
+            let lit = light_hair(light, &self.residual.material, widened, t, v).total();
             if lit.max_element() > 0.0 {
                 let through = self.shadows.hair_to(s, light);
                 if through > 0.0 {
@@ -237,12 +271,13 @@ mod tests {
         let material = Material { diffuse: Vec3::ZERO, specular: Vec3::splat(0.5), normals: 8 };
         let t = Vec3::new(0.1, 0.2, 1.0).normalize();
         let v = Vec3::new(1.0, 0.3, -0.2).normalize();
-        for (alpha, p) in [(0.5f32, 20.0f32), (2.5, 20.0), (2.5, 100.0), (7.0, 40.0)] {
+        // Lights narrower and wider than the lobe (p = 1000 is a 1.8-degree lobe).
+        for (alpha, p) in [(0.5f32, 20.0f32), (2.5, 20.0), (2.5, 100.0), (7.0, 40.0), (2.5, 1000.0), (7.0, 1000.0)] {
             // A light on the cone of mirror directions (the glint) and one off it.
             let on = (-v.dot(t) * t - (v - v.dot(t) * t)).normalize();
             for l in [on, (on + 0.15 * t.cross(on)).normalize()] {
                 let light = cone(l, alpha, Vec3::splat(100.0));
-                let got = light_hair(&light, &material, p, t, v).specular.x as f64;
+                let got = light_hair(&light, &material, widened_exponent(p, light.angular_radius()), t, v).specular.x as f64;
                 let expect = over_cone(&light, |w| f64::from(super::super::reference::cone_phong(t, v, w, p))).x * 0.5;
                 assert!((got / expect - 1.0).abs() < 0.05, "alpha {alpha}, p {p}, l {l}: {got} vs {expect}");
             }
@@ -268,6 +303,19 @@ mod tests {
     }
 
     #[test]
+    fn the_widened_exponent_has_its_limits() {
+        // A point light: the lobe itself; a narrow light: the variances add; a wide one: the
+        // semicircle law's peak 2 / (pi alpha) for the ridge, p' = 8 / (pi alpha^2).
+        assert_eq!(widened_exponent(60.0, 0.0), 60.0);
+        let (p, a) = (60.0f32, 0.002f32);
+        assert!((widened_exponent(p, a) / (1.0 / (1.0 / p + a * a / 4.0)) - 1.0).abs() < 1e-4);
+        let (p, a) = (1e6f32, 0.1f32);
+        let wide = 8.0 / (std::f32::consts::PI * a * a);
+        assert!((widened_exponent(p, a) / wide - 1.0).abs() < 0.02, "{} vs {wide}", widened_exponent(p, a));
+        assert!(widened_exponent(100.0, 0.05) < 100.0 && widened_exponent(100.0, 0.1) < widened_exponent(100.0, 0.05));
+    }
+
+    #[test]
     fn skin_facing_away_gets_nothing_and_facing_gets_its_cosine() {
         let light = cone(Vec3::Z, 1.0, Vec3::splat(1000.0));
         assert_eq!(light_skin(&light, Vec3::ONE, -Vec3::Z), Vec3::ZERO);
@@ -275,6 +323,28 @@ mod tests {
         let got = light_skin(&light, Vec3::splat(0.5), n);
         let expect = 0.5 * light.power.x as f32 * 0.8 / PI;
         assert!((got.x - expect).abs() <= 1e-5 * expect);
+    }
+
+    #[test]
+    fn a_hair_point_is_not_shadowed_by_its_own_span_but_by_another_strand() {
+        // Strand 0 along x through the origin, strand 1 along y at z = 1 above it.
+        let hair = Hair::from_strands(
+            &[
+                vec![Vec3::new(-1.0, 0.0, 0.0), Vec3::new(0.0, 0.0, 0.0), Vec3::new(1.0, 0.0, 0.0)],
+                vec![Vec3::new(0.0, -1.0, 1.0), Vec3::new(0.0, 1.0, 1.0)],
+            ],
+            0.05,
+        );
+        let skin = crate::skin::Mesh::torus(10.0, 0.5, 8, 6);
+        let shadows = Shadows::new(&hair, &skin, 0.85);
+        // A point on strand 0's first span, inside its capsule.
+        let s = HairSample { position: Vec3::new(-0.01, 0.0, 0.0), tangent: Vec3::X, view: Vec3::Y, n_o: Vec3::Z, h_o: 0.5, strand: 0, span_start: 0, vertex: 0, width: 0.05 };
+        // Down and sideways (out through its own capsules only): unshadowed.
+        assert_eq!(shadows.from_hair(&s, Vec3::new(0.0, -0.6, -0.8)), 1.0);
+        // Straight up, through strand 1: one crossing.
+        assert!((shadows.from_hair(&s, Vec3::Z) - 0.15).abs() < 1e-6);
+        // Along its own strand past the skipped spans: strand 0 has no third span, so nothing.
+        assert_eq!(shadows.from_hair(&s, Vec3::X), 1.0);
     }
 
     #[test]
