@@ -269,6 +269,8 @@ fn lights_taken_out_of_real_probes_and_their_residuals_integrate_to_the_probe() 
     for path in probes {
         let env = load::load(&path).unwrap();
         let (lights, residual) = extract(&env, &ExtractOptions::default());
+        assert_eq!(residual.is_none(), lights.is_empty(), "{}: a residual exactly when there are lights", path.display());
+        let residual = residual.unwrap_or_else(|| env.clone());
         let shares: Vec<String> = lights.iter().map(|l| format!("{:.1} % in {:.4} sr", 100.0 * l.share, l.solid_angle)).collect();
         eprintln!("{}: {} light(s) {shares:?}", path.file_name().unwrap().to_string_lossy(), lights.len());
         let (before, after) = (integral(&env), integral(&residual) + lights.iter().map(|l| l.power).sum::<glam::DVec3>());

@@ -18,7 +18,9 @@
 //!
 //! Each light is a cone: its direction the power-weighted mean of its texels' directions, its
 //! solid angle theirs summed, its radiance `P / Omega` (so an area light, not a delta: glints
-//! keep their width). Where nothing qualifies the residual is the original, bit for bit.
+//! keep their width). Where nothing qualifies there is no residual: it is the original, bit for
+//! bit, and no copy of the map is made. Besides the residual, the work holds a label and a
+//! candidate flag per texel (5 bytes) and the members of each component.
 
 use super::{LatLong, luminance};
 use glam::{DVec3, Vec3};
@@ -66,27 +68,32 @@ impl Light {
     }
 }
 
-/// The lights of `map` and the residual map (same size and rotation).
-pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, LatLong) {
+/// The lights of `map` and the residual map (same size and rotation); `None` when there are no
+/// lights (the residual is then `map` itself).
+pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, Option<LatLong>) {
     let (w, h) = (map.width, map.height);
+    // Labels are u32 (loaders bound a map far below 4 G texels; refuse rather than wrap).
+    if w.checked_mul(h).is_none_or(|n| n >= u32::MAX as usize) {
+        return (Vec::new(), None);
+    }
     let omega: Vec<f64> = (0..h).map(|y| f64::from(map.texel_solid_angle(y))).collect();
-    let lum: Vec<f64> = map.texels.iter().map(|&c| f64::from(luminance(c))).collect();
+    let lum = |i: usize| f64::from(luminance(map.texels[i]));
     let (mut total, mut area) = (0.0f64, 0.0f64);
     for y in 0..h {
         for x in 0..w {
             // Negative or non-finite radiance is not light (loaders refuse it; be safe here).
-            total += lum[y * w + x].max(0.0) * omega[y];
+            total += lum(y * w + x).max(0.0) * omega[y];
         }
         area += omega[y] * w as f64;
     }
     if !(total > 0.0 && total.is_finite() && area > 0.0) {
-        return (Vec::new(), map.clone());
+        return (Vec::new(), None);
     }
     let threshold = f64::from(options.contrast) * total / area;
-    let candidate: Vec<bool> = lum.iter().map(|&y| y.is_finite() && y > threshold).collect();
+    let candidate: Vec<bool> = (0..w * h).map(|i| lum(i).is_finite() && lum(i) > threshold).collect();
 
     // Components by flood fill over the 8 neighbours, phi wrapping.
-    let mut label = vec![usize::MAX; w * h];
+    let mut label = vec![u32::MAX; w * h];
     let mut components: Vec<Vec<usize>> = Vec::new();
     let neighbours = |i: usize, out: &mut Vec<usize>| {
         out.clear();
@@ -110,10 +117,10 @@ pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, LatLong)
     };
     let mut around = Vec::with_capacity(8);
     for start in 0..w * h {
-        if !candidate[start] || label[start] != usize::MAX {
+        if !candidate[start] || label[start] != u32::MAX {
             continue;
         }
-        let id = components.len();
+        let id = components.len() as u32;
         let mut members = vec![start];
         label[start] = id;
         let mut next = 0;
@@ -121,7 +128,7 @@ pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, LatLong)
             neighbours(members[next], &mut around);
             next += 1;
             for &j in &around {
-                if candidate[j] && label[j] == usize::MAX {
+                if candidate[j] && label[j] == u32::MAX {
                     label[j] = id;
                     members.push(j);
                 }
@@ -182,7 +189,7 @@ pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, LatLong)
         found.push(Found { members, fill, light });
     }
     if found.is_empty() {
-        return (Vec::new(), map.clone());
+        return (Vec::new(), None);
     }
     found.sort_by(|a, b| b.light.share.total_cmp(&a.light.share));
     found.truncate(options.max_lights);
@@ -192,7 +199,7 @@ pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, LatLong)
             residual.texels[i] = map.texels[i].min(f.fill);
         }
     }
-    (found.into_iter().map(|f| f.light).collect(), residual)
+    (found.into_iter().map(|f| f.light).collect(), Some(residual))
 }
 
 #[cfg(test)]
@@ -236,6 +243,7 @@ mod tests {
         let sky = sunny(dir, 3.0, 2000.0);
         let map = sky.render(512, 256);
         let (lights, residual) = extract(&map, &ExtractOptions::default());
+        let residual = residual.expect("a residual with lights");
         assert_eq!(lights.len(), 1, "{lights:?}");
         let l = lights[0];
         // Within half a texel (0.35 degrees) of the sun's centre, its cone as wide as the disc.
@@ -261,6 +269,7 @@ mod tests {
         let seam = Vec3::new(-1.0, 0.001, 0.3).normalize();
         let map = sunny(seam, 2.0, 3000.0).render(256, 128);
         let (lights, residual) = extract(&map, &ExtractOptions::default());
+        let residual = residual.unwrap();
         assert_eq!(lights.len(), 1, "{lights:?}");
         assert!(lights[0].direction.dot(seam) > 0.999);
         assert_conserved(&map, &lights, &residual);
@@ -269,6 +278,7 @@ mod tests {
         let cos_b = 2.0f32.to_radians().cos();
         let map = LatLong::from_fn(256, 128, |d| sa.radiance(d) + if d.dot(b) >= cos_b { Vec3::splat(2000.0) } else { Vec3::ZERO });
         let (lights, residual) = extract(&map, &ExtractOptions::default());
+        let residual = residual.unwrap();
         assert_eq!(lights.len(), 2, "{lights:?}");
         // The brighter first.
         assert!(lights[0].direction.dot(a) > 0.999 && lights[1].direction.dot(b) > 0.999, "{lights:?}");
@@ -285,7 +295,8 @@ mod tests {
         for (name, map) in [("overcast", overcast), ("dim spot", dim_spot), ("half", half), ("black", LatLong::constant(8, 4, Vec3::ZERO)), ("1 texel", LatLong::constant(1, 1, Vec3::ONE))] {
             let (lights, residual) = extract(&map, &ExtractOptions::default());
             assert!(lights.is_empty(), "{name}: {lights:?}");
-            assert!(residual.texels.iter().zip(&map.texels).all(|(a, b)| a.to_array().map(f32::to_bits) == b.to_array().map(f32::to_bits)), "{name}");
+            // No residual: the original itself, bit for bit, shaded as it is.
+            assert!(residual.is_none(), "{name}");
         }
     }
 
@@ -294,6 +305,7 @@ mod tests {
         let mut map = LatLong::constant(64, 32, Vec3::ZERO);
         map.texels[10 * 64 + 20] = Vec3::new(50.0, 40.0, 30.0);
         let (lights, residual) = extract(&map, &ExtractOptions::default());
+        let residual = residual.unwrap();
         assert_eq!(lights.len(), 1);
         assert!(residual.texels.iter().all(|&c| c == Vec3::ZERO), "a black sky behind it");
         assert_eq!(lights[0].radiance, Vec3::new(50.0, 40.0, 30.0));

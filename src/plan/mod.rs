@@ -151,7 +151,7 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
         cost_seconds: cost,
         tolerance: None,
     };
-    (found, Some(residual), choice)
+    (found, residual, choice)
 }
 
 /// The default target: a per-point relative RMS of 25 % on the probes. Image differences are
