@@ -695,7 +695,6 @@ impl Session {
             reference::Visibility::Traced => Some((crate::accel::HairBvh::new(&pose.hair), SkinBvh::new(&pose.skin))),
             reference::Visibility::Model => None,
         };
-        let extent = pose.skin.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
         let shader = Reference {
             light: Lighting { env: &s.environment, sampler: &sampler, exponent: s.prefilter.exponent },
             material: s.material,
@@ -704,7 +703,7 @@ impl Session {
             opacity: s.hair_opacity,
             options: *options,
             bvhs: bvhs.as_ref().map(|(h, k)| (h, k)),
-            contact: crate::bake::transmittance::skin_contact(extent),
+            contact: crate::bake::transmittance::skin_contact_of(&pose.skin),
         };
         render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress)
     }

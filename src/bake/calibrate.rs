@@ -86,8 +86,7 @@ pub fn cosine_directions(k: u32) -> Vec<Vec3> {
 pub fn skin_vertex_visibility(mesh: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, opacity: f32, rays: u32) -> Vec<f32> {
     let k = rays.max(1);
     let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
-    let extent = mesh.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
-    let contact = transmittance::skin_contact(extent);
+    let contact = transmittance::skin_contact_of(mesh);
     let traced: Vec<f32> = (0..mesh.positions.len())
         .into_par_iter()
         .map(|i| {

@@ -11,6 +11,7 @@
 //! default opacity 0.85 instead of five.
 
 use crate::accel::{HairBvh, SkinBvh};
+use crate::skin::Mesh;
 use glam::Vec3;
 
 /// Transmittance below which a ray counts as blocked.
@@ -20,6 +21,18 @@ pub const MIN_TRANSMITTANCE: f32 = 1e-3;
 /// skin whose largest coordinate magnitude is `extent`.
 pub fn skin_contact(extent: f32) -> f32 {
     1e-4 * extent.max(1e-3)
+}
+
+/// `skin_contact` of `mesh`'s own extent.
+pub fn skin_contact_of(mesh: &Mesh) -> f32 {
+    skin_contact(mesh.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element())))
+}
+
+/// The capsules a ray from a hair point skips (`skip(strand, index)`): the point's own span,
+/// starting at CP `span_start`, and its two neighbours on strand `strand`, the strand it sits on.
+pub fn own_spans(strand: usize, span_start: usize) -> impl Fn(u32, u32) -> bool + Copy {
+    let (own, start) = (strand as u32, span_start as u32);
+    move |strand: u32, index: u32| strand == own && index + 1 >= start && index <= start + 1
 }
 
 /// A ray segment: from `origin` along unit `dir`, between distances `tmin` and `tmax`.

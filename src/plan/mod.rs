@@ -111,33 +111,23 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
     let segments = scene.hair.n_points().saturating_sub(scene.hair.n_strands()) as f64;
     let skin_rays = scene.skin.positions.len() as f64 * f64::from(crate::shading::lights::SKIN_SHADOW_RAYS);
     let cost = frames * (segments * cost::HAIR_BVH_PER_SEGMENT + (vertices + skin_rays) * found.len() as f64 * cost::SHADOW_RAY);
+    // Off: nothing to shade apart, and the lights found (if any) claimed as the error.
+    let off = |reason: String| {
+        let tolerance = (!found.is_empty()).then_some(share);
+        (Vec::new(), None, Choice { effect: "lights".into(), decision: "off".into(), reason, cost_seconds: 0.0, tolerance })
+    };
     if scene.lights == LightsDesc::Off {
-        let choice = Choice {
-            effect: "lights".into(),
-            decision: "off".into(),
-            reason: if found.is_empty() { "set by the scene".into() } else { format!("set by the scene; the virtual sphere lights {listed} unshadowed") },
-            cost_seconds: 0.0,
-            tolerance: (!found.is_empty()).then_some(share),
-        };
-        return (Vec::new(), None, choice);
+        return off(if found.is_empty() { "set by the scene".into() } else { format!("set by the scene; the virtual sphere lights {listed} unshadowed") });
     }
     if found.is_empty() {
-        let reason = if forced {
+        return off(if forced {
             "set by the scene, but no compact region (<= 0.05 sr, 8x the mean) carries 1 % of the light: the seed's method on the whole map".into()
         } else {
             "no compact region (<= 0.05 sr, 8x the mean) carries 5 % of the light: the seed's method on the whole map".into()
-        };
-        return (Vec::new(), None, Choice { effect: "lights".into(), decision: "off".into(), reason, cost_seconds: 0.0, tolerance: None });
+        });
     }
     if !forced && !found.iter().any(|l| l.share >= TURN_ON_SHARE) {
-        let choice = Choice {
-            effect: "lights".into(),
-            decision: "off".into(),
-            reason: format!("no compact region carries 5 % of the light ({listed}): left to the virtual sphere, unshadowed"),
-            cost_seconds: 0.0,
-            tolerance: Some(share),
-        };
-        return (Vec::new(), None, choice);
+        return off(format!("no compact region carries 5 % of the light ({listed}): left to the virtual sphere, unshadowed"));
     }
     let choice = Choice {
         effect: "lights".into(),

@@ -115,8 +115,7 @@ pub struct Shadows {
 impl Shadows {
     /// The shadowing geometry of a frame's `hair` and `skin`, strands of opacity `opacity`.
     pub fn new(hair: &Hair, skin: &Mesh, opacity: f32) -> Shadows {
-        let extent = skin.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
-        Shadows { hair: HairBvh::new(hair), skin: SkinBvh::new(skin), opacity, contact: transmittance::skin_contact(extent) }
+        Shadows { hair: HairBvh::new(hair), skin: SkinBvh::new(skin), opacity, contact: transmittance::skin_contact_of(skin) }
     }
 
     /// The bytes of its BVHs, roughly (a capsule and its share of the tree per segment, a
@@ -153,8 +152,7 @@ impl Shadows {
 
     /// Transmittance from hair sample `s` along unit `d`.
     pub fn from_hair(&self, s: &HairSample, d: Vec3) -> f32 {
-        let (own, start) = (s.strand as u32, s.span_start as u32);
-        let skip = |strand: u32, index: u32| strand == own && index + 1 >= start && index <= start + 1;
+        let skip = transmittance::own_spans(s.strand, s.span_start);
         let tmin = s.width.max(1e-6);
         let ray = transmittance::Ray { origin: s.position, dir: d, tmin, tmax: f32::INFINITY };
         transmittance::through_skin_and_hair(&self.skin, &self.hair, ray, tmin, self.opacity, skip)

@@ -344,9 +344,7 @@ impl Shader for Reference<'_> {
         let p = &s.point(0.0);
         match self.options.visibility {
             Visibility::Traced => {
-                let (own, start) = (s.strand as u32, s.span_start as u32);
-                // The point's own span and its two neighbours: the strand it sits on.
-                let skip = |strand: u32, index: u32| strand == own && index + 1 >= start && index <= start + 1;
+                let skip = transmittance::own_spans(s.strand, s.span_start);
                 let tmin = s.width.max(1e-6);
                 integrate_hair(&self.light, &self.material, p, self.options.samples, key, |d| {
                     self.traced(s.position, d, tmin, tmin, skip)
