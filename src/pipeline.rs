@@ -19,7 +19,7 @@ use crate::render::{self, Frame, Geometry, RenderStats, Stage, View};
 use crate::scene::Scene;
 use crate::environment::lights::Light;
 use crate::shading::Prefiltering;
-use crate::shading::lights::{Lit, Shadows};
+use crate::shading::lights::{Lit, Shadows, Technique};
 use crate::shading::reference::{self, EnvSampler, Lighting, Reference};
 use crate::skin::Mesh;
 use crate::strands::Hair;
@@ -363,7 +363,7 @@ impl FrameTimings {
     /// fragments) and the frame's total, one per line; `write` is the time its files took.
     pub fn report(&self, write: Duration) -> String {
         let r = &self.render;
-        let shadows = if self.shadows.is_zero() { String::new() } else { format!("  lights' shadow BVHs                    {}\n", ms(self.shadows)) };
+        let shadows = if self.shadows.is_zero() { String::new() } else { format!("  lights' shadows (BVHs or maps)         {}\n", ms(self.shadows)) };
         format!(
             "{shadows}  tessellate + shade ({} vertices, {} shown and shaded)   {}\n  rasterise ({} fragments)          {}\n  write EXR + PNG                        {}\n  frame (shade + rasterise)              {}",
             r.hair_vertices,
@@ -409,6 +409,8 @@ pub struct Session {
     /// The shadowed lights taken out of the environment (`env` is then the residual's
     /// prefilter); empty: the seed's method on the whole environment.
     lights: Vec<Light>,
+    /// How their shadows through the strands are found.
+    shadows: Technique,
     /// The lights' shadowing geometry of the rest pose, built on the first frame that needs it
     /// (a still's every frame; a posed frame builds its own).
     rest_shadows: OnceLock<Shadows>,
@@ -432,7 +434,7 @@ impl Session {
         if !self.lights.is_empty() {
             // The rest pose's shadow BVHs, once a frame has built them (counted before, so that
             // a warm session is not undercounted after its first frame).
-            total += self.rest_shadows.get().map_or_else(|| Shadows::estimate_bytes(&s.hair, &s.skin), Shadows::approximate_bytes);
+            total += self.rest_shadows.get().map_or_else(|| Shadows::estimate_bytes(&s.hair, &s.skin, &self.lights, self.shadows), Shadows::approximate_bytes);
         }
         if let Some(b) = self.binding.get() {
             total += b.roots.len() as u64 * (4 + v3);
@@ -458,12 +460,14 @@ impl Session {
         let t = Instant::now();
         let env = OnceLock::new();
         let mut lights = Vec::new();
+        let mut shadows = Technique::Rays;
         let (plan, occlusion) = match planning {
             Planning::Plan(request) => {
                 let (plan, prefiltered) = plan::plan_with(&scene, request, cache);
                 plan.apply(&mut scene);
                 let _ = env.set(prefiltered);
                 lights = plan.lights.clone();
+                shadows = plan.shadows;
                 (Some(plan), None)
             }
             Planning::Occlusion => {
@@ -473,25 +477,34 @@ impl Session {
             }
             Planning::AsWritten => {
                 // As written, lights only where the scene asks for them (a planned scene says).
-                if scene.lights == crate::scene::desc::LightsDesc::On {
-                    let (found, residual, _) = plan::lights(&scene, 1.0, 0.0);
-                    if let Some(residual) = residual {
-                        let _ = env.set(crate::environment::prefilter::prefilter(&residual, scene.prefilter));
-                    }
-                    lights = found;
+                let (found, residual, technique) = Self::lights_as_written(&scene);
+                if let Some(residual) = residual {
+                    let _ = env.set(crate::environment::prefilter::prefilter(&residual, scene.prefilter));
                 }
+                (lights, shadows) = (found, technique);
                 (None, None)
             }
         };
-        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, rest_shadows: OnceLock::new() }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, shadows, rest_shadows: OnceLock::new() }
+    }
+
+    /// The lights of `scene` as written (only where it says `on`: a planned scene says), the
+    /// residual map, and how their shadows are found (as it says, or as the planner would
+    /// choose for one frame).
+    fn lights_as_written(scene: &Scene) -> (Vec<Light>, Option<crate::environment::LatLong>, Technique) {
+        if scene.lights != crate::scene::desc::LightsDesc::On {
+            return (Vec::new(), None, Technique::Rays);
+        }
+        let (found, residual, _, technique) = plan::lights(scene, 1.0, plan::shading_points(scene));
+        (found, residual, technique)
     }
 
     /// A session of `scene` as written whose environment is already prefiltered (`env` must be
     /// `prefilter(&scene)`, or the residual's for a scene with lights on, as a plan returns it;
     /// measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
-        let lights = if scene.lights == crate::scene::desc::LightsDesc::On { plan::lights(&scene, 1.0, 0.0).0 } else { Vec::new() };
-        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, rest_shadows: OnceLock::new() }
+        let (lights, _, shadows) = Self::lights_as_written(&scene);
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, shadows, rest_shadows: OnceLock::new() }
     }
 
     /// The scene as planned.
@@ -512,6 +525,11 @@ impl Session {
     /// The time planning took (the planner prefilters as it goes).
     pub fn planning_time(&self) -> Duration {
         self.planning
+    }
+
+    /// How the lights' shadows through the strands are found.
+    pub fn shadows(&self) -> Technique {
+        self.shadows
     }
 
     /// The shadowed lights the frames are shaded with (empty: none).
@@ -674,9 +692,9 @@ impl Session {
         let rest = std::ptr::eq(&*pose.hair, &s.hair) && std::ptr::eq(&*pose.skin, &s.skin);
         let shadows = if rest {
             built = self.rest_shadows.get().is_none();
-            self.rest_shadows.get_or_init(|| Shadows::new(&s.hair, &s.skin, s.hair_opacity))
+            self.rest_shadows.get_or_init(|| Shadows::build(&s.hair, &s.skin, s.hair_opacity, &self.lights, self.shadows))
         } else {
-            posed = Shadows::new(&pose.hair, &pose.skin, s.hair_opacity);
+            posed = Shadows::build(&pose.hair, &pose.skin, s.hair_opacity, &self.lights, self.shadows);
             &posed
         };
         let shadows_time = if built { t.elapsed() } else { Duration::ZERO };

@@ -19,7 +19,7 @@ mod common;
 use hairbake::bake::Source;
 use hairbake::pipeline::{BakeOptions, Planning, Session};
 use hairbake::render::Frame;
-use hairbake::scene::desc::Deformer;
+use hairbake::scene::desc::{Deformer, ShadowsDesc};
 use hairbake::shading::reference::{Options, Visibility};
 use std::sync::atomic::AtomicBool;
 
@@ -68,14 +68,19 @@ fn the_calibrated_frames_are_the_recorded_frames() {
     assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "75cf120cef5f97e5b292c185cd9fe9644d4cf24af83004a28c44bac757b80667");
 }
 
-/// The default path under the built-in sky with its sun a shadowed light (issue 16).
+/// The default path under the built-in sky with its sun a shadowed light (issue 16), shadowed
+/// by the planner's deep shadow map and by traced rays; re-recorded when the maps came and the
+/// glint's quadrature was skipped away from it (`shading::lights::NO_GLINT`).
 #[test]
 fn the_planned_frame_with_the_sun_as_a_light_is_the_recorded_frame() {
-    let mut session = Session::new(common::default_scene(3000, 128, 96), &Planning::Plan(Default::default()));
-    assert_eq!(session.lights().len(), 1);
-    let (bake, _) = session.bake(&BakeOptions::default(), None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
-    session.adopt(bake, None);
-    assert_eq!(hash(&session.frame(None, &session.view(), &|_, _, _| {}).0), "5da19935e3562732a073f84630015de70a314f9784bd34f7d1688b0ff0456c59");
+    for (shadows, expect) in [(ShadowsDesc::Auto, "a74ee25b49d20a22ea78a4b1ca19630bb24790ba8f81efa0508b7e85d9d5081b"), (ShadowsDesc::Rays, "56413e029dc6f788685741516fd2b8c8413f8de28a8d27066774d88a75aca1d6")] {
+        let scene = hairbake::scene::Scene { shadows, ..common::default_scene(3000, 128, 96) };
+        let mut session = Session::new(scene, &Planning::Plan(Default::default()));
+        assert_eq!(session.lights().len(), 1);
+        let (bake, _) = session.bake(&BakeOptions::default(), None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
+        session.adopt(bake, None);
+        assert_eq!(hash(&session.frame(None, &session.view(), &|_, _, _| {}).0), expect, "{:?}", session.shadows());
+    }
 }
 
 #[test]

@@ -9,6 +9,7 @@ use hairbake::pipeline::{BakeOptions, Planning, Session};
 use hairbake::plan::Request;
 use hairbake::render::Frame;
 use hairbake::scene::desc::*;
+use hairbake::shading::lights::Technique;
 use hairbake::shading::reference::{Options, Visibility};
 use std::sync::atomic::AtomicBool;
 
@@ -49,7 +50,21 @@ fn the_planner_shadows_a_sun_only_where_it_carries_light_and_the_scene_can_force
     let sunny = Session::new(sunlit(500, 64, 48, (35.0, -120.0, 2.5, 450.0), LightsDesc::Auto), &Planning::Plan(Request::default()));
     let plan = sunny.plan().unwrap();
     let choice = plan.choices.iter().find(|c| c.effect == "lights").expect("a lights decision");
-    assert_eq!(choice.decision, "on, 1 shadowed", "{choice:?}");
+    // At this size a map per light is cheaper than a ray per point; the scene may ask for rays.
+    assert_eq!(choice.decision, "on, 1 shadowed (maps 512)", "{choice:?}");
+    assert_eq!(sunny.shadows(), Technique::Maps { resolution: 512 });
+    assert!(choice.reason.contains("deep shadow map") && choice.reason.contains("against"), "{choice:?}");
+    let mut rays = sunlit(500, 64, 48, (35.0, -120.0, 2.5, 450.0), LightsDesc::Auto);
+    rays.shadows = ShadowsDesc::Rays;
+    let traced = Session::new(rays.clone(), &Planning::Plan(Request::default()));
+    assert_eq!(traced.shadows(), Technique::Rays);
+    let choice = traced.plan().unwrap().choices.iter().find(|c| c.effect == "lights").unwrap().clone();
+    assert_eq!(choice.decision, "on, 1 shadowed (rays)");
+    assert!(choice.reason.contains("set by the scene: a traced shadow ray"), "{choice:?}");
+    // The plan writes its technique into the scene, and a session as written follows it.
+    assert_eq!(sunny.scene().shadows, ShadowsDesc::Maps);
+    assert_eq!(Session::new(sunny.scene().clone(), &Planning::AsWritten).shadows(), sunny.shadows());
+    assert_eq!(Session::new(traced.scene().clone(), &Planning::AsWritten).shadows(), Technique::Rays);
     assert_eq!(sunny.lights().len(), 1);
     assert!(plan.light_share > 0.05 && plan.light_share < 1.0, "{}", plan.light_share);
     let (elevation, azimuth) = angles(sunny.lights()[0].direction);
@@ -87,15 +102,24 @@ fn a_sun_behind_the_torus_darkens_the_near_side_as_the_reference_does() {
     let lit = sunlit(4000, w, h, sun, LightsDesc::Auto);
     let mask = hair_mask(&lit);
     let truth = reference(&lit, 32);
-    let (session, with_lights) = default_path(lit.clone());
-    assert_eq!(session.lights().len(), 1, "the sun is a light");
-    let (_, alone) = default_path(hairbake::scene::Scene { lights: LightsDesc::Off, ..lit });
-    let (e_lit, e_alone) = (compare(&with_lights, &truth, &mask), compare(&alone, &truth, &mask));
-
-
-    eprintln!("sun behind: lights + residual rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}", e_lit.mean, e_lit.rmse, e_alone.mean, e_alone.rmse);
-    assert!(e_lit.mean.abs() <= 0.05, "lights + residual: {e_lit:?}");
-    assert!(e_alone.mean > e_lit.mean.abs() + 0.05, "the seed alone is brighter: {e_alone:?}");
+    let (_, alone) = default_path(hairbake::scene::Scene { lights: LightsDesc::Off, ..lit.clone() });
+    let e_alone = compare(&alone, &truth, &mask);
+    // Shadowed by deep shadow maps (the planner's choice here) and by traced rays.
+    for shadows in [ShadowsDesc::Auto, ShadowsDesc::Rays] {
+        let (session, with_lights) = default_path(hairbake::scene::Scene { shadows, ..lit.clone() });
+        assert_eq!(session.lights().len(), 1, "the sun is a light");
+        let e_lit = compare(&with_lights, &truth, &mask);
+        eprintln!(
+            "sun behind: lights + residual ({}) rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}",
+            session.shadows().name(),
+            e_lit.mean,
+            e_lit.rmse,
+            e_alone.mean,
+            e_alone.rmse
+        );
+        assert!(e_lit.mean.abs() <= 0.05, "lights + residual ({:?}): {e_lit:?}", session.shadows());
+        assert!(e_alone.mean > e_lit.mean.abs() + 0.05, "the seed alone is brighter: {e_alone:?}");
+    }
 }
 
 #[test]
@@ -104,13 +128,23 @@ fn a_low_sun_across_the_torus_is_within_five_percent_of_the_reference() {
     let lit = sunlit(4000, 160, 120, sun, LightsDesc::Auto);
     let mask = hair_mask(&lit);
     let truth = reference(&lit, 32);
-    let (session, with_lights) = default_path(lit.clone());
-    assert_eq!(session.lights().len(), 1);
-    let (_, alone) = default_path(hairbake::scene::Scene { lights: LightsDesc::Off, ..lit });
-    let (e_lit, e_alone) = (compare(&with_lights, &truth, &mask), compare(&alone, &truth, &mask));
-    eprintln!("low sun: lights + residual rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}", e_lit.mean, e_lit.rmse, e_alone.mean, e_alone.rmse);
-    assert!(e_lit.mean.abs() <= 0.05, "lights + residual: {e_lit:?}");
-    assert!(e_lit.rmse < e_alone.rmse, "{e_lit:?} against {e_alone:?}");
+    let (_, alone) = default_path(hairbake::scene::Scene { lights: LightsDesc::Off, ..lit.clone() });
+    let e_alone = compare(&alone, &truth, &mask);
+    for shadows in [ShadowsDesc::Auto, ShadowsDesc::Rays] {
+        let (session, with_lights) = default_path(hairbake::scene::Scene { shadows, ..lit.clone() });
+        assert_eq!(session.lights().len(), 1);
+        let e_lit = compare(&with_lights, &truth, &mask);
+        eprintln!(
+            "low sun: lights + residual ({}) rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}",
+            session.shadows().name(),
+            e_lit.mean,
+            e_lit.rmse,
+            e_alone.mean,
+            e_alone.rmse
+        );
+        assert!(e_lit.mean.abs() <= 0.05, "lights + residual ({:?}): {e_lit:?}", session.shadows());
+        assert!(e_lit.rmse < e_alone.rmse, "{e_lit:?} against {e_alone:?}");
+    }
 }
 
 #[test]
@@ -119,32 +153,36 @@ fn an_animated_frame_is_shadowed_by_its_own_pose() {
     // same image bit for bit only if the shot's shadows were traced through the posed strands;
     // for a bake rotated from the rest pose, and for one made at frame 23 itself (whose pose the
     // shot keeps and lends out).
-    let scene = hairbake::scene::Scene { lights: LightsDesc::On, ..common::default_animated(2000, 96, 72, common::deform(Deformer::Twist, 1.0, 24)) };
-    let mut shot = Session::new(scene.clone(), &Planning::AsWritten);
-    assert_eq!(shot.lights().len(), 1);
-    let options = BakeOptions { source: hairbake::bake::Source::Skin, ..Default::default() };
-    let never = AtomicBool::new(false);
-    let rest_frame = |shot: &Session| shot.frame(None, &shot.view(), &|_, _, _| {}).0;
-    let posed_still = |shot: &Session| {
-        let (pose, _) = shot.pose(Some(23));
-        let posed = hairbake::scene::Scene { skin: pose.skin.into_owned(), hair: pose.hair.into_owned(), motion: None, ..scene.clone() };
-        let mut still = Session::new(posed, &Planning::AsWritten);
-        still.use_bake(pose.attributes.into_owned(), None);
-        still
-    };
-    for bake_frame in [None, Some(23)] {
-        let (bake, _) = shot.bake(&options, bake_frame, &|_, _| {}, &never).unwrap();
-        shot.use_bake(bake.attributes, bake_frame);
-        let moving = shot.frame(Some(23), &shot.view(), &|_, _, _| {});
-        assert!(moving.1.shadows > std::time::Duration::ZERO, "a posed frame builds its own shadows");
-        let still = posed_still(&shot);
-        let fixed = still.frame(None, &still.view(), &|_, _, _| {});
-        assert!(fixed.1.shadows > std::time::Duration::ZERO);
-        assert!(moving.0.pixels == fixed.0.pixels, "baked at {bake_frame:?}: the shot's frame 23 is the posed still");
-        // A still builds its shadows once: the second frame reuses them.
-        let again = still.frame(None, &still.view(), &|_, _, _| {});
-        assert_eq!(again.1.shadows, std::time::Duration::ZERO);
-        assert!(again.0.pixels == fixed.0.pixels);
-        assert!(rest_frame(&shot).pixels != fixed.0.pixels);
+    // By both techniques.
+    for shadows in [ShadowsDesc::Maps, ShadowsDesc::Rays] {
+        let scene = hairbake::scene::Scene { lights: LightsDesc::On, shadows, ..common::default_animated(2000, 96, 72, common::deform(Deformer::Twist, 1.0, 24)) };
+        let mut shot = Session::new(scene.clone(), &Planning::AsWritten);
+        assert_eq!(shot.lights().len(), 1);
+        assert_eq!(shot.shadows() == Technique::Rays, shadows == ShadowsDesc::Rays);
+        let options = BakeOptions { source: hairbake::bake::Source::Skin, ..Default::default() };
+        let never = AtomicBool::new(false);
+        let rest_frame = |shot: &Session| shot.frame(None, &shot.view(), &|_, _, _| {}).0;
+        let posed_still = |shot: &Session| {
+            let (pose, _) = shot.pose(Some(23));
+            let posed = hairbake::scene::Scene { skin: pose.skin.into_owned(), hair: pose.hair.into_owned(), motion: None, ..scene.clone() };
+            let mut still = Session::new(posed, &Planning::AsWritten);
+            still.use_bake(pose.attributes.into_owned(), None);
+            still
+        };
+        for bake_frame in [None, Some(23)] {
+            let (bake, _) = shot.bake(&options, bake_frame, &|_, _| {}, &never).unwrap();
+            shot.use_bake(bake.attributes, bake_frame);
+            let moving = shot.frame(Some(23), &shot.view(), &|_, _, _| {});
+            assert!(moving.1.shadows > std::time::Duration::ZERO, "a posed frame builds its own shadows");
+            let still = posed_still(&shot);
+            let fixed = still.frame(None, &still.view(), &|_, _, _| {});
+            assert!(fixed.1.shadows > std::time::Duration::ZERO);
+            assert!(moving.0.pixels == fixed.0.pixels, "baked at {bake_frame:?}: the shot's frame 23 is the posed still");
+            // A still builds its shadows once: the second frame reuses them.
+            let again = still.frame(None, &still.view(), &|_, _, _| {});
+            assert_eq!(again.1.shadows, std::time::Duration::ZERO);
+            assert!(again.0.pixels == fixed.0.pixels);
+            assert!(rest_frame(&shot).pixels != fixed.0.pixels);
+        }
     }
 }

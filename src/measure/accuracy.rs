@@ -366,7 +366,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             d.material.normals,
             p.diffuse_size,
             p.specular_size,
-            if lit { format!(", {} shadowed lights", default.lights().len()) } else { String::new() }
+            if lit { format!(", {} shadowed lights ({})", default.lights().len(), default.shadows().name()) } else { String::new() }
         ),
         seconds: t.elapsed().as_secs_f64(),
         frame_seconds: t_frame.elapsed().as_secs_f64(),
@@ -374,22 +374,39 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         image,
         against: 0,
     });
-    if lit {
-        // The same path with the lights left to the virtual sphere: the seed's method alone.
-        log("the default path without lights");
+    // The same path with the other shadowing technique, and with the lights left to the virtual
+    // sphere (the seed's method alone).
+    use crate::scene::desc::{LightsDesc, ShadowsDesc};
+    let other = match default.shadows() {
+        crate::shading::lights::Technique::Rays => ShadowsDesc::Maps,
+        crate::shading::lights::Technique::Maps { .. } => ShadowsDesc::Rays,
+    };
+    let variants = [
+        ("default-path-rays", "the default path, lights shadowed by traced rays", LightsDesc::Auto, ShadowsDesc::Rays),
+        ("default-path-maps", "the default path, lights shadowed by deep shadow maps", LightsDesc::Auto, ShadowsDesc::Maps),
+        ("default-path-no-lights", "the default path, lights off: the seed's method on the whole map", LightsDesc::Off, ShadowsDesc::Auto),
+    ];
+    for (name, method, lights, shadows) in variants.into_iter().filter(|v| lit && (v.2 == LightsDesc::Off || v.3 == other)) {
+        log(method);
         let t = Instant::now();
-        let mut alone = scene.clone();
-        alone.lights = crate::scene::desc::LightsDesc::Off;
-        let mut session = Session::new(alone, &Planning::Plan(crate::plan::Request::default()));
+        let variant = Scene { lights, shadows, ..scene.clone() };
+        let mut session = Session::new(variant, &Planning::Plan(crate::plan::Request::default()));
         let (bake, _) = session.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
         session.adopt(bake, None);
         let t_frame = Instant::now();
         let (image, _) = session.frame(None, &view, &quiet);
         let (d, p) = (session.scene(), session.scene().prefilter);
         rungs.push(Rung {
-            name: "default-path-no-lights".into(),
-            method: "the default path, lights off: the seed's method on the whole map".into(),
-            parameters: format!("{:?} source, K={}, maps {}/{}", session.bake_options(&options).source, d.material.normals, p.diffuse_size, p.specular_size),
+            name: name.into(),
+            method: method.into(),
+            parameters: format!(
+                "{:?} source, K={}, maps {}/{}{}",
+                session.bake_options(&options).source,
+                d.material.normals,
+                p.diffuse_size,
+                p.specular_size,
+                if session.lights().is_empty() { String::new() } else { format!(", {} shadowed lights ({})", session.lights().len(), session.shadows().name()) }
+            ),
             seconds: t.elapsed().as_secs_f64(),
             frame_seconds: t_frame.elapsed().as_secs_f64(),
             error: compare(&image, &truth.0, &mask),

@@ -41,6 +41,7 @@ use crate::accel::SkinBvh;
 use crate::bake::Source;
 use crate::environment::LatLong;
 use crate::environment::lights::{ExtractOptions, Light, extract};
+use crate::shading::lights::Technique;
 use crate::environment::prefilter::{self, Params, Prefiltered};
 use crate::occlusion;
 use crate::environment::luminance;
@@ -87,6 +88,11 @@ pub mod cost {
     pub const REFERENCE_PER_SAMPLE: f64 = 3.4e-6;
     /// A light's shadow ray, per tessellated vertex and frame (`shading::lights`).
     pub const SHADOW_RAY: f64 = 1.0e-6;
+    /// A deep shadow map (`shading::shadow_map`): per piece of a segment (two passes and the
+    /// sort), per texel, and per lookup of a shading point (with its ray against the skin).
+    pub const SHADOW_MAP_PER_PIECE: f64 = 25e-9;
+    pub const SHADOW_MAP_PER_TEXEL: f64 = 2e-9;
+    pub const SHADOW_MAP_LOOKUP: f64 = 0.35e-6;
 }
 
 /// What counts as a light once lights are on: at most 0.05 sr, 8x the mean luminance, 1 % of
@@ -97,8 +103,8 @@ pub const LIGHTS: ExtractOptions = ExtractOptions { contrast: 8.0, max_solid_ang
 pub const TURN_ON_SHARE: f32 = 0.05;
 
 /// The lights decision: the lights (empty: off), the residual map the seed's method shades (when
-/// there are lights) and the choice as the plan shows it. `frames` x `vertices` shading points.
-pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<LatLong>, Choice) {
+/// there are lights), the choice as the plan shows it and how their shadows are found (`shadows`). `frames` x `vertices` shading points.
+pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<LatLong>, Choice, Technique) {
     use crate::scene::desc::LightsDesc;
     let forced = scene.lights == LightsDesc::On;
     let (found, residual) = extract(&scene.environment, &LIGHTS);
@@ -108,13 +114,11 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
         .map(|l| format!("{:.1} % in a {:.1}-degree cone", 100.0 * l.share, l.angular_radius().to_degrees()))
         .collect::<Vec<_>>()
         .join(", ");
-    let segments = scene.hair.n_points().saturating_sub(scene.hair.n_strands()) as f64;
-    let skin_rays = scene.skin.positions.len() as f64 * f64::from(crate::shading::lights::SKIN_SHADOW_RAYS);
-    let cost = frames * (segments * cost::HAIR_BVH_PER_SEGMENT + (vertices + skin_rays) * found.len() as f64 * cost::SHADOW_RAY);
+    let (technique, cost, why) = shadows(scene, &found, frames, vertices);
     // Off: nothing to shade apart, and the lights found (if any) claimed as the error.
     let off = |reason: String| {
         let tolerance = (!found.is_empty()).then_some(share);
-        (Vec::new(), None, Choice { effect: "lights".into(), decision: "off".into(), reason, cost_seconds: 0.0, tolerance })
+        (Vec::new(), None, Choice { effect: "lights".into(), decision: "off".into(), reason, cost_seconds: 0.0, tolerance }, Technique::Rays)
     };
     if scene.lights == LightsDesc::Off {
         return off(if found.is_empty() { "set by the scene".into() } else { format!("set by the scene; the virtual sphere lights {listed} unshadowed") });
@@ -131,9 +135,9 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
     }
     let choice = Choice {
         effect: "lights".into(),
-        decision: format!("on, {} shadowed", found.len()),
+        decision: format!("on, {} shadowed ({})", found.len(), technique.name()),
         reason: format!(
-            "{}{} the virtual sphere cannot shadow carry {:.1} % of the light ({listed}): a traced shadow ray per point and light, the seed's method on the residual",
+            "{}{} the virtual sphere cannot shadow carry {:.1} % of the light ({listed}): {why}, the seed's method on the residual",
             if forced { "set by the scene; " } else { "" },
             if found.len() == 1 { "1 compact region".to_string() } else { format!("{} compact regions", found.len()) },
             100.0 * share
@@ -141,7 +145,42 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
         cost_seconds: cost,
         tolerance: None,
     };
-    (found, residual, choice)
+    (found, residual, choice, technique)
+}
+
+/// How the lights' shadows through the strands are found for `lights` over `frames` x
+/// `vertices` shading points: the scene's choice, or the cheaper of a traced ray per point (a
+/// BVH of the segments per frame) and a deep shadow map per light (its pieces and texels per
+/// frame, a lookup per point); the technique, its cost and the reason.
+pub fn shadows(scene: &Scene, lights: &[Light], frames: f64, vertices: f64) -> (Technique, f64, String) {
+    use crate::scene::desc::ShadowsDesc;
+    let segments = scene.hair.n_points().saturating_sub(scene.hair.n_strands()) as f64;
+    let points = (vertices + scene.skin.positions.len() as f64 * f64::from(crate::shading::lights::SKIN_SHADOW_RAYS)) * lights.len() as f64;
+    let rays = frames * (segments * cost::HAIR_BVH_PER_SEGMENT + points * cost::SHADOW_RAY);
+    let resolution = crate::shading::shadow_map::RESOLUTION;
+    let map_cost = || {
+        let build: f64 = lights
+            .iter()
+            .map(|l| {
+                let (texels, pieces) = crate::shading::shadow_map::DeepShadowMap::size(&scene.hair, l.direction, resolution);
+                texels as f64 * cost::SHADOW_MAP_PER_TEXEL + pieces as f64 * cost::SHADOW_MAP_PER_PIECE
+            })
+            .sum();
+        frames * (build + points * cost::SHADOW_MAP_LOOKUP)
+    };
+    let maps_named = format!("a deep shadow map of the strands per light ({resolution} texels across)");
+    match scene.shadows {
+        ShadowsDesc::Rays => (Technique::Rays, rays, "set by the scene: a traced shadow ray per point and light".into()),
+        ShadowsDesc::Maps => (Technique::Maps { resolution }, map_cost(), format!("set by the scene: {maps_named}")),
+        ShadowsDesc::Auto => {
+            let maps = map_cost();
+            if maps < rays {
+                (Technique::Maps { resolution }, maps, format!("{maps_named}, est. {maps:.2} s against {rays:.2} s for a traced ray per point"))
+            } else {
+                (Technique::Rays, rays, format!("a traced shadow ray per point and light, est. {rays:.2} s against {maps:.2} s for {maps_named}"))
+            }
+        }
+    }
 }
 
 /// The default target: a per-point relative RMS of 25 % on the probes. Image differences are
@@ -209,6 +248,9 @@ pub struct Plan {
     pub lights: Vec<Light>,
     /// Their share of the environment's light, in [0, 1].
     pub light_share: f64,
+    /// How their shadows through the strands are found.
+    #[serde(skip)]
+    pub shadows: Technique,
 }
 
 impl Plan {
@@ -222,6 +264,12 @@ impl Plan {
         scene.prefilter.diffuse_size = self.diffuse_map_size;
         scene.prefilter.specular_size = self.specular_map_size;
         scene.lights = if self.lights.is_empty() { crate::scene::desc::LightsDesc::Off } else { crate::scene::desc::LightsDesc::On };
+        if !self.lights.is_empty() {
+            scene.shadows = match self.shadows {
+                Technique::Rays => crate::scene::desc::ShadowsDesc::Rays,
+                Technique::Maps { .. } => crate::scene::desc::ShadowsDesc::Maps,
+            };
+        }
     }
 
     /// The plan's decisions on one line.
@@ -552,6 +600,11 @@ fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
     OcclusionPlan { source, inner_radius, calibrate, choices }
 }
 
+/// The tessellated hair vertices of one frame of `scene` (the points the shading costs count).
+pub fn shading_points(scene: &Scene) -> f64 {
+    (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.view.tessellation as usize + scene.hair.n_strands()) as f64
+}
+
 /// What the environment half of a plan reads: the environment, the shading inputs, the scene's
 /// fixed settings, the size of the shot and the target. Nothing else, so that its result can be
 /// kept under `key` (`cache`).
@@ -582,7 +635,7 @@ impl<'a> EnvironmentInputs<'a> {
             prefilter: scene.prefilter,
             fixed: scene.fixed,
             frames: scene.motion.as_ref().map_or(1, |m| m.n_frames()) as f64,
-            vertices: (scene.hair.n_points().saturating_sub(scene.hair.n_strands()) * scene.view.tessellation as usize + scene.hair.n_strands()) as f64,
+            vertices: shading_points(scene),
             target_error: request.target_error,
             lights: false,
         }
@@ -667,7 +720,7 @@ pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> 
     choices.extend(occ.choices.iter().cloned());
 
     let mut inputs = EnvironmentInputs::of(scene, inner_radius, request);
-    let (lights, residual, light_choice) = self::lights(scene, inputs.frames, inputs.vertices);
+    let (lights, residual, light_choice, shadows) = self::lights(scene, inputs.frames, inputs.vertices);
     if let Some(residual) = &residual {
         inputs.environment = residual;
         inputs.lights = true;
@@ -772,6 +825,7 @@ pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> 
         occlusion: occ,
         light_share: lights.iter().map(|l| f64::from(l.share)).sum(),
         lights,
+        shadows,
     };
     (plan, env)
 }

@@ -323,6 +323,27 @@ pub struct ShadingDesc {
     /// did before the field existed.
     #[serde(skip_serializing_if = "LightsDesc::is_auto")]
     pub lights: LightsDesc,
+    /// How the lights' shadows through the strands are found: `auto` (the planner's choice, the
+    /// cheaper at the scene's size), `rays` (a traced ray per shading point and light) or `maps`
+    /// (a deep shadow map of the strands per light). Not written when `auto`.
+    #[serde(skip_serializing_if = "ShadowsDesc::is_auto")]
+    pub shadows: ShadowsDesc,
+}
+
+/// How the lights' shadows through the strands are found.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ShadowsDesc {
+    #[default]
+    Auto,
+    Rays,
+    Maps,
+}
+
+impl ShadowsDesc {
+    pub fn is_auto(&self) -> bool {
+        *self == ShadowsDesc::Auto
+    }
 }
 
 /// Whether bright compact regions of the environment become shadowed lights.
@@ -353,6 +374,7 @@ impl Default for ShadingDesc {
             diffuse_map_size: None,
             specular_map_size: None,
             lights: LightsDesc::Auto,
+            shadows: ShadowsDesc::Auto,
         }
     }
 }

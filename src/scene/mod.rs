@@ -316,6 +316,8 @@ pub struct Scene {
     pub fixed: Fixed,
     /// Whether the environment's compact bright regions are shadowed lights (`auto`: planned).
     pub lights: LightsDesc,
+    /// How their shadows through the strands are found (`auto`: planned).
+    pub shadows: crate::scene::desc::ShadowsDesc,
     /// What the build left out of the files it read.
     pub dropped: Dropped,
 }
@@ -485,6 +487,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         },
         fixed: Fixed { normals: s.normals.is_some(), maps: s.diffuse_map_size.is_some() || s.specular_map_size.is_some() },
         lights: s.lights,
+        shadows: s.shadows,
         bake_hash,
         motion,
         dropped,

@@ -27,6 +27,7 @@
 //! the cone drawn from a hash of the point (a pixel averages many), a skin vertex
 //! `SKIN_SHADOW_RAYS` stratified over it (a vertex stands for the skin around it).
 
+use super::shadow_map::{DeepShadowMap, SkinFront};
 use super::{HairRadiance, HairSample, Material, Prefiltering, Shader};
 use crate::accel::{HairBvh, SkinBvh};
 use crate::bake::transmittance;
@@ -35,7 +36,11 @@ use crate::sampling::{splitmix, uniforms};
 use crate::skin::Mesh;
 use crate::strands::Hair;
 use glam::Vec3;
+use rayon::prelude::*;
 use std::f32::consts::PI;
+
+/// The lobe value (per steradian) below which a light's glint is left out (`light_hair`).
+pub const NO_GLINT: f32 = 1e-5;
 
 /// Shadow rays per skin vertex and light.
 pub const SKIN_SHADOW_RAYS: u32 = 4;
@@ -43,11 +48,7 @@ pub const SKIN_SHADOW_RAYS: u32 = 4;
 /// The direction of the light's cone (axis `l`, `cos alpha = c`) for uniforms `u`, `v` in [0,1):
 /// uniform in solid angle.
 pub fn in_cone(l: Vec3, c: f32, u: f32, v: f32) -> Vec3 {
-    let cos_t = 1.0 - u * (1.0 - c);
-    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
-    let (a, b) = l.any_orthonormal_pair();
-    let (s, co) = (std::f32::consts::TAU * v).sin_cos();
-    (cos_t * l + sin_t * (co * a + s * b)).normalize_or(l)
+    super::reference::around(l, 1.0 - u * (1.0 - c), std::f32::consts::TAU * v)
 }
 
 /// `E[sin(T, w)]` over the cone of unit axis `l` and `cos alpha = c` (w uniform in solid angle),
@@ -90,7 +91,9 @@ pub fn light_hair(light: &Light, material: &Material, widened: f32, t: Vec3, v: 
     let alpha = light.angular_radius();
     let l = light.direction;
     let diffuse = if material.diffuse != Vec3::ZERO { material.diffuse * power * (mean_sine(t, l, alpha.cos()) / (PI * PI)) } else { Vec3::ZERO };
-    let specular = if material.specular != Vec3::ZERO {
+    // Away from the glint, where the lobe's peak bounds it under `NO_GLINT` per steradian (at
+    // most 1e-4 of the light's diffuse for like colours), the quadrature is skipped.
+    let specular = if material.specular != Vec3::ZERO && super::reference::cone_phong_bound(t, v, l, widened) >= NO_GLINT {
         material.specular * power * super::reference::cone_phong(t, v, l, widened)
     } else {
         Vec3::ZERO
@@ -103,65 +106,151 @@ pub fn light_skin(light: &Light, albedo: Vec3, n: Vec3) -> Vec3 {
     albedo * light.power.as_vec3().min(Vec3::splat(f32::MAX)) * (n.dot(light.direction).max(0.0) / PI)
 }
 
-/// What shadows the lights in one frame: BVHs of its strands and skin (built per frame: the
-/// strands move), the strand opacity and the skin's contact distance.
+/// How the lights' shadows through the strands are found (the skin's are always traced).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Technique {
+    /// A ray per shading point and light through a BVH of the frame's strand segments.
+    Rays,
+    /// A deep shadow map per light of the frame's strands (`shadow_map`), `resolution` texels
+    /// across.
+    Maps { resolution: u32 },
+}
+
+impl Technique {
+    /// The technique in a word or two, for plans and ladders.
+    pub fn name(&self) -> String {
+        match self {
+            Technique::Rays => "rays".into(),
+            Technique::Maps { resolution } => format!("maps {resolution}"),
+        }
+    }
+}
+
+/// What the strands of a frame hold back from the lights.
+enum Strands {
+    Traced(HairBvh),
+    /// One map per light, in the lights' order, with the skin's front towards it (which points'
+    /// rays against the skin can be skipped).
+    Mapped(Vec<(DeepShadowMap, SkinFront)>),
+}
+
+/// What shadows the lights in one frame: its strands (a BVH, or a deep shadow map per light;
+/// built per frame: the strands move), a BVH of its skin, the strand opacity and the skin's
+/// contact distance.
 pub struct Shadows {
-    hair: HairBvh,
+    strands: Strands,
     skin: SkinBvh,
     opacity: f32,
     contact: f32,
 }
 
 impl Shadows {
-    /// The shadowing geometry of a frame's `hair` and `skin`, strands of opacity `opacity`.
+    /// The shadowing geometry of a frame's `hair` and `skin`, strands of opacity `opacity`,
+    /// traced.
     pub fn new(hair: &Hair, skin: &Mesh, opacity: f32) -> Shadows {
-        Shadows { hair: HairBvh::new(hair), skin: SkinBvh::new(skin), opacity, contact: transmittance::skin_contact_of(skin) }
+        Self::build(hair, skin, opacity, &[], Technique::Rays)
     }
 
-    /// The bytes of its BVHs, roughly (a capsule and its share of the tree per segment, a
-    /// triangle and its share per skin triangle).
+    /// The same by `technique`: maps (towards each of `lights`, built in parallel) or a BVH.
+    pub fn build(hair: &Hair, skin: &Mesh, opacity: f32, lights: &[Light], technique: Technique) -> Shadows {
+        let (strands, skin_bvh) = rayon::join(
+            || match technique {
+                Technique::Rays => Strands::Traced(HairBvh::new(hair)),
+                Technique::Maps { resolution } => Strands::Mapped(
+                    lights
+                        .par_iter()
+                        .map(|l| rayon::join(|| DeepShadowMap::new(hair, l.direction, opacity, resolution), || SkinFront::new(skin, l.direction, l.angular_radius())))
+                        .collect(),
+                ),
+            },
+            || SkinBvh::new(skin),
+        );
+        Shadows { strands, skin: skin_bvh, opacity, contact: transmittance::skin_contact_of(skin) }
+    }
+
+    /// The bytes of its BVHs and maps, roughly (a capsule and its share of the tree per
+    /// segment, a triangle and its share per skin triangle).
     pub fn approximate_bytes(&self) -> u64 {
-        self.hair.n_segments() as u64 * 80 + self.skin.n_triangles() as u64 * 96
+        let strands = match &self.strands {
+            Strands::Traced(bvh) => bvh.n_segments() as u64 * 80,
+            Strands::Mapped(maps) => maps.iter().map(|(map, front)| map.bytes() + front.bytes()).sum(),
+        };
+        strands + self.skin.n_triangles() as u64 * 96
     }
 
-    /// `approximate_bytes` of the shadows `new` would build for `hair` and `skin`.
-    pub fn estimate_bytes(hair: &Hair, skin: &Mesh) -> u64 {
-        hair.n_points().saturating_sub(hair.n_strands()) as u64 * 80 + skin.triangles.len() as u64 * 96
+    /// `approximate_bytes` of the shadows `build` would make.
+    pub fn estimate_bytes(hair: &Hair, skin: &Mesh, lights: &[Light], technique: Technique) -> u64 {
+        let strands = match technique {
+            Technique::Rays => hair.n_points().saturating_sub(hair.n_strands()) as u64 * 80,
+            Technique::Maps { resolution } => {
+                let front = u64::from(SkinFront::RESOLUTION + 1).pow(2) * 4;
+                lights.iter().map(|l| DeepShadowMap::estimate_bytes(hair, l.direction, resolution) + front).sum()
+            }
+        };
+        strands + skin.triangles.len() as u64 * 96
     }
 
-    /// Mean transmittance from hair sample `s` towards `light`: one ray to a point of its cone
-    /// drawn from a hash of the sample.
-    pub fn hair_to(&self, s: &HairSample, light: &Light) -> f32 {
-        let key = splitmix(((s.strand as u64) << 24) ^ s.vertex as u64 ^ 0x6C69_6768_7473);
-        let r = uniforms(key, 0);
-        self.from_hair(s, in_cone(light.direction, light.angular_radius().cos(), r[0], r[1]))
+    /// Mean transmittance from hair sample `s` towards `light`, the `index`th: one ray to a
+    /// point of its cone drawn from a hash of the sample.
+    pub fn hair_to(&self, s: &HairSample, index: usize, light: &Light) -> f32 {
+        let ray = || {
+            let key = splitmix(((s.strand as u64) << 24) ^ s.vertex as u64 ^ 0x6C69_6768_7473);
+            let r = uniforms(key, 0);
+            in_cone(light.direction, light.angular_radius().cos(), r[0], r[1])
+        };
+        match &self.strands {
+            // The skin's front clears most points without their ray.
+            Strands::Mapped(maps) => {
+                let (map, front) = &maps[index];
+                let tmin = s.width.max(1e-6);
+                if !front.clear(s.position) && self.skin.blocks_from(s.position, ray(), tmin) { 0.0 } else { map.transmittance(s.position, tmin) }
+            }
+            Strands::Traced(_) => self.from_hair(s, index, ray()),
+        }
     }
 
-    /// Mean transmittance from skin vertex `index` at `position` towards `light`, over
-    /// `SKIN_SHADOW_RAYS` rays stratified over its cone.
-    pub fn skin_to(&self, index: usize, position: Vec3, light: &Light) -> f32 {
+    /// Mean transmittance from skin vertex `vertex` at `position` towards `light`, the
+    /// `index`th, over `SKIN_SHADOW_RAYS` rays stratified over its cone.
+    pub fn skin_to(&self, vertex: usize, position: Vec3, index: usize, light: &Light) -> f32 {
         let c = light.angular_radius().cos();
-        let key = splitmix(index as u64 ^ 0x736B_696E_7368);
+        let key = splitmix(vertex as u64 ^ 0x736B_696E_7368);
         let mut sum = 0.0;
         for j in 0..SKIN_SHADOW_RAYS {
             let r = uniforms(key, j);
-            sum += self.from_skin(position, in_cone(light.direction, c, r[0], r[1]));
+            sum += self.from_skin(position, index, in_cone(light.direction, c, r[0], r[1]));
         }
         sum / SKIN_SHADOW_RAYS as f32
     }
 
-    /// Transmittance from hair sample `s` along unit `d`.
-    pub fn from_hair(&self, s: &HairSample, d: Vec3) -> f32 {
-        let skip = transmittance::own_spans(s.strand, s.span_start);
+    /// Transmittance from hair sample `s` along unit `d` towards the `index`th light (a map
+    /// looks up the strands along the light's axis).
+    pub fn from_hair(&self, s: &HairSample, index: usize, d: Vec3) -> f32 {
         let tmin = s.width.max(1e-6);
-        let ray = transmittance::Ray { origin: s.position, dir: d, tmin, tmax: f32::INFINITY };
-        transmittance::through_skin_and_hair(&self.skin, &self.hair, ray, tmin, self.opacity, skip)
+        match &self.strands {
+            Strands::Traced(hair) => {
+                let skip = transmittance::own_spans(s.strand, s.span_start);
+                let ray = transmittance::Ray { origin: s.position, dir: d, tmin, tmax: f32::INFINITY };
+                transmittance::through_skin_and_hair(&self.skin, hair, ray, tmin, self.opacity, skip)
+            }
+            Strands::Mapped(maps) => self.through_skin_and_map(s.position, d, tmin, &maps[index]),
+        }
     }
 
-    /// Transmittance from the skin point `position` along unit `d`.
-    pub fn from_skin(&self, position: Vec3, d: Vec3) -> f32 {
-        let ray = transmittance::Ray { origin: position, dir: d, tmin: self.contact, tmax: f32::INFINITY };
-        transmittance::through_skin_and_hair(&self.skin, &self.hair, ray, self.contact, self.opacity, |_, _| false)
+    /// Transmittance from the skin point `position` along unit `d` towards the `index`th light.
+    pub fn from_skin(&self, position: Vec3, index: usize, d: Vec3) -> f32 {
+        match &self.strands {
+            Strands::Traced(hair) => {
+                let ray = transmittance::Ray { origin: position, dir: d, tmin: self.contact, tmax: f32::INFINITY };
+                transmittance::through_skin_and_hair(&self.skin, hair, ray, self.contact, self.opacity, |_, _| false)
+            }
+            Strands::Mapped(maps) => self.through_skin_and_map(position, d, self.contact, &maps[index]),
+        }
+    }
+
+    /// 0 where the ray from `origin` along `d` meets the skin beyond `contact` (traced unless
+    /// the skin's front clears it), else the map's transmittance from `contact` nearer the light.
+    fn through_skin_and_map(&self, origin: Vec3, d: Vec3, contact: f32, (map, front): &(DeepShadowMap, SkinFront)) -> f32 {
+        if !front.clear(origin) && self.skin.blocks_from(origin, d, contact) { 0.0 } else { map.transmittance(origin, contact) }
     }
 }
 
@@ -187,10 +276,10 @@ impl Shader for Lit<'_> {
     fn hair(&self, s: &HairSample) -> Vec3 {
         let mut c = self.residual.hair(s);
         let (t, v) = (s.tangent.normalize_or(Vec3::Z), s.view.normalize_or(Vec3::Z));
-        for (light, &widened) in self.lights.iter().zip(&self.widened) {
+        for (index, (light, &widened)) in self.lights.iter().zip(&self.widened).enumerate() {
             let lit = light_hair(light, &self.residual.material, widened, t, v).total();
             if lit.max_element() > 0.0 {
-                let through = self.shadows.hair_to(s, light);
+                let through = self.shadows.hair_to(s, index, light);
                 if through > 0.0 {
                     c += lit * through;
                 }
@@ -201,10 +290,10 @@ impl Shader for Lit<'_> {
 
     fn skin(&self, index: usize, position: Vec3, n: Vec3) -> Vec3 {
         let mut c = self.residual.skin(index, position, n);
-        for light in self.lights {
+        for (l, light) in self.lights.iter().enumerate() {
             let lit = light_skin(light, self.residual.skin_colour, n);
             if lit.max_element() > 0.0 {
-                let through = self.shadows.skin_to(index, position, light);
+                let through = self.shadows.skin_to(index, position, l, light);
                 if through > 0.0 {
                     c += lit * through;
                 }
@@ -338,11 +427,11 @@ mod tests {
         // A point on strand 0's first span, inside its capsule.
         let s = HairSample { position: Vec3::new(-0.01, 0.0, 0.0), tangent: Vec3::X, view: Vec3::Y, n_o: Vec3::Z, h_o: 0.5, strand: 0, span_start: 0, vertex: 0, width: 0.05 };
         // Down and sideways (out through its own capsules only): unshadowed.
-        assert_eq!(shadows.from_hair(&s, Vec3::new(0.0, -0.6, -0.8)), 1.0);
+        assert_eq!(shadows.from_hair(&s, 0, Vec3::new(0.0, -0.6, -0.8)), 1.0);
         // Straight up, through strand 1: one crossing.
-        assert!((shadows.from_hair(&s, Vec3::Z) - 0.15).abs() < 1e-6);
+        assert!((shadows.from_hair(&s, 0, Vec3::Z) - 0.15).abs() < 1e-6);
         // Along its own strand past the skipped spans: strand 0 has no third span, so nothing.
-        assert_eq!(shadows.from_hair(&s, Vec3::X), 1.0);
+        assert_eq!(shadows.from_hair(&s, 0, Vec3::X), 1.0);
     }
 
     #[test]
@@ -352,9 +441,9 @@ mod tests {
         let skin = crate::skin::Mesh::torus(10.0, 0.5, 8, 6);
         let shadows = Shadows::new(&hair, &skin, 0.85);
         // Away from the torus (whose tube lies at radius 10 in the z = 0 plane).
-        assert!((shadows.from_skin(Vec3::ZERO, Vec3::Z) - 0.15).abs() < 1e-6);
-        assert_eq!(shadows.from_skin(Vec3::ZERO, Vec3::new(0.0, 0.6, 0.8)), 1.0);
+        assert!((shadows.from_skin(Vec3::ZERO, 0, Vec3::Z) - 0.15).abs() < 1e-6);
+        assert_eq!(shadows.from_skin(Vec3::ZERO, 0, Vec3::new(0.0, 0.6, 0.8)), 1.0);
         // The torus's tube blocks a ray aimed into it.
-        assert_eq!(shadows.from_skin(Vec3::new(5.0, 0.3, 0.1), Vec3::X), 0.0);
+        assert_eq!(shadows.from_skin(Vec3::new(5.0, 0.3, 0.1), 0, Vec3::X), 0.0);
     }
 }

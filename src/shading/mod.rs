@@ -30,6 +30,7 @@
 pub mod lights;
 pub mod prefiltering;
 pub mod reference;
+pub mod shadow_map;
 
 pub use prefiltering::Prefiltering;
 

@@ -108,7 +108,7 @@ impl EnvSampler {
 }
 
 /// A unit vector in the frame (u, w, n) at polar angle `cos_t` from `n`, azimuth `phi`.
-fn around(n: Vec3, cos_t: f32, phi: f32) -> Vec3 {
+pub(crate) fn around(n: Vec3, cos_t: f32, phi: f32) -> Vec3 {
     let (a, b) = n.any_orthonormal_pair();
     let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
     let (s, c) = phi.sin_cos();
@@ -180,6 +180,15 @@ pub fn cone_phong(t: Vec3, v: Vec3, w: Vec3, p: f32) -> f32 {
         sum += wt * c.powf(p);
     }
     norm * peak.powf(p) * sum * end / PI
+}
+
+/// An upper bound of `cone_phong(t, v, w, p)`: the normalised lobe at its peak over the cone,
+/// `((p+1)/2pi) max(0, a + b)^p`.
+pub fn cone_phong_bound(t: Vec3, v: Vec3, w: Vec3, p: f32) -> f32 {
+    let v_t = v.dot(t);
+    let t_w = t.dot(w);
+    let peak = -v_t * t_w + (1.0 - v_t * v_t).max(0.0).sqrt() * (1.0 - t_w * t_w).max(0.0).sqrt();
+    (p + 1.0) / TAU * peak.max(0.0).powf(p)
 }
 
 /// The lighting a reference integral needs: the environment, its sampler and the Phong
@@ -658,6 +667,7 @@ mod tests {
                 let d = around(centre.as_vec3().normalize_or(t), 1.0 - 0.05 * r[1], TAU * r[2]);
                 let (got, expect) = (f64::from(cone_phong(t, v, d, p)), brute(d.as_dvec3()));
                 assert!((got - expect).abs() <= 2e-4 * expect.max(1e-3), "p {p} v {v} dir {d}: {got} vs {expect}");
+                assert!(got <= f64::from(cone_phong_bound(t, v, d, p)) * (1.0 + 1e-5), "the bound holds at {d}");
             }
             // Over the sphere: a density.
             let total = sphere_sum(600, 1200, |d, dw| f64::from(cone_phong(t, v, d.as_vec3(), p)) * dw);
