@@ -32,7 +32,36 @@ paths:
       summary: This document.
       responses:
         "200": {description: The OpenAPI document, application/yaml.}
+  /:
+    get:
+      summary: The web viewer (HTML; its script and style at /viewer.js and /viewer.css, embedded in the binary).
+      responses:
+        "200": {description: "text/html, with a Content-Security-Policy allowing this origin only."}
+  /viewer.js:
+    get:
+      summary: The viewer's script.
+      responses:
+        "200": {description: text/javascript}
+  /viewer.css:
+    get:
+      summary: The viewer's style.
+      responses:
+        "200": {description: text/css}
+  /scene.schema.json:
+    get:
+      summary: The JSON Schema of scene files (proto/scene.schema.json), which the viewer checks a scene against before sending it.
+      responses:
+        "200": {description: application/schema+json}
   /v1/bakes:
+    get:
+      summary: Bakes newest first (by first submission, then id), all or of one state, a page at a time.
+      parameters:
+        - {name: limit, in: query, schema: {type: integer, minimum: 1, maximum: 100, default: 20}}
+        - {name: after, in: query, schema: {type: string}, description: The last bake id of the previous page (its `next`).}
+        - {name: state, in: query, schema: {type: string, enum: [queued, running, succeeded, failed, canceled]}}
+      responses:
+        "200": {description: "{\"bakes\": [Bake], \"next\": id | null}"}
+        "400": {$ref: "#/components/responses/Problem"}
     post:
       summary: Queue a bake. The id is a content hash of the normalised request, so an identical request returns the same bake.
       parameters:
@@ -198,3 +227,4 @@ components:
           type: [array, "null"]
           description: The occlusion plan the bake followed (source and inner sphere), once it ran; each item {effect, decision, reason, cost_seconds, tolerance}.
           items: {type: object}
+        frames: {type: integer, minimum: 1, description: "The frames of its shot (0 to frames - 1 at /frames/{n})."}

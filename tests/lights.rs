@@ -186,3 +186,25 @@ fn an_animated_frame_is_shadowed_by_its_own_pose() {
         }
     }
 }
+
+#[test]
+fn a_deep_shadow_map_keeps_to_its_budget_on_strands_long_across_the_light() {
+    use hairbake::environment::lights::Light;
+    use hairbake::shading::shadow_map::{DeepShadowMap, MAX_PIECES, RESOLUTION};
+    // 40,000 one-segment strands straight across the light's view: at full resolution each
+    // would be cut into about a thousand pieces, 41 million in all.
+    let strands: Vec<Vec<glam::Vec3>> = (0..40_000).map(|i| {
+        let y = i as f32 / 20_000.0 - 1.0;
+        vec![glam::Vec3::new(-1.0, y, 0.5), glam::Vec3::new(1.0, y, 0.5)]
+    }).collect();
+    let mut scene = sunlit(500, 64, 48, (35.0, -120.0, 2.5, 450.0), LightsDesc::On);
+    scene.hair = hairbake::strands::Hair::from_strands(&strands, 0.001);
+    scene.shadows = ShadowsDesc::Maps;
+    let light = Light { direction: glam::Vec3::Z, solid_angle: 1e-3, radiance: glam::Vec3::splat(100.0), power: glam::DVec3::splat(0.1), share: 0.5, texels: 4 };
+    assert!(DeepShadowMap::size(&scene.hair, light.direction, RESOLUTION).1 > MAX_PIECES);
+    let (technique, _, reason) = hairbake::plan::shadows(&scene, &[light], 1.0, 1e6);
+    let Technique::Maps { resolution } = technique else { panic!("{technique:?}: {reason}") };
+    assert!((16..RESOLUTION).contains(&resolution), "{resolution}");
+    let (_, pieces) = DeepShadowMap::size(&scene.hair, light.direction, resolution);
+    assert!(pieces <= MAX_PIECES && pieces > MAX_PIECES / 2, "{pieces} pieces at {resolution}");
+}

@@ -1051,7 +1051,24 @@ fn every_status_a_route_answered_is_in_the_openapi_document() {
     {
         let dir = tempfile::tempdir().unwrap();
         let server = Server::start(dir.path());
-        for path in ["/healthz", "/readyz", "/metrics", "/openapi.yaml", "/v1/jobs", "/v1/jobs?limit=0", "/v1/jobs/0000", "/v1/bakes/0000", "/v1/bakes/0000/events", "/v1/bakes/0000/frames/0"] {
+        for path in [
+            "/healthz",
+            "/readyz",
+            "/metrics",
+            "/openapi.yaml",
+            "/",
+            "/viewer.js",
+            "/viewer.css",
+            "/scene.schema.json",
+            "/v1/bakes",
+            "/v1/bakes?state=nope",
+            "/v1/jobs",
+            "/v1/jobs?limit=0",
+            "/v1/jobs/0000",
+            "/v1/bakes/0000",
+            "/v1/bakes/0000/events",
+            "/v1/bakes/0000/frames/0",
+        ] {
             server.get(path);
         }
         let slow = server.post_json("/v1/bakes", SLOW).body_json()["id"].as_str().unwrap().to_string();
@@ -1298,5 +1315,49 @@ fn a_server_on_a_shared_store_serves_from_it_after_losing_its_cache_and_is_unrea
     assert_eq!(other.status, 200);
     assert!(data.join("cache/bakes").join(format!("{id}.hbake")).is_file());
     assert_eq!(server.get(&format!("/v1/bakes/{id}")).body_json()["state"], "succeeded", "not baked again");
+    server.stop();
+}
+
+#[test]
+fn the_viewer_page_and_the_bakes_list_are_served() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    // The page, its script, style and the scene schema, from the binary.
+    let page = server.get("/");
+    assert_eq!(page.status, 200);
+    assert_eq!(page.header("content-type"), Some("text/html; charset=utf-8"));
+    assert!(page.header("content-security-policy").unwrap().starts_with("default-src 'self'"));
+    let html = String::from_utf8(page.body).unwrap();
+    assert!(html.contains(r#"<body data-token="none">"#) && html.contains(r#"src="/viewer.js""#), "{html}");
+    assert_eq!(server.get("/viewer.js").header("content-type"), Some("text/javascript; charset=utf-8"));
+    assert_eq!(server.get("/viewer.css").header("content-type"), Some("text/css; charset=utf-8"));
+    let schema = server.get("/scene.schema.json");
+    assert_eq!(schema.body, std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/proto/scene.schema.json")).unwrap());
+    // Two bakes, the second animated (3 frames): newest first, filtered by state, paged.
+    let first = baked(&server);
+    let animated = r#"{"scene": {"animation": {"deform": {"frames": 3}}}, "strands": 300, "source": "skin"}"#;
+    let second = server.post_json("/v1/bakes", animated).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&second)["frames"], 3);
+    assert_eq!(server.get(&format!("/v1/bakes/{first}")).body_json()["frames"], 1);
+    let ids = |query: &str| -> (Vec<String>, serde_json::Value) {
+        let v = server.get(&format!("/v1/bakes{query}")).body_json();
+        (v["bakes"].as_array().unwrap().iter().map(|b| b["id"].as_str().unwrap().to_string()).collect(), v["next"].clone())
+    };
+    assert_eq!(ids(""), (vec![second.clone(), first.clone()], serde_json::Value::Null));
+    assert_eq!(ids("?limit=1"), (vec![second.clone()], serde_json::json!(second)));
+    assert_eq!(ids(&format!("?limit=1&after={second}")).0, vec![first.clone()]);
+    assert_eq!(ids("?state=succeeded").0.len(), 2);
+    assert!(ids("?state=queued").0.is_empty());
+    // Whole status documents, as GET /v1/bakes/{id} gives them.
+    let listed = server.get("/v1/bakes?limit=1").body_json()["bakes"][0].clone();
+    assert_eq!(listed, server.get(&format!("/v1/bakes/{second}")).body_json());
+    assert!(server.get("/v1/bakes?state=done").problem(400).contains("state must be queued, running, succeeded, failed or canceled"));
+    assert!(server.get("/v1/bakes?limit=101").problem(400).contains("limit must be in [1, 100]"));
+    assert!(server.get("/v1/bakes?after=abc").problem(400).contains("no bake abc"));
+    server.stop();
+    // With a token, the page says so (it then asks for it once).
+    let dir = tempfile::tempdir().unwrap();
+    let server = with_token(dir.path());
+    assert!(String::from_utf8(server.get("/").body).unwrap().contains(r#"<body data-token="required">"#));
     server.stop();
 }

@@ -23,9 +23,11 @@
 //!   virtual-sphere model's own error against the ray-traced reference is what
 //!   `bench accuracy` measures.
 //! - **Lights**: the environment's compact bright regions (`environment::lights::extract`: a
-//!   sun, a window) become area lights shadowed by one traced ray per shading point and light,
-//!   through the frame's own strands and skin, with the seed's method on the residual map (the
-//!   prefilter, K and specular are then planned on the residual). Regions of at most 0.05 sr
+//!   sun, a window) become area lights shadowed through the frame's own strands and skin, with
+//!   the seed's method on the residual map (the prefilter, K and specular are then planned on
+//!   the residual). Their shadows through the strands (`shadows`): a deep shadow map per light
+//!   or one traced ray per shading point and light, whichever costs less at the scene's size
+//!   (the scene may choose: `shading.shadows`); the skin's shadow is traced either way. Regions of at most 0.05 sr
 //!   over 8x the mean luminance carrying 1 % of the map's light are lights (the four largest);
 //!   the planner turns them on where one of them carries 5 %, and claims their share as its error
 //!   where it leaves them to the virtual sphere, which cannot shadow them. The scene may force
@@ -137,9 +139,10 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
         effect: "lights".into(),
         decision: format!("on, {} shadowed ({})", found.len(), technique.name()),
         reason: format!(
-            "{}{} the virtual sphere cannot shadow carry {:.1} % of the light ({listed}): {why}, the seed's method on the residual",
+            "{}{} the virtual sphere cannot shadow {} {:.1} % of the light ({listed}): {why}, the seed's method on the residual",
             if forced { "set by the scene; " } else { "" },
             if found.len() == 1 { "1 compact region".to_string() } else { format!("{} compact regions", found.len()) },
+            if found.len() == 1 { "carries" } else { "carry" },
             100.0 * share
         ),
         cost_seconds: cost,
@@ -154,32 +157,33 @@ pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<
 /// frame, a lookup per point); the technique, its cost and the reason.
 pub fn shadows(scene: &Scene, lights: &[Light], frames: f64, vertices: f64) -> (Technique, f64, String) {
     use crate::scene::desc::ShadowsDesc;
+    use crate::shading::shadow_map::{DeepShadowMap, MAX_PIECES, RESOLUTION};
     let segments = scene.hair.n_points().saturating_sub(scene.hair.n_strands()) as f64;
     let points = (vertices + scene.skin.positions.len() as f64 * f64::from(crate::shading::lights::SKIN_SHADOW_RAYS)) * lights.len() as f64;
     let rays = frames * (segments * cost::HAIR_BVH_PER_SEGMENT + points * cost::SHADOW_RAY);
-    let resolution = crate::shading::shadow_map::RESOLUTION;
-    let map_cost = || {
-        let build: f64 = lights
-            .iter()
-            .map(|l| {
-                let (texels, pieces) = crate::shading::shadow_map::DeepShadowMap::size(&scene.hair, l.direction, resolution);
-                texels as f64 * cost::SHADOW_MAP_PER_TEXEL + pieces as f64 * cost::SHADOW_MAP_PER_PIECE
-            })
-            .sum();
-        frames * (build + points * cost::SHADOW_MAP_LOOKUP)
-    };
+    let sizes = |resolution: u32| lights.iter().map(|l| DeepShadowMap::size(&scene.hair, l.direction, resolution)).collect::<Vec<_>>();
+    // The finest resolution up to `RESOLUTION` whose largest map keeps to `MAX_PIECES` (a
+    // segment's pieces beyond its first grow with the resolution); none where even one piece
+    // per segment is too many.
+    let mut resolution = RESOLUTION;
+    let mut size = sizes(resolution);
+    let most = size.iter().map(|s| s.1).max().unwrap_or(0) as f64;
+    if most > MAX_PIECES as f64 {
+        let room = 0.95 * (MAX_PIECES as f64 - segments) / (most - segments).max(1.0);
+        resolution = (f64::from(RESOLUTION) * room).floor().clamp(0.0, f64::from(RESOLUTION)) as u32;
+        size = sizes(resolution.max(1));
+    }
+    let fits = resolution >= 16 && size.iter().all(|s| s.1 <= MAX_PIECES);
+    let maps = frames * (size.iter().map(|&(texels, pieces)| texels as f64 * cost::SHADOW_MAP_PER_TEXEL + pieces as f64 * cost::SHADOW_MAP_PER_PIECE).sum::<f64>() + points * cost::SHADOW_MAP_LOOKUP);
     let maps_named = format!("a deep shadow map of the strands per light ({resolution} texels across)");
+    let too_large = format!("the strands are too long across the light for a deep shadow map of at most {MAX_PIECES} pieces");
     match scene.shadows {
         ShadowsDesc::Rays => (Technique::Rays, rays, "set by the scene: a traced shadow ray per point and light".into()),
-        ShadowsDesc::Maps => (Technique::Maps { resolution }, map_cost(), format!("set by the scene: {maps_named}")),
-        ShadowsDesc::Auto => {
-            let maps = map_cost();
-            if maps < rays {
-                (Technique::Maps { resolution }, maps, format!("{maps_named}, est. {maps:.2} s against {rays:.2} s for a traced ray per point"))
-            } else {
-                (Technique::Rays, rays, format!("a traced shadow ray per point and light, est. {rays:.2} s against {maps:.2} s for {maps_named}"))
-            }
-        }
+        ShadowsDesc::Maps if fits => (Technique::Maps { resolution }, maps, format!("set by the scene: {maps_named}")),
+        ShadowsDesc::Maps => (Technique::Rays, rays, format!("maps set by the scene, but {too_large}: a traced shadow ray per point and light")),
+        ShadowsDesc::Auto if !fits => (Technique::Rays, rays, format!("a traced shadow ray per point and light ({too_large})")),
+        ShadowsDesc::Auto if maps < rays => (Technique::Maps { resolution }, maps, format!("{maps_named}, est. {maps:.2} s against {rays:.2} s for a traced ray per point")),
+        ShadowsDesc::Auto => (Technique::Rays, rays, format!("a traced shadow ray per point and light, est. {rays:.2} s against {maps:.2} s for {maps_named}")),
     }
 }
 

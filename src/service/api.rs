@@ -33,7 +33,11 @@ pub const ROUTES: &[(&str, &[&str])] = &[
     ("/readyz", &["get"]),
     ("/metrics", &["get"]),
     ("/openapi.yaml", &["get"]),
-    ("/v1/bakes", &["post"]),
+    ("/", &["get"]),
+    ("/viewer.js", &["get"]),
+    ("/viewer.css", &["get"]),
+    ("/scene.schema.json", &["get"]),
+    ("/v1/bakes", &["get", "post"]),
     ("/v1/bakes/{id}", &["get", "delete"]),
     ("/v1/bakes/{id}/events", &["get"]),
     ("/v1/bakes/{id}/frames/{n}", &["get"]),
@@ -56,7 +60,11 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .route("/openapi.yaml", get(|| async { ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI) }))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
-        .route("/v1/bakes", axum::routing::post(submit))
+        .route("/", get(viewer_page))
+        .route("/viewer.js", get(|| async { super::viewer::asset(super::viewer::SCRIPT, "text/javascript; charset=utf-8") }))
+        .route("/viewer.css", get(|| async { super::viewer::asset(super::viewer::STYLE, "text/css; charset=utf-8") }))
+        .route("/scene.schema.json", get(|| async { super::viewer::asset(super::viewer::SCHEMA, "application/schema+json") }))
+        .route("/v1/bakes", get(list_bakes).post(submit))
         .route("/v1/bakes/{id}", get(status).delete(cancel))
         .route("/v1/bakes/{id}/events", get(events))
         .route("/v1/bakes/{id}/frames/{n}", get(frame))
@@ -619,7 +627,54 @@ fn bake_json(r: &super::store::Record, shared: &Shared) -> serde_json::Value {
         State::Running => shared.progress(&r.id).map_or(fraction(r.done, r.total), |p| fraction(p.done.load(Ordering::Relaxed), p.total.load(Ordering::Relaxed))),
         _ => 0.0,
     };
-    serde_json::json!({ "id": r.id, "state": r.state.as_str(), "progress": progress, "error": r.error, "seconds": r.seconds, "plan": plan })
+    serde_json::json!({ "id": r.id, "state": r.state.as_str(), "progress": progress, "error": r.error, "seconds": r.seconds, "plan": plan, "frames": request_frames(&r.request) })
+}
+
+/// The frames of the shot a stored request describes (`shot_frames`), from its JSON.
+fn request_frames(request: &str) -> u32 {
+    serde_json::from_str::<BakeJob>(request).map_or(1, |job| shot_frames(&job))
+}
+
+/// The viewer's page, told whether this server wants a bearer token.
+async fn viewer_page(AxState(s): AxState<Arc<Shared>>) -> Response {
+    super::viewer::page(s.config.token.is_some())
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct BakePageQuery {
+    limit: Option<u32>,
+    after: Option<String>,
+    state: Option<String>,
+}
+
+/// `GET /v1/bakes`: the bakes newest first, of one state or all, a page at a time.
+async fn list_bakes(AxState(s): AxState<Arc<Shared>>, query: Result<Query<BakePageQuery>, axum::extract::rejection::QueryRejection>) -> Response {
+    off_runtime(move || {
+        let Ok(Query(q)) = query else {
+            return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100), after= (a bake id) and state= (queued, running, succeeded, failed or canceled)".into());
+        };
+        let limit = q.limit.unwrap_or(20);
+        if !(1..=100).contains(&limit) {
+            return problem(StatusCode::BAD_REQUEST, "invalid query", format!("limit must be in [1, 100], got {limit}"));
+        }
+        let state = match q.state.as_deref() {
+            None | Some("") => None,
+            Some(name) => match [State::Queued, State::Running, State::Succeeded, State::Failed, State::Canceled].into_iter().find(|s| s.as_str() == name) {
+                Some(st) => Some(st),
+                None => return problem(StatusCode::BAD_REQUEST, "invalid query", format!("state must be queued, running, succeeded, failed or canceled, got {name:?}")),
+            },
+        };
+        let page = match s.store.bakes_page(state, q.after.as_deref(), limit) {
+            Ok(p) => p,
+            Err(e @ StoreError::UnknownBake(_)) => return problem(StatusCode::BAD_REQUEST, "invalid query", e.to_string()),
+            Err(e) => return internal(e),
+        };
+        let bakes: Vec<serde_json::Value> = page.iter().map(|r| bake_json(r, &s)).collect();
+        let next = if page.len() == limit as usize { page.last().map(|r| r.id.clone()) } else { None };
+        axum::Json(serde_json::json!({ "bakes": bakes, "next": next })).into_response()
+    })
+    .await
 }
 
 async fn submit(

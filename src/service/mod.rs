@@ -29,6 +29,7 @@ pub mod lru;
 pub mod objects;
 pub mod records;
 pub mod store;
+pub mod viewer;
 
 use crate::pipeline::{BakeOptions, Planning, Session};
 use std::collections::HashMap;

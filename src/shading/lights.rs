@@ -19,13 +19,23 @@
 //! - skin: `(c_skin / pi) P max(0, n.l)`.
 //!
 //! Each term is multiplied by the transmittance from the point towards the light (`Shadows`),
-//! through the current frame's strands and skin by the bake's own `bake::transmittance`, so that
-//! the lights and the reference agree on what a strand blocks; the rules of the reference apply
-//! (a hair point skips its own span and its two neighbours and starts a strand width away; a skin
-//! vertex ignores the surface within the contact distance). The transmittance is the mean over
-//! the light's cone, so shadows have their penumbra: a hair point traces one ray to a point of
-//! the cone drawn from a hash of the point (a pixel averages many), a skin vertex
-//! `SKIN_SHADOW_RAYS` stratified over it (a vertex stands for the skin around it).
+//! through the current frame's strands and skin, by one of two `Technique`s:
+//!
+//! - **Rays**: the bake's own `bake::transmittance`, so that the lights and the reference agree
+//!   on what a strand blocks; the rules of the reference apply (a hair point skips its own span
+//!   and its two neighbours and starts a strand width away; a skin vertex ignores the surface
+//!   within the contact distance).
+//! - **Maps**: a deep shadow map of the strands per light (`shadow_map::DeepShadowMap`: the
+//!   mean of those rays' transmittance over a texel, looked up at the point's depth a strand
+//!   width nearer the light), and the skin's ray traced only where the skin's front
+//!   (`shadow_map::SkinFront`) cannot rule a hit out, with the same answer.
+//!
+//! The skin's shadow is the mean over the light's cone, so shadows have their penumbra: a hair
+//! point traces one ray to a point of the cone drawn from a hash of the point (a pixel averages
+//! many), a skin vertex `SKIN_SHADOW_RAYS` stratified over it (a vertex stands for the skin
+//! around it); with rays, the strands' transmittance is taken along the same rays. Away from
+//! the glint, where the lobe's bound is under `NO_GLINT`, a light's specular quadrature is
+//! skipped.
 
 use super::shadow_map::{DeepShadowMap, SkinFront};
 use super::{HairRadiance, HairSample, Material, Prefiltering, Shader};

@@ -31,6 +31,10 @@ use rayon::prelude::*;
 /// Texels across the larger side of the strands' extent seen from the light, the default.
 pub const RESOLUTION: u32 = 512;
 
+/// Pieces one map may hold (20 bytes each while it is built, 8 after): the planner lowers the
+/// resolution of a map that would hold more (`plan::shadows`), or traces rays.
+pub const MAX_PIECES: u64 = 1 << 24;
+
 /// Strands whose pieces `DeepShadowMap::size` counts, at most.
 pub const SIZE_SAMPLE: usize = 4096;
 

@@ -333,6 +333,23 @@ pub fn collection_forgets_old_finished_history_and_keeps_what_is_needed(db: &dyn
     assert_eq!(db.collect(cutoff).unwrap(), Collected::default());
 }
 
+pub fn bakes_page_newest_first_of_one_state_or_all(db: &dyn Records) {
+    run(db, "a", BakeOutcome::Succeeded { seconds: 1.0 });
+    for id in ["b", "c", "d"] {
+        db.submit(id, "{}", 100).unwrap();
+    }
+    let ids = |state: Option<State>, before: Option<&str>, limit: u32| -> Vec<String> { db.bakes_page(state, before, limit).unwrap().into_iter().map(|r| r.id).collect() };
+    assert_eq!(ids(None, None, 2), ["d", "c"]);
+    assert_eq!(ids(None, Some("c"), 5), ["b", "a"]);
+    assert_eq!(ids(None, Some("a"), 5), Vec::<String>::new());
+    assert_eq!(ids(Some(State::Succeeded), None, 5), ["a"]);
+    assert_eq!(ids(Some(State::Queued), Some("d"), 5), ["c", "b"]);
+    assert_eq!(ids(Some(State::Failed), None, 5), Vec::<String>::new());
+    let page = db.bakes_page(None, None, 1).unwrap();
+    assert_eq!(page[0], db.get("d").unwrap().unwrap(), "whole records");
+    assert!(matches!(db.bakes_page(None, Some("nope"), 5), Err(StoreError::UnknownBake(_))));
+}
+
 pub fn the_plan_is_recorded(db: &dyn Records) {
     db.submit("a", "{}", 10).unwrap();
     db.set_plan("a", "[1]").unwrap();
@@ -360,6 +377,7 @@ macro_rules! conformance_suite {
             pinned_frames_are_the_done_frames_of_unfinished_jobs,
             collection_forgets_old_finished_history_and_keeps_what_is_needed,
             the_plan_is_recorded,
+            bakes_page_newest_first_of_one_state_or_all,
         );
     };
     (@cases $open:expr; $($case:ident),* $(,)?) => {

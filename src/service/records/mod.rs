@@ -36,6 +36,9 @@ pub enum StoreError {
     /// A page was asked for after a job that does not exist.
     #[error("after: no job {0}")]
     UnknownJob(String),
+    /// A page was asked for after a bake that does not exist.
+    #[error("after: no bake {0}")]
+    UnknownBake(String),
     #[error("record {0} vanished")]
     Vanished(String),
     /// The shared tier of the file store (`objects`) failed: out of reach for now (a network
@@ -387,6 +390,10 @@ pub trait Records: Send + Sync {
 
     /// The frames of a job with their states and errors, in order.
     fn job_frames(&self, id: &str) -> Result<Vec<(u32, FrameState, Option<String>)>, StoreError>;
+
+    /// Bakes newest first (by when they were first submitted, then by id), those in `state` or
+    /// all, `limit` of them after `before` (an id, the last of the previous page).
+    fn bakes_page(&self, state: Option<State>, before: Option<&str>, limit: u32) -> Result<Vec<Record>, StoreError>;
 
     /// Jobs in the order they were accepted, `limit` of them after `after` (an id).
     fn jobs_page(&self, after: Option<&str>, limit: u32) -> Result<Vec<Job>, StoreError>;

@@ -19,10 +19,11 @@ use std::sync::Arc;
 use std::sync::mpsc;
 
 /// The versioned migrations, in order: (version, file's text).
-const MIGRATIONS: [(i32, &str); 3] = [
+const MIGRATIONS: [(i32, &str); 4] = [
     (1, include_str!("migrations/postgres/0001_records.sql")),
     (2, include_str!("migrations/postgres/0002_claim_index.sql")),
     (3, include_str!("migrations/postgres/0003_jobs_order.sql")),
+    (4, include_str!("migrations/postgres/0004_bakes_order.sql")),
 ];
 
 /// Connections (and their threads) per process.
@@ -410,6 +411,31 @@ impl Records for Postgres {
         self.call(move |c| {
             let rows = c.query("SELECT frame, state, error FROM job_frames WHERE job = $1 ORDER BY frame", &[&id])?;
             Ok(rows.iter().map(|r| (r.get::<_, i64>(0) as u32, FrameState::parse(r.get(1)), r.get(2))).collect())
+        })
+    }
+
+    fn bakes_page(&self, state: Option<State>, before: Option<&str>, limit: u32) -> Result<Vec<Record>, StoreError> {
+        let before = before.map(str::to_string);
+        let state = state.map(|s| s.as_str().to_string());
+        self.call(move |c| {
+            let (created, id): (i64, String) = match &before {
+                Some(b) => c
+                    .query_opt("SELECT created, id FROM bakes WHERE id = $1", &[b])?
+                    .map(|r| (r.get(0), r.get(1)))
+                    .ok_or_else(|| StoreError::UnknownBake(b.clone()))?,
+                None => (i64::MAX, String::new()),
+            };
+            let rows = match &state {
+                Some(st) => c.query(
+                    "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE state = $1 AND (created < $2 OR (created = $2 AND ($3 = '' OR id < $3))) ORDER BY created DESC, id DESC LIMIT $4",
+                    &[st, &created, &id, &(limit as i64)],
+                )?,
+                None => c.query(
+                    "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE created < $1 OR (created = $1 AND ($2 = '' OR id < $2)) ORDER BY created DESC, id DESC LIMIT $3",
+                    &[&created, &id, &(limit as i64)],
+                )?,
+            };
+            Ok(rows.iter().map(record_row).collect())
         })
     }
 

@@ -13,11 +13,12 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// The versioned migrations, in order: (version, file's text).
-const MIGRATIONS: [(u32, &str); 4] = [
+const MIGRATIONS: [(u32, &str); 5] = [
     (1, include_str!("migrations/sqlite/0001_records.sql")),
     (2, include_str!("migrations/sqlite/0002_leases.sql")),
     (3, include_str!("migrations/sqlite/0003_claim_index.sql")),
     (4, include_str!("migrations/sqlite/0004_jobs_order.sql")),
+    (5, include_str!("migrations/sqlite/0005_bakes_order.sql")),
 ];
 
 /// Columns that databases made before versioned migrations may lack (added before migration 1).
@@ -309,6 +310,30 @@ impl Records for Sqlite {
         let mut stmt = db.prepare("SELECT frame, state, error FROM job_frames WHERE job = ?1 ORDER BY frame")?;
         let rows = stmt.query_map(params![id], |r| Ok((r.get(0)?, FrameState::parse(&r.get::<_, String>(1)?), r.get(2)?)))?;
         Ok(rows.collect::<Result<Vec<_>, _>>()?)
+    }
+
+    fn bakes_page(&self, state: Option<State>, before: Option<&str>, limit: u32) -> Result<Vec<Record>, StoreError> {
+        let db = self.db();
+        let (created, id): (i64, String) = match before {
+            Some(b) => db
+                .query_row("SELECT created, id FROM bakes WHERE id = ?1", params![b], |r| Ok((r.get(0)?, r.get(1)?)))
+                .optional()?
+                .ok_or_else(|| StoreError::UnknownBake(b.to_string()))?,
+            None => (i64::MAX, String::new()),
+        };
+        let columns = "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes";
+        let keyset = "(created < ?1 OR (created = ?1 AND (?2 = '' OR id < ?2)))";
+        let rows = match state {
+            Some(st) => {
+                let mut stmt = db.prepare(&format!("{columns} WHERE state = ?4 AND {keyset} ORDER BY created DESC, id DESC LIMIT ?3"))?;
+                stmt.query_map(params![created, id, limit, st.as_str()], record_row)?.collect::<Result<Vec<_>, _>>()?
+            }
+            None => {
+                let mut stmt = db.prepare(&format!("{columns} WHERE {keyset} ORDER BY created DESC, id DESC LIMIT ?3"))?;
+                stmt.query_map(params![created, id, limit], record_row)?.collect::<Result<Vec<_>, _>>()?
+            }
+        };
+        Ok(rows)
     }
 
     fn jobs_page(&self, after: Option<&str>, limit: u32) -> Result<Vec<Job>, StoreError> {
