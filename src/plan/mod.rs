@@ -172,6 +172,12 @@ pub fn shadows(scene: &Scene, lights: &[Light], frames: f64, vertices: f64) -> (
         let room = 0.95 * (MAX_PIECES as f64 - segments) / (most - segments).max(1.0);
         resolution = (f64::from(RESOLUTION) * room).floor().clamp(0.0, f64::from(RESOLUTION)) as u32;
         size = sizes(resolution.max(1));
+        // The linear model undercounts where segments' pieces round up: a tenth coarser at a
+        // time until the map fits.
+        while resolution >= 16 && size.iter().any(|s| s.1 > MAX_PIECES) {
+            resolution = resolution * 9 / 10;
+            size = sizes(resolution.max(1));
+        }
     }
     let fits = resolution >= 16 && size.iter().all(|s| s.1 <= MAX_PIECES);
     let maps = frames * (size.iter().map(|&(texels, pieces)| texels as f64 * cost::SHADOW_MAP_PER_TEXEL + pieces as f64 * cost::SHADOW_MAP_PER_PIECE).sum::<f64>() + points * cost::SHADOW_MAP_LOOKUP);

@@ -42,7 +42,7 @@ pub const SIZE_SAMPLE: usize = 4096;
 pub struct DeepShadowMap {
     grid: Grid,
     /// Per texel (x fastest), the start of its entries; one more at the end.
-    offsets: Vec<u32>,
+    offsets: Vec<usize>,
     /// Per texel, its deposits by increasing depth: the depth and the optical depth up to and
     /// including the deposit.
     entries: Vec<(f32, f32)>,
@@ -162,7 +162,11 @@ impl SkinFront {
         let least = skin.positions.iter().filter(|p| p.is_finite()).fold(f32::INFINITY, |m, &p| m.min(depth(p)));
         let extent = skin.positions.iter().filter(|p| p.is_finite()).fold(0.0f32, |m, p| m.max(p.abs().max_element()));
         let margin = 1e-5 * extent.max(1e-6);
-        let steep = 1.0 / alpha.clamp(1e-6, 1.5).tan();
+        // The cone a little wider than `alpha`, for the rounding of the directions drawn in it;
+        // past 1.5 rad no drift bound is kept (slope 0: only points nearer the light than all of
+        // the skin are cleared).
+        let wide = alpha.max(0.0) * 1.01 + 1e-5;
+        let steep = if wide < 1.5 { 1.0 / wide.tan() } else { 0.0 };
         let grid = Grid::over(&skin.positions, 0.0, l, Self::RESOLUTION);
         let mut nearest = vec![f32::INFINITY; grid.nx * grid.ny];
         if grid.nx > 0 {
@@ -177,18 +181,21 @@ impl SkinFront {
                 let pad = Vec2::splat(margin * grid.inv_texel);
                 let (lo, hi) = (q[0].min(q[1]).min(q[2]) - pad, q[0].max(q[1]).max(q[2]) + pad);
                 let lowest = z[0].min(z[1]).min(z[2]);
-                let (e1, e2) = (q[1] - q[0], q[2] - q[0]);
+                // The plane's gradient in f64, where the triangle is not nearly edge on (there
+                // its least vertex stands for it): a gradient from a determinant of rounding
+                // errors could put the plane above the triangle.
+                let (e1, e2) = ((q[1] - q[0]).as_dvec2(), (q[2] - q[0]).as_dvec2());
+                let (d1, d2) = (f64::from(z[1]) - f64::from(z[0]), f64::from(z[2]) - f64::from(z[0]));
                 let det = e1.perp_dot(e2);
-                // The plane's gradient, where the triangle is not seen edge on.
-                let slope = (det.abs() > 1e-6 * e1.length() * e2.length()).then(|| Vec2::new((z[1] - z[0]) * e2.y - (z[2] - z[0]) * e1.y, (z[2] - z[0]) * e1.x - (z[1] - z[0]) * e2.x) / det);
+                let slope = (det.abs() > 1e-3 * e1.length() * e2.length()).then(|| glam::DVec2::new(d1 * e2.y - d2 * e1.y, d2 * e1.x - d1 * e2.x) / det);
                 let (x0, y0) = (lo.x.max(0.0) as usize, lo.y.max(0.0) as usize);
                 let (x1, y1) = ((hi.x.max(0.0) as usize).min(grid.nx - 1), (hi.y.max(0.0) as usize).min(grid.ny - 1));
                 for y in y0..=y1 {
                     for x in x0..=x1 {
                         // The plane at the texel's corner it falls towards.
                         let at = slope.map_or(lowest, |g| {
-                            let corner = Vec2::new(if g.x > 0.0 { x as f32 } else { x as f32 + 1.0 }, if g.y > 0.0 { y as f32 } else { y as f32 + 1.0 });
-                            (z[0] + g.dot(corner - q[0]) - margin).max(lowest)
+                            let corner = glam::DVec2::new(if g.x > 0.0 { x as f64 } else { x as f64 + 1.0 }, if g.y > 0.0 { y as f64 } else { y as f64 + 1.0 });
+                            ((f64::from(z[0]) + g.dot(corner - q[0].as_dvec2())) as f32 - margin).max(lowest)
                         });
                         let n = &mut nearest[y * grid.nx + x];
                         *n = n.min(at);
@@ -297,7 +304,7 @@ impl DeepShadowMap {
             })
             .collect();
         // Counting sort by texel, then each row's texels' entries by depth, summed.
-        let mut offsets = vec![0u32; grid.nx * grid.ny + 1];
+        let mut offsets = vec![0usize; grid.nx * grid.ny + 1];
         for piece in runs.iter().flatten() {
             offsets[piece.texel as usize + 1] += 1;
         }
@@ -305,24 +312,24 @@ impl DeepShadowMap {
             offsets[k] += offsets[k - 1];
         }
         let mut next = offsets.clone();
-        let mut entries = vec![(0.0f32, 0.0f32); *offsets.last().unwrap_or(&0) as usize];
+        let mut entries = vec![(0.0f32, 0.0f32); *offsets.last().unwrap_or(&0)];
         for piece in runs.iter().flatten() {
             let k = &mut next[piece.texel as usize];
-            entries[*k as usize] = (piece.z, piece.tau);
+            entries[*k] = (piece.z, piece.tau);
             *k += 1;
         }
         drop(runs);
         let mut rows = Vec::with_capacity(grid.ny);
         let mut rest = entries.as_mut_slice();
         for y in 0..grid.ny {
-            let (row, tail) = rest.split_at_mut((offsets[(y + 1) * grid.nx] - offsets[y * grid.nx]) as usize);
+            let (row, tail) = rest.split_at_mut(offsets[(y + 1) * grid.nx] - offsets[y * grid.nx]);
             rows.push((y, row));
             rest = tail;
         }
         rows.into_par_iter().for_each(|(y, row)| {
             let start = offsets[y * grid.nx];
             for t in y * grid.nx..(y + 1) * grid.nx {
-                let column = &mut row[(offsets[t] - start) as usize..(offsets[t + 1] - start) as usize];
+                let column = &mut row[offsets[t] - start..offsets[t + 1] - start];
                 column.sort_unstable_by(|x, y| x.0.total_cmp(&y.0));
                 let mut sum = 0.0f32;
                 for e in column {
@@ -336,13 +343,13 @@ impl DeepShadowMap {
 
     /// The bytes it holds.
     pub fn bytes(&self) -> u64 {
-        (self.offsets.len() * 4 + self.entries.len() * 8) as u64
+        (self.offsets.len() * 8 + self.entries.len() * 8) as u64
     }
 
     /// `bytes` of the map `new` would build, counted without building it.
     pub fn estimate_bytes(hair: &Hair, l: Vec3, resolution: u32) -> u64 {
         let (texels, pieces) = Self::size(hair, l, resolution);
-        (texels + 1) * 4 + pieces * 8
+        (texels + 1) * 8 + pieces * 8
     }
 
     /// The texels and pieces of the map `new` would build (what its cost and size grow with),
@@ -365,7 +372,7 @@ impl DeepShadowMap {
         if g.nx == 0 {
             return 0.0;
         }
-        let c = (g.across(p) - g.lo) * g.inv_texel - Vec2::splat(0.5);
+        let c = ((g.across(p) - g.lo) * g.inv_texel - Vec2::splat(0.5)).clamp(Vec2::splat(-2.0), Vec2::new(g.nx as f32 + 1.0, g.ny as f32 + 1.0));
         let z = -p.dot(g.l) - bias;
         let (x0, y0) = (c.x.floor(), c.y.floor());
         let (fx, fy) = (c.x - x0, c.y - y0);
@@ -389,7 +396,7 @@ impl DeepShadowMap {
 
     /// What texel `t` holds nearer the light than depth `z`.
     fn column_depth(&self, t: usize, z: f32) -> f32 {
-        let column = &self.entries[self.offsets[t] as usize..self.offsets[t + 1] as usize];
+        let column = &self.entries[self.offsets[t]..self.offsets[t + 1]];
         let k = column.partition_point(|e| e.0 < z);
         if k == 0 { 0.0 } else { column[k - 1].1 }
     }

@@ -427,11 +427,11 @@ impl Records for Postgres {
             };
             let rows = match &state {
                 Some(st) => c.query(
-                    "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE state = $1 AND (created < $2 OR (created = $2 AND ($3 = '' OR id < $3))) ORDER BY created DESC, id DESC LIMIT $4",
+                    "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE state = $1 AND (created, id) < ($2, $3) ORDER BY created DESC, id DESC LIMIT $4",
                     &[st, &created, &id, &(limit as i64)],
                 )?,
                 None => c.query(
-                    "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE created < $1 OR (created = $1 AND ($2 = '' OR id < $2)) ORDER BY created DESC, id DESC LIMIT $3",
+                    "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE (created, id) < ($1, $2) ORDER BY created DESC, id DESC LIMIT $3",
                     &[&created, &id, &(limit as i64)],
                 )?,
             };

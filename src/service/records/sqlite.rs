@@ -322,7 +322,8 @@ impl Records for Sqlite {
             None => (i64::MAX, String::new()),
         };
         let columns = "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes";
-        let keyset = "(created < ?1 OR (created = ?1 AND (?2 = '' OR id < ?2)))";
+        // Row values, so that the index on (created, id) is walked as a range.
+        let keyset = "(created, id) < (?1, ?2)";
         let rows = match state {
             Some(st) => {
                 let mut stmt = db.prepare(&format!("{columns} WHERE state = ?4 AND {keyset} ORDER BY created DESC, id DESC LIMIT ?3"))?;

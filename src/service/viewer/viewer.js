@@ -5,7 +5,10 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const state = { token: sessionStorage.getItem("hairbake-token") || "", schema: null, bake: null, frames: 1, images: new Map(), playing: null, events: null, started: null };
+const state = { token: sessionStorage.getItem("hairbake-token") || "", schema: null, bake: null, frames: 1, images: new Map(), playing: false, events: null, started: null, flip: false, drawn: 0, retry: 1000 };
+
+/** Decoded frames kept, at most (the least recently used closed first). */
+const KEEP_FRAMES = 48;
 
 // ---- HTTP ------------------------------------------------------------------------------------
 
@@ -84,8 +87,9 @@ function validate(value, schema, root, path) {
     const fits = results.filter((r) => r.length === 0).length;
     if (schema.oneOf ? fits === 1 : fits >= 1) return errors;
     // The option the value comes closest to (fewest errors, then the deepest) names the fault.
+    if (fits > 1) return [{ field: path, message: "matches more than one form" }];
     results.sort((a, b) => a.length - b.length || b[0].field.length - a[0].field.length);
-    return results[0].length ? results[0] : [{ field: path, message: "matches more than one form" }];
+    return results[0];
   }
   if (schema.type !== undefined) {
     const types = Array.isArray(schema.type) ? schema.type : [schema.type];
@@ -186,7 +190,9 @@ async function submitBake(event) {
 // ---- watch -----------------------------------------------------------------------------------
 
 function seconds(s) {
-  return s < 60 ? `${s.toFixed(1)} s` : `${Math.floor(s / 60)} min ${Math.round(s % 60)} s`;
+  if (s < 60) return `${s.toFixed(1)} s`;
+  const whole = Math.round(s);
+  return `${Math.floor(whole / 60)} min ${whole % 60} s`;
 }
 
 function showStatus(bake) {
@@ -206,10 +212,9 @@ function showStatus(bake) {
   else if (bake.state === "canceled") text = "canceled";
   $("progress-text").textContent = text;
   const plan = $("plan");
-  if (bake.plan && bake.plan.length) {
-    plan.hidden = false;
-    plan.tBodies[0].replaceChildren(...bake.plan.map((c) => row([c.effect, c.decision, c.reason, `${c.cost_seconds.toFixed(2)} s`])));
-  }
+  const choices = bake.plan || [];
+  plan.hidden = choices.length === 0;
+  plan.tBodies[0].replaceChildren(...choices.map((c) => row([c.effect, c.decision, c.reason, `${c.cost_seconds.toFixed(2)} s`])));
 }
 
 function row(cells) {
@@ -223,10 +228,29 @@ function row(cells) {
   return tr;
 }
 
+/** Forgets the frames drawn for another bake. */
+function resetLook() {
+  stopPlay();
+  for (const entry of state.images.values()) if (entry.image) entry.image.close();
+  state.images.clear();
+  state.flip = false;
+  state.frames = 1;
+  $("frame-slider").max = "0";
+  $("frame-slider").value = "0";
+  $("frame-count").textContent = "1";
+  $("frame-number").textContent = "0";
+  $("frame-caption").textContent = "no frame yet";
+  const canvas = $("frame-canvas");
+  canvas.getContext("2d").clearRect(0, 0, canvas.width, canvas.height);
+  delete canvas.dataset.frame;
+}
+
 function watch(bake) {
   if (state.events) state.events.close();
-  state.started = null;
-  state.images.clear();
+  if (!state.bake || state.bake.id !== bake.id) {
+    state.started = null;
+    resetLook();
+  }
   showStatus(bake);
   if (bake.state === "succeeded") return ready(bake);
   if (bake.state !== "queued" && bake.state !== "running") return;
@@ -234,6 +258,7 @@ function watch(bake) {
   state.events = events;
   events.addEventListener("progress", (e) => {
     const b = JSON.parse(e.data);
+    state.retry = 1000;
     showStatus(b);
     if (b.state !== "queued" && b.state !== "running") {
       events.close();
@@ -241,19 +266,31 @@ function watch(bake) {
     }
   });
   events.onerror = () => {
-    // The stream ended or the server is busy: poll once, and go on watching if it still runs.
+    // The stream ended or the server is busy or gone: poll, and go on watching while it runs,
+    // waiting longer after each failure (up to half a minute).
     events.close();
-    setTimeout(async () => {
-      if (state.bake && state.bake.id === bake.id) {
-        try { watch(await (await api("GET", `/v1/bakes/${bake.id}`)).json()); } catch (_) { /* shown elsewhere */ }
+    const again = () => setTimeout(async () => {
+      if (!state.bake || state.bake.id !== bake.id) return;
+      try {
+        watch(await (await api("GET", `/v1/bakes/${bake.id}`)).json());
+      } catch (_) {
+        $("progress-text").textContent = "connection lost; trying again";
+        state.retry = Math.min(30000, state.retry * 2);
+        again();
       }
-    }, 1000);
+    }, state.retry);
+    again();
   };
 }
 
 async function cancel() {
   if (!state.bake) return;
-  try { showStatus(await (await api("DELETE", `/v1/bakes/${state.bake.id}`)).json()); } catch (e) { showErrors(`Cancel refused (${e.status})`, fieldErrors(e.problem && e.problem.detail)); }
+  try {
+    showStatus(await (await api("DELETE", `/v1/bakes/${state.bake.id}`)).json());
+  } catch (e) {
+    if (!(e instanceof ApiError)) return showErrors("Cancel failed", [{ field: "", message: String(e) }]);
+    showErrors(`Cancel refused (${e.status})`, fieldErrors(e.problem.detail));
+  }
 }
 
 // ---- look ------------------------------------------------------------------------------------
@@ -266,21 +303,38 @@ function ready(bake) {
   show(0);
 }
 
-/** The decoded frame `n` of bake `id` (fetched once; the ETag revalidates it). */
+/** The decoded frame `n` of bake `id`: fetched once (the browser's cache revalidates it by its
+ * ETag), the last `KEEP_FRAMES` kept decoded. */
 async function frameImage(id, n) {
   const key = `${id}/${n}`;
   const known = state.images.get(key);
-  if (known && known.image) return known;
-  if (known && known.pending) return known.pending;
+  if (known) {
+    // Most recently used last.
+    state.images.delete(key);
+    state.images.set(key, known);
+    return known.image ? known : known.pending;
+  }
   const pending = (async () => {
-    const response = await api("GET", `/v1/bakes/${id}/frames/${n}`, undefined, known && known.etag ? { "If-None-Match": known.etag } : {});
+    const response = await api("GET", `/v1/bakes/${encodeURIComponent(id)}/frames/${n}`);
     const image = await createImageBitmap(await response.blob());
-    const entry = { image, etag: response.headers.get("ETag"), timing: response.headers.get("Server-Timing") };
-    state.images.set(key, entry);
-    return entry;
+    return { image, timing: response.headers.get("Server-Timing") };
   })();
-  state.images.set(key, { pending });
-  try { return await pending; } catch (e) { state.images.delete(key); throw e; }
+  const slot = { pending };
+  state.images.set(key, slot);
+  try {
+    const entry = await pending;
+    if (state.images.get(key) === slot) state.images.set(key, entry);
+    else entry.image.close();
+    while (state.images.size > KEEP_FRAMES) {
+      const [oldest, value] = state.images.entries().next().value;
+      if (value.image) value.image.close();
+      state.images.delete(oldest);
+    }
+    return entry;
+  } catch (e) {
+    if (state.images.get(key) === slot) state.images.delete(key);
+    throw e;
+  }
 }
 
 /** sRGB 8-bit to sRGB 8-bit through linear light times 2^stops. */
@@ -340,62 +394,64 @@ function drawDifference(canvas, a, b) {
   return sum / (w * h);
 }
 
+/** Draws frame `n` (and what it is compared with); a later call supersedes an earlier one
+ * still waiting for its images. */
 async function show(n) {
   if (!state.bake || state.bake.state !== "succeeded") return;
+  const generation = ++state.drawn;
   const id = state.bake.id;
   $("frame-number").textContent = String(n);
   try {
     const entry = await frameImage(id, n);
-    if (Number($("frame-slider").value) !== n) return;
+    const mode = $("compare-mode").value;
+    const other = mode === "off" ? null : await frameImage($("compare-bake").value.trim() || id, $("compare-frame").value === "" ? n : Number($("compare-frame").value));
+    if (generation !== state.drawn) return;
     const stops = Number($("exposure").value);
-    draw($("frame-canvas"), entry.image, stops);
-    $("frame-canvas").dataset.frame = String(n);
-    $("frame-caption").textContent = `frame ${n}, ${entry.image.width} x ${entry.image.height}${entry.timing ? `; ${entry.timing}` : ""}`;
-    await compare(entry.image, n, stops);
+    const flipped = mode === "flip" && state.flip;
+    draw($("frame-canvas"), flipped ? other.image : entry.image, stops);
+    const canvas = $("frame-canvas");
+    canvas.dataset.frame = String(n);
+    canvas.setAttribute("aria-label", `Shaded frame ${n}${flipped ? " of the compared bake" : ""}`);
+    $("frame-caption").textContent = `${flipped ? "compared bake, " : ""}frame ${n}, ${entry.image.width} x ${entry.image.height}${entry.timing ? `; ${entry.timing}` : ""}`;
+    compare(mode, entry.image, other && other.image, stops);
   } catch (e) {
-    $("frame-caption").textContent = `frame ${n}: ${e.message}`;
+    if (generation === state.drawn) $("frame-caption").textContent = `frame ${n}: ${e.message}`;
   }
   // The next few, ahead of the slider.
   for (let k = 1; k <= 3 && n + k < state.frames; k++) frameImage(id, n + k).catch(() => {});
 }
 
-async function compare(image, n, stops) {
-  const mode = $("compare-mode").value;
+function compare(mode, image, other, stops) {
   const figure = $("compare-figure");
-  if (mode === "off") { figure.hidden = true; return; }
-  const other = $("compare-bake").value.trim() || state.bake.id;
-  const frame = $("compare-frame").value === "" ? n : Number($("compare-frame").value);
-  const entry = await frameImage(other, frame);
-  figure.hidden = mode === "flip";
+  figure.hidden = mode === "off" || mode === "flip";
+  $("flip").hidden = mode !== "flip";
+  const label = `bake ${($("compare-bake").value.trim() || state.bake.id).slice(0, 12)}, frame ${$("compare-frame").value === "" ? "the same" : $("compare-frame").value}`;
   if (mode === "side") {
-    draw($("compare-canvas"), entry.image, stops);
-    $("compare-caption").textContent = `bake ${other.slice(0, 12)}, frame ${frame}`;
+    draw($("compare-canvas"), other, stops);
+    $("compare-caption").textContent = label;
   } else if (mode === "diff") {
-    const mean = drawDifference($("compare-canvas"), image, entry.image);
-    $("compare-caption").textContent = `relative difference, mean ${(100 * mean).toFixed(1)} %`;
-  } else if (mode === "flip") {
-    state.flip = !state.flip;
-    if (state.flip) draw($("frame-canvas"), entry.image, stops);
-    $("frame-caption").textContent = state.flip ? `bake ${other.slice(0, 12)}, frame ${frame} (flip)` : $("frame-caption").textContent;
+    const mean = drawDifference($("compare-canvas"), image, other);
+    $("compare-caption").textContent = `relative difference against ${label}, mean ${(100 * mean).toFixed(1)} %`;
   }
 }
 
-function play() {
-  const button = $("play");
-  if (state.playing) {
-    clearInterval(state.playing);
-    state.playing = null;
-    button.textContent = "Play";
-    button.setAttribute("aria-pressed", "false");
-    return;
-  }
-  button.textContent = "Pause";
-  button.setAttribute("aria-pressed", "true");
-  state.playing = setInterval(() => {
+function stopPlay() {
+  state.playing = false;
+  $("play").setAttribute("aria-pressed", "false");
+}
+
+/** Plays the frames in a loop, each shown before the next is asked for (at most 8 a second). */
+async function play() {
+  if (state.playing || state.frames < 2) return stopPlay();
+  state.playing = true;
+  $("play").setAttribute("aria-pressed", "true");
+  while (state.playing) {
+    const started = performance.now();
     const slider = $("frame-slider");
     slider.value = String((Number(slider.value) + 1) % state.frames);
-    show(Number(slider.value));
-  }, 125);
+    await show(Number(slider.value));
+    await new Promise((r) => setTimeout(r, Math.max(0, 125 - (performance.now() - started))));
+  }
 }
 
 // ---- farm ------------------------------------------------------------------------------------
@@ -415,9 +471,10 @@ async function listBakes(more) {
       const tr = row([code, b.state, `${Math.round(100 * b.progress)} %`, b.seconds == null ? "" : b.seconds.toFixed(1)]);
       tr.className = "selectable";
       tr.tabIndex = 0;
-      const pick = async () => watch(await (await api("GET", `/v1/bakes/${b.id}`)).json());
+      const pick = () => api("GET", `/v1/bakes/${b.id}`).then((r) => r.json()).then(watch).catch((e) => showErrors("Reading the bake failed", [{ field: "", message: String(e.message || e) }]));
       tr.addEventListener("click", pick);
-      tr.addEventListener("keydown", (e) => { if (e.key === "Enter") pick(); });
+      tr.setAttribute("role", "button");
+      tr.addEventListener("keydown", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); pick(); } });
       return tr;
     });
     const body = $("bakes").tBodies[0];
@@ -440,8 +497,10 @@ async function listJobs(more) {
       const tr = row([code, bake, j.state, String(j.priority)]);
       tr.className = "selectable";
       tr.tabIndex = 0;
-      tr.addEventListener("click", () => jobFrames(j.id));
-      tr.addEventListener("keydown", (e) => { if (e.key === "Enter") jobFrames(j.id); });
+      tr.setAttribute("role", "button");
+      const pick = () => jobFrames(j.id).catch((e) => showErrors("Reading the job failed", [{ field: "", message: String(e.message || e) }]));
+      tr.addEventListener("click", pick);
+      tr.addEventListener("keydown", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); pick(); } });
       return tr;
     });
     const body = $("jobs").tBodies[0];
@@ -451,19 +510,31 @@ async function listJobs(more) {
   } catch (e) { showErrors(`Listing jobs failed (${e.status})`, fieldErrors(e.problem && e.problem.detail)); }
 }
 
+/** Thumbnails shown of a job's frames, at most (the rest listed by state only). */
+const STRIP_FRAMES = 48;
+
 async function jobFrames(id) {
   const job = await (await api("GET", `/v1/jobs/${id}`)).json();
   const strip = $("job-frames");
-  strip.replaceChildren(...job.frames.map((f) => {
+  for (const img of strip.querySelectorAll("img")) if (img.src.startsWith("blob:")) URL.revokeObjectURL(img.src);
+  const wanted = [];
+  strip.replaceChildren(...job.frames.map((f, i) => {
     const figure = document.createElement("figure");
     const img = document.createElement("img");
     img.alt = `frame ${f.frame}, ${f.state}`;
     const caption = document.createElement("figcaption");
     caption.textContent = `${f.frame}: ${f.state}${f.error ? ` (${f.error})` : ""}`;
     figure.append(img, caption);
-    if (f.state === "done") api("GET", f.url).then((r) => r.blob()).then((b) => { img.src = URL.createObjectURL(b); }).catch(() => {});
+    // The job's own frames (cached as it rendered them); PNGs only, a few at a time.
+    if (f.state === "done" && i < STRIP_FRAMES && f.url.includes("format=png")) wanted.push([img, f.url]);
     return figure;
   }));
+  const next = async () => {
+    for (let item = wanted.shift(); item; item = wanted.shift()) {
+      try { item[0].src = URL.createObjectURL(await (await api("GET", item[1])).blob()); } catch (_) { item[0].alt += " (not fetched)"; }
+    }
+  };
+  await Promise.all([next(), next(), next()]);
 }
 
 // ---- wiring ----------------------------------------------------------------------------------
@@ -478,7 +549,9 @@ window.addEventListener("DOMContentLoaded", () => {
     $("exposure-value").textContent = `${v >= 0 ? "+" : ""}${v.toFixed(2)}`;
     show(Number($("frame-slider").value));
   });
-  for (const id of ["compare-mode", "compare-bake", "compare-frame"]) $(id).addEventListener("change", () => show(Number($("frame-slider").value)));
+  for (const id of ["compare-mode", "compare-bake", "compare-frame"]) $(id).addEventListener("change", () => { state.flip = false; show(Number($("frame-slider").value)); });
+  $("flip").addEventListener("click", () => { state.flip = !state.flip; $("flip").setAttribute("aria-pressed", String(state.flip)); show(Number($("frame-slider").value)); });
+  $("scene-file").addEventListener("change", () => { document.querySelector("input[name=scene-kind][value=json]").checked = true; });
   $("play").addEventListener("click", play);
   $("refresh").addEventListener("click", () => { listBakes(false); listJobs(false); });
   $("bake-filter").addEventListener("change", () => listBakes(false));
