@@ -4,7 +4,7 @@
 
 mod common;
 
-use hairbake::measure::accuracy::{compare, hair_mask};
+use hairbake::measure::accuracy::{ErrorStats, compare, hair_mask};
 use hairbake::pipeline::{BakeOptions, Planning, Session};
 use hairbake::plan::Request;
 use hairbake::render::Frame;
@@ -38,6 +38,22 @@ fn default_path(scene: hairbake::scene::Scene) -> (Session, Frame) {
 fn reference(scene: &hairbake::scene::Scene, samples: u32) -> Frame {
     let session = Session::new(scene.clone(), &Planning::AsWritten);
     session.reference(None, &session.view(), &Options { samples, seed: 7, visibility: Visibility::Traced }, &|_, _, _| {}).0
+}
+
+/// The default path's frame of `lit` with its one light shadowed by the planner's technique (a
+/// deep shadow map here) and by traced rays, each compared with `truth` over `mask` (printed
+/// beside the seed's method alone, `alone`, under `case`).
+fn by_both_techniques(case: &str, lit: &hairbake::scene::Scene, truth: &Frame, mask: &[bool], alone: &ErrorStats) -> Vec<(Technique, ErrorStats)> {
+    [ShadowsDesc::Auto, ShadowsDesc::Rays]
+        .into_iter()
+        .map(|shadows| {
+            let (session, with_lights) = default_path(hairbake::scene::Scene { shadows, ..lit.clone() });
+            assert_eq!(session.lights().len(), 1, "the sun is a light");
+            let e = compare(&with_lights, truth, mask);
+            eprintln!("{case}: lights + residual ({}) rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}", session.shadows().name(), e.mean, e.rmse, alone.mean, alone.rmse);
+            (session.shadows(), e)
+        })
+        .collect()
 }
 
 /// Direction (elevation, azimuth) in degrees of the unit vector `d`.
@@ -105,19 +121,8 @@ fn a_sun_behind_the_torus_darkens_the_near_side_as_the_reference_does() {
     let (_, alone) = default_path(hairbake::scene::Scene { lights: LightsDesc::Off, ..lit.clone() });
     let e_alone = compare(&alone, &truth, &mask);
     // Shadowed by deep shadow maps (the planner's choice here) and by traced rays.
-    for shadows in [ShadowsDesc::Auto, ShadowsDesc::Rays] {
-        let (session, with_lights) = default_path(hairbake::scene::Scene { shadows, ..lit.clone() });
-        assert_eq!(session.lights().len(), 1, "the sun is a light");
-        let e_lit = compare(&with_lights, &truth, &mask);
-        eprintln!(
-            "sun behind: lights + residual ({}) rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}",
-            session.shadows().name(),
-            e_lit.mean,
-            e_lit.rmse,
-            e_alone.mean,
-            e_alone.rmse
-        );
-        assert!(e_lit.mean.abs() <= 0.05, "lights + residual ({:?}): {e_lit:?}", session.shadows());
+    for (technique, e_lit) in by_both_techniques("sun behind", &lit, &truth, &mask, &e_alone) {
+        assert!(e_lit.mean.abs() <= 0.05, "lights + residual ({technique:?}): {e_lit:?}");
         assert!(e_alone.mean > e_lit.mean.abs() + 0.05, "the seed alone is brighter: {e_alone:?}");
     }
 }
@@ -130,19 +135,8 @@ fn a_low_sun_across_the_torus_is_within_five_percent_of_the_reference() {
     let truth = reference(&lit, 32);
     let (_, alone) = default_path(hairbake::scene::Scene { lights: LightsDesc::Off, ..lit.clone() });
     let e_alone = compare(&alone, &truth, &mask);
-    for shadows in [ShadowsDesc::Auto, ShadowsDesc::Rays] {
-        let (session, with_lights) = default_path(hairbake::scene::Scene { shadows, ..lit.clone() });
-        assert_eq!(session.lights().len(), 1);
-        let e_lit = compare(&with_lights, &truth, &mask);
-        eprintln!(
-            "low sun: lights + residual ({}) rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}",
-            session.shadows().name(),
-            e_lit.mean,
-            e_lit.rmse,
-            e_alone.mean,
-            e_alone.rmse
-        );
-        assert!(e_lit.mean.abs() <= 0.05, "lights + residual ({:?}): {e_lit:?}", session.shadows());
+    for (technique, e_lit) in by_both_techniques("low sun", &lit, &truth, &mask, &e_alone) {
+        assert!(e_lit.mean.abs() <= 0.05, "lights + residual ({technique:?}): {e_lit:?}");
         assert!(e_lit.rmse < e_alone.rmse, "{e_lit:?} against {e_alone:?}");
     }
 }

@@ -654,10 +654,10 @@ async fn list_bakes(AxState(s): AxState<Arc<Shared>>, query: Result<Query<BakePa
         let Ok(Query(q)) = query else {
             return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100), after= (a bake id) and state= (queued, running, succeeded, failed or canceled)".into());
         };
-        let limit = q.limit.unwrap_or(20);
-        if !(1..=100).contains(&limit) {
-            return problem(StatusCode::BAD_REQUEST, "invalid query", format!("limit must be in [1, 100], got {limit}"));
-        }
+        let limit = match page_limit(q.limit) {
+            Ok(limit) => limit,
+            Err(refused) => return refused,
+        };
         let state = match q.state.as_deref() {
             None | Some("") => None,
             Some(name) => match [State::Queued, State::Running, State::Succeeded, State::Failed, State::Canceled].into_iter().find(|s| s.as_str() == name) {
@@ -852,6 +852,12 @@ async fn job_status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>) ->
     .await
 }
 
+/// A page's `limit=`: 20 when absent, else in [1, 100] (a 400 otherwise).
+fn page_limit(limit: Option<u32>) -> Result<u32, Response> {
+    let limit = limit.unwrap_or(20);
+    if (1..=100).contains(&limit) { Ok(limit) } else { Err(problem(StatusCode::BAD_REQUEST, "invalid query", format!("limit must be in [1, 100], got {limit}"))) }
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct PageQuery {
@@ -864,10 +870,10 @@ async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQue
         let Ok(Query(q)) = query else {
             return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100) and after= (a job id)".into());
         };
-        let limit = q.limit.unwrap_or(20);
-        if !(1..=100).contains(&limit) {
-            return problem(StatusCode::BAD_REQUEST, "invalid query", format!("limit must be in [1, 100], got {limit}"));
-        }
+        let limit = match page_limit(q.limit) {
+            Ok(limit) => limit,
+            Err(refused) => return refused,
+        };
         let page = match s.store.jobs_page(q.after.as_deref(), limit) {
             Ok(p) => p,
             Err(e @ StoreError::UnknownJob(_)) => return problem(StatusCode::BAD_REQUEST, "invalid query", e.to_string()),

@@ -209,12 +209,8 @@ impl Shadows {
             in_cone(light.direction, light.angular_radius().cos(), r[0], r[1])
         };
         match &self.strands {
-            // The skin's front clears most points without their ray.
-            Strands::Mapped(maps) => {
-                let (map, front) = &maps[index];
-                let tmin = s.width.max(1e-6);
-                if !front.clear(s.position) && self.skin.blocks_from(s.position, ray(), tmin) { 0.0 } else { map.transmittance(s.position, tmin) }
-            }
+            // The skin's front clears most points without their ray, so it is drawn only if needed.
+            Strands::Mapped(maps) => self.through_skin_and_map(s.position, ray, s.width.max(1e-6), &maps[index]),
             Strands::Traced(_) => self.from_hair(s, index, ray()),
         }
     }
@@ -242,7 +238,7 @@ impl Shadows {
                 let ray = transmittance::Ray { origin: s.position, dir: d, tmin, tmax: f32::INFINITY };
                 transmittance::through_skin_and_hair(&self.skin, hair, ray, tmin, self.opacity, skip)
             }
-            Strands::Mapped(maps) => self.through_skin_and_map(s.position, d, tmin, &maps[index]),
+            Strands::Mapped(maps) => self.through_skin_and_map(s.position, || d, tmin, &maps[index]),
         }
     }
 
@@ -253,14 +249,15 @@ impl Shadows {
                 let ray = transmittance::Ray { origin: position, dir: d, tmin: self.contact, tmax: f32::INFINITY };
                 transmittance::through_skin_and_hair(&self.skin, hair, ray, self.contact, self.opacity, |_, _| false)
             }
-            Strands::Mapped(maps) => self.through_skin_and_map(position, d, self.contact, &maps[index]),
+            Strands::Mapped(maps) => self.through_skin_and_map(position, || d, self.contact, &maps[index]),
         }
     }
 
-    /// 0 where the ray from `origin` along `d` meets the skin beyond `contact` (traced unless
-    /// the skin's front clears it), else the map's transmittance from `contact` nearer the light.
-    fn through_skin_and_map(&self, origin: Vec3, d: Vec3, contact: f32, (map, front): &(DeepShadowMap, SkinFront)) -> f32 {
-        if !front.clear(origin) && self.skin.blocks_from(origin, d, contact) { 0.0 } else { map.transmittance(origin, contact) }
+    /// 0 where the ray from `origin` along `d()` meets the skin beyond `contact` (traced unless
+    /// the skin's front clears it; `d` is called only then), else the map's transmittance from
+    /// `contact` nearer the light.
+    fn through_skin_and_map(&self, origin: Vec3, d: impl FnOnce() -> Vec3, contact: f32, (map, front): &(DeepShadowMap, SkinFront)) -> f32 {
+        if !front.clear(origin) && self.skin.blocks_from(origin, d(), contact) { 0.0 } else { map.transmittance(origin, contact) }
     }
 }
 

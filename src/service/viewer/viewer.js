@@ -458,6 +458,18 @@ async function play() {
 
 let bakesAfter = null, jobsAfter = null;
 
+/** Table row `tr` made a button (click, Enter or Space) that runs `pick`, its failure shown as
+ * `failed`. */
+function selectable(tr, failed, pick) {
+  tr.className = "selectable";
+  tr.tabIndex = 0;
+  tr.setAttribute("role", "button");
+  const run = () => pick().catch((e) => showErrors(failed, [{ field: "", message: String(e.message || e) }]));
+  tr.addEventListener("click", run);
+  tr.addEventListener("keydown", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); run(); } });
+  return tr;
+}
+
 async function listBakes(more) {
   const filter = $("bake-filter").value;
   const query = new URLSearchParams({ limit: "20" });
@@ -469,13 +481,7 @@ async function listBakes(more) {
       const code = document.createElement("code");
       code.textContent = b.id.slice(0, 16);
       const tr = row([code, b.state, `${Math.round(100 * b.progress)} %`, b.seconds == null ? "" : b.seconds.toFixed(1)]);
-      tr.className = "selectable";
-      tr.tabIndex = 0;
-      const pick = () => api("GET", `/v1/bakes/${b.id}`).then((r) => r.json()).then(watch).catch((e) => showErrors("Reading the bake failed", [{ field: "", message: String(e.message || e) }]));
-      tr.addEventListener("click", pick);
-      tr.setAttribute("role", "button");
-      tr.addEventListener("keydown", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); pick(); } });
-      return tr;
+      return selectable(tr, "Reading the bake failed", () => api("GET", `/v1/bakes/${b.id}`).then((r) => r.json()).then(watch));
     });
     const body = $("bakes").tBodies[0];
     if (more) body.append(...rows); else body.replaceChildren(...rows);
@@ -495,13 +501,7 @@ async function listJobs(more) {
       const bake = document.createElement("code");
       bake.textContent = j.bake.slice(0, 16);
       const tr = row([code, bake, j.state, String(j.priority)]);
-      tr.className = "selectable";
-      tr.tabIndex = 0;
-      tr.setAttribute("role", "button");
-      const pick = () => jobFrames(j.id).catch((e) => showErrors("Reading the job failed", [{ field: "", message: String(e.message || e) }]));
-      tr.addEventListener("click", pick);
-      tr.addEventListener("keydown", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); pick(); } });
-      return tr;
+      return selectable(tr, "Reading the job failed", () => jobFrames(j.id));
     });
     const body = $("jobs").tBodies[0];
     if (more) body.append(...rows); else body.replaceChildren(...rows);
