@@ -26,7 +26,7 @@ use crate::strands::Hair;
 use glam::Vec3;
 use rayon::prelude::*;
 use std::borrow::Cow;
-use std::sync::OnceLock;
+use std::sync::{Arc, OnceLock};
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
@@ -38,11 +38,12 @@ pub fn skin_source(scene: &Scene) -> (Attributes, f32, Duration, Duration) {
 
 fn skin_source_of(input: &BakeInput) -> (Attributes, f32, Duration, Duration) {
     let t = Instant::now();
-    let bvh = SkinBvh::new(input.skin);
+    let mut built = None;
+    let bvh = input.skin_bvh(&mut built);
     let build = t.elapsed();
     let t = Instant::now();
     let params = nearest_skin::Params { inner_radius: input.scene.occlusion.inner_radius, layer_thickness: input.scene.layer_thickness };
-    let out = nearest_skin::compute(input.hair, input.skin, &bvh, params);
+    let out = nearest_skin::compute(input.hair, input.skin, bvh, params);
     (out.attributes, out.layer_thickness, build, t.elapsed())
 }
 
@@ -118,11 +119,21 @@ struct BakeInput<'a> {
     scene: &'a Scene,
     hair: &'a Hair,
     skin: &'a Mesh,
+    /// `skin`'s BVH when the caller has one (a session's rest pose); else built.
+    skin_bvh: Option<&'a SkinBvh>,
 }
 
 impl<'a> BakeInput<'a> {
     fn of(scene: &'a Scene) -> Self {
-        BakeInput { scene, hair: &scene.hair, skin: &scene.skin }
+        BakeInput { scene, hair: &scene.hair, skin: &scene.skin, skin_bvh: None }
+    }
+
+    /// The skin's BVH: the one given, or one built into `built`.
+    fn skin_bvh<'b>(&'b self, built: &'b mut Option<SkinBvh>) -> &'b SkinBvh {
+        match self.skin_bvh {
+            Some(bvh) => bvh,
+            None => built.insert(SkinBvh::new(self.skin)),
+        }
     }
 }
 
@@ -164,7 +175,8 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
     let t = Instant::now();
     let (attributes, report) = if choice.source == Source::Skin && options.calibrate {
         // The nearest skin point's normal, and the height through the traced fraction.
-        let skin_bvh = SkinBvh::new(input.skin);
+        let mut built = None;
+        let skin_bvh = input.skin_bvh(&mut built);
         let build = t.elapsed();
         // The calibration's hair BVH builds on one core (obvhs builds trees of its size
         // serially), so it is built beside the closest-point queries, which take what the other
@@ -176,7 +188,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
                 let t = Instant::now();
                 (crate::accel::HairBvh::for_few_rays(input.hair), t.elapsed())
             },
-            || nearest_skin::nearest(input.hair, input.skin, &skin_bvh),
+            || nearest_skin::nearest(input.hair, input.skin, skin_bvh),
         );
         let joined = t.elapsed();
         let params = crate::bake::raytrace::Params {
@@ -188,11 +200,11 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         };
         let n_o: Vec<Vec3> = nearest.into_iter().map(|(n, _)| n).collect();
         let x = crate::bake::exposure::exposure(input.hair, &n_o, scene.hair_opacity);
-        let (table, density) = calibrate::skin_source(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, &x, &n_o, cancel)?;
+        let (table, density) = calibrate::skin_source(input.hair, input.skin, skin_bvh, &hair_bvh, &params, &x, &n_o, cancel)?;
         let fit = adopt_density(&mut info, &density);
         let h_o = calibrate::calibrated_heights(&table, &fit, &x);
         info.calibration.height_cps = table.traced;
-        skin = calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
+        skin = calibrate_skin(&mut info, input, skin_bvh, &hair_bvh);
         let trace = t.elapsed();
         let calibration = (bvh_time + trace.saturating_sub(joined)).min(trace);
         progress(n_points, n_points);
@@ -204,7 +216,8 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         progress(n_points, n_points);
         (attributes, report(build, query))
     } else {
-        let skin_bvh = SkinBvh::new(input.skin);
+        let mut built = None;
+        let skin_bvh = input.skin_bvh(&mut built);
         let hair_bvh = crate::accel::HairBvh::new(input.hair);
         let build = t.elapsed();
         let t = Instant::now();
@@ -216,7 +229,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             direction_frame: glam::Quat::IDENTITY,
         };
         let stride = options.stride.max(1) as usize;
-        let mut out = crate::bake::raytrace::bake_strided(input.hair, input.skin, &skin_bvh, &hair_bvh, &params, stride, progress, cancel)?;
+        let mut out = crate::bake::raytrace::bake_strided(input.hair, input.skin, skin_bvh, &hair_bvh, &params, stride, progress, cancel)?;
         if stride == 1 {
             // Neighbours on a strand share their rays (the noise of twice the rays; strided
             // bakes interpolate instead). The density fit below then pairs each CP's filtered
@@ -237,7 +250,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             out.attributes.h_o = refit.iter().map(|f| f.h_o).collect();
             out.residual = refit.iter().map(|f| f.residual).collect();
             out.table_error = fit.table_error;
-            skin = calibrate_skin(&mut info, input, &skin_bvh, &hair_bvh);
+            skin = calibrate_skin(&mut info, input, skin_bvh, &hair_bvh);
         }
         let calibration = t_calibration.elapsed();
         info.rays = params.rays;
@@ -414,6 +427,9 @@ pub struct Session {
     /// The lights' shadowing geometry of the rest pose, built on the first frame that needs it
     /// (a still's every frame; a posed frame builds its own).
     rest_shadows: OnceLock<Shadows>,
+    /// The BVH of the rest pose's skin, built once for the plan, the bake, the binding and the
+    /// shadows.
+    rest_skin: OnceLock<Arc<SkinBvh>>,
 }
 
 impl Session {
@@ -435,6 +451,9 @@ impl Session {
             // The rest pose's shadow BVHs, once a frame has built them (counted before, so that
             // a warm session is not undercounted after its first frame).
             total += self.rest_shadows.get().map_or_else(|| Shadows::estimate_bytes(&s.hair, &s.skin, &self.lights, self.shadows), Shadows::approximate_bytes);
+        } else if self.rest_skin.get().is_some() {
+            // The rest skin's BVH (the shadows' counts it where there are lights: they share it).
+            total += s.skin.triangles.len() as u64 * 96;
         }
         if let Some(b) = self.binding.get() {
             total += b.roots.len() as u64 * (4 + v3);
@@ -461,9 +480,11 @@ impl Session {
         let env = OnceLock::new();
         let mut lights = Vec::new();
         let mut shadows = Technique::Rays;
+        let rest_skin = OnceLock::new();
         let (plan, occlusion) = match planning {
             Planning::Plan(request) => {
-                let (plan, prefiltered) = plan::plan_with(&scene, request, cache);
+                let bvh = rest_skin.get_or_init(|| Arc::new(SkinBvh::new(&scene.skin)));
+                let (plan, prefiltered) = plan::plan_with_skin(&scene, bvh, request, cache);
                 plan.apply(&mut scene);
                 let _ = env.set(prefiltered);
                 lights = plan.lights.clone();
@@ -471,7 +492,8 @@ impl Session {
                 (Some(plan), None)
             }
             Planning::Occlusion => {
-                let occlusion = plan::occlusion(&scene);
+                let bvh = rest_skin.get_or_init(|| Arc::new(SkinBvh::new(&scene.skin)));
+                let occlusion = plan::occlusion_with_skin(&scene, bvh);
                 scene.occlusion.inner_radius = occlusion.inner_radius;
                 (None, Some(occlusion))
             }
@@ -485,7 +507,7 @@ impl Session {
                 (None, None)
             }
         };
-        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, shadows, rest_shadows: OnceLock::new() }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, shadows, rest_shadows: OnceLock::new(), rest_skin }
     }
 
     /// The lights of `scene` as written (only where it says `on`: a planned scene says), the
@@ -504,7 +526,7 @@ impl Session {
     /// measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
         let (lights, _, shadows) = Self::lights_as_written(&scene);
-        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, shadows, rest_shadows: OnceLock::new() }
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, shadows, rest_shadows: OnceLock::new(), rest_skin: OnceLock::new() }
     }
 
     /// The scene as planned.
@@ -565,7 +587,12 @@ impl Session {
     }
 
     fn binding(&self) -> &Binding {
-        self.binding.get_or_init(|| animation::bind(&self.scene.hair, &SkinBvh::new(&self.scene.skin)))
+        self.binding.get_or_init(|| animation::bind(&self.scene.hair, self.rest_skin()))
+    }
+
+    /// The BVH of the rest pose's skin (built on first use).
+    fn rest_skin(&self) -> &Arc<SkinBvh> {
+        self.rest_skin.get_or_init(|| Arc::new(SkinBvh::new(&self.scene.skin)))
     }
 
     /// Bakes N_O and h_O at `frame` (`None`: the rest pose), the source resolved by
@@ -575,10 +602,10 @@ impl Session {
         let resolved = self.bake_options(options);
         let motion = self.scene.motion.as_ref();
         let (bake, mut report) = if motion.is_none() || frame.is_none() {
-            bake(&self.scene, &resolved, progress, cancel)?
+            bake_input(&BakeInput { skin_bvh: Some(self.rest_skin()), ..BakeInput::of(&self.scene) }, &resolved, progress, cancel)?
         } else {
             let (skin, hair) = animation::posed(motion, &self.scene.skin, &self.scene.hair, self.binding(), frame);
-            bake_input(&BakeInput { scene: &self.scene, hair: &hair, skin: &skin }, &resolved, progress, cancel)?
+            bake_input(&BakeInput { scene: &self.scene, hair: &hair, skin: &skin, skin_bvh: None }, &resolved, progress, cancel)?
         };
         if resolved.source != options.source {
             report.choice.reason = "as planned".into();
@@ -692,9 +719,9 @@ impl Session {
         let rest = std::ptr::eq(&*pose.hair, &s.hair) && std::ptr::eq(&*pose.skin, &s.skin);
         let shadows = if rest {
             built = self.rest_shadows.get().is_none();
-            self.rest_shadows.get_or_init(|| Shadows::build(&s.hair, &s.skin, s.hair_opacity, &self.lights, self.shadows))
+            self.rest_shadows.get_or_init(|| Shadows::build(&s.hair, &s.skin, Some(self.rest_skin().clone()), s.hair_opacity, &self.lights, self.shadows))
         } else {
-            posed = Shadows::build(&pose.hair, &pose.skin, s.hair_opacity, &self.lights, self.shadows);
+            posed = Shadows::build(&pose.hair, &pose.skin, None, s.hair_opacity, &self.lights, self.shadows);
             &posed
         };
         let shadows_time = if built { t.elapsed() } else { Duration::ZERO };

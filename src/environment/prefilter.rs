@@ -100,16 +100,23 @@ pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
     let (diffuse_w, spec_w) = working_widths(env.width, params);
     let diffuse_src = downsample(env, diffuse_w);
     let specular_src = downsample(env, spec_w);
-    let diffuse = convolve(&diffuse_src, params.diffuse_size.max(1), std::f64::consts::FRAC_PI_2, |c| c.max(0.0));
+    let diffuse = convolve(&diffuse_src, params.diffuse_size.max(1), std::f64::consts::FRAC_PI_2, |c| c.map(|c| c.max(0.0)));
     let cutoff = specular_cutoff(p);
-    // A whole exponent (the usual case) by repeated squaring, several times faster than `powf`;
-    // within about p/2 f64 ulps of it (the squarings' roundings), far under the f32 the maps are
-    // stored in.
-    let whole = (p.fract() == 0.0 && (1.0..=4096.0).contains(&p)).then_some(p as i32);
-    let specular = convolve(&specular_src, params.specular_size.max(1), cutoff.acos(), |c| match (c > cutoff, whole) {
-        (false, _) => 0.0,
-        (true, Some(e)) => c.powi(e),
-        (true, None) => c.powf(f64::from(p)),
+    // A whole exponent (the usual case) by repeated squaring lane by lane, several times faster
+    // than `powf`; within about p/2 f64 ulps of it (the squarings' roundings), far under the
+    // f32 the maps are stored in.
+    let whole = (p.fract() == 0.0 && (1.0..=4096.0).contains(&p)).then_some(p as u32);
+    let specular = convolve(&specular_src, params.specular_size.max(1), cutoff.acos(), |c| {
+        let mut k = match whole {
+            Some(e) => whole_power(c, e),
+            None => c.map(|c| c.max(0.0).powf(f64::from(p))),
+        };
+        for l in 0..LANES {
+            if !(c[l] > cutoff) {
+                k[l] = 0.0;
+            }
+        }
+        k
     });
     Prefiltered { diffuse, specular, params }
 }
@@ -136,23 +143,49 @@ pub fn downsample(env: &LatLong, width: usize) -> LatLong {
     LatLong { width, height, texels, rotation: env.rotation }
 }
 
+/// Source texels `convolve` sums at once, each lane a running sum of its own.
+const LANES: usize = 4;
+
+/// `c[l]^e` lane by lane by repeated squaring (`e >= 1`).
+#[inline(always)]
+fn whole_power(c: [f64; LANES], e: u32) -> [f64; LANES] {
+    let (mut out, mut base, mut e) = ([1.0f64; LANES], c, e);
+    loop {
+        if e & 1 != 0 {
+            for l in 0..LANES {
+                out[l] *= base[l];
+            }
+        }
+        e >>= 1;
+        if e == 0 {
+            return out;
+        }
+        for l in 0..LANES {
+            base[l] *= base[l];
+        }
+    }
+}
+
 /// Output texel = sum over source texels of `kernel(cos) L dw`, over the sum of `kernel(cos) dw`,
 /// for every texel of a cube map of face `size`. `support` is the kernel's angular radius (it is
-/// 0 beyond): only the source texels within it are visited (`super::cone_spans`).
-fn convolve(src: &LatLong, size: usize, support: f64, kernel: impl Fn(f64) -> f64 + Sync) -> CubeMap {
-    // Source directions in world space (the map's rotation applied), radiance x solid angle,
-    // and solid angle.
-    let mut dirs = Vec::with_capacity(src.width * src.height);
-    let mut power = Vec::with_capacity(src.width * src.height);
-    let mut omega = Vec::with_capacity(src.width * src.height);
+/// 0 beyond): only the source texels within it are visited (`super::cone_spans`). The kernel
+/// takes `LANES` cosines at once; a run shorter than the lanes is padded with cosines of 0,
+/// where every kernel here is 0.
+fn convolve(src: &LatLong, size: usize, support: f64, kernel: impl Fn([f64; LANES]) -> [f64; LANES] + Sync) -> CubeMap {
+    // By component: source directions in world space (the map's rotation applied), radiance x
+    // solid angle, and solid angle.
+    let mut columns: [Vec<f64>; 7] = Default::default();
     for y in 0..src.height {
         let w = f64::from(src.texel_solid_angle(y));
         for x in 0..src.width {
-            dirs.push(src.texel_direction(x, y).as_dvec3());
-            power.push(src.texels[y * src.width + x].as_dvec3() * w);
-            omega.push(w);
+            let d = src.texel_direction(x, y).as_dvec3();
+            let l = src.texels[y * src.width + x].as_dvec3() * w;
+            for (column, v) in columns.iter_mut().zip([d.x, d.y, d.z, l.x, l.y, l.z, w]) {
+                column.push(v);
+            }
         }
     }
+    let [dx, dy, dz, red, green, blue, omega] = &columns;
     let stride = size + 2;
     let cos_support = support.cos();
     let texels: Vec<Vec3> = (0..6 * stride * stride)
@@ -160,20 +193,26 @@ fn convolve(src: &LatLong, size: usize, support: f64, kernel: impl Fn(f64) -> f6
         .map(|k| {
             let (face, j, i) = (k / (stride * stride), k / stride % stride, k % stride);
             let n = CubeMap::texel_direction(size, face, i, j).as_dvec3();
-            let mut acc = DVec3::ZERO;
-            let mut norm = 0.0;
-            // Only the texels that can fall within the support (`super::cone_spans`), in order:
-            // the sums are those over the whole map, term for term.
+            let mut acc = [[0.0f64; LANES]; 4];
+            // Only the texels that can fall within the support (`super::cone_spans`).
             super::cone_spans(src.width, src.height, src.rotation, n, cos_support, |range| {
-                for ((d, l), w) in dirs[range.clone()].iter().zip(&power[range.clone()]).zip(&omega[range]) {
-                    let k = kernel(n.dot(*d));
-                    if k > 0.0 {
-                        acc += *l * k;
-                        norm += w * k;
+                let mut i = range.start;
+                while i < range.end {
+                    let lanes = |v: &[f64]| -> [f64; LANES] {
+                        if i + LANES <= range.end { v[i..i + LANES].try_into().expect("LANES texels") } else { std::array::from_fn(|l| if i + l < range.end { v[i + l] } else { 0.0 }) }
+                    };
+                    let (x, y, z) = (lanes(dx), lanes(dy), lanes(dz));
+                    let k = kernel(std::array::from_fn(|l| n.x * x[l] + n.y * y[l] + n.z * z[l]));
+                    for (a, v) in acc.iter_mut().zip([lanes(red), lanes(green), lanes(blue), lanes(omega)]) {
+                        for l in 0..LANES {
+                            a[l] += v[l] * k[l];
+                        }
                     }
+                    i += LANES;
                 }
             });
-            if norm > 0.0 { (acc / norm).as_vec3() } else { Vec3::ZERO }
+            let [r, g, b, norm] = acc.map(|a| a.iter().sum::<f64>());
+            if norm > 0.0 { (DVec3::new(r, g, b) / norm).as_vec3() } else { Vec3::ZERO }
         })
         .collect();
     CubeMap { size, texels }

@@ -345,6 +345,58 @@ struct Quadrature {
     height: usize,
     rotation: f32,
     texels: Vec<Texel>,
+    /// The same texels by component (x, y, z, r, g, b radiance times solid angle, solid
+    /// angle), for the lane sums of `phong_mean`.
+    columns: [Vec<f32>; 7],
+}
+
+/// Texels `Quadrature::phong_mean` sums at once, each lane a running sum of its own.
+const LANES: usize = 8;
+
+/// `c^p` for the specular kernel: by repeated squaring for a whole exponent in [1, 256] (within
+/// p/2 f32 ulps of `powf`, under 2e-5), else `powf`.
+#[derive(Clone, Copy)]
+enum Power {
+    Whole(u32),
+    Real(f32),
+}
+
+impl Power {
+    fn of(exponent: f32) -> Power {
+        if exponent.fract() == 0.0 && (1.0..=256.0).contains(&exponent) { Power::Whole(exponent as u32) } else { Power::Real(exponent) }
+    }
+
+    /// `c[l]^p` where `c[l] > cutoff`, else 0, lane by lane (the lanes compile to vector
+    /// instructions for the whole exponent).
+    #[inline(always)]
+    fn kernel(self, c: [f32; LANES], cutoff: f32) -> [f32; LANES] {
+        let mut k = match self {
+            Power::Whole(e) => {
+                let (mut out, mut base, mut e) = ([1.0f32; LANES], c, e);
+                loop {
+                    if e & 1 != 0 {
+                        for l in 0..LANES {
+                            out[l] *= base[l];
+                        }
+                    }
+                    e >>= 1;
+                    if e == 0 {
+                        break out;
+                    }
+                    for l in 0..LANES {
+                        base[l] *= base[l];
+                    }
+                }
+            }
+            Power::Real(p) => c.map(|c| c.max(0.0).powf(p)),
+        };
+        for l in 0..LANES {
+            if !(c[l] > cutoff) {
+                k[l] = 0.0;
+            }
+        }
+        k
+    }
 }
 
 impl Quadrature {
@@ -355,33 +407,60 @@ impl Quadrature {
                 let solid_angle = env.texel_solid_angle(y);
                 Texel { dir: env.texel_direction(x, y), radiance: env.texels[y * env.width + x] * solid_angle, solid_angle }
             })
-            .collect();
-        Quadrature { width: env.width, height: env.height, rotation: env.rotation, texels }
+            .collect::<Vec<Texel>>();
+        let column = |f: fn(&Texel) -> f32| texels.iter().map(f).collect::<Vec<f32>>();
+        let columns = [
+            column(|t| t.dir.x),
+            column(|t| t.dir.y),
+            column(|t| t.dir.z),
+            column(|t| t.radiance.x),
+            column(|t| t.radiance.y),
+            column(|t| t.radiance.z),
+            column(|t| t.solid_angle),
+        ];
+        Quadrature { width: env.width, height: env.height, rotation: env.rotation, texels, columns }
     }
 
-    /// `sum L k(r.w) dw / sum k(r.w) dw` over the texels where `k(r.w) > 0`: the environment
-    /// seen through the kernel `k` around unit `r`, normalised by the discrete kernel sum as the
-    /// prefilter is (0 where `k` is 0 everywhere). `k` must vanish wherever `r.w <= cos_cone`.
+    /// `sum L k(r.w) dw / sum k(r.w) dw` with the Phong kernel `k(c) = c^p` for `c > cutoff`
+    /// (0 beyond): the environment seen through the specular kernel around unit `r`,
+    /// normalised by the discrete kernel sum as the prefilter is (0 where `k` is 0 everywhere).
     ///
-    /// Only the texels of `environment::cone_spans` are visited, in the order of the full sum:
-    /// the texels left out are ones whose term is skipped anyway, so the result is the full
-    /// sum's, bit for bit.
-    fn kernel_mean(&self, r: Vec3, cos_cone: f32, kernel: impl Fn(f32) -> f32) -> Vec3 {
-        let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
+    /// Only the texels of `environment::cone_spans` (the cone `c > cutoff`) are visited, `LANES`
+    /// at a time into as many f32 running sums, added at the end: the sum over all texels, in a
+    /// fixed order (so deterministic), to f32 rounding (checked against f64 in the tests).
+    fn phong_mean(&self, r: Vec3, cutoff: f32, power: Power) -> Vec3 {
+        let [x, y, z, red, green, blue, omega] = &self.columns;
+        let mut acc = [[0.0f32; LANES]; 4];
         let mut add = |range: std::ops::Range<usize>| {
-            for t in &self.texels[range] {
-                let k = kernel(r.dot(t.dir));
-                if k > 0.0 {
-                    sum += t.radiance * k;
-                    weight += t.solid_angle * k;
+            let lanes = |v: &[f32], i: usize| -> [f32; LANES] { std::array::from_fn(|l| v.get(i + l).copied().filter(|_| i + l < range.end).unwrap_or(0.0)) };
+            let mut i = range.start;
+            while i < range.end {
+                // A whole run of lanes from slices the compiler sees the length of; the tail
+                // padded with texels of zero direction, which the cutoff (> 0) drops.
+                let (cx, cy, cz, lr, lg, lb, lw) = if i + LANES <= range.end {
+                    let at = |v: &[f32]| -> [f32; LANES] { v[i..i + LANES].try_into().expect("LANES texels") };
+                    (at(x), at(y), at(z), at(red), at(green), at(blue), at(omega))
+                } else {
+                    (lanes(x, i), lanes(y, i), lanes(z, i), lanes(red, i), lanes(green, i), lanes(blue, i), lanes(omega, i))
+                };
+                let c: [f32; LANES] = std::array::from_fn(|l| r.x * cx[l] + r.y * cy[l] + r.z * cz[l]);
+                let k = power.kernel(c, cutoff);
+                for l in 0..LANES {
+                    acc[0][l] += lr[l] * k[l];
+                    acc[1][l] += lg[l] * k[l];
+                    acc[2][l] += lb[l] * k[l];
+                    acc[3][l] += lw[l] * k[l];
                 }
+                i += LANES;
             }
         };
-        crate::environment::cone_spans(self.width, self.height, self.rotation, r.as_dvec3(), f64::from(cos_cone), &mut add);
-        if weight > 0.0 { sum / weight } else { Vec3::ZERO }
+        crate::environment::cone_spans(self.width, self.height, self.rotation, r.as_dvec3(), f64::from(cutoff), &mut add);
+        let [sr, sg, sb, weight] = acc.map(|a| a.iter().map(|&v| f64::from(v)).sum::<f64>());
+        if weight > 0.0 { (glam::DVec3::new(sr, sg, sb) / weight).as_vec3() } else { Vec3::ZERO }
     }
 
-    /// `kernel_mean(n_k, 0, |c| c.max(0))` for the `N = CONVERGED_NORMALS` normals
+    /// The cosine kernel's mean `sum L max(0, n_k.w) dw / sum max(0, n_k.w) dw` for the
+    /// `N = CONVERGED_NORMALS` normals
     /// `n_k = cos a_k u + sin a_k w`, `a_k = 2 pi k / N` (`u`, `w` orthonormal), all at once.
     ///
     /// A texel at azimuth `phi` about `u x w` (x = u.w_texel, y = w.w_texel) has
@@ -389,16 +468,18 @@ impl Quadrature {
     /// a quarter turn is `N / 4` steps of the normals, that set is exactly the sectors
     /// `[a_j, a_j+1)` for `j` in `k - N/4 .. k + N/4`; so each texel adds `L x`, `L y`, `x dw`
     /// and `y dw` to its sector (one pass over the map, in f64), and each normal sums half of
-    /// the sectors: the same sums as `kernel_mean`'s, in another order, for N times less work.
+    /// the sectors: the same sums as texel by texel, in another order, for N times less work.
     /// (A texel that rounding puts in the neighbouring sector lies within an ulp of the
     /// boundary, where its term is zero to that precision.)
     fn cosine_means_around(&self, u: Vec3, w: Vec3) -> Vec<Vec3> {
         const N: usize = CONVERGED_NORMALS;
         let step = std::f32::consts::TAU / N as f32;
         let mut sectors = vec![(glam::DVec3::ZERO, glam::DVec3::ZERO, 0.0f64, 0.0f64); N];
+        // The first quadrant's sector boundaries, (cos a_j, sin a_j) for j = 0..N/4.
+        let bounds: Vec<(f32, f32)> = (0..N / 4).map(|j| (step * j as f32).sin_cos()).map(|(s, c)| (c, s)).collect();
         for t in &self.texels {
             let (x, y) = (u.dot(t.dir), w.dot(t.dir));
-            let j = ((y.atan2(x) / step).floor() as i64).rem_euclid(N as i64) as usize;
+            let j = sector(x, y, &bounds);
             let (l, a) = (t.radiance.as_dvec3(), f64::from(t.solid_angle));
             let s = &mut sectors[j];
             s.0 += l * f64::from(x);
@@ -428,6 +509,34 @@ impl Quadrature {
 /// Shading normals of the converged method.
 const CONVERGED_NORMALS: usize = 128;
 
+/// The sector `j` of `N = 4 bounds.len()` equal sectors `[a_j, a_j+1)`, `a_j = 2 pi j / N`,
+/// holding the azimuth `atan2(y, x)` of `(x, y)` (the origin in sector 0), where `bounds` holds
+/// `(cos a_j, sin a_j)` for the first quadrant's `j`. The point is turned by whole quarter turns
+/// into the first quadrant (exactly: swaps and negations), then its sector found by bisection
+/// on the sign of `cross(bound_j, p)`: a few products instead of an `atan2`.
+fn sector(x: f32, y: f32, bounds: &[(f32, f32)]) -> usize {
+    let q = bounds.len();
+    let (quadrant, px, py) = if x > 0.0 && y >= 0.0 {
+        (0, x, y)
+    } else if x <= 0.0 && y > 0.0 {
+        (1, y, -x)
+    } else if x < 0.0 && y <= 0.0 {
+        (2, -x, -y)
+    } else if x >= 0.0 && y < 0.0 {
+        (3, -y, x)
+    } else {
+        return 0;
+    };
+    // The last j in 0..q whose bound is at or before p (bound 0 always is: py >= 0).
+    let (mut lo, mut hi) = (0, q);
+    while hi - lo > 1 {
+        let mid = (lo + hi) / 2;
+        let (c, s) = bounds[mid];
+        if c * py - s * px >= 0.0 { lo = mid } else { hi = mid }
+    }
+    quadrant * q + lo
+}
+
 /// The seed's method in its limit at each probe (diffuse and specular apart): `CONVERGED_NORMALS`
 /// shading normals, visibility at each lobe centre as in `shading`, and the two kernels summed
 /// exactly over the texels of `diffuse_env` and `specular_env` (normalised by the discrete
@@ -437,14 +546,7 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
     let st = Quadrature::new(specular_env);
     let cutoff = 1e-7f32.powf(1.0 / exponent.max(1e-3));
     let want_specular = material.specular != Vec3::ZERO;
-    // A whole exponent (the usual case) by repeated squaring: within p/2 f32 ulps of `powf`,
-    // under 2e-5 for p <= 256.
-    let whole = (exponent.fract() == 0.0 && (1.0..=256.0).contains(&exponent)).then_some(exponent as i32);
-    let phong = |c: f32| match (c > cutoff, whole) {
-        (false, _) => 0.0,
-        (true, Some(e)) => c.powi(e),
-        (true, None) => c.powf(exponent),
-    };
+    let power = Power::of(exponent);
     probes
         .par_iter()
         .map(|p| {
@@ -469,7 +571,7 @@ fn converged(diffuse_env: &LatLong, specular_env: &LatLong, material: &Material,
                     let r = -v_t * t + v_perp_len * n;
                     let vis = o.visibility(r);
                     if vis > 0.0 {
-                        specular += vis * st.kernel_mean(r, cutoff, phong);
+                        specular += vis * st.phong_mean(r, cutoff, power);
                     }
                 }
             }
@@ -518,17 +620,21 @@ pub struct OcclusionPlan {
 /// Plans the occlusion source and the inner sphere of `scene` (cheap: one closest-point query
 /// per strand root).
 pub fn occlusion(scene: &Scene) -> OcclusionPlan {
-    occlusion_with(scene, true)
+    occlusion_with_skin(scene, &SkinBvh::new(&scene.skin))
+}
+
+/// `occlusion`, with `skin_bvh` the BVH of the scene's skin.
+pub fn occlusion_with_skin(scene: &Scene, skin_bvh: &SkinBvh) -> OcclusionPlan {
+    occlusion_with(scene, skin_bvh, true)
 }
 
 /// `occlusion`, with the calibration asked for or not (off: the seed's model as it stands).
-fn occlusion_with(scene: &Scene, asked: bool) -> OcclusionPlan {
+fn occlusion_with(scene: &Scene, bvh: &SkinBvh, asked: bool) -> OcclusionPlan {
     let mut choices = Vec::new();
     let n_cp = scene.hair.n_points() as f64;
     // Skin under the hair: roots within 1 % of the skin's equivalent radius.
     let area: f64 = (0..scene.skin.triangles.len()).map(|t| f64::from(scene.skin.area(t))).sum();
     let radius = (area / (4.0 * std::f64::consts::PI)).sqrt() as f32;
-    let bvh = SkinBvh::new(&scene.skin);
     let n_strands = scene.hair.n_strands();
     let on_skin = (0..n_strands)
         .into_par_iter()
@@ -723,9 +829,14 @@ pub fn plan(scene: &Scene, request: &Request) -> (Plan, Prefiltered) {
 /// `plan`, with the environment half taken from `cache` when it holds one for the same inputs
 /// (and put there when not). The result is the same either way, `Plan::cached` aside.
 pub fn plan_with(scene: &Scene, request: &Request, cache: &dyn cache::Cache) -> (Plan, Prefiltered) {
+    plan_with_skin(scene, &SkinBvh::new(&scene.skin), request, cache)
+}
+
+/// `plan_with`, with `skin_bvh` the BVH of the scene's skin.
+pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cache: &dyn cache::Cache) -> (Plan, Prefiltered) {
     let mut choices = Vec::new();
     let n_cp = scene.hair.n_points() as f64;
-    let occ = occlusion_with(scene, request.calibrate);
+    let occ = occlusion_with(scene, skin_bvh, request.calibrate);
     let (source, inner_radius) = (occ.source, occ.inner_radius);
     choices.extend(occ.choices.iter().cloned());
 
@@ -930,22 +1041,21 @@ pub fn plan_environment(inputs: &EnvironmentInputs) -> (EnvironmentPlan, Prefilt
 mod tests {
     use super::*;
 
-    /// The full sum `Quadrature::kernel_mean` stands for: every texel, in order.
-    fn full_sum(q: &Quadrature, r: Vec3, kernel: impl Fn(f32) -> f32) -> Vec3 {
-        let (mut sum, mut weight) = (Vec3::ZERO, 0.0f32);
+    /// The sum `Quadrature::phong_mean` stands for, over every texel, in f64.
+    fn full_sum(q: &Quadrature, r: Vec3, kernel: impl Fn(f64) -> f64) -> glam::DVec3 {
+        let (mut sum, mut weight) = (glam::DVec3::ZERO, 0.0f64);
         for t in &q.texels {
-            let k = kernel(r.dot(t.dir));
-            if k > 0.0 {
-                sum += t.radiance * k;
-                weight += t.solid_angle * k;
-            }
+            let k = kernel(f64::from(r.dot(t.dir)));
+            sum += t.radiance.as_dvec3() * k;
+            weight += f64::from(t.solid_angle) * k;
         }
-        if weight > 0.0 { sum / weight } else { Vec3::ZERO }
+        if weight > 0.0 { sum / weight } else { glam::DVec3::ZERO }
     }
 
     #[test]
-    fn culled_kernel_sums_are_the_full_sums_bit_for_bit() {
-        // A rough, rotated map with odd sizes, so that rows, wraps and poles all come up.
+    fn culled_lane_sums_of_the_phong_kernel_are_the_full_sums() {
+        // A rough, rotated map with odd sizes, so that rows, wraps, poles and runs shorter than
+        // the lanes all come up; whole and fractional exponents.
         for (w, h, rotation) in [(256, 128, 0.0f32), (37, 19, 1.3), (192, 96, -2.9), (3, 2, 0.4)] {
             let mut env = LatLong::from_fn(w, h, |d| Vec3::new(1.0 + d.x, 2.0 + d.y * d.z, 1.5 - d.z).abs() + Vec3::splat(0.01));
             env.rotation = rotation;
@@ -955,15 +1065,41 @@ mod tests {
             let q = Quadrature::new(&env);
             let mut dirs = fibonacci_directions(300);
             dirs.extend([Vec3::Z, -Vec3::Z, Vec3::X, -Vec3::Y, Vec3::new(1e-4, 0.0, 1.0).normalize()]);
-            for exponent in [1.0f32, 10.0, 40.0, 400.0] {
+            for exponent in [1.0f32, 10.0, 40.0, 60.0, 400.0, 10.5] {
                 let cutoff = 1e-7f32.powf(1.0 / exponent);
-                let phong = |c: f32| if c > cutoff { c.powf(exponent) } else { 0.0 };
+                let phong = |c: f64| if c > f64::from(cutoff) { c.powf(f64::from(exponent)) } else { 0.0 };
                 for &r in &dirs {
-                    assert_eq!(q.kernel_mean(r, cutoff, phong), full_sum(&q, r, phong), "{w}x{h}, exponent {exponent}, r {r}");
-                    let cosine = |c: f32| c.max(0.0);
-                    assert_eq!(q.kernel_mean(r, 0.0, cosine), full_sum(&q, r, cosine), "{w}x{h}, cosine, r {r}");
+                    let (got, expect) = (q.phong_mean(r, cutoff, Power::of(exponent)).as_dvec3(), full_sum(&q, r, phong));
+                    // Within f32 rounding: p/2 ulps of the power, and the lanes' sums of up to
+                    // 16k terms (the old scalar f32 sum was off by as much).
+                    let tolerance = (3e-5 + 1.2e-7 * f64::from(exponent) / 2.0) * expect.max_element();
+                    assert!((got - expect).abs().max_element() <= tolerance, "{w}x{h}, exponent {exponent}, r {r}: {got} against {expect}");
                 }
             }
+        }
+    }
+
+    #[test]
+    fn sectors_are_those_of_the_azimuth() {
+        let n = CONVERGED_NORMALS;
+        let step = std::f32::consts::TAU / n as f32;
+        let bounds: Vec<(f32, f32)> = (0..n / 4).map(|j| (step * j as f32).sin_cos()).map(|(s, c)| (c, s)).collect();
+        let mut checked = 0;
+        for i in 0..20_000u64 {
+            let h = |k: u64| (splitmix(i * 13 + k) >> 40) as f32 / (1u64 << 24) as f32;
+            let (x, y) = (2.0 * h(1) - 1.0, 2.0 * h(2) - 1.0);
+            let by_atan = (((y.atan2(x) / step).floor() as i64).rem_euclid(n as i64)) as usize;
+            let got = sector(x, y, &bounds);
+            // The two may differ only within rounding of a boundary.
+            let phi = f64::from(y).atan2(f64::from(x)).rem_euclid(std::f64::consts::TAU);
+            let off = (phi / f64::from(step) - (phi / f64::from(step)).round()).abs();
+            assert!(got == by_atan || off < 1e-5, "({x}, {y}): {got} against {by_atan}");
+            checked += usize::from(got == by_atan);
+        }
+        assert!(checked > 19_990);
+        // The axes and the origin.
+        for (x, y, j) in [(1.0, 0.0, 0), (0.0, 1.0, n / 4), (-1.0, 0.0, n / 2), (0.0, -1.0, 3 * n / 4), (0.0, 0.0, 0), (1.0, -1e-30, n - 1)] {
+            assert_eq!(sector(x, y, &bounds), j, "({x}, {y})");
         }
     }
 

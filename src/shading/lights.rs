@@ -47,6 +47,7 @@ use crate::skin::Mesh;
 use crate::strands::Hair;
 use glam::Vec3;
 use rayon::prelude::*;
+use std::sync::Arc;
 use std::f32::consts::PI;
 
 /// The lobe value (per steradian) below which a light's glint is left out (`light_hair`).
@@ -149,7 +150,7 @@ enum Strands {
 /// contact distance.
 pub struct Shadows {
     strands: Strands,
-    skin: SkinBvh,
+    skin: Arc<SkinBvh>,
     opacity: f32,
     contact: f32,
 }
@@ -158,11 +159,12 @@ impl Shadows {
     /// The shadowing geometry of a frame's `hair` and `skin`, strands of opacity `opacity`,
     /// traced.
     pub fn new(hair: &Hair, skin: &Mesh, opacity: f32) -> Shadows {
-        Self::build(hair, skin, opacity, &[], Technique::Rays)
+        Self::build(hair, skin, None, opacity, &[], Technique::Rays)
     }
 
-    /// The same by `technique`: maps (towards each of `lights`, built in parallel) or a BVH.
-    pub fn build(hair: &Hair, skin: &Mesh, opacity: f32, lights: &[Light], technique: Technique) -> Shadows {
+    /// The same by `technique`: maps (towards each of `lights`, built in parallel) or a BVH;
+    /// the skin's BVH `skin_bvh` where the caller has it (built beside the strands' where not).
+    pub fn build(hair: &Hair, skin: &Mesh, skin_bvh: Option<Arc<SkinBvh>>, opacity: f32, lights: &[Light], technique: Technique) -> Shadows {
         let (strands, skin_bvh) = rayon::join(
             || match technique {
                 Technique::Rays => Strands::Traced(HairBvh::new(hair)),
@@ -173,7 +175,7 @@ impl Shadows {
                         .collect(),
                 ),
             },
-            || SkinBvh::new(skin),
+            || skin_bvh.unwrap_or_else(|| Arc::new(SkinBvh::new(skin))),
         );
         Shadows { strands, skin: skin_bvh, opacity, contact: transmittance::skin_contact_of(skin) }
     }
