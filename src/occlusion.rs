@@ -196,7 +196,7 @@ fn sphere_moment(h_o: f32, rho: f32, inner_radius: f32, first: bool) -> f64 {
     breaks.dedup();
     let mut total = 0.0;
     for pair in breaks.windows(2) {
-        total += adaptive_simpson(&integrand, pair[0], pair[1], 1e-10, 40);
+        total += adaptive_simpson(&integrand, pair[0], pair[1], 1e-9, 40);
     }
     0.5 * total
 }

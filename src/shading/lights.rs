@@ -97,19 +97,31 @@ pub fn widened_exponent(p: f32, alpha: f32) -> f32 {
 /// direction `v`; `widened` is the specular exponent widened by the light
 /// (`widened_exponent(p, light.angular_radius())`, module doc).
 pub fn light_hair(light: &Light, material: &Material, widened: f32, t: Vec3, v: Vec3) -> HairRadiance {
-    // Finite even for a map near f32's range (an infinite power times a zero term is NaN).
-    let power = light.power.as_vec3().min(Vec3::splat(f32::MAX));
-    let alpha = light.angular_radius();
-    let l = light.direction;
-    let diffuse = if material.diffuse != Vec3::ZERO { material.diffuse * power * (mean_sine(t, l, alpha.cos()) / (PI * PI)) } else { Vec3::ZERO };
-    // Away from the glint, where the lobe's peak bounds it under `NO_GLINT` per steradian (at
-    // most 1e-4 of the light's diffuse for like colours), the quadrature is skipped.
-    let specular = if material.specular != Vec3::ZERO && super::reference::cone_phong_bound(t, v, l, widened) >= NO_GLINT {
-        material.specular * power * super::reference::cone_phong(t, v, l, widened)
-    } else {
-        Vec3::ZERO
-    };
+    let diffuse = light_hair_diffuse(light, material, t);
+    let specular = if has_glint(light, material, widened, t, v) { light_hair_glint(light, material, widened, t, v) } else { Vec3::ZERO };
     HairRadiance { diffuse, specular }
+}
+
+/// `light`'s power, finite even for a map near f32's range (an infinite power times a zero
+/// term is NaN).
+fn finite_power(light: &Light) -> Vec3 {
+    light.power.as_vec3().min(Vec3::splat(f32::MAX))
+}
+
+/// The diffuse half of `light_hair`.
+fn light_hair_diffuse(light: &Light, material: &Material, t: Vec3) -> Vec3 {
+    if material.diffuse != Vec3::ZERO { material.diffuse * finite_power(light) * (mean_sine(t, light.direction, light.angular_radius().cos()) / (PI * PI)) } else { Vec3::ZERO }
+}
+
+/// Whether `light_hair` integrates a glint: not away from it, where the lobe's peak bounds it
+/// under `NO_GLINT` per steradian (at most 1e-4 of the light's diffuse for like colours).
+fn has_glint(light: &Light, material: &Material, widened: f32, t: Vec3, v: Vec3) -> bool {
+    material.specular != Vec3::ZERO && super::reference::cone_phong_bound(t, v, light.direction, widened) >= NO_GLINT
+}
+
+/// The specular half of `light_hair` where it `has_glint`: the lobe's quadrature.
+fn light_hair_glint(light: &Light, material: &Material, widened: f32, t: Vec3, v: Vec3) -> Vec3 {
+    material.specular * finite_power(light) * super::reference::cone_phong(t, v, light.direction, widened)
 }
 
 /// The unshadowed light `light` gives a Lambertian skin of albedo `albedo` and unit normal `n`.
@@ -285,12 +297,19 @@ impl Shader for Lit<'_> {
     fn hair(&self, s: &HairSample) -> Vec3 {
         let mut c = self.residual.hair(s);
         let (t, v) = (s.tangent.normalize_or(Vec3::Z), s.view.normalize_or(Vec3::Z));
+        let material = &self.residual.material;
         for (index, (light, &widened)) in self.lights.iter().zip(&self.widened).enumerate() {
-            let lit = light_hair(light, &self.residual.material, widened, t, v).total();
-            if lit.max_element() > 0.0 {
+            // `light_hair`, its glint's quadrature left for the points the light reaches.
+            let diffuse = light_hair_diffuse(light, material, t);
+            let glint = has_glint(light, material, widened, t, v);
+            if diffuse.max_element() > 0.0 || glint {
                 let through = self.shadows.hair_to(s, index, light);
                 if through > 0.0 {
-                    c += lit * through;
+                    let specular = if glint { light_hair_glint(light, material, widened, t, v) } else { Vec3::ZERO };
+                    let lit = HairRadiance { diffuse, specular }.total();
+                    if lit.max_element() > 0.0 {
+                        c += lit * through;
+                    }
                 }
             }
         }
