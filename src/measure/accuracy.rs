@@ -145,6 +145,26 @@ pub struct Rung {
     pub against: usize,
 }
 
+/// Runs of each default-path rung: the one the targets judge takes about a second, where a
+/// shared machine's load moves a single run by a fifth, so its time is the median run's.
+pub const DEFAULT_PATH_RUNS: usize = 3;
+
+/// A value and the time it took (all of it, and its frame).
+struct Timed<T> {
+    value: T,
+    seconds: f64,
+    frame_seconds: f64,
+}
+
+/// `f` run `runs` times (at least once): the run of the median time, with its value (the runs
+/// are deterministic, so every value is the same).
+fn median_of<T>(runs: usize, mut f: impl FnMut() -> Timed<T>) -> Timed<T> {
+    let mut all: Vec<Timed<T>> = (0..runs.max(1)).map(|_| f()).collect();
+    all.sort_by(|a, b| a.seconds.total_cmp(&b.seconds));
+    let middle = all.len() / 2;
+    all.swap_remove(middle)
+}
+
 /// The ladder's configuration.
 #[derive(Clone, Debug)]
 pub struct Config {
@@ -348,13 +368,18 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         });
     }
     log("the default path: planned, calibrated");
-    let t = Instant::now();
-    let mut default = Session::new(scene.clone(), &Planning::Plan(crate::plan::Request::default()));
     let options = BakeOptions { rays: config.bake_rays[0], ..Default::default() };
-    let (bake, _) = default.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
-    default.adopt(bake, None);
-    let t_frame = Instant::now();
-    let (image, _) = default.frame(None, &view, &quiet);
+    // The whole path from the built scene: plan, bake and calibration, frame.
+    let default_path = |scene: Scene| {
+        let t = Instant::now();
+        let mut session = Session::new(scene, &Planning::Plan(crate::plan::Request::default()));
+        let (bake, _) = session.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
+        session.adopt(bake, None);
+        let t_frame = Instant::now();
+        let (image, _) = session.frame(None, &view, &quiet);
+        Timed { value: (session, image), seconds: t.elapsed().as_secs_f64(), frame_seconds: t_frame.elapsed().as_secs_f64() }
+    };
+    let Timed { value: (default, image), seconds, frame_seconds } = median_of(DEFAULT_PATH_RUNS, || default_path(scene.clone()));
     let (d, p) = (default.scene(), default.scene().prefilter);
     let lit = !default.lights().is_empty();
     rungs.push(Rung {
@@ -368,8 +393,8 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             p.specular_size,
             if lit { format!(", {} shadowed lights ({})", default.lights().len(), default.shadows().name()) } else { String::new() }
         ),
-        seconds: t.elapsed().as_secs_f64(),
-        frame_seconds: t_frame.elapsed().as_secs_f64(),
+        seconds,
+        frame_seconds,
         error: compare(&image, &truth.0, &mask),
         image,
         against: 0,
@@ -388,13 +413,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
     ];
     for (name, method, lights, shadows) in variants.into_iter().filter(|v| lit && (v.2 == LightsDesc::Off || v.3 == other)) {
         log(method);
-        let t = Instant::now();
-        let variant = Scene { lights, shadows, ..scene.clone() };
-        let mut session = Session::new(variant, &Planning::Plan(crate::plan::Request::default()));
-        let (bake, _) = session.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
-        session.adopt(bake, None);
-        let t_frame = Instant::now();
-        let (image, _) = session.frame(None, &view, &quiet);
+        let Timed { value: (session, image), seconds, frame_seconds } = median_of(DEFAULT_PATH_RUNS, || default_path(Scene { lights, shadows, ..scene.clone() }));
         let (d, p) = (session.scene(), session.scene().prefilter);
         rungs.push(Rung {
             name: name.into(),
@@ -407,8 +426,8 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
                 p.specular_size,
                 if session.lights().is_empty() { String::new() } else { format!(", {} shadowed lights ({})", session.lights().len(), session.shadows().name()) }
             ),
-            seconds: t.elapsed().as_secs_f64(),
-            frame_seconds: t_frame.elapsed().as_secs_f64(),
+            seconds,
+            frame_seconds,
             error: compare(&image, &truth.0, &mask),
             image,
             against: 0,
