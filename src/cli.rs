@@ -518,6 +518,10 @@ pub struct SceneArgs {
     /// Light with this lat-long .exr or .hdr file instead of the scene's environment.
     #[arg(long)]
     pub environment: Option<PathBuf>,
+    /// The layer of --environment's OpenEXR file to read, where it has several (e.g.
+    /// `View Layer.Combined`).
+    #[arg(long, requires = "environment")]
+    pub layer: Option<String>,
 }
 
 #[derive(Args)]
@@ -655,7 +659,7 @@ pub fn scene_desc(a: &SceneArgs, width: Option<u32>, height: Option<u32>) -> Res
     if let Some(n) = a.strands {
         match &mut desc.hair {
             HairDesc::Groom(g) => g.strands = n,
-            HairDesc::File(_) => bail!("--strands applies to a built-in groom, but scene {} reads its hair from a file", a.scene),
+            HairDesc::File(_) | HairDesc::Xgen(_) | HairDesc::Usd(_) => bail!("--strands applies to a built-in groom, but scene {} reads its hair from a file", a.scene),
         }
     }
     if let Some(env) = &a.environment {
@@ -664,6 +668,7 @@ pub fn scene_desc(a: &SceneArgs, width: Option<u32>, height: Option<u32>) -> Res
             path: path.to_string_lossy().into_owned(),
             intensity: 1.0,
             rotation_deg: 0.0,
+            layer: a.layer.clone(),
         });
     }
     if let Some(w) = width {

@@ -20,3 +20,4 @@ pub mod service;
 pub mod shading;
 pub mod skin;
 pub mod strands;
+pub mod usd;

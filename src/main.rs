@@ -226,7 +226,7 @@ fn render(a: RenderArgs) -> Result<()> {
         let (frame, stats) = session.reference(None, &view, &options, &progress);
         shade_bar.finish_and_clear();
         raster_bar.finish_and_clear();
-        let (exr, png) = output::write_pair(&frame, &a.out, exposure)?;
+        let (exr, png) = output::write_pair(&frame, &a.out, exposure, Some(&session.scene().bake_hash))?;
         say!("wrote {} and {}", exr.display(), png.display());
         say!(
             "  reference: {} samples per point, seed {}, {} vertices, shade {}, rasterise {}, total {}",
@@ -262,7 +262,7 @@ fn render(a: RenderArgs) -> Result<()> {
     shade_bar.finish_and_clear();
     raster_bar.finish_and_clear();
     let t = Instant::now();
-    let (exr, png) = output::write_pair(&frame, &a.out, exposure)?;
+    let (exr, png) = output::write_pair(&frame, &a.out, exposure, Some(&session.scene().bake_hash))?;
     let write = t.elapsed();
     say!("wrote {} and {}", exr.display(), png.display());
     say!("  scene build (groom, skin, environment) {}", ms(build));
@@ -310,7 +310,7 @@ fn render_sequence(a: RenderArgs, mut session: Session, total: Instant) -> Resul
     for f in first..=last {
         let (frame, timings) = session.frame(Some(f), &view, &|_, _, _| {});
         let t = Instant::now();
-        output::write_pair(&frame, &PathBuf::from(format!("{}.{f:04}", a.out.display())), exposure)?;
+        output::write_pair(&frame, &PathBuf::from(format!("{}.{f:04}", a.out.display())), exposure, Some(&session.scene().bake_hash))?;
         pb.inc(1);
         pb.suspend(|| say!("  frame {f:04}: {}", timings.line(t.elapsed())));
     }
@@ -465,7 +465,7 @@ fn bench_split(a: BenchSplitArgs) -> Result<()> {
 /// Runs the split `a` asks for and writes `a.out/accuracy-split.md`; returns the README's block.
 fn split_report(a: &BenchSplitArgs) -> Result<String> {
     use hairbake::measure::split::{self, Lighting};
-    let args = SceneArgs { scene: a.scene.clone(), strands: None, environment: None };
+    let args = SceneArgs { scene: a.scene.clone(), strands: None, environment: None, layer: None };
     let (mut desc, base) = scene_desc(&args, Some(a.width), Some(a.height))?;
     desc.image.tessellation = 1;
     let mut lightings = vec![Lighting::Scene];
@@ -518,7 +518,7 @@ fn bench_docs(a: BenchDocsArgs) -> Result<()> {
     };
     let (strands, size, truth) = if a.quick { (Some(3000), (64, 48), 16) } else { (None, (320, 240), 128) };
     let ladder_args = |environment: Option<PathBuf>, dir: &str, no_animation: bool| BenchAccuracyArgs {
-        scene: SceneArgs { scene: DEFAULT_SCENE.into(), strands, environment },
+        scene: SceneArgs { scene: DEFAULT_SCENE.into(), strands, environment, layer: None },
         width: size.0,
         height: size.1,
         tessellation: 1,

@@ -285,3 +285,62 @@ fn lights_taken_out_of_real_probes_and_their_residuals_integrate_to_the_probe() 
         }
     }
 }
+
+/// The real XGen groom (`../shared/data/grooms/sphere_xgen.xpd`: 242 Spline primitives of 5
+/// CVs grown on a Maya sphere of radius 1 at the origin, its limit surface 0.98-1.0 from the
+/// centre). On a sphere skin of radius R the nearest point to p is R p/|p|, so the skin source
+/// has N_O = p/|p| and the distance max(0, |p| - R) in closed form: the reader's CVs and the
+/// short-hair path are checked against that, and the groom draws through a scene file.
+#[test]
+#[cfg_attr(not(shared_data), ignore = "needs ../shared/data/grooms/sphere_xgen.xpd, absent here")]
+fn the_xgen_sphere_groom_has_the_sphere_s_nearest_normals_and_heights() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/grooms/sphere_xgen.xpd");
+    let file = hairbake::strands::xgen::parse(&std::fs::read(&path).unwrap(), 1 << 20).unwrap();
+    let hair = &file.hair;
+    assert_eq!((hair.n_strands(), file.cvs, file.space, file.faces, file.faces_with_primitives), (242, 5, 1, 480, 242));
+    let roots: Vec<f32> = (0..hair.n_strands()).map(|s| hair.strand(s)[0].length()).collect();
+    assert!(roots.iter().all(|&d| (0.979..0.997).contains(&d)), "roots on the sphere's limit surface");
+    assert!(hair.widths.iter().all(|&w| w == 0.1), "XGen's width 0.1, untapered");
+    // Outwards: tips about twice the radius from the centre.
+    assert!((0..hair.n_strands()).all(|s| hair.strand(s)[4].length() > 1.5));
+
+    let radius = 0.985f32;
+    let skin = hairbake::skin::Mesh::sphere(radius, 512, 256);
+    let bvh = hairbake::accel::SkinBvh::new(&skin);
+    let params = hairbake::bake::nearest_skin::Params { inner_radius: 0.4, layer_thickness: None };
+    let out = hairbake::bake::nearest_skin::compute(hair, &skin, &bvh, params);
+    let distance = |p: Vec3| (f64::from(p.length()) - f64::from(radius)).max(0.0);
+    let thickness = hair.points.iter().map(|&p| distance(p)).fold(0.0, f64::max);
+    // The mesh's chords sit up to R (1 - cos(pi / 256)) = 7.4e-5 inside the sphere.
+    assert!((f64::from(out.layer_thickness) - thickness).abs() < 2e-4, "{} against {thickness}", out.layer_thickness);
+    let (mut worst_angle, mut worst_h) = (0.0f64, 0.0f64);
+    for (i, &p) in hair.points.iter().enumerate() {
+        let n = out.attributes.n_o[i];
+        worst_angle = worst_angle.max(f64::from(n.dot(p.normalize()).clamp(-1.0, 1.0)).acos().to_degrees());
+        let h = 0.4 + 0.6 * (distance(p) / thickness).clamp(0.0, 1.0);
+        worst_h = worst_h.max((f64::from(out.attributes.h_o[i]) - h).abs());
+    }
+    eprintln!("xgen sphere: worst N_O {worst_angle:.3} deg from p/|p|, worst h_O {worst_h:.2e} from the closed form");
+    assert!(worst_angle < 0.5, "N_O {worst_angle} degrees from the sphere's normal");
+    assert!(worst_h < 1e-3, "h_O {worst_h} from the closed form");
+
+    // Through a scene file: the sphere as OBJ, the groom by path, a thinner width.
+    let dir = tempfile::tempdir().unwrap();
+    let mut obj = Vec::new();
+    hairbake::skin::obj::write(&skin, &mut obj).unwrap();
+    std::fs::write(dir.path().join("sphere.obj"), obj).unwrap();
+    let scene = format!(
+        r#"{{"skin": {{"obj": {{"path": "sphere.obj"}}}}, "hair": {{"xgen": {{"path": "{}", "width": 0.01}}}}, "image": {{"width": 64, "height": 48}}, "camera": {{"eye": [0, -5, 1], "target": [0, 0, 0]}}}}"#,
+        path.display()
+    );
+    let desc = hairbake::scene::parse(&scene, "xgen test").unwrap();
+    let scene = hairbake::scene::build(&desc, dir.path(), "xgen test").unwrap();
+    assert_eq!(scene.hair.n_strands(), 242);
+    assert!(scene.hair.widths.iter().all(|&w| w == 0.01));
+    let mut session = hairbake::pipeline::Session::new(scene, &hairbake::pipeline::Planning::Plan(hairbake::plan::Request::default()));
+    let (bake, _) = session.bake(&Default::default(), None, &|_, _| {}, &std::sync::atomic::AtomicBool::new(false)).unwrap();
+    session.adopt(bake, None);
+    let (frame, _) = session.frame(None, &session.view(), &|_, _, _| {});
+    assert!(frame.pixels.iter().all(|p| p.iter().all(|v| v.is_finite())));
+    assert!(frame.pixels.iter().any(|p| p[3] > 0.0), "something drawn");
+}

@@ -65,10 +65,10 @@ pub fn frame_ladder(scene: &Scene, runs: usize, log: &dyn Fn(&str)) -> String {
         counts = (timings.render.shaded_vertices, timings.render.hair_vertices);
 
         let t = Instant::now();
-        let one = (output::encode_exr(&frame), output::encode_png(&frame, exposure));
+        let one = (output::encode_exr(&frame, None), output::encode_png(&frame, exposure));
         sequential.push(t.elapsed());
         let t = Instant::now();
-        let two = rayon::join(|| output::encode_exr_with(&frame, true), || output::encode_png(&frame, exposure));
+        let two = rayon::join(|| output::encode_exr_with(&frame, true, None), || output::encode_png(&frame, exposure));
         parallel.push(t.elapsed());
         same_bytes &= matches!((&one, &two), ((Ok(a), Ok(b)), (Ok(c), Ok(d))) if a == c && b == d);
     }

@@ -104,7 +104,7 @@ fn variant(desc: &SceneDesc, strands: Option<u32>, lighting: &Lighting) -> Resul
     if let Some(n) = strands {
         match &mut d.hair {
             HairDesc::Groom(g) => g.strands = n,
-            HairDesc::File(_) => return Err(SplitError::StrandsOfAFile),
+            HairDesc::File(_) | HairDesc::Xgen(_) | HairDesc::Usd(_) => return Err(SplitError::StrandsOfAFile),
         }
     }
     match lighting {
@@ -118,7 +118,7 @@ fn variant(desc: &SceneDesc, strands: Option<u32>, lighting: &Lighting) -> Resul
                 return Err(SplitError::MissingProbe(path.clone()));
             }
             let path = std::path::absolute(path).unwrap_or_else(|_| path.clone());
-            d.environment = EnvironmentDesc::File(EnvironmentFileDesc { path: path.to_string_lossy().into_owned(), intensity: 1.0, rotation_deg: 0.0 });
+            d.environment = EnvironmentDesc::File(EnvironmentFileDesc { path: path.to_string_lossy().into_owned(), intensity: 1.0, rotation_deg: 0.0, layer: None });
         }
     }
     Ok(d)
@@ -271,7 +271,7 @@ mod tests {
         let e = variant(&desc, None, &Lighting::Probe("no/such/probe.hdr".into())).unwrap_err();
         assert_eq!(e.to_string(), "probe no/such/probe.hdr: no such file");
         let mut file_lit = desc.clone();
-        file_lit.environment = EnvironmentDesc::File(EnvironmentFileDesc { path: "x.hdr".into(), intensity: 1.0, rotation_deg: 0.0 });
+        file_lit.environment = EnvironmentDesc::File(EnvironmentFileDesc { path: "x.hdr".into(), intensity: 1.0, rotation_deg: 0.0, layer: None });
         assert!(variant(&file_lit, None, &Lighting::NoSun).unwrap_err().to_string().contains("reads x.hdr"));
         assert_eq!(Lighting::Probe("a/grace.hdr".into()).name(), "grace");
     }

@@ -1,6 +1,12 @@
 //! Writing frames: linear OpenEXR (RGBA, f32, PIZ) and an sRGB PNG preview (8-bit RGB, exposure
 //! applied, values clipped to [0,1]). Both are written atomically (`fsutil`), so an interrupted
 //! write never leaves a half image under the final name.
+//!
+//! The EXR's header has the standard attributes a compositor reads: the display window (the
+//! whole frame) and the chromaticities of the linear Rec. 709 / sRGB primaries and D65 white
+//! the shading is done in, `software` (`hairbake` and its version); and, where the caller
+//! knows it, hairbake's own `hairbake:sceneHash` (the hex of the scene's bake hash, the one a
+//! bake file records: which groom, skin and occlusion settings drew the frame).
 
 use super::Frame;
 use std::path::Path;
@@ -22,14 +28,20 @@ fn finish(path: &Path, result: Result<(), crate::fsutil::WriteError>) -> Result<
 
 /// The frame as the bytes of a linear RGBA OpenEXR file, compressed on the calling thread (the
 /// service's workers each encode their own frame).
-pub fn encode_exr(frame: &Frame) -> Result<Vec<u8>, OutputError> {
-    encode_exr_with(frame, false)
+pub fn encode_exr(frame: &Frame, scene_hash: Option<&[u8; 32]>) -> Result<Vec<u8>, OutputError> {
+    encode_exr_with(frame, false, scene_hash)
 }
+
+/// The EXR `software` attribute of every frame: hairbake and its version.
+pub const SOFTWARE: &str = concat!("hairbake ", env!("CARGO_PKG_VERSION"));
+
+/// The chromaticities of linear Rec. 709 / sRGB (ITU-R BT.709 primaries, D65 white).
+pub const REC709: [(f32, f32); 4] = [(0.64, 0.33), (0.30, 0.60), (0.15, 0.06), (0.3127, 0.3290)];
 
 /// `encode_exr`, its 256 x 256 tiles compressed on a pool of the exr crate's own when
 /// `parallel` (a command with the machine to itself: half the time on 2 cores). The bytes are
 /// the same either way.
-pub fn encode_exr_with(frame: &Frame, parallel: bool) -> Result<Vec<u8>, OutputError> {
+pub fn encode_exr_with(frame: &Frame, parallel: bool, scene_hash: Option<&[u8; 32]>) -> Result<Vec<u8>, OutputError> {
     use exr::prelude::*;
     // PIZ: lossless and several times smaller than the default RLE on noisy HDR hair.
     let channels = SpecificChannels::rgba(|Vec2(x, y): Vec2<usize>| {
@@ -39,9 +51,20 @@ pub fn encode_exr_with(frame: &Frame, parallel: bool) -> Result<Vec<u8>, OutputE
     // Tiles in increasing order: a parallel write then stores them as a sequential one does,
     // not in the order they finished.
     let encoding = Encoding { line_order: LineOrder::Increasing, ..Encoding::SMALL_FAST_LOSSLESS };
-    let layer = Layer::new((frame.width, frame.height), LayerAttributes::default(), encoding, channels);
+    // Where it came from, in the (only) header: the standard `software` attribute, and one
+    // custom attribute (the writer orders custom attributes as a hash map does, so more than
+    // one would make the bytes differ from run to run).
+    let mut own = LayerAttributes { software_name: Some(Text::from(SOFTWARE)), ..LayerAttributes::default() };
+    if let Some(hash) = scene_hash {
+        let hex: String = hash.iter().map(|b| format!("{b:02x}")).collect();
+        own.other.insert(Text::from("hairbake:sceneHash"), AttributeValue::Text(Text::from(hex.as_str())));
+    }
+    let layer = Layer::new((frame.width, frame.height), own, encoding, channels);
     let mut out = std::io::Cursor::new(Vec::new());
-    let image = Image::from_layer(layer);
+    let mut attributes = ImageAttributes::new(IntegerBounds::from_dimensions((frame.width, frame.height)));
+    let [red, green, blue, white] = REC709.map(|(x, y)| Vec2(x, y));
+    attributes.chromaticities = Some(exr::meta::attribute::Chromaticities { red, green, blue, white });
+    let image = Image::new(attributes, layer);
     let written = if parallel { image.write().to_buffered(&mut out) } else { image.write().non_parallel().to_buffered(&mut out) };
     written.map_err(|e| OutputError::Encode { format: "EXR", message: e.to_string() })?;
     Ok(out.into_inner())
@@ -59,7 +82,7 @@ pub fn encode_png(frame: &Frame, exposure: f32) -> Result<Vec<u8>, OutputError> 
 
 /// Writes the frame as a linear RGBA OpenEXR file.
 pub fn write_exr(frame: &Frame, path: &Path) -> Result<(), OutputError> {
-    let bytes = encode_exr(frame)?;
+    let bytes = encode_exr(frame, None)?;
     finish(path, crate::fsutil::write_atomic(path, &bytes))
 }
 
@@ -132,10 +155,10 @@ pub fn ensure_parent(path: &Path) -> Result<(), OutputError> {
 
 /// Writes `PREFIX.exr` and `PREFIX.png` (creating directories); returns their paths. The two
 /// are encoded side by side, the EXR's tiles in parallel (for a command that has the machine).
-pub fn write_pair(frame: &Frame, prefix: &Path, exposure: f32) -> Result<(std::path::PathBuf, std::path::PathBuf), OutputError> {
+pub fn write_pair(frame: &Frame, prefix: &Path, exposure: f32, scene_hash: Option<&[u8; 32]>) -> Result<(std::path::PathBuf, std::path::PathBuf), OutputError> {
     ensure_parent(prefix)?;
     let (exr, png) = (with_extension(prefix, "exr"), with_extension(prefix, "png"));
-    let (exr_bytes, png_bytes) = rayon::join(|| encode_exr_with(frame, true), || encode_png(frame, exposure));
+    let (exr_bytes, png_bytes) = rayon::join(|| encode_exr_with(frame, true, scene_hash), || encode_png(frame, exposure));
     finish(&exr, crate::fsutil::write_atomic(&exr, &exr_bytes?))?;
     finish(&png, crate::fsutil::write_atomic(&png, &png_bytes?))?;
     Ok((exr, png))
@@ -177,8 +200,30 @@ mod tests {
         let (width, height) = (600, 300);
         let pixels = (0..width * height).map(|i| [(i % 977) as f32 * 0.01, (i % 13) as f32, 1.0 / (1 + i % 7) as f32, if i % 5 == 0 { 0.0 } else { 1.0 }]).collect();
         let frame = Frame { width, height, pixels };
-        let sequential = encode_exr(&frame).unwrap();
-        assert_eq!(encode_exr_with(&frame, true).unwrap(), sequential);
+        let sequential = encode_exr(&frame, Some(&[7; 32])).unwrap();
+        assert_eq!(encode_exr_with(&frame, true, Some(&[7; 32])).unwrap(), sequential);
+    }
+
+    #[test]
+    fn the_exr_header_has_the_standard_attributes_and_where_the_frame_came_from() {
+        use exr::prelude::*;
+        let frame = Frame { width: 6, height: 4, pixels: vec![[0.5, 0.25, 1.0, 1.0]; 24] };
+        let hash: [u8; 32] = std::array::from_fn(|i| i as u8 * 7);
+        let meta = exr::meta::MetaData::read_from_buffered(std::io::Cursor::new(encode_exr(&frame, Some(&hash)).unwrap()), true).unwrap();
+        let image = &meta.headers[0].shared_attributes;
+        assert_eq!(image.display_window, IntegerBounds::from_dimensions((6, 4)));
+        let c = image.chromaticities.expect("chromaticities");
+        assert_eq!([c.red, c.green, c.blue, c.white], REC709.map(|(x, y)| Vec2(x, y)));
+        let own = &meta.headers[0].own_attributes;
+        let text = |name: &str| match own.other.get(&Text::from(name)) {
+            Some(AttributeValue::Text(t)) => t.to_string(),
+            other => panic!("{name}: {other:?}"),
+        };
+        assert_eq!(own.software_name.as_ref().map(|t| t.to_string()), Some(format!("hairbake {}", env!("CARGO_PKG_VERSION"))));
+        let hex: String = hash.iter().map(|b| format!("{b:02x}")).collect();
+        assert_eq!(text("hairbake:sceneHash"), hex);
+        let plain = exr::meta::MetaData::read_from_buffered(std::io::Cursor::new(encode_exr(&frame, None).unwrap()), true).unwrap();
+        assert!(!plain.headers[0].own_attributes.other.contains_key(&Text::from("hairbake:sceneHash")));
     }
 
     #[test]

@@ -64,6 +64,9 @@ pub enum SkinDesc {
     Torus(TorusDesc),
     /// A triangle mesh from an OBJ file.
     Obj(FileRef),
+    /// A `Mesh` prim of a USD file (`.usda`, `.usdc`, `.usdz`); time-sampled points play as a
+    /// sequence, one frame per sample.
+    Usd(UsdPrimRef),
 }
 
 impl Default for SkinDesc {
@@ -91,6 +94,27 @@ impl Default for TorusDesc {
     }
 }
 
+/// A prim of a USD file, the file relative to the scene file's directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct UsdPrimRef {
+    pub path: String,
+    /// The prim's absolute path, e.g. `/Groom/Skin`.
+    pub prim: String,
+}
+
+/// A `BasisCurves` prim of a USD file as the hair.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct UsdCurvesDesc {
+    pub path: String,
+    /// The prim's absolute path, e.g. `/Groom/Fur`.
+    pub prim: String,
+    /// Width for curves without widths, world units.
+    #[serde(default = "default_file_width")]
+    pub width: f32,
+}
+
 /// A file, relative to the scene file's directory.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -106,6 +130,10 @@ pub enum HairDesc {
     Groom(GroomDesc),
     /// A Cem Yuksel `.hair` file.
     File(HairFileDesc),
+    /// A Maya XGen BakedGroom Spline cache (`.xpd`).
+    Xgen(XgenDesc),
+    /// A `BasisCurves` prim of a USD file (`.usda`, `.usdc`, `.usdz`).
+    Usd(UsdCurvesDesc),
 }
 
 impl Default for HairDesc {
@@ -171,6 +199,17 @@ pub struct HairFileDesc {
     pub width: f32,
 }
 
+/// An XGen `.xpd` groom.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct XgenDesc {
+    pub path: String,
+    /// Strand width (diameter), world units, instead of the file's widths (XGen's default 0.1
+    /// is coarse for most grooms).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub width: Option<f32>,
+}
+
 fn default_file_width() -> f32 {
     0.003
 }
@@ -233,6 +272,11 @@ pub struct EnvironmentFileDesc {
     /// Rotation about +z, degrees.
     #[serde(default)]
     pub rotation_deg: f32,
+    /// The OpenEXR layer to read where the file has several (a part's name and a channel
+    /// prefix joined by a dot, as in `View Layer.Combined`; an unknown one is refused with the
+    /// file's layers listed). Without it: the file's only RGB layer, or its plain R, G, B.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub layer: Option<String>,
 }
 
 fn one() -> f32 {

@@ -174,6 +174,7 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
             c.count("skin.torus.segments_v", t.segments_v, 3, limits::MAX_MESH_SEGMENTS);
         }
         SkinDesc::Obj(f) => c.file("skin.obj.path", &f.path),
+        SkinDesc::Usd(u) => c.file("skin.usd.path", &u.path),
     }
     match &d.hair {
         HairDesc::Groom(g) => {
@@ -195,6 +196,16 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
         HairDesc::File(f) => {
             c.file("hair.file.path", &f.path);
             c.positive("hair.file.width", f.width, 1e2);
+        }
+        HairDesc::Usd(u) => {
+            c.file("hair.usd.path", &u.path);
+            c.positive("hair.usd.width", u.width, 1e2);
+        }
+        HairDesc::Xgen(x) => {
+            c.file("hair.xgen.path", &x.path);
+            if let Some(w) = x.width {
+                c.positive("hair.xgen.width", w, 1e2);
+            }
         }
     }
     match &d.environment {
@@ -261,7 +272,7 @@ pub fn validate(d: &SceneDesc) -> Result<(), Vec<FieldError>> {
                 c.fail("animation.obj_sequence.paths", format!("must list 1 to {} files, got {}", limits::MAX_FRAMES, q.paths.len()));
             }
             if !matches!(d.skin, SkinDesc::Obj(_)) {
-                c.fail("animation.obj_sequence", "animates an OBJ skin; this scene's skin is the built-in torus".into());
+                c.fail("animation.obj_sequence", "animates an OBJ skin; this scene's skin is not one".into());
             }
         }
     }
@@ -391,6 +402,16 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             }
             mesh
         }
+        SkinDesc::Usd(u) => {
+            let path = resolve(base, &u.path);
+            let bytes = read_limited(&path, &u.path).map_err(|m| fail("skin.usd.path", m))?;
+            hash_file(&bytes);
+            let mesh = crate::usd::read_mesh(&path, &u.path, &u.prim, None).map_err(|e| fail("skin.usd", e.to_string()))?;
+            if let Some(i) = mesh.positions.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
+                return Err(fail("skin.usd", format!("{}: {}: point {i} is farther than {:e} from the origin", u.path, u.prim, limits::MAX_COORDINATE)));
+            }
+            mesh
+        }
     };
     let hair = match &d.hair {
         HairDesc::Groom(g) => groom::grow(&skin, &groom_params(g)),
@@ -408,12 +429,66 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
             }
             file.hair
         }
+        HairDesc::Usd(u) => {
+            let path = resolve(base, &u.path);
+            let bytes = read_limited(&path, &u.path).map_err(|m| fail("hair.usd.path", m))?;
+            hash_file(&bytes);
+            let max_points = (limits::MAX_CONTROL_POINTS).min(limits::MAX_HAIR_VERTICES / u64::from(d.image.tessellation));
+            let hair = crate::usd::read_curves(&path, &u.path, &u.prim, None, u.width, max_points).map_err(|e| fail("hair.usd", e.to_string()))?;
+            if let Some(i) = hair.points.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
+                return Err(fail("hair.usd", format!("{}: {}: point {i} is farther than {:e} from the origin", u.path, u.prim, limits::MAX_COORDINATE)));
+            }
+            if let Some(i) = hair.widths.iter().position(|&w| w > limits::MAX_COORDINATE) {
+                return Err(fail("hair.usd", format!("{}: {}: the width of point {i} exceeds {:e}", u.path, u.prim, limits::MAX_COORDINATE)));
+            }
+            hair
+        }
+        HairDesc::Xgen(x) => {
+            let path = resolve(base, &x.path);
+            let bytes = read_limited(&path, &x.path).map_err(|m| fail("hair.xgen.path", m))?;
+            hash_file(&bytes);
+            let max_points = (limits::MAX_CONTROL_POINTS).min(limits::MAX_HAIR_VERTICES / u64::from(d.image.tessellation));
+            let mut file = crate::strands::xgen::parse(&bytes, max_points).map_err(|e| fail("hair.xgen.path", format!("{}: {e}", x.path)))?;
+            if let Some(w) = x.width {
+                file.hair.widths.iter_mut().for_each(|v| *v = w);
+            }
+            if let Some(i) = file.hair.points.iter().position(|p| p.abs().max_element() > limits::MAX_COORDINATE) {
+                return Err(fail("hair.xgen.path", format!("{}: CV {i} is farther than {:e} from the origin", x.path, limits::MAX_COORDINATE)));
+            }
+            if let Some(i) = file.hair.widths.iter().position(|&w| w > limits::MAX_COORDINATE) {
+                return Err(fail("hair.xgen.path", format!("{}: the width of CV {i} exceeds {:e}", x.path, limits::MAX_COORDINATE)));
+            }
+            file.hair
+        }
     };
     let (hair, no_length) = hair.with_length();
     dropped.strands = no_length;
     let bake_hash = *hasher.finalize().as_bytes();
     let motion = match &d.animation {
-        None => None,
+        // A USD skin whose points are time-sampled plays them, one frame per sample.
+        None => match &d.skin {
+            SkinDesc::Usd(u) => {
+                let path = resolve(base, &u.path);
+                let times = crate::usd::frames(&path, &u.path, &u.prim).map_err(|e| fail("skin.usd", e.to_string()))?;
+                if times.len() > limits::MAX_FRAMES as usize {
+                    return Err(fail("skin.usd", format!("{}: {}: {} time samples, more than {} frames", u.path, u.prim, times.len(), limits::MAX_FRAMES)));
+                }
+                if times.len() < 2 {
+                    None
+                } else {
+                    let mut frames = Vec::with_capacity(times.len());
+                    for &t in &times {
+                        let mesh = crate::usd::read_mesh(&path, &u.path, &u.prim, Some(t)).map_err(|e| fail("skin.usd", e.to_string()))?;
+                        if mesh.positions.len() != skin.positions.len() || mesh.triangles != skin.triangles {
+                            return Err(fail("skin.usd", format!("{}: {}: at time {t} the mesh has {} points and {} triangles, at rest {} and {}: a sequence must keep the skin's topology", u.path, u.prim, mesh.positions.len(), mesh.triangles.len(), skin.positions.len(), skin.triangles.len())));
+                        }
+                        frames.push(mesh);
+                    }
+                    Some(crate::skin::deform::SkinMotion::Sequence(frames))
+                }
+            }
+            _ => None,
+        },
         Some(AnimationDesc::Deform(a)) => Some(crate::skin::deform::SkinMotion::Deform {
             deformer: a.deformer,
             amplitude: a.amplitude,
@@ -446,7 +521,13 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         EnvironmentDesc::Sky(s) => sky(s).render(2 * s.height as usize, s.height as usize),
         EnvironmentDesc::File(f) => {
             let path = resolve(base, &f.path);
-            let mut env = env_load::load_named(&path, &f.path).map_err(|e| fail("environment.file.path", e.to_string()))?;
+            let mut env = env_load::load_layer(&path, &f.path, f.layer.as_deref()).map_err(|e| {
+                let field = match e {
+                    env_load::EnvironmentError::AmbiguousLayer { .. } | env_load::EnvironmentError::UnknownLayer { .. } | env_load::EnvironmentError::LayerOfHdr { .. } => "environment.file.layer",
+                    _ => "environment.file.path",
+                };
+                fail(field, e.to_string())
+            })?;
             for t in &mut env.texels {
                 *t *= f.intensity;
             }

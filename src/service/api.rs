@@ -497,7 +497,7 @@ fn normalise_with(body: &[u8], c: &super::Config, store: Option<&super::store::S
     use crate::scene::desc::HairDesc;
     match (&mut scene.hair, req.strands) {
         (HairDesc::Groom(g), Some(n)) => g.strands = n,
-        (HairDesc::File(_), Some(_)) => return Err(unprocessable("strands: overrides a groom; this scene's hair is a file".into())),
+        (HairDesc::File(_) | HairDesc::Xgen(_) | HairDesc::Usd(_), Some(_)) => return Err(unprocessable("strands: overrides a groom; this scene's hair is a file".into())),
         _ => {}
     }
     if let HairDesc::Groom(g) = &scene.hair {
@@ -568,11 +568,16 @@ fn normalise_with(body: &[u8], c: &super::Config, store: Option<&super::store::S
 pub(crate) fn file_refs(scene: &mut SceneDesc) -> Vec<(String, &mut String)> {
     use crate::scene::desc::{AnimationDesc, EnvironmentDesc, HairDesc, SkinDesc};
     let mut out = Vec::new();
-    if let SkinDesc::Obj(f) = &mut scene.skin {
-        out.push(("skin.obj.path".to_string(), &mut f.path));
+    match &mut scene.skin {
+        SkinDesc::Obj(f) => out.push(("skin.obj.path".to_string(), &mut f.path)),
+        SkinDesc::Usd(u) => out.push(("skin.usd.path".to_string(), &mut u.path)),
+        SkinDesc::Torus(_) => {}
     }
-    if let HairDesc::File(f) = &mut scene.hair {
-        out.push(("hair.file.path".to_string(), &mut f.path));
+    match &mut scene.hair {
+        HairDesc::File(f) => out.push(("hair.file.path".to_string(), &mut f.path)),
+        HairDesc::Xgen(x) => out.push(("hair.xgen.path".to_string(), &mut x.path)),
+        HairDesc::Usd(u) => out.push(("hair.usd.path".to_string(), &mut u.path)),
+        HairDesc::Groom(_) => {}
     }
     if let EnvironmentDesc::File(f) = &mut scene.environment {
         out.push(("environment.file.path".to_string(), &mut f.path));
@@ -1088,7 +1093,7 @@ pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, form
     let view = crate::render::View { width: w as usize, height: h as usize, ..session.view() };
     let (frame, _) = session.frame(Some(n), &view, &|_, _, _| {});
     let exposure = session.scene().exposure;
-    let out = if format == "png" { crate::render::output::encode_png(&frame, exposure)? } else { crate::render::output::encode_exr(&frame)? };
+    let out = if format == "png" { crate::render::output::encode_png(&frame, exposure)? } else { crate::render::output::encode_exr(&frame, Some(&session.scene().bake_hash))? };
     // A frame that cannot be cached (a full disk) is still served; the next request renders it again.
     if let Err(e) = shared.store.put_frame(&key, format, &out) {
         shared.metrics.frame_store_failures.fetch_add(1, Ordering::Relaxed);

@@ -10,6 +10,7 @@
 //! coincide).
 
 pub mod cyhair;
+pub mod xgen;
 pub mod groom;
 
 use glam::Vec3;
