@@ -630,6 +630,12 @@ pub struct BakeArgs {
     /// The bake file to write.
     #[arg(long)]
     pub out: PathBuf,
+    /// Also write the bake as a USD layer (.usda): N_O and h_O as vertex primvars
+    /// `hairbake:occlusionNormal` and `hairbake:occlusionHeight` over the scene's USD groom prim
+    /// (or of a `/Hair` prim of the strands for any other groom), the calibration and the scene
+    /// hash as its custom data.
+    #[arg(long)]
+    pub usd_out: Option<PathBuf>,
 }
 
 #[derive(Args)]

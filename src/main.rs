@@ -325,8 +325,15 @@ fn bake(a: BakeArgs) -> Result<()> {
     if let Some(r) = a.ao_radius.filter(|r| r.is_nan() || *r <= 0.0) {
         bail!("--ao-radius must be a positive distance, got {r}");
     }
+    if let Some(usd) = &a.usd_out {
+        not_a_directory("--usd-out", usd, "groom.usda", false)?;
+        if usd.extension().and_then(|e| e.to_str()) != Some("usda") {
+            bail!("--usd-out {}: writes a .usda text layer; name it F.usda", usd.display());
+        }
+    }
     // The occlusion half of the plan: the inner sphere, and the source for auto.
-    let session = Session::new(build(&a.scene, None, None)?, &Planning::Occlusion);
+    let (desc, base) = scene_desc(&a.scene, None, None)?;
+    let session = Session::new(scene::build(&desc, &base, &a.scene.scene)?, &Planning::Occlusion);
     let options = BakeOptions { source: a.source, rays: a.rays, ao_radius: a.ao_radius.unwrap_or(f32::INFINITY), stride: a.stride, ..Default::default() };
     let cancel = AtomicBool::new(false);
     let (bake, report) = with_bar(session.scene().hair.n_points() as u64, "bake", |p| session.bake(&options, None, p, &cancel))?;
@@ -334,6 +341,25 @@ fn bake(a: BakeArgs) -> Result<()> {
     output::ensure_parent(&a.out)?;
     hairbake::fsutil::write_atomic(&a.out, &bytes).with_context(|| format!("writing {}", a.out.display()))?;
     say!("wrote {} ({} bytes)", a.out.display(), bytes.len());
+    if let Some(usd) = &a.usd_out {
+        use hairbake::usd::layer::{Target, bake_layer};
+        let map;
+        let target = match &desc.hair {
+            hairbake::scene::desc::HairDesc::Usd(u) => {
+                let path = if Path::new(&u.path).is_absolute() { PathBuf::from(&u.path) } else { base.join(&u.path) };
+                map = hairbake::usd::vertex_map(&path, &u.path, &u.prim)?;
+                Target::Override { prim: &u.prim, vertex_map: &map }
+            }
+            _ => Target::Define { hair: &session.scene().hair },
+        };
+        let text = bake_layer(&bake, &target, &a.scene.scene);
+        output::ensure_parent(usd)?;
+        hairbake::fsutil::write_atomic(usd, text.as_bytes()).with_context(|| format!("writing {}", usd.display()))?;
+        say!("wrote {} ({} bytes): N_O and h_O as primvars of {}", usd.display(), text.len(), match &target {
+            Target::Override { prim, .. } => prim.to_string(),
+            Target::Define { .. } => "/Hair".into(),
+        });
+    }
     say!("{}, total {}", report.summary(&bake), ms(total.elapsed()));
     Ok(())
 }

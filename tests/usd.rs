@@ -146,3 +146,118 @@ fn malformed_files_are_errors_naming_the_file_and_the_prim() {
     let e = read_curves(&referencing, "ref.usda", "/Fur", None, 0.01, 1 << 20).unwrap_err().to_string();
     assert!(e.starts_with("ref.usda: /Fur: composition pulls in 1 other layers"), "{e}");
 }
+
+/// The `float[]` or `normal3f[]` attribute `name` of `prim` in the layer at `path`.
+fn layer_values(path: &Path, prim: &str, name: &str) -> openusd::sdf::Value {
+    let stage = openusd::usd::Stage::open(path.to_str().unwrap()).unwrap();
+    stage.prim(prim).attribute(name).get::<openusd::sdf::Value>().unwrap().unwrap_or_else(|| panic!("{prim}.{name}"))
+}
+
+#[test]
+fn the_bake_goes_out_as_usd_primvars_over_the_groom_and_pixar_s_usd_reads_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = format!(
+        r#"{{"skin": {{"usd": {{"path": "{0}", "prim": "/Skin"}}}}, "hair": {{"usd": {{"path": "{0}", "prim": "/Fur"}}}}}}"#,
+        fixture("groom.usda").display()
+    );
+    std::fs::write(dir.path().join("scene.json"), json).unwrap();
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_hairbake"))
+        .args(["bake", "--scene", "scene.json", "--source", "raytrace", "--rays", "16", "--out", "fur.hbake", "--usd-out", "fur.usda"])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let bake = hairbake::bake::file::decode(&std::fs::read(dir.path().join("fur.hbake")).unwrap(), None).unwrap();
+    let layer = dir.path().join("fur.usda");
+    // The groom is pinned Catmull-Rom: one strand point per vertex, in order.
+    let heights = match layer_values(&layer, "/Fur", "primvars:hairbake:occlusionHeight") {
+        openusd::sdf::Value::FloatVec(v) => v,
+        other => panic!("{other:?}"),
+    };
+    assert_eq!(heights, bake.attributes.h_o);
+    let normals: Vec<openusd::gf::Vec3f> = layer_values(&layer, "/Fur", "primvars:hairbake:occlusionNormal").cast().unwrap();
+    assert_eq!(normals.iter().map(|n| Vec3::new(n.x, n.y, n.z)).collect::<Vec<_>>(), bake.attributes.n_o);
+    let text = std::fs::read_to_string(&layer).unwrap();
+    let hash: String = bake.info.scene_hash.iter().map(|b| format!("{b:02x}")).collect();
+    assert!(text.contains(&format!("string sceneHash = \"{hash}\"")), "{text}");
+    assert!(text.contains(&format!("float rho = {}", bake.info.rho)), "the calibration's rho");
+
+    // Pixar's own library, where it is installed: the layer over the groom, the primvars read
+    // through UsdGeom.PrimvarsAPI.
+    let script = r#"
+import json, sys
+from pxr import Sdf, Usd, UsdGeom
+root = Sdf.Layer.CreateAnonymous(".usda")
+root.subLayerPaths = [sys.argv[1], sys.argv[2]]
+stage = Usd.Stage.Open(root)
+prim = stage.GetPrimAtPath("/Fur")
+api = UsdGeom.PrimvarsAPI(prim)
+h = api.GetPrimvar("hairbake:occlusionHeight")
+n = api.GetPrimvar("hairbake:occlusionNormal")
+print(json.dumps({"heights": list(h.Get()), "normals": [list(v) for v in n.Get()], "interpolation": h.GetInterpolation(),
+    "type": str(n.GetTypeName()), "points": len(UsdGeom.BasisCurves(prim).GetPointsAttr().Get()), "hash": prim.GetCustomDataByKey("hairbake:sceneHash"),
+    "rho": prim.GetCustomDataByKey("hairbake:calibration:rho")}))
+"#;
+    let python = std::process::Command::new("python3").args(["-c", script, layer.to_str().unwrap(), fixture("groom.usda").to_str().unwrap()]).output();
+    match python {
+        Ok(out) if out.status.success() => {
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            let heights: Vec<f32> = v["heights"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+            assert_eq!(heights, bake.attributes.h_o, "pxr's heights");
+            let normals: Vec<Vec3> = v["normals"].as_array().unwrap().iter().map(|n| Vec3::new(n[0].as_f64().unwrap() as f32, n[1].as_f64().unwrap() as f32, n[2].as_f64().unwrap() as f32)).collect();
+            assert_eq!(normals, bake.attributes.n_o, "pxr's normals");
+            assert_eq!(v["interpolation"], "vertex");
+            assert_eq!(v["type"], "normal3f[]");
+            assert_eq!(v["points"].as_u64(), Some(bake.attributes.h_o.len() as u64), "one value per vertex of the groom");
+            assert_eq!(v["hash"], hash.as_str());
+            assert_eq!(v["rho"].as_f64().map(|r| r as f32), Some(bake.info.rho), "the calibration's rho");
+        }
+        Ok(out) => eprintln!("skipped pxr's round trip: Pixar's USD (pip install usd-core) is not importable here: {}", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or("")),
+        Err(e) => eprintln!("skipped pxr's round trip: no python3 ({e})"),
+    }
+
+    // A groom that is not USD: defined as /Hair with its strands, which read back as they are.
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_hairbake"))
+        .args(["bake", "--strands", "200", "--out", "torus.hbake", "--usd-out", "torus.usda"])
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let hair = read_curves(&dir.path().join("torus.usda"), "torus.usda", "/Hair", None, 0.003, 1 << 20).unwrap();
+    let bake = hairbake::bake::file::decode(&std::fs::read(dir.path().join("torus.hbake")).unwrap(), None).unwrap();
+    assert_eq!(hair.points, bake.positions);
+    assert_eq!(hair.starts, bake.starts);
+    let layer = dir.path().join("torus.usda");
+    match layer_values(&layer, "/Hair", "primvars:hairbake:occlusionHeight") {
+        openusd::sdf::Value::FloatVec(v) => assert_eq!(v, bake.attributes.h_o),
+        other => panic!("{other:?}"),
+    }
+    // Only .usda.
+    let run = std::process::Command::new(env!("CARGO_BIN_EXE_hairbake")).args(["bake", "--strands", "200", "--out", "t.hbake", "--usd-out", "t.usdc"]).current_dir(dir.path()).output().unwrap();
+    assert!(!run.status.success() && String::from_utf8_lossy(&run.stderr).contains("--usd-out t.usdc: writes a .usda text layer"), "{}", String::from_utf8_lossy(&run.stderr));
+}
+
+#[test]
+fn a_time_sampled_usd_skin_plays_one_frame_per_sample() {
+    let json = r#"{"skin": {"usd": {"path": "shapes.usda", "prim": "/Anim"}}, "hair": {"groom": {"strands": 40}}, "image": {"width": 32, "height": 24}}"#;
+    let desc = hairbake::scene::parse(json, "usd test").unwrap();
+    let scene = hairbake::scene::build(&desc, &fixture(""), "usd test").unwrap();
+    match &scene.motion {
+        Some(hairbake::skin::deform::SkinMotion::Sequence(frames)) => {
+            assert_eq!(frames.len(), 3);
+            for (t, mesh) in frames.iter().enumerate() {
+                assert!(mesh.positions.iter().all(|p| p.z == t as f32), "frame {t}: {:?}", mesh.positions);
+            }
+        }
+        other => panic!("no sequence: {other:?}"),
+    }
+    // The rest pose is the first sample (the points have no default).
+    assert!(scene.skin.positions.iter().all(|p| p.z == 0.0));
+    let mut session = Session::new(scene, &Planning::Plan(hairbake::plan::Request::default()));
+    let (bake, _) = session.bake(&Default::default(), None, &|_, _| {}, &AtomicBool::new(false)).unwrap();
+    session.adopt(bake, None);
+    for frame in 0..3 {
+        let (image, _) = session.frame(Some(frame), &session.view(), &|_, _, _| {});
+        assert!(image.pixels.iter().flatten().all(|v| v.is_finite()), "frame {frame}");
+    }
+}

@@ -39,6 +39,8 @@ use openusd::sdf::{self, Value};
 use openusd::usd::{self, Attribute, Prim, SchemaBase, SchemaKind, Stage, TimeCode};
 use std::path::Path;
 
+pub mod layer;
+
 /// Why a USD prim could not be read: the file as the scene names it, the prim, the reason.
 #[derive(Debug, thiserror::Error, PartialEq)]
 #[error("{file}: {prim}: {message}")]
@@ -369,6 +371,34 @@ pub fn read_mesh(path: &Path, file: &str, prim: &str, time: Option<f64>) -> Resu
                     }
                 }
             }
+        }
+        Ok(out)
+    })
+}
+
+/// For each vertex of the `BasisCurves` prim `prim` (in its order), the index of the strand
+/// point `read_curves` made of it: its own where a curve keeps one point per vertex, the
+/// nearest kept one for the end vertices a nonperiodic Catmull-Rom curve or B-spline drops. So
+/// a per-point value of the strands (a bake's N_O and h_O) becomes a vertex primvar of the prim.
+pub fn vertex_map(path: &Path, file: &str, prim: &str) -> Result<Vec<u32>, UsdError> {
+    with_stage(path, file, prim, |o| {
+        let curves = match BasisCurves::get(&o.stage, prim).map_err(|e| o.err(format!("{e:#}")))? {
+            Some(c) => c,
+            None => return Err(not_of_type(o, "BasisCurves")),
+        };
+        let kind: CurveType = curves.type_attr().get().map_err(|e| o.err(format!("type: {e:#}")))?.unwrap_or_default();
+        let basis: CurveBasis = curves.basis_attr().get().map_err(|e| o.err(format!("basis: {e:#}")))?.unwrap_or_default();
+        let wrap: CurveWrap = curves.wrap_attr().get().map_err(|e| o.err(format!("wrap: {e:#}")))?.unwrap_or_default();
+        let basis = (kind == CurveType::Cubic).then_some(basis);
+        let counts = ints_of(o, &curves.curve_vertex_counts_attr(), "curveVertexCounts", None)?.ok_or_else(|| o.err("has no curveVertexCounts"))?;
+        let mut out = Vec::new();
+        let mut first = 0u32;
+        for (i, &c) in counts.iter().enumerate() {
+            let n = c.max(0) as usize;
+            let kept = resample(basis, wrap, n).map_err(|m| o.err(format!("curve {i}: {m}")))?.len();
+            let dropped = usize::from(kept < n);
+            out.extend((0..n).map(|v| first + v.saturating_sub(dropped).min(kept.saturating_sub(1)) as u32));
+            first += kept as u32;
         }
         Ok(out)
     })
