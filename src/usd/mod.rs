@@ -215,21 +215,27 @@ fn resample(basis: Option<CurveBasis>, wrap: CurveWrap, n: usize) -> Result<Vec<
     }
 }
 
+/// The `BasisCurves` prim of `o`, its basis (`None` for linear curves) and its wrap; periodic
+/// curves refused.
+fn curves_of(o: &Opened) -> Result<(BasisCurves, Option<CurveBasis>, CurveWrap), UsdError> {
+    let curves = match BasisCurves::get(&o.stage, o.prim.as_str()).map_err(|e| o.err(format!("{e:#}")))? {
+        Some(c) => c,
+        None => return Err(not_of_type(o, "BasisCurves")),
+    };
+    let kind: CurveType = curves.type_attr().get().map_err(|e| o.err(format!("type: {e:#}")))?.unwrap_or_default();
+    let basis: CurveBasis = curves.basis_attr().get().map_err(|e| o.err(format!("basis: {e:#}")))?.unwrap_or_default();
+    let wrap: CurveWrap = curves.wrap_attr().get().map_err(|e| o.err(format!("wrap: {e:#}")))?.unwrap_or_default();
+    if wrap == CurveWrap::Periodic {
+        return Err(o.err("periodic curves are not strands (their wrap is periodic)"));
+    }
+    Ok((curves, (kind == CurveType::Cubic).then_some(basis), wrap))
+}
+
 /// The `BasisCurves` prim `prim` of the USD file at `path` (named `file` in errors) at `time`,
 /// as strands in world space; `width` for curves without widths; at most `max_points` points.
 pub fn read_curves(path: &Path, file: &str, prim: &str, time: Option<f64>, width: f32, max_points: u64) -> Result<Hair, UsdError> {
     with_stage(path, file, prim, |o| {
-        let curves = match BasisCurves::get(&o.stage, prim).map_err(|e| o.err(format!("{e:#}")))? {
-            Some(c) => c,
-            None => return Err(not_of_type(o, "BasisCurves")),
-        };
-        let kind: CurveType = curves.type_attr().get().map_err(|e| o.err(format!("type: {e:#}")))?.unwrap_or_default();
-        let basis: CurveBasis = curves.basis_attr().get().map_err(|e| o.err(format!("basis: {e:#}")))?.unwrap_or_default();
-        let wrap: CurveWrap = curves.wrap_attr().get().map_err(|e| o.err(format!("wrap: {e:#}")))?.unwrap_or_default();
-        if wrap == CurveWrap::Periodic {
-            return Err(o.err("periodic curves are not strands (their wrap is periodic)"));
-        }
-        let basis = (kind == CurveType::Cubic).then_some(basis);
+        let (curves, basis, wrap) = curves_of(o)?;
         let counts = ints_of(o, &curves.curve_vertex_counts_attr(), "curveVertexCounts", time)?.ok_or_else(|| o.err("has no curveVertexCounts"))?;
         let points = points_of(o, &curves.points_attr(), time)?;
         if let Some(i) = counts.iter().position(|&c| c < 2) {
@@ -382,14 +388,7 @@ pub fn read_mesh(path: &Path, file: &str, prim: &str, time: Option<f64>) -> Resu
 /// a per-point value of the strands (a bake's N_O and h_O) becomes a vertex primvar of the prim.
 pub fn vertex_map(path: &Path, file: &str, prim: &str) -> Result<Vec<u32>, UsdError> {
     with_stage(path, file, prim, |o| {
-        let curves = match BasisCurves::get(&o.stage, prim).map_err(|e| o.err(format!("{e:#}")))? {
-            Some(c) => c,
-            None => return Err(not_of_type(o, "BasisCurves")),
-        };
-        let kind: CurveType = curves.type_attr().get().map_err(|e| o.err(format!("type: {e:#}")))?.unwrap_or_default();
-        let basis: CurveBasis = curves.basis_attr().get().map_err(|e| o.err(format!("basis: {e:#}")))?.unwrap_or_default();
-        let wrap: CurveWrap = curves.wrap_attr().get().map_err(|e| o.err(format!("wrap: {e:#}")))?.unwrap_or_default();
-        let basis = (kind == CurveType::Cubic).then_some(basis);
+        let (curves, basis, wrap) = curves_of(o)?;
         let counts = ints_of(o, &curves.curve_vertex_counts_attr(), "curveVertexCounts", None)?.ok_or_else(|| o.err("has no curveVertexCounts"))?;
         let mut out = Vec::new();
         let mut first = 0u32;
