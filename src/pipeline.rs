@@ -179,16 +179,22 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         let skin_bvh = input.skin_bvh(&mut built);
         let build = t.elapsed();
         // The calibration's hair BVH builds on one core (obvhs builds trees of its size
-        // serially), so it is built beside the closest-point queries, which take what the other
-        // core leaves. The calibration is reported as the build's own time plus everything
-        // after the queries: more than it adds, as the build overlaps them.
+        // serially), so it is built beside the closest-point queries and the exposure (which
+        // needs their normals, not the BVH), which take what the other core leaves. The
+        // calibration is reported as the build's and the exposure's own times plus everything
+        // after the join: more than it adds, as they overlap the queries.
         let t = Instant::now();
-        let ((hair_bvh, bvh_time), nearest) = rayon::join(
+        let ((hair_bvh, bvh_time), (n_o, x, t_exposure)) = rayon::join(
             || {
                 let t = Instant::now();
                 (crate::accel::HairBvh::for_few_rays(input.hair), t.elapsed())
             },
-            || nearest_skin::nearest(input.hair, input.skin, skin_bvh),
+            || {
+                let n_o: Vec<Vec3> = nearest_skin::nearest(input.hair, input.skin, skin_bvh).into_iter().map(|(n, _)| n).collect();
+                let t = Instant::now();
+                let x = crate::bake::exposure::exposure(input.hair, &n_o, scene.hair_opacity);
+                (n_o, x, t.elapsed())
+            },
         );
         let joined = t.elapsed();
         let params = crate::bake::raytrace::Params {
@@ -198,15 +204,13 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             occlusion: scene.occlusion,
             direction_frame: glam::Quat::IDENTITY,
         };
-        let n_o: Vec<Vec3> = nearest.into_iter().map(|(n, _)| n).collect();
-        let x = crate::bake::exposure::exposure(input.hair, &n_o, scene.hair_opacity);
         let (table, density) = calibrate::skin_source(input.hair, input.skin, skin_bvh, &hair_bvh, &params, &x, &n_o, cancel)?;
         let fit = adopt_density(&mut info, &density);
         let h_o = calibrate::calibrated_heights(&table, &fit, &x);
         info.calibration.height_cps = table.traced;
         skin = calibrate_skin(&mut info, input, skin_bvh, &hair_bvh);
         let trace = t.elapsed();
-        let calibration = (bvh_time + trace.saturating_sub(joined)).min(trace);
+        let calibration = (bvh_time + t_exposure + trace.saturating_sub(joined)).min(trace);
         progress(n_points, n_points);
         let attributes = Attributes { n_o, h_o };
         (attributes, BakeReport { calibration, ..report(build, trace) })
