@@ -115,18 +115,63 @@ paths:
     get:
       summary: A frame shaded from the stored bake (N_O rotated with the skin for animated scenes, no ray tracing), cached.
       responses:
-        "200": {description: "image/png (sRGB preview) or image/x-exr (linear RGBA); with ETag."}
+        "200": {description: "image/png (sRGB preview) or image/x-exr (linear RGBA); with ETag, and Server-Timing: for a render session (planning and loading the bake; near 0 when warm), pose, shadows, shade, raster, encode and total in ms; for a cached frame cache;desc=memory or cache;desc=stored;dur=(read)."}
         "304": {description: Not modified (If-None-Match matched the ETag).}
         "400": {$ref: "#/components/responses/Problem"}
         "401": {description: "With a token configured, a frame that is not cached needs it to be rendered (cached frames are open)."}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+  /v1/bakes/{id}/plan:
+    parameters:
+      - {name: id, in: path, required: true, schema: {type: string}}
+    get:
+      summary: The whole plan the bake's frames are shaded with (the occlusion half it was baked with, and the environment half, lights, specular, prefilter and K), from the session that serves its frames.
+      responses:
+        "200": {description: "{\"choices\": [{effect, decision, reason, cost_seconds, tolerance}], \"cached\": bool (the environment half from the plan cache), \"seconds\": planning time, \"estimated_error\", \"target_error\"}"}
+        "401": {description: "With a token configured, planning a bake whose frames are not being served needs it."}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+  /v1/bakes/{id}/ladder:
+    parameters:
+      - {name: id, in: path, required: true, schema: {type: string}}
+    get:
+      summary: The accuracy ladder of the bake's scene with these settings, its state and progress, and its result once it has run.
+      parameters:
+        - {name: truth_samples, in: query, schema: {type: integer, minimum: 8, maximum: 1024, default: 64}}
+        - {name: quick, in: query, schema: {type: boolean, default: false}}
+      responses:
+        "200": {description: "A Bake (kind ladder) with, once succeeded, result {of, truth_samples, quick, reference_seconds, reference_noise, hair_pixels, skin_pixels, rungs: [{name, method, parameters, seconds, frame_seconds, speed_up, front, rmse, mean, psnr_db, worst_1pct, skin_mean}]}.", content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
+        "400": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+    post:
+      summary: Queues the accuracy ladder of a succeeded bake's scene like a bake (its own record, progress, events and DELETE under the id answered; identical requests share it).
+      requestBody:
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: false
+              properties:
+                truth_samples: {type: integer, minimum: 8, maximum: 1024, default: 64}
+                quick: {type: boolean, default: false, description: "The short ladder: a look, not a measurement."}
+      responses:
+        "200": {description: Already run; the ladder with its result., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
+        "202": {description: Accepted; Location names the ladder's record (/v1/bakes/{ladder id})., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}
+        "400": {$ref: "#/components/responses/Problem"}
+        "401": {$ref: "#/components/responses/Problem"}
+        "404": {$ref: "#/components/responses/Problem"}
+        "409": {$ref: "#/components/responses/Problem"}
+        "415": {description: "The body is not application/json (problem document, with Accept-Post)."}
+        "429": {$ref: "#/components/responses/Problem"}
+        "507": {description: "The server's disk is full; nothing was recorded (problem document, with Retry-After)."}
   /v1/jobs:
     get:
-      summary: Jobs in the order they were accepted, a page at a time.
+      summary: Jobs in the order they were accepted, a page at a time, of one state or all.
       parameters:
         - {name: limit, in: query, schema: {type: integer, minimum: 1, maximum: 100, default: 20}}
         - {name: after, in: query, schema: {type: string}, description: The last job id of the previous page (its `next`).}
+        - {name: state, in: query, schema: {type: string, enum: [queued, running, succeeded, failed]}, description: "Only jobs in this state. A job's state comes from its frames, so a filtered page looks at up to 1,000 jobs and may hold fewer than limit with a next to go on from."}
       responses:
         "200": {description: "{\"jobs\": [{id, bake, state, priority}], \"next\": id | null}"}
         "400": {$ref: "#/components/responses/Problem"}
@@ -227,4 +272,6 @@ components:
           type: [array, "null"]
           description: The occlusion plan the bake followed (source and inner sphere), once it ran; each item {effect, decision, reason, cost_seconds, tolerance}.
           items: {type: object}
-        frames: {type: integer, minimum: 1, description: "The frames of its shot (0 to frames - 1 at /frames/{n})."}
+        frames: {type: integer, minimum: 0, description: "The frames of its shot (0 to frames - 1 at /frames/{n}); 0 for a ladder."}
+        kind: {type: string, enum: [bake, ladder], description: "A bake, or an accuracy ladder of one (queued like a bake; its result at `ladder`)."}
+        ladder: {type: string, description: "For a ladder: the route of its result."}

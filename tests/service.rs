@@ -1092,6 +1092,15 @@ fn every_status_a_route_answered_is_in_the_openapi_document() {
         let etag = server.get(&format!("/v1/bakes/{id}/frames/0?width=40&height=30")).header("etag").unwrap().to_string();
         server.request("GET", &format!("/v1/bakes/{id}/frames/0?width=40&height=30"), &[("If-None-Match", &etag)], b"");
         server.get(&format!("/v1/bakes/{id}/frames/9"));
+        server.get(&format!("/v1/bakes/{id}/plan"));
+        server.get("/v1/bakes/0000/plan");
+        server.get(&format!("/v1/bakes/{id}/ladder"));
+        server.get(&format!("/v1/bakes/{id}/ladder?truth_samples=1"));
+        server.post_json(&format!("/v1/bakes/{id}/ladder"), r#"{"truth_samples": 1}"#);
+        server.post_json(&format!("/v1/bakes/{id}/ladder"), "{");
+        server.request("POST", &format!("/v1/bakes/{id}/ladder"), &[], b"");
+        server.post_json("/v1/bakes/0000/ladder", "{}");
+        server.get("/v1/jobs?state=nope");
         let job = server.post_json("/v1/jobs", &format!(r#"{{"bake": {SMALL}, "first": 0, "last": 0, "width": 40, "height": 30}}"#)).body_json();
         server.get(&format!("/v1/jobs/{}", job["id"].as_str().unwrap()));
         server.post_json("/v1/jobs", "{");
@@ -1110,6 +1119,8 @@ fn every_status_a_route_answered_is_in_the_openapi_document() {
         let id = server.request("POST", "/v1/bakes", &[json, ("Authorization", &bearer)], SMALL.as_bytes()).body_json()["id"].as_str().unwrap().to_string();
         server.wait(&id);
         server.get(&format!("/v1/bakes/{id}/frames/0"));
+        server.get(&format!("/v1/bakes/{id}/plan"));
+        server.post_json(&format!("/v1/bakes/{id}/ladder"), "{}");
         seen += &String::from_utf8(server.get("/metrics").body).unwrap();
         server.stop();
     }
@@ -1359,5 +1370,140 @@ fn the_viewer_page_and_the_bakes_list_are_served() {
     let dir = tempfile::tempdir().unwrap();
     let server = with_token(dir.path());
     assert!(String::from_utf8(server.get("/").body).unwrap().contains(r#"<body data-token="required">"#));
+    server.stop();
+}
+
+/// A scene small enough for a ladder in seconds: the built-in torus at 64 x 48.
+const TINY: &str = r#"{"scene": {"image": {"width": 64, "height": 48}}, "strands": 2000, "source": "skin"}"#;
+
+#[test]
+fn a_bakes_ladder_is_queued_like_a_bake_and_returns_its_rungs() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let id = server.post_json("/v1/bakes", TINY).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&id)["state"], "succeeded");
+    let route = format!("/v1/bakes/{id}/ladder");
+    // Nothing asked for yet; bad settings named.
+    assert!(server.get(&format!("{route}?truth_samples=8&quick=true")).problem(404).contains("POST /v1/bakes/"));
+    assert!(server.post_json(&route, r#"{"truth_samples": 2}"#).problem(400).contains("truth_samples: must be in [8, 1024], got 2"));
+    assert!(server.post_json(&route, r#"{"samples": 8}"#).problem(400).contains("unknown field"));
+    // Queued: its own record, watched like a bake.
+    let asked = server.post_json(&route, r#"{"truth_samples": 8, "quick": true}"#);
+    assert_eq!(asked.status, 202, "{}", String::from_utf8_lossy(&asked.body));
+    let ladder = asked.body_json();
+    let lid = ladder["id"].as_str().unwrap().to_string();
+    assert_ne!(lid, id);
+    assert_eq!(ladder["kind"], "ladder");
+    assert_eq!(ladder["ladder"], format!("{route}?truth_samples=8&quick=true"));
+    assert_eq!(asked.header("location"), Some(format!("/v1/bakes/{lid}").as_str()));
+    // The same request is the same ladder.
+    assert_eq!(server.post_json(&route, r#"{"quick": true, "truth_samples": 8}"#).body_json()["id"], lid.as_str());
+    let done = server.wait(&lid);
+    assert_eq!(done["state"], "succeeded", "{done}");
+    assert_eq!(done["frames"], 0);
+    // The result: every rung with a finite time and error, the default path among them, the
+    // reference's own rung against it, and a Pareto front that is not empty.
+    let got = server.get(&format!("{route}?truth_samples=8&quick=true")).body_json();
+    assert_eq!(got["id"], lid.as_str());
+    let result = &got["result"];
+    assert_eq!((result["of"].as_str(), result["truth_samples"].as_u64(), result["quick"].as_bool()), (Some(id.as_str()), Some(8), Some(true)));
+    assert!(result["hair_pixels"].as_u64().unwrap() > 0 && result["reference_seconds"].as_f64().unwrap() > 0.0);
+    let rungs = result["rungs"].as_array().unwrap();
+    let names: Vec<&str> = rungs.iter().map(|r| r["name"].as_str().unwrap()).collect();
+    for wanted in ["reference-4", "seed-planned", "default-path"] {
+        assert!(names.contains(&wanted), "{wanted} missing from {names:?}");
+    }
+    for r in rungs {
+        let (t, e) = (r["seconds"].as_f64().unwrap(), r["rmse"].as_f64().unwrap());
+        assert!(t > 0.0 && t.is_finite() && e.is_finite() && e >= 0.0, "{r}");
+        assert!((r["speed_up"].as_f64().unwrap() - result["reference_seconds"].as_f64().unwrap() / t).abs() < 1e-6 * r["speed_up"].as_f64().unwrap(), "{r}");
+    }
+    assert!(rungs.iter().any(|r| r["front"] == true));
+    // Asked again: answered at once, with the result.
+    let again = server.post_json(&route, r#"{"truth_samples": 8, "quick": true}"#);
+    assert_eq!(again.status, 200);
+    assert_eq!(again.body_json()["result"], *result);
+    // A ladder has no frames, no plan and no ladder of its own.
+    assert!(server.get(&format!("/v1/bakes/{lid}/frames/0")).problem(409).contains("accuracy ladder"));
+    assert!(server.get(&format!("/v1/bakes/{lid}/plan")).problem(409).contains("accuracy ladder"));
+    assert!(server.post_json(&format!("/v1/bakes/{lid}/ladder"), "{}").problem(409).contains("itself an accuracy ladder"));
+    // It is kept across a restart.
+    server.stop();
+    let server = Server::start(dir.path());
+    assert_eq!(server.get(&format!("{route}?truth_samples=8&quick=true")).body_json()["result"], *result);
+    server.stop();
+}
+
+#[test]
+fn a_ladder_can_be_cancelled_like_a_bake() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let id = server.post_json("/v1/bakes", TINY).body_json()["id"].as_str().unwrap().to_string();
+    server.wait(&id);
+    // 256 samples per point: long enough to be caught queued or running.
+    let lid = server.post_json(&format!("/v1/bakes/{id}/ladder"), r#"{"truth_samples": 256}"#).body_json()["id"].as_str().unwrap().to_string();
+    server.request("DELETE", &format!("/v1/bakes/{lid}"), &[], b"");
+    let end = server.wait(&lid);
+    assert_eq!(end["state"], "canceled", "{end}");
+    assert_eq!(server.get(&format!("/v1/bakes/{id}/ladder?truth_samples=256")).body_json()["result"], serde_json::Value::Null);
+    server.stop();
+}
+
+#[test]
+fn the_whole_plan_and_each_frames_timings_are_served() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let id = baked(&server);
+    // The environment half beside the occlusion half the bake followed.
+    let plan = server.get(&format!("/v1/bakes/{id}/plan")).body_json();
+    let effects: Vec<&str> = plan["choices"].as_array().unwrap().iter().map(|c| c["effect"].as_str().unwrap()).collect();
+    for wanted in ["inner sphere (skin)", "specular", "environment prefilter", "shading normals", "lights"] {
+        assert!(effects.contains(&wanted), "{wanted} missing from {effects:?}");
+    }
+    let occlusion: Vec<serde_json::Value> = server.get(&format!("/v1/bakes/{id}")).body_json()["plan"].as_array().unwrap().clone();
+    for c in &occlusion {
+        assert!(plan["choices"].as_array().unwrap().contains(c), "the bake's {c} is not in the whole plan");
+    }
+    assert!(plan["seconds"].as_f64().unwrap() >= 0.0);
+    // A render says what it took; a hit says where it came from.
+    let path = format!("/v1/bakes/{id}/frames/0?width=40&height=30");
+    let first = server.get(&path);
+    let timing = first.header("server-timing").unwrap().to_string();
+    for metric in ["session;dur=", "pose;dur=", "shade;dur=", "raster;dur=", "encode;dur=", "total;dur="] {
+        assert!(timing.contains(metric), "{metric} missing from {timing}");
+    }
+    let total: f64 = timing.split("total;dur=").nth(1).unwrap().parse().unwrap();
+    let shade: f64 = timing.split("shade;dur=").nth(1).unwrap().split(',').next().unwrap().parse().unwrap();
+    assert!(total >= shade && shade >= 0.0, "{timing}");
+    assert_eq!(server.get(&path).header("server-timing"), Some("cache;desc=memory"));
+    server.stop();
+}
+
+#[test]
+fn jobs_are_listed_by_state() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path());
+    let mut ids = Vec::new();
+    for width in [40, 41, 42] {
+        let job = server.post_json("/v1/jobs", &format!(r#"{{"bake": {SMALL}, "first": 0, "last": 0, "width": {width}, "height": 30}}"#)).body_json();
+        ids.push(job["id"].as_str().unwrap().to_string());
+    }
+    for id in &ids {
+        server.finish_job(id);
+    }
+    let listed = |query: &str| -> (Vec<String>, serde_json::Value) {
+        let page = server.get(&format!("/v1/jobs?{query}")).body_json();
+        (page["jobs"].as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap().to_string()).collect(), page["next"].clone())
+    };
+    let (all, _) = listed("");
+    assert_eq!(all.len(), 3);
+    assert_eq!(listed("state=succeeded").0, all);
+    assert_eq!(listed("state=queued"), (vec![], serde_json::Value::Null));
+    assert_eq!(listed("state=failed").0, Vec::<String>::new());
+    // Paged: a page of one, then the rest after it.
+    let (first, next) = listed("state=succeeded&limit=1");
+    assert_eq!((first.len(), next.as_str()), (1, Some(all[0].as_str())));
+    assert_eq!(listed(&format!("state=succeeded&limit=5&after={}", all[0])).0, all[1..].to_vec());
+    assert!(server.get("/v1/jobs?state=done").problem(400).contains("state must be queued, running, succeeded or failed, got \"done\""));
     server.stop();
 }

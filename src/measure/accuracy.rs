@@ -223,11 +223,28 @@ pub struct Ladder {
 pub enum LadderError {
     #[error("the {width}x{height} image has no hair pixels (visible hair covering a quarter of a pixel): use more strands or a larger image")]
     NoHairPixels { width: usize, height: usize },
+    #[error("cancelled")]
+    Cancelled,
 }
 
 /// Runs the ladder on `scene` (see `Config`); `log` receives a line per step. Fails, before any
 /// work, when the image has no hair pixels to compare.
 pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladder, LadderError> {
+    ladder_with(scene, config, log, &AtomicBool::new(false))
+}
+
+/// The steps (`log` lines) of a ladder of `config`, at most: those of a scene with lights (two
+/// more default-path variants and one more animated rung than without).
+pub fn steps(config: &Config) -> u64 {
+    let c = config;
+    let still = 1 + c.reference_samples.len() + 2 * c.bake_rays.len() + 1 + c.normals.len() + c.map_sizes.len() + 2 + 2 + 1 + 2;
+    let animated = if c.twist.is_some() { 1 + 2 + 2 + 1 } else { 0 };
+    (still + animated) as u64
+}
+
+/// `ladder`, stopped (`LadderError::Cancelled`) before its next step once `cancel` is set.
+pub fn ladder_with(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &AtomicBool) -> Result<Ladder, LadderError> {
+    let log = |line: &str| if cancel.load(std::sync::atomic::Ordering::SeqCst) { Err(LadderError::Cancelled) } else { log(line); Ok(()) };
     let cover = coverage(scene);
     let (mask, skin_mask) = (hair_pixels(&cover), skin_pixels(&cover));
     let pixels = mask.iter().filter(|&&m| m).count();
@@ -246,10 +263,10 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         let (frame, _) = session.reference(frame, &view, &options, &quiet);
         (frame, t.elapsed().as_secs_f64())
     };
-    log(&format!("reference, {} samples per point", config.truth_samples));
+    log(&format!("reference, {} samples per point", config.truth_samples))?;
     let truth = traced(&written, None, config.truth_samples, 1);
     for &n in &config.reference_samples {
-        log(&format!("reference, {n} samples"));
+        log(&format!("reference, {n} samples"))?;
         let (image, seconds) = traced(&written, None, n, 2);
         rungs.push(Rung {
             name: format!("reference-{n}"),
@@ -270,20 +287,20 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
     // Bakes: ray-traced at each K, and the skin source.
     let mut bakes: Vec<(String, u32, Attributes, f64)> = Vec::new();
     for &k in &config.bake_rays {
-        log(&format!("ray-traced bake, K = {k}"));
+        log(&format!("ray-traced bake, K = {k}"))?;
         let t = Instant::now();
         let options = BakeOptions { source: Source::Raytrace, rays: k, ..Default::default() };
         let (bake, _) = written.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
         bakes.push((format!("ray-traced bake K={k}"), k, bake.attributes, t.elapsed().as_secs_f64()));
     }
-    log("skin-source bake");
+    log("skin-source bake")?;
     let t = Instant::now();
     let skin_options = BakeOptions { source: Source::Skin, ..Default::default() };
     let (skin_bake, _) = written.bake(&skin_options, None, &|_, _| {}, &never).expect("not cancelled");
     let skin_time = t.elapsed().as_secs_f64();
 
     for (bake_name, k, attributes, bake_time) in &bakes {
-        log(&format!("exact environment, {bake_name}"));
+        log(&format!("exact environment, {bake_name}"))?;
         written.use_bake(attributes.clone(), None);
         let t = Instant::now();
         let options = Options { samples: config.exact_samples, seed: 3, visibility: Visibility::Model };
@@ -323,7 +340,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
     };
     let bake = (bake_name.as_str(), *bake_time);
     for &k in &config.normals {
-        log(&format!("seed's method, K = {k}"));
+        log(&format!("seed's method, K = {k}"))?;
         let mut s = scene.clone();
         s.material.normals = k;
         seed_rung(&mut rungs, format!("seed-k{k}"), s, attributes, bake, "seed: prefiltered, K normals");
@@ -332,21 +349,21 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         if (d, sp) == (default_params.diffuse_size, default_params.specular_size) {
             continue;
         }
-        log(&format!("seed's method, maps {d}/{sp}"));
+        log(&format!("seed's method, maps {d}/{sp}"))?;
         let mut s = scene.clone();
         s.prefilter = Params { diffuse_size: d, specular_size: sp, ..default_params };
         seed_rung(&mut rungs, format!("seed-maps{d}-{sp}"), s, attributes, bake, "seed: prefiltered, K normals");
     }
-    log("seed's method as planned");
+    log("seed's method as planned")?;
     let planned = Session::new(scene.clone(), &Planning::Plan(crate::plan::Request::default()));
     seed_rung(&mut rungs, "seed-planned".into(), planned.scene().clone(), attributes, bake, "seed as the planner sets it");
-    log("seed's method on the skin source");
+    log("seed's method on the skin source")?;
     seed_rung(&mut rungs, "seed-skin-source".into(), scene.clone(), &skin_bake.attributes, ("skin source", skin_time), "seed on the skin source");
     // Calibrated against traced rays (`bake::calibrate`): each source, and the default path
     // (planned, calibrated, the planned source), timed from the built scene to the image.
     let mut calibrated = Vec::new();
     for (name, source, label) in [("seed-skin-calibrated", Source::Skin, "skin source, calibrated"), ("seed-raytrace-calibrated", Source::Raytrace, "ray-traced bake, calibrated")] {
-        log(&format!("seed's method, {label}"));
+        log(&format!("seed's method, {label}"))?;
         let t = Instant::now();
         let mut session = Session::new(scene.clone(), &Planning::AsWritten);
         let options = BakeOptions { source, rays: config.bake_rays[0], calibrate: true, ..Default::default() };
@@ -367,7 +384,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             against: 0,
         });
     }
-    log("the default path: planned, calibrated");
+    log("the default path: planned, calibrated")?;
     let options = BakeOptions { rays: config.bake_rays[0], ..Default::default() };
     // The whole path from the built scene: plan, bake and calibration, frame.
     let default_path = |scene: Scene| {
@@ -412,7 +429,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         ("default-path-no-lights", "the default path, lights off: the seed's method on the whole map", LightsDesc::Off, ShadowsDesc::Auto),
     ];
     for (name, method, lights, shadows) in variants.into_iter().filter(|v| lit && (v.2 == LightsDesc::Off || v.3 == other)) {
-        log(method);
+        log(method)?;
         let Timed { value: (session, image), seconds, frame_seconds } = median_of(DEFAULT_PATH_RUNS, || default_path(Scene { lights, shadows, ..scene.clone() }));
         let (d, p) = (session.scene(), session.scene().prefilter);
         rungs.push(Rung {
@@ -442,7 +459,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         let animated = Scene { motion: Some(SkinMotion::Deform { deformer: Deformer::Twist, amplitude, frames: 24 }), ..scene.clone() };
         let frame = Some(23);
         let mut shot = Session::new(animated, &Planning::AsWritten);
-        log(&format!("reference of the animated frame (twist {amplitude}), {} samples", config.truth_samples));
+        log(&format!("reference of the animated frame (twist {amplitude}), {} samples", config.truth_samples))?;
         let truth = traced(&shot, frame, config.truth_samples, 1);
         let cover = session_coverage(&shot, frame);
         let mask = hair_pixels(&cover);
@@ -450,7 +467,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         shot.environment();
         // The calibrated rest bakes (skin source, ray-traced), as the default path shoots them.
         for (rung_name, rest, rest_name) in [("rotated-raytrace", &calibrated[1], bake_name.as_str()), ("rotated-skin", &calibrated[0], "skin source")] {
-            log(&format!("animated frame: rotated N_O ({rest_name})"));
+            log(&format!("animated frame: rotated N_O ({rest_name})"))?;
             let rest = rest.clone();
             let t = Instant::now();
             shot.adopt(rest, None);
@@ -467,7 +484,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
             });
         }
         for (rung_name, source, label) in [("rebaked-raytrace", Source::Raytrace, bake_name.as_str()), ("rebaked-skin", Source::Skin, "skin source")] {
-            log(&format!("animated frame: re-bake ({label})"));
+            log(&format!("animated frame: re-bake ({label})"))?;
             let t = Instant::now();
             let options = BakeOptions { source, rays: config.bake_rays[0], calibrate: true, ..Default::default() };
             let (bake, _) = shot.bake(&options, frame, &|_, _| {}, &never).expect("not cancelled");
@@ -488,7 +505,7 @@ pub fn ladder(scene: &Scene, config: &Config, log: &dyn Fn(&str)) -> Result<Ladd
         }
         if lit {
             // The rest bake rotated, shaded with the lights shadowed through the frame's strands.
-            log("animated frame: rotated N_O (ray-traced), lights + residual");
+            log("animated frame: rotated N_O (ray-traced), lights + residual")?;
             let lit_scene = Scene { lights: crate::scene::desc::LightsDesc::On, ..shot.scene().clone() };
             let mut lit_shot = Session::new(lit_scene, &Planning::AsWritten);
             let t = Instant::now();

@@ -41,6 +41,8 @@ pub const ROUTES: &[(&str, &[&str])] = &[
     ("/v1/bakes/{id}", &["get", "delete"]),
     ("/v1/bakes/{id}/events", &["get"]),
     ("/v1/bakes/{id}/frames/{n}", &["get"]),
+    ("/v1/bakes/{id}/plan", &["get"]),
+    ("/v1/bakes/{id}/ladder", &["get", "post"]),
     ("/v1/jobs", &["get", "post"]),
     ("/v1/jobs/{id}", &["get"]),
 ];
@@ -68,6 +70,8 @@ pub fn app(shared: Arc<Shared>) -> Router {
         .route("/v1/bakes/{id}", get(status).delete(cancel))
         .route("/v1/bakes/{id}/events", get(events))
         .route("/v1/bakes/{id}/frames/{n}", get(frame))
+        .route("/v1/bakes/{id}/plan", get(full_plan))
+        .route("/v1/bakes/{id}/ladder", get(ladder_status).post(submit_ladder))
         .route("/v1/jobs", get(list_jobs).post(submit_job))
         .route("/v1/jobs/{id}", get(job_status))
         .fallback(|| async { problem(StatusCode::NOT_FOUND, "not found", "no such route".into()) })
@@ -561,7 +565,7 @@ fn normalise_with(body: &[u8], c: &super::Config, store: Option<&super::store::S
     let Some(source) = Source::parse(&source) else {
         return Err(unprocessable(format!("source: must be auto, skin or raytrace, got {source:?}")));
     };
-    Ok(BakeJob { scene, rays, source, inputs, code: super::CODE.to_string() })
+    Ok(BakeJob { scene, rays, source, inputs, code: super::CODE.to_string(), measure: None })
 }
 
 /// The file references of a scene, with the field each sits in.
@@ -632,12 +636,153 @@ fn bake_json(r: &super::store::Record, shared: &Shared) -> serde_json::Value {
         State::Running => shared.progress(&r.id).map_or(fraction(r.done, r.total), |p| fraction(p.done.load(Ordering::Relaxed), p.total.load(Ordering::Relaxed))),
         _ => 0.0,
     };
-    serde_json::json!({ "id": r.id, "state": r.state.as_str(), "progress": progress, "error": r.error, "seconds": r.seconds, "plan": plan, "frames": request_frames(&r.request) })
+    let job = serde_json::from_str::<BakeJob>(&r.request).ok();
+    let frames = job.as_ref().map_or(1, shot_frames);
+    let mut v = serde_json::json!({ "id": r.id, "state": r.state.as_str(), "progress": progress, "error": r.error, "seconds": r.seconds, "plan": plan, "frames": frames });
+    if let Some(m) = job.and_then(|j| j.measure) {
+        // An accuracy ladder: no frames of its own; its result is at the bake's ladder route.
+        v["kind"] = "ladder".into();
+        v["frames"] = 0.into();
+        v["ladder"] = format!("/v1/bakes/{}/ladder?truth_samples={}&quick={}", m.of, m.truth_samples, m.quick).into();
+    } else {
+        v["kind"] = "bake".into();
+    }
+    v
 }
 
-/// The frames of the shot a stored request describes (`shot_frames`), from its JSON.
-fn request_frames(request: &str) -> u32 {
-    serde_json::from_str::<BakeJob>(request).map_or(1, |job| shot_frames(&job))
+/// A ladder's result as the service stores and answers it: per rung its method, time (with the
+/// frame's share), speed-up against the reference, whether it is on the error-against-time
+/// Pareto front, and its error over the hair pixels (relative RMSE, mean, PSNR, worst 1 %) and
+/// the skin's relative mean; the reference's own time and noise, and the pixels judged.
+pub(crate) fn ladder_json(ladder: &crate::measure::accuracy::Ladder, measure: &super::Measure) -> serde_json::Value {
+    use crate::measure::accuracy;
+    let (hair, skin) = accuracy::pixel_counts(ladder, 0);
+    let rungs: Vec<serde_json::Value> = accuracy::rows(ladder, 0)
+        .iter()
+        .map(|row| {
+            let r = row.rung;
+            serde_json::json!({
+                "name": r.name, "method": r.method, "parameters": r.parameters,
+                "seconds": r.seconds, "frame_seconds": r.frame_seconds, "speed_up": row.speed_up, "front": row.front,
+                "rmse": r.error.rmse, "mean": r.error.mean, "psnr_db": r.error.psnr_db, "worst_1pct": r.error.worst_1pct, "skin_mean": row.skin_mean,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "of": measure.of, "truth_samples": measure.truth_samples, "quick": measure.quick,
+        "reference_seconds": ladder.references[0].1, "reference_noise": ladder.reference_noise,
+        "hair_pixels": hair, "skin_pixels": skin, "rungs": rungs,
+    })
+}
+
+
+#[derive(Deserialize, Default)]
+#[serde(deny_unknown_fields)]
+struct LadderQuery {
+    truth_samples: Option<u32>,
+    quick: Option<bool>,
+}
+
+/// Samples per point a ladder's reference may take.
+const LADDER_SAMPLES: std::ops::RangeInclusive<u32> = 8..=1024;
+/// A ladder's reference samples unless asked otherwise.
+const LADDER_DEFAULT_SAMPLES: u32 = 64;
+
+/// The ladder request of bake `of` (its own request `base`) that `q` asks for, and its id.
+fn ladder_job(base: &BakeJob, of: &str, q: &LadderQuery) -> Result<(BakeJob, String), Response> {
+    if base.measure.is_some() {
+        return Err(problem(StatusCode::CONFLICT, "not a bake", format!("{of} is itself an accuracy ladder: ask for the ladder of the bake it measures")));
+    }
+    let truth_samples = q.truth_samples.unwrap_or(LADDER_DEFAULT_SAMPLES);
+    if !LADDER_SAMPLES.contains(&truth_samples) {
+        return Err(problem(StatusCode::BAD_REQUEST, "invalid ladder request", format!("truth_samples: must be in [{}, {}], got {truth_samples}", LADDER_SAMPLES.start(), LADDER_SAMPLES.end())));
+    }
+    let measure = super::Measure { of: of.to_string(), truth_samples, quick: q.quick.unwrap_or(false) };
+    let job = BakeJob { code: super::CODE.to_string(), measure: Some(measure), ..base.clone() };
+    let id = job.id();
+    Ok((job, id))
+}
+
+/// A ladder's record as JSON (`bake_json`), with its result once it has succeeded.
+fn ladder_record_json(s: &Shared, record: &super::store::Record) -> Result<serde_json::Value, StoreError> {
+    let mut v = bake_json(record, s);
+    if record.state == State::Succeeded {
+        v["result"] = match s.store.ladder(&record.id)? {
+            Some(bytes) => serde_json::from_slice(&bytes).unwrap_or(serde_json::Value::Null),
+            None => serde_json::Value::Null,
+        };
+    }
+    Ok(v)
+}
+
+/// `POST /v1/bakes/{id}/ladder` (body `{"truth_samples": 8..1024, "quick": bool}`, both
+/// optional): queues the accuracy ladder of a succeeded bake's scene like a bake (its own
+/// record, progress, events and cancel under the id it answers with; an identical request
+/// answers the one already there). 202, or 200 when it has already run.
+async fn submit_ladder(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>, body: Result<Bytes, axum::extract::rejection::BytesRejection>) -> Response {
+    if !valid_id(&id) {
+        return unknown(&id);
+    }
+    let body = match body {
+        Ok(b) => b,
+        Err(e) => return problem(e.status(), "unreadable body", e.to_string()),
+    };
+    let q: LadderQuery = if body.iter().all(u8::is_ascii_whitespace) {
+        LadderQuery::default()
+    } else {
+        match serde_json::from_slice(&body) {
+            Ok(q) => q,
+            Err(e) => return problem(StatusCode::BAD_REQUEST, "invalid ladder request", e.to_string()),
+        }
+    };
+    let base = match succeeded(&s, &id).await {
+        Ok(job) => job,
+        Err(refused) => return refused,
+    };
+    let (job, lid) = match ladder_job(&base, &id, &q) {
+        Ok(j) => j,
+        Err(refused) => return refused,
+    };
+    off_runtime(move || match accept(&s, &job, &lid) {
+        Ok(record) => {
+            let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
+            match ladder_record_json(&s, &record) {
+                Ok(body) => (status, [(header::LOCATION, format!("/v1/bakes/{lid}")), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response(),
+                Err(e) => store_failure(e),
+            }
+        }
+        Err(r) => r,
+    })
+    .await
+}
+
+/// `GET /v1/bakes/{id}/ladder?truth_samples=&quick=`: the ladder of that bake with those
+/// settings (defaults as for POST): its state and progress, and its result once it has run;
+/// 404 when none was asked for.
+async fn ladder_status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>, query: Result<Query<LadderQuery>, axum::extract::rejection::QueryRejection>) -> Response {
+    let Ok(Query(q)) = query else {
+        return problem(StatusCode::BAD_REQUEST, "invalid query", "expected truth_samples= (8 to 1024) and quick= (true or false)".into());
+    };
+    if !valid_id(&id) {
+        return unknown(&id);
+    }
+    let base = match succeeded(&s, &id).await {
+        Ok(job) => job,
+        Err(refused) => return refused,
+    };
+    let (_, lid) = match ladder_job(&base, &id, &q) {
+        Ok(j) => j,
+        Err(refused) => return refused,
+    };
+    off_runtime(move || match s.store.get(&lid) {
+        Ok(Some(record)) => match ladder_record_json(&s, &record) {
+            Ok(body) => axum::Json(body).into_response(),
+            Err(e) => store_failure(e),
+        },
+        Ok(None) => problem(StatusCode::NOT_FOUND, "no ladder", format!("no accuracy ladder of bake {id} with {} reference samples{} has been asked for: POST /v1/bakes/{id}/ladder", q.truth_samples.unwrap_or(LADDER_DEFAULT_SAMPLES), if q.quick == Some(true) { " (quick)" } else { "" })),
+        Err(e) => internal(e),
+    })
+    .await
 }
 
 /// The viewer's page, told whether this server wants a bearer token.
@@ -868,31 +1013,67 @@ fn page_limit(limit: Option<u32>) -> Result<u32, Response> {
 struct PageQuery {
     limit: Option<u32>,
     after: Option<String>,
+    state: Option<String>,
 }
+
+/// The states a job's `state` takes (derived from its frames and its bake, `job_json`).
+const JOB_STATES: [&str; 4] = ["queued", "running", "succeeded", "failed"];
+
+/// Jobs looked at for one filtered page, at most: a page of a rare state ends early, with a
+/// `next` to go on from, rather than reading every job.
+const JOBS_SCANNED: usize = 1000;
 
 async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQuery>, axum::extract::rejection::QueryRejection>) -> Response {
     off_runtime(move || {
         let Ok(Query(q)) = query else {
-            return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100) and after= (a job id)".into());
+            return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100), after= (a job id) and state= (queued, running, succeeded or failed)".into());
         };
         let limit = match page_limit(q.limit) {
             Ok(limit) => limit,
             Err(refused) => return refused,
         };
-        let page = match s.store.jobs_page(q.after.as_deref(), limit) {
-            Ok(p) => p,
-            Err(e @ StoreError::UnknownJob(_)) => return problem(StatusCode::BAD_REQUEST, "invalid query", e.to_string()),
-            Err(e) => return internal(e),
+        let state = match q.state.as_deref() {
+            None | Some("") => None,
+            Some(name) if JOB_STATES.contains(&name) => Some(name.to_string()),
+            Some(name) => return problem(StatusCode::BAD_REQUEST, "invalid query", format!("state must be queued, running, succeeded or failed, got {name:?}")),
         };
+        // A job's state is derived from its frames, so a filtered page reads pages of jobs until
+        // it has `limit` of that state, the jobs run out, or `JOBS_SCANNED` were looked at (then
+        // `next` is the last one looked at, and the page may hold fewer than `limit`).
         let mut jobs = Vec::new();
-        for j in &page {
-            match job_json(&s, &j.id) {
-                Ok(Some(v)) => jobs.push(serde_json::json!({ "id": v["id"], "bake": v["bake"], "state": v["state"], "priority": v["priority"] })),
-                Ok(None) => {}
+        let mut after = q.after.clone();
+        let (mut scanned, mut next) = (0usize, None);
+        loop {
+            let batch = if state.is_some() { 100 } else { limit };
+            let page = match s.store.jobs_page(after.as_deref(), batch) {
+                Ok(p) => p,
+                Err(e @ StoreError::UnknownJob(_)) => return problem(StatusCode::BAD_REQUEST, "invalid query", e.to_string()),
                 Err(e) => return internal(e),
+            };
+            let full = page.len() == batch as usize;
+            for j in &page {
+                scanned += 1;
+                after = Some(j.id.clone());
+                match job_json(&s, &j.id) {
+                    Ok(Some(v)) if state.as_deref().is_none_or(|st| v["state"] == st) => {
+                        jobs.push(serde_json::json!({ "id": v["id"], "bake": v["bake"], "state": v["state"], "priority": v["priority"] }))
+                    }
+                    Ok(_) => {}
+                    Err(e) => return internal(e),
+                }
+                if jobs.len() == limit as usize {
+                    break;
+                }
+            }
+            let more = full || after.as_ref() != page.last().map(|j| &j.id);
+            if jobs.len() == limit as usize || scanned >= JOBS_SCANNED {
+                next = if more { after.clone() } else { None };
+                break;
+            }
+            if !full {
+                break;
             }
         }
-        let next = if page.len() == limit as usize { page.last().map(|j| j.id.clone()) } else { None };
         axum::Json(serde_json::json!({ "jobs": jobs, "next": next })).into_response()
     })
     .await
@@ -1047,6 +1228,59 @@ pub enum Unreadable {
     Mismatch(#[from] crate::pipeline::BakeMismatch),
 }
 
+/// The request of bake `id` if it has succeeded (404 for none, 409 for one not done yet). A bake
+/// read as succeeded lately needs no database read and no parse.
+async fn succeeded(s: &Arc<Shared>, id: &str) -> Result<Arc<BakeJob>, Response> {
+    if let Some(job) = s.ready(id) {
+        return Ok(job);
+    }
+    let (s2, id2) = (s.clone(), id.to_string());
+    let seen = s.store.unsettled();
+    let record = match tokio::task::spawn_blocking(move || s2.store.get(&id2)).await {
+        Ok(Ok(Some(r))) => r,
+        Ok(Ok(None)) => return Err(unknown(id)),
+        Ok(Err(e)) => return Err(internal(e)),
+        Err(e) => return Err(internal(e)),
+    };
+    if record.state != State::Succeeded {
+        return Err(problem(StatusCode::CONFLICT, "bake not ready", format!("bake {id} is {}", record.state.as_str())));
+    }
+    let job: Arc<BakeJob> = serde_json::from_str(&record.request).map(Arc::new).map_err(internal)?;
+    s.keep_ready(id, seen, job.clone());
+    Ok(job)
+}
+
+/// `GET /v1/bakes/{id}/plan`: the whole plan its frames are shaded with (the occlusion half the
+/// bake followed, and the environment half: lights, specular, prefilter sizes, K), each choice
+/// with its reason and cost, from the session that serves its frames (planned on first use, as
+/// for a frame: without a warm session it needs the token).
+async fn full_plan(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>, headers: HeaderMap) -> Response {
+    if !valid_id(&id) {
+        return unknown(&id);
+    }
+    let job = match succeeded(&s, &id).await {
+        Ok(job) => job,
+        Err(refused) => return refused,
+    };
+    if job.measure.is_some() {
+        return problem(StatusCode::CONFLICT, "not a bake", format!("{id} is an accuracy ladder, not a bake: GET /v1/bakes/{}/ladder", job.measure.as_ref().map_or("", |m| m.of.as_str())));
+    }
+    if s.warm(&id).is_none() && !authorized(&s, &headers) {
+        return unauthorized("planning this bake's frames needs a valid bearer token (a bake whose frames are being served is open)");
+    }
+    let shared = s.clone();
+    match tokio::task::spawn_blocking(move || session(&shared, &id, &job)).await {
+        Ok(Ok(session)) => match session.plan() {
+            Some(plan) => axum::Json(serde_json::json!({ "choices": plan.choices, "cached": plan.cached, "seconds": session.planning_time().as_secs_f64() })).into_response(),
+            None => internal("the session was not planned"),
+        },
+        Ok(Err(e @ FrameError::Recomputing(_))) => problem(StatusCode::CONFLICT, "bake not ready", e.to_string()),
+        Ok(Err(FrameError::Store(e))) => store_failure(e),
+        Ok(Err(e)) => internal(e),
+        Err(e) => internal(e),
+    }
+}
+
 /// The session every frame of bake `id` shares: from the warm cache, or built (planned as the
 /// CLI's render plans) with the stored bake, which is checked against the scene. A missing or
 /// corrupt bake is recomputed, never served (once: only the request that moves it from
@@ -1080,20 +1314,36 @@ fn session(shared: &Shared, id: &str, job: &BakeJob) -> Result<Arc<Session>, Fra
 /// The bytes of frame `n` of bake `id` (succeeded) as `format` at `w` x `h`: from the frame
 /// cache, or rendered from the stored bake and cached. Blocking; CPU-heavy on a miss. With
 /// `must_store` (a job's frame, which others will fetch from the store), a frame that cannot be
-/// stored is an error; else it is still answered.
-pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, format: &str, w: u32, h: u32, must_store: bool) -> Result<Vec<u8>, FrameError> {
+/// stored is an error; else it is still answered. Returns the bytes and how they were made, as
+/// a `Server-Timing` header value (RFC 8941 list: `session` (planning and loading the bake, near zero when warm), `pose`, `shadows`,
+/// `shade`, `raster`, `encode` and `total` durations in ms for a render; `cache;desc=stored`
+/// for a frame read from the store).
+pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, format: &str, w: u32, h: u32, must_store: bool) -> Result<(Vec<u8>, String), FrameError> {
     let key = frame_key(id, n, format, w, h);
     if let Some(bytes) = shared.store.frame(&key, format)? {
         shared.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
-        return Ok(bytes);
+        return Ok((bytes, "cache;desc=stored".into()));
     }
     shared.metrics.frame_cache_misses.fetch_add(1, Ordering::Relaxed);
     let started = std::time::Instant::now();
     let session = session(shared, id, job)?;
+    let t_session = started.elapsed();
     let view = crate::render::View { width: w as usize, height: h as usize, ..session.view() };
-    let (frame, _) = session.frame(Some(n), &view, &|_, _, _| {});
+    let (frame, timings) = session.frame(Some(n), &view, &|_, _, _| {});
+    let t_encode = std::time::Instant::now();
     let exposure = session.scene().exposure;
     let out = if format == "png" { crate::render::output::encode_png(&frame, exposure)? } else { crate::render::output::encode_exr(&frame, Some(&session.scene().bake_hash))? };
+    let ms = |d: std::time::Duration| format!("{:.1}", d.as_secs_f64() * 1e3);
+    let timing = format!(
+        "session;dur={}, pose;dur={}, shadows;dur={}, shade;dur={}, raster;dur={}, encode;dur={}, total;dur={}",
+        ms(t_session),
+        ms(timings.deform + timings.rotate),
+        ms(timings.shadows),
+        ms(timings.render.shade),
+        ms(timings.render.raster),
+        ms(t_encode.elapsed()),
+        ms(started.elapsed())
+    );
     // A frame that cannot be cached (a full disk) is still served; the next request renders it again.
     if let Err(e) = shared.store.put_frame(&key, format, &out) {
         shared.metrics.frame_store_failures.fetch_add(1, Ordering::Relaxed);
@@ -1103,7 +1353,7 @@ pub(crate) fn frame_bytes(shared: &Shared, id: &str, job: &BakeJob, n: u32, form
     }
     shared.metrics.frame_micros.fetch_add(started.elapsed().as_micros() as u64, Ordering::Relaxed);
     shared.metrics.frames_timed.fetch_add(1, Ordering::Relaxed);
-    Ok(out)
+    Ok((out, timing))
 }
 
 /// Frames in the shot of a bake request.
@@ -1151,29 +1401,13 @@ async fn frame(
     if format != "png" && format != "exr" {
         return problem(StatusCode::BAD_REQUEST, "invalid format", format!("format must be png or exr, got {format:?}"));
     }
-    // A bake read as succeeded lately needs no database read and no parse.
-    let job = match s.ready(&id) {
-        Some(job) => job,
-        None => {
-            let (s2, id2) = (s.clone(), id.clone());
-            let seen = s.store.unsettled();
-            let record = match tokio::task::spawn_blocking(move || s2.store.get(&id2)).await {
-                Ok(Ok(Some(r))) => r,
-                Ok(Ok(None)) => return unknown(&id),
-                Ok(Err(e)) => return internal(e),
-                Err(e) => return internal(e),
-            };
-            if record.state != State::Succeeded {
-                return problem(StatusCode::CONFLICT, "bake not ready", format!("bake {id} is {}", record.state.as_str()));
-            }
-            let job: Arc<BakeJob> = match serde_json::from_str(&record.request) {
-                Ok(j) => Arc::new(j),
-                Err(e) => return internal(e),
-            };
-            s.keep_ready(&id, seen, job.clone());
-            job
-        }
+    let job = match succeeded(&s, &id).await {
+        Ok(job) => job,
+        Err(refused) => return refused,
     };
+    if job.measure.is_some() {
+        return problem(StatusCode::CONFLICT, "not a bake", format!("{id} is an accuracy ladder, which has no frames: GET its result at the ladder route of the bake it measures"));
+    }
     let frames = shot_frames(&job);
     if n >= frames {
         return problem(StatusCode::NOT_FOUND, "no such frame", format!("frame {n}: the shot has {frames} frame(s), 0..{}", frames - 1));
@@ -1190,14 +1424,19 @@ async fn frame(
     }
     let content_type = if format == "png" { "image/png" } else { "image/x-exr" };
     let name = format!("{key}.{format}");
-    let answer = |bytes: Bytes, held: tokio::sync::OwnedSemaphorePermit| {
+    let answer = |bytes: Bytes, held: tokio::sync::OwnedSemaphorePermit, timing: &str| {
         let len = bytes.len();
         // The budget is held until the body is handed to the connection.
         let body = axum::body::Body::from_stream(futures_util::stream::once(async move {
             let _held = held;
             Ok::<_, std::convert::Infallible>(bytes)
         }));
-        let headers = [(header::CONTENT_TYPE, content_type.to_string()), (header::CONTENT_LENGTH, len.to_string()), (header::ETAG, etag.clone())];
+        let headers = [
+            (header::CONTENT_TYPE, content_type.to_string()),
+            (header::CONTENT_LENGTH, len.to_string()),
+            (header::ETAG, etag.clone()),
+            (header::HeaderName::from_static("server-timing"), timing.to_string()),
+        ];
         (StatusCode::OK, headers, body).into_response()
     };
     // A frame answered lately is in memory: no blocking pool, no file, no checksum.
@@ -1207,7 +1446,7 @@ async fn frame(
         };
         s.store.frame_used(&key, &format);
         s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
-        return answer(bytes, held);
+        return answer(bytes, held, "cache;desc=memory");
     }
     // A cached frame needs no render slot, but its bytes count against the budget of bytes
     // read for answers at once (KiB permits, taken before the file is read).
@@ -1217,7 +1456,7 @@ async fn frame(
         Miss,
         Busy,
         Failed(StoreError),
-        Bytes(Vec<u8>, tokio::sync::OwnedSemaphorePermit),
+        Bytes(Vec<u8>, tokio::sync::OwnedSemaphorePermit, std::time::Duration),
     }
     let (s2, key2, format2) = (s.clone(), key.clone(), format.clone());
     let hit = tokio::task::spawn_blocking(move || {
@@ -1227,8 +1466,9 @@ async fn frame(
             Err(e) => return Hit::Failed(e),
         };
         let Some(held) = hit_permits(&s2, len) else { return Hit::Busy };
+        let t = std::time::Instant::now();
         match s2.store.frame(&key2, &format2) {
-            Ok(Some(bytes)) => Hit::Bytes(bytes, held),
+            Ok(Some(bytes)) => Hit::Bytes(bytes, held, t.elapsed()),
             Ok(None) => Hit::Miss,
             Err(e) => Hit::Failed(e),
         }
@@ -1238,11 +1478,11 @@ async fn frame(
     match hit {
         Hit::Busy => return busy(HIT_BUDGET_HELD),
         Hit::Failed(e) => return store_failure(e),
-        Hit::Bytes(bytes, held) => {
+        Hit::Bytes(bytes, held, read) => {
             s.metrics.frame_cache_hits.fetch_add(1, Ordering::Relaxed);
             let bytes = Bytes::from(bytes);
             s.keep_hot(&name, bytes.clone());
-            return answer(bytes, held);
+            return answer(bytes, held, &format!("cache;desc=stored;dur={:.1}", read.as_secs_f64() * 1e3));
         }
         Hit::Miss => {}
     }
@@ -1267,12 +1507,13 @@ async fn frame(
     })
     .await;
     match rendered {
-        Ok(Ok(mut bytes)) => {
+        Ok(Ok((mut bytes, timing))) => {
             // Encoders grow their buffer by doubling: kept in memory, only the frame's bytes count.
             bytes.shrink_to_fit();
             let bytes = Bytes::from(bytes);
             s.keep_hot(&name, bytes.clone());
-            (StatusCode::OK, [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag)], bytes).into_response()
+            let headers = [(header::CONTENT_TYPE, content_type.to_string()), (header::ETAG, etag), (header::HeaderName::from_static("server-timing"), timing)];
+            (StatusCode::OK, headers, bytes).into_response()
         }
         Ok(Err(e @ FrameError::Recomputing(_))) => problem(StatusCode::CONFLICT, "bake not ready", e.to_string()),
         Ok(Err(FrameError::Store(e))) => store_failure(e),

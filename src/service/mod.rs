@@ -433,6 +433,34 @@ pub struct BakeJob {
     /// and then not written, so their ids read back the same).
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub code: String,
+    /// For an accuracy ladder of bake `of` (queued like a bake by `POST /v1/bakes/{of}/ladder`,
+    /// the rest of the request being that bake's): what to measure. Absent for a bake (and not
+    /// written, so bake ids read back the same).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub measure: Option<Measure>,
+}
+
+/// An accuracy ladder (`measure::accuracy`) of a stored bake's scene: its result, the rungs'
+/// times and errors against the Monte Carlo reference, is `Store::ladder(id)` once it succeeds.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Measure {
+    /// The bake whose scene is measured.
+    pub of: String,
+    /// Samples per point of the reference the rungs are judged against.
+    pub truth_samples: u32,
+    /// The short ladder (`accuracy::Config::quick`: a look, not a measurement).
+    pub quick: bool,
+}
+
+impl Measure {
+    /// The ladder's configuration: the default one without the animated rungs (a bake is of one
+    /// scene), its convergence rungs below `truth_samples`.
+    pub fn config(&self) -> crate::measure::accuracy::Config {
+        let mut config = crate::measure::accuracy::Config { truth_samples: self.truth_samples, twist: None, ..Default::default() };
+        config.reference_samples.retain(|&n| n < self.truth_samples);
+        if self.quick { config.quick() } else { config }
+    }
 }
 
 impl BakeJob {
@@ -642,6 +670,9 @@ enum BakeEnd {
 
 fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Result<(), BakeEnd> {
     let job: BakeJob = serde_json::from_str(request).map_err(|e| BakeEnd::Failed(format!("stored request unreadable: {e}")))?;
+    if let Some(measure) = &job.measure {
+        return run_ladder(shared, id, &job, measure, progress);
+    }
     // Input paths are relative to the store (its copies of the files a request named), so that
     // errors never show the server's own directories.
     // A shared store out of reach stops the bake (queued again, tried once it answers); a
@@ -684,6 +715,43 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
                 shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
             }
             Err(e) => return Err(BakeEnd::Failed(format!("storing the bake: {e}"))),
+        }
+    }
+}
+
+/// Runs accuracy ladder `id` (`measure`) on the scene of its request and stores its result: the
+/// rungs as `api::ladder_json` writes them. Progress counts the ladder's steps.
+fn run_ladder(shared: &Shared, id: &str, job: &BakeJob, measure: &Measure, progress: &Progress) -> Result<(), BakeEnd> {
+    let inputs = shared.store.fetch_inputs(&job.scene).map_err(|e| if e.transient() { BakeEnd::Unavailable } else { BakeEnd::Failed(format!("fetching the inputs: {e}")) })?;
+    let scene = crate::scene::build(&job.scene, shared.store.root(), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
+    drop(inputs);
+    let config = measure.config();
+    let total = crate::measure::accuracy::steps(&config) + 1;
+    progress.total.store(total, Ordering::Relaxed);
+    let step = std::sync::atomic::AtomicU64::new(0);
+    let log = |_: &str| {
+        let done = (step.fetch_add(1, Ordering::Relaxed)).min(total - 1);
+        progress.done.store(done, Ordering::Relaxed);
+        shared.store.changes.bump();
+    };
+    let ladder = match crate::measure::accuracy::ladder_with(&scene, &config, &log, &progress.cancel) {
+        Ok(ladder) => ladder,
+        Err(crate::measure::accuracy::LadderError::Cancelled) => return Err(BakeEnd::Stopped),
+        Err(e) => return Err(BakeEnd::Failed(e.to_string())),
+    };
+    let bytes = serde_json::to_vec(&api::ladder_json(&ladder, measure)).expect("serialises");
+    loop {
+        match shared.store.put_ladder(id, &bytes) {
+            Ok(()) => return Ok(()),
+            Err(e) if e.transient() => {
+                shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
+                if shared.stopping() || progress.cancel.load(Ordering::SeqCst) {
+                    return Err(BakeEnd::Stopped);
+                }
+                let seen = shared.store.changes.current();
+                shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
+            }
+            Err(e) => return Err(BakeEnd::Failed(format!("storing the ladder: {e}"))),
         }
     }
 }

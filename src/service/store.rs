@@ -133,7 +133,7 @@ impl Store {
     /// in that shared tier, cached in `data/cache` up to `cap` bytes.
     pub fn open_with(data: &Path, cap: u64, database: &Database, shared: Option<&Location>) -> Result<Store, StoreError> {
         let root = if shared.is_some() { data.join("cache") } else { data.to_path_buf() };
-        for dir in [data.to_path_buf(), root.clone(), root.join("bakes"), root.join("frames"), root.join("inputs")] {
+        for dir in [data.to_path_buf(), root.clone(), root.join("bakes"), root.join("ladders"), root.join("frames"), root.join("inputs")] {
             std::fs::create_dir_all(&dir).map_err(|e| StoreError::open(format!("creating {}", dir.display()), e))?;
         }
         let shared = shared.map(Objects::open).transpose()?;
@@ -149,16 +149,16 @@ impl Store {
         }
         // Temporary files of writes a crash interrupted are never under a final name: drop them
         // (the local tier is this process's alone, inside its locked `--data`).
-        for dir in [root.join("bakes"), root.join("frames"), root.join("inputs")] {
+        for dir in [root.join("bakes"), root.join("ladders"), root.join("frames"), root.join("inputs")] {
             for entry in std::fs::read_dir(&dir).into_iter().flatten().flatten() {
                 if entry.file_name().to_string_lossy().starts_with('.') {
                     let _ = std::fs::remove_file(entry.path());
                 }
             }
         }
-        let evictable: &[&str] = if shared.is_some() { &["bakes", "frames", "inputs"] } else { &["frames"] };
+        let evictable: &[&str] = if shared.is_some() { &["bakes", "ladders", "frames", "inputs"] } else { &["frames"] };
         let index = list_files(&root, evictable);
-        let bytes = index.total() + if shared.is_some() { 0 } else { dir_bytes(&root.join("bakes")) };
+        let bytes = index.total() + if shared.is_some() { 0 } else { dir_bytes(&root.join("bakes")) + dir_bytes(&root.join("ladders")) };
         Ok(Store { records, root, shared, bytes: bytes.into(), cap, index: Mutex::new(index), in_use: Mutex::default(), probed: Mutex::default(), changes })
     }
 
@@ -228,7 +228,23 @@ impl Store {
     /// Writes a bake: to the shared tier first (other processes read it there once its record
     /// says succeeded), then to the local one (a cache of it there, so a failure is no failure).
     pub fn put_bake(&self, id: &str, bytes: &[u8]) -> Result<(), StoreError> {
-        let name = format!("bakes/{id}.hbake");
+        self.put_tiered(&format!("bakes/{id}.hbake"), bytes)
+    }
+
+    /// Writes the result of accuracy ladder `id` (its JSON), as `put_bake` writes a bake.
+    pub fn put_ladder(&self, id: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        self.put_tiered(&format!("ladders/{id}.json"), bytes)
+    }
+
+    /// The result of accuracy ladder `id`, `None` if it has none; read as `bake` reads a bake,
+    /// a copy that is not JSON taken as damaged.
+    pub fn ladder(&self, id: &str) -> Result<Option<Vec<u8>>, StoreError> {
+        self.tiered(&format!("ladders/{id}.json"), |b| serde_json::from_slice::<serde::de::IgnoredAny>(b).is_ok())
+    }
+
+    /// `put_bake` of any file kept in both tiers.
+    fn put_tiered(&self, name: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        let name = name.to_string();
         match &self.shared {
             Some(shared) => {
                 shared.put(&name, bytes)?;
@@ -249,7 +265,12 @@ impl Store {
     /// when the local copy is damaged) the shared one, whose copy is kept locally when intact.
     /// (Whatever comes back is checked again by its decoder.)
     pub fn bake(&self, id: &str) -> Result<Option<Vec<u8>>, StoreError> {
-        let name = format!("bakes/{id}.hbake");
+        self.tiered(&format!("bakes/{id}.hbake"), crate::bake::file::intact)
+    }
+
+    /// `bake` of any file kept in both tiers, `intact` telling a whole copy from a damaged one.
+    fn tiered(&self, name: &str, intact: impl Fn(&[u8]) -> bool) -> Result<Option<Vec<u8>>, StoreError> {
+        let name = name.to_string();
         // Only a file that is not there is missing; any other failure to read is an error
         // (never a reason to bake again).
         let local = match std::fs::read(self.root.join(&name)) {
@@ -258,12 +279,12 @@ impl Store {
             Err(e) => return Err(StoreError::open(format!("reading {name}"), e)),
         };
         let Some(shared) = &self.shared else { return Ok(local) };
-        if let Some(bytes) = local.filter(|b| crate::bake::file::intact(b)) {
+        if let Some(bytes) = local.filter(|b| intact(b)) {
             self.touch(&name);
             return Ok(Some(bytes));
         }
         let fetched = shared.get(&name)?;
-        if let Some(bytes) = fetched.as_ref().filter(|b| crate::bake::file::intact(b))
+        if let Some(bytes) = fetched.as_ref().filter(|b| intact(b))
             && self.put_local(&name, bytes).is_ok()
         {
             self.indexed(&name, bytes.len() as u64);
