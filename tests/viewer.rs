@@ -5,9 +5,14 @@
 //! The page is loaded, a small animated bake submitted through its form, its progress followed
 //! to done, its frame drawn at a non-zero size, the frame slider moved to a different frame, a
 //! broken scene refused with the field named (by the page's schema check, and by the server),
-//! and screenshots saved under the test's scratch directory (`CARGO_TARGET_TMPDIR`).
+//! each frame's timings shown, the whole plan read, an accuracy ladder run from the page and
+//! read as a table and a plot, jobs filtered by state, an accessibility audit (labels, names,
+//! descriptions, keyboard, contrast) passed, and screenshots saved under the test's scratch
+//! directory (`CARGO_TARGET_TMPDIR`).
 
 mod common;
+
+use common::ResponseExt;
 
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};
@@ -222,10 +227,60 @@ fn the_page_submits_a_bake_shows_its_frames_and_names_a_broken_field() {
     let last = browser.script("return document.getElementById('frame-canvas').toDataURL()");
     assert_ne!(first, last, "frame 2 differs from frame 0");
     browser.screenshot(&shots.join("viewer-frame-2.png"));
+    // Each frame says what it took (Server-Timing): rendered, or from the cache.
+    let caption = browser.script("return document.getElementById('frame-caption').textContent");
+    assert!(caption.as_str().unwrap().contains("rendered in") || caption.as_str().unwrap().contains("from the cache"), "{caption}");
+    assert!(caption.as_str().unwrap().contains("shade"), "a render's stages: {caption}");
+    // The whole plan: the environment half beside the occlusion half.
+    browser.wait_for("the whole plan", "return document.getElementById('plan-note').textContent.includes('whole plan')", Duration::from_secs(60));
+    let effects = browser.script("return [...document.querySelectorAll('#plan tbody tr td:first-child')].map(td => td.textContent)");
+    for wanted in ["inner sphere (skin)", "environment prefilter", "shading normals"] {
+        assert!(effects.as_array().unwrap().iter().any(|e| e == wanted), "{wanted} missing from {effects}");
+    }
 
-    // The farm's list has the bake.
+    // The accuracy ladder of this bake: run from the page, read as a table and a plot.
+    assert!(browser.script("return document.getElementById('ladder-state').textContent").as_str().unwrap().contains("not run"));
+    browser.type_into("#truth-samples", "8");
+    browser.click("#ladder-quick");
+    browser.click("#ladder-run");
+    browser.wait_for("the ladder's table", "return document.querySelectorAll('#ladder tbody tr').length >= 5", Duration::from_secs(300));
+    let rungs = browser.script("return [...document.querySelectorAll('#ladder tbody tr')].map(tr => tr.dataset.rung)");
+    for wanted in ["reference-4", "default-path", "seed-planned"] {
+        assert!(rungs.as_array().unwrap().iter().any(|r| r == wanted), "{wanted} missing from {rungs}");
+    }
+    // One mark per rung in the plot, the front's filled.
+    let marks = browser.script("return document.querySelectorAll('#ladder-plot [data-rung]').length");
+    assert_eq!(marks.as_u64(), Some(rungs.as_array().unwrap().len() as u64));
+    assert!(browser.script("return document.getElementById('ladder-state').textContent").as_str().unwrap().contains("succeeded"));
+    browser.script("document.getElementById('measure').scrollIntoView()");
+    browser.screenshot(&shots.join("viewer-ladder.png"));
+
+    // An accessibility audit of the page as it stands (every section filled): every control
+    // named, every image described, every selectable row reachable by keyboard, and all text at
+    // a WCAG AA contrast of 4.5:1 against the background it sits on.
+    let audit = browser.script(AUDIT);
+    assert_eq!(audit, json!({ "unlabelled": [], "nameless": [], "undescribed": [], "unreachable": [], "low_contrast": [] }), "accessibility audit");
+    // The audit is not blind: an unlabelled field and faint text planted in the page are named.
+    browser.script("const i = document.createElement('input'); i.id = 'probe-field'; const p = document.createElement('p'); p.id = 'probe-faint'; p.textContent = 'faint'; p.style.color = '#bbb'; document.getElementById('measure').append(i, p)");
+    let planted = browser.script(AUDIT);
+    assert_eq!(planted["unlabelled"], json!(["probe-field"]), "{planted}");
+    assert!(planted["low_contrast"].as_array().unwrap().iter().any(|e| e.as_str().unwrap().starts_with("probe-faint: 1.")), "{planted}");
+    browser.script("document.getElementById('probe-field').remove(); document.getElementById('probe-faint').remove()");
+
+    // The farm's list has the bake and its ladder; jobs by state.
+    let job = server.post_json("/v1/jobs", r#"{"bake": {"scene": "furry-torus", "strands": 300, "source": "skin"}, "first": 0, "last": 0, "width": 40, "height": 30}"#).body_json();
+    server.finish_job(job["id"].as_str().unwrap());
     browser.click("#refresh");
-    browser.wait_for("the bake is listed", "return document.querySelectorAll('#bakes tbody tr').length >= 1", Duration::from_secs(10));
+    browser.wait_for("the bake is listed", "return document.querySelectorAll('#bakes tbody tr').length >= 3", Duration::from_secs(10));
+    let kinds = browser.script("return [...document.querySelectorAll('#bakes tbody tr td:nth-child(2)')].map(td => td.textContent)");
+    assert!(kinds.as_array().unwrap().iter().any(|k| k == "ladder"), "{kinds}");
+    browser.wait_for("the job is listed", "return document.querySelectorAll('#jobs tbody tr').length === 1", Duration::from_secs(10));
+    browser.script("const f = document.getElementById('job-filter'); f.value = 'queued'; f.dispatchEvent(new Event('change'))");
+    browser.wait_for("no queued job", "return document.querySelectorAll('#jobs tbody tr').length === 0", Duration::from_secs(10));
+    browser.script("const f = document.getElementById('job-filter'); f.value = 'succeeded'; f.dispatchEvent(new Event('change'))");
+    browser.wait_for("the succeeded job", "return document.querySelectorAll('#jobs tbody tr').length === 1", Duration::from_secs(10));
+    browser.script("document.getElementById('farm').scrollIntoView()");
+    browser.screenshot(&shots.join("viewer-farm.png"));
 
     // A broken scene, refused by the page's schema check before it is sent: the field named.
     browser.type_into("#scene-json", r#"{"occlusion": {"rho": "dense"}}"#);
@@ -244,3 +299,41 @@ fn the_page_submits_a_bake_shows_its_frames_and_names_a_broken_field() {
     drop(browser);
     server.stop();
 }
+
+/// The accessibility audit run in the page (see the test): lists of what fails each check.
+const AUDIT: &str = r#"
+const name = (e) => e.id || e.getAttribute('name') || e.tagName.toLowerCase();
+const visible = (e) => e.getClientRects().length > 0;
+const unlabelled = [...document.querySelectorAll('input, select, textarea')]
+  .filter((e) => e.type !== 'hidden' && !(e.labels && e.labels.length) && !e.getAttribute('aria-label') && !e.getAttribute('aria-labelledby'))
+  .map(name);
+const nameless = [...document.querySelectorAll('button')].filter((b) => !b.textContent.trim() && !b.getAttribute('aria-label')).map(name);
+const undescribed = [...document.querySelectorAll('img, canvas, svg[role=img]')]
+  .filter((e) => !(e.getAttribute('alt') || e.getAttribute('aria-label') || e.getAttribute('aria-labelledby')))
+  .map(name);
+const unreachable = [...document.querySelectorAll('tr.selectable')].filter((tr) => tr.tabIndex < 0 || tr.getAttribute('role') !== 'button').map(name);
+const rgb = (c) => (c.match(/[\d.]+/g) || []).map(Number);
+const luminance = ([r, g, b]) => {
+  const f = (v) => { v /= 255; return v <= 0.03928 ? v / 12.92 : Math.pow((v + 0.055) / 1.055, 2.4); };
+  return 0.2126 * f(r) + 0.7152 * f(g) + 0.0722 * f(b);
+};
+const background = (e) => {
+  for (; e; e = e.parentElement) {
+    const c = rgb(getComputedStyle(e).backgroundColor);
+    if (c.length === 3 || (c.length === 4 && c[3] > 0.5)) return c.slice(0, 3);
+  }
+  return [255, 255, 255];
+};
+const low_contrast = [];
+for (const e of document.querySelectorAll('body *')) {
+  if (!visible(e) || e.closest('svg') || ['SCRIPT', 'STYLE', 'CANVAS', 'IMG'].includes(e.tagName)) continue;
+  const own = [...e.childNodes].some((n) => n.nodeType === 3 && n.textContent.trim());
+  const field = ['INPUT', 'SELECT', 'TEXTAREA', 'BUTTON'].includes(e.tagName);
+  if (!own && !field) continue;
+  const fg = rgb(getComputedStyle(e).color).slice(0, 3), bg = background(e);
+  const [a, b] = [luminance(fg), luminance(bg)].sort((x, y) => y - x);
+  const ratio = (a + 0.05) / (b + 0.05);
+  if (ratio < 4.5 && !(e.disabled)) low_contrast.push(`${name(e)}: ${ratio.toFixed(2)}`);
+}
+return { unlabelled, nameless, undescribed, unreachable, low_contrast };
+"#;

@@ -1,11 +1,12 @@
 // hairbake's viewer: the service's API from a page (same origin; no build step, no library).
 // Submit a bake (the scene checked against proto/scene.schema.json first), watch it on its
 // event stream, look at its frames (exposure, frame slider, play, compare with another bake or
-// frame), and list the farm's bakes and jobs.
+// frame, each frame's timings), see its whole plan, run and read its accuracy ladder (a table and
+// the error-against-time plot), and list the farm's bakes and jobs by state.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const state = { token: sessionStorage.getItem("hairbake-token") || "", schema: null, bake: null, frames: 1, images: new Map(), playing: false, events: null, started: null, flip: false, drawn: 0, retry: 1000 };
+const state = { token: sessionStorage.getItem("hairbake-token") || "", schema: null, bake: null, frames: 1, images: new Map(), playing: false, events: null, started: null, flip: false, drawn: 0, retry: 1000, ladder: null, ladderEvents: null };
 
 /** Decoded frames kept, at most (the least recently used closed first). */
 const KEEP_FRAMES = 48;
@@ -211,10 +212,30 @@ function showStatus(bake) {
   else if (bake.state === "failed") text = `failed: ${bake.error}`;
   else if (bake.state === "canceled") text = "canceled";
   $("progress-text").textContent = text;
+  if (!state.fullPlan) showPlan(bake.plan || [], "(the occlusion half, which the bake followed)");
+}
+
+function showPlan(choices, note) {
   const plan = $("plan");
-  const choices = bake.plan || [];
   plan.hidden = choices.length === 0;
-  plan.tBodies[0].replaceChildren(...choices.map((c) => row([c.effect, c.decision, c.reason, `${c.cost_seconds.toFixed(2)} s`])));
+  $("plan-note").textContent = note;
+  plan.tBodies[0].replaceChildren(...choices.map((c) => {
+    const tr = row([c.effect, c.decision, c.reason, `${c.cost_seconds.toFixed(2)} s`]);
+    tr.cells[3].className = "num";
+    return tr;
+  }));
+}
+
+/** The whole plan the bake's frames are shaded with (the environment half too). */
+async function fullPlan(id) {
+  try {
+    const plan = await (await api("GET", `/v1/bakes/${id}/plan`)).json();
+    if (!state.bake || state.bake.id !== id) return;
+    state.fullPlan = plan;
+    showPlan(plan.choices, `(the whole plan its frames are shaded with; planned in ${seconds(plan.seconds)}${plan.cached ? ", environment half from the plan cache" : ""})`);
+  } catch (e) {
+    if (e instanceof ApiError) $("plan-note").textContent = `(the occlusion half; the rest could not be read: ${e.message})`;
+  }
 }
 
 function row(cells) {
@@ -246,10 +267,13 @@ function resetLook() {
 }
 
 function watch(bake) {
+  if (bake.kind === "ladder") return watchLadderOf(bake);
   if (state.events) state.events.close();
   if (!state.bake || state.bake.id !== bake.id) {
     state.started = null;
+    state.fullPlan = null;
     resetLook();
+    resetLadder();
   }
   showStatus(bake);
   if (bake.state === "succeeded") return ready(bake);
@@ -296,6 +320,9 @@ async function cancel() {
 // ---- look ------------------------------------------------------------------------------------
 
 function ready(bake) {
+  $("ladder-run").disabled = false;
+  fullPlan(bake.id);
+  lookLadder();
   state.frames = bake.frames || 1;
   $("frame-slider").max = String(state.frames - 1);
   $("frame-slider").value = "0";
@@ -335,6 +362,25 @@ async function frameImage(id, n) {
     if (state.images.get(key) === slot) state.images.delete(key);
     throw e;
   }
+}
+
+/** A Server-Timing header (`name;dur=ms;desc=text, ...`) as a sentence. */
+function describeTiming(header) {
+  if (!header) return "no timings";
+  const metrics = header.split(",").map((part) => {
+    const [name, ...params] = part.trim().split(";");
+    const m = { name };
+    for (const p of params) {
+      const [k, v] = p.split("=");
+      m[k.trim()] = (v || "").replace(/^"|"$/g, "");
+    }
+    return m;
+  });
+  const cache = metrics.find((m) => m.name === "cache");
+  if (cache) return `from the cache (${cache.desc || "?"}${cache.dur ? `, read in ${cache.dur} ms` : ""})`;
+  const total = metrics.find((m) => m.name === "total");
+  const parts = metrics.filter((m) => m.name !== "total" && m.dur !== undefined).map((m) => `${m.name} ${m.dur}`);
+  return `rendered in ${total ? total.dur : "?"} ms (${parts.join(", ")} ms)`;
 }
 
 /** sRGB 8-bit to sRGB 8-bit through linear light times 2^stops. */
@@ -412,7 +458,7 @@ async function show(n) {
     const canvas = $("frame-canvas");
     canvas.dataset.frame = String(n);
     canvas.setAttribute("aria-label", `Shaded frame ${n}${flipped ? " of the compared bake" : ""}`);
-    $("frame-caption").textContent = `${flipped ? "compared bake, " : ""}frame ${n}, ${entry.image.width} x ${entry.image.height}${entry.timing ? `; ${entry.timing}` : ""}`;
+    $("frame-caption").textContent = `${flipped ? "compared bake, " : ""}frame ${n}, ${entry.image.width} x ${entry.image.height}; ${describeTiming(entry.timing)}`;
     compare(mode, entry.image, other && other.image, stops);
   } catch (e) {
     if (generation === state.drawn) $("frame-caption").textContent = `frame ${n}: ${e.message}`;
@@ -454,6 +500,213 @@ async function play() {
   }
 }
 
+// ---- measure: the accuracy ladder ------------------------------------------------------------
+
+function ladderQuery() {
+  return { truth_samples: Number($("truth-samples").value) || 64, quick: $("ladder-quick").checked };
+}
+
+function resetLadder() {
+  if (state.ladderEvents) state.ladderEvents.close();
+  state.ladder = null;
+  $("ladder-run").disabled = true;
+  $("ladder-cancel").hidden = true;
+  $("ladder-progress").value = 0;
+  $("ladder-state").textContent = "no ladder yet";
+  $("ladder").hidden = true;
+  $("ladder-figure").hidden = true;
+}
+
+/** The ladder of the bake being looked at with the form's settings, if one was asked for. */
+async function lookLadder() {
+  if (!state.bake) return;
+  const q = ladderQuery();
+  try {
+    const record = await (await api("GET", `/v1/bakes/${state.bake.id}/ladder?truth_samples=${q.truth_samples}&quick=${q.quick}`)).json();
+    watchLadder(record);
+  } catch (e) {
+    if (!(e instanceof ApiError)) throw e;
+    if (state.ladderEvents) state.ladderEvents.close();
+    $("ladder").hidden = true;
+    $("ladder-figure").hidden = true;
+    $("ladder-cancel").hidden = true;
+    $("ladder-progress").value = 0;
+    $("ladder-state").textContent = e.status === 404 ? "not run with these settings yet" : `unavailable: ${e.message}`;
+  }
+}
+
+async function runLadder(event) {
+  event.preventDefault();
+  if (!state.bake) return;
+  try {
+    const record = await (await api("POST", `/v1/bakes/${state.bake.id}/ladder`, ladderQuery())).json();
+    watchLadder(record);
+  } catch (e) {
+    if (!(e instanceof ApiError)) throw e;
+    $("ladder-state").textContent = `refused (${e.status}): ${e.message}`;
+  }
+}
+
+/** A ladder row picked in the farm's list: the bake it measures, then the ladder. */
+async function watchLadderOf(record) {
+  const of = new URL(record.ladder, location.href);
+  $("truth-samples").value = of.searchParams.get("truth_samples");
+  $("ladder-quick").checked = of.searchParams.get("quick") === "true";
+  const bakeId = of.pathname.split("/")[3];
+  if (!state.bake || state.bake.id !== bakeId) watch(await (await api("GET", `/v1/bakes/${bakeId}`)).json());
+  else lookLadder();
+}
+
+function showLadderState(record) {
+  state.ladder = record;
+  $("ladder-progress").value = record.progress;
+  const running = record.state === "queued" || record.state === "running";
+  $("ladder-cancel").hidden = !running;
+  let text = `ladder ${record.id.slice(0, 12)}: ${record.state}`;
+  if (running) text += `, ${Math.round(100 * record.progress)} % of its steps`;
+  else if (record.state === "succeeded") text += ` in ${seconds(record.seconds || 0)}`;
+  else if (record.state === "failed") text += `: ${record.error}`;
+  $("ladder-state").textContent = text;
+}
+
+function watchLadder(record) {
+  if (state.ladderEvents) state.ladderEvents.close();
+  showLadderState(record);
+  if (record.state === "succeeded") {
+    if (record.result) showLadder(record.result);
+    else lookLadder();
+    return;
+  }
+  $("ladder").hidden = true;
+  $("ladder-figure").hidden = true;
+  if (record.state !== "queued" && record.state !== "running") return;
+  const events = new EventSource(`/v1/bakes/${record.id}/events`);
+  state.ladderEvents = events;
+  events.addEventListener("progress", (e) => {
+    const r = JSON.parse(e.data);
+    if (!state.ladder || state.ladder.id !== r.id) return events.close();
+    showLadderState(r);
+    if (r.state !== "queued" && r.state !== "running") {
+      events.close();
+      if (r.state === "succeeded") lookLadder();
+    }
+  });
+  events.onerror = () => {
+    events.close();
+    setTimeout(() => { if (state.ladder && state.ladder.id === record.id) lookLadder(); }, 2000);
+  };
+}
+
+async function cancelLadder() {
+  if (!state.ladder) return;
+  try {
+    showLadderState(await (await api("DELETE", `/v1/bakes/${state.ladder.id}`)).json());
+  } catch (e) {
+    if (e instanceof ApiError) $("ladder-state").textContent = `cancel refused (${e.status}): ${e.message}`;
+  }
+}
+
+/** Below this many hair pixels a ladder's errors are flagged as saying little. */
+const LADDER_FEW_PIXELS = 100;
+
+const percent = (x) => `${(100 * x).toFixed(2)} %`;
+const signed = (x) => `${x >= 0 ? "+" : ""}${(100 * x).toFixed(2)} %`;
+
+function showLadder(result) {
+  const few = result.hair_pixels < LADDER_FEW_PIXELS ? ` (only ${result.hair_pixels}: errors this few pixels judge say little; use more strands or a larger image)` : "";
+  $("ladder-reference").textContent = `${result.truth_samples} samples per point, ${seconds(result.reference_seconds)}, its own noise ${percent(result.reference_noise)}; ${result.hair_pixels} hair pixels${few} and ${result.skin_pixels} skin pixels${result.quick ? "; quick ladder" : ""}`;
+  const body = $("ladder").tBodies[0];
+  body.replaceChildren(...result.rungs.map((r) => {
+    const tr = row([`${r.name}${r.front ? " *" : ""}`, r.method, r.parameters, `${r.seconds.toFixed(2)} s`, `${r.frame_seconds.toFixed(2)} s`, `${r.speed_up.toFixed(r.speed_up < 10 ? 1 : 0)}x`, percent(r.rmse), signed(r.mean), `${r.psnr_db.toFixed(1)} dB`, signed(r.skin_mean)]);
+    for (const td of [...tr.cells].slice(3)) td.className = "num";
+    tr.dataset.rung = r.name;
+    return tr;
+  }));
+  $("ladder").hidden = false;
+  $("ladder-plot").replaceChildren(ladderPlot(result));
+  $("ladder-figure").hidden = false;
+}
+
+const SVG = "http://www.w3.org/2000/svg";
+
+function svg(name, attributes, text) {
+  const e = document.createElementNS(SVG, name);
+  for (const [k, v] of Object.entries(attributes)) e.setAttribute(k, String(v));
+  if (text !== undefined) e.textContent = text;
+  return e;
+}
+
+/** Ticks of a log axis over [lo, hi]: 1, 2, 5 times powers of ten (only the powers when
+ * those are more than eight), with the axis widened to the ticks around the data. */
+function logTicks(lo, hi) {
+  const all = [];
+  for (let k = Math.floor(Math.log10(lo)) - 1; k <= Math.ceil(Math.log10(hi)); k++) for (const m of [1, 2, 5]) all.push(m * Math.pow(10, k));
+  const below = all.filter((t) => t <= lo * (1 + 1e-9)).pop();
+  const above = all.find((t) => t >= hi * (1 - 1e-9));
+  let ticks = all.filter((t) => t >= below && t <= above);
+  if (ticks.length > 8) ticks = ticks.filter((t) => Math.abs(Math.log10(t) - Math.round(Math.log10(t))) < 1e-9 || t === below || t === above);
+  return ticks;
+}
+
+function tickLabel(t, unit) {
+  const text = t >= 1 ? String(Math.round(t * 100) / 100) : t.toPrecision(1);
+  return `${text}${unit}`;
+}
+
+/** Relative RMSE against time, both on log axes; the Pareto front joined. Labels for the front
+ * and the default path where they do not overlap one already placed. */
+function ladderPlot(result) {
+  const rungs = result.rungs.filter((r) => r.seconds > 0 && Number.isFinite(r.rmse) && r.rmse > 0);
+  const [W, H, left, right, top, bottom] = [640, 340, 60, 16, 12, 40];
+  const root = svg("svg", { viewBox: `0 0 ${W} ${H}`, role: "img", "aria-labelledby": "ladder-plot-title" });
+  root.append(svg("title", { id: "ladder-plot-title" }, `Relative RMSE against time for ${rungs.length} rungs`));
+  if (rungs.length === 0) return root;
+  const xt = logTicks(Math.min(...rungs.map((r) => r.seconds)), Math.max(...rungs.map((r) => r.seconds)));
+  const yt = logTicks(Math.min(...rungs.map((r) => r.rmse)), Math.max(...rungs.map((r) => r.rmse)));
+  const scale = (ticks, a, b) => (v) => a + (b - a) * (Math.log10(v) - Math.log10(ticks[0])) / (Math.log10(ticks[ticks.length - 1]) - Math.log10(ticks[0]) || 1);
+  const X = scale(xt, left, W - right);
+  const Y = scale(yt, H - bottom, top);
+  for (const t of xt) {
+    root.append(svg("line", { class: "grid", x1: X(t), x2: X(t), y1: top, y2: H - bottom }));
+    root.append(svg("text", { x: X(t), y: H - bottom + 14, "text-anchor": "middle" }, tickLabel(t, " s")));
+  }
+  for (const e of yt) {
+    root.append(svg("line", { class: "grid", x1: left, x2: W - right, y1: Y(e), y2: Y(e) }));
+    root.append(svg("text", { x: left - 6, y: Y(e) + 4, "text-anchor": "end" }, tickLabel(100 * e, " %")));
+  }
+  root.append(svg("line", { class: "axis", x1: left, x2: W - right, y1: H - bottom, y2: H - bottom }));
+  root.append(svg("line", { class: "axis", x1: left, x2: left, y1: top, y2: H - bottom }));
+  root.append(svg("text", { x: (left + W - right) / 2, y: H - 6, "text-anchor": "middle" }, "time (log scale)"));
+  root.append(svg("text", { x: 12, y: (top + H - bottom) / 2, transform: `rotate(-90 12 ${(top + H - bottom) / 2})`, "text-anchor": "middle" }, "relative RMSE (log scale)"));
+  const front = rungs.filter((r) => r.front).sort((a, b) => a.seconds - b.seconds);
+  if (front.length > 1) root.append(svg("polyline", { class: "front", points: front.map((r) => `${X(r.seconds)},${Y(r.rmse)}`).join(" ") }));
+  const placed = [];
+  for (const r of rungs) {
+    const colour = r.name.startsWith("default-path") ? "#b45309" : r.name.startsWith("reference") ? "#444" : "#0b57d0";
+    const [x, y] = [X(r.seconds), Y(r.rmse)];
+    const mark = r.name.startsWith("reference")
+      ? svg("rect", { x: x - 4, y: y - 4, width: 8, height: 8 })
+      : svg("circle", { cx: x, cy: y, r: 4.5 });
+    mark.setAttribute("stroke", colour);
+    mark.setAttribute("stroke-width", "1.5");
+    mark.setAttribute("fill", r.front ? colour : "#fff");
+    mark.dataset.rung = r.name;
+    mark.append(svg("title", {}, `${r.name}: ${r.seconds.toFixed(2)} s, RMSE ${percent(r.rmse)}, mean ${signed(r.mean)}`));
+    root.append(mark);
+    if (r.front || r.name === "default-path") {
+      // About 6 px a character at 11 px; right of the mark, or left of it near the edge.
+      const w = 6 * r.name.length;
+      const lx = x + 7 + w > W - right ? x - 7 - w : x + 7;
+      const box = [lx, y - 16, lx + w, y - 4];
+      if (!placed.some((b) => box[0] < b[2] && b[0] < box[2] && box[1] < b[3] && b[1] < box[3])) {
+        placed.push(box);
+        root.append(svg("text", { x: lx, y: y - 6 }, r.name));
+      }
+    }
+  }
+  return root;
+}
+
 // ---- farm ------------------------------------------------------------------------------------
 
 let bakesAfter = null, jobsAfter = null;
@@ -480,7 +733,7 @@ async function listBakes(more) {
     const rows = page.bakes.map((b) => {
       const code = document.createElement("code");
       code.textContent = b.id.slice(0, 16);
-      const tr = row([code, b.state, `${Math.round(100 * b.progress)} %`, b.seconds == null ? "" : b.seconds.toFixed(1)]);
+      const tr = row([code, b.kind || "bake", b.state, `${Math.round(100 * b.progress)} %`, b.seconds == null ? "" : b.seconds.toFixed(1)]);
       return selectable(tr, "Reading the bake failed", () => api("GET", `/v1/bakes/${b.id}`).then((r) => r.json()).then(watch));
     });
     const body = $("bakes").tBodies[0];
@@ -492,6 +745,8 @@ async function listBakes(more) {
 
 async function listJobs(more) {
   const query = new URLSearchParams({ limit: "20" });
+  const filter = $("job-filter").value;
+  if (filter) query.set("state", filter);
   if (more && jobsAfter) query.set("after", jobsAfter);
   try {
     const page = await (await api("GET", `/v1/jobs?${query}`)).json();
@@ -557,6 +812,10 @@ window.addEventListener("DOMContentLoaded", () => {
   $("bake-filter").addEventListener("change", () => listBakes(false));
   $("bakes-more").addEventListener("click", () => listBakes(true));
   $("jobs-more").addEventListener("click", () => listJobs(true));
+  $("job-filter").addEventListener("change", () => listJobs(false));
+  $("ladder-form").addEventListener("submit", (e) => runLadder(e).catch((err) => { $("ladder-state").textContent = String(err); }));
+  $("ladder-cancel").addEventListener("click", cancelLadder);
+  for (const id of ["truth-samples", "ladder-quick"]) $(id).addEventListener("change", () => lookLadder().catch(() => {}));
   $("scene-json").addEventListener("input", () => { document.querySelector("input[name=scene-kind][value=json]").checked = true; });
   listBakes(false);
   listJobs(false);
