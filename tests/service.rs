@@ -1440,12 +1440,24 @@ fn a_ladder_can_be_cancelled_like_a_bake() {
     let server = Server::start(dir.path());
     let id = server.post_json("/v1/bakes", TINY).body_json()["id"].as_str().unwrap().to_string();
     server.wait(&id);
-    // 256 samples per point: long enough to be caught queued or running.
-    let lid = server.post_json(&format!("/v1/bakes/{id}/ladder"), r#"{"truth_samples": 256}"#).body_json()["id"].as_str().unwrap().to_string();
+    // 1024 samples per point: caught running, in its reference render, which stops at its
+    // next progress report (a ladder that ran to its next step instead would take tens of
+    // seconds here, and a server stopping would wait for it).
+    let lid = server.post_json(&format!("/v1/bakes/{id}/ladder"), r#"{"truth_samples": 1024}"#).body_json()["id"].as_str().unwrap().to_string();
+    wait_running(&server, &lid);
     server.request("DELETE", &format!("/v1/bakes/{lid}"), &[], b"");
     let end = server.wait(&lid);
     assert_eq!(end["state"], "canceled", "{end}");
-    assert_eq!(server.get(&format!("/v1/bakes/{id}/ladder?truth_samples=256")).body_json()["result"], serde_json::Value::Null);
+    assert_eq!(server.get(&format!("/v1/bakes/{id}/ladder?truth_samples=1024")).body_json()["result"], serde_json::Value::Null);
+    // Asked again, it runs again (a canceled bake is queued anew), and a stop ends it too.
+    server.post_json(&format!("/v1/bakes/{id}/ladder"), r#"{"truth_samples": 1024}"#);
+    wait_running(&server, &lid);
+    server.stop();
+    let server = Server::start(dir.path());
+    let state = server.get(&format!("/v1/bakes/{lid}")).body_json()["state"].clone();
+    assert!(state == "queued" || state == "running", "a ladder stopped by a shutdown is queued again: {state}");
+    server.request("DELETE", &format!("/v1/bakes/{lid}"), &[], b"");
+    server.wait(&lid);
     server.stop();
 }
 

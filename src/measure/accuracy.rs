@@ -242,8 +242,27 @@ pub fn steps(config: &Config) -> u64 {
     (still + animated) as u64
 }
 
-/// `ladder`, stopped (`LadderError::Cancelled`) before its next step once `cancel` is set.
+/// The payload a cancelled ladder unwinds with, out of a render or bake in progress, to
+/// `ladder_with` (`resume_unwind`: no panic message).
+struct Stop;
+
+/// `ladder`, stopped once `cancel` is set (`LadderError::Cancelled`): before its next step, and
+/// within a render or bake in progress at its next progress report.
 pub fn ladder_with(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &AtomicBool) -> Result<Ladder, LadderError> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| ladder_steps(scene, config, log, cancel))) {
+        Ok(result) => result,
+        Err(payload) if payload.is::<Stop>() => Err(LadderError::Cancelled),
+        Err(payload) => std::panic::resume_unwind(payload),
+    }
+}
+
+/// Out of a cancelled bake, to `ladder_with`.
+fn unwind<T, E>(_: E) -> T {
+    std::panic::resume_unwind(Box::new(Stop))
+}
+
+fn ladder_steps(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &AtomicBool) -> Result<Ladder, LadderError> {
+    let stopped = || cancel.load(std::sync::atomic::Ordering::SeqCst);
     let log = |line: &str| if cancel.load(std::sync::atomic::Ordering::SeqCst) { Err(LadderError::Cancelled) } else { log(line); Ok(()) };
     let cover = coverage(scene);
     let (mask, skin_mask) = (hair_pixels(&cover), skin_pixels(&cover));
@@ -251,8 +270,12 @@ pub fn ladder_with(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &
     if pixels == 0 {
         return Err(LadderError::NoHairPixels { width: scene.view.width, height: scene.view.height });
     }
-    let never = AtomicBool::new(false);
-    let quiet = |_: render::Stage, _: u64, _: u64| {};
+    // Renders stop at their next progress report once cancelled; bakes at their next batch.
+    let quiet = |_: render::Stage, _: u64, _: u64| {
+        if stopped() {
+            std::panic::resume_unwind(Box::new(Stop))
+        }
+    };
     let view = scene.view;
     let mut rungs = Vec::new();
     // The scene as written: the reference, the bakes and the exact-environment rungs.
@@ -290,13 +313,13 @@ pub fn ladder_with(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &
         log(&format!("ray-traced bake, K = {k}"))?;
         let t = Instant::now();
         let options = BakeOptions { source: Source::Raytrace, rays: k, ..Default::default() };
-        let (bake, _) = written.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
+        let (bake, _) = written.bake(&options, None, &|_, _| {}, cancel).unwrap_or_else(unwind);
         bakes.push((format!("ray-traced bake K={k}"), k, bake.attributes, t.elapsed().as_secs_f64()));
     }
     log("skin-source bake")?;
     let t = Instant::now();
     let skin_options = BakeOptions { source: Source::Skin, ..Default::default() };
-    let (skin_bake, _) = written.bake(&skin_options, None, &|_, _| {}, &never).expect("not cancelled");
+    let (skin_bake, _) = written.bake(&skin_options, None, &|_, _| {}, cancel).unwrap_or_else(unwind);
     let skin_time = t.elapsed().as_secs_f64();
 
     for (bake_name, k, attributes, bake_time) in &bakes {
@@ -367,7 +390,7 @@ pub fn ladder_with(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &
         let t = Instant::now();
         let mut session = Session::new(scene.clone(), &Planning::AsWritten);
         let options = BakeOptions { source, rays: config.bake_rays[0], calibrate: true, ..Default::default() };
-        let (bake, _) = session.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
+        let (bake, _) = session.bake(&options, None, &|_, _| {}, cancel).unwrap_or_else(unwind);
         calibrated.push(bake.clone());
         session.adopt(bake, None);
         let t_frame = Instant::now();
@@ -390,7 +413,7 @@ pub fn ladder_with(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &
     let default_path = |scene: Scene| {
         let t = Instant::now();
         let mut session = Session::new(scene, &Planning::Plan(crate::plan::Request::default()));
-        let (bake, _) = session.bake(&options, None, &|_, _| {}, &never).expect("not cancelled");
+        let (bake, _) = session.bake(&options, None, &|_, _| {}, cancel).unwrap_or_else(unwind);
         session.adopt(bake, None);
         let t_frame = Instant::now();
         let (image, _) = session.frame(None, &view, &quiet);
@@ -487,7 +510,7 @@ pub fn ladder_with(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &
             log(&format!("animated frame: re-bake ({label})"))?;
             let t = Instant::now();
             let options = BakeOptions { source, rays: config.bake_rays[0], calibrate: true, ..Default::default() };
-            let (bake, _) = shot.bake(&options, frame, &|_, _| {}, &never).expect("not cancelled");
+            let (bake, _) = shot.bake(&options, frame, &|_, _| {}, cancel).unwrap_or_else(unwind);
             shot.adopt(bake, frame);
             let t_frame = Instant::now();
             let (image, _) = shot.frame(frame, &view, &quiet);
