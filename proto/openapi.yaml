@@ -131,11 +131,12 @@ paths:
         "401": {description: "With a token configured, planning a bake whose frames are not being served needs it."}
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
+        "503": {description: "The store is out of reach for now (problem document, with Retry-After)."}
   /v1/bakes/{id}/ladder:
     parameters:
       - {name: id, in: path, required: true, schema: {type: string}}
     get:
-      summary: The accuracy ladder of the bake's scene with these settings, its state and progress, and its result once it has run.
+      summary: The accuracy ladder of the bake's scene with these settings, its state and progress, and its result once it has run (one whose result was lost is queued again, and answered as queued).
       parameters:
         - {name: truth_samples, in: query, schema: {type: integer, minimum: 8, maximum: 1024, default: 64}}
         - {name: quick, in: query, schema: {type: boolean, default: false}}
@@ -145,7 +146,7 @@ paths:
         "404": {$ref: "#/components/responses/Problem"}
         "409": {$ref: "#/components/responses/Problem"}
     post:
-      summary: Queues the accuracy ladder of a succeeded bake's scene like a bake (its own record, progress, events and DELETE under the id answered; identical requests share it).
+      summary: Queues the accuracy ladder of a succeeded bake's scene like a bake (its own record, progress, events and DELETE under the id answered; identical requests share it). The body may be empty (the defaults) but is sent as application/json.
       requestBody:
         content:
           application/json:

@@ -215,15 +215,20 @@ fn render(a: RenderArgs) -> Result<()> {
     let (s, view) = (session.scene(), session.view());
     say!("scene {}: {}", a.scene.scene, s.describe());
     let (exposure, n_points, n_strands) = (s.exposure, s.hair.n_points() as u64, s.hair.n_strands() as u64);
-    let (shade_bar, raster_bar) = (bar(n_strands, "shade"), bar(0, "raster"));
+    let (skin_bar, shade_bar, raster_bar) = (bar(0, "skin"), bar(n_strands, "shade"), bar(0, "raster"));
     let progress = |stage: Stage, done: u64, len: u64| {
-        let pb = if stage == Stage::Shade { &shade_bar } else { &raster_bar };
+        let pb = match stage {
+            Stage::Skin => &skin_bar,
+            Stage::Shade => &shade_bar,
+            Stage::Raster => &raster_bar,
+        };
         pb.set_length(len);
         pb.set_position(done);
     };
     if a.reference {
         let options = hairbake::shading::reference::Options { samples: a.samples, seed: a.seed, visibility: hairbake::shading::reference::Visibility::Traced };
         let (frame, stats) = session.reference(None, &view, &options, &progress);
+        skin_bar.finish_and_clear();
         shade_bar.finish_and_clear();
         raster_bar.finish_and_clear();
         let (exr, png) = output::write_pair(&frame, &a.out, exposure, Some(&session.scene().bake_hash))?;
@@ -259,6 +264,7 @@ fn render(a: RenderArgs) -> Result<()> {
         }
     };
     let (frame, timings) = session.frame(None, &view, &progress);
+    skin_bar.finish_and_clear();
     shade_bar.finish_and_clear();
     raster_bar.finish_and_clear();
     let t = Instant::now();

@@ -115,3 +115,27 @@ fn the_seed_approaches_the_reference_as_k_and_the_maps_grow() {
     }
     assert!(against_exact[5] < 0.25 * against_exact[0] && against_exact[5] < 0.06, "{against_exact:?}");
 }
+
+#[test]
+fn a_cancelled_ladder_stops_inside_its_reference_render() {
+    // A reference of a million samples per point would run for hours: the ladder, cancelled as
+    // its first step begins, must stop inside that render (at its first progress report), not
+    // after it. (A failure here is a hang, which the harness's timeout reports.)
+    use hairbake::measure::accuracy::{Config, LadderError, ladder_with};
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let scene = small();
+    let config = Config { truth_samples: 1_000_000, twist: None, ..Default::default() };
+    let cancel = AtomicBool::new(false);
+    let steps = AtomicUsize::new(0);
+    let log = |line: &str| {
+        assert!(line.starts_with("reference"), "{line}");
+        steps.fetch_add(1, Ordering::SeqCst);
+        cancel.store(true, Ordering::SeqCst);
+    };
+    assert_eq!(ladder_with(&scene, &config, &log, &cancel).err(), Some(LadderError::Cancelled));
+    assert_eq!(steps.load(Ordering::SeqCst), 1);
+    // Not cancelled, the same call runs (a short ladder, to its end).
+    let quick = Config { truth_samples: 4, reference_samples: vec![2], twist: None, ..Default::default() }.quick();
+    let ladder = ladder_with(&scene, &quick, &|_| {}, &AtomicBool::new(false)).expect("runs");
+    assert!(ladder.rungs.iter().any(|r| r.name == "default-path"));
+}

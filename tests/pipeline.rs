@@ -344,3 +344,34 @@ fn the_xgen_sphere_groom_has_the_sphere_s_nearest_normals_and_heights() {
     assert!(frame.pixels.iter().all(|p| p.iter().all(|v| v.is_finite())));
     assert!(frame.pixels.iter().any(|p| p[3] > 0.0), "something drawn");
 }
+
+#[test]
+fn a_progress_report_that_unwinds_stops_the_frame_at_once() {
+    // A cancelled job stops a frame by unwinding out of its progress callback: the unwind comes
+    // out of `frame` with its own payload, and no stage reports again after it (the remaining
+    // vertices are skipped, not shaded). Stopped at each stage in turn.
+    use hairbake::render::Stage;
+    use std::sync::Mutex;
+    struct Stop;
+    let session = Session::new(small_default(300), &Planning::AsWritten);
+    let view = session.view();
+    let (whole, _) = session.frame(None, &view, &|_, _, _| {});
+    for stop_at in [Stage::Skin, Stage::Raster, Stage::Shade] {
+        let reports = Mutex::new(Vec::new());
+        let progress = |stage: Stage, done: u64, total: u64| {
+            reports.lock().unwrap().push((stage, done, total));
+            if stage == stop_at {
+                std::panic::resume_unwind(Box::new(Stop));
+            }
+        };
+        let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| session.frame(None, &view, &progress)));
+        let payload = out.err().unwrap_or_else(|| panic!("a frame stopped at {stop_at:?} came back"));
+        assert!(payload.is::<Stop>(), "stopped at {stop_at:?}: another panic came out");
+        let reports = reports.into_inner().unwrap();
+        let first = reports.iter().position(|r| r.0 == stop_at).unwrap();
+        assert_eq!(first, reports.len() - 1, "stopped at {stop_at:?}, reports went on: {reports:?}");
+        assert_eq!(reports[first].1, 1, "a stage reports its first item: {reports:?}");
+    }
+    // And a frame not stopped is the frame.
+    assert_eq!(session.frame(None, &view, &|_, _, _| {}).0, whole);
+}

@@ -1507,8 +1507,15 @@ fn jobs_are_listed_by_state() {
         let page = server.get(&format!("/v1/jobs?{query}")).body_json();
         (page["jobs"].as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap().to_string()).collect(), page["next"].clone())
     };
-    let (all, _) = listed("");
-    assert_eq!(all.len(), 3);
+    // A fourth whose bake is still running: another state among them.
+    let slow = server.post_json("/v1/jobs", &format!(r#"{{"bake": {SLOW}, "first": 0, "last": 0, "width": 40, "height": 30}}"#)).body_json();
+    let slow_bake = slow["bake"].as_str().unwrap().to_string();
+    wait_running(&server, &slow_bake);
+    let (everything, _) = listed("");
+    assert_eq!(everything.len(), 4);
+    let slow_id = slow["id"].as_str().unwrap().to_string();
+    assert_eq!(listed("state=running").0, vec![slow_id.clone()]);
+    let all: Vec<String> = everything.into_iter().filter(|j| *j != slow_id).collect();
     assert_eq!(listed("state=succeeded").0, all);
     assert_eq!(listed("state=queued"), (vec![], serde_json::Value::Null));
     assert_eq!(listed("state=failed").0, Vec::<String>::new());
@@ -1517,5 +1524,11 @@ fn jobs_are_listed_by_state() {
     assert_eq!((first.len(), next.as_str()), (1, Some(all[0].as_str())));
     assert_eq!(listed(&format!("state=succeeded&limit=5&after={}", all[0])).0, all[1..].to_vec());
     assert!(server.get("/v1/jobs?state=done").problem(400).contains("state must be queued, running, succeeded or failed, got \"done\""));
+    server.request("DELETE", &format!("/v1/bakes/{slow_bake}"), &[], b"");
+    server.wait(&slow_bake);
+    // Its bake cancelled, the job is in whatever state it reports, and listed under that one.
+    let now = server.get(&format!("/v1/jobs/{slow_id}")).body_json()["state"].as_str().unwrap().to_string();
+    assert_ne!(now, "running");
+    assert!(listed(&format!("state={now}")).0.contains(&slow_id), "{now}");
     server.stop();
 }

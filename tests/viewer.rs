@@ -261,11 +261,14 @@ fn the_page_submits_a_bake_shows_its_frames_and_names_a_broken_field() {
     let audit = browser.script(AUDIT);
     assert_eq!(audit, json!({ "unlabelled": [], "nameless": [], "undescribed": [], "unreachable": [], "low_contrast": [] }), "accessibility audit");
     // The audit is not blind: an unlabelled field and faint text planted in the page are named.
-    browser.script("const i = document.createElement('input'); i.id = 'probe-field'; const p = document.createElement('p'); p.id = 'probe-faint'; p.textContent = 'faint'; p.style.color = '#bbb'; document.getElementById('measure').append(i, p)");
+    browser.script("const i = document.createElement('input'); i.id = 'probe-field'; const p = document.createElement('p'); p.id = 'probe-faint'; p.textContent = 'faint'; p.style.color = '#bbb'; const t = document.createElement('table'); t.id = 'probe-table'; const r = t.insertRow(); r.id = 'probe-row'; r.className = 'selectable'; r.insertCell().textContent = 'row'; const b = document.createElement('button'); b.id = 'probe-button'; const c = document.createElement('canvas'); c.id = 'probe-canvas'; document.getElementById('measure').append(i, p, t, b, c)");
     let planted = browser.script(AUDIT);
     assert_eq!(planted["unlabelled"], json!(["probe-field"]), "{planted}");
+    assert_eq!(planted["nameless"], json!(["probe-button"]), "{planted}");
+    assert_eq!(planted["undescribed"], json!(["probe-canvas"]), "{planted}");
+    assert_eq!(planted["unreachable"], json!(["probe-row"]), "{planted}");
     assert!(planted["low_contrast"].as_array().unwrap().iter().any(|e| e.as_str().unwrap().starts_with("probe-faint: 1.")), "{planted}");
-    browser.script("document.getElementById('probe-field').remove(); document.getElementById('probe-faint').remove()");
+    browser.script("for (const id of ['probe-field', 'probe-faint', 'probe-table', 'probe-button', 'probe-canvas']) document.getElementById(id).remove()");
 
     // The farm's list has the bake and its ladder; jobs by state.
     let job = server.post_json("/v1/jobs", r#"{"bake": {"scene": "furry-torus", "strands": 300, "source": "skin"}, "first": 0, "last": 0, "width": 40, "height": 30}"#).body_json();

@@ -22,7 +22,10 @@ use crate::skin::Mesh;
 use crate::strands::{self, Hair};
 use glam::{Vec2, Vec3};
 use rayon::prelude::*;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::any::Any;
+use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 /// A rendered frame: linear RGBA, row-major from the top; A is hair and skin coverage.
@@ -36,8 +39,50 @@ pub struct Frame {
 /// The stages that report progress.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stage {
+    /// Skin vertices coloured (`Shader::skin`), reported every 256 vertices.
+    Skin,
     Shade,
     Raster,
+}
+
+/// Progress reports from worker threads, and the way out of a draw its caller stops: once a
+/// report unwinds (a cancelled job's callback panics), every worker skips its remaining items
+/// and `finish` re-raises that panic when the stage's workers are done. Items in flight when it
+/// unwinds are finished, so a stop waits for at most one item per thread. Reports are rare (every
+/// few hundred items), so taking them one at a time costs nothing measurable.
+struct Reporter<'a> {
+    progress: &'a (dyn Fn(Stage, u64, u64) + Sync),
+    stopped: AtomicBool,
+    payload: Mutex<Option<Box<dyn Any + Send>>>,
+}
+
+impl<'a> Reporter<'a> {
+    fn new(progress: &'a (dyn Fn(Stage, u64, u64) + Sync)) -> Self {
+        Reporter { progress, stopped: AtomicBool::new(false), payload: Mutex::new(None) }
+    }
+
+    /// Reports one at a time (under the lock), none after one that unwound.
+    fn report(&self, stage: Stage, done: u64, total: u64) {
+        let mut unwound = self.payload.lock().unwrap_or_else(PoisonError::into_inner);
+        if unwound.is_some() {
+            return;
+        }
+        if let Err(payload) = catch_unwind(AssertUnwindSafe(|| (self.progress)(stage, done, total))) {
+            *unwound = Some(payload);
+            self.stopped.store(true, Ordering::Relaxed);
+        }
+    }
+
+    fn stopped(&self) -> bool {
+        self.stopped.load(Ordering::Relaxed)
+    }
+
+    /// Re-raises the unwind of a report, if one unwound.
+    fn finish(&self) {
+        if let Some(payload) = self.payload.lock().unwrap_or_else(PoisonError::into_inner).take() {
+            resume_unwind(payload);
+        }
+    }
 }
 
 /// Where the time of a frame went, and how much was drawn.
@@ -85,7 +130,9 @@ pub struct Geometry<'a> {
 }
 
 /// Draws `geometry` with the per-CP `attributes` (one per CP of `geometry.hair`) as `view` sees
-/// it, coloured by `shader`. `progress(stage, done, total)` is called from worker threads.
+/// it, coloured by `shader`. `progress(stage, done, total)` is called from worker threads, at
+/// the first item of each stage and then every few hundred; a callback that panics stops the draw
+/// (its remaining items skipped) and the panic comes out of `draw`.
 pub fn draw(
     geometry: &Geometry,
     attributes: &Attributes,
@@ -96,6 +143,7 @@ pub fn draw(
     assert_eq!(attributes.len(), geometry.hair.n_points(), "one attribute per CP");
     let proj = view.camera.projection(view.width, view.height);
     let mut stats = RenderStats::default();
+    let reporter = Reporter::new(progress);
 
     let start = Instant::now();
     let n_strands = geometry.hair.n_strands();
@@ -131,6 +179,7 @@ pub fn draw(
         }
     }
     strand_starts.push(hair.len());
+    let (n_skin, skin_done) = (geometry.skin.positions.len() as u64, AtomicU64::new(0));
     let skin: Vec<Option<raster::SkinVertex>> = geometry
         .skin
         .positions
@@ -138,11 +187,19 @@ pub fn draw(
         .zip(&geometry.skin.normals)
         .enumerate()
         .map(|(i, (&p, &n))| {
+            let d = skin_done.fetch_add(1, Ordering::Relaxed) + 1;
+            if d == 1 || d % 256 == 0 || d == n_skin {
+                reporter.report(Stage::Skin, d, n_skin);
+            }
+            if reporter.stopped() {
+                return None;
+            }
             let (x, y, depth) = proj.project(p)?;
             let colour = shader.skin(i, p, n);
             Some(raster::SkinVertex { xy: Vec2::new(x, y), depth, colour })
         })
         .collect();
+    reporter.finish();
     let triangles: Vec<[u32; 3]> =
         geometry.skin.triangles.iter().copied().filter(|t| t.iter().all(|&i| skin[i as usize].is_some())).collect();
     let skin: Vec<raster::SkinVertex> =
@@ -168,7 +225,8 @@ pub fn draw(
         Background::Environment => environment.lookup(proj.ray(x as f32 + 0.5, y as f32 + 0.5)),
         Background::Black => Vec3::ZERO,
     };
-    let coverage = raster::cover(&input, &|d, t| progress(Stage::Raster, d, t));
+    let coverage = raster::cover(&input, &|d, t| reporter.report(Stage::Raster, d, t));
+    reporter.finish();
     let covering = start.elapsed();
 
     let start = Instant::now();
@@ -183,18 +241,19 @@ pub fn draw(
             if needed[first..last].iter().any(|&n| n) {
                 let fallback = strands::fallback_directions(&geometry.hair.points[geometry.hair.range(s)]);
                 for (k, colour) in out.iter_mut().enumerate() {
-                    if needed[first + k] {
+                    if needed[first + k] && !reporter.stopped() {
                         *colour = shader.hair(&sample(geometry, attributes, view.tessellation, &proj, s, &fallback, along[first + k] as usize));
                     }
                 }
             }
             let d = done.fetch_add(1, Ordering::Relaxed) + 1;
-            if d % 1024 == 0 || d == n_strands as u64 {
-                progress(Stage::Shade, d, n_strands as u64);
+            if d == 1 || d % 1024 == 0 || d == n_strands as u64 {
+                reporter.report(Stage::Shade, d, n_strands as u64);
             }
             out
         })
         .collect();
+    reporter.finish();
     let colours: Vec<Vec3> = colours.concat();
     stats.shaded_vertices = needed.iter().filter(|&&n| n).count() as u64;
     stats.shade = tessellate + start.elapsed();

@@ -664,7 +664,7 @@ pub(crate) fn ladder_json(ladder: &crate::measure::accuracy::Ladder, measure: &s
             serde_json::json!({
                 "name": r.name, "method": r.method, "parameters": r.parameters,
                 "seconds": r.seconds, "frame_seconds": r.frame_seconds, "speed_up": row.speed_up, "front": row.front,
-                "rmse": r.error.rmse, "mean": r.error.mean, "psnr_db": r.error.psnr_db, "worst_1pct": r.error.worst_1pct, "skin_mean": row.skin_mean,
+                "rmse": r.error.rmse, "mean": r.error.mean, "psnr_db": r.error.psnr_db.is_finite().then_some(r.error.psnr_db), "worst_1pct": r.error.worst_1pct, "skin_mean": row.skin_mean,
             })
         })
         .collect();
@@ -704,15 +704,26 @@ fn ladder_job(base: &BakeJob, of: &str, q: &LadderQuery) -> Result<(BakeJob, Str
 }
 
 /// A ladder's record as JSON (`bake_json`), with its result once it has succeeded.
+/// A succeeded ladder whose result is missing or unreadable (lost with a store, or written by a
+/// build that did not know ladders) is queued again, as a bake whose file is gone is made again,
+/// and answered as queued.
 fn ladder_record_json(s: &Shared, record: &super::store::Record) -> Result<serde_json::Value, StoreError> {
-    let mut v = bake_json(record, s);
     if record.state == State::Succeeded {
-        v["result"] = match s.store.ladder(&record.id)? {
-            Some(bytes) => serde_json::from_slice(&bytes).unwrap_or(serde_json::Value::Null),
-            None => serde_json::Value::Null,
-        };
+        let result = s.store.ladder(&record.id)?.and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok()).filter(|v| v["rungs"].is_array());
+        match result {
+            Some(result) => {
+                let mut v = bake_json(record, s);
+                v["result"] = result;
+                return Ok(v);
+            }
+            None => {
+                s.store.recompute(&record.id)?;
+                let again = s.store.get(&record.id)?.unwrap_or_else(|| record.clone());
+                return Ok(bake_json(&again, s));
+            }
+        }
     }
-    Ok(v)
+    Ok(bake_json(record, s))
 }
 
 /// `POST /v1/bakes/{id}/ladder` (body `{"truth_samples": 8..1024, "quick": bool}`, both
@@ -1019,9 +1030,9 @@ struct PageQuery {
 /// The states a job's `state` takes (derived from its frames and its bake, `job_json`).
 const JOB_STATES: [&str; 4] = ["queued", "running", "succeeded", "failed"];
 
-/// Jobs looked at for one filtered page, at most: a page of a rare state ends early, with a
-/// `next` to go on from, rather than reading every job.
-const JOBS_SCANNED: usize = 1000;
+/// Jobs looked at for one filtered page, at most (each costs a read of its frames): a page of a
+/// rare state ends early, with a `next` to go on from, rather than reading every job.
+const JOBS_SCANNED: usize = 200;
 
 async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQuery>, axum::extract::rejection::QueryRejection>) -> Response {
     off_runtime(move || {
@@ -1043,11 +1054,19 @@ async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQue
         let mut jobs = Vec::new();
         let mut after = q.after.clone();
         let (mut scanned, mut next) = (0usize, None);
+        // The last job read that was still there (where a scan cut short goes on from).
+        let mut last_existing: Option<String> = None;
         loop {
             let batch = if state.is_some() { 100 } else { limit };
             let page = match s.store.jobs_page(after.as_deref(), batch) {
                 Ok(p) => p,
-                Err(e @ StoreError::UnknownJob(_)) => return problem(StatusCode::BAD_REQUEST, "invalid query", e.to_string()),
+                // The client's cursor is unknown: its fault. One this scan reached, collected
+                // since it was read: the page ends there, to go on from the last job listed.
+                Err(e @ StoreError::UnknownJob(_)) if after == q.after => return problem(StatusCode::BAD_REQUEST, "invalid query", e.to_string()),
+                Err(StoreError::UnknownJob(_)) => {
+                    next = last_existing;
+                    break;
+                }
                 Err(e) => return internal(e),
             };
             let full = page.len() == batch as usize;
@@ -1055,10 +1074,13 @@ async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQue
                 scanned += 1;
                 after = Some(j.id.clone());
                 match job_json(&s, &j.id) {
-                    Ok(Some(v)) if state.as_deref().is_none_or(|st| v["state"] == st) => {
-                        jobs.push(serde_json::json!({ "id": v["id"], "bake": v["bake"], "state": v["state"], "priority": v["priority"] }))
+                    Ok(Some(v)) => {
+                        last_existing = Some(j.id.clone());
+                        if state.as_deref().is_none_or(|st| v["state"] == st) {
+                            jobs.push(serde_json::json!({ "id": v["id"], "bake": v["bake"], "state": v["state"], "priority": v["priority"] }));
+                        }
                     }
-                    Ok(_) => {}
+                    Ok(None) => {}
                     Err(e) => return internal(e),
                 }
                 if jobs.len() == limit as usize {
@@ -1265,15 +1287,25 @@ async fn full_plan(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>, hea
     if job.measure.is_some() {
         return problem(StatusCode::CONFLICT, "not a bake", format!("{id} is an accuracy ladder, not a bake: GET /v1/bakes/{}/ladder", job.measure.as_ref().map_or("", |m| m.of.as_str())));
     }
-    if s.warm(&id).is_none() && !authorized(&s, &headers) {
+    let answer = |session: &Session| match session.plan() {
+        Some(plan) => axum::Json(serde_json::json!({
+            "choices": plan.choices, "cached": plan.cached, "seconds": session.planning_time().as_secs_f64(),
+            "estimated_error": plan.estimated_error, "target_error": plan.target_error,
+        }))
+        .into_response(),
+        None => internal("the session was not planned"),
+    };
+    // A session already serving frames is read as it is (no planning, no store); any other
+    // needs the token, as a render does.
+    if let Some(warm) = s.warm(&id) {
+        return answer(&warm);
+    }
+    if !authorized(&s, &headers) {
         return unauthorized("planning this bake's frames needs a valid bearer token (a bake whose frames are being served is open)");
     }
     let shared = s.clone();
     match tokio::task::spawn_blocking(move || session(&shared, &id, &job)).await {
-        Ok(Ok(session)) => match session.plan() {
-            Some(plan) => axum::Json(serde_json::json!({ "choices": plan.choices, "cached": plan.cached, "seconds": session.planning_time().as_secs_f64() })).into_response(),
-            None => internal("the session was not planned"),
-        },
+        Ok(Ok(session)) => answer(&session),
         Ok(Err(e @ FrameError::Recomputing(_))) => problem(StatusCode::CONFLICT, "bake not ready", e.to_string()),
         Ok(Err(FrameError::Store(e))) => store_failure(e),
         Ok(Err(e)) => internal(e),

@@ -419,8 +419,11 @@ impl Shared {
 /// (its bakes are still valid, but the bake and the renderer change between versions).
 pub const CODE: &str = env!("HAIRBAKE_CORE_SOURCES");
 
-/// The normalised request a bake id is the hash of.
+/// The normalised request a bake id is the hash of. Unknown fields are refused, so that a build
+/// reading a request of a later one (a kind of work it does not know, as ladders were) fails it
+/// instead of running something else under its id.
 #[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BakeJob {
     pub scene: crate::scene::desc::SceneDesc,
     pub rays: u32,

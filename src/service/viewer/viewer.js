@@ -234,7 +234,7 @@ async function fullPlan(id) {
     state.fullPlan = plan;
     showPlan(plan.choices, `(the whole plan its frames are shaded with; planned in ${seconds(plan.seconds)}${plan.cached ? ", environment half from the plan cache" : ""})`);
   } catch (e) {
-    if (e instanceof ApiError) $("plan-note").textContent = `(the occlusion half; the rest could not be read: ${e.message})`;
+    if (e instanceof ApiError && state.bake && state.bake.id === id) $("plan-note").textContent = `(the occlusion half; the rest could not be read: ${e.message})`;
   }
 }
 
@@ -517,14 +517,20 @@ function resetLadder() {
   $("ladder-figure").hidden = true;
 }
 
+/** Which ladder question is current: a reply to an older one (another bake, other settings) is
+ * dropped. */
+let ladderAsked = 0;
+
 /** The ladder of the bake being looked at with the form's settings, if one was asked for. */
 async function lookLadder() {
   if (!state.bake) return;
+  const asked = ++ladderAsked;
   const q = ladderQuery();
   try {
     const record = await (await api("GET", `/v1/bakes/${state.bake.id}/ladder?truth_samples=${q.truth_samples}&quick=${q.quick}`)).json();
-    watchLadder(record);
+    if (asked === ladderAsked) watchLadder(record);
   } catch (e) {
+    if (asked !== ladderAsked) return;
     if (!(e instanceof ApiError)) throw e;
     if (state.ladderEvents) state.ladderEvents.close();
     $("ladder").hidden = true;
@@ -538,12 +544,13 @@ async function lookLadder() {
 async function runLadder(event) {
   event.preventDefault();
   if (!state.bake) return;
+  const asked = ++ladderAsked;
   try {
     const record = await (await api("POST", `/v1/bakes/${state.bake.id}/ladder`, ladderQuery())).json();
-    watchLadder(record);
+    if (asked === ladderAsked) watchLadder(record);
   } catch (e) {
     if (!(e instanceof ApiError)) throw e;
-    $("ladder-state").textContent = `refused (${e.status}): ${e.message}`;
+    if (asked === ladderAsked) $("ladder-state").textContent = `refused (${e.status}): ${e.message}`;
   }
 }
 
@@ -573,8 +580,8 @@ function watchLadder(record) {
   if (state.ladderEvents) state.ladderEvents.close();
   showLadderState(record);
   if (record.state === "succeeded") {
+    // (The service answers a ladder whose result is lost as queued again, so a result is there.)
     if (record.result) showLadder(record.result);
-    else lookLadder();
     return;
   }
   $("ladder").hidden = true;
@@ -617,7 +624,7 @@ function showLadder(result) {
   $("ladder-reference").textContent = `${result.truth_samples} samples per point, ${seconds(result.reference_seconds)}, its own noise ${percent(result.reference_noise)}; ${result.hair_pixels} hair pixels${few} and ${result.skin_pixels} skin pixels${result.quick ? "; quick ladder" : ""}`;
   const body = $("ladder").tBodies[0];
   body.replaceChildren(...result.rungs.map((r) => {
-    const tr = row([`${r.name}${r.front ? " *" : ""}`, r.method, r.parameters, `${r.seconds.toFixed(2)} s`, `${r.frame_seconds.toFixed(2)} s`, `${r.speed_up.toFixed(r.speed_up < 10 ? 1 : 0)}x`, percent(r.rmse), signed(r.mean), `${r.psnr_db.toFixed(1)} dB`, signed(r.skin_mean)]);
+    const tr = row([`${r.name}${r.front ? " *" : ""}`, r.method, r.parameters, `${r.seconds.toFixed(2)} s`, `${r.frame_seconds.toFixed(2)} s`, `${r.speed_up.toFixed(r.speed_up < 10 ? 1 : 0)}x`, percent(r.rmse), signed(r.mean), r.psnr_db == null ? "n/a" : `${r.psnr_db.toFixed(1)} dB`, signed(r.skin_mean)]);
     for (const td of [...tr.cells].slice(3)) td.className = "num";
     tr.dataset.rung = r.name;
     return tr;
