@@ -154,7 +154,7 @@ paths:
               type: object
               additionalProperties: false
               properties:
-                truth_samples: {type: integer, minimum: 8, maximum: 1024, default: 64}
+                truth_samples: {type: integer, minimum: 8, maximum: 1024, default: 64, description: "Reference samples per point; with the bake's image, at most 50,331,648 pixel samples (1024x768 at 64): a 400 names the most a larger frame may ask for."}
                 quick: {type: boolean, default: false, description: "The short ladder: a look, not a measurement."}
       responses:
         "200": {description: Already run; the ladder with its result., content: {application/json: {schema: {$ref: "#/components/schemas/Bake"}}}}

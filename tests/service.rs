@@ -1387,6 +1387,18 @@ fn a_bakes_ladder_is_queued_like_a_bake_and_returns_its_rungs() {
     assert!(server.get(&format!("{route}?truth_samples=8&quick=true")).problem(404).contains("POST /v1/bakes/"));
     assert!(server.post_json(&route, r#"{"truth_samples": 2}"#).problem(400).contains("truth_samples: must be in [8, 1024], got 2"));
     assert!(server.post_json(&route, r#"{"samples": 8}"#).problem(400).contains("unknown field"));
+    // A ladder's reference is bounded in pixels x samples (1024x768 at 64): a large frame is
+    // told the most it may ask for, or to bake a smaller image.
+    for (image, asked, told) in [
+        ("2048, \"height\": 1536", 64, "a 2048x1536 frame at 64 samples per point is more than a ladder may trace (50331648 pixel samples); at most 16 for this frame"),
+        ("4096, \"height\": 4096", 8, "a 4096x4096 frame at 8 samples per point is more than a ladder may trace (50331648 pixel samples); this frame is too large for a ladder even at 8"),
+    ] {
+        let big = format!(r#"{{"scene": {{"image": {{"width": {image}}}}}, "strands": 300, "source": "skin"}}"#);
+        let big_id = server.post_json("/v1/bakes", &big).body_json()["id"].as_str().unwrap().to_string();
+        assert_eq!(server.wait(&big_id)["state"], "succeeded");
+        let refused = server.post_json(&format!("/v1/bakes/{big_id}/ladder"), &format!(r#"{{"truth_samples": {asked}}}"#)).problem(400);
+        assert!(refused.contains(told), "{refused}");
+    }
     // Queued: its own record, watched like a bake.
     let asked = server.post_json(&route, r#"{"truth_samples": 8, "quick": true}"#);
     assert_eq!(asked.status, 202, "{}", String::from_utf8_lossy(&asked.body));

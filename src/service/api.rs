@@ -687,6 +687,10 @@ struct LadderQuery {
 const LADDER_SAMPLES: std::ops::RangeInclusive<u32> = 8..=1024;
 /// A ladder's reference samples unless asked otherwise.
 const LADDER_DEFAULT_SAMPLES: u32 = 64;
+/// At most this many pixels x reference samples per point (the default 1024x768 frame at 64):
+/// the reference's cost grows with both, and a ladder holds the bake worker while it runs, so a
+/// 4096-pixel frame at 1,024 samples (two days here) would stop every bake behind it.
+const LADDER_PIXEL_SAMPLES: u64 = 1024 * 768 * 64;
 
 /// The ladder request of bake `of` (its own request `base`) that `q` asks for, and its id.
 fn ladder_job(base: &BakeJob, of: &str, q: &LadderQuery) -> Result<(BakeJob, String), Response> {
@@ -696,6 +700,21 @@ fn ladder_job(base: &BakeJob, of: &str, q: &LadderQuery) -> Result<(BakeJob, Str
     let truth_samples = q.truth_samples.unwrap_or(LADDER_DEFAULT_SAMPLES);
     if !LADDER_SAMPLES.contains(&truth_samples) {
         return Err(problem(StatusCode::BAD_REQUEST, "invalid ladder request", format!("truth_samples: must be in [{}, {}], got {truth_samples}", LADDER_SAMPLES.start(), LADDER_SAMPLES.end())));
+    }
+    let (width, height) = (u64::from(base.scene.image.width), u64::from(base.scene.image.height));
+    let pixels = (width * height).max(1);
+    if pixels * u64::from(truth_samples) > LADDER_PIXEL_SAMPLES {
+        let most = LADDER_PIXEL_SAMPLES / pixels;
+        let advice = if most >= u64::from(*LADDER_SAMPLES.start()) {
+            format!("at most {most} for this frame")
+        } else {
+            format!("this frame is too large for a ladder even at {}: bake the scene at a smaller image", LADDER_SAMPLES.start())
+        };
+        return Err(problem(
+            StatusCode::BAD_REQUEST,
+            "invalid ladder request",
+            format!("truth_samples: a {width}x{height} frame at {truth_samples} samples per point is more than a ladder may trace ({LADDER_PIXEL_SAMPLES} pixel samples); {advice}"),
+        ));
     }
     let measure = super::Measure { of: of.to_string(), truth_samples, quick: q.quick.unwrap_or(false) };
     let job = BakeJob { code: super::CODE.to_string(), measure: Some(measure), ..base.clone() };
