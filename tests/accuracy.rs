@@ -124,16 +124,25 @@ fn a_cancelled_ladder_stops_inside_its_reference_render() {
     use hairbake::measure::accuracy::{Config, LadderError, ladder_with};
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     let scene = small();
-    let config = Config { truth_samples: 1_000_000, twist: None, ..Default::default() };
-    let cancel = AtomicBool::new(false);
-    let steps = AtomicUsize::new(0);
-    let log = |line: &str| {
-        assert!(line.starts_with("reference"), "{line}");
-        steps.fetch_add(1, Ordering::SeqCst);
-        cancel.store(true, Ordering::SeqCst);
-    };
-    assert_eq!(ladder_with(&scene, &config, &log, &cancel).err(), Some(LadderError::Cancelled));
-    assert_eq!(steps.load(Ordering::SeqCst), 1);
+    let (sender, answer) = std::sync::mpsc::channel();
+    let cancelled = scene.clone();
+    // On a thread of its own, so that a ladder that does not stop fails the test (in ten
+    // minutes, where it would otherwise run for hours) rather than hanging it.
+    std::thread::spawn(move || {
+        let config = Config { truth_samples: 1_000_000, twist: None, ..Default::default() };
+        let cancel = AtomicBool::new(false);
+        let steps = AtomicUsize::new(0);
+        let log = |line: &str| {
+            assert!(line.starts_with("reference"), "{line}");
+            steps.fetch_add(1, Ordering::SeqCst);
+            cancel.store(true, Ordering::SeqCst);
+        };
+        let result = ladder_with(&cancelled, &config, &log, &cancel).err();
+        let _ = sender.send((result, steps.load(Ordering::SeqCst)));
+    });
+    let (result, steps) = answer.recv_timeout(std::time::Duration::from_secs(600)).expect("a cancelled ladder stops");
+    assert_eq!(result, Some(LadderError::Cancelled));
+    assert_eq!(steps, 1);
     // Not cancelled, the same call runs (a short ladder, to its end).
     let quick = Config { truth_samples: 4, reference_samples: vec![2], twist: None, ..Default::default() }.quick();
     let ladder = ladder_with(&scene, &quick, &|_| {}, &AtomicBool::new(false)).expect("runs");

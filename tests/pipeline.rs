@@ -347,15 +347,39 @@ fn the_xgen_sphere_groom_has_the_sphere_s_nearest_normals_and_heights() {
 
 #[test]
 fn a_progress_report_that_unwinds_stops_the_frame_at_once() {
-    // A cancelled job stops a frame by unwinding out of its progress callback: the unwind comes
-    // out of `frame` with its own payload, and no stage reports again after it (the remaining
-    // vertices are skipped, not shaded). Stopped at each stage in turn.
-    use hairbake::render::Stage;
+    // A cancelled job stops a draw by unwinding out of its progress callback: the unwind comes
+    // out of `draw` with its own payload, no stage reports after it, and the shading left is
+    // skipped (counted by a shader that counts its calls). Stopped at each stage in turn.
+    use hairbake::bake::Attributes;
+    use hairbake::render::{Geometry, Stage, draw};
+    use hairbake::shading::{HairSample, Shader};
     use std::sync::Mutex;
+    use std::sync::atomic::{AtomicU64, Ordering};
     struct Stop;
-    let session = Session::new(small_default(300), &Planning::AsWritten);
-    let view = session.view();
-    let (whole, _) = session.frame(None, &view, &|_, _, _| {});
+    #[derive(Default)]
+    struct Counting {
+        hair: AtomicU64,
+        skin: AtomicU64,
+    }
+    impl Shader for Counting {
+        fn hair(&self, _: &HairSample) -> Vec3 {
+            self.hair.fetch_add(1, Ordering::Relaxed);
+            Vec3::splat(0.5)
+        }
+        fn skin(&self, _: usize, _: Vec3, _: Vec3) -> Vec3 {
+            self.skin.fetch_add(1, Ordering::Relaxed);
+            Vec3::splat(0.25)
+        }
+    }
+    let scene = small_default(4000);
+    let n = scene.hair.n_points();
+    let attributes = Attributes { n_o: vec![Vec3::Z; n], h_o: vec![0.5; n] };
+    let geometry = Geometry { hair: &scene.hair, skin: &scene.skin, opacity: scene.hair_opacity, environment: &scene.environment };
+    let whole = Counting::default();
+    let (frame, stats) = draw(&geometry, &attributes, &scene.view, &whole, &|_, _, _| {});
+    let (all_hair, all_skin) = (whole.hair.load(Ordering::Relaxed), whole.skin.load(Ordering::Relaxed));
+    assert_eq!(all_hair, stats.shaded_vertices);
+    assert!(all_hair > 1000 && all_skin > 1000, "{all_hair} {all_skin}");
     for stop_at in [Stage::Skin, Stage::Raster, Stage::Shade] {
         let reports = Mutex::new(Vec::new());
         let progress = |stage: Stage, done: u64, total: u64| {
@@ -364,14 +388,22 @@ fn a_progress_report_that_unwinds_stops_the_frame_at_once() {
                 std::panic::resume_unwind(Box::new(Stop));
             }
         };
-        let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| session.frame(None, &view, &progress)));
-        let payload = out.err().unwrap_or_else(|| panic!("a frame stopped at {stop_at:?} came back"));
+        let counting = Counting::default();
+        let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| draw(&geometry, &attributes, &scene.view, &counting, &progress)));
+        let payload = out.err().unwrap_or_else(|| panic!("a draw stopped at {stop_at:?} came back"));
         assert!(payload.is::<Stop>(), "stopped at {stop_at:?}: another panic came out");
         let reports = reports.into_inner().unwrap();
         let first = reports.iter().position(|r| r.0 == stop_at).unwrap();
         assert_eq!(first, reports.len() - 1, "stopped at {stop_at:?}, reports went on: {reports:?}");
-        assert_eq!(reports[first].1, 1, "a stage reports its first item: {reports:?}");
+        let (hair, skin) = (counting.hair.load(Ordering::Relaxed), counting.skin.load(Ordering::Relaxed));
+        match stop_at {
+            Stage::Skin => assert!(hair == 0 && skin < all_skin / 4, "{hair} {skin} of {all_skin}"),
+            Stage::Raster => assert!(hair == 0 && skin == all_skin, "{hair} {skin}"),
+            Stage::Shade => assert!(hair < all_hair / 4 && skin == all_skin, "{hair} of {all_hair}, {skin}"),
+        }
     }
-    // And a frame not stopped is the frame.
-    assert_eq!(session.frame(None, &view, &|_, _, _| {}).0, whole);
+    // And a draw not stopped shades and draws all of it again, the same.
+    let again = Counting::default();
+    assert_eq!(draw(&geometry, &attributes, &scene.view, &again, &|_, _, _| {}).0, frame);
+    assert_eq!(again.hair.load(Ordering::Relaxed), all_hair);
 }

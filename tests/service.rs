@@ -1538,9 +1538,15 @@ fn jobs_are_listed_by_state() {
     assert!(server.get("/v1/jobs?state=done").problem(400).contains("state must be queued, running, succeeded or failed, got \"done\""));
     server.request("DELETE", &format!("/v1/bakes/{slow_bake}"), &[], b"");
     server.wait(&slow_bake);
-    // Its bake cancelled, the job is in whatever state it reports, and listed under that one.
-    let now = server.get(&format!("/v1/jobs/{slow_id}")).body_json()["state"].as_str().unwrap().to_string();
-    assert_ne!(now, "running");
-    assert!(listed(&format!("state={now}")).0.contains(&slow_id), "{now}");
+    // Its bake cancelled, the job's frames fail (a frame worker marks them, in its own time):
+    // once it says failed, it is listed as failed.
+    let state = || server.get(&format!("/v1/jobs/{slow_id}")).body_json()["state"].as_str().unwrap().to_string();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while state() != "failed" {
+        assert!(std::time::Instant::now() < deadline, "the job of a cancelled bake stays {}", state());
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    assert!(listed("state=failed").0.contains(&slow_id));
+    assert!(!listed("state=queued").0.contains(&slow_id));
     server.stop();
 }

@@ -39,17 +39,19 @@ pub struct Frame {
 /// The stages that report progress.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stage {
-    /// Skin vertices coloured (`Shader::skin`), reported every 256 vertices.
+    /// Skin vertices coloured (`Shader::skin`).
     Skin,
     Shade,
     Raster,
 }
 
 /// Progress reports from worker threads, and the way out of a draw its caller stops: once a
-/// report unwinds (a cancelled job's callback panics), every worker skips its remaining items
-/// and `finish` re-raises that panic when the stage's workers are done. Items in flight when it
-/// unwinds are finished, so a stop waits for at most one item per thread. Reports are rare (every
-/// few hundred items), so taking them one at a time costs nothing measurable.
+/// report unwinds (a cancelled job's callback panics), every worker skips its remaining shading
+/// and `finish` re-raises that panic when the stage's workers are done. A stop is seen at the
+/// next report (`SKIN_REPORT` vertices, `SHADE_REPORT` strands apart) and waits for the items in
+/// flight (one per thread); covering, cheap, runs to its end. Reports are taken one at a time and
+/// a report that finds another under way is dropped (progress is advisory; a callback that
+/// re-enters the pool cannot deadlock on it), so none follows the one that unwound.
 struct Reporter<'a> {
     progress: &'a (dyn Fn(Stage, u64, u64) + Sync),
     stopped: AtomicBool,
@@ -61,9 +63,12 @@ impl<'a> Reporter<'a> {
         Reporter { progress, stopped: AtomicBool::new(false), payload: Mutex::new(None) }
     }
 
-    /// Reports one at a time (under the lock), none after one that unwound.
     fn report(&self, stage: Stage, done: u64, total: u64) {
-        let mut unwound = self.payload.lock().unwrap_or_else(PoisonError::into_inner);
+        let mut unwound = match self.payload.try_lock() {
+            Ok(guard) => guard,
+            Err(std::sync::TryLockError::Poisoned(e)) => e.into_inner(),
+            Err(std::sync::TryLockError::WouldBlock) => return,
+        };
         if unwound.is_some() {
             return;
         }
@@ -84,6 +89,10 @@ impl<'a> Reporter<'a> {
         }
     }
 }
+
+/// Skin vertices and strands between progress reports (each also reports its first and last).
+const SKIN_REPORT: u64 = 16;
+const SHADE_REPORT: u64 = 64;
 
 /// Where the time of a frame went, and how much was drawn.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -131,8 +140,8 @@ pub struct Geometry<'a> {
 
 /// Draws `geometry` with the per-CP `attributes` (one per CP of `geometry.hair`) as `view` sees
 /// it, coloured by `shader`. `progress(stage, done, total)` is called from worker threads, at
-/// the first item of each stage and then every few hundred; a callback that panics stops the draw
-/// (its remaining items skipped) and the panic comes out of `draw`.
+/// the first item of each stage and then every few dozen (`Reporter`); a callback that panics
+/// stops the draw (its remaining shading skipped) and the panic comes out of `draw`.
 pub fn draw(
     geometry: &Geometry,
     attributes: &Attributes,
@@ -188,7 +197,7 @@ pub fn draw(
         .enumerate()
         .map(|(i, (&p, &n))| {
             let d = skin_done.fetch_add(1, Ordering::Relaxed) + 1;
-            if d == 1 || d % 256 == 0 || d == n_skin {
+            if d == 1 || d % SKIN_REPORT == 0 || d == n_skin {
                 reporter.report(Stage::Skin, d, n_skin);
             }
             if reporter.stopped() {
@@ -247,7 +256,7 @@ pub fn draw(
                 }
             }
             let d = done.fetch_add(1, Ordering::Relaxed) + 1;
-            if d == 1 || d % 1024 == 0 || d == n_strands as u64 {
+            if d == 1 || d % SHADE_REPORT == 0 || d == n_strands as u64 {
                 reporter.report(Stage::Shade, d, n_strands as u64);
             }
             out

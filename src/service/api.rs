@@ -775,9 +775,9 @@ async fn submit_ladder(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>,
     };
     off_runtime(move || match accept(&s, &job, &lid) {
         Ok(record) => {
-            let status = if record.state == State::Succeeded { StatusCode::OK } else { StatusCode::ACCEPTED };
+            // From the answer: a succeeded ladder whose result was lost is queued again.
             match ladder_record_json(&s, &record) {
-                Ok(body) => (status, [(header::LOCATION, format!("/v1/bakes/{lid}")), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response(),
+                Ok(body) => (if body["state"] == "succeeded" { StatusCode::OK } else { StatusCode::ACCEPTED }, [(header::LOCATION, format!("/v1/bakes/{lid}")), (header::CONTENT_TYPE, "application/json".into())], body.to_string()).into_response(),
                 Err(e) => store_failure(e),
             }
         }
@@ -1075,6 +1075,7 @@ async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQue
         let (mut scanned, mut next) = (0usize, None);
         // The last job read that was still there (where a scan cut short goes on from).
         let mut last_existing: Option<String> = None;
+        let mut restarts = 0;
         loop {
             let batch = if state.is_some() { 100 } else { limit };
             let page = match s.store.jobs_page(after.as_deref(), batch) {
@@ -1082,8 +1083,15 @@ async fn list_jobs(AxState(s): AxState<Arc<Shared>>, query: Result<Query<PageQue
                 // The client's cursor is unknown: its fault. One this scan reached, collected
                 // since it was read: the page ends there, to go on from the last job listed.
                 Err(e @ StoreError::UnknownJob(_)) if after == q.after => return problem(StatusCode::BAD_REQUEST, "invalid query", e.to_string()),
+                // (With none listed yet, the scan starts again from the client's cursor, where
+                // the collected jobs no longer show, a few times at most.)
                 Err(StoreError::UnknownJob(_)) => {
-                    next = last_existing;
+                    restarts += 1;
+                    if last_existing.is_none() && restarts <= 3 {
+                        after = q.after.clone();
+                        continue;
+                    }
+                    next = last_existing.or_else(|| q.after.clone());
                     break;
                 }
                 Err(e) => return internal(e),
