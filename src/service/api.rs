@@ -722,6 +722,12 @@ fn ladder_job(base: &BakeJob, of: &str, q: &LadderQuery) -> Result<(BakeJob, Str
     Ok((job, id))
 }
 
+/// The ladder request `q` asks for of succeeded bake `of`, and its id (`ladder_job`).
+async fn ladder_of(s: &Arc<Shared>, of: &str, q: &LadderQuery) -> Result<(BakeJob, String), Response> {
+    let base = succeeded(s, of).await?;
+    ladder_job(&base, of, q)
+}
+
 /// A ladder's record as JSON (`bake_json`), with its result once it has succeeded.
 /// A succeeded ladder whose result is missing or unreadable (lost with a store, or written by a
 /// build that did not know ladders) is queued again, as a bake whose file is gone is made again,
@@ -765,11 +771,7 @@ async fn submit_ladder(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>,
             Err(e) => return problem(StatusCode::BAD_REQUEST, "invalid ladder request", e.to_string()),
         }
     };
-    let base = match succeeded(&s, &id).await {
-        Ok(job) => job,
-        Err(refused) => return refused,
-    };
-    let (job, lid) = match ladder_job(&base, &id, &q) {
+    let (job, lid) = match ladder_of(&s, &id, &q).await {
         Ok(j) => j,
         Err(refused) => return refused,
     };
@@ -796,11 +798,7 @@ async fn ladder_status(AxState(s): AxState<Arc<Shared>>, Path(id): Path<String>,
     if !valid_id(&id) {
         return unknown(&id);
     }
-    let base = match succeeded(&s, &id).await {
-        Ok(job) => job,
-        Err(refused) => return refused,
-    };
-    let (_, lid) = match ladder_job(&base, &id, &q) {
+    let (_, lid) = match ladder_of(&s, &id, &q).await {
         Ok(j) => j,
         Err(refused) => return refused,
     };

@@ -676,13 +676,7 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
     if let Some(measure) = &job.measure {
         return run_ladder(shared, id, &job, measure, progress);
     }
-    // Input paths are relative to the store (its copies of the files a request named), so that
-    // errors never show the server's own directories.
-    // A shared store out of reach stops the bake (queued again, tried once it answers); a
-    // damaged input fails it.
-    let inputs = shared.store.fetch_inputs(&job.scene).map_err(|e| if e.transient() { BakeEnd::Unavailable } else { BakeEnd::Failed(format!("fetching the inputs: {e}")) })?;
-    let scene = crate::scene::build(&job.scene, shared.store.root(), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
-    drop(inputs);
+    let scene = scene_of(shared, id, &job)?;
     // The occlusion half of the plan, as the CLI's bake: the inner sphere, and the source for auto.
     let session = Session::new(scene, &Planning::Occlusion);
     let choices = session.occlusion_plan().map(|o| o.choices.as_slice()).unwrap_or_default();
@@ -704,10 +698,26 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
     )
     .map_err(|_| BakeEnd::Stopped)?;
     let bytes = crate::bake::file::encode(&bake);
-    // On a full disk, or with the shared store out of reach, the bake is kept in memory and
-    // stored once it can be (never baked twice); a shutdown meanwhile queues it again.
+    store_retrying(shared, progress, "the bake", || shared.store.put_bake(id, &bytes))
+}
+
+/// The scene of `job`'s request, built from the store's copies of the files it names (paths
+/// relative to the store, so that errors never show the server's own directories). A shared
+/// store out of reach stops the work (queued again, tried once it answers); a damaged input
+/// fails it.
+fn scene_of(shared: &Shared, id: &str, job: &BakeJob) -> Result<crate::scene::Scene, BakeEnd> {
+    let inputs = shared.store.fetch_inputs(&job.scene).map_err(|e| if e.transient() { BakeEnd::Unavailable } else { BakeEnd::Failed(format!("fetching the inputs: {e}")) })?;
+    let scene = crate::scene::build(&job.scene, shared.store.root(), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
+    drop(inputs);
+    Ok(scene)
+}
+
+/// Stores a finished result with `put`. On a full disk, or with the shared store out of reach,
+/// the result is kept in memory and stored once it can be (never computed twice); a shutdown or
+/// cancel meanwhile stops it (queued again).
+fn store_retrying(shared: &Shared, progress: &Progress, what: &str, put: impl Fn() -> Result<(), StoreError>) -> Result<(), BakeEnd> {
     loop {
-        match shared.store.put_bake(id, &bytes) {
+        match put() {
             Ok(()) => return Ok(()),
             Err(e) if e.transient() => {
                 shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
@@ -717,7 +727,7 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
                 let seen = shared.store.changes.current();
                 shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
             }
-            Err(e) => return Err(BakeEnd::Failed(format!("storing the bake: {e}"))),
+            Err(e) => return Err(BakeEnd::Failed(format!("storing {what}: {e}"))),
         }
     }
 }
@@ -725,9 +735,7 @@ fn run_bake(shared: &Shared, id: &str, request: &str, progress: &Progress) -> Re
 /// Runs accuracy ladder `id` (`measure`) on the scene of its request and stores its result: the
 /// rungs as `api::ladder_json` writes them. Progress counts the ladder's steps.
 fn run_ladder(shared: &Shared, id: &str, job: &BakeJob, measure: &Measure, progress: &Progress) -> Result<(), BakeEnd> {
-    let inputs = shared.store.fetch_inputs(&job.scene).map_err(|e| if e.transient() { BakeEnd::Unavailable } else { BakeEnd::Failed(format!("fetching the inputs: {e}")) })?;
-    let scene = crate::scene::build(&job.scene, shared.store.root(), id).map_err(|e| BakeEnd::Failed(e.to_string()))?;
-    drop(inputs);
+    let scene = scene_of(shared, id, job)?;
     let config = measure.config();
     let total = crate::measure::accuracy::steps(&config) + 1;
     progress.total.store(total, Ordering::Relaxed);
@@ -743,20 +751,7 @@ fn run_ladder(shared: &Shared, id: &str, job: &BakeJob, measure: &Measure, progr
         Err(e) => return Err(BakeEnd::Failed(e.to_string())),
     };
     let bytes = serde_json::to_vec(&api::ladder_json(&ladder, measure)).expect("serialises");
-    loop {
-        match shared.store.put_ladder(id, &bytes) {
-            Ok(()) => return Ok(()),
-            Err(e) if e.transient() => {
-                shared.metrics.state_write_retries.fetch_add(1, Ordering::Relaxed);
-                if shared.stopping() || progress.cancel.load(Ordering::SeqCst) {
-                    return Err(BakeEnd::Stopped);
-                }
-                let seen = shared.store.changes.current();
-                shared.store.changes.wait_past(seen, std::time::Duration::from_secs(1));
-            }
-            Err(e) => return Err(BakeEnd::Failed(format!("storing the ladder: {e}"))),
-        }
-    }
+    store_retrying(shared, progress, "the ladder", || shared.store.put_ladder(id, &bytes))
 }
 
 /// Why the service could not start or serve.
