@@ -57,10 +57,10 @@ paths:
       summary: Bakes newest first (by first submission, then id), all or of one state, a page at a time.
       parameters:
         - {name: limit, in: query, schema: {type: integer, minimum: 1, maximum: 100, default: 20}}
-        - {name: after, in: query, schema: {type: string}, description: The last bake id of the previous page (its `next`).}
+        - {name: after, in: query, schema: {type: string}, description: "The previous page's `next`: a cursor `<created>.<id>` naming where that page ended, which holds even if that bake has since been collected. A bake id is also accepted (400 if there is no such bake)."}
         - {name: state, in: query, schema: {type: string, enum: [queued, running, succeeded, failed, canceled]}}
       responses:
-        "200": {description: "{\"bakes\": [Bake], \"next\": id | null}"}
+        "200": {description: "{\"bakes\": [Bake], \"next\": cursor | null}"}
         "400": {$ref: "#/components/responses/Problem"}
     post:
       summary: Queue a bake. The id is a content hash of the normalised request, so an identical request returns the same bake.

@@ -1355,8 +1355,16 @@ fn the_viewer_page_and_the_bakes_list_are_served() {
         (v["bakes"].as_array().unwrap().iter().map(|b| b["id"].as_str().unwrap().to_string()).collect(), v["next"].clone())
     };
     assert_eq!(ids(""), (vec![second.clone(), first.clone()], serde_json::Value::Null));
-    assert_eq!(ids("?limit=1"), (vec![second.clone()], serde_json::json!(second)));
+    // `next` is a cursor, `<created>.<id>`, that holds after its bake is gone; a bake id also works.
+    let (page, next) = ids("?limit=1");
+    assert_eq!(page, vec![second.clone()]);
+    let next = next.as_str().unwrap().to_string();
+    let (created, id) = next.split_once('.').unwrap();
+    assert!(id == second && created.parse::<i64>().unwrap() > 0, "{next}");
+    let (page, last) = ids(&format!("?limit=1&after={next}"));
+    assert!(page == vec![first.clone()] && last.as_str().unwrap().ends_with(&format!(".{first}")), "{page:?} {last}");
     assert_eq!(ids(&format!("?limit=1&after={second}")).0, vec![first.clone()]);
+    assert_eq!(ids(&format!("?after=1.{second}")), (vec![], serde_json::Value::Null), "a cursor before every bake");
     assert_eq!(ids("?state=succeeded").0.len(), 2);
     assert!(ids("?state=queued").0.is_empty());
     // Whole status documents, as GET /v1/bakes/{id} gives them.

@@ -830,7 +830,7 @@ struct BakePageQuery {
 async fn list_bakes(AxState(s): AxState<Arc<Shared>>, query: Result<Query<BakePageQuery>, axum::extract::rejection::QueryRejection>) -> Response {
     off_runtime(move || {
         let Ok(Query(q)) = query else {
-            return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100), after= (a bake id) and state= (queued, running, succeeded, failed or canceled)".into());
+            return problem(StatusCode::BAD_REQUEST, "invalid query", "expected limit= (1 to 100), after= (the next of the previous page, or a bake id) and state= (queued, running, succeeded, failed or canceled)".into());
         };
         let limit = match page_limit(q.limit) {
             Ok(limit) => limit,
@@ -849,7 +849,7 @@ async fn list_bakes(AxState(s): AxState<Arc<Shared>>, query: Result<Query<BakePa
             Err(e) => return internal(e),
         };
         let bakes: Vec<serde_json::Value> = page.iter().map(|r| bake_json(r, &s)).collect();
-        let next = if page.len() == limit as usize { page.last().map(|r| r.id.clone()) } else { None };
+        let next = if page.len() == limit as usize { page.last().map(super::records::cursor) } else { None };
         axum::Json(serde_json::json!({ "bakes": bakes, "next": next })).into_response()
     })
     .await

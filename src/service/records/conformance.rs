@@ -348,6 +348,21 @@ pub fn bakes_page_newest_first_of_one_state_or_all(db: &dyn Records) {
     let page = db.bakes_page(None, None, 1).unwrap();
     assert_eq!(page[0], db.get("d").unwrap().unwrap(), "whole records");
     assert!(matches!(db.bakes_page(None, Some("nope"), 5), Err(StoreError::UnknownBake(_))));
+    // A page's cursor names its place, not its bake: it holds after that bake is collected.
+    let first = db.bakes_page(None, None, 2).unwrap();
+    let cursor = super::cursor(first.last().unwrap());
+    assert_eq!(super::parse_cursor(&cursor), Some((first[1].created, "c".to_string())));
+    assert!(first[0].created > 0 && first[0].created >= first[1].created, "{first:?}");
+    db.cancel("c").unwrap();
+    db.collect(i64::MAX).unwrap();
+    assert_eq!(db.get("c").unwrap(), None, "collected");
+    assert_eq!(ids(None, Some(&cursor), 5), ["b", "a"]);
+    assert_eq!(ids(Some(State::Queued), Some(&cursor), 5), ["b"]);
+    assert!(matches!(db.bakes_page(None, Some("c"), 5), Err(StoreError::UnknownBake(_))), "the id alone is gone");
+    // Not cursors (taken as ids): no digits, no id, a sign.
+    for s in ["x.c", ".c", "12.", "-5.c", "12"] {
+        assert_eq!(super::parse_cursor(s), None, "{s}");
+    }
 }
 
 pub fn the_plan_is_recorded(db: &dyn Records) {

@@ -248,6 +248,22 @@ pub struct Record {
     pub total: u64,
     /// Claims so far (the running attempt's number while running).
     pub attempt: i64,
+    /// When it was first submitted (nanoseconds since the Unix epoch; 0 for one never recorded).
+    pub created: i64,
+}
+
+/// The cursor of a bakes page that ends at `record`: its place in the order, `<created>.<id>`,
+/// which still holds after the bake itself is collected (a bake id names a place only while the
+/// bake exists).
+pub fn cursor(record: &Record) -> String {
+    format!("{}.{}", record.created, record.id)
+}
+
+/// The place a `cursor` names, or `None` if `s` is not one (then it is taken as a bake id).
+pub fn parse_cursor(s: &str) -> Option<(i64, String)> {
+    let (created, id) = s.split_once('.')?;
+    let valid = !id.is_empty() && !created.is_empty() && created.bytes().all(|b| b.is_ascii_digit());
+    valid.then(|| Some((created.parse().ok()?, id.to_string()))).flatten()
 }
 
 /// What a submission did.
@@ -307,7 +323,7 @@ impl BakeOutcome {
 impl Record {
     /// A bake as `submit` records it: queued, never run.
     pub(crate) fn queued(id: &str, request: &str) -> Record {
-        Record { id: id.into(), request: request.into(), state: State::Queued, error: None, seconds: None, plan: None, done: 0, total: 0, attempt: 0 }
+        Record { id: id.into(), request: request.into(), state: State::Queued, error: None, seconds: None, plan: None, done: 0, total: 0, attempt: 0, created: 0 }
     }
 }
 
@@ -392,7 +408,8 @@ pub trait Records: Send + Sync {
     fn job_frames(&self, id: &str) -> Result<Vec<(u32, FrameState, Option<String>)>, StoreError>;
 
     /// Bakes newest first (by when they were first submitted, then by id), those in `state` or
-    /// all, `limit` of them after `before` (an id, the last of the previous page).
+    /// all, `limit` of them after `before`: a `cursor` (the place where the previous page ended,
+    /// whether or not that bake still exists) or a bake id (`UnknownBake` if there is none).
     fn bakes_page(&self, state: Option<State>, before: Option<&str>, limit: u32) -> Result<Vec<Record>, StoreError>;
 
     /// Jobs in the order they were accepted, `limit` of them after `after` (an id).

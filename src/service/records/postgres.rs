@@ -178,7 +178,7 @@ fn migrate(client: &mut ::postgres::Client) -> Result<(), StoreError> {
     result
 }
 
-const RECORD: &str = "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE id = $1";
+const RECORD: &str = "SELECT id, request, state, error, seconds, plan, done, total, attempt, created FROM bakes WHERE id = $1";
 
 fn record_row(r: &::postgres::Row) -> Record {
     Record {
@@ -191,6 +191,7 @@ fn record_row(r: &::postgres::Row) -> Record {
         done: r.get::<_, i64>(6).max(0) as u64,
         total: r.get::<_, i64>(7).max(0) as u64,
         attempt: r.get(8),
+        created: r.get(9),
     }
 }
 
@@ -419,6 +420,7 @@ impl Records for Postgres {
         let state = state.map(|s| s.as_str().to_string());
         self.call(move |c| {
             let (created, id): (i64, String) = match &before {
+                Some(b) if let Some(key) = super::parse_cursor(b) => key,
                 Some(b) => c
                     .query_opt("SELECT created, id FROM bakes WHERE id = $1", &[b])?
                     .map(|r| (r.get(0), r.get(1)))
@@ -427,11 +429,11 @@ impl Records for Postgres {
             };
             let rows = match &state {
                 Some(st) => c.query(
-                    "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE state = $1 AND (created, id) < ($2, $3) ORDER BY created DESC, id DESC LIMIT $4",
+                    "SELECT id, request, state, error, seconds, plan, done, total, attempt, created FROM bakes WHERE state = $1 AND (created, id) < ($2, $3) ORDER BY created DESC, id DESC LIMIT $4",
                     &[st, &created, &id, &(limit as i64)],
                 )?,
                 None => c.query(
-                    "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE (created, id) < ($1, $2) ORDER BY created DESC, id DESC LIMIT $3",
+                    "SELECT id, request, state, error, seconds, plan, done, total, attempt, created FROM bakes WHERE (created, id) < ($1, $2) ORDER BY created DESC, id DESC LIMIT $3",
                     &[&created, &id, &(limit as i64)],
                 )?,
             };

@@ -48,10 +48,11 @@ fn record_row(r: &rusqlite::Row) -> rusqlite::Result<Record> {
         done: r.get::<_, i64>(6)?.max(0) as u64,
         total: r.get::<_, i64>(7)?.max(0) as u64,
         attempt: r.get(8)?,
+        created: r.get(9)?,
     })
 }
 
-const RECORD: &str = "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes WHERE id = ?1";
+const RECORD: &str = "SELECT id, request, state, error, seconds, plan, done, total, attempt, created FROM bakes WHERE id = ?1";
 
 /// Applies the migrations `db` has not had, under the write lock.
 fn migrate(db: &mut Connection) -> Result<(), StoreError> {
@@ -315,13 +316,14 @@ impl Records for Sqlite {
     fn bakes_page(&self, state: Option<State>, before: Option<&str>, limit: u32) -> Result<Vec<Record>, StoreError> {
         let db = self.db();
         let (created, id): (i64, String) = match before {
+            Some(b) if let Some(key) = super::parse_cursor(b) => key,
             Some(b) => db
                 .query_row("SELECT created, id FROM bakes WHERE id = ?1", params![b], |r| Ok((r.get(0)?, r.get(1)?)))
                 .optional()?
                 .ok_or_else(|| StoreError::UnknownBake(b.to_string()))?,
             None => (i64::MAX, String::new()),
         };
-        let columns = "SELECT id, request, state, error, seconds, plan, done, total, attempt FROM bakes";
+        let columns = "SELECT id, request, state, error, seconds, plan, done, total, attempt, created FROM bakes";
         // Row values, so that the index on (created, id) is walked as a range.
         let keyset = "(created, id) < (?1, ?2)";
         let rows = match state {
