@@ -361,7 +361,11 @@ pub const FEW_RAYS_CHAIN: usize = 3;
 ///   build. At the default 540,000 segments it builds in about 130 ms instead of 350 ms, and a
 ///   ray costs some 20 % more. (A binary tree of 4-segment chains built in 55 ms, but its scalar
 ///   traversal made a calibration ray 2.5 times as dear: 0.92 core-seconds for the default
-///   groom's 81k calibration rays and build, against 0.55.)
+///   groom's 81k calibration rays and build, against 0.55. A uniform grid of the segments, two
+///   cells per segment, walked cell by cell along the ray, found exactly the same crossings but
+///   did no better: side by side in one process it built in 180-230 ms against this tree's
+///   210-340 ms, and its rays cost 0.9 to 1.5 times as much (some 10,000 instructions a ray, as
+///   many as the bake's medium-quality tree, with more cache misses).)
 ///
 /// Either way a traversal visits every crossed segment, so the crossings found, and every
 /// transmittance, are the same whatever the tree.
