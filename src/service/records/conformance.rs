@@ -359,6 +359,11 @@ pub fn bakes_page_newest_first_of_one_state_or_all(db: &dyn Records) {
     assert_eq!(ids(None, Some(&cursor), 5), ["b", "a"]);
     assert_eq!(ids(Some(State::Queued), Some(&cursor), 5), ["b"]);
     assert!(matches!(db.bakes_page(None, Some("c"), 5), Err(StoreError::UnknownBake(_))), "the id alone is gone");
+    // Bakes submitted in the same nanosecond are ordered by id: a cursor at b's time with a
+    // greater id still lists b, with a smaller one it does not.
+    let b = db.get("b").unwrap().unwrap().created;
+    assert_eq!(ids(None, Some(&format!("{b}.zzz")), 5), ["b", "a"]);
+    assert_eq!(ids(None, Some(&format!("{b}.a")), 5), ["a"]);
     // Not cursors (taken as ids): no digits, no id, a sign.
     for s in ["x.c", ".c", "12.", "-5.c", "12"] {
         assert_eq!(super::parse_cursor(s), None, "{s}");

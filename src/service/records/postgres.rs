@@ -419,9 +419,9 @@ impl Records for Postgres {
         let before = before.map(str::to_string);
         let state = state.map(|s| s.as_str().to_string());
         self.call(move |c| {
-            let (created, id): (i64, String) = match &before {
-                Some(b) if let Some(key) = super::parse_cursor(b) => key,
-                Some(b) => c
+            let (created, id): (i64, String) = match before.as_ref().map(|b| (b, super::parse_cursor(b))) {
+                Some((_, Some(key))) => key,
+                Some((b, None)) => c
                     .query_opt("SELECT created, id FROM bakes WHERE id = $1", &[b])?
                     .map(|r| (r.get(0), r.get(1)))
                     .ok_or_else(|| StoreError::UnknownBake(b.clone()))?,

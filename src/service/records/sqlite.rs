@@ -315,9 +315,11 @@ impl Records for Sqlite {
 
     fn bakes_page(&self, state: Option<State>, before: Option<&str>, limit: u32) -> Result<Vec<Record>, StoreError> {
         let db = self.db();
-        let (created, id): (i64, String) = match before {
-            Some(b) if let Some(key) = super::parse_cursor(b) => key,
-            Some(b) => db
+        // (A cursor names its place; a bake id is looked up. No `if let` guard: the crate
+        // builds on Rust 1.94.)
+        let (created, id): (i64, String) = match before.map(|b| (b, super::parse_cursor(b))) {
+            Some((_, Some(key))) => key,
+            Some((b, None)) => db
                 .query_row("SELECT created, id FROM bakes WHERE id = ?1", params![b], |r| Ok((r.get(0)?, r.get(1)?)))
                 .optional()?
                 .ok_or_else(|| StoreError::UnknownBake(b.to_string()))?,
