@@ -262,8 +262,11 @@ pub fn cursor(record: &Record) -> String {
 /// The place a `cursor` names, or `None` if `s` is not one (then it is taken as a bake id).
 pub fn parse_cursor(s: &str) -> Option<(i64, String)> {
     let (created, id) = s.split_once('.')?;
-    let valid = !id.is_empty() && !created.is_empty() && created.bytes().all(|b| b.is_ascii_digit());
-    valid.then(|| Some((created.parse().ok()?, id.to_string()))).flatten()
+    // Digits only: `parse` alone would take a sign; it refuses an empty or overlong number.
+    if id.is_empty() || !created.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    Some((created.parse().ok()?, id.to_string()))
 }
 
 /// What a submission did.

@@ -315,8 +315,7 @@ impl Records for Sqlite {
 
     fn bakes_page(&self, state: Option<State>, before: Option<&str>, limit: u32) -> Result<Vec<Record>, StoreError> {
         let db = self.db();
-        // (A cursor names its place; a bake id is looked up. No `if let` guard: the crate
-        // builds on Rust 1.94.)
+        // A cursor names its place; a bake id is looked up.
         let (created, id): (i64, String) = match before.map(|b| (b, super::parse_cursor(b))) {
             Some((_, Some(key))) => key,
             Some((b, None)) => db
