@@ -48,8 +48,8 @@ pub enum Stage {
 /// Progress reports from worker threads, and the way out of a draw its caller stops: once a
 /// report unwinds (a cancelled job's callback panics), every worker skips its remaining shading
 /// and `finish` re-raises that panic when the stage's workers are done. A stop is seen at the
-/// next report (`SKIN_REPORT` vertices, `SHADE_REPORT` strands apart) and waits for the items in
-/// flight (one per thread); covering, cheap, runs to its end. Reports are taken one at a time and
+/// next report (`SKIN_REPORT` vertices, `SHADE_REPORT` strands apart; covering reports every
+/// tile) and waits for the items in flight (one per thread). Reports are taken one at a time and
 /// a report that finds another under way is dropped (progress is advisory; a callback that
 /// re-enters the pool cannot deadlock on it), so none follows the one that unwound.
 struct Reporter<'a> {
@@ -234,7 +234,7 @@ pub fn draw(
         Background::Environment => environment.lookup(proj.ray(x as f32 + 0.5, y as f32 + 0.5)),
         Background::Black => Vec3::ZERO,
     };
-    let coverage = raster::cover(&input, &|d, t| reporter.report(Stage::Raster, d, t));
+    let coverage = raster::cover(&input, &|d, t| reporter.report(Stage::Raster, d, t), &|| reporter.stopped());
     reporter.finish();
     let covering = start.elapsed();
 

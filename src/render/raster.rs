@@ -111,12 +111,15 @@ pub fn draw(
     background: &(dyn Fn(usize, usize) -> Vec3 + Sync),
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> (Vec<[f32; 4]>, Stats) {
-    let coverage = cover(input, progress);
+    let coverage = cover(input, progress, &|| false);
     (resolve(input, &coverage, hair_colours, background), coverage.stats)
 }
 
 /// The first pass: every tile's fragments, sorted, cut where each pixel turns opaque.
-pub fn cover(input: &Input, progress: &(dyn Fn(u64, u64) + Sync)) -> Coverage {
+/// `progress(done, tiles)` follows each tile covered. Once `stopped()` says so, the tiles not
+/// yet begun are left empty (they show nothing), so a caller giving up on the frame waits only
+/// for the tiles in flight, one per thread; their progress is not reported.
+pub fn cover(input: &Input, progress: &(dyn Fn(u64, u64) + Sync), stopped: &(dyn Fn() -> bool + Sync)) -> Coverage {
     let tiles_x = input.width.div_ceil(TILE);
     let tiles_y = input.height.div_ceil(TILE);
     let n_tiles = tiles_x * tiles_y;
@@ -147,6 +150,9 @@ pub fn cover(input: &Input, progress: &(dyn Fn(u64, u64) + Sync)) -> Coverage {
     let covered: Vec<(TileCoverage, Stats)> = (0..n_tiles)
         .into_par_iter()
         .map(|tile| {
+            if stopped() {
+                return (TileCoverage { starts: vec![0; TILE * TILE + 1], shown: Vec::new() }, Stats::default());
+            }
             let out = cover_tile(input, tile % tiles_x, tile / tiles_x, &segment_bins[tile], &triangle_bins[tile]);
             let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             progress(d, n_tiles as u64);
@@ -466,7 +472,7 @@ mod tests {
         let hair = [v(2.0, 3.5, 2.0), v(8.0, 3.5, 2.0), v(2.0, 6.5, 1.0), v(8.0, 6.5, 1.0), v(30.0, 3.5, 2.0), v(38.0, 3.5, 2.0)];
         let segments = [[0, 1], [2, 3], [4, 5]];
         let input = Input { width: 40, height: 40, hair: &hair, segments: &segments, skin: &skin, triangles: &[[0, 1, 2]] };
-        let coverage = cover(&input, &|_, _| {});
+        let coverage = cover(&input, &|_, _| {}, &|| false);
         assert_eq!(coverage.needed, [false, false, true, true, true, true]);
         // Colours at vertices nobody needs are never read: NaN there changes nothing.
         let colours = [Vec3::NAN, Vec3::NAN, Vec3::X, Vec3::X, Vec3::Y, Vec3::Y];
@@ -525,5 +531,32 @@ mod tests {
         // Outside the triangle, the background shows.
         assert_eq!(img[39 * 40 + 39], [1.0, 1.0, 1.0, 0.0]);
         assert!(stats.skin_pixels > 0);
+    }
+
+    #[test]
+    fn a_stopped_cover_leaves_the_tiles_not_begun_empty() {
+        // One horizontal strand through every row of tiles of a 256 x 256 frame (64 tiles).
+        let hair: Vec<HairVertex> = (0..8).flat_map(|r| [(2.0, 16.0 + 32.0 * r as f32), (254.0, 16.0 + 32.0 * r as f32)]).map(|(x, y)| HairVertex { xy: Vec2::new(x, y), depth: 1.0, width: 2.0, opacity: 0.5 }).collect();
+        let segments: Vec<[u32; 2]> = (0..8).map(|r| [2 * r, 2 * r + 1]).collect();
+        let input = Input { width: 256, height: 256, hair: &hair, segments: &segments, skin: &[], triangles: &[] };
+        let reports = std::sync::atomic::AtomicU64::new(0);
+        let count = |_: u64, _: u64| {
+            reports.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        };
+        let full = cover(&input, &count, &|| false);
+        assert_eq!(reports.swap(0, std::sync::atomic::Ordering::Relaxed), 64);
+        assert!(full.stats.hair_fragments >= 8 * 250, "{:?}", full.stats);
+        // Stopped after the first tile: only the tiles already under way (one per thread) run.
+        let stopped = cover(&input, &count, &|| reports.load(std::sync::atomic::Ordering::Relaxed) >= 1);
+        let covered = reports.load(std::sync::atomic::Ordering::Relaxed);
+        assert!(covered >= 1 && covered as usize <= rayon::current_num_threads(), "{covered} tiles covered after the stop");
+        assert!(stopped.stats.hair_fragments < full.stats.hair_fragments / 8, "{:?} of {:?}", stopped.stats, full.stats);
+        // What it holds is still a frame: it resolves, the tiles left empty to the background.
+        let image = resolve(&input, &stopped, &vec![Vec3::ONE; hair.len()], &|_, _| Vec3::ZERO);
+        assert_eq!(image.len(), 256 * 256);
+        assert!(image.iter().flatten().all(|v| v.is_finite()));
+        let stopped_before = cover(&input, &|_, _| panic!("no tile after a stop"), &|| true);
+        assert_eq!(stopped_before.stats.hair_fragments, 0);
+        assert!(stopped_before.needed.iter().all(|&n| !n));
     }
 }
