@@ -15,6 +15,7 @@ use super::Hair;
 use crate::skin::Mesh;
 use crate::sampling::splitmix;
 use glam::Vec3;
+use rayon::prelude::*;
 
 /// Parameters of the built-in groom.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -59,16 +60,19 @@ pub fn grow(mesh: &Mesh, params: &GroomParams) -> Hair {
         cdf.push(total);
     }
     let cps = params.cps_per_strand.max(2) as usize;
-    let mut hair = Hair { starts: vec![0], ..Default::default() };
     if total <= 0.0 {
-        return hair;
+        return Hair { starts: vec![0], ..Default::default() };
     }
-    hair.points.reserve(params.strands as usize * cps);
-    hair.widths.reserve(params.strands as usize * cps);
     const A1: f64 = 0.754_877_666_246_692_8;
     const A2: f64 = 0.569_840_290_998_053_2;
     let shift = (f64::from(uniform(params.seed, 0, 0)), f64::from(uniform(params.seed, 0, 1)));
-    for s in 0..params.strands as u64 {
+    // Every strand has `cps` CPs and depends on its index alone, so the strands grow in
+    // parallel into their own slots (the same groom, bit for bit, as one after another).
+    let n = params.strands as usize;
+    let mut points = vec![Vec3::ZERO; n * cps];
+    let mut widths = vec![0.0f32; n * cps];
+    points.par_chunks_mut(cps).zip(widths.par_chunks_mut(cps)).enumerate().for_each(|(s, (points, widths))| {
+        let s = s as u64;
         let u1 = (shift.0 + A1 * (s as f64 + 1.0)).fract();
         let u2 = (shift.1 + A2 * (s as f64 + 1.0)).fract() as f32;
         let target = u1 * total;
@@ -79,13 +83,16 @@ pub fn grow(mesh: &Mesh, params: &GroomParams) -> Hair {
         let a = u1.sqrt();
         let bary = Vec3::new(1.0 - a, a * (1.0 - u2), a * u2);
         let root = mesh.point(t, bary);
-        let n = mesh.smooth_normal(t, bary);
-        grow_strand(&mut hair, root, n, s, params, cps);
-    }
-    hair
+        let normal = mesh.smooth_normal(t, bary);
+        grow_strand(points, widths, root, normal, s, params);
+    });
+    let starts = (0..=n).map(|s| (s * cps) as u32).collect();
+    Hair { points, widths, starts }
 }
 
-fn grow_strand(hair: &mut Hair, root: Vec3, n: Vec3, s: u64, p: &GroomParams, cps: usize) {
+/// Strand `s` from `root` on skin of normal `n`, into `points` and `widths` (one per CP).
+fn grow_strand(points: &mut [Vec3], widths: &mut [f32], root: Vec3, n: Vec3, s: u64, p: &GroomParams) {
+    let cps = points.len();
     let r = |stream: u64| uniform(p.seed, stream, s);
     let (e1, e2) = n.any_orthonormal_pair();
     let comb = p.comb - p.comb.dot(n) * n;
@@ -99,8 +106,7 @@ fn grow_strand(hair: &mut Hair, root: Vec3, n: Vec3, s: u64, p: &GroomParams, cp
     let phase0 = r(4) * std::f32::consts::TAU;
     let min_lift = 8f32.to_radians().sin();
     let mut base = root;
-    hair.points.push(root);
-    hair.widths.push(p.root_width);
+    (points[0], widths[0]) = (root, p.root_width);
     for j in 1..cps {
         let arc = ds * j as f32;
         dir = (dir + Vec3::NEG_Z * (p.gravity * ds)).normalize_or(dir);
@@ -114,11 +120,10 @@ fn grow_strand(hair: &mut Hair, root: Vec3, n: Vec3, s: u64, p: &GroomParams, cp
         let frac = arc / length;
         let phase = phase0 + p.curl_turns * std::f32::consts::TAU * frac;
         let curl = p.curl_radius * length * frac * (side * phase.cos() + up * phase.sin());
-        hair.points.push(base + curl);
+        points[j] = base + curl;
         let f = j as f32 / (cps - 1) as f32;
-        hair.widths.push(p.root_width + (p.tip_width - p.root_width) * f);
+        widths[j] = p.root_width + (p.tip_width - p.root_width) * f;
     }
-    hair.starts.push(hair.points.len() as u32);
 }
 
 #[cfg(test)]
@@ -152,6 +157,17 @@ mod tests {
         assert_ne!(a, c);
         assert_eq!(a.n_strands(), 500);
         assert_eq!(a.n_points(), 500 * 8);
+    }
+
+    #[test]
+    fn the_groom_does_not_depend_on_the_thread_count() {
+        let mesh = Mesh::torus(1.0, 0.35, 64, 32);
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| grow(&mesh, &params(3000)));
+        let three = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap().install(|| grow(&mesh, &params(3000)));
+        assert_eq!(one, three);
+        assert_eq!(one.n_strands(), 3000);
+        assert_eq!(one.starts.len(), 3001);
+        assert!(one.starts.windows(2).all(|w| w[1] - w[0] == 8));
     }
 
     #[test]
