@@ -141,7 +141,7 @@ pub struct Geometry<'a> {
 /// Draws `geometry` with the per-CP `attributes` (one per CP of `geometry.hair`) as `view` sees
 /// it, coloured by `shader`. `progress(stage, done, total)` is called from worker threads, at
 /// the first item of each stage and then every few dozen (`Reporter`); a callback that panics
-/// stops the draw (its remaining shading skipped) and the panic comes out of `draw`.
+/// stops the draw (its remaining covering and shading skipped) and the panic comes out of `draw`.
 pub fn draw(
     geometry: &Geometry,
     attributes: &Attributes,

@@ -117,8 +117,8 @@ pub fn draw(
 
 /// The first pass: every tile's fragments, sorted, cut where each pixel turns opaque.
 /// `progress(done, tiles)` follows each tile covered. Once `stopped()` says so, the tiles not
-/// yet begun are left empty (they show nothing), so a caller giving up on the frame waits only
-/// for the tiles in flight, one per thread; their progress is not reported.
+/// yet begun are left empty (they show nothing, and report no progress), so a caller giving up
+/// on the frame waits only for the tiles in flight, one per thread.
 pub fn cover(input: &Input, progress: &(dyn Fn(u64, u64) + Sync), stopped: &(dyn Fn() -> bool + Sync)) -> Coverage {
     let tiles_x = input.width.div_ceil(TILE);
     let tiles_y = input.height.div_ceil(TILE);
@@ -546,11 +546,13 @@ mod tests {
         let full = cover(&input, &count, &|| false);
         assert_eq!(reports.swap(0, std::sync::atomic::Ordering::Relaxed), 64);
         assert!(full.stats.hair_fragments >= 8 * 250, "{:?}", full.stats);
-        // Stopped after the first tile: only the tiles already under way (one per thread) run.
-        let stopped = cover(&input, &count, &|| reports.load(std::sync::atomic::Ordering::Relaxed) >= 1);
+        // Stopped after the first tile, on two threads: only the tiles already under way (one
+        // per thread) run, and a tile holds at most 64 of these fragments (two rows of 32).
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+        let stopped = pool.install(|| cover(&input, &count, &|| reports.load(std::sync::atomic::Ordering::Relaxed) >= 1));
         let covered = reports.load(std::sync::atomic::Ordering::Relaxed);
-        assert!(covered >= 1 && covered as usize <= rayon::current_num_threads(), "{covered} tiles covered after the stop");
-        assert!(stopped.stats.hair_fragments < full.stats.hair_fragments / 8, "{:?} of {:?}", stopped.stats, full.stats);
+        assert!((1..=2).contains(&covered), "{covered} tiles covered after the stop");
+        assert!(stopped.stats.hair_fragments <= covered * 64 && full.stats.hair_fragments > 8 * 64, "{:?} of {:?}", stopped.stats, full.stats);
         // What it holds is still a frame: it resolves, the tiles left empty to the background.
         let image = resolve(&input, &stopped, &vec![Vec3::ONE; hair.len()], &|_, _| Vec3::ZERO);
         assert_eq!(image.len(), 256 * 256);
