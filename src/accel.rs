@@ -88,12 +88,77 @@ struct Node4 {
 }
 
 impl Node4 {
+    /// Where the ray `o + t d` (`inv` = 1 / d) enters each of the four children's boxes within
+    /// [tmin, tmax] (the slab test), or infinity where it misses one. Only the first `lanes`
+    /// lanes mean anything. Along an axis the ray does not move (`inv` infinite) the slab is the
+    /// whole line or nothing, as the origin lies between the box's faces or not, faces included
+    /// (a ray in a face's plane grazes the box). The far side is widened by 4 ulp so that
+    /// rounding never drops a box the ray grazes (a flat box of one triangle included).
+    #[inline]
+    fn entries(&self, o: Vec3A, inv: Vec3A, tmin: f32, tmax: f32) -> glam::Vec4 {
+        use glam::Vec4;
+        let slab = |k: usize, o: f32, inv: f32| {
+            let o4 = Vec4::splat(o);
+            if inv.is_finite() {
+                let (a, b) = ((self.lo[k] - o4) * inv, (self.hi[k] - o4) * inv);
+                (a.min(b), a.max(b))
+            } else {
+                let inside = self.lo[k].cmple(o4) & o4.cmple(self.hi[k]);
+                (Vec4::select(inside, Vec4::NEG_INFINITY, Vec4::INFINITY), Vec4::select(inside, Vec4::INFINITY, Vec4::NEG_INFINITY))
+            }
+        };
+        let ((x0, x1), (y0, y1), (z0, z1)) = (slab(0, o.x, inv.x), slab(1, o.y, inv.y), slab(2, o.z, inv.z));
+        let near = x0.max(y0).max(z0).max(glam::Vec4::splat(tmin));
+        let far = x1.min(y1).min(z1);
+        let far = (far + far.abs() * (4.0 * f32::EPSILON)).min(glam::Vec4::splat(tmax));
+        glam::Vec4::select(near.cmple(far), near, glam::Vec4::INFINITY)
+    }
+
     /// Squared distances from `q` to the four children's boxes (infinite for an empty lane).
     #[inline]
     fn distances2(&self, q: Vec3A) -> glam::Vec4 {
         let axis = |k: usize, v: f32| (self.lo[k] - glam::Vec4::splat(v)).max(glam::Vec4::splat(v) - self.hi[k]).max(glam::Vec4::ZERO);
         let (dx, dy, dz) = (axis(0, q.x), axis(1, q.y), axis(2, q.z));
         dx * dx + dy * dy + dz * dz
+    }
+}
+
+/// The depth-first stack of a ray through the 4-wide tree: entries (a wide node, or a leaf's run
+/// of `count` triangles; where the ray enters its box) on the ray's own frame, spilling to the
+/// heap only past `FIXED` of them (a deep tree of an uneven mesh).
+struct Stack {
+    fixed: [(u32, u32, f32); Stack::FIXED],
+    len: usize,
+    spilled: Vec<(u32, u32, f32)>,
+}
+
+impl Stack {
+    const FIXED: usize = 64;
+
+    #[inline]
+    fn new() -> Self {
+        Stack { fixed: [(0, 0, 0.0); Stack::FIXED], len: 0, spilled: Vec::new() }
+    }
+
+    /// Last in, first out: while entries are spilled the fixed part is full, so the newest are
+    /// always the spilled ones.
+    #[inline]
+    fn push(&mut self, entry: (u32, u32, f32)) {
+        if self.len < Stack::FIXED {
+            self.fixed[self.len] = entry;
+            self.len += 1;
+        } else {
+            self.spilled.push(entry);
+        }
+    }
+
+    #[inline]
+    fn pop(&mut self) -> Option<(u32, u32, f32)> {
+        if let Some(entry) = self.spilled.pop() {
+            return Some(entry);
+        }
+        self.len = self.len.checked_sub(1)?;
+        Some(self.fixed[self.len])
     }
 }
 
@@ -257,27 +322,70 @@ impl SkinBvh {
 impl SkinBvh {
     /// Whether the ray `origin + t dir`, t in [tmin, tmax], meets the skin (`dir` unit).
     pub fn occluded(&self, origin: Vec3, dir: Vec3, tmin: f32, tmax: f32) -> bool {
-        if self.bvh.nodes.is_empty() {
-            return false;
-        }
-        let ray = Ray::new(origin.into(), dir.into(), tmin, tmax);
-        !self.bvh.ray_traverse_miss(ray, |ray, i| self.ordered[i].intersect(ray))
+        self.trace(origin, dir, tmin, tmax, true).is_some()
     }
 
     /// The nearest skin hit along the ray within [tmin, tmax]: its distance and the hit
     /// triangle's unit geometric normal.
     pub fn first_hit(&self, origin: Vec3, dir: Vec3, tmin: f32, tmax: f32) -> Option<(f32, Vec3)> {
-        if self.bvh.nodes.is_empty() {
+        let (t, slot) = self.trace(origin, dir, tmin, tmax, false)?;
+        let tri = &self.ordered[slot as usize];
+        Some((t, Vec3::from((tri.v1 - tri.v0).cross(tri.v2 - tri.v0)).normalize_or(Vec3::Z)))
+    }
+
+    /// The ray through the 4-wide tree the point queries search (`Node4::entries`: four slab
+    /// tests at once), nearest child first, each triangle by obvhs's Moller-Trumbore test: the
+    /// nearest hit in [tmin, tmax) (its distance and slot in `ordered`; the first found of equal
+    /// distances), or with `any`, the first hit found. The same hits as testing every triangle
+    /// (tested); obvhs's traversal of the binary tree, used before, missed some of a ray along an
+    /// axis from a point in the plane of a box's face.
+    fn trace(&self, origin: Vec3, dir: Vec3, tmin: f32, tmax: f32, any: bool) -> Option<(f32, u32)> {
+        if self.wide.is_empty() || !(tmin <= tmax) {
             return None;
         }
-        let ray = Ray::new(origin.into(), dir.into(), tmin, tmax);
-        let mut hit = obvhs::ray::RayHit::none();
-        if !self.bvh.ray_traverse(ray, &mut hit, |ray, i| self.ordered[i].intersect(ray)) {
-            return None;
+        let mut ray = Ray::new(origin.into(), dir.into(), tmin, tmax);
+        let o = Vec3A::from(origin);
+        let inv = Vec3A::ONE / Vec3A::from(dir);
+        let mut best: Option<u32> = None;
+        let mut stack = Stack::new();
+        stack.push((0, 0, tmin));
+        while let Some((index, count, near)) = stack.pop() {
+            if near > ray.tmax {
+                continue;
+            }
+            if count > 0 {
+                for k in index..index + count {
+                    let t = self.ordered[k as usize].intersect(&ray);
+                    if t < ray.tmax {
+                        best = Some(k);
+                        ray.tmax = t;
+                        if any {
+                            return Some((t, k));
+                        }
+                    }
+                }
+                continue;
+            }
+            let node = &self.wide[index as usize];
+            let e = node.entries(o, inv, tmin, ray.tmax).to_array();
+            let mut near = [(0u32, 0u32, 0.0f32); 4];
+            let mut n = 0;
+            for lane in 0..node.lanes as usize {
+                if e[lane] <= ray.tmax && e[lane] < f32::INFINITY {
+                    let mut j = n;
+                    while j > 0 && near[j - 1].2 < e[lane] {
+                        near[j] = near[j - 1];
+                        j -= 1;
+                    }
+                    near[j] = (node.child[lane], node.count[lane], e[lane]);
+                    n += 1;
+                }
+            }
+            for &entry in &near[..n] {
+                stack.push(entry);
+            }
         }
-        let tri = &self.ordered[hit.primitive_id as usize];
-        let n = Vec3::from((tri.v1 - tri.v0).cross(tri.v2 - tri.v0)).normalize_or(Vec3::Z);
-        Some((hit.t, n))
+        best.map(|k| (ray.tmax, k))
     }
 
     /// Whether a ray leaving `origin` along `dir` meets the skin at any distance, for an origin
@@ -677,6 +785,91 @@ mod tests {
         let far = Vec3::new(1e20, 0.0, 0.0);
         assert!(bvh.closest_point(far, f32::INFINITY).is_some());
         assert!(SkinBvh::new(&one).closest_point(far, f32::INFINITY).is_some());
+    }
+
+    #[test]
+    fn skin_rays_hit_what_brute_force_hits() {
+        // A torus (self-occluding, curved) and a flat grid (axis-aligned, flat boxes), rays from
+        // inside and around them and from points on them, some along the axes (zero and
+        // negative-zero components, origins in the planes of box faces): every nearest hit
+        // distance and every occlusion answer is brute force's, bit for bit. (obvhs's traversal
+        // of the binary tree, used before, missed 15 of these rays' hits and put 4 a bit off.)
+        let n = 8u32;
+        let grid_points = (0..=n).flat_map(|y| (0..=n).map(move |x| Vec3::new(x as f32 / n as f32 - 0.5, y as f32 / n as f32 - 0.5, 0.0))).collect();
+        let grid_triangles = (0..n).flat_map(|y| (0..n).flat_map(move |x| {
+            let v = y * (n + 1) + x;
+            [[v, v + 1, v + n + 2], [v, v + n + 2, v + n + 1]]
+        })).collect();
+        for mesh in [Mesh::torus(1.0, 0.35, 96, 48), Mesh::new(grid_points, grid_triangles).unwrap()] {
+            let bvh = SkinBvh::new(&mesh);
+            let (mut hits, mut occluded) = (0, 0);
+            for i in 0..20_000u64 {
+                let r = crate::sampling::uniforms(i, 0);
+                let origin = if i % 3 == 0 {
+                    // On the surface, as the bake's roots and the lights' skin rays start.
+                    mesh.point((i as usize / 3) % mesh.triangles.len(), Vec3::new(r[6], r[7], 1.0 - r[6] - r[7]).max(Vec3::ZERO) / (r[6] + r[7]).max(1.0))
+                } else {
+                    Vec3::new(r[0], r[1], r[2]) * 3.0 - 1.5
+                };
+                let dir = match i % 7 {
+                    0 => [Vec3::X, Vec3::NEG_Y, Vec3::Z, Vec3::new(-0.0, -0.0, -1.0)][(i / 7) as usize % 4],
+                    _ => (Vec3::new(r[3], r[4], r[5]) * 2.0 - 1.0).normalize_or(Vec3::Z),
+                };
+                let (tmin, tmax) = if i % 5 == 0 { (0.0, f32::INFINITY) } else { (r[8] * 0.2, 0.2 + r[9] * 3.0) };
+                let wide = bvh.first_hit(origin, dir, tmin, tmax);
+                // Brute force: obvhs's triangle test on every triangle.
+                let ray = Ray::new(origin.into(), dir.into(), tmin, tmax);
+                let brute = bvh.ordered.iter().map(|t| t.intersect(&ray)).fold(f32::INFINITY, f32::min);
+                let brute = (brute < tmax).then_some(brute);
+                assert_eq!(wide.map(|h| h.0), brute, "ray {i} from {origin} along {dir}");
+                assert_eq!(bvh.occluded(origin, dir, tmin, tmax), brute.is_some(), "ray {i}");
+                hits += usize::from(wide.is_some());
+                occluded += usize::from(bvh.occluded(origin, dir, tmin, tmax));
+            }
+            assert!(hits > 1000 && occluded == hits, "{hits} hits, {occluded} occluded");
+        }
+    }
+
+    #[test]
+    fn hair_rays_cross_what_brute_force_crosses_also_along_the_axes() {
+        // Strands of a small groom; rays from CPs and from points in the planes of CPs, along
+        // the axes (zero and negative-zero components) and in random directions: the crossings
+        // every tree visits are brute force's over all capsules.
+        let mesh = Mesh::torus(1.0, 0.35, 32, 16);
+        let hair = crate::strands::groom::grow(&mesh, &crate::strands::groom::GroomParams { strands: 300, cps_per_strand: 6, length: 0.3, length_variation: 0.2, tilt: 0.5, comb: Vec3::NEG_Z, gravity: 0.5, curl_radius: 0.0, curl_turns: 0.0, root_width: 0.02, tip_width: 0.01, seed: 3 });
+        let capsules: Vec<Capsule> = (0..hair.n_strands()).flat_map(|s| {
+            let r = hair.range(s);
+            let hair = &hair;
+            (r.start..r.end - 1).map(move |i| Capsule { a: hair.points[i].into(), b: hair.points[i + 1].into(), radius: 0.5 * hair.widths[i].max(hair.widths[i + 1]), strand: s as u32, index: i as u32, last: i + 2 == r.end })
+        }).collect();
+        let axes = [Vec3::X, Vec3::NEG_X, Vec3::Y, Vec3::NEG_Y, Vec3::Z, Vec3::NEG_Z, Vec3::new(-0.0, -0.0, -1.0), Vec3::new(1.0, -0.0, 0.0)];
+        for bvh in [HairBvh::new(&hair), HairBvh::for_few_rays(&hair)] {
+            let mut total = 0;
+            for i in 0..4000u64 {
+                let r = crate::sampling::uniforms(i, 0);
+                let p = hair.points[(i as usize * 7) % hair.n_points()];
+                // A CP itself, or a point sharing one of its coordinates (the plane of a box face).
+                let origin = match i % 3 {
+                    0 => p,
+                    1 => Vec3::new(p.x, r[0] * 3.0 - 1.5, r[1] * 3.0 - 1.5),
+                    _ => Vec3::new(r[0] * 3.0 - 1.5, r[1] * 3.0 - 1.5, p.z),
+                };
+                let dir = if i % 2 == 0 { axes[(i / 2) as usize % axes.len()] } else { (Vec3::new(r[2], r[3], r[4]) * 2.0 - 1.0).normalize_or(Vec3::Z) };
+                let (tmin, tmax) = (0.001, 5.0);
+                let mut seen: Vec<u32> = Vec::new();
+                bvh.for_each_crossing(origin, dir, tmin, tmax, |c, _| {
+                    seen.push(c.index);
+                    true
+                });
+                seen.sort_unstable();
+                let (o, d) = (Vec3A::from(origin), Vec3A::from(dir) + Vec3A::ZERO);
+                let mut brute: Vec<u32> = capsules.iter().filter(|c| c.crossing(o, d, tmin, tmax).is_some()).map(|c| c.index).collect();
+                brute.sort_unstable();
+                assert_eq!(seen, brute, "ray {i} from {origin} along {dir}");
+                total += brute.len();
+            }
+            assert!(total > 1000, "{total} crossings");
+        }
     }
 
     #[test]
