@@ -4,7 +4,8 @@
 //!   h_O): a best-first descent of an obvhs `Bvh2` collapsed to 4-wide nodes (`Node4`: four
 //!   box distances at once; 14 % faster than the binary tree on the default groom), pruning
 //!   boxes farther than the best distance so far, with the point-triangle test of Ericson, *Real-Time Collision Detection* (2005),
-//!   5.1.5; and ray occlusion queries (Moller-Trumbore triangles) for the ray-traced bake.
+//!   5.1.5; and ray queries (nearest hit, any hit: obvhs's Moller-Trumbore triangle test) through
+//!   the same 4-wide nodes, nearest child first, for the bake, the calibration and the lights.
 //! - `HairBvh` holds the hair as capsules around the straight chords between consecutive CPs
 //!   (radius half the larger of the two CP widths) in an 8-wide obvhs `CwBvh`, and visits *every*
 //!   capsule a ray crosses, because hair is semitransparent.
