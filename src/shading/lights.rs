@@ -458,8 +458,12 @@ mod tests {
         assert_eq!(shadows.from_hair(&s, 0, Vec3::new(0.0, -0.6, -0.8)), 1.0);
         // Straight up, through strand 1: one crossing.
         assert!((shadows.from_hair(&s, 0, Vec3::Z) - 0.15).abs() < 1e-6);
-        // Along its own strand past the skipped spans: strand 0 has no third span, so nothing.
-        assert_eq!(shadows.from_hair(&s, 0, Vec3::X), 1.0);
+        // Along its own strand past the skipped spans: strand 0 has no third span, so nothing
+        // (rising a little, so as to pass over the skin's far wall).
+        assert_eq!(shadows.from_hair(&s, 0, Vec3::new(1.0, 0.0, 0.1).normalize()), 1.0);
+        // Exactly along x the skin's inner wall, at x = 9.5, stops it: the skin is traced along
+        // the axes too (obvhs's binary tree missed this hit).
+        assert_eq!(shadows.from_hair(&s, 0, Vec3::X), 0.0);
     }
 
     #[test]
