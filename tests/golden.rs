@@ -6,7 +6,11 @@
 //! (`bake::fit`), the calibrated skin-source frame when its heights were keyed by exposure, both
 //! calibrated frames when the calibration's rays were cut to a third (skin visibility smoothed over
 //! triangles), the ray-traced frames (calibrated and not) when the bake began to average each
-//! CP's bent vector and fraction with its strand neighbours' (`raytrace::filter_along_strands`).
+//! CP's bent vector and fraction with its strand neighbours' (`raytrace::filter_along_strands`),
+//! the frames with the sun as a light and the traced reference when the skin's rays went through
+//! the 4-wide tree (`accel::SkinBvh::trace`, every hit brute force's: a few rays grazing box faces
+//! now meet the skin they missed; 36 of the 3,000-strand lit frame's 49,152 values moved, by at
+//! most 3.8e-4, and 51 of the 4-sample reference's 12,288, by at most 1.7e-3).
 //! Each hash is the blake3 of a frame's f32 pixels (RGBA,
 //! little-endian, row-major), recorded with the code of commit 7d91397 through the old API
 //! (`plan::plan` + `Plan::apply`, `pipeline::skin_source` or `pipeline::bake`, `render::render`,
@@ -73,7 +77,7 @@ fn the_calibrated_frames_are_the_recorded_frames() {
 /// glint's quadrature was skipped away from it (`shading::lights::NO_GLINT`).
 #[test]
 fn the_planned_frame_with_the_sun_as_a_light_is_the_recorded_frame() {
-    for (shadows, expect) in [(ShadowsDesc::Auto, "a74ee25b49d20a22ea78a4b1ca19630bb24790ba8f81efa0508b7e85d9d5081b"), (ShadowsDesc::Rays, "56413e029dc6f788685741516fd2b8c8413f8de28a8d27066774d88a75aca1d6")] {
+    for (shadows, expect) in [(ShadowsDesc::Auto, "9900f79d0449f025966cf867c4d9f9218f3c3d31261db13edc645f4f57afe3e3"), (ShadowsDesc::Rays, "bd214c0a4e911eecd5758aaa675461c6229d177f69dcb93a01173aaa0b672cd0")] {
         let scene = hairbake::scene::Scene { shadows, ..common::default_scene(3000, 128, 96) };
         let mut session = Session::new(scene, &Planning::Plan(Default::default()));
         assert_eq!(session.lights().len(), 1);
@@ -88,5 +92,5 @@ fn the_traced_reference_is_the_recorded_frame() {
     let session = Session::new(common::default_scene(1000, 64, 48), &Planning::AsWritten);
     let options = Options { samples: 4, seed: 1, visibility: Visibility::Traced };
     let (frame, _) = session.reference(None, &session.view(), &options, &|_, _, _| {});
-    assert_eq!(hash(&frame), "ecb244cbfa3d95c4bbaa4bdc71c608c093370f5fc5d7a8bb2edf6b3d36cb9681");
+    assert_eq!(hash(&frame), "dbed320fba50ef961df09519f294ea21e9d034e69e2c08895cad729646b79776");
 }
