@@ -115,6 +115,26 @@ impl Node4 {
         glam::Vec4::select(near.cmple(far), near, glam::Vec4::INFINITY)
     }
 
+    /// The children whose `keys` (a box distance, or where a ray enters the box) pass `within`,
+    /// nearest last: pushed in this order, the nearest is searched first.
+    #[inline]
+    fn nearest_last(&self, keys: [f32; 4], within: impl Fn(f32) -> bool) -> ([(u32, u32, f32); 4], usize) {
+        let mut near = [(0u32, 0u32, 0.0f32); 4];
+        let mut n = 0;
+        for lane in 0..self.lanes as usize {
+            if within(keys[lane]) {
+                let mut j = n;
+                while j > 0 && near[j - 1].2 < keys[lane] {
+                    near[j] = near[j - 1];
+                    j -= 1;
+                }
+                near[j] = (self.child[lane], self.count[lane], keys[lane]);
+                n += 1;
+            }
+        }
+        (near, n)
+    }
+
     /// Squared distances from `q` to the four children's boxes (infinite for an empty lane).
     #[inline]
     fn distances2(&self, q: Vec3A) -> glam::Vec4 {
@@ -124,9 +144,10 @@ impl Node4 {
     }
 }
 
-/// The depth-first stack of a ray through the 4-wide tree: entries (a wide node, or a leaf's run
-/// of `count` triangles; where the ray enters its box) on the ray's own frame, spilling to the
-/// heap only past `FIXED` of them (a deep tree of an uneven mesh).
+/// The depth-first stack of a point query or a ray through the 4-wide tree: entries (a wide
+/// node, or a leaf's run of `count` triangles; its box's squared distance, or where the ray
+/// enters it) on the query's own frame, spilling to the heap only past `FIXED` of them (a deep
+/// tree of an uneven mesh). A query allocates nothing.
 struct Stack {
     fixed: [(u32, u32, f32); Stack::FIXED],
     len: usize,
@@ -264,13 +285,7 @@ impl SkinBvh {
         let mut best_d2 = if max_distance.is_finite() { max_distance * max_distance } else { f32::INFINITY };
         // (mesh triangle, slot in `ordered`, barycentrics)
         let mut best: Option<(u32, u32, Vec3)> = None;
-        thread_local! {
-            // One traversal stack per thread, reused: a query allocates nothing. Entries: a
-            // wide node (count 0) or a leaf's run, and its box's squared distance.
-            static STACK: std::cell::RefCell<Vec<(u32, u32, f32)>> = const { std::cell::RefCell::new(Vec::new()) };
-        }
-        let mut stack = STACK.with(|s| std::mem::take(&mut *s.borrow_mut()));
-        stack.clear();
+        let mut stack = Stack::new();
         stack.push((0, 0, 0.0));
         'search: while let Some((index, count, d2)) = stack.pop() {
             if d2 > best_d2 {
@@ -298,24 +313,12 @@ impl SkinBvh {
                 continue;
             }
             let node = &self.wide[index as usize];
-            let d = node.distances2(q).to_array();
-            // The children within reach, pushed farthest first so the nearest is searched first.
-            let mut near = [(0u32, 0u32, 0.0f32); 4];
-            let mut n = 0;
-            for lane in 0..node.lanes as usize {
-                if d[lane] <= best_d2 {
-                    let mut j = n;
-                    while j > 0 && near[j - 1].2 < d[lane] {
-                        near[j] = near[j - 1];
-                        j -= 1;
-                    }
-                    near[j] = (node.child[lane], node.count[lane], d[lane]);
-                    n += 1;
-                }
+            // The children within reach.
+            let (near, n) = node.nearest_last(node.distances2(q).to_array(), |d2| d2 <= best_d2);
+            for &entry in &near[..n] {
+                stack.push(entry);
             }
-            stack.extend_from_slice(&near[..n]);
         }
-        STACK.with(|s| *s.borrow_mut() = stack);
         best.map(|(_, slot, bary)| (slot, bary, best_d2))
     }
 }
@@ -368,20 +371,8 @@ impl SkinBvh {
                 continue;
             }
             let node = &self.wide[index as usize];
-            let e = node.entries(o, inv, tmin, ray.tmax).to_array();
-            let mut near = [(0u32, 0u32, 0.0f32); 4];
-            let mut n = 0;
-            for lane in 0..node.lanes as usize {
-                if e[lane] <= ray.tmax && e[lane] < f32::INFINITY {
-                    let mut j = n;
-                    while j > 0 && near[j - 1].2 < e[lane] {
-                        near[j] = near[j - 1];
-                        j -= 1;
-                    }
-                    near[j] = (node.child[lane], node.count[lane], e[lane]);
-                    n += 1;
-                }
-            }
+            // The children the ray enters before its nearest hit so far.
+            let (near, n) = node.nearest_last(node.entries(o, inv, tmin, ray.tmax).to_array(), |t| t <= ray.tmax && t < f32::INFINITY);
             for &entry in &near[..n] {
                 stack.push(entry);
             }
