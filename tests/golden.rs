@@ -10,7 +10,11 @@
 //! the frames with the sun as a light and the traced reference when the skin's rays went through
 //! the 4-wide tree (`accel::SkinBvh::trace`, every hit brute force's: a few rays grazing box faces
 //! now meet the skin they missed; 36 of the 3,000-strand lit frame's 49,152 values moved, by at
-//! most 3.8e-4, and 51 of the 4-sample reference's 12,288, by at most 1.7e-3).
+//! most 3.8e-4, and 51 of the 4-sample reference's 12,288, by at most 1.7e-3), and the
+//! calibrated skin-source frames (the calibrated default path, and the sun-lit ones) when the
+//! calibrated heights were solved at 4,097 exposures and interpolated between them
+//! (`bake::calibrate::calibrated_heights`; in the default 1024x768 frame 443,733 of 3.1 M values
+//! moved, by at most 4.5e-5, 1.0e-4 relative).
 //! Each hash is the blake3 of a frame's f32 pixels (RGBA,
 //! little-endian, row-major), recorded with the code of commit 7d91397 through the old API
 //! (`plan::plan` + `Plan::apply`, `pipeline::skin_source` or `pipeline::bake`, `render::render`,
@@ -68,7 +72,7 @@ fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
 /// vertex smoothed over its triangles and the height table to 1,024 CPs x 32 rays.
 #[test]
 fn the_calibrated_frames_are_the_recorded_frames() {
-    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "f0e181c7bc279890fcb4c88fee1673c7c3e5a566a947b045d585fcb66ea6d8f5");
+    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "2fc7940a96c5ea0dcd2d62006349c1c6562820c9c3a370f7ba1fbbe3ab69ad9e");
     assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "75cf120cef5f97e5b292c185cd9fe9644d4cf24af83004a28c44bac757b80667");
 }
 
@@ -77,7 +81,7 @@ fn the_calibrated_frames_are_the_recorded_frames() {
 /// glint's quadrature was skipped away from it (`shading::lights::NO_GLINT`).
 #[test]
 fn the_planned_frame_with_the_sun_as_a_light_is_the_recorded_frame() {
-    for (shadows, expect) in [(ShadowsDesc::Auto, "9900f79d0449f025966cf867c4d9f9218f3c3d31261db13edc645f4f57afe3e3"), (ShadowsDesc::Rays, "bd214c0a4e911eecd5758aaa675461c6229d177f69dcb93a01173aaa0b672cd0")] {
+    for (shadows, expect) in [(ShadowsDesc::Auto, "4c65a4001a051f3dfb53dbd2e6c79bd61c423b6133af3ab4176f6be9215fc43b"), (ShadowsDesc::Rays, "22ea4c706b2d650f1682c80d381bf4dbd92496eae9b6f64dbddc2c35cac20774")] {
         let scene = hairbake::scene::Scene { shadows, ..common::default_scene(3000, 128, 96) };
         let mut session = Session::new(scene, &Planning::Plan(Default::default()));
         assert_eq!(session.lights().len(), 1);
