@@ -212,8 +212,12 @@ fn hostile_input_gets_the_right_problem() {
     assert!(server.post_json("/v1/bakes", traversal).problem(422).contains("file references"));
     let bad_scene = r#"{"scene": {"occlusion": {"inner_radius": 2}}}"#;
     assert!(server.post_json("/v1/bakes", bad_scene).problem(422).contains("occlusion.inner_radius"));
-    let huge = vec![b' '; 2 << 20];
-    assert!(server.request("POST", "/v1/bakes", &[("Content-Type", "application/json")], &huge).problem(413).contains("limit"));
+    // Over the limit, declared: the server reads it to the end before its 413, so the client,
+    // still sending, gets the answer and not a reset (once a flaky broken pipe here).
+    for size in [2 << 20, 6 << 20, 2 << 20] {
+        let huge = vec![b' '; size];
+        assert!(server.request("POST", "/v1/bakes", &[("Content-Type", "application/json")], &huge).problem(413).contains("limit"));
+    }
     let unknown = "0".repeat(64);
     server.get(&format!("/v1/bakes/{unknown}")).problem(404);
     server.get("/v1/bakes/not-an-id").problem(404);

@@ -71,10 +71,15 @@ pub fn request(authority: &str, method: &str, path: &str, headers: &[(&str, &str
         head.push_str(&format!("{k}: {v}\r\n"));
     }
     head.push_str("\r\n");
-    stream.write_all(head.as_bytes())?;
-    stream.write_all(body)?;
+    let sent = stream.write_all(head.as_bytes()).and_then(|()| stream.write_all(body));
     let mut raw = Vec::new();
-    stream.read_to_end(&mut raw)?;
+    let read = stream.read_to_end(&mut raw);
+    // A server may answer before the whole body is sent (a 413) and close: its answer, if it
+    // arrived, is the response; otherwise the first error.
+    if raw.is_empty() {
+        sent?;
+        read?;
+    }
     parse(&raw)
 }
 

@@ -6,7 +6,10 @@
 //!   without being read, so idle sockets cannot starve the process of descriptors;
 //! - a request's head must arrive within `header_timeout`, which also bounds how long a kept-alive
 //!   connection may sit idle between requests (hyper's header read timeout);
-//! - its body within `body_timeout` (`read_body`: `408` otherwise);
+//! - its body within `body_timeout` (`read_body`: `408` otherwise); a body declared longer than
+//!   the limit is read and dropped (up to `DRAIN_FACTOR` times the limit, within the same time)
+//!   before the `413`, so that the client has sent it all and reads the answer: closed with its
+//!   data unread, the socket resets, and a client still sending lost the `413` to a broken pipe;
 //! - on shutdown the listener closes at once, open requests get `shutdown_deadline` to finish,
 //!   and whatever is left is dropped;
 //! - an accept error (out of descriptors) backs off 100 ms instead of spinning on a core.
@@ -100,17 +103,35 @@ async fn refuse(mut stream: TcpStream, cap: usize) {
     .await;
 }
 
+/// How many times the body limit `read_body` reads and drops of a body declared over it, before
+/// its `413` (more, and the connection is closed unread).
+pub const DRAIN_FACTOR: u64 = 16;
+
 /// Reads a request's whole body (at most `max_body` bytes) within `body_timeout` before any
 /// handler runs: 408 if it does not arrive in time, 413 beyond the limit, 400 if the connection
 /// fails midway.
 pub async fn read_body(State((timeout, max_body)): State<(Duration, usize)>, request: Request, next: axum::middleware::Next) -> Response {
     let (parts, body) = request.into_parts();
+    let too_large = || problem(StatusCode::PAYLOAD_TOO_LARGE, "unreadable body", format!("length limit exceeded (limit {max_body} bytes)"));
+    let declared = parts.headers.get(axum::http::header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    if let Some(length) = declared.filter(|&n| n > max_body as u64) {
+        if length <= DRAIN_FACTOR.saturating_mul(max_body as u64) {
+            let _ = tokio::time::timeout(timeout, drain(body)).await;
+        }
+        return too_large();
+    }
     match tokio::time::timeout(timeout, axum::body::to_bytes(body, max_body)).await {
         Err(_) => problem(StatusCode::REQUEST_TIMEOUT, "request timeout", format!("the request body did not arrive within {} s", timeout.as_secs_f64())),
-        Ok(Err(e)) if is_length_limit(&e) => problem(StatusCode::PAYLOAD_TOO_LARGE, "unreadable body", format!("length limit exceeded (limit {max_body} bytes)")),
+        Ok(Err(e)) if is_length_limit(&e) => too_large(),
         Ok(Err(e)) => problem(StatusCode::BAD_REQUEST, "unreadable body", e.to_string()),
         Ok(Ok(bytes)) => next.run(Request::from_parts(parts, Body::from(bytes))).await,
     }
+}
+
+/// Reads `body` to its end (or its first error), keeping nothing.
+async fn drain(mut body: Body) {
+    use http_body_util::BodyExt;
+    while let Some(Ok(_)) = body.frame().await {}
 }
 
 fn is_length_limit(e: &axum::Error) -> bool {
