@@ -220,23 +220,21 @@ pub const HEIGHT_STEPS: usize = 4096;
 
 /// h_O of every CP through the table: the height whose model mean visibility (for the fit's rho
 /// and r) is `table.fraction(x)` (`fit.solve`), solved at `HEIGHT_STEPS + 1` exposures evenly
-/// over [0, 1] and interpolated linearly between them (solved exactly where two neighbours
-/// differ by more than 0.01, across the model's jump at the skin; a non-finite x counts as 0). The map is a
-/// function of x alone, so 4,097 solves stand for the groom's 600,000 (18 of the default
-/// frame's milliseconds, now 2); h_O moves by at most 1e-3 (tested), far under the bake's own
-/// noise in it (0.017 at 64 rays).
+/// over [0, 1] and interpolated linearly between them; solved exactly where two neighbours
+/// differ by more than 0.01 (across the model's jump at the skin). A non-finite x counts as 0.
+/// The map is a function of x alone, so 4,097 solves stand for the groom's 600,000 (18 of the
+/// default frame's milliseconds, now 2); h_O moves by at most 1e-3 (tested), far under the
+/// bake's own noise in it (0.017 at 64 rays).
 pub fn calibrated_heights(table: &HeightTable, fit: &HeightFit, x: &[f32]) -> Vec<f32> {
-    let h: Vec<f32> = (0..=HEIGHT_STEPS).map(|i| fit.solve(table.fraction(i as f32 / HEIGHT_STEPS as f32)).h_o).collect();
+    let exact = |x: f32| fit.solve(table.fraction(x)).h_o;
+    let h: Vec<f32> = (0..=HEIGHT_STEPS).map(|i| exact(i as f32 / HEIGHT_STEPS as f32)).collect();
     x.par_iter()
         .map(|&x| {
-            let at = if x.is_finite() { x.clamp(0.0, 1.0) } else { 0.0 } * HEIGHT_STEPS as f32;
+            let x = if x.is_finite() { x.clamp(0.0, 1.0) } else { 0.0 };
+            let at = x * HEIGHT_STEPS as f32;
             let i = (at as usize).min(HEIGHT_STEPS - 1);
-            let t = (at - i as f32).clamp(0.0, 1.0);
-            if (h[i + 1] - h[i]).abs() > 0.01 {
-                // A step across the model's jump at the skin (h 0 to r): solved exactly.
-                return fit.solve(table.fraction(at / HEIGHT_STEPS as f32)).h_o;
-            }
-            h[i] + (h[i + 1] - h[i]) * t
+            let (h0, h1) = (h[i], h[i + 1]);
+            if (h1 - h0).abs() > 0.01 { exact(x) } else { h0 + (h1 - h0) * (at - i as f32).clamp(0.0, 1.0) }
         })
         .collect()
 }
