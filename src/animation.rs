@@ -185,6 +185,11 @@ impl Shot {
         Shot { binding, bake_frame, bake_skin, bake_hair }
     }
 
+    /// The skin at the bake frame.
+    pub fn bake_skin(&self) -> &Mesh {
+        &self.bake_skin
+    }
+
     /// The pose at `frame` of the `attributes` baked at the shot's bake frame. The bake frame
     /// itself is returned as baked, borrowed (moving by the identity leaves it bit for bit).
     pub fn pose<'a>(&'a self, motion: Option<&SkinMotion>, rest_skin: &Mesh, attributes: &'a Attributes, frame: Option<u32>) -> (Pose<'a>, PoseTimings) {

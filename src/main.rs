@@ -258,7 +258,7 @@ fn render(a: RenderArgs) -> Result<()> {
             let (build, trace) = (ms(report.build), ms(report.trace));
             let traced = if report.rays > 0 { "trace" } else { "closest-point queries" };
             let rho = if info.calibration.fitted_density() { format!(", rho {:.3} fitted", info.rho) } else { String::new() };
-            let calibrated = info.calibration.skin().map_or(String::new(), |v| format!(", calibrated (skin visibility {v:.3}{rho})"));
+            let calibrated = info.calibration.skin().map_or(String::new(), |v| format!(", calibrated (skin visibility {v:.3}, slab depth {:.3}{rho})", info.calibration.depth()));
             let of_which = if report.calibration > Duration::ZERO { format!(" (of which calibration {})", ms(report.calibration)) } else { String::new() };
             format!("  N_O, h_O: {:?} source ({}){calibrated}\n    BVH build {build}, {traced} {trace}{of_which}", info.source, report.choice.reason)
         }
@@ -380,7 +380,9 @@ fn inspect(a: InspectArgs) -> Result<()> {
         let _ = bake_file::write_json(&bake, &mut out).map(|()| writeln!(out)).map(|_| out.flush());
         return Ok(());
     }
-    say!("{}: hairbake bake, format version {}", a.file.display(), bake_file::VERSION);
+    // Decoded, so at least a header long.
+    let version = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+    say!("{}: hairbake bake, format version {version}", a.file.display());
     say!("{}", bake.summary());
     Ok(())
 }

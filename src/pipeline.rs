@@ -160,7 +160,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         calibration: Default::default(),
     };
     let n_points = input.hair.n_points() as u64;
-    let mut skin = Vec::new();
+    let (mut skin, mut skin_bent) = (Vec::new(), Vec::new());
     let report = |build, trace| BakeReport {
         choice: choice.clone(),
         build,
@@ -208,7 +208,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         let fit = adopt_density(&mut info, &density);
         let h_o = calibrate::calibrated_heights(&table, &fit, &x);
         info.calibration.height_cps = table.traced;
-        skin = calibrate_skin(&mut info, input, skin_bvh, &hair_bvh);
+        (skin, skin_bent) = calibrate_skin(&mut info, input, skin_bvh, &hair_bvh);
         let trace = t.elapsed();
         let calibration = (bvh_time + t_exposure + trace.saturating_sub(joined)).min(trace);
         progress(n_points, n_points);
@@ -254,7 +254,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             out.attributes.h_o = refit.iter().map(|f| f.h_o).collect();
             out.residual = refit.iter().map(|f| f.residual).collect();
             out.table_error = fit.table_error;
-            skin = calibrate_skin(&mut info, input, skin_bvh, &hair_bvh);
+            (skin, skin_bent) = calibrate_skin(&mut info, input, skin_bvh, &hair_bvh);
         }
         let calibration = t_calibration.elapsed();
         info.rays = params.rays;
@@ -274,7 +274,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
         };
         (out.attributes, report)
     };
-    let bake = Bake { info, starts: input.hair.starts.clone(), positions: input.hair.points.clone(), attributes, skin };
+    let bake = Bake { info, starts: input.hair.starts.clone(), positions: input.hair.points.clone(), attributes, skin, skin_bent };
     Ok((bake, report))
 }
 
@@ -287,12 +287,14 @@ fn adopt_density(info: &mut BakeInfo, density: &calibrate::DensityFit) -> std::s
 }
 
 /// Traces the skin visibility of every vertex of `input`'s skin
-/// (`bake::calibrate::skin_vertex_visibility`), recording their area-weighted mean in `info`.
-fn calibrate_skin(info: &mut BakeInfo, input: &BakeInput, skin_bvh: &SkinBvh, hair_bvh: &crate::accel::HairBvh) -> Vec<f32> {
-    let v = calibrate::skin_vertex_visibility(input.skin, skin_bvh, hair_bvh, input.scene.hair_opacity, calibrate::SKIN_VERTEX_RAYS);
+/// (`bake::calibrate::skin_vertex_visibility`), recording their area-weighted mean and the
+/// skin's slab depth in `info`; returns the visibilities and bent normals per vertex.
+fn calibrate_skin(info: &mut BakeInfo, input: &BakeInput, skin_bvh: &SkinBvh, hair_bvh: &crate::accel::HairBvh) -> (Vec<f32>, Vec<Vec3>) {
+    let calibrate::SkinCalibration { visibility: v, depth, bent } = calibrate::skin_vertex_visibility(input.skin, skin_bvh, hair_bvh, input.scene.hair_opacity, calibrate::SKIN_VERTEX_RAYS);
     info.calibration.skin_points = v.len() as u32;
+    info.calibration.skin_depth = depth;
     info.calibration.skin_visibility = calibrate::area_weighted_mean(input.skin, &v).clamp(0.0, 1.0);
-    v
+    (v, bent)
 }
 
 /// Why a bake cannot be used with a scene.
@@ -423,6 +425,8 @@ pub struct Session {
     baked: Option<Baked>,
     /// The calibrated skin visibility per vertex of the bake in use (empty for none).
     skin_visibility: Vec<f32>,
+    /// Its bent normal per vertex, in the pose it was baked in (empty for none).
+    skin_bent: Vec<Vec3>,
     /// The shadowed lights taken out of the environment (`env` is then the residual's
     /// prefilter); empty: the seed's method on the whole environment.
     lights: Vec<Light>,
@@ -431,6 +435,9 @@ pub struct Session {
     /// The lights' shadowing geometry of the rest pose, built on the first frame that needs it
     /// (a still's every frame; a posed frame builds its own).
     rest_shadows: OnceLock<Shadows>,
+    /// The optical depth of the skin's slab of the bake in use (0: the diffuse map), and its
+    /// lobe's map, made on first use (`skin_lobe_map`).
+    skin_lobe: (f32, OnceLock<Option<crate::environment::cube::CubeMap>>),
     /// The BVH of the rest pose's skin, built once for the plan, the bake, the binding and the
     /// shadows.
     rest_skin: OnceLock<Arc<SkinBvh>>,
@@ -444,7 +451,7 @@ impl Session {
         let v3 = std::mem::size_of::<Vec3>() as u64;
         let attributes = |a: &crate::bake::Attributes| a.n_o.len() as u64 * v3 + a.h_o.len() as u64 * 4;
         let s = &self.scene;
-        let mut total = s.environment.texels.len() as u64 * v3 + s.hair.approximate_bytes() + s.skin.approximate_bytes() + self.skin_visibility.len() as u64 * 4;
+        let mut total = s.environment.texels.len() as u64 * v3 + s.hair.approximate_bytes() + s.skin.approximate_bytes() + self.skin_visibility.len() as u64 * 4 + self.skin_bent.len() as u64 * v3;
         if let Some(crate::skin::deform::SkinMotion::Sequence(frames)) = &s.motion {
             total += frames.iter().map(Mesh::approximate_bytes).sum::<u64>();
         }
@@ -511,7 +518,7 @@ impl Session {
                 (None, None)
             }
         };
-        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, shadows, rest_shadows: OnceLock::new(), rest_skin }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), skin_bent: Vec::new(), lights, shadows, rest_shadows: OnceLock::new(), skin_lobe: (0.0, OnceLock::new()), rest_skin }
     }
 
     /// The lights of `scene` as written (only where it says `on`: a planned scene says), the
@@ -530,7 +537,7 @@ impl Session {
     /// measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
         let (lights, _, shadows) = Self::lights_as_written(&scene);
-        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), lights, shadows, rest_shadows: OnceLock::new(), rest_skin: OnceLock::new() }
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), skin_bent: Vec::new(), lights, shadows, rest_shadows: OnceLock::new(), skin_lobe: (0.0, OnceLock::new()), rest_skin: OnceLock::new() }
     }
 
     /// The scene as planned.
@@ -662,10 +669,32 @@ impl Session {
     /// density replaces the scene's rho).
     pub fn adopt(&mut self, bake: Bake, bake_frame: Option<u32>) {
         self.skin_visibility = bake.skin;
+        self.skin_bent = bake.skin_bent;
+        let depth = if self.skin_visibility.is_empty() { 0.0 } else { bake.info.calibration.depth() };
+        if depth != self.skin_lobe.0 {
+            self.skin_lobe = (depth, OnceLock::new());
+        }
         if bake.info.calibration.fitted_density() {
             self.scene.occlusion.rho = bake.info.rho;
         }
         self.use_bake(bake.attributes, bake_frame);
+    }
+
+    /// The skin's shading lobe's map (`environment::prefilter::slab_lobe`) for the bake in use,
+    /// at the diffuse map's size, of the map the seed's method shades (the residual of the lights,
+    /// where there are lights); `None` for a depth of 0, the diffuse map itself.
+    fn skin_lobe_map(&self) -> Option<&crate::environment::cube::CubeMap> {
+        let (depth, map) = &self.skin_lobe;
+        map.get_or_init(|| {
+            if !(*depth > 0.0) {
+                return None;
+            }
+            let size = self.environment().params.diffuse_size;
+            let env = &self.scene.environment;
+            let residual = if self.lights.is_empty() { None } else { crate::environment::lights::extract(env, &plan::LIGHTS).1 };
+            Some(crate::environment::prefilter::slab_lobe(residual.as_ref().unwrap_or(env), size, *depth))
+        })
+        .as_ref()
     }
 
     /// Skin, strands and attributes at `frame` (`None`: the rest pose, or the only pose of a
@@ -710,7 +739,13 @@ impl Session {
         } else {
             (!self.skin_visibility.is_empty()).then_some(self.skin_visibility.as_slice())
         };
-        let shader = Prefiltering { env: self.environment(), material: s.material, occlusion: s.occlusion, skin_colour: s.skin_colour, skin_visibility };
+        // The bent normals were traced about the normals of the skin the bake was made on.
+        let traced_normals = match &self.baked {
+            Some(Baked::Shot(_, shot)) => &shot.bake_skin().normals,
+            _ => &s.skin.normals,
+        };
+        let skin_bent = (!self.skin_bent.is_empty() && self.skin_bent.len() == self.skin_visibility.len()).then_some((self.skin_bent.as_slice(), traced_normals.as_slice()));
+        let shader = Prefiltering { env: self.environment(), material: s.material, occlusion: s.occlusion, skin_colour: s.skin_colour, skin_visibility, skin_lobe: self.skin_lobe_map(), skin_bent };
         if self.lights.is_empty() {
             let (image, render) = render::draw(&self.geometry(&pose), &pose.attributes, view, &shader, progress);
             return (image, FrameTimings { deform: timings.deform, rotate: timings.rotate, shadows: Duration::ZERO, render });

@@ -25,7 +25,7 @@ fn bvhs(scene: &Scene) -> (SkinBvh, HairBvh) {
 
 fn calibrated_skin(scene: &Scene) -> f32 {
     let (sb, hb) = bvhs(scene);
-    calibrate::area_weighted_mean(&scene.skin, &calibrate::skin_vertex_visibility(&scene.skin, &sb, &hb, scene.hair_opacity, calibrate::SKIN_VERTEX_RAYS))
+    calibrate::area_weighted_mean(&scene.skin, &calibrate::skin_vertex_visibility(&scene.skin, &sb, &hb, scene.hair_opacity, calibrate::SKIN_VERTEX_RAYS).visibility)
 }
 
 fn uniform(h: u64) -> f64 {
@@ -83,11 +83,87 @@ fn the_calibrated_skin_visibility_matches_a_brute_force_trace() {
     }
 }
 
+/// `(1/pi) integral V(w) light(w) max(0, n.w) dw` averaged over the skin by area, by brute force:
+/// points drawn by area, directions uniform over the hemisphere (pdf 1/2pi), in f64.
+fn brute_force_skin_lit(scene: &Scene, points: usize, rays: usize, light: impl Fn(Vec3) -> f64) -> f64 {
+    let (sb, hb) = bvhs(scene);
+    let mesh = &scene.skin;
+    let areas: Vec<f64> = (0..mesh.triangles.len()).map(|t| f64::from(mesh.area(t))).collect();
+    let total: f64 = areas.iter().sum();
+    let contact = transmittance::skin_contact_of(mesh);
+    let mut sum = 0.0f64;
+    for k in 0..points as u64 {
+        let mut u = uniform(splitmix(k * 31 + 7)) * total;
+        let t = areas.iter().position(|&a| {
+            u -= a;
+            u <= 0.0
+        });
+        let t = t.unwrap_or(areas.len() - 1);
+        let (a, b) = (uniform(splitmix(k * 31 + 8)) as f32, uniform(splitmix(k * 31 + 9)) as f32);
+        let s = a.sqrt();
+        let bary = Vec3::new(1.0 - s, s * (1.0 - b), s * b);
+        let (p, n) = (mesh.point(t, bary), mesh.smooth_normal(t, bary));
+        let frame = Quat::from_rotation_arc(Vec3::Z, n);
+        for j in 0..rays as u64 {
+            let z = uniform(splitmix((k << 20) ^ (j * 2 + 1)));
+            let phi = std::f64::consts::TAU * uniform(splitmix((k << 20) ^ (j * 2 + 2)));
+            let r = (1.0 - z * z).max(0.0).sqrt();
+            let d = frame * Vec3::new((r * phi.cos()) as f32, (r * phi.sin()) as f32, z as f32);
+            let ray = Ray { origin: p, dir: d, tmin: contact, tmax: f32::INFINITY };
+            let v = transmittance::through_skin_and_hair(&sb, &hb, ray, contact, scene.hair_opacity, |_, _| false);
+            sum += 2.0 * f64::from(v) * light(d) * z;
+        }
+    }
+    sum / (points * rays) as f64
+}
+
+#[test]
+fn the_skin_shaded_through_its_lobe_about_its_bent_normal_comes_closer_to_a_brute_force_trace() {
+    // Fur passes light along the skin's normal and stops it near the horizon, and a vertex's light
+    // comes from where the fur is thinnest (its bent normal), not always along its normal. Under
+    // three lights (a band around the horizon, grazing for the torus's top and underside; a cap
+    // about the zenith; a cap about +x, head-on for one rim), each vertex's calibrated visibility
+    // through the lobe about its bent normal is closer to the traced integral than through the
+    // diffuse map about its normal (a visibility the same in every direction, which makes the
+    // horizon-lit skin too bright).
+    let scene = fur(20_000);
+    let (sb, hb) = bvhs(&scene);
+    let skin = calibrate::skin_vertex_visibility(&scene.skin, &sb, &hb, scene.hair_opacity, calibrate::SKIN_VERTEX_RAYS);
+    assert!(skin.depth > 0.05 && skin.depth < calibrate::MAX_SKIN_DEPTH, "depth {}", skin.depth);
+    assert_eq!(skin.bent.len(), scene.skin.positions.len());
+    assert!(skin.bent.iter().zip(&scene.skin.normals).all(|(b, n)| (b.length() - 1.0).abs() < 1e-4 && b.dot(*n) > 0.0), "unit, in the normal's hemisphere");
+    let lights: [(&str, fn(Vec3) -> bool); 3] = [("horizon", |d| d.z.abs() < 0.25), ("zenith", |d| d.z > 0.75), ("side", |d| d.x > 0.75)];
+    for (name, light) in lights {
+        let lit = |d: Vec3| if light(d) { 1.0f32 } else { 0.0 };
+        let env = hairbake::environment::LatLong::from_fn(512, 256, |d| Vec3::splat(lit(d)));
+        let shaded = |depth: f32, axes: &[Vec3]| {
+            let map = hairbake::environment::prefilter::slab_lobe(&env, 16, depth);
+            let values: Vec<f32> = skin.visibility.iter().zip(axes).map(|(&v, &a)| v * map.lookup(a).x).collect();
+            f64::from(calibrate::area_weighted_mean(&scene.skin, &values))
+        };
+        let (diffuse, lobe) = (shaded(0.0, &scene.skin.normals), shaded(skin.depth, &skin.bent));
+        let brute = brute_force_skin_lit(&scene, 2048, 128, |d| f64::from(lit(d)));
+        eprintln!("{name}: slab depth {:.3}: brute force {brute:.4}, diffuse map {diffuse:.4}, lobe about the bent normal {lobe:.4}", skin.depth);
+        assert!((lobe - brute).abs() < (diffuse - brute).abs(), "{name}: lobe {lobe}, diffuse map {diffuse}, brute force {brute}");
+        if name == "horizon" {
+            assert!(diffuse > 1.2 * brute, "the diffuse map was not too bright at the horizon: {diffuse} against {brute}");
+            assert!(lobe - brute < 0.85 * (diffuse - brute), "horizon: lobe {lobe}, diffuse map {diffuse}, brute force {brute}");
+        }
+    }
+}
+
 #[test]
 fn a_denser_groom_calibrates_darker() {
     let (sparse, dense) = (fur(6_000), fur(18_000));
     let (vs, vd) = (calibrated_skin(&sparse), calibrated_skin(&dense));
     assert!(vd < 0.9 * vs, "skin visibility: {vs} with 6k strands, {vd} with 18k");
+    // And its skin's light comes from nearer the normal: a steeper lobe.
+    let lobe = |scene: &Scene| {
+        let (sb, hb) = bvhs(scene);
+        calibrate::skin_vertex_visibility(&scene.skin, &sb, &hb, scene.hair_opacity, calibrate::SKIN_VERTEX_RAYS).depth
+    };
+    let (ls, ld) = (lobe(&sparse), lobe(&dense));
+    assert!(ld > ls && ls > 0.0, "skin slab depth: {ls} with 6k strands, {ld} with 18k");
     // The skin source's calibrated fraction of every CP: the table at its exposure.
     let fractions = |scene: &Scene| {
         let (sb, hb) = bvhs(scene);
@@ -167,6 +243,7 @@ fn a_render_refuses_a_bake_it_would_calibrate_differently() {
     assert!(planned.load_bake(&hairbake::bake::file::encode(&calibrated)).is_ok());
     let mut short = calibrated.clone();
     short.skin.pop();
+    short.skin_bent.pop();
     let e = planned.load_bake(&hairbake::bake::file::encode(&short)).unwrap_err();
     let n = scene.skin.positions.len();
     assert!(e.to_string().contains(&format!("{} vertices but the scene's skin has {n}", n - 1)), "{e}");
@@ -231,5 +308,54 @@ fn the_fitted_density_gives_the_model_the_traced_first_moment() {
         // The bake's own record of the fit agrees with the independent trace.
         assert!(c.fitted_density() && (f64::from(c.traced_moment) - traced).abs() < 0.05 * traced, "{c:?} against {traced}");
         assert!((c.model_moment / c.traced_moment - 1.0).abs() < 0.01, "{c:?}");
+    }
+}
+
+#[test]
+#[ignore]
+fn experiment_skin_profile() {
+    for strands in [20_000u32, 60_000] {
+        let scene = common::scene_from(&format!(r#"{{"hair": {{"groom": {{"strands": {strands}}}}}}}"#));
+        let (sb, hb) = bvhs(&scene);
+        let mesh = &scene.skin;
+        let contact = transmittance::skin_contact_of(mesh);
+        let bins = 10;
+        let mut sum = vec![0.0f64; bins];
+        let mut cnt = vec![0usize; bins];
+        for i in (0..mesh.positions.len()).step_by(3) {
+            let (p, n) = (mesh.positions[i], mesh.normals[i]);
+            let frame = Quat::from_rotation_arc(Vec3::Z, n);
+            for j in 0..40u64 {
+                let u = uniform(splitmix((i as u64) << 20 ^ (2 * j + 1)));
+                let phi = std::f64::consts::TAU * uniform(splitmix((i as u64) << 20 ^ (2 * j + 2)));
+                let c = (1.0 - u).sqrt();
+                let r = u.sqrt();
+                let d = frame * Vec3::new((r * phi.cos()) as f32, (r * phi.sin()) as f32, c as f32);
+                let v = transmittance::through_skin_and_hair(&sb, &hb, Ray { origin: p, dir: d, tmin: contact, tmax: f32::INFINITY }, contact, scene.hair_opacity, |_, _| false);
+                let b = ((c * bins as f64) as usize).min(bins - 1);
+                sum[b] += f64::from(v);
+                cnt[b] += 1;
+            }
+        }
+        let prof: Vec<f64> = (0..bins).map(|b| sum[b] / cnt[b].max(1) as f64).collect();
+        eprintln!("{strands}: V by cos theta bins of 0.1: {:?}", prof.iter().map(|v| format!("{v:.3}")).collect::<Vec<_>>());
+        let skin = calibrate::skin_vertex_visibility(mesh, &sb, &hb, scene.hair_opacity, calibrate::SKIN_VERTEX_RAYS);
+        let band = |d: Vec3| if d.z > 0.75 { 1.0f64 } else { 0.0 };
+        let dirs: Vec<Vec3> = (0..4096).map(|k| { let z = 1.0 - 2.0 * (k as f32 + 0.5) / 4096.0; let r = (1.0 - z * z).sqrt(); let a = k as f32 * 2.399963; Vec3::new(r * a.cos(), r * a.sin(), z) }).collect();
+        let tau = f64::from(skin.depth);
+        let kernels: Vec<(&str, Box<dyn Fn(f64) -> f64>)> = vec![
+            ("diffuse", Box::new(|c: f64| c)),
+            ("slab", Box::new(move |c: f64| c * (-tau / c).exp())),
+            ("table", Box::new(|c: f64| c * prof[((c * bins as f64) as usize).min(bins - 1)])),
+        ];
+        for (name, k) in &kernels {
+            let values: Vec<f32> = skin.visibility.iter().zip(&mesh.normals).map(|(&v, &n)| {
+                let (mut num, mut den) = (0.0f64, 0.0f64);
+                for d in &dirs { let c = f64::from(n.dot(*d)); if c > 0.0 { let w = k(c); num += w * band(*d); den += w; } }
+                v * (num / den) as f32
+            }).collect();
+            eprintln!("  {name}: {:.4}", calibrate::area_weighted_mean(mesh, &values));
+        }
+        eprintln!("  brute force: {:.4}", brute_force_skin_lit(&scene, 2048, 128, band));
     }
 }

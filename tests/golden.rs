@@ -14,7 +14,10 @@
 //! calibrated skin-source frames (the calibrated default path, and the sun-lit ones) when the
 //! calibrated heights were solved at 4,097 exposures and interpolated between them
 //! (`bake::calibrate::calibrated_heights`; in the default 1024x768 frame 443,733 of 3.1 M values
-//! moved, by at most 4.5e-5, 1.0e-4 relative).
+//! moved, by at most 4.5e-5, 1.0e-4 relative), and all four calibrated frames (skin source,
+//! ray-traced, both sun-lit) when the skin was shaded about each vertex's traced bent normal
+//! through the lobe of a slab of fur (`bake::calibrate::SkinCalibration`; only pixels where skin
+//! shows move).
 //! Each hash is the blake3 of a frame's f32 pixels (RGBA,
 //! little-endian, row-major), recorded with the code of commit 7d91397 through the old API
 //! (`plan::plan` + `Plan::apply`, `pipeline::skin_source` or `pipeline::bake`, `render::render`,
@@ -72,8 +75,8 @@ fn a_twisted_frame_rotated_from_the_rest_bake_is_the_recorded_frame() {
 /// vertex smoothed over its triangles and the height table to 1,024 CPs x 32 rays.
 #[test]
 fn the_calibrated_frames_are_the_recorded_frames() {
-    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "2fc7940a96c5ea0dcd2d62006349c1c6562820c9c3a370f7ba1fbbe3ab69ad9e");
-    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "75cf120cef5f97e5b292c185cd9fe9644d4cf24af83004a28c44bac757b80667");
+    assert_eq!(planned_frame(None, Source::Skin, 64, None, true), "ce20b7484c510e3c2b7d145f15871683be75832ecc0aa7bea26de5832c4d65da");
+    assert_eq!(planned_frame(None, Source::Raytrace, 16, None, true), "da295ba2b20765e971c4d8c80ace81ed804177f2040cf8365dfbfe0e929334ca");
 }
 
 /// The default path under the built-in sky with its sun a shadowed light (issue 16), shadowed
@@ -81,7 +84,7 @@ fn the_calibrated_frames_are_the_recorded_frames() {
 /// glint's quadrature was skipped away from it (`shading::lights::NO_GLINT`).
 #[test]
 fn the_planned_frame_with_the_sun_as_a_light_is_the_recorded_frame() {
-    for (shadows, expect) in [(ShadowsDesc::Auto, "4c65a4001a051f3dfb53dbd2e6c79bd61c423b6133af3ab4176f6be9215fc43b"), (ShadowsDesc::Rays, "22ea4c706b2d650f1682c80d381bf4dbd92496eae9b6f64dbddc2c35cac20774")] {
+    for (shadows, expect) in [(ShadowsDesc::Auto, "a7b893ac315d91ffc576fdd4acefb13717073e8023ac639b259d65e78734fca8"), (ShadowsDesc::Rays, "4298a60750b0a7d7fa8c2421d5a5aa26f6794115c57d52c55ae763989b473c25")] {
         let scene = hairbake::scene::Scene { shadows, ..common::default_scene(3000, 128, 96) };
         let mut session = Session::new(scene, &Planning::Plan(Default::default()));
         assert_eq!(session.lights().len(), 1);

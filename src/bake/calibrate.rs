@@ -11,6 +11,16 @@
 //!   is shaded with its own (`shading::shade_skin`): the skin a camera sees between strands is
 //!   where they are sparse, and one value for the whole skin (its mean) made that skin 14 %
 //!   (20,000 strands) to 35 % (60,000) too dark, against 8 % and 16 % per vertex.
+//!   The same rays give the skin's *lobe*: fur passes light along the normal and stops it near
+//!   the horizon, as a slab over the skin would, so the skin is shaded with its mean visibility
+//!   times the environment through the kernel `cos e^(-tau / cos)` (`skin_depth`: one tau for the
+//!   skin, fitted to the rays' `sum V cos / sum V`), about each vertex's *bent normal* (`sum V w`
+//!   of its rays, smoothed like the visibility): the direction its light comes from, which is not
+//!   the normal where the fur is uneven (the torus's own shadow inside its ring, the comb). With
+//!   the diffuse map about the normal (a visibility the same in every direction), skin lit from
+//!   near its horizon (Ennis's and Wells's windows on the torus's top) came out 11-92 % too
+//!   bright; the lobe about the normal alone fixed the horizon but made a zenith-lit skin too
+//!   bright (Uffizi's on the torus +16 % at 60,000 strands).
 //! - **Skin-source heights.** The seed maps a CP's distance d to the skin linearly,
 //!   `h = r + (1 - r) d / T`, with T the largest distance in the groom. Calibrated, the map goes
 //!   through the traced unoccluded fraction instead: `HEIGHT_CPS` CPs spread over the groom are
@@ -83,32 +93,105 @@ pub fn cosine_directions(k: u32) -> Vec<Vec3> {
 /// (`smooth_over_triangles`): at 2 rays this is about 14 directions per vertex, the noise of 8
 /// unsmoothed rays at a quarter of their cost. Per vertex, because the skin a camera sees between
 /// strands is where they are sparse, brighter than the skin's mean.
-pub fn skin_vertex_visibility(mesh: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, opacity: f32, rays: u32) -> Vec<f32> {
+///
+/// The same rays give the skin's lobe (`skin_depth`): how fast its visibility falls towards the
+/// horizon, from `sum V cos theta / sum V` over all of them; and each vertex's *bent normal*, the
+/// direction its light comes from, `sum V w` over its rays, summed over its triangles like the
+/// visibility (`smooth_vectors_over_triangles`) and normalised (the normal where no ray passed).
+pub fn skin_vertex_visibility(mesh: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, opacity: f32, rays: u32) -> SkinCalibration {
     let k = rays.max(1);
     let golden = std::f32::consts::PI * (3.0 - 5f32.sqrt());
     let contact = transmittance::skin_contact_of(mesh);
-    let traced: Vec<f32> = (0..mesh.positions.len())
+    let traced: Vec<(f32, f64, f64, Vec3)> = (0..mesh.positions.len())
         .into_par_iter()
         .map(|i| {
             let (p, n) = (mesh.positions[i], mesh.normals.get(i).copied().unwrap_or(Vec3::Z));
             let offset = weyl(i as f64 + 1.0) as f32;
             let turn = std::f32::consts::TAU * weyl(2.0 * i as f64 + 7.0) as f32;
             let frame = Quat::from_rotation_arc(Vec3::Z, n.normalize_or(Vec3::Z)) * Quat::from_rotation_z(turn);
-            let sum: f64 = (0..k)
-                .map(|j| {
-                    let u = (j as f32 + offset) / k as f32;
-                    let cos_t = (1.0 - u).max(0.0).sqrt();
-                    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
-                    let a = golden * j as f32;
-                    let dir = frame * Vec3::new(sin_t * a.cos(), sin_t * a.sin(), cos_t);
-                    let ray = Ray { origin: p, dir, tmin: contact, tmax: f32::INFINITY };
-                    f64::from(transmittance::through_skin_and_hair(skin_bvh, hair_bvh, ray, contact, opacity, |_, _| false))
-                })
-                .sum();
-            ((sum / f64::from(k)) as f32).clamp(0.0, 1.0)
+            let (mut sum, mut sum_cos, mut bent) = (0.0f64, 0.0f64, Vec3::ZERO);
+            for j in 0..k {
+                let u = (j as f32 + offset) / k as f32;
+                let cos_t = (1.0 - u).max(0.0).sqrt();
+                let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+                let a = golden * j as f32;
+                let dir = frame * Vec3::new(sin_t * a.cos(), sin_t * a.sin(), cos_t);
+                let ray = Ray { origin: p, dir, tmin: contact, tmax: f32::INFINITY };
+                let v = f64::from(transmittance::through_skin_and_hair(skin_bvh, hair_bvh, ray, contact, opacity, |_, _| false));
+                sum += v;
+                sum_cos += v * f64::from(cos_t);
+                bent += v as f32 * dir;
+            }
+            (((sum / f64::from(k)) as f32).clamp(0.0, 1.0), sum, sum_cos, bent)
         })
         .collect();
-    smooth_over_triangles(mesh, &traced)
+    // Summed in vertex order: the lobe does not depend on the thread count.
+    let (sum, sum_cos) = traced.iter().fold((0.0f64, 0.0f64), |(a, b), t| (a + t.1, b + t.2));
+    let means: Vec<f32> = traced.iter().map(|t| t.0).collect();
+    let sums: Vec<Vec3> = traced.iter().map(|t| t.3).collect();
+    let bent = smooth_vectors_over_triangles(mesh, &sums)
+        .iter()
+        .enumerate()
+        .map(|(i, b)| b.try_normalize().unwrap_or_else(|| mesh.normals.get(i).copied().unwrap_or(Vec3::Z).normalize_or(Vec3::Z)))
+        .collect();
+    SkinCalibration { visibility: smooth_over_triangles(mesh, &means), depth: skin_depth(sum, sum_cos), bent }
+}
+
+/// The skin's calibration: its cosine-weighted visibility per vertex, the optical depth of
+/// the slab its shading lobe models (`skin_depth`), and its bent normal per vertex (unit, in the
+/// pose it was traced in), the axis of that lobe.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SkinCalibration {
+    pub visibility: Vec<f32>,
+    pub depth: f32,
+    pub bent: Vec<Vec3>,
+}
+
+/// The largest optical depth of the skin's slab (`skin_depth`).
+pub const MAX_SKIN_DEPTH: f32 = 16.0;
+
+/// `R(tau) = int_0^1 c^2 e^(-tau/c) dc / int_0^1 c e^(-tau/c) dc`: the mean cosine of
+/// cosine-distributed rays weighted by a slab's transmittance `e^(-tau/c)` (2/3 at tau = 0,
+/// rising to 1). A 512-point midpoint sum in f64.
+fn slab_ratio(tau: f64) -> f64 {
+    let (mut m1, mut m0) = (0.0f64, 0.0f64);
+    for i in 0..512 {
+        let c = (i as f64 + 0.5) / 512.0;
+        let k = c * (-tau / c).exp();
+        m1 += c * k;
+        m0 += k;
+    }
+    if m0 > 0.0 { m1 / m0 } else { 1.0 }
+}
+
+/// The optical depth `tau` of the skin's slab from cosine-distributed traced rays (`sum_v` = sum
+/// of their visibilities V, `sum_v_cos` = of V cos theta).
+///
+/// Fur passes light along the skin's normal and stops it near the horizon, as a slab over the
+/// skin would: `V(theta) = V_mean e^(-tau / cos theta) / N` (N its cosine-weighted mean, so that
+/// the profile's mean is `V_mean`). The skin's `integral V L cos dw` is then `V_mean pi P(n)`, the
+/// environment through the kernel `cos e^(-tau / cos)` (`environment::prefilter::slab_lobe`;
+/// `tau = 0` is the plain diffuse map). Under cosine-distributed rays `E[V cos] / E[V]` of that
+/// profile is `slab_ratio(tau)`, rising from 2/3, so tau is where it equals the rays'
+/// `sum_v_cos / sum_v` (bisection to 1e-4). A visibility that does not fall towards the horizon
+/// (a ratio at most 2/3), or no light at all, gives 0; at most `MAX_SKIN_DEPTH`.
+pub fn skin_depth(sum_v: f64, sum_v_cos: f64) -> f32 {
+    if !(sum_v > 0.0 && sum_v_cos.is_finite()) {
+        return 0.0;
+    }
+    let r = sum_v_cos / sum_v;
+    if r <= slab_ratio(0.0) {
+        return 0.0;
+    }
+    let (mut lo, mut hi) = (0.0f64, f64::from(MAX_SKIN_DEPTH));
+    if r >= slab_ratio(hi) {
+        return MAX_SKIN_DEPTH;
+    }
+    while hi - lo > 1e-4 {
+        let mid = 0.5 * (lo + hi);
+        if slab_ratio(mid) < r { lo = mid } else { hi = mid }
+    }
+    (0.5 * (lo + hi)) as f32
 }
 
 /// Per vertex, `sum_t A_t m_t / sum_t A_t` over the triangles t it belongs to (`A_t` the area,
@@ -127,6 +210,24 @@ pub fn smooth_over_triangles(mesh: &Mesh, values: &[f32]) -> Vec<f32> {
         }
     }
     values.iter().zip(sum.iter().zip(&weight)).map(|(&v, (&s, &w))| if w > 0.0 { (s / w) as f32 } else { v }).collect()
+}
+
+/// `smooth_over_triangles` for vectors, without the division: per vertex, `sum_t A_t s_t` over
+/// its triangles t (`s_t` the sum of the three corners' vectors), in f64. Only the direction is
+/// meant to be used; a vertex of no triangle with area keeps its vector.
+pub fn smooth_vectors_over_triangles(mesh: &Mesh, values: &[Vec3]) -> Vec<Vec3> {
+    let mut sum = vec![glam::DVec3::ZERO; values.len()];
+    let mut weight = vec![0.0f64; values.len()];
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let Some(corners) = tri.iter().map(|&v| values.get(v as usize).copied()).collect::<Option<Vec<Vec3>>>() else { continue };
+        let a = f64::from(mesh.area(t));
+        let s: glam::DVec3 = corners.iter().map(|c| c.as_dvec3()).sum();
+        for &v in tri {
+            sum[v as usize] += a * s;
+            weight[v as usize] += a;
+        }
+    }
+    values.iter().zip(sum.iter().zip(&weight)).map(|(&v, (s, &w))| if w > 0.0 { s.as_vec3() } else { v }).collect()
 }
 
 /// The area-weighted mean of per-vertex values (each vertex a third of its triangles' area);
@@ -355,6 +456,32 @@ mod tests {
                 assert!((h - exact).abs() <= 1e-3, "rho {rho}, x {x}: {h} against {exact}");
             }
         }
+    }
+
+    #[test]
+    fn the_skin_depth_recovers_the_depth_of_a_slab() {
+        // V = e^(-tau / cos) under cosine-distributed directions (pdf cos / pi): E[V] and
+        // E[V cos] by quadrature over theta in f64, independently of `slab_ratio`'s sum in c.
+        for tau in [0.05f64, 0.4, 1.0, 3.0, 8.0] {
+            let n = 200_000;
+            let (mut e_v, mut e_vc) = (0.0f64, 0.0f64);
+            for i in 0..n {
+                let t = std::f64::consts::FRAC_PI_2 * (i as f64 + 0.5) / n as f64;
+                let w = 2.0 * t.cos() * t.sin() * std::f64::consts::FRAC_PI_2 / n as f64;
+                let v = (-tau / t.cos()).exp();
+                e_v += w * v;
+                e_vc += w * v * t.cos();
+            }
+            let depth = f64::from(skin_depth(e_v, e_vc));
+            assert!((depth - tau).abs() < 2e-3 * tau.max(1.0), "tau {tau}: depth {depth}");
+        }
+        // No light, non-finite sums, a visibility not falling towards the horizon: no slab.
+        assert_eq!(skin_depth(0.0, 0.0), 0.0);
+        assert_eq!(skin_depth(f64::NAN, 1.0), 0.0);
+        assert_eq!(skin_depth(1.0, f64::INFINITY), 0.0);
+        assert_eq!(skin_depth(1.0, 0.5), 0.0);
+        // Light only along the normal: the deepest slab, never infinite.
+        assert_eq!(skin_depth(1.0, 1.0), MAX_SKIN_DEPTH);
     }
 
     #[test]

@@ -6,10 +6,13 @@ use super::{Attributes, Source};
 use glam::Vec3;
 
 pub const MAGIC: &[u8; 8] = b"HAIRBAKE";
-pub const VERSION: u32 = 1;
+/// The version written. Version 1 files (no skin bent normals) are still read.
+pub const VERSION: u32 = 2;
 pub const HEADER_LEN: usize = 128;
 const CHECKSUM_LEN: usize = 32;
 const CP_LEN: usize = 28;
+/// Bytes per skin vertex: its visibility, and (since version 2) its bent normal.
+const SKIN_LEN: usize = 16;
 
 /// The header fields of a bake.
 #[derive(Clone, Debug, PartialEq)]
@@ -49,12 +52,20 @@ pub struct Calibration {
     /// rho, in [-1, 1].
     pub traced_moment: f32,
     pub model_moment: f32,
+    /// The optical depth of the slab the skin's shading lobe models (`calibrate::skin_depth`), in
+    /// [0, 16]; 0 also in a file made before it was traced (and for none): the plain diffuse map.
+    pub skin_depth: f32,
 }
 
 impl Calibration {
     /// The skin visibility to shade with, if the bake measured one.
     pub fn skin(&self) -> Option<f32> {
         (self.skin_points > 0).then_some(self.skin_visibility)
+    }
+
+    /// The optical depth of the skin's slab: the traced one, or 0 (the diffuse map).
+    pub fn depth(&self) -> f32 {
+        if self.skin_points > 0 { self.skin_depth } else { 0.0 }
     }
 
     /// Whether rho was fitted to traced rays.
@@ -74,6 +85,10 @@ pub struct Bake {
     /// The calibrated cosine-weighted visibility of each skin vertex (`calibrate`), in [0, 1];
     /// empty for none.
     pub skin: Vec<f32>,
+    /// The calibrated bent normal of each skin vertex (unit, in the pose of the skin the bake was
+    /// made on; `calibrate::SkinCalibration::bent`), the axis of its shading lobe; as long as
+    /// `skin`, or empty (a version 1 file: the skin is shaded along its normals).
+    pub skin_bent: Vec<Vec3>,
 }
 
 /// Everything a bake file can get wrong, each with its own message.
@@ -83,7 +98,7 @@ pub enum BakeFileError {
     TooShort(usize),
     #[error("not a hairbake bake file (bad magic)")]
     BadMagic,
-    #[error("bake format version {found}, this hairbake reads version {VERSION}")]
+    #[error("bake format version {found}, this hairbake reads versions 1 and {VERSION}")]
     WrongVersion { found: u32 },
     #[error("unknown source code {0}")]
     BadSource(u32),
@@ -95,6 +110,8 @@ pub enum BakeFileError {
     BadStarts,
     #[error("control point {0} has a non-finite or out-of-range value")]
     BadValue(usize),
+    #[error("skin vertex {0}'s bent normal is not a finite unit vector")]
+    BadSkinNormal(usize),
     #[error("the calibration's {0} {1} is out of its range")]
     BadCalibration(&'static str, f32),
     #[error("the header's {0} {1} is out of its range")]
@@ -171,7 +188,7 @@ impl Bake {
             out += &format!("  density       rho fitted on {} CPs: first moment {:.4} traced, {:.4} model\n", c.density_cps, c.traced_moment, c.model_moment);
         }
         if let Some(v) = i.calibration.skin() {
-            out += &format!("  skin          visibility {v:.4} (area-weighted mean of {} traced vertices)\n", i.calibration.skin_points);
+            out += &format!("  skin          visibility {v:.4} (area-weighted mean of {} traced vertices), slab depth {:.3}\n", i.calibration.skin_points, i.calibration.depth());
         }
         out + &format!("  mean h_O      {mean_h:.4}")
     }
@@ -191,7 +208,7 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
     let n_strands = bake.starts.len().saturating_sub(1);
     // An empty groom may come with no offsets at all; the file always holds S + 1 of them.
     let starts: &[u32] = if bake.starts.is_empty() { &[0] } else { &bake.starts };
-    let mut out = Vec::with_capacity(HEADER_LEN + 4 * bake.starts.len() + CP_LEN * n_points + 4 * bake.skin.len() + CHECKSUM_LEN);
+    let mut out = Vec::with_capacity(HEADER_LEN + 4 * bake.starts.len() + CP_LEN * n_points + SKIN_LEN * bake.skin.len() + CHECKSUM_LEN);
     let i = &bake.info;
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&VERSION.to_le_bytes());
@@ -211,6 +228,7 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
     out.extend_from_slice(&c.traced_moment.to_le_bytes());
     out.extend_from_slice(&c.model_moment.to_le_bytes());
     out.extend_from_slice(&(bake.skin.len() as u32).to_le_bytes());
+    out.extend_from_slice(&c.skin_depth.to_le_bytes());
     out.resize(HEADER_LEN, 0);
     for s in starts {
         out.extend_from_slice(&s.to_le_bytes());
@@ -223,6 +241,15 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
     }
     for v in &bake.skin {
         out.extend_from_slice(&v.to_le_bytes());
+    }
+    // A bake without a bent normal per skin vertex (read from a version 1 file, or made by hand)
+    // is written with the normals' place held by zeros, which read back as "none".
+    let bent = bake.skin_bent.len() == bake.skin.len();
+    for k in 0..bake.skin.len() {
+        let b = if bent { bake.skin_bent[k] } else { Vec3::ZERO };
+        for v in [b.x, b.y, b.z] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
     }
     let sum = blake3::hash(&out);
     out.extend_from_slice(sum.as_bytes());
@@ -259,7 +286,7 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
         return Err(BakeFileError::BadMagic);
     }
     let version = u32_at(bytes, 8);
-    if version != VERSION {
+    if version != 1 && version != VERSION {
         return Err(BakeFileError::WrongVersion { found: version });
     }
     let source = match u32_at(bytes, 12) {
@@ -269,7 +296,8 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
     };
     let (strands, points, skin_vertices) = (u64_at(bytes, 16), u64_at(bytes, 24), u32_at(bytes, 120));
     // In u128, so absurd counts cannot overflow; compared before anything is allocated.
-    let expected = HEADER_LEN as u128 + 4 * (u128::from(strands) + 1) + CP_LEN as u128 * u128::from(points) + 4 * u128::from(skin_vertices) + CHECKSUM_LEN as u128;
+    let skin_len = if version == 1 { 4 } else { SKIN_LEN as u128 };
+    let expected = HEADER_LEN as u128 + 4 * (u128::from(strands) + 1) + CP_LEN as u128 * u128::from(points) + skin_len * u128::from(skin_vertices) + CHECKSUM_LEN as u128;
     if expected != bytes.len() as u128 {
         return Err(BakeFileError::WrongLength {
             strands,
@@ -303,6 +331,7 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
             density_cps: u32_at(bytes, 108),
             traced_moment: f32_at(bytes, 112),
             model_moment: f32_at(bytes, 116),
+            skin_depth: f32_at(bytes, 124),
         },
     };
     // The header's numbers within the ranges a bake can have (a crafted file with a NaN density
@@ -327,6 +356,9 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
             return Err(BakeFileError::BadCalibration(what, v));
         }
     }
+    if !(0.0..=super::calibrate::MAX_SKIN_DEPTH).contains(&c.skin_depth) {
+        return Err(BakeFileError::BadCalibration("skin depth", c.skin_depth));
+    }
     let (n_strands, n_points) = (strands as usize, points as usize);
     let mut at = HEADER_LEN;
     let starts: Vec<u32> = (0..=n_strands).map(|k| u32_at(bytes, at + 4 * k)).collect();
@@ -340,6 +372,7 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
         positions: Vec::with_capacity(n_points),
         attributes: Attributes { n_o: Vec::with_capacity(n_points), h_o: Vec::with_capacity(n_points) },
         skin: Vec::with_capacity(skin_vertices as usize),
+        skin_bent: Vec::new(),
     };
     for k in 0..n_points {
         let v: [f32; 7] = std::array::from_fn(|j| f32_at(bytes, at + 4 * j));
@@ -359,6 +392,16 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
             return Err(BakeFileError::BadCalibration("skin vertex visibility", v));
         }
         bake.skin.push(v);
+    }
+    if version >= 2 {
+        let bent: Vec<Vec3> = (0..skin_vertices as usize).map(|k| Vec3::from_array(std::array::from_fn(|j| f32_at(bytes, at + 12 * k + 4 * j)))).collect();
+        // All zero: written without them. Otherwise every one finite and of unit length.
+        if bent.iter().any(|&b| b != Vec3::ZERO) {
+            if let Some(k) = bent.iter().position(|b| !(b.is_finite() && (b.length() - 1.0).abs() < 1e-3)) {
+                return Err(BakeFileError::BadSkinNormal(k));
+            }
+            bake.skin_bent = bent;
+        }
     }
     if let Some(expected) = expected_scene {
         if expected != &bake.info.scene_hash {
@@ -385,32 +428,83 @@ mod tests {
                 layer_thickness: 0.0,
                 mean_residual: 0.01,
                 max_residual: 0.2,
-                calibration: Calibration { height_cps: 1536, skin_points: 256, skin_visibility: 0.4, density_cps: 1536, traced_moment: 0.12, model_moment: 0.121 },
+                calibration: Calibration { height_cps: 1536, skin_points: 256, skin_visibility: 0.4, density_cps: 1536, traced_moment: 0.12, model_moment: 0.121, skin_depth: 0.25 },
             },
             starts: vec![0, 2, 3],
             positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
             attributes: Attributes { n_o: vec![Vec3::Z, Vec3::X, Vec3::NEG_Y], h_o: vec![0.4, 0.7, 1.0] },
             skin: vec![0.25, 0.5],
+            skin_bent: vec![Vec3::Z, Vec3::new(0.6, 0.0, 0.8)],
         }
+    }
+
+    /// `bytes` (a version 2 file of `skin_vertices` skin vertices) as version 1 wrote them: no
+    /// bent normals, the checksum of what is left.
+    fn as_version_1(bytes: &[u8], skin_vertices: usize) -> Vec<u8> {
+        let mut v1 = bytes[..bytes.len() - CHECKSUM_LEN - 12 * skin_vertices].to_vec();
+        v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+        let sum = blake3::hash(&v1);
+        v1.extend_from_slice(sum.as_bytes());
+        v1
     }
 
     #[test]
     fn round_trip() {
         let b = sample();
         let bytes = encode(&b);
-        assert_eq!(bytes.len(), 128 + 12 + 3 * 28 + 2 * 4 + 32);
+        assert_eq!(bytes.len(), 128 + 12 + 3 * 28 + 2 * 16 + 32);
         assert_eq!(decode(&bytes, Some(&[7; 32])).unwrap(), b);
         assert_eq!(decode(&bytes, None).unwrap(), b);
+        // Without bent normals: written as zeros, read back as none.
+        let none = Bake { skin_bent: vec![], ..sample() };
+        assert_eq!(decode(&encode(&none), None).unwrap(), none);
+    }
+
+    #[test]
+    fn a_version_1_file_reads_without_bent_normals() {
+        let v1 = as_version_1(&encode(&sample()), 2);
+        assert_eq!(v1.len(), 128 + 12 + 3 * 28 + 2 * 4 + 32);
+        assert_eq!(decode(&v1, None).unwrap(), Bake { skin_bent: vec![], ..sample() });
+        // Its length is checked as version 1's: the bent normals' bytes are no part of it.
+        let padded = encode(&sample());
+        let mut b = padded.clone();
+        b[8..12].copy_from_slice(&1u32.to_le_bytes());
+        assert!(matches!(decode(&b, None), Err(BakeFileError::WrongLength { .. })));
+    }
+
+    #[test]
+    fn a_bent_normal_that_is_not_a_unit_vector_is_refused_naming_its_vertex() {
+        for b in [Vec3::new(0.0, 0.0, 2.0), Vec3::new(f32::NAN, 0.0, 1.0), Vec3::new(0.1, 0.0, 0.0)] {
+            let mut bad = sample();
+            bad.skin_bent[1] = b;
+            let e = decode(&encode(&bad), None).unwrap_err();
+            assert_eq!(e, BakeFileError::BadSkinNormal(1), "{b}");
+            assert!(e.to_string().contains("skin vertex 1"), "{e}");
+        }
     }
 
     #[test]
     fn the_calibration_round_trips_and_old_files_read_as_uncalibrated() {
-        let mut b = Bake { skin: vec![], ..sample() };
+        let mut b = Bake { skin: vec![], skin_bent: vec![], ..sample() };
         b.info.calibration = Calibration::default();
         let bytes = encode(&b);
         // Files from before the calibration fields hold zeros there: uncalibrated.
         assert!(bytes[96..128].iter().all(|&x| x == 0));
         assert_eq!(decode(&bytes, None).unwrap().info.calibration.skin(), None);
+        // A calibrated file from before the skin's slab (0 there) shades with the diffuse map.
+        let mut old = sample();
+        old.info.calibration.skin_depth = 0.0;
+        let back = decode(&encode(&old), None).unwrap().info.calibration;
+        assert_eq!((back.skin(), back.depth()), (Some(0.4), 0.0));
+        assert_eq!(decode(&encode(&sample()), None).unwrap().info.calibration.depth(), 0.25);
+        for depth in [16.5, f32::NAN, -0.1, f32::INFINITY] {
+            let mut bad = sample();
+            bad.info.calibration.skin_depth = depth;
+            match decode(&encode(&bad), None) {
+                Err(BakeFileError::BadCalibration("skin depth", v)) => assert!(v.to_bits() == depth.to_bits()),
+                other => panic!("depth {depth}: {other:?}"),
+            }
+        }
         b.info.calibration.skin_visibility = 1.5;
         b.info.calibration.skin_points = 8;
         assert_eq!(decode(&encode(&b), None), Err(BakeFileError::BadCalibration("skin visibility", 1.5)));
@@ -460,8 +554,11 @@ mod tests {
         b[0] = b'X';
         assert_eq!(decode(&b, None), Err(BakeFileError::BadMagic));
         let mut b = good.clone();
-        b[8..12].copy_from_slice(&2u32.to_le_bytes());
-        assert_eq!(decode(&b, None), Err(BakeFileError::WrongVersion { found: 2 }));
+        b[8..12].copy_from_slice(&3u32.to_le_bytes());
+        assert_eq!(decode(&b, None), Err(BakeFileError::WrongVersion { found: 3 }));
+        let mut b = good.clone();
+        b[8..12].copy_from_slice(&0u32.to_le_bytes());
+        assert_eq!(decode(&b, None), Err(BakeFileError::WrongVersion { found: 0 }));
         let mut b = good.clone();
         b[12..16].copy_from_slice(&9u32.to_le_bytes());
         assert_eq!(decode(&b, None), Err(BakeFileError::BadSource(9)));

@@ -121,6 +121,22 @@ pub fn prefilter(env: &LatLong, params: Params) -> Prefiltered {
     Prefiltered { diffuse, specular, params }
 }
 
+/// The environment as skin under a slab of fur of optical depth `depth` sees it,
+/// `P(n) = integral L(w) K(n.w) dw / integral K(n.w) dw` with `K(c) = c exp(-depth / c)` for
+/// `c > 0` (0 below the horizon): the cosine times the slab's transmittance along `w`. A constant
+/// environment of radiance 1 gives 1; `depth = 0` is the diffuse map `D`, on the same working
+/// copy, to the bit. Stored as a cube map of face `size`. The skin's shading under its calibrated
+/// mean visibility (`bake::calibrate::skin_depth`): `V_mean pi P(n)` is its `integral V L cos dw`.
+pub fn slab_lobe(env: &LatLong, size: usize, depth: f32) -> CubeMap {
+    let tau = if depth.is_finite() { f64::from(depth.max(0.0)) } else { 0.0 };
+    let (diffuse_w, _) = working_widths(env.width, Params { diffuse_size: size, specular_size: 1, exponent: 1.0 });
+    let src = downsample(env, diffuse_w);
+    convolve(&src, size.max(1), std::f64::consts::FRAC_PI_2, |c| {
+        let c = c.map(|c| c.max(0.0));
+        if tau == 0.0 { c } else { c.map(|c| if c > 0.0 { c * (-tau / c).exp() } else { 0.0 }) }
+    })
+}
+
 /// Area-weighted box downsampling to `width` x `width/2` (a copy if already that size or smaller).
 pub fn downsample(env: &LatLong, width: usize) -> LatLong {
     let width = width.max(2) & !1;
@@ -228,6 +244,38 @@ mod tests {
             let (face, j, i) = (k / (stride * stride), k / stride % stride, k % stride);
             (CubeMap::texel_direction(map.size, face, i, j), map.texels[k])
         })
+    }
+
+    #[test]
+    fn the_slab_lobe_of_no_depth_is_the_diffuse_map_and_a_constant_stays_constant() {
+        let env = LatLong::from_fn(64, 32, |d| Vec3::new(1.0 + d.z, 0.5 + d.x.max(0.0), 2.0 * d.y * d.y));
+        let params = Params { diffuse_size: 6, specular_size: 4, exponent: 20.0 };
+        assert_eq!(slab_lobe(&env, 6, 0.0), prefilter(&env, params).diffuse);
+        let constant = LatLong::constant(64, 32, Vec3::new(0.5, 1.0, 2.0));
+        for depth in [0.1, 0.7, 3.0] {
+            for (_, t) in all_texels(&slab_lobe(&constant, 4, depth)) {
+                assert!(t.distance(Vec3::new(0.5, 1.0, 2.0)) < 1e-5, "depth {depth}: {t}");
+            }
+        }
+    }
+
+    #[test]
+    fn the_slab_lobe_of_a_linear_sky_matches_its_first_moment() {
+        // For L(w) = 1 + w.z the lobe gives 1 + n.z int c^2 e^(-t/c) dc / int c e^(-t/c) dc (its
+        // first moment), here by a midpoint sum in f64, independent of the map's code.
+        let env = LatLong::from_fn(256, 128, |d| Vec3::splat(1.0 + d.z));
+        for depth in [0.0f64, 0.3, 1.5] {
+            let (mut m1, mut m0) = (0.0f64, 0.0f64);
+            for i in 0..100_000 {
+                let c = (i as f64 + 0.5) / 100_000.0;
+                let k = c * (-depth / c).exp();
+                (m1, m0) = (m1 + c * k, m0 + k);
+            }
+            for (n, t) in all_texels(&slab_lobe(&env, 8, depth as f32)) {
+                let expect = 1.0 + f64::from(n.z) * m1 / m0;
+                assert!((f64::from(t.x) - expect).abs() < 0.01, "depth {depth}, n {n}: {} against {expect}", t.x);
+            }
+        }
     }
 
     #[test]
