@@ -32,7 +32,8 @@ pub struct Prefiltering<'a> {
 impl Prefiltering<'_> {
     /// The axis of skin vertex `index`'s lobe when its normal is `n`.
     fn skin_axis(&self, index: usize, n: Vec3) -> Vec3 {
-        let Some((bent, traced)) = self.skin_bent else { return n };
+        // A degenerate normal (a collapsed triangle's) has no turn to follow.
+        let Some((bent, traced)) = self.skin_bent.filter(|_| n.length_squared() > 0.25) else { return n };
         match (bent.get(index), traced.get(index)) {
             (Some(&b), Some(&t)) if t == n => b,
             (Some(&b), Some(&t)) => (glam::Quat::from_rotation_arc(t.normalize_or(n), n) * b).normalize_or(n),
@@ -94,6 +95,9 @@ mod tests {
         assert_eq!(with.skin_axis(1, Vec3::Z), Vec3::Z);
         assert_eq!(with.skin_axis(5, Vec3::Y), Vec3::Y);
         assert_eq!(shader(None).skin_axis(0, Vec3::Y), Vec3::Y);
+        // A zero normal (a collapsed triangle's) stays what it is, and shades finite.
+        assert_eq!(with.skin_axis(0, Vec3::ZERO), Vec3::ZERO);
+        assert!(with.skin(0, Vec3::ZERO, Vec3::ZERO).is_finite());
         assert_eq!(with.skin(0, Vec3::ZERO, Vec3::Z), 0.5 * env.diffuse(bent[0]));
         assert!(with.skin(0, Vec3::ZERO, Vec3::Z).x > 1.2 * shader(None).skin(0, Vec3::ZERO, Vec3::Z).x, "it sees more of the light at +x");
         // The skin turned (normal +z to -y, about x): the bent normal turns with it, keeping its
