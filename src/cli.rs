@@ -314,6 +314,10 @@ pub struct BenchSplitArgs {
     /// A lat-long probe (.exr or .hdr) to light with besides the scene's own; repeat for more.
     #[arg(long)]
     pub probe: Vec<PathBuf>,
+    /// Also light with white light from the elevations LOW to HIGH degrees above the horizon
+    /// (`-10:20`), nothing else; repeat for more bands (where an error comes from).
+    #[arg(long = "band", value_name = "LOW:HIGH", allow_hyphen_values = true, value_parser = hairbake::measure::split::parse_band)]
+    pub band: Vec<(f32, f32)>,
     /// Leave out the scene's sky without its sun (needed for a scene lit by a file).
     #[arg(long)]
     pub no_sunless: bool,

@@ -507,10 +507,11 @@ fn split_report(a: &BenchSplitArgs) -> Result<String> {
         lightings.push(Lighting::NoSun);
     }
     lightings.extend(a.probe.iter().cloned().map(Lighting::Probe));
+    lightings.extend(a.band.iter().map(|&(low_deg, high_deg)| Lighting::Band { low_deg, high_deg }));
     let config = split::Config { strands: a.strands.clone(), lightings, samples: a.samples, rays: a.rays };
     let started = Instant::now();
     let cases = split::split(&desc, &base, &a.scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
-    let command = format!("hairbake bench split --strands {} --samples {} --rays {} --width {} --height {}{}", a.strands.iter().map(u32::to_string).collect::<Vec<_>>().join(","), a.samples, a.rays, a.width, a.height, a.probe.iter().map(|p| format!(" --probe {}", p.display())).collect::<String>());
+    let command = format!("hairbake bench split --strands {} --samples {} --rays {} --width {} --height {}{}", a.strands.iter().map(u32::to_string).collect::<Vec<_>>().join(","), a.samples, a.rays, a.width, a.height, a.probe.iter().map(|p| format!(" --probe {}", p.display())).collect::<String>() + &a.band.iter().map(|(l, h)| format!(" --band {l}:{h}")).collect::<String>() + if a.no_sunless { " --no-sunless" } else { "" });
     let block = format!("{}\n{}\nMade by `{command}` ({:.0} s).\n", split::table(&cases), split::details(&cases), started.elapsed().as_secs_f64());
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let path = a.out.join("accuracy-split.md");
@@ -593,6 +594,7 @@ fn bench_docs(a: BenchDocsArgs) -> Result<()> {
         scene: DEFAULT_SCENE.into(),
         strands: if a.quick { vec![3000] } else { vec![20_000, 60_000] },
         probe: vec![grace, pisa],
+        band: Vec::new(),
         no_sunless: false,
         width: if a.quick { 64 } else { 200 },
         height: if a.quick { 48 } else { 150 },

@@ -32,6 +32,30 @@ pub enum Lighting {
     NoSun,
     /// A lat-long probe file (.exr or .hdr).
     Probe(PathBuf),
+    /// White light (radiance 1) from the elevations `[low, high)` degrees above the horizon
+    /// (world z up), black elsewhere: where a method's error comes from, band by band.
+    Band { low_deg: f32, high_deg: f32 },
+}
+
+/// Elevations of a `Lighting::Band` given as `LOW:HIGH` degrees (`-90 <= LOW < HIGH <= 90`).
+pub fn parse_band(text: &str) -> Result<(f32, f32), String> {
+    let (low, high) = text.split_once(':').ok_or_else(|| format!("band {text:?}: expected LOW:HIGH in degrees of elevation, as -10:20"))?;
+    let number = |t: &str| t.trim().parse::<f32>().ok().filter(|v| v.is_finite()).ok_or_else(|| format!("band {text:?}: {t:?} is not a number of degrees"));
+    let (low, high) = (number(low)?, number(high)?);
+    if !(-90.0..=90.0).contains(&low) || !(-90.0..=90.0).contains(&high) || low >= high {
+        return Err(format!("band {text:?}: needs -90 <= LOW < HIGH <= 90"));
+    }
+    Ok((low, high))
+}
+
+/// The environment of a `Lighting::Band`: 512 x 256, radiance 1 where a texel's centre lies at
+/// an elevation in `[low, high)` degrees (the top band includes 90), 0 elsewhere.
+pub fn band_environment(low_deg: f32, high_deg: f32) -> crate::environment::LatLong {
+    crate::environment::LatLong::from_fn(512, 256, |d| {
+        let elevation = d.z.clamp(-1.0, 1.0).asin().to_degrees();
+        let inside = elevation >= low_deg && (elevation < high_deg || high_deg >= 90.0);
+        glam::Vec3::splat(if inside { 1.0 } else { 0.0 })
+    })
 }
 
 impl Lighting {
@@ -40,6 +64,7 @@ impl Lighting {
             Lighting::Scene => "scene's".into(),
             Lighting::NoSun => "sky, no sun".into(),
             Lighting::Probe(p) => p.file_stem().map_or_else(|| p.display().to_string(), |s| s.to_string_lossy().into_owned()),
+            Lighting::Band { low_deg, high_deg } => format!("band {low_deg}..{high_deg} deg"),
         }
     }
 }
@@ -108,7 +133,7 @@ fn variant(desc: &SceneDesc, strands: Option<u32>, lighting: &Lighting) -> Resul
         }
     }
     match lighting {
-        Lighting::Scene => {}
+        Lighting::Scene | Lighting::Band { .. } => {}
         Lighting::NoSun => match &mut d.environment {
             EnvironmentDesc::Sky(sky) => sky.sun_radius_deg = 0.0,
             EnvironmentDesc::File(f) => return Err(SplitError::NoSky(f.path.clone())),
@@ -140,7 +165,11 @@ pub fn split(desc: &SceneDesc, base: &Path, name: &str, config: &Config, log: &d
         let mut row = Vec::new();
         for lighting in &config.lightings {
             let d = variant(desc, strands, lighting)?;
-            row.push(scene::build(&d, base, name)?);
+            let mut scene = scene::build(&d, base, name)?;
+            if let Lighting::Band { low_deg, high_deg } = lighting {
+                scene.environment = band_environment(*low_deg, *high_deg);
+            }
+            row.push(scene);
         }
         let s = &row[0];
         if hair_pixels(&coverage(s)).iter().all(|&m| !m) {
@@ -274,6 +303,27 @@ mod tests {
         file_lit.environment = EnvironmentDesc::File(EnvironmentFileDesc { path: "x.hdr".into(), intensity: 1.0, rotation_deg: 0.0, layer: None });
         assert!(variant(&file_lit, None, &Lighting::NoSun).unwrap_err().to_string().contains("reads x.hdr"));
         assert_eq!(Lighting::Probe("a/grace.hdr".into()).name(), "grace");
+        assert_eq!(Lighting::Band { low_deg: -10.0, high_deg: 20.0 }.name(), "band -10..20 deg");
+    }
+
+    #[test]
+    fn a_band_lights_exactly_its_elevations_and_bad_bands_are_refused() {
+        let env = band_environment(-10.0, 20.0);
+        for y in 0..env.height {
+            // Row centres at theta = pi (y + 1/2) / H from the zenith.
+            let elevation = 90.0 - 180.0 * (y as f64 + 0.5) / env.height as f64;
+            let expect = if (-10.0..20.0).contains(&elevation) { 1.0 } else { 0.0 };
+            assert!(env.texels[y * env.width..(y + 1) * env.width].iter().all(|t| *t == glam::Vec3::splat(expect)), "row {y} at {elevation} degrees");
+        }
+        // The top band reaches the zenith; the whole sky is a constant.
+        assert!(band_environment(60.0, 90.0).texels[..512].iter().all(|t| t.x == 1.0));
+        assert!(band_environment(-90.0, 90.0).texels.iter().all(|t| t.x == 1.0));
+        assert_eq!(parse_band("-10:20"), Ok((-10.0, 20.0)));
+        assert_eq!(parse_band(" 60 : 90 "), Ok((60.0, 90.0)));
+        for (bad, says) in [("10", "expected LOW:HIGH"), ("a:20", "\"a\" is not a number"), ("20:10", "LOW < HIGH"), ("-95:0", "-90 <="), ("0:nan", "not a number"), ("5:5", "LOW < HIGH")] {
+            let e = parse_band(bad).unwrap_err();
+            assert!(e.contains(says), "{bad}: {e}");
+        }
     }
 
     #[test]
