@@ -425,8 +425,10 @@ pub struct Session {
     baked: Option<Baked>,
     /// The calibrated skin visibility per vertex of the bake in use (empty for none).
     skin_visibility: Vec<f32>,
-    /// Its bent normal per vertex, in the pose it was baked in (empty for none).
+    /// Its bent normal per vertex, in the pose it was baked in (empty for none), and that pose's
+    /// frame.
     skin_bent: Vec<Vec3>,
+    skin_bent_frame: Option<u32>,
     /// The shadowed lights taken out of the environment (`env` is then the residual's
     /// prefilter); empty: the seed's method on the whole environment.
     lights: Vec<Light>,
@@ -518,7 +520,7 @@ impl Session {
                 (None, None)
             }
         };
-        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), skin_bent: Vec::new(), lights, shadows, rest_shadows: OnceLock::new(), skin_lobe: (0.0, OnceLock::new()), rest_skin }
+        Session { scene, plan, occlusion, env, planning: t.elapsed(), binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), skin_bent: Vec::new(), skin_bent_frame: None, lights, shadows, rest_shadows: OnceLock::new(), skin_lobe: (0.0, OnceLock::new()), rest_skin }
     }
 
     /// The lights of `scene` as written (only where it says `on`: a planned scene says), the
@@ -537,7 +539,7 @@ impl Session {
     /// measurements reuse one across variants of a scene).
     pub fn with_environment(scene: Scene, env: Prefiltered) -> Session {
         let (lights, _, shadows) = Self::lights_as_written(&scene);
-        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), skin_bent: Vec::new(), lights, shadows, rest_shadows: OnceLock::new(), skin_lobe: (0.0, OnceLock::new()), rest_skin: OnceLock::new() }
+        Session { scene, plan: None, occlusion: None, env: OnceLock::from(env), planning: Duration::ZERO, binding: OnceLock::new(), baked: None, skin_visibility: Vec::new(), skin_bent: Vec::new(), skin_bent_frame: None, lights, shadows, rest_shadows: OnceLock::new(), skin_lobe: (0.0, OnceLock::new()), rest_skin: OnceLock::new() }
     }
 
     /// The scene as planned.
@@ -627,6 +629,10 @@ impl Session {
     /// Shades with `attributes`, baked at `bake_frame` (`None`: the rest pose).
     pub fn use_bake(&mut self, attributes: Attributes, bake_frame: Option<u32>) {
         assert_eq!(attributes.len(), self.scene.hair.n_points(), "one attribute per CP");
+        // Bent normals were traced about the skin of the frame their bake was made at.
+        if self.skin_bent_frame != bake_frame {
+            self.skin_bent.clear();
+        }
         self.baked = Some(match &self.scene.motion {
             None => Baked::Still(attributes),
             Some(motion) => {
@@ -669,7 +675,7 @@ impl Session {
     /// density replaces the scene's rho).
     pub fn adopt(&mut self, bake: Bake, bake_frame: Option<u32>) {
         self.skin_visibility = bake.skin;
-        self.skin_bent = bake.skin_bent;
+        (self.skin_bent, self.skin_bent_frame) = (bake.skin_bent, bake_frame);
         let depth = if self.skin_visibility.is_empty() { 0.0 } else { bake.info.calibration.depth() };
         if depth != self.skin_lobe.0 {
             self.skin_lobe = (depth, OnceLock::new());

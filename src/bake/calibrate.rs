@@ -8,7 +8,7 @@
 //!   `V_skin = (1/pi) integral V(w) max(0, n.w) dw`; it is traced at every skin vertex
 //!   (`SKIN_VERTEX_RAYS` cosine-distributed rays each, smoothed over the vertex's triangles:
 //!   `skin_vertex_visibility`), and each vertex
-//!   is shaded with its own (`shading::shade_skin`): the skin a camera sees between strands is
+//!   is shaded with its own (`shading::prefiltering`): the skin a camera sees between strands is
 //!   where they are sparse, and one value for the whole skin (its mean) made that skin 14 %
 //!   (20,000 strands) to 35 % (60,000) too dark, against 8 % and 16 % per vertex.
 //!   The same rays give the skin's *lobe*: fur passes light along the normal and stops it near

@@ -242,9 +242,10 @@ pub fn encode(bake: &Bake) -> Vec<u8> {
     for v in &bake.skin {
         out.extend_from_slice(&v.to_le_bytes());
     }
-    // A bake without a bent normal per skin vertex (read from a version 1 file, or made by hand)
-    // is written with the normals' place held by zeros, which read back as "none".
-    let bent = bake.skin_bent.len() == bake.skin.len();
+    // A bake without bent normals (read from a version 1 file) is written with their place held
+    // by zeros, which read back as "none".
+    assert!(bake.skin_bent.is_empty() || bake.skin_bent.len() == bake.skin.len(), "a bent normal per skin vertex, or none");
+    let bent = !bake.skin_bent.is_empty();
     for k in 0..bake.skin.len() {
         let b = if bent { bake.skin_bent[k] } else { Vec3::ZERO };
         for v in [b.x, b.y, b.z] {
@@ -276,8 +277,9 @@ pub fn intact(bytes: &[u8]) -> bool {
 }
 
 /// Decodes and checks a bake; with `expected_scene`, also that it was baked from that scene.
-/// Checks, in order: length, magic, version, source, the length the counts imply, the
-/// checksum, the strand offsets, every value, and the scene hash.
+/// Checks, in order: length, magic, version, source, the length the counts imply (for the
+/// file's version), the checksum, the header's and the calibration's ranges, the strand offsets,
+/// every CP value, every skin visibility and (version 2) bent normal, and the scene hash.
 pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, BakeFileError> {
     if bytes.len() < HEADER_LEN + CHECKSUM_LEN {
         return Err(BakeFileError::TooShort(bytes.len()));
@@ -331,7 +333,8 @@ pub fn decode(bytes: &[u8], expected_scene: Option<&[u8; 32]>) -> Result<Bake, B
             density_cps: u32_at(bytes, 108),
             traced_moment: f32_at(bytes, 112),
             model_moment: f32_at(bytes, 116),
-            skin_depth: f32_at(bytes, 124),
+            // Reserved (zero) in version 1: the diffuse map.
+            skin_depth: if version == 1 { 0.0 } else { f32_at(bytes, 124) },
         },
     };
     // The header's numbers within the ranges a bake can have (a crafted file with a NaN density
@@ -443,6 +446,8 @@ mod tests {
     fn as_version_1(bytes: &[u8], skin_vertices: usize) -> Vec<u8> {
         let mut v1 = bytes[..bytes.len() - CHECKSUM_LEN - 12 * skin_vertices].to_vec();
         v1[8..12].copy_from_slice(&1u32.to_le_bytes());
+        // Reserved in version 1, and written as zero.
+        v1[124..128].fill(0);
         let sum = blake3::hash(&v1);
         v1.extend_from_slice(sum.as_bytes());
         v1
@@ -464,7 +469,15 @@ mod tests {
     fn a_version_1_file_reads_without_bent_normals() {
         let v1 = as_version_1(&encode(&sample()), 2);
         assert_eq!(v1.len(), 128 + 12 + 3 * 28 + 2 * 4 + 32);
-        assert_eq!(decode(&v1, None).unwrap(), Bake { skin_bent: vec![], ..sample() });
+        let mut expect = Bake { skin_bent: vec![], ..sample() };
+        expect.info.calibration.skin_depth = 0.0;
+        assert_eq!(decode(&v1, None).unwrap(), expect);
+        // Whatever a version 1 file holds in its reserved bytes, it is shaded with the diffuse map.
+        let mut odd = v1[..v1.len() - CHECKSUM_LEN].to_vec();
+        odd[124..128].copy_from_slice(&0.5f32.to_le_bytes());
+        let sum = blake3::hash(&odd);
+        odd.extend_from_slice(sum.as_bytes());
+        assert_eq!(decode(&odd, None).unwrap().info.calibration.depth(), 0.0);
         // Its length is checked as version 1's: the bent normals' bytes are no part of it.
         let padded = encode(&sample());
         let mut b = padded.clone();

@@ -21,7 +21,9 @@
 //!   Kajiya-Kay highlight, normalised so that a white furnace returns `c_s`.
 //!
 //! `V(d) = occlusion::visibility(N_O, h_O, d, rho, r)` is evaluated once per lookup, at the lobe's
-//! centre. Skin is Lambertian, `c_skin D(n) V(n)` with its own occlusion normal `n` at height `r`.
+//! centre. Skin is Lambertian, `c_skin D(n) V(n)` with its own occlusion normal `n` at height `r`;
+//! calibrated, `c_skin P(b) V_skin` with its traced visibility, through the lobe of a slab of fur
+//! about its traced bent normal b (`prefiltering`, `bake::calibrate::SkinCalibration`).
 //!
 //! The renderer asks a `Shader` for the colour of every tessellated hair point and skin vertex:
 //! `Prefiltering` is the seed's method above, `reference::Reference` its measuring stick (Monte

@@ -1,5 +1,6 @@
 //! The seed's shader: Kajiya-Kay over K shading normals against the prefiltered cube maps, each
-//! lookup weighted by the virtual-sphere visibility (`shade_hair`, `shade_skin`).
+//! lookup weighted by the virtual-sphere visibility (`shade_hair`, `shade_skin`); calibrated skin
+//! through the slab lobe's map about each vertex's bent normal (`Prefiltering::skin_bent`).
 //!
 //! Each strand's set of normals is turned by its own phase, `weyl(strand + 1) 2 pi / K` (a
 //! golden-ratio sequence over the strands), so that a sharp highlight falling between two of the K
