@@ -194,21 +194,29 @@ pub fn skin_depth(sum_v: f64, sum_v_cos: f64) -> f32 {
     (0.5 * (lo + hi)) as f32
 }
 
+/// Per vertex, `(sum_t A_t q_t, sum_t A_t)` over the triangles t it belongs to (`A_t` the area,
+/// `q_t = of_corners(the three corners' values)`), in f64; triangles naming a vertex beyond
+/// `values` are left out. What `smooth_over_triangles` and `smooth_vectors_over_triangles` share.
+fn area_sums<V: Copy, T: Copy + Default + std::ops::AddAssign + std::ops::Mul<f64, Output = T>>(mesh: &Mesh, values: &[V], of_corners: impl Fn([V; 3]) -> T) -> (Vec<T>, Vec<f64>) {
+    let mut sum = vec![T::default(); values.len()];
+    let mut weight = vec![0.0f64; values.len()];
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let (Some(&a), Some(&b), Some(&c)) = (values.get(tri[0] as usize), values.get(tri[1] as usize), values.get(tri[2] as usize)) else { continue };
+        let area = f64::from(mesh.area(t));
+        let q = of_corners([a, b, c]);
+        for &v in tri {
+            sum[v as usize] += q * area;
+            weight[v as usize] += area;
+        }
+    }
+    (sum, weight)
+}
+
 /// Per vertex, `sum_t A_t m_t / sum_t A_t` over the triangles t it belongs to (`A_t` the area,
 /// `m_t` the mean of the three corners' values): the vertex itself and its one-ring, weighted by
 /// area. A vertex of no triangle with area keeps its value. Preserves constants and the range.
 pub fn smooth_over_triangles(mesh: &Mesh, values: &[f32]) -> Vec<f32> {
-    let mut sum = vec![0.0f64; values.len()];
-    let mut weight = vec![0.0f64; values.len()];
-    for (t, tri) in mesh.triangles.iter().enumerate() {
-        let Some(corners) = tri.iter().map(|&v| values.get(v as usize).copied()).collect::<Option<Vec<f32>>>() else { continue };
-        let a = f64::from(mesh.area(t));
-        let mean = corners.iter().map(|&c| f64::from(c)).sum::<f64>() / 3.0;
-        for &v in tri {
-            sum[v as usize] += a * mean;
-            weight[v as usize] += a;
-        }
-    }
+    let (sum, weight) = area_sums(mesh, values, |c| c.iter().map(|&x| f64::from(x)).sum::<f64>() / 3.0);
     values.iter().zip(sum.iter().zip(&weight)).map(|(&v, (&s, &w))| if w > 0.0 { (s / w) as f32 } else { v }).collect()
 }
 
@@ -216,17 +224,7 @@ pub fn smooth_over_triangles(mesh: &Mesh, values: &[f32]) -> Vec<f32> {
 /// its triangles t (`s_t` the sum of the three corners' vectors), in f64. Only the direction is
 /// meant to be used; a vertex of no triangle with area keeps its vector.
 pub fn smooth_vectors_over_triangles(mesh: &Mesh, values: &[Vec3]) -> Vec<Vec3> {
-    let mut sum = vec![glam::DVec3::ZERO; values.len()];
-    let mut weight = vec![0.0f64; values.len()];
-    for (t, tri) in mesh.triangles.iter().enumerate() {
-        let Some(corners) = tri.iter().map(|&v| values.get(v as usize).copied()).collect::<Option<Vec<Vec3>>>() else { continue };
-        let a = f64::from(mesh.area(t));
-        let s: glam::DVec3 = corners.iter().map(|c| c.as_dvec3()).sum();
-        for &v in tri {
-            sum[v as usize] += a * s;
-            weight[v as usize] += a;
-        }
-    }
+    let (sum, weight) = area_sums(mesh, values, |c| c.iter().map(|v| v.as_dvec3()).sum::<glam::DVec3>());
     values.iter().zip(sum.iter().zip(&weight)).map(|(&v, (s, &w))| if w > 0.0 { s.as_vec3() } else { v }).collect()
 }
 
