@@ -32,17 +32,15 @@ fn uniform(h: u64) -> f64 {
     (h >> 11) as f64 / (1u64 << 53) as f64
 }
 
-/// `(1/pi) integral V max(0, n.w) dw` averaged over the skin by area, estimated independently of
-/// the calibration: triangles drawn by area with random numbers, uniform hemisphere directions
-/// weighted by the cosine, in f64.
-fn brute_force_skin(scene: &Scene, points: usize, rays: usize) -> f64 {
+/// Rays from points on the skin drawn by area with random numbers, `rays` directions uniform over
+/// each point's hemisphere: `visit(V, direction, cos theta)` for each, traced independently of
+/// the calibration.
+fn skin_rays(scene: &Scene, points: usize, rays: usize, mut visit: impl FnMut(f64, Vec3, f64)) {
     let (sb, hb) = bvhs(scene);
     let mesh = &scene.skin;
     let areas: Vec<f64> = (0..mesh.triangles.len()).map(|t| f64::from(mesh.area(t))).collect();
     let total: f64 = areas.iter().sum();
-    let extent = mesh.positions.iter().fold(0.0f32, |m, p| m.max(p.abs().max_element()));
-    let contact = transmittance::skin_contact(extent);
-    let (mut num, mut den) = (0.0f64, 0.0f64);
+    let contact = transmittance::skin_contact_of(mesh);
     for k in 0..points as u64 {
         let mut u = uniform(splitmix(k * 31 + 7)) * total;
         let t = areas.iter().position(|&a| {
@@ -61,11 +59,19 @@ fn brute_force_skin(scene: &Scene, points: usize, rays: usize) -> f64 {
             let r = (1.0 - z * z).max(0.0).sqrt();
             let d = frame * Vec3::new((r * phi.cos()) as f32, (r * phi.sin()) as f32, z as f32);
             let ray = Ray { origin: p, dir: d, tmin: contact, tmax: f32::INFINITY };
-            let v = transmittance::through_skin_and_hair(&sb, &hb, ray, contact, scene.hair_opacity, |_, _| false);
-            num += f64::from(v) * z;
-            den += z;
+            visit(f64::from(transmittance::through_skin_and_hair(&sb, &hb, ray, contact, scene.hair_opacity, |_, _| false)), d, z);
         }
     }
+}
+
+/// `(1/pi) integral V max(0, n.w) dw` averaged over the skin by area, estimated independently of
+/// the calibration (`skin_rays`, each weighted by its cosine), in f64.
+fn brute_force_skin(scene: &Scene, points: usize, rays: usize) -> f64 {
+    let (mut num, mut den) = (0.0f64, 0.0f64);
+    skin_rays(scene, points, rays, |v, _, z| {
+        num += v * z;
+        den += z;
+    });
     num / den
 }
 
@@ -83,37 +89,11 @@ fn the_calibrated_skin_visibility_matches_a_brute_force_trace() {
     }
 }
 
-/// `(1/pi) integral V(w) light(w) max(0, n.w) dw` averaged over the skin by area, by brute force:
-/// points drawn by area, directions uniform over the hemisphere (pdf 1/2pi), in f64.
+/// `(1/pi) integral V(w) light(w) max(0, n.w) dw` averaged over the skin by area, by brute force
+/// (`skin_rays`: directions uniform over the hemisphere, pdf 1/2pi), in f64.
 fn brute_force_skin_lit(scene: &Scene, points: usize, rays: usize, light: impl Fn(Vec3) -> f64) -> f64 {
-    let (sb, hb) = bvhs(scene);
-    let mesh = &scene.skin;
-    let areas: Vec<f64> = (0..mesh.triangles.len()).map(|t| f64::from(mesh.area(t))).collect();
-    let total: f64 = areas.iter().sum();
-    let contact = transmittance::skin_contact_of(mesh);
     let mut sum = 0.0f64;
-    for k in 0..points as u64 {
-        let mut u = uniform(splitmix(k * 31 + 7)) * total;
-        let t = areas.iter().position(|&a| {
-            u -= a;
-            u <= 0.0
-        });
-        let t = t.unwrap_or(areas.len() - 1);
-        let (a, b) = (uniform(splitmix(k * 31 + 8)) as f32, uniform(splitmix(k * 31 + 9)) as f32);
-        let s = a.sqrt();
-        let bary = Vec3::new(1.0 - s, s * (1.0 - b), s * b);
-        let (p, n) = (mesh.point(t, bary), mesh.smooth_normal(t, bary));
-        let frame = Quat::from_rotation_arc(Vec3::Z, n);
-        for j in 0..rays as u64 {
-            let z = uniform(splitmix((k << 20) ^ (j * 2 + 1)));
-            let phi = std::f64::consts::TAU * uniform(splitmix((k << 20) ^ (j * 2 + 2)));
-            let r = (1.0 - z * z).max(0.0).sqrt();
-            let d = frame * Vec3::new((r * phi.cos()) as f32, (r * phi.sin()) as f32, z as f32);
-            let ray = Ray { origin: p, dir: d, tmin: contact, tmax: f32::INFINITY };
-            let v = transmittance::through_skin_and_hair(&sb, &hb, ray, contact, scene.hair_opacity, |_, _| false);
-            sum += 2.0 * f64::from(v) * light(d) * z;
-        }
-    }
+    skin_rays(scene, points, rays, |v, d, z| sum += 2.0 * v * light(d) * z);
     sum / (points * rays) as f64
 }
 
