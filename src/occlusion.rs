@@ -150,7 +150,7 @@ pub fn visibility(n_o: Vec3, h_o: f32, l: Vec3, rho: f32, inner_radius: f32) -> 
 /// surface). Non-decreasing in `h_o` (a higher point has less material above it and, with a skin,
 /// a narrower shadow cone) and non-increasing in `rho`; the tests check both.
 pub fn mean_visibility(h_o: f32, rho: f32, inner_radius: f32) -> f32 {
-    sphere_moment(h_o, rho, inner_radius, false).clamp(0.0, 1.0) as f32
+    sphere_moments(h_o, rho, inner_radius, [0])[0].clamp(0.0, 1.0) as f32
 }
 
 /// The model's first moment of visibility about N_O: `(1/4pi) * integral V(w) (N_O . w) dw`
@@ -160,16 +160,26 @@ pub fn mean_visibility(h_o: f32, rho: f32, inner_radius: f32) -> f32 {
 /// [`mean_visibility`]. Range [0, 1/4]: the visibility never falls towards N_O, and the outward
 /// half contributes at most `(1/2) integral_0^1 mu dmu`.
 pub fn first_moment(h_o: f32, rho: f32, inner_radius: f32) -> f32 {
-    sphere_moment(h_o, rho, inner_radius, true).clamp(0.0, 0.25) as f32
+    sphere_moments(h_o, rho, inner_radius, [1])[0].clamp(0.0, 0.25) as f32
 }
 
-/// `(1/2) integral_{mu_min}^{1} mu^k exp(-rho t(mu)) dmu` for k = 0 or 1 (`first`), in f64.
-fn sphere_moment(h_o: f32, rho: f32, inner_radius: f32, first: bool) -> f64 {
+/// Both of the model's moments at once, `(mean_visibility, first_moment)`: one quadrature of
+/// the pair, each component to the same 1e-9 as alone (the panels are split until both have
+/// converged), for half the cost of the two calls (the density fit's curves need both at every
+/// height). Agrees with the two calls to within their tolerance (tested).
+pub fn mean_and_first_moment(h_o: f32, rho: f32, inner_radius: f32) -> (f32, f32) {
+    let [m0, m1] = sphere_moments(h_o, rho, inner_radius, [0, 1]);
+    (m0.clamp(0.0, 1.0) as f32, m1.clamp(0.0, 0.25) as f32)
+}
+
+/// `(1/2) integral_{mu_min}^{1} mu^k exp(-rho t(mu)) dmu` for each k of `powers` (0: the mean,
+/// 1: the first moment), in f64, one adaptive quadrature of all of them.
+fn sphere_moments<const N: usize>(h_o: f32, rho: f32, inner_radius: f32, powers: [u32; N]) -> [f64; N] {
     let h = f64::from(h_o.max(0.0).min(1.0));
     let rho = f64::from(clamp_rho(rho));
     let r = f64::from(clamp_radius(inner_radius));
     if r > 0.0 && h < r {
-        return 0.0;
+        return [0.0; N];
     }
     let mu_min = if r > 0.0 {
         let ratio = r / h;
@@ -178,12 +188,12 @@ fn sphere_moment(h_o: f32, rho: f32, inner_radius: f32, first: bool) -> f64 {
         -1.0
     };
     let one_minus_h2 = (1.0 - h) * (1.0 + h);
-    let integrand = |mu: f64| -> f64 {
+    let integrand = |mu: f64| -> [f64; N] {
         let b = h * mu;
         let root = (b * b + one_minus_h2).sqrt();
         let t = if b <= 0.0 { root - b } else { one_minus_h2 / (b + root) };
         let v = (-rho * t).exp();
-        if first { mu * v } else { v }
+        powers.map(|k| if k == 0 { v } else { mu * v })
     };
     let knee = one_minus_h2.sqrt();
     let mut breaks = vec![mu_min, 1.0, 0.0];
@@ -194,17 +204,30 @@ fn sphere_moment(h_o: f32, rho: f32, inner_radius: f32, first: bool) -> f64 {
     breaks.retain(|&x| x >= mu_min && x <= 1.0);
     breaks.sort_by(f64::total_cmp);
     breaks.dedup();
-    let mut total = 0.0;
+    let mut total = [0.0; N];
     for pair in breaks.windows(2) {
-        total += adaptive_simpson(&integrand, pair[0], pair[1], 1e-9, 40);
+        total = add(total, adaptive_simpson(&integrand, pair[0], pair[1], 1e-9, 40));
     }
-    0.5 * total
+    total.map(|t| 0.5 * t)
 }
 
-/// Adaptive Simpson quadrature of `f` over [a, b] to absolute tolerance `tol`.
-fn adaptive_simpson(f: &impl Fn(f64) -> f64, a: f64, b: f64, tol: f64, depth: u32) -> f64 {
+#[inline]
+fn add<const N: usize>(a: [f64; N], b: [f64; N]) -> [f64; N] {
+    std::array::from_fn(|k| a[k] + b[k])
+}
+
+/// Simpson's rule on a panel of width `6 sixth`, component by component:
+/// `sixth (f_a + 4 f_m + f_b)`.
+#[inline]
+fn simpson<const N: usize>(sixth: f64, fa: [f64; N], fm: [f64; N], fb: [f64; N]) -> [f64; N] {
+    std::array::from_fn(|k| sixth * (fa[k] + 4.0 * fm[k] + fb[k]))
+}
+
+/// Adaptive Simpson quadrature of `f` (N components at once) over [a, b] to absolute tolerance
+/// `tol` in every component.
+fn adaptive_simpson<const N: usize>(f: &impl Fn(f64) -> [f64; N], a: f64, b: f64, tol: f64, depth: u32) -> [f64; N] {
     if b <= a {
-        return 0.0;
+        return [0.0; N];
     }
     // Start from eight panels so that a narrow feature cannot hide between the first samples.
     let n = 8;
@@ -213,35 +236,34 @@ fn adaptive_simpson(f: &impl Fn(f64) -> f64, a: f64, b: f64, tol: f64, depth: u3
         .map(|i| {
             let (x0, x1) = (a + width * i as f64, a + width * (i + 1) as f64);
             let (f0, fm, f1) = (f(x0), f(0.5 * (x0 + x1)), f(x1));
-            let whole = (x1 - x0) / 6.0 * (f0 + 4.0 * fm + f1);
+            let whole = simpson((x1 - x0) / 6.0, f0, fm, f1);
             simpson_step(f, x0, x1, f0, fm, f1, whole, tol / n as f64, depth)
         })
-        .sum()
+        .fold([0.0; N], add)
 }
 
 #[allow(clippy::too_many_arguments)]
-fn simpson_step(
-    f: &impl Fn(f64) -> f64,
+fn simpson_step<const N: usize>(
+    f: &impl Fn(f64) -> [f64; N],
     a: f64,
     b: f64,
-    fa: f64,
-    fm: f64,
-    fb: f64,
-    whole: f64,
+    fa: [f64; N],
+    fm: [f64; N],
+    fb: [f64; N],
+    whole: [f64; N],
     tol: f64,
     depth: u32,
-) -> f64 {
+) -> [f64; N] {
     let m = 0.5 * (a + b);
     let (lm, rm) = (0.5 * (a + m), 0.5 * (m + b));
     let (flm, frm) = (f(lm), f(rm));
-    let left = (m - a) / 6.0 * (fa + 4.0 * flm + fm);
-    let right = (b - m) / 6.0 * (fm + 4.0 * frm + fb);
-    let delta = left + right - whole;
-    if depth == 0 || delta.abs() <= 15.0 * tol {
-        return left + right + delta / 15.0;
+    let left = simpson((m - a) / 6.0, fa, flm, fm);
+    let right = simpson((b - m) / 6.0, fm, frm, fb);
+    let delta: [f64; N] = std::array::from_fn(|k| left[k] + right[k] - whole[k]);
+    if depth == 0 || delta.iter().all(|d| d.abs() <= 15.0 * tol) {
+        return std::array::from_fn(|k| left[k] + right[k] + delta[k] / 15.0);
     }
-    simpson_step(f, a, m, fa, flm, fm, left, 0.5 * tol, depth - 1)
-        + simpson_step(f, m, b, fm, frm, fb, right, 0.5 * tol, depth - 1)
+    add(simpson_step(f, a, m, fa, flm, fm, left, 0.5 * tol, depth - 1), simpson_step(f, m, b, fm, frm, fb, right, 0.5 * tol, depth - 1))
 }
 
 #[cfg(test)]
@@ -311,5 +333,24 @@ mod tests {
             .sum::<f64>()
             / n as f64;
         assert!((f64::from(first_moment(h, rho, r)) - brute).abs() < 1e-4, "{} {brute}", first_moment(h, rho, r));
+    }
+
+    #[test]
+    fn the_paired_quadrature_agrees_with_the_two_alone() {
+        // One quadrature of both moments refines until both converge: each within the 1e-9 of
+        // the calls alone (plus the f32 rounding of both), over heights from the centre to the
+        // surface, thin to dense spheres, with and without a skin.
+        for rho in [0.0f32, 1.0 / 16.0, 2.0, 6.0, 64.0] {
+            for r in [0.0f32, 0.4, 0.9] {
+                for i in 0..=50 {
+                    let h = i as f32 / 50.0;
+                    let (mean, moment) = mean_and_first_moment(h, rho, r);
+                    let (m0, m1) = (mean_visibility(h, rho, r), first_moment(h, rho, r));
+                    let tol = |x: f32| 2e-9 + 2.0 * f32::EPSILON * x.abs();
+                    assert!((mean - m0).abs() <= tol(m0), "rho {rho} r {r} h {h}: mean {mean} against {m0}");
+                    assert!((moment - m1).abs() <= tol(m1), "rho {rho} r {r} h {h}: moment {moment} against {m1}");
+                }
+            }
+        }
     }
 }

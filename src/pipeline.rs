@@ -253,7 +253,7 @@ fn bake_input(input: &BakeInput, options: &BakeOptions, progress: &(dyn Fn(u64, 
             let refit: Vec<crate::bake::fit::Fit> = out.fraction.par_iter().map(|&f| fit.solve(f)).collect();
             out.attributes.h_o = refit.iter().map(|f| f.h_o).collect();
             out.residual = refit.iter().map(|f| f.residual).collect();
-            out.table_error = fit.table_error;
+            out.table_error = fit.table_error();
             (skin, skin_bent) = calibrate_skin(&mut info, input, skin_bvh, &hair_bvh);
         }
         let calibration = t_calibration.elapsed();

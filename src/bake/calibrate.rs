@@ -306,7 +306,7 @@ pub fn sample_points(n_points: usize, n: usize) -> Vec<u32> {
 #[allow(clippy::too_many_arguments)]
 pub fn skin_source(hair: &Hair, skin: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, params: &raytrace::Params, x: &[f32], normals: &[Vec3], cancel: &AtomicBool) -> Result<(HeightTable, DensityFit), Cancelled> {
     let points = sample_points(hair.n_points(), HEIGHT_CPS);
-    let out = raytrace::bake_points(hair, skin, skin_bvh, hair_bvh, params, &points, &|_, _| {}, cancel)?;
+    let out = raytrace::trace_points(hair, skin, skin_bvh, hair_bvh, params, &points, cancel)?;
     let samples: Vec<(f32, f32)> = points.iter().zip(&out.fraction).map(|(&i, &f)| (x[i as usize], f)).collect();
     let table = HeightTable::from_samples(&samples, HEIGHT_BINS);
     let moments: Vec<(f32, f32)> = points.iter().zip(&out.bent).map(|(&i, b)| (table.fraction(x[i as usize]), b.dot(normals[i as usize]))).collect();
@@ -372,7 +372,10 @@ impl MomentCurve {
         heights.dedup();
         let pairs: Vec<(f64, f64)> = heights
             .par_iter()
-            .map(|&h| (f64::from(crate::occlusion::mean_visibility(h, rho, r)), f64::from(crate::occlusion::first_moment(h, rho, r))))
+            .map(|&h| {
+                let (mean, moment) = crate::occlusion::mean_and_first_moment(h, rho, r);
+                (f64::from(mean), f64::from(moment))
+            })
             .collect();
         let mut means: Vec<f64> = pairs.iter().map(|p| p.0).collect();
         for i in 1..means.len() {
@@ -409,9 +412,10 @@ impl MomentCurve {
 /// Where the model can express the fractions, its moment at a given fraction grows with rho (a
 /// denser sphere needs a higher point for the same mean, and leans more). At small rho it cannot:
 /// dark fractions clamp to h = r, on the skin, whose shadow is a whole hemisphere, and the moment
-/// rises again. So the range is scanned at `DENSITY_STEPS` densities evenly in log rho, the
-/// crossing at the highest density (the expressive side) is bisected in log rho to 0.1 %, and
-/// without a crossing the scanned density nearest the traced moment is taken. Without samples,
+/// rises again. So the range is scanned at `DENSITY_STEPS` densities evenly in log rho, from the
+/// densest down as far as the first crossing (the one at the highest density, the expressive
+/// side), which is bisected in log rho to 0.1 %; without a crossing the scanned density nearest
+/// the traced moment is taken. Without samples,
 /// `rho` unchanged.
 pub fn fit_density(samples: &[(f32, f32)], inner_radius: f32, rho: f32) -> DensityFit {
     if samples.is_empty() {
@@ -420,11 +424,25 @@ pub fn fit_density(samples: &[(f32, f32)], inner_radius: f32, rho: f32) -> Densi
     let traced = samples.iter().map(|&(_, m)| f64::from(m)).sum::<f64>() / samples.len() as f64;
     let at = |log_rho: f32| MomentCurve::new(log_rho.exp(), inner_radius).mean(samples) - traced;
     let (lo, hi) = (DENSITY_RANGE.0.ln(), DENSITY_RANGE.1.ln());
-    let grid: Vec<(f32, f64)> = (0..DENSITY_STEPS).map(|i| lo + (hi - lo) * i as f32 / (DENSITY_STEPS - 1) as f32).map(|x| (x, at(x))).collect();
-    let crossing = grid.windows(2).rev().find(|w| w[0].1 < 0.0 && w[1].1 >= 0.0);
+    // Scanned from the densest down, and only as far as the first crossing, which is the
+    // highest one a whole scan finds (each curve costs some 150 quadratures).
+    let x_of = |i: usize| lo + (hi - lo) * i as f32 / (DENSITY_STEPS - 1) as f32;
+    let mut grid: Vec<(f32, f64)> = Vec::with_capacity(DENSITY_STEPS);
+    let mut crossing = None;
+    for i in (0..DENSITY_STEPS).rev() {
+        let point = (x_of(i), at(x_of(i)));
+        if let Some(&above) = grid.last() {
+            if point.1 < 0.0 && above.1 >= 0.0 {
+                crossing = Some((point.0, above.0));
+                break;
+            }
+        }
+        grid.push(point);
+    }
+    grid.reverse();
     let fitted = match crossing {
-        Some(w) => {
-            let (mut a, mut b) = (w[0].0, w[1].0);
+        Some((below, above)) => {
+            let (mut a, mut b) = (below, above);
             while b - a > 1e-3 {
                 let mid = 0.5 * (a + b);
                 if at(mid) < 0.0 { a = mid } else { b = mid }

@@ -20,10 +20,10 @@ use rayon::prelude::*;
 pub struct HeightFit {
     heights: Vec<f32>,
     values: Vec<f32>,
+    rho: f32,
     inner_radius: f32,
-    /// Largest |mean_visibility(fitted h_O) - fraction| over fractions the model can express,
-    /// measured at the midpoints of the grid (away from the jump at r).
-    pub table_error: f32,
+    /// `table_error`, measured on first use (as many quadratures again as the table's own).
+    table_error: std::sync::OnceLock<f32>,
 }
 
 /// A fitted height and how far the model at that height is from the measured fraction.
@@ -79,24 +79,30 @@ impl HeightFit {
         for i in 1..values.len() {
             values[i] = values[i].max(values[i - 1]);
         }
-        let mut fit = HeightFit { heights, values, inner_radius: r, table_error: 0.0 };
-        // Fit the model's exact value at the midpoint of every grid step and measure how far the
-        // model at the fitted height is from it: how well a fitted h_O reproduces a fraction.
-        // (Errors in h_O itself are unbounded where the model is flat, and harmless there.)
-        let fit_ref = &fit;
-        fit.table_error = (0..fit.heights.len() - 1)
-            .into_par_iter()
-            .filter_map(|i| {
-                let (h0, h1) = (fit_ref.heights[i], fit_ref.heights[i + 1]);
-                if r > 0.0 && h0 < r && h1 >= r {
-                    return None;
-                }
-                let mid = 0.5 * (h0 + h1);
-                let f = mean_visibility(mid, rho, r);
-                Some((mean_visibility(fit_ref.solve(f).h_o, rho, r) - f).abs())
-            })
-            .reduce(|| 0.0f32, f32::max);
-        fit
+        HeightFit { heights, values, rho, inner_radius: r, table_error: Default::default() }
+    }
+
+    /// Largest |mean_visibility(fitted h_O) - fraction| over fractions the model can express,
+    /// measured at the midpoints of the grid (away from the jump at r): how well a fitted h_O
+    /// reproduces a fraction. (Errors in h_O itself are unbounded where the model is flat, and
+    /// harmless there.) Measured once, when first asked for: the model's exact value at the
+    /// midpoint of every grid step, fitted back through the table.
+    pub fn table_error(&self) -> f32 {
+        *self.table_error.get_or_init(|| {
+            let (rho, r) = (self.rho, self.inner_radius);
+            (0..self.heights.len() - 1)
+                .into_par_iter()
+                .filter_map(|i| {
+                    let (h0, h1) = (self.heights[i], self.heights[i + 1]);
+                    if r > 0.0 && h0 < r && h1 >= r {
+                        return None;
+                    }
+                    let mid = 0.5 * (h0 + h1);
+                    let f = mean_visibility(mid, rho, r);
+                    Some((mean_visibility(self.solve(f).h_o, rho, r) - f).abs())
+                })
+                .reduce(|| 0.0f32, f32::max)
+        })
     }
 
     /// The model's fraction at the ends of its range: (h = 0, h = 1).

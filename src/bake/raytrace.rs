@@ -113,8 +113,41 @@ pub fn bake_points(
     progress: &(dyn Fn(u64, u64) + Sync),
     cancel: &AtomicBool,
 ) -> Result<Output, Cancelled> {
-    let directions = fibonacci_directions(params.rays.max(1));
     let fit = HeightFit::shared(params.occlusion.rho, params.occlusion.inner_radius);
+    let mut out = trace(hair, skin, skin_bvh, hair_bvh, params, points, Some(&fit), progress, cancel)?;
+    out.table_error = fit.table_error();
+    Ok(out)
+}
+
+/// `bake_points` without the h_O fit: every h_O and residual 0 and no table error, the rest
+/// (N_O, fractions, bent vectors, moments, counts) the same. For a calibration, which reads only
+/// what the rays measured (and then need not tabulate the model at the scene's density).
+#[allow(clippy::too_many_arguments)]
+pub fn trace_points(
+    hair: &Hair,
+    skin: &Mesh,
+    skin_bvh: &SkinBvh,
+    hair_bvh: &HairBvh,
+    params: &Params,
+    points: &[u32],
+    cancel: &AtomicBool,
+) -> Result<Output, Cancelled> {
+    trace(hair, skin, skin_bvh, hair_bvh, params, points, None, &|_, _| {}, cancel)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn trace(
+    hair: &Hair,
+    skin: &Mesh,
+    skin_bvh: &SkinBvh,
+    hair_bvh: &HairBvh,
+    params: &Params,
+    points: &[u32],
+    fit: Option<&HeightFit>,
+    progress: &(dyn Fn(u64, u64) + Sync),
+    cancel: &AtomicBool,
+) -> Result<Output, Cancelled> {
+    let directions = fibonacci_directions(params.rays.max(1));
     let owner = hair.strand_of_points();
     let total = points.len() as u64;
     let done = AtomicU64::new(0);
@@ -185,7 +218,7 @@ pub fn bake_points(
                 (bent - fraction * set_sum) / directions.len() as f32,
                 [0, 1].map(|h| (halves[h] - fraction * set_halves[h]) / ((directions.len() + 1 - h) / 2).max(1) as f32),
             );
-            let solved = fit.solve(fraction);
+            let solved = fit.map_or(super::fit::Fit { h_o: 0.0, residual: 0.0 }, |fit| fit.solve(fraction));
             // sum (V_k - f) d_k: the visibility-weighted direction without the direction set's own
             // small imbalance, which would otherwise give a fully open CP an arbitrary N_O.
             let bent = bent - fraction * set_sum;
@@ -214,7 +247,7 @@ pub fn bake_points(
     if cancel.load(Ordering::Relaxed) || results.iter().any(Option::is_none) {
         return Err(Cancelled);
     }
-    let mut out = Output { table_error: fit.table_error, rays: total * directions.len() as u64, ..Default::default() };
+    let mut out = Output { rays: total * directions.len() as u64, ..Default::default() };
     for cp in results.into_iter().flatten() {
         out.attributes.n_o.push(cp.n_o);
         out.attributes.h_o.push(cp.h_o);
