@@ -491,16 +491,22 @@ fn ladder_steps(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &Ato
         // The calibrated rest bakes (skin source, ray-traced), as the default path shoots them.
         for (rung_name, rest, rest_name) in [("rotated-raytrace", &calibrated[1], bake_name.as_str()), ("rotated-skin", &calibrated[0], "skin source")] {
             log(&format!("animated frame: rotated N_O ({rest_name})"))?;
-            let rest = rest.clone();
-            let t = Instant::now();
-            shot.adopt(rest, None);
-            let (image, _) = shot.frame(frame, &view, &quiet);
+            // A frame of a fraction of a second, where the machine's load moves one run by half:
+            // the median of `DEFAULT_PATH_RUNS`, as the default path's.
+            let Timed { value: image, seconds, .. } = median_of(DEFAULT_PATH_RUNS, || {
+                let rest = rest.clone();
+                let t = Instant::now();
+                shot.adopt(rest, None);
+                let (image, _) = shot.frame(frame, &view, &quiet);
+                let seconds = t.elapsed().as_secs_f64();
+                Timed { value: image, seconds, frame_seconds: seconds }
+            });
             rungs.push(Rung {
                 name: rung_name.into(),
                 method: "animated frame: N_O rotated from the calibrated rest bake".into(),
                 parameters: format!("{rest_name} at rest, twist {amplitude}, frame 23"),
-                seconds: t.elapsed().as_secs_f64(),
-                frame_seconds: t.elapsed().as_secs_f64(),
+                seconds,
+                frame_seconds: seconds,
                 error: compare(&image, &truth.0, &mask),
                 image,
                 against: 1,
@@ -531,15 +537,19 @@ fn ladder_steps(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &Ato
             log("animated frame: rotated N_O (ray-traced), lights + residual")?;
             let lit_scene = Scene { lights: crate::scene::desc::LightsDesc::On, ..shot.scene().clone() };
             let mut lit_shot = Session::new(lit_scene, &Planning::AsWritten);
-            let t = Instant::now();
-            lit_shot.adopt(calibrated[1].clone(), None);
-            let (image, _) = lit_shot.frame(frame, &view, &quiet);
+            let Timed { value: image, seconds, .. } = median_of(DEFAULT_PATH_RUNS, || {
+                let t = Instant::now();
+                lit_shot.adopt(calibrated[1].clone(), None);
+                let (image, _) = lit_shot.frame(frame, &view, &quiet);
+                let seconds = t.elapsed().as_secs_f64();
+                Timed { value: image, seconds, frame_seconds: seconds }
+            });
             rungs.push(Rung {
                 name: "rotated-raytrace-lights".into(),
                 method: "animated frame: N_O rotated from the calibrated rest bake, lights + residual".into(),
                 parameters: format!("{bake_name} at rest, twist {amplitude}, frame 23, {} shadowed lights", lit_shot.lights().len()),
-                seconds: t.elapsed().as_secs_f64(),
-                frame_seconds: t.elapsed().as_secs_f64(),
+                seconds,
+                frame_seconds: seconds,
                 error: compare(&image, &truth.0, &mask),
                 image,
                 against: 1,

@@ -57,7 +57,7 @@ pub fn ladder_tables(ladder: &Ladder) -> String {
         let (pixels, skin) = pixel_counts(ladder, against);
         let _ = writeln!(
             md,
-            "\nThe reference: {ref_seconds:.1} s; {pixels} hair and {skin} skin pixels; its own noise {:.1} % relative RMSE. The default path's rungs take the median of {} runs, the others one.\n",
+            "\nThe reference: {ref_seconds:.1} s; {pixels} hair and {skin} skin pixels; its own noise {:.1} % relative RMSE. The default path's rungs and the rotated frames take the median of {} runs, the others one.\n",
             100.0 * ladder.reference_noise,
             super::accuracy::DEFAULT_PATH_RUNS
         );
