@@ -165,15 +165,16 @@ pub fn first_moment(h_o: f32, rho: f32, inner_radius: f32) -> f32 {
 
 /// Both of the model's moments at once, `(mean_visibility, first_moment)`: one quadrature of
 /// the pair, each component to the same 1e-9 as alone (the panels are split until both have
-/// converged), for half the cost of the two calls (the density fit's curves need both at every
-/// height). Agrees with the two calls to within their tolerance (tested).
+/// converged), for about the cost of the dearer of the two calls (the density fit's curves need
+/// both at every height). Agrees with the two calls to within their tolerance (tested).
 pub fn mean_and_first_moment(h_o: f32, rho: f32, inner_radius: f32) -> (f32, f32) {
     let [m0, m1] = sphere_moments(h_o, rho, inner_radius, [0, 1]);
     (m0.clamp(0.0, 1.0) as f32, m1.clamp(0.0, 0.25) as f32)
 }
 
-/// `(1/2) integral_{mu_min}^{1} mu^k exp(-rho t(mu)) dmu` for each k of `powers` (0: the mean,
-/// 1: the first moment), in f64, one adaptive quadrature of all of them.
+/// `(1/2) integral_{mu_min}^{1} mu^k exp(-rho t(mu)) dmu` for each k of `powers`, each 0 (the
+/// mean) or 1 (the first moment; any other k counts as 1), in f64, one adaptive quadrature of
+/// all of them.
 fn sphere_moments<const N: usize>(h_o: f32, rho: f32, inner_radius: f32, powers: [u32; N]) -> [f64; N] {
     let h = f64::from(h_o.max(0.0).min(1.0));
     let rho = f64::from(clamp_rho(rho));

@@ -22,7 +22,8 @@ pub struct HeightFit {
     values: Vec<f32>,
     rho: f32,
     inner_radius: f32,
-    /// `table_error`, measured on first use (as many quadratures again as the table's own).
+    /// `table_error`, measured on first use (two quadratures per step of the table, about twice
+    /// the table's own).
     table_error: std::sync::OnceLock<f32>,
 }
 
@@ -90,8 +91,9 @@ impl HeightFit {
     pub fn table_error(&self) -> f32 {
         *self.table_error.get_or_init(|| {
             let (rho, r) = (self.rho, self.inner_radius);
+            // On one thread: a parallel loop inside `get_or_init` could, from a rayon worker,
+            // steal a task that waits on this same cell.
             (0..self.heights.len() - 1)
-                .into_par_iter()
                 .filter_map(|i| {
                     let (h0, h1) = (self.heights[i], self.heights[i + 1]);
                     if r > 0.0 && h0 < r && h1 >= r {
@@ -101,7 +103,7 @@ impl HeightFit {
                     let f = mean_visibility(mid, rho, r);
                     Some((mean_visibility(self.solve(f).h_o, rho, r) - f).abs())
                 })
-                .reduce(|| 0.0f32, f32::max)
+                .fold(0.0f32, f32::max)
         })
     }
 

@@ -145,8 +145,9 @@ pub struct Rung {
     pub against: usize,
 }
 
-/// Runs of each default-path rung: the one the targets judge takes about a second, where a
-/// shared machine's load moves a single run by a fifth, so its time is the median run's.
+/// Runs of each default-path rung and of each rotated animated frame: the one the targets judge
+/// takes about a second, a rotated frame a fraction of one, where a shared machine's load moves
+/// a single run by a fifth to a half, so its time is the median run's.
 pub const DEFAULT_PATH_RUNS: usize = 3;
 
 /// A value and the time it took (all of it, and its frame).
@@ -163,6 +164,19 @@ fn median_of<T>(runs: usize, mut f: impl FnMut() -> Timed<T>) -> Timed<T> {
     all.sort_by(|a, b| a.seconds.total_cmp(&b.seconds));
     let middle = all.len() / 2;
     all.swap_remove(middle)
+}
+
+/// What one more frame of a warm shot costs: `run` once untimed (what a shot makes once, for
+/// every frame after: its environment's prefilter, the bake's skin lobe), then the median of
+/// `DEFAULT_PATH_RUNS` timed runs (each the same deterministic frame).
+fn warm_median<T>(mut run: impl FnMut() -> T) -> Timed<T> {
+    run();
+    median_of(DEFAULT_PATH_RUNS, || {
+        let t = Instant::now();
+        let value = run();
+        let seconds = t.elapsed().as_secs_f64();
+        Timed { value, seconds, frame_seconds: seconds }
+    })
 }
 
 /// The ladder's configuration.
@@ -491,15 +505,9 @@ fn ladder_steps(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &Ato
         // The calibrated rest bakes (skin source, ray-traced), as the default path shoots them.
         for (rung_name, rest, rest_name) in [("rotated-raytrace", &calibrated[1], bake_name.as_str()), ("rotated-skin", &calibrated[0], "skin source")] {
             log(&format!("animated frame: rotated N_O ({rest_name})"))?;
-            // A frame of a fraction of a second, where the machine's load moves one run by half:
-            // the median of `DEFAULT_PATH_RUNS`, as the default path's.
-            let Timed { value: image, seconds, .. } = median_of(DEFAULT_PATH_RUNS, || {
-                let rest = rest.clone();
-                let t = Instant::now();
-                shot.adopt(rest, None);
-                let (image, _) = shot.frame(frame, &view, &quiet);
-                let seconds = t.elapsed().as_secs_f64();
-                Timed { value: image, seconds, frame_seconds: seconds }
+            let Timed { value: image, seconds, .. } = warm_median(|| {
+                shot.adopt(rest.clone(), None);
+                shot.frame(frame, &view, &quiet).0
             });
             rungs.push(Rung {
                 name: rung_name.into(),
@@ -537,12 +545,9 @@ fn ladder_steps(scene: &Scene, config: &Config, log: &dyn Fn(&str), cancel: &Ato
             log("animated frame: rotated N_O (ray-traced), lights + residual")?;
             let lit_scene = Scene { lights: crate::scene::desc::LightsDesc::On, ..shot.scene().clone() };
             let mut lit_shot = Session::new(lit_scene, &Planning::AsWritten);
-            let Timed { value: image, seconds, .. } = median_of(DEFAULT_PATH_RUNS, || {
-                let t = Instant::now();
+            let Timed { value: image, seconds, .. } = warm_median(|| {
                 lit_shot.adopt(calibrated[1].clone(), None);
-                let (image, _) = lit_shot.frame(frame, &view, &quiet);
-                let seconds = t.elapsed().as_secs_f64();
-                Timed { value: image, seconds, frame_seconds: seconds }
+                lit_shot.frame(frame, &view, &quiet).0
             });
             rungs.push(Rung {
                 name: "rotated-raytrace-lights".into(),
