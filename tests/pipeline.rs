@@ -380,26 +380,34 @@ fn a_progress_report_that_unwinds_stops_the_frame_at_once() {
     let (all_hair, all_skin) = (whole.hair.load(Ordering::Relaxed), whole.skin.load(Ordering::Relaxed));
     assert_eq!(all_hair, stats.shaded_vertices);
     assert!(all_hair > 1000 && all_skin > 1000, "{all_hair} {all_skin}");
-    for stop_at in [Stage::Skin, Stage::Raster, Stage::Shade] {
-        let reports = Mutex::new(Vec::new());
-        let progress = |stage: Stage, done: u64, total: u64| {
-            reports.lock().unwrap().push((stage, done, total));
-            if stage == stop_at {
-                std::panic::resume_unwind(Box::new(Stop));
+    // On one thread the work done before the stop is a property of the code alone; on two, the
+    // other thread shades on until it sees the stop, however long the machine's scheduler keeps
+    // the reporting thread from setting it (a loaded host once let 9,102 of 24,576 skin
+    // vertices through), so there only what follows from the stages' order is asserted.
+    for threads in [1, 2] {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        for stop_at in [Stage::Skin, Stage::Raster, Stage::Shade] {
+            let reports = Mutex::new(Vec::new());
+            let progress = |stage: Stage, done: u64, total: u64| {
+                reports.lock().unwrap().push((stage, done, total));
+                if stage == stop_at {
+                    std::panic::resume_unwind(Box::new(Stop));
+                }
+            };
+            let counting = Counting::default();
+            let out = pool.install(|| std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| draw(&geometry, &attributes, &scene.view, &counting, &progress))));
+            let payload = out.err().unwrap_or_else(|| panic!("a draw stopped at {stop_at:?} came back"));
+            assert!(payload.is::<Stop>(), "stopped at {stop_at:?}: another panic came out");
+            let reports = reports.into_inner().unwrap();
+            let first = reports.iter().position(|r| r.0 == stop_at).unwrap();
+            assert_eq!(first, reports.len() - 1, "stopped at {stop_at:?}, reports went on: {reports:?}");
+            let (hair, skin) = (counting.hair.load(Ordering::Relaxed), counting.skin.load(Ordering::Relaxed));
+            let at_once = threads == 1;
+            match stop_at {
+                Stage::Skin => assert!(hair == 0 && (!at_once || skin < all_skin / 4), "{threads} threads: {hair} {skin} of {all_skin}"),
+                Stage::Raster => assert!(hair == 0 && skin == all_skin, "{threads} threads: {hair} {skin}"),
+                Stage::Shade => assert!((!at_once || hair < all_hair / 4) && skin == all_skin, "{threads} threads: {hair} of {all_hair}, {skin}"),
             }
-        };
-        let counting = Counting::default();
-        let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| draw(&geometry, &attributes, &scene.view, &counting, &progress)));
-        let payload = out.err().unwrap_or_else(|| panic!("a draw stopped at {stop_at:?} came back"));
-        assert!(payload.is::<Stop>(), "stopped at {stop_at:?}: another panic came out");
-        let reports = reports.into_inner().unwrap();
-        let first = reports.iter().position(|r| r.0 == stop_at).unwrap();
-        assert_eq!(first, reports.len() - 1, "stopped at {stop_at:?}, reports went on: {reports:?}");
-        let (hair, skin) = (counting.hair.load(Ordering::Relaxed), counting.skin.load(Ordering::Relaxed));
-        match stop_at {
-            Stage::Skin => assert!(hair == 0 && skin < all_skin / 4, "{hair} {skin} of {all_skin}"),
-            Stage::Raster => assert!(hair == 0 && skin == all_skin, "{hair} {skin}"),
-            Stage::Shade => assert!(hair < all_hair / 4 && skin == all_skin, "{hair} of {all_hair}, {skin}"),
         }
     }
     // And a draw not stopped shades and draws all of it again, the same.
