@@ -306,7 +306,7 @@ pub fn sample_points(n_points: usize, n: usize) -> Vec<u32> {
 #[allow(clippy::too_many_arguments)]
 pub fn skin_source(hair: &Hair, skin: &Mesh, skin_bvh: &SkinBvh, hair_bvh: &HairBvh, params: &raytrace::Params, x: &[f32], normals: &[Vec3], cancel: &AtomicBool) -> Result<(HeightTable, DensityFit), Cancelled> {
     let points = sample_points(hair.n_points(), HEIGHT_CPS);
-    let out = raytrace::trace_points(hair, skin, skin_bvh, hair_bvh, params, &points, cancel)?;
+    let out = raytrace::trace_points(hair, skin, skin_bvh, hair_bvh, params, &points, None, &|_, _| {}, cancel)?;
     let samples: Vec<(f32, f32)> = points.iter().zip(&out.fraction).map(|(&i, &f)| (x[i as usize], f)).collect();
     let table = HeightTable::from_samples(&samples, HEIGHT_BINS);
     let moments: Vec<(f32, f32)> = points.iter().zip(&out.bent).map(|(&i, b)| (table.fraction(x[i as usize]), b.dot(normals[i as usize]))).collect();

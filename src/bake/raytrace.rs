@@ -114,29 +114,17 @@ pub fn bake_points(
     cancel: &AtomicBool,
 ) -> Result<Output, Cancelled> {
     let fit = HeightFit::shared(params.occlusion.rho, params.occlusion.inner_radius);
-    let mut out = trace(hair, skin, skin_bvh, hair_bvh, params, points, Some(&fit), progress, cancel)?;
+    let mut out = trace_points(hair, skin, skin_bvh, hair_bvh, params, points, Some(&fit), progress, cancel)?;
     out.table_error = fit.table_error();
     Ok(out)
 }
 
-/// `bake_points` without the h_O fit: every h_O and residual 0 and no table error, the rest
-/// (N_O, fractions, bent vectors, moments, counts) the same. For a calibration, which reads only
-/// what the rays measured (and then need not tabulate the model at the scene's density).
+/// `bake_points` with h_O fitted through `fit`; without one (`None`) every h_O and residual is
+/// 0, the rest (N_O, fractions, bent vectors, moments, counts) the same: for a calibration, which
+/// reads only what the rays measured (and then need not tabulate the model at the scene's
+/// density). The table error is left 0 either way.
 #[allow(clippy::too_many_arguments)]
 pub fn trace_points(
-    hair: &Hair,
-    skin: &Mesh,
-    skin_bvh: &SkinBvh,
-    hair_bvh: &HairBvh,
-    params: &Params,
-    points: &[u32],
-    cancel: &AtomicBool,
-) -> Result<Output, Cancelled> {
-    trace(hair, skin, skin_bvh, hair_bvh, params, points, None, &|_, _| {}, cancel)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn trace(
     hair: &Hair,
     skin: &Mesh,
     skin_bvh: &SkinBvh,
