@@ -1411,6 +1411,13 @@ fn a_bakes_ladder_is_queued_like_a_bake_and_returns_its_rungs() {
         let refused = server.post_json(&format!("/v1/bakes/{big_id}/ladder"), &format!(r#"{{"truth_samples": {asked}}}"#)).problem(400);
         assert!(refused.contains(told), "{refused}");
     }
+    // Its bakes trace every CP, so a groom of more than 1.2 M CPs is refused too (a tiny image
+    // passes the pixel bound), its count named. 5,000 strands of 250 CPs: 1.25 M.
+    let dense = r#"{"scene": {"image": {"width": 32, "height": 24}, "hair": {"groom": {"strands": 5000, "cps_per_strand": 250}}}, "source": "skin"}"#;
+    let dense_id = server.post_json("/v1/bakes", dense).body_json()["id"].as_str().unwrap().to_string();
+    assert_eq!(server.wait(&dense_id)["state"], "succeeded");
+    let refused = server.post_json(&format!("/v1/bakes/{dense_id}/ladder"), r#"{"truth_samples": 8, "quick": true}"#).problem(400);
+    assert!(refused.contains("this scene has 1250000 control points, more than a ladder may bake (1200000"), "{refused}");
     // Queued: its own record, watched like a bake.
     let asked = server.post_json(&route, r#"{"truth_samples": 8, "quick": true}"#);
     assert_eq!(asked.status, 202, "{}", String::from_utf8_lossy(&asked.body));

@@ -691,6 +691,22 @@ const LADDER_DEFAULT_SAMPLES: u32 = 64;
 /// the reference's cost grows with both, and a ladder holds the bake worker while it runs, so a
 /// 4096-pixel frame at 1,024 samples (two days here) would stop every bake behind it.
 const LADDER_PIXEL_SAMPLES: u64 = 1024 * 768 * 64;
+/// At most this many CPs in a ladder's scene (twice the built-in groom): its ray-traced bakes
+/// trace every CP (`accuracy::Config::bake_rays`, 320 rays a CP in all: about two minutes for
+/// the built-in groom here), and a groom of the ten million a bake may have would hold the
+/// worker for hours. A groom's count is checked here, a file's when the ladder starts
+/// (`ladder_cap`).
+pub(super) const LADDER_CONTROL_POINTS: u64 = 1_200_000;
+
+/// Why a scene of `cps` CPs may not be measured by a ladder (`LADDER_CONTROL_POINTS`).
+pub(super) fn ladder_cap(cps: u64) -> Result<(), String> {
+    if cps > LADDER_CONTROL_POINTS {
+        return Err(format!(
+            "this scene has {cps} control points, more than a ladder may bake ({LADDER_CONTROL_POINTS}: its ray-traced bakes trace every one); measure it with fewer strands"
+        ));
+    }
+    Ok(())
+}
 
 /// The ladder request of bake `of` (its own request `base`) that `q` asks for, and its id.
 fn ladder_job(base: &BakeJob, of: &str, q: &LadderQuery) -> Result<(BakeJob, String), Response> {
@@ -715,6 +731,11 @@ fn ladder_job(base: &BakeJob, of: &str, q: &LadderQuery) -> Result<(BakeJob, Str
             "invalid ladder request",
             format!("truth_samples: a {width}x{height} frame at {truth_samples} samples per point is more than a ladder may trace ({LADDER_PIXEL_SAMPLES} pixel samples); {advice}"),
         ));
+    }
+    if let crate::scene::desc::HairDesc::Groom(g) = &base.scene.hair {
+        if let Err(why) = ladder_cap(u64::from(g.strands) * u64::from(g.cps_per_strand)) {
+            return Err(problem(StatusCode::BAD_REQUEST, "invalid ladder request", why));
+        }
     }
     let measure = super::Measure { of: of.to_string(), truth_samples, quick: q.quick.unwrap_or(false) };
     let job = BakeJob { code: super::CODE.to_string(), measure: Some(measure), ..base.clone() };

@@ -736,6 +736,8 @@ fn store_retrying(shared: &Shared, progress: &Progress, what: &str, put: impl Fn
 /// rungs as `api::ladder_json` writes them. Progress counts the ladder's steps.
 fn run_ladder(shared: &Shared, id: &str, job: &BakeJob, measure: &Measure, progress: &Progress) -> Result<(), BakeEnd> {
     let scene = scene_of(shared, id, job)?;
+    // A groom's count was checked when the ladder was asked for; a file's is known only now.
+    api::ladder_cap(scene.hair.n_points() as u64).map_err(BakeEnd::Failed)?;
     let config = measure.config();
     let total = crate::measure::accuracy::steps(&config) + 1;
     progress.total.store(total, Ordering::Relaxed);
