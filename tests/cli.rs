@@ -228,13 +228,13 @@ fn plan_prints_a_table_and_json_and_render_follows_it() {
     let out = hairbake(&["plan", "--strands", "500"], dir.path());
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let table = String::from_utf8_lossy(&out.stdout);
-    for effect in ["occlusion source", "inner sphere (skin)", "calibration", "specular", "environment prefilter", "shading normals", "lights", "rotation step", "reference"] {
+    for effect in ["occlusion source", "inner sphere (skin)", "calibration", "specular", "environment prefilter", "shading normals", "lights", "light near the fur's horizon", "rotation step", "reference"] {
         assert!(table.contains(&format!("| {effect} |")), "{effect} missing:\n{table}");
     }
     let out = hairbake(&["plan", "--strands", "500", "--json"], dir.path());
     let plan: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let k = plan["normals"].as_u64().unwrap();
-    assert_eq!(plan["choices"].as_array().unwrap().len(), 9);
+    assert_eq!(plan["choices"].as_array().unwrap().len(), 10);
     // render follows the plan and says so; --normals overrides it; --no-plan plans nothing.
     let out = hairbake(&["render", "--strands", "500", "--width", "64", "--height", "48", "--out", "f"], dir.path());
     let text = String::from_utf8_lossy(&out.stdout);

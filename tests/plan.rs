@@ -293,3 +293,36 @@ fn a_plan_is_a_function_of_its_inputs_not_of_the_machines_load() {
     let expect = d * hairbake::plan::cost::PREFILTER_DIFFUSE_TERM + s * hairbake::plan::cost::PREFILTER_SPECULAR_TERM;
     assert_eq!(prefilter.cost_seconds, expect);
 }
+
+#[test]
+fn light_near_the_furs_horizon_is_claimed_as_the_virtual_spheres_error() {
+    // The torus's visible fur faces up and towards the camera: white light from just above the
+    // horizon gives it its horizon, light from the zenith its zenith.
+    let band = |lo: f32, hi: f32| {
+        let mut scene = small("");
+        scene.environment = hairbake::environment::LatLong::from_fn(256, 128, |d| {
+            let e = d.z.clamp(-1.0, 1.0).asin().to_degrees();
+            if e >= lo && e < hi { Vec3::ONE } else { Vec3::ZERO }
+        });
+        let (p, _) = plan(&scene, &Request::default());
+        choice(&p, "light near the fur's horizon").clone()
+    };
+    let (horizon, zenith) = (band(0.0, 10.0), band(70.0, 90.0));
+    let (h, z) = (horizon.tolerance.unwrap(), zenith.tolerance.unwrap());
+    assert!(h > z + 0.02 && h > 0.05, "horizon {h}, zenith {z}");
+    // Between the two bands' own measured errors (the fur's normals are spread about +z).
+    assert!(h <= hairbake::plan::grazing::BANDS[1].2 && z >= hairbake::plan::grazing::BANDS[5].2 * 0.5, "horizon {h}, zenith {z}");
+    assert!(horizon.reason.contains("within 10 degrees of its horizon") && horizon.reason.contains("100 % of the light is shaded by the virtual sphere"), "{}", horizon.reason);
+    // The built-in sky's sun is shaded apart (its shadows traced): only the rest is claimed.
+    let sky = plan(&small(""), &Request::default()).0;
+    let c = choice(&sky, "light near the fur's horizon");
+    assert!(c.reason.contains("% of the light is shaded by the virtual sphere") && !c.reason.contains("100 % of the light"), "{}", c.reason);
+    // Hair with no skin facing the camera: nothing to estimate, and it says so.
+    let mut bare = small("");
+    bare.skin.positions.clear();
+    bare.skin.triangles.clear();
+    bare.skin.normals.clear();
+    let p = plan(&bare, &Request::default()).0;
+    let c = choice(&p, "light near the fur's horizon");
+    assert!(c.tolerance.is_none() && c.reason.contains("nothing to estimate"), "{c:?}");
+}

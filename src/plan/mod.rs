@@ -33,6 +33,10 @@
 //!   where it leaves them to the virtual sphere, which cannot shadow them. The scene may force
 //!   it on or off; `Plan::apply` writes the decision into the scene (`on` or `off`), so a session
 //!   of the planned scene as written shades the same lights.
+//! - **Light near the fur's horizon**: no decision, a claim (`grazing`): the calibrated virtual
+//!   sphere passes light within ten degrees of N_O's horizon more easily than fur does, so the
+//!   band errors `bench split --band` measured are weighted by where the light the sphere
+//!   shades reaches the fur the camera sees.
 //! - **Reference**: only when asked.
 //!
 //! Costs are estimates from per-unit times measured on the development machine (2 cores, see
@@ -56,6 +60,7 @@ use serde::Serialize;
 use std::time::Instant;
 
 pub mod cache;
+pub mod grazing;
 
 /// Seconds per unit on the development machine (2 cores, all threads busy).
 pub mod cost {
@@ -913,6 +918,7 @@ pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cach
     });
 
     choices.push(light_choice);
+    choices.push(grazing_choice(scene, skin_bvh, residual.as_ref(), inner_radius));
 
     // Rotation.
     let rotation = scene.motion.is_some();
@@ -949,6 +955,34 @@ pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cach
         shadows,
     };
     (plan, env)
+}
+
+/// The claim for light near the horizon of the fur the camera sees (`grazing`): what the
+/// virtual sphere does not model, whatever the source. `residual`: the map it shades where the
+/// lights are shaded apart; `inner_radius` the planned one.
+fn grazing_choice(scene: &Scene, skin_bvh: &SkinBvh, residual: Option<&LatLong>, inner_radius: f32) -> Choice {
+    let normals = grazing::facing_normals(&scene.hair, &scene.skin, skin_bvh, scene.view.camera.eye);
+    let found = grazing::grazing(&scene.environment, residual.unwrap_or(&scene.environment), &normals, &occlusion::Params { inner_radius, ..scene.occlusion });
+    let effect = "light near the fur's horizon".to_string();
+    match found {
+        Some(g) => {
+            let pct = |b: usize| 100.0 * grazing::BANDS[b].2;
+            Choice {
+                effect,
+                decision: "the virtual sphere's".into(),
+                reason: format!(
+                    "{:.0} % of what the light the virtual sphere shades gives the fur facing the camera arrives within 10 degrees of its horizon (about the skin normals at its roots), where the model passes more light than fur does (measured by band: {:.0} % too bright from 10 degrees below it, {:.0} % from 10 above); {:.0} % of the light is shaded by the virtual sphere",
+                    100.0 * g.near_horizon(),
+                    pct(1),
+                    pct(2),
+                    100.0 * g.shaded
+                ),
+                cost_seconds: 0.0,
+                tolerance: Some(g.claim),
+            }
+        }
+        None => Choice { effect, decision: "none".into(), reason: "no skin facing the camera under the hair, or no light reaching it: nothing to estimate".into(), cost_seconds: 0.0, tolerance: None },
+    }
 }
 
 /// The environment half: probes against the exact model integral, the specular decision, and
