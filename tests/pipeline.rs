@@ -378,8 +378,10 @@ fn a_progress_report_that_unwinds_stops_the_frame_at_once() {
     let whole = Counting::default();
     let (frame, stats) = draw(&geometry, &attributes, &scene.view, &whole, &|_, _, _| {});
     let (all_hair, all_skin) = (whole.hair.load(Ordering::Relaxed), whole.skin.load(Ordering::Relaxed));
-    assert_eq!(all_hair, stats.shaded_vertices);
-    assert!(all_hair > 1000 && all_skin > 1000, "{all_hair} {all_skin}");
+    assert_eq!((all_hair, all_skin), (stats.shaded_vertices, stats.shaded_skin_vertices));
+    // Only the skin vertices a fragment that shows reads are shaded: fewer than all of them
+    // (the torus's far side and its underside face away), but many at 4,000 strands.
+    assert!(all_hair > 1000 && all_skin > 1000 && all_skin < scene.skin.positions.len() as u64, "{all_hair} {all_skin}");
     // On one thread the work done before the stop is a property of the code alone; on two, the
     // other thread shades on until it sees the stop, however long the machine's scheduler keeps
     // the reporting thread from setting it (a loaded host once let 9,102 of 24,576 skin
@@ -403,9 +405,10 @@ fn a_progress_report_that_unwinds_stops_the_frame_at_once() {
             assert_eq!(first, reports.len() - 1, "stopped at {stop_at:?}, reports went on: {reports:?}");
             let (hair, skin) = (counting.hair.load(Ordering::Relaxed), counting.skin.load(Ordering::Relaxed));
             let at_once = threads == 1;
+            // The stages run in order: raster (cover), skin, shade (the hair).
             match stop_at {
+                Stage::Raster => assert!(hair == 0 && skin == 0, "{threads} threads: {hair} {skin}"),
                 Stage::Skin => assert!(hair == 0 && (!at_once || skin < all_skin / 4), "{threads} threads: {hair} {skin} of {all_skin}"),
-                Stage::Raster => assert!(hair == 0 && skin == all_skin, "{threads} threads: {hair} {skin}"),
                 Stage::Shade => assert!((!at_once || hair < all_hair / 4) && skin == all_skin, "{threads} threads: {hair} of {all_hair}, {skin}"),
             }
         }

@@ -41,7 +41,7 @@ pub const BANDS: [(f32, f32, f64); 6] = [
 pub const TOP: f32 = 0.9;
 
 /// Width of the copy of the environment the shares are summed over (half as many rows: 2.8
-/// degrees each).
+/// degrees each; at 3.75 a band's share was off by 0.02 where the row across its edge falls).
 const WIDTH: usize = 128;
 
 /// Where the light the virtual sphere shades arrives about the fur's normals.
@@ -62,6 +62,9 @@ impl Grazing {
         self.shares[1] + self.shares[2]
     }
 }
+
+/// Intervals of the table of the model's visibility over mu.
+const MU_STEPS: usize = 2048;
 
 /// Strand roots sampled for `facing_normals`.
 pub const ROOTS: usize = 256;
@@ -113,14 +116,24 @@ pub fn grazing(whole: &LatLong, shaded: &LatLong, normals: &[(Vec3, f32)], model
         return None;
     }
     let upper = BANDS.map(|(_, hi, _)| hi.to_radians().sin());
+    // The visibility at height TOP depends on mu = n . d alone: tabulated once over mu in
+    // [-1, 1] (`MU_STEPS` intervals, the nearest node taken).
+    let occluder = model.occluder(Vec3::Z, TOP);
+    let table: Vec<f32> = (0..=MU_STEPS)
+        .map(|i| {
+            let mu = -1.0 + 2.0 * i as f32 / MU_STEPS as f32;
+            occluder.visibility(Vec3::new((1.0 - mu * mu).max(0.0).sqrt(), 0.0, mu))
+        })
+        .collect();
+    let visibility = |mu: f32| table[(((mu.clamp(-1.0, 1.0) + 1.0) * 0.5 * MU_STEPS as f32).round() as usize).min(MU_STEPS)];
     let sums = normals
         .par_iter()
         .filter(|(_, w)| *w > 0.0)
         .map(|&(n, w)| {
-            let occluder = model.occluder(n, TOP);
             let mut per = [0.0f64; 6];
             for &(d, p) in &texels {
-                per[band(n.dot(d), &upper)] += p * f64::from(occluder.visibility(d));
+                let mu = n.dot(d);
+                per[band(mu, &upper)] += p * f64::from(visibility(mu));
             }
             per.map(|s| s * f64::from(w))
         })

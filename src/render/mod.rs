@@ -1,8 +1,8 @@
 //! Drawing a frame: tessellate the strands, rasterise them with the skin (`raster::cover`: the
 //! fragments that show in front of each pixel's opaque point), ask a `shading::Shader` for the
-//! colour of the skin vertices and of the tessellated points those fragments read (about half on
-//! the default frame: the rest are behind the skin or under denser fur), and composite
-//! (`raster::resolve`). Which fragments show never depends on colour, so the frame is the one
+//! colour of the skin vertices and of the tessellated points those fragments read (about half
+//! the hair points on the default frame, and a sixth of the skin vertices: the rest are behind
+//! the skin, under denser fur or facing away), and composite (`raster::resolve`). Which fragments show never depends on colour, so the frame is the one
 //! shading every point would give, bit for bit.
 //!
 //! Each span between two CPs is split into `tessellation` pieces along the Catmull-Rom curve;
@@ -36,10 +36,11 @@ pub struct Frame {
     pub pixels: Vec<[f32; 4]>,
 }
 
-/// The stages that report progress.
+/// The stages that report progress, in the order a draw runs them: `Raster` (the cover pass),
+/// `Skin` (the skin vertices a fragment that shows reads, `Shader::skin`), `Shade` (the hair
+/// points, likewise); the composite after them does not report.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Stage {
-    /// Skin vertices coloured (`Shader::skin`).
     Skin,
     Shade,
     Raster,
@@ -102,6 +103,8 @@ pub struct RenderStats {
     pub hair_vertices: u64,
     /// Hair vertices shaded: those a visible fragment reads (the rest are hidden).
     pub shaded_vertices: u64,
+    /// Skin vertices shaded: those a visible fragment reads.
+    pub shaded_skin_vertices: u64,
     pub hair_segments: u64,
     pub hair_fragments: u64,
     pub skin_pixels: u64,
@@ -188,38 +191,22 @@ pub fn draw(
         }
     }
     strand_starts.push(hair.len());
-    let (n_skin, skin_done) = (geometry.skin.positions.len() as u64, AtomicU64::new(0));
     let skin: Vec<Option<raster::SkinVertex>> = geometry
         .skin
         .positions
         .par_iter()
-        .zip(&geometry.skin.normals)
-        .enumerate()
-        .map(|(i, (&p, &n))| {
-            let d = skin_done.fetch_add(1, Ordering::Relaxed) + 1;
-            if d == 1 || d % SKIN_REPORT == 0 || d == n_skin {
-                reporter.report(Stage::Skin, d, n_skin);
-            }
-            if reporter.stopped() {
-                return None;
-            }
-            let (x, y, depth) = proj.project(p)?;
-            let colour = shader.skin(i, p, n);
-            Some(raster::SkinVertex { xy: Vec2::new(x, y), depth, colour })
-        })
+        .map(|&p| proj.project(p).map(|(x, y, depth)| raster::SkinVertex { xy: Vec2::new(x, y), depth }))
         .collect();
-    reporter.finish();
     let triangles: Vec<[u32; 3]> =
         geometry.skin.triangles.iter().copied().filter(|t| t.iter().all(|&i| skin[i as usize].is_some())).collect();
-    let skin: Vec<raster::SkinVertex> =
-        skin.into_iter().map(|v| v.unwrap_or(raster::SkinVertex { xy: Vec2::ZERO, depth: 0.0, colour: Vec3::ZERO })).collect();
+    let skin: Vec<raster::SkinVertex> = skin.into_iter().map(|v| v.unwrap_or(raster::SkinVertex { xy: Vec2::ZERO, depth: 0.0 })).collect();
     let tessellate = start.elapsed();
     stats.hair_vertices = hair.len() as u64;
     stats.hair_segments = segments.len() as u64;
 
-    // Cover first, then shade only the hair vertices whose colour a visible fragment reads:
-    // which fragments show depends on coverage and depth alone, so the frame is the one that
-    // shading every vertex would give.
+    // Cover first, then shade only the skin and hair vertices whose colour a visible fragment
+    // reads: which fragments show depends on coverage and depth alone, so the frame is the one
+    // that shading every vertex would give.
     let start = Instant::now();
     let input = raster::Input {
         width: view.width,
@@ -239,6 +226,29 @@ pub fn draw(
     let covering = start.elapsed();
 
     let start = Instant::now();
+    // The skin vertices first, in index order (a stop skips the rest).
+    let wanted: Vec<usize> = (0..skin.len()).filter(|&i| coverage.needed_skin[i]).collect();
+    let (n_skin, skin_done) = (wanted.len() as u64, AtomicU64::new(0));
+    let mut skin_colours = vec![Vec3::ZERO; skin.len()];
+    let shaded: Vec<Vec3> = wanted
+        .par_iter()
+        .map(|&i| {
+            let d = skin_done.fetch_add(1, Ordering::Relaxed) + 1;
+            if d == 1 || d % SKIN_REPORT == 0 || d == n_skin {
+                reporter.report(Stage::Skin, d, n_skin);
+            }
+            if reporter.stopped() {
+                return Vec3::ZERO;
+            }
+            let (p, n) = (geometry.skin.positions[i], geometry.skin.normals.get(i).copied().unwrap_or(Vec3::Z));
+            shader.skin(i, p, n)
+        })
+        .collect();
+    reporter.finish();
+    for (&i, c) in wanted.iter().zip(shaded) {
+        skin_colours[i] = c;
+    }
+    stats.shaded_skin_vertices = n_skin;
     let needed = &coverage.needed;
     let done = AtomicU64::new(0);
     let colours: Vec<Vec<Vec3>> = (0..n_strands)
@@ -268,7 +278,7 @@ pub fn draw(
     stats.shade = tessellate + start.elapsed();
 
     let start = Instant::now();
-    let pixels = raster::resolve(&input, &coverage, &colours, &background);
+    let pixels = raster::resolve(&input, &coverage, &colours, &skin_colours, &background);
     stats.raster = covering + start.elapsed();
     stats.hair_fragments = coverage.stats.hair_fragments;
     stats.skin_pixels = coverage.stats.skin_pixels;

@@ -6,7 +6,9 @@
 //!   the strand's width with the pixel across the segment (a 1-pixel box filter), times opacity.
 //! - Skin triangles are drawn into a z-buffer with 4 sub-samples per pixel (rotated grid); the
 //!   skin of a pixel becomes one fragment at its nearest sub-sample depth, whose alpha is its
-//!   sub-sample coverage. Depth is interpolated perspective-correctly (linearly in 1/z).
+//!   sub-sample coverage and whose colour the mean over its sub-samples of their triangle's
+//!   vertex colours, interpolated (known once the vertices a fragment that shows reads are
+//!   shaded, as for hair). Depth is interpolated perspective-correctly (linearly in 1/z).
 //! - Each pixel sorts its fragments by depth and composites them front to back over the
 //!   background, `C += T a c, T *= 1 - a`, stopping when T < 1e-4.
 //!
@@ -37,7 +39,6 @@ pub struct HairVertex {
 pub struct SkinVertex {
     pub xy: Vec2,
     pub depth: f32,
-    pub colour: Vec3,
 }
 
 /// What to draw.
@@ -62,17 +63,48 @@ pub struct Stats {
 const SUBSAMPLES: [(f32, f32); 4] = [(0.375, 0.125), (0.875, 0.375), (0.125, 0.625), (0.625, 0.875)];
 
 /// What a fragment shows: a point at `t` along hair segment `segment` (its colour the lerp of
-/// the segment's vertex colours, known only once they are shaded), or skin of `colour`.
+/// the segment's vertex colours), or skin (its colour from its pixel's sub-samples, `SkinPixel`);
+/// either known only once the vertices are shaded.
 #[derive(Clone, Copy)]
 struct Shows {
     /// Index into `Input::segments`, or `SKIN`.
     segment: u32,
+    /// Hair: the parameter along the segment, [0, 1). Skin: as the float's bits (`skin_pixel`),
+    /// the index of its `SkinPixel` in the tile's list (before the cut, the pixel's own index
+    /// in the tile, whose sub-samples are still in the z-buffer).
     t: f32,
-    colour: Vec3,
     alpha: f32,
 }
 
+impl Shows {
+    /// The index a skin fragment carries.
+    fn skin_pixel(&self) -> usize {
+        self.t.to_bits() as usize
+    }
+}
+
 const SKIN: u32 = u32::MAX;
+
+/// The skin sub-samples of one pixel, in sub-sample order: the nearest triangle at each one the
+/// skin covers (an index into `Input::triangles`) and its barycentric weights there. Its
+/// colour is the mean of the weighted vertex colours (`colour`).
+#[derive(Clone, Copy)]
+struct SkinPixel {
+    samples: [(u32, [f32; 3]); 4],
+    n: u32,
+}
+
+impl SkinPixel {
+    /// The pixel's skin colour with vertex colours `colours`.
+    fn colour(&self, triangles: &[[u32; 3]], colours: &[Vec3]) -> Vec3 {
+        let mut c = Vec3::ZERO;
+        for &(t, [wa, wb, wc]) in &self.samples[..self.n as usize] {
+            let [a, b, v] = triangles[t as usize].map(|i| colours[i as usize]);
+            c += wa * a + wb * b + wc * v;
+        }
+        c / self.n as f32
+    }
+}
 
 #[derive(Clone, Copy)]
 struct Fragment {
@@ -88,31 +120,37 @@ struct TileCoverage {
     /// Pixel `p`'s fragments are `shown[starts[p]..starts[p + 1]]` (p = ly * TILE + lx).
     starts: Vec<u32>,
     shown: Vec<Shows>,
+    /// The sub-samples of the skin fragments that show.
+    skin: Vec<SkinPixel>,
 }
 
-/// What a frame covers before any hair is shaded: per tile, the fragments that show, and which
-/// hair vertices they read (the others need no colour). Which fragments show depends only on
-/// coverage and depth, never on colour, so shading only `needed` vertices and then `resolve`
-/// gives the frame that shading every vertex would.
+/// What a frame covers before anything is shaded: per tile, the fragments that show, and which
+/// hair and skin vertices they read (the others need no colour). Which fragments show depends
+/// only on coverage and depth, never on colour, so shading only the needed vertices and then
+/// `resolve` gives the frame that shading every vertex would.
 pub struct Coverage {
     tiles: Vec<TileCoverage>,
     tiles_x: usize,
     /// Per vertex of `Input::hair`: whether a fragment that shows reads its colour.
     pub needed: Vec<bool>,
+    /// Per vertex of `Input::skin`: the same.
+    pub needed_skin: Vec<bool>,
     pub stats: Stats,
 }
 
-/// Rasterises and composites `input` with the colour `hair_colours[i]` at hair vertex i;
-/// `background(x, y)` is the radiance behind pixel (x, y). Returns RGBA per pixel, row-major:
-/// RGB the composite, A the coverage of hair and skin. (`cover` then `resolve`.)
+/// Rasterises and composites `input` with the colour `hair_colours[i]` at hair vertex i and
+/// `skin_colours[i]` at skin vertex i; `background(x, y)` is the radiance behind pixel (x, y).
+/// Returns RGBA per pixel, row-major: RGB the composite, A the coverage of hair and skin.
+/// (`cover` then `resolve`.)
 pub fn draw(
     input: &Input,
     hair_colours: &[Vec3],
+    skin_colours: &[Vec3],
     background: &(dyn Fn(usize, usize) -> Vec3 + Sync),
     progress: &(dyn Fn(u64, u64) + Sync),
 ) -> (Vec<[f32; 4]>, Stats) {
     let coverage = cover(input, progress, &|| false);
-    (resolve(input, &coverage, hair_colours, background), coverage.stats)
+    (resolve(input, &coverage, hair_colours, skin_colours, background), coverage.stats)
 }
 
 /// The first pass: every tile's fragments, sorted, cut where each pixel turns opaque.
@@ -151,7 +189,7 @@ pub fn cover(input: &Input, progress: &(dyn Fn(u64, u64) + Sync), stopped: &(dyn
         .into_par_iter()
         .map(|tile| {
             if stopped() {
-                return (TileCoverage { starts: vec![0; TILE * TILE + 1], shown: Vec::new() }, Stats::default());
+                return (TileCoverage { starts: vec![0; TILE * TILE + 1], shown: Vec::new(), skin: Vec::new() }, Stats::default());
             }
             let out = cover_tile(input, tile % tiles_x, tile / tiles_x, &segment_bins[tile], &triangle_bins[tile]);
             let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
@@ -161,6 +199,7 @@ pub fn cover(input: &Input, progress: &(dyn Fn(u64, u64) + Sync), stopped: &(dyn
         .collect();
     let mut stats = Stats::default();
     let mut needed = vec![false; input.hair.len()];
+    let mut needed_skin = vec![false; input.skin.len()];
     let mut tiles = Vec::with_capacity(n_tiles);
     for (tile, s) in covered {
         stats.hair_fragments += s.hair_fragments;
@@ -170,15 +209,22 @@ pub fn cover(input: &Input, progress: &(dyn Fn(u64, u64) + Sync), stopped: &(dyn
             needed[a as usize] = true;
             needed[b as usize] = true;
         }
+        for pixel in &tile.skin {
+            for &(t, _) in &pixel.samples[..pixel.n as usize] {
+                for v in input.triangles[t as usize] {
+                    needed_skin[v as usize] = true;
+                }
+            }
+        }
         tiles.push(tile);
     }
-    Coverage { tiles, tiles_x, needed, stats }
+    Coverage { tiles, tiles_x, needed, needed_skin, stats }
 }
 
 /// The second pass: composites each pixel's fragments that show, front to back over the
-/// background, `C += T a c, T *= 1 - a`, with hair colours from `hair_colours` (read only at
-/// `coverage.needed` vertices).
-pub fn resolve(input: &Input, coverage: &Coverage, hair_colours: &[Vec3], background: &(dyn Fn(usize, usize) -> Vec3 + Sync)) -> Vec<[f32; 4]> {
+/// background, `C += T a c, T *= 1 - a`, with hair colours from `hair_colours` and skin colours
+/// from `skin_colours` (read only at `coverage.needed` and `coverage.needed_skin` vertices).
+pub fn resolve(input: &Input, coverage: &Coverage, hair_colours: &[Vec3], skin_colours: &[Vec3], background: &(dyn Fn(usize, usize) -> Vec3 + Sync)) -> Vec<[f32; 4]> {
     let tiles_x = coverage.tiles_x;
     let pixels: Vec<Vec<[f32; 4]>> = coverage
         .tiles
@@ -194,7 +240,7 @@ pub fn resolve(input: &Input, coverage: &Coverage, hair_colours: &[Vec3], backgr
                     let (mut c, mut transmit) = (Vec3::ZERO, 1.0f32);
                     for f in &cov.shown[cov.starts[pixel] as usize..cov.starts[pixel + 1] as usize] {
                         let colour = if f.segment == SKIN {
-                            f.colour
+                            cov.skin[f.skin_pixel()].colour(input.triangles, skin_colours)
                         } else {
                             let [a, b] = input.segments[f.segment as usize];
                             hair_colours[a as usize].lerp(hair_colours[b as usize], f.t)
@@ -274,9 +320,11 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
     let (w, h) = (TILE.min(input.width - x0), TILE.min(input.height - y0));
     let mut stats = Stats::default();
 
-    // Skin: a 4-sample z-buffer.
-    let mut depth = vec![f32::INFINITY; TILE * TILE * 4];
-    let mut colour = vec![Vec3::ZERO; TILE * TILE * 4];
+    // Skin: a 4-sample z-buffer, with the nearest triangle and its weights at each sub-sample
+    // (none in a tile no triangle meets).
+    let samples = if triangles.is_empty() { 0 } else { TILE * TILE * 4 };
+    let mut depth = vec![f32::INFINITY; samples];
+    let mut hit = vec![(0u32, [0.0f32; 3]); samples];
     for &t in triangles {
         let [a, b, c] = input.triangles[t as usize].map(|i| input.skin[i as usize]);
         let area = cross2(b.xy - a.xy, c.xy - a.xy);
@@ -300,7 +348,7 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
                     let i = ((py - y0) * TILE + (px - x0)) * 4 + s;
                     if z < depth[i] {
                         depth[i] = z;
-                        colour[i] = wa * a.colour + wb * b.colour + wc * c.colour;
+                        hit[i] = (t, [wa, wb, wc]);
                     }
                 }
             }
@@ -344,31 +392,32 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
                 // Depth is not linear in screen space; its reciprocal is.
                 let z = 1.0 / (1.0 / a.depth + (1.0 / b.depth - 1.0 / a.depth) * t);
                 let pixel = ((py - y0) * TILE + (px - x0)) as u64;
-                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), shows: Shows { segment: s, t, colour: Vec3::ZERO, alpha } });
+                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), shows: Shows { segment: s, t, alpha } });
             }
         }
     }
     stats.hair_fragments = frags.len() as u64;
 
-    // Skin fragments: one per covered pixel.
-    for ly in 0..h {
+    // Skin fragments: one per covered pixel (its sub-samples are read from the z-buffer for
+    // the fragments that show, below).
+    let skin_rows = if samples > 0 { h } else { 0 };
+    for ly in 0..skin_rows {
         for lx in 0..w {
             let base = (ly * TILE + lx) * 4;
             let mut n = 0;
-            let (mut z, mut c) = (f32::INFINITY, Vec3::ZERO);
+            let mut z = f32::INFINITY;
             for s in 0..4 {
                 if depth[base + s].is_finite() {
                     n += 1;
                     // The nearest sub-sample: at a silhouette the samples may lie on two
                     // surfaces, and their mean depth would lie on neither.
                     z = z.min(depth[base + s]);
-                    c += colour[base + s];
                 }
             }
             if n > 0 {
                 stats.skin_pixels += 1;
                 let pixel = (ly * TILE + lx) as u64;
-                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), shows: Shows { segment: SKIN, t: 0.0, colour: c / n as f32, alpha: n as f32 / 4.0 } });
+                frags.push(Fragment { key: pixel << 32 | u64::from(z.max(0.0).to_bits()), shows: Shows { segment: SKIN, t: f32::from_bits(pixel as u32), alpha: n as f32 / 4.0 } });
             }
         }
     }
@@ -383,7 +432,7 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
         starts[i] += starts[i - 1];
     }
     let mut next = starts.clone();
-    let empty = Fragment { key: 0, shows: Shows { segment: SKIN, t: 0.0, colour: Vec3::ZERO, alpha: 0.0 } };
+    let empty = Fragment { key: 0, shows: Shows { segment: SKIN, t: 0.0, alpha: 0.0 } };
     let mut sorted = vec![empty; frags.len()];
     for f in frags {
         let slot = &mut next[(f.key >> 32) as usize];
@@ -392,7 +441,7 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
     }
 
     // Front to back, each pixel's fragments until its transmission falls to 1e-4.
-    let mut cov = TileCoverage { starts: Vec::with_capacity(TILE * TILE + 1), shown: Vec::new() };
+    let mut cov = TileCoverage { starts: Vec::with_capacity(TILE * TILE + 1), shown: Vec::new(), skin: Vec::with_capacity(stats.skin_pixels as usize) };
     for pixel in 0..TILE * TILE {
         cov.starts.push(cov.shown.len() as u32);
         let list = &mut sorted[starts[pixel]..starts[pixel + 1]];
@@ -402,7 +451,20 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
             if !(transmit > 1e-4) {
                 break;
             }
-            cov.shown.push(f.shows);
+            let mut shows = f.shows;
+            if shows.segment == SKIN {
+                let base = shows.skin_pixel() * 4;
+                let mut pixel = SkinPixel { samples: [(0, [0.0; 3]); 4], n: 0 };
+                for s in 0..4 {
+                    if depth[base + s].is_finite() {
+                        pixel.samples[pixel.n as usize] = hit[base + s];
+                        pixel.n += 1;
+                    }
+                }
+                shows.t = f32::from_bits(cov.skin.len() as u32);
+                cov.skin.push(pixel);
+            }
+            cov.shown.push(shows);
             transmit *= 1.0 - f.shows.alpha;
         }
     }
@@ -418,11 +480,12 @@ mod tests {
         (HairVertex { xy: Vec2::new(x, y), depth, width: 1.0, opacity: 1.0 }, colour)
     }
 
-    /// Draws `hair` (vertices with their colours) over `background`.
-    fn draw_coloured(hair: &[(HairVertex, Vec3)], segments: &[[u32; 2]], skin: &[SkinVertex], triangles: &[[u32; 3]], w: usize, h: usize, background: Vec3) -> (Vec<[f32; 4]>, Stats) {
+    /// Draws `hair` and `skin` (vertices with their colours) over `background`.
+    fn draw_coloured(hair: &[(HairVertex, Vec3)], segments: &[[u32; 2]], skin: &[(SkinVertex, Vec3)], triangles: &[[u32; 3]], w: usize, h: usize, background: Vec3) -> (Vec<[f32; 4]>, Stats) {
         let (vertices, colours): (Vec<HairVertex>, Vec<Vec3>) = hair.iter().copied().unzip();
-        let input = Input { width: w, height: h, hair: &vertices, segments, skin, triangles };
-        draw(&input, &colours, &|_, _| background, &|_, _| {})
+        let (skin, skin_colours): (Vec<SkinVertex>, Vec<Vec3>) = skin.iter().copied().unzip();
+        let input = Input { width: w, height: h, hair: &vertices, segments, skin: &skin, triangles };
+        draw(&input, &colours, &skin_colours, &|_, _| background, &|_, _| {})
     }
 
     #[test]
@@ -464,21 +527,25 @@ mod tests {
         // behind it at depth 2, strand 1 (2, 3) in front of it, strand 2 (4, 5) behind it but
         // beyond its edge, where it shows.
         let skin = [
-            SkinVertex { xy: Vec2::new(-1.0, -1.0), depth: 1.5, colour: Vec3::Z },
-            SkinVertex { xy: Vec2::new(20.0, -1.0), depth: 1.5, colour: Vec3::Z },
-            SkinVertex { xy: Vec2::new(-1.0, 80.0), depth: 1.5, colour: Vec3::Z },
+            SkinVertex { xy: Vec2::new(-1.0, -1.0), depth: 1.5 },
+            SkinVertex { xy: Vec2::new(20.0, -1.0), depth: 1.5 },
+            SkinVertex { xy: Vec2::new(-1.0, 80.0), depth: 1.5 },
+            // A second triangle inside the first one's outline but behind it: hidden, so its
+            // own vertex (3) is never read.
+            SkinVertex { xy: Vec2::new(10.0, 30.0), depth: 3.0 },
         ];
         let v = |x: f32, y: f32, depth: f32| HairVertex { xy: Vec2::new(x, y), depth, width: 1.0, opacity: 1.0 };
         let hair = [v(2.0, 3.5, 2.0), v(8.0, 3.5, 2.0), v(2.0, 6.5, 1.0), v(8.0, 6.5, 1.0), v(30.0, 3.5, 2.0), v(38.0, 3.5, 2.0)];
         let segments = [[0, 1], [2, 3], [4, 5]];
-        let input = Input { width: 40, height: 40, hair: &hair, segments: &segments, skin: &skin, triangles: &[[0, 1, 2]] };
+        let input = Input { width: 40, height: 40, hair: &hair, segments: &segments, skin: &skin, triangles: &[[0, 1, 2], [0, 1, 3]] };
         let coverage = cover(&input, &|_, _| {}, &|| false);
         assert_eq!(coverage.needed, [false, false, true, true, true, true]);
+        assert_eq!(coverage.needed_skin, [true, true, true, false]);
         // Colours at vertices nobody needs are never read: NaN there changes nothing.
         let colours = [Vec3::NAN, Vec3::NAN, Vec3::X, Vec3::X, Vec3::Y, Vec3::Y];
-        let image = resolve(&input, &coverage, &colours, &|_, _| Vec3::ZERO);
+        let image = resolve(&input, &coverage, &colours, &[Vec3::Z, Vec3::Z, Vec3::Z, Vec3::NAN], &|_, _| Vec3::ZERO);
         assert!(image.iter().flatten().all(|c| c.is_finite()));
-        let all = resolve(&input, &coverage, &[Vec3::ONE, Vec3::ONE, Vec3::X, Vec3::X, Vec3::Y, Vec3::Y], &|_, _| Vec3::ZERO);
+        let all = resolve(&input, &coverage, &[Vec3::ONE, Vec3::ONE, Vec3::X, Vec3::X, Vec3::Y, Vec3::Y], &[Vec3::Z; 4], &|_, _| Vec3::ZERO);
         assert_eq!(image, all);
         assert_eq!(image[3 * 40 + 5], [0.0, 0.0, 1.0, 1.0], "the skin hides strand 0");
         assert_eq!(image[3 * 40 + 34], [0.0, 1.0, 0.0, 1.0]);
@@ -515,9 +582,9 @@ mod tests {
     #[test]
     fn skin_hides_hair_behind_it_and_shows_hair_in_front() {
         let skin = [
-            SkinVertex { xy: Vec2::new(0.0, 0.0), depth: 1.5, colour: Vec3::Z },
-            SkinVertex { xy: Vec2::new(64.0, 0.0), depth: 1.5, colour: Vec3::Z },
-            SkinVertex { xy: Vec2::new(0.0, 64.0), depth: 1.5, colour: Vec3::Z },
+            (SkinVertex { xy: Vec2::new(0.0, 0.0), depth: 1.5 }, Vec3::Z),
+            (SkinVertex { xy: Vec2::new(64.0, 0.0), depth: 1.5 }, Vec3::Z),
+            (SkinVertex { xy: Vec2::new(0.0, 64.0), depth: 1.5 }, Vec3::Z),
         ];
         let hair = [
             vertex(0.0, 5.5, 2.0, Vec3::X),
@@ -554,7 +621,7 @@ mod tests {
         assert!((1..=2).contains(&covered), "{covered} tiles covered after the stop");
         assert!(stopped.stats.hair_fragments <= covered * 64 && full.stats.hair_fragments > 8 * 64, "{:?} of {:?}", stopped.stats, full.stats);
         // What it holds is still a frame: it resolves, the tiles left empty to the background.
-        let image = resolve(&input, &stopped, &vec![Vec3::ONE; hair.len()], &|_, _| Vec3::ZERO);
+        let image = resolve(&input, &stopped, &vec![Vec3::ONE; hair.len()], &[], &|_, _| Vec3::ZERO);
         assert_eq!(image.len(), 256 * 256);
         assert!(image.iter().flatten().all(|v| v.is_finite()));
         let stopped_before = cover(&input, &|_, _| panic!("no tile after a stop"), &|| true);
