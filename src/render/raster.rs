@@ -310,6 +310,15 @@ fn pixel_span(lo: Vec2, hi: Vec2, x0: usize, y0: usize, w: usize, h: usize) -> O
     Some((px0..=px1 as usize, py0..=py1 as usize))
 }
 
+/// The barycentric weights of `p` in the triangle `[a, b, c]` of signed doubled area `area`
+/// (`cross2(b - a, c - a)`).
+#[inline]
+fn barycentric([a, b, c]: [Vec2; 3], area: f32, p: Vec2) -> [f32; 3] {
+    let wa = cross2(b - p, c - p) / area;
+    let wb = cross2(c - p, a - p) / area;
+    [wa, wb, 1.0 - wa - wb]
+}
+
 #[inline]
 fn cross2(a: Vec2, b: Vec2) -> f32 {
     a.x * b.y - a.y * b.x
@@ -320,11 +329,11 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
     let (w, h) = (TILE.min(input.width - x0), TILE.min(input.height - y0));
     let mut stats = Stats::default();
 
-    // Skin: a 4-sample z-buffer, with the nearest triangle and its weights at each sub-sample
-    // (none in a tile no triangle meets).
+    // Skin: a 4-sample z-buffer, with the nearest triangle at each sub-sample (none in a tile
+    // no triangle meets); its weights there are found again for the pixels that show.
     let samples = if triangles.is_empty() { 0 } else { TILE * TILE * 4 };
     let mut depth = vec![f32::INFINITY; samples];
-    let mut hit = vec![(0u32, [0.0f32; 3]); samples];
+    let mut hit = vec![0u32; samples];
     for &t in triangles {
         let [a, b, c] = input.triangles[t as usize].map(|i| input.skin[i as usize]);
         let area = cross2(b.xy - a.xy, c.xy - a.xy);
@@ -336,11 +345,8 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
         };
         for py in ys {
             for px in xs.clone() {
-                for (s, (ox, oy)) in SUBSAMPLES.iter().enumerate() {
-                    let p = Vec2::new(px as f32 + ox, py as f32 + oy);
-                    let wa = cross2(b.xy - p, c.xy - p) / area;
-                    let wb = cross2(c.xy - p, a.xy - p) / area;
-                    let wc = 1.0 - wa - wb;
+                for (s, &(ox, oy)) in SUBSAMPLES.iter().enumerate() {
+                    let [wa, wb, wc] = barycentric([a.xy, b.xy, c.xy], area, Vec2::new(px as f32 + ox, py as f32 + oy));
                     if wa < 0.0 || wb < 0.0 || wc < 0.0 {
                         continue;
                     }
@@ -348,7 +354,7 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
                     let i = ((py - y0) * TILE + (px - x0)) * 4 + s;
                     if z < depth[i] {
                         depth[i] = z;
-                        hit[i] = (t, [wa, wb, wc]);
+                        hit[i] = t;
                     }
                 }
             }
@@ -453,11 +459,17 @@ fn cover_tile(input: &Input, tx: usize, ty: usize, segments: &[u32], triangles: 
             }
             let mut shows = f.shows;
             if shows.segment == SKIN {
-                let base = shows.skin_pixel() * 4;
+                let local = shows.skin_pixel();
+                let (px, py) = (x0 + local % TILE, y0 + local / TILE);
+                let base = local * 4;
                 let mut pixel = SkinPixel { samples: [(0, [0.0; 3]); 4], n: 0 };
-                for s in 0..4 {
+                for (s, &(ox, oy)) in SUBSAMPLES.iter().enumerate() {
                     if depth[base + s].is_finite() {
-                        pixel.samples[pixel.n as usize] = hit[base + s];
+                        // The weights the z-buffer found, by the same arithmetic.
+                        let t = hit[base + s];
+                        let [a, b, c] = input.triangles[t as usize].map(|i| input.skin[i as usize].xy);
+                        let w = barycentric([a, b, c], cross2(b - a, c - a), Vec2::new(px as f32 + ox, py as f32 + oy));
+                        pixel.samples[pixel.n as usize] = (t, w);
                         pixel.n += 1;
                     }
                 }
