@@ -969,7 +969,7 @@ fn grazing_choice(scene: &Scene, skin_bvh: &SkinBvh, residual: Option<&LatLong>,
             let pct = |b: usize| 100.0 * grazing::BANDS[b].2;
             Choice {
                 effect,
-                decision: "the virtual sphere's".into(),
+                decision: "left to the virtual sphere".into(),
                 reason: format!(
                     "{:.0} % of what the light the virtual sphere shades gives the fur facing the camera arrives within 10 degrees of its horizon (about the skin normals at its roots), where the model passes more light than fur does (measured by band: {:.0} % too bright from 10 degrees below it, {:.0} % from 10 above); {:.0} % of the light is shaded by the virtual sphere",
                     100.0 * g.near_horizon(),
@@ -981,7 +981,7 @@ fn grazing_choice(scene: &Scene, skin_bvh: &SkinBvh, residual: Option<&LatLong>,
                 tolerance: Some(g.claim),
             }
         }
-        None => Choice { effect, decision: "none".into(), reason: "no skin facing the camera under the hair, or no light reaching it: nothing to estimate".into(), cost_seconds: 0.0, tolerance: None },
+        None => Choice { effect, decision: "not estimated".into(), reason: "no skin facing the camera under the hair, or no light reaching it: nothing to estimate".into(), cost_seconds: 0.0, tolerance: None },
     }
 }
 
