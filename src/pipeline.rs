@@ -384,7 +384,7 @@ impl FrameTimings {
         let r = &self.render;
         let shadows = if self.shadows.is_zero() { String::new() } else { format!("  lights' shadows (BVHs or maps)         {}\n", ms(self.shadows)) };
         format!(
-            "{shadows}  tessellate + shade ({} vertices, {} shown and shaded; {} skin vertices)   {}\n  rasterise ({} fragments)          {}\n  write EXR + PNG                        {}\n  frame (shade + rasterise)              {}",
+            "{shadows}  tessellate + shade ({} vertices, {} shown and shaded; {} skin vertices shaded)   {}\n  rasterise ({} fragments)          {}\n  write EXR + PNG                        {}\n  frame (shade + rasterise)              {}",
             r.hair_vertices,
             r.shaded_vertices,
             r.shaded_skin_vertices,

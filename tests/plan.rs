@@ -310,8 +310,11 @@ fn light_near_the_furs_horizon_is_claimed_as_the_virtual_spheres_error() {
     let (horizon, zenith) = (band(0.0, 10.0), band(70.0, 90.0));
     let (h, z) = (horizon.tolerance.unwrap(), zenith.tolerance.unwrap());
     assert!(h > z + 0.02 && h > 0.05, "horizon {h}, zenith {z}");
-    // Between the two bands' own measured errors (the fur's normals are spread about +z).
-    assert!(h <= hairbake::plan::grazing::BANDS[1].2 && z >= hairbake::plan::grazing::BANDS[5].2 * 0.5, "horizon {h}, zenith {z}");
+    // The reason gives the share within 10 degrees of the fur's horizon first: a quarter for
+    // light just above the world's horizon (the visible fur faces up, tilted towards the
+    // camera), under a tenth for the zenith's (the fur on the torus's flanks).
+    let share = |c: &hairbake::plan::Choice| c.reason.split(" %").next().and_then(|p| p.parse::<f64>().ok()).unwrap_or_else(|| panic!("no share in {}", c.reason));
+    assert!(share(&horizon) > 20.0 && share(&zenith) < 12.0 && share(&horizon) > 2.0 * share(&zenith), "{} / {}", horizon.reason, zenith.reason);
     assert!(horizon.reason.contains("within 10 degrees of its horizon") && horizon.reason.contains("100 % of the light is shaded by the virtual sphere"), "{}", horizon.reason);
     // The built-in sky's sun is shaded apart (its shadows traced): only the rest is claimed.
     let sky = plan(&small(""), &Request::default()).0;
@@ -325,4 +328,5 @@ fn light_near_the_furs_horizon_is_claimed_as_the_virtual_spheres_error() {
     let p = plan(&bare, &Request::default()).0;
     let c = choice(&p, "light near the fur's horizon");
     assert!(c.tolerance.is_none() && c.reason.contains("nothing to estimate"), "{c:?}");
+    assert!(p.table().contains("| not estimated |"), "{}", p.table());
 }

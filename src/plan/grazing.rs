@@ -14,7 +14,8 @@
 //! band `b`'s share of what that light gives the fur the camera sees: the light arriving at
 //! elevation `asin(n . w)` about the skin normal `n` (at the strands' roots, each weighted by
 //! `max(0, n . towards the eye)`), each direction weighted by the model's visibility along it at
-//! the top of the fur (`TOP`; the errors are relative to the light each band gives, and light
+//! the top of the fur (`top_height`, 85 % of the way out through the layer; the errors are
+//! relative to the light each band gives, and light
 //! from under the horizon gives little). The bands were measured on the built-in torus only, so
 //! this is an estimate of where the error is, not a bound; it follows the normals, not the world
 //! (a groom seen from the side under light from the zenith is lit at its horizon).
@@ -37,8 +38,16 @@ pub const BANDS: [(f32, f32, f64); 6] = [
     (60.0, 90.0, 0.024),
 ];
 
-/// The height whose visibility weighs the directions: the top of the fur, which the camera sees.
-pub const TOP: f32 = 0.9;
+/// Where in the layer of fur, between the inner sphere (0) and the outer one (1), the height
+/// whose visibility weighs the directions lies: near the top, which the camera sees.
+pub const TOP: f32 = 0.85;
+
+/// The height `TOP` of the way from the inner sphere of radius `inner_radius` to the outer one
+/// (0.91 at r = 0.4; inside the layer whatever r).
+pub fn top_height(inner_radius: f32) -> f32 {
+    let r = inner_radius.clamp(0.0, 1.0);
+    r + TOP * (1.0 - r)
+}
 
 /// Width of the copy of the environment the shares are summed over (half as many rows: 2.8
 /// degrees each; at 3.75 a band's share was off by 0.02 where the row across its edge falls).
@@ -75,7 +84,7 @@ pub const ROOTS: usize = 256;
 pub fn facing_normals(hair: &crate::strands::Hair, skin: &crate::skin::Mesh, skin_bvh: &crate::accel::SkinBvh, eye: Vec3) -> Vec<(Vec3, f32)> {
     let strands = hair.n_strands();
     (0..strands)
-        .step_by((strands / ROOTS).max(1))
+        .step_by(strands.div_ceil(ROOTS).max(1))
         .filter_map(|s| {
             let root = *hair.strand(s).first()?;
             let hit = skin_bvh.closest_point(root, f32::INFINITY)?;
@@ -92,7 +101,7 @@ fn band(sine: f32, upper: &[f32; 6]) -> usize {
 }
 
 /// The shares of `shaded` (the map the virtual sphere lights) by band about `normals` (unit,
-/// with non-negative weights), through the model `model` at height `TOP`, and the claim,
+/// with non-negative weights), through the model `model` at `top_height`, and the claim,
 /// `shaded`'s light taken against `whole`'s. `None` without weight or without light reaching
 /// the fur.
 pub fn grazing(whole: &LatLong, shaded: &LatLong, normals: &[(Vec3, f32)], model: &occlusion::Params) -> Option<Grazing> {
@@ -116,9 +125,9 @@ pub fn grazing(whole: &LatLong, shaded: &LatLong, normals: &[(Vec3, f32)], model
         return None;
     }
     let upper = BANDS.map(|(_, hi, _)| hi.to_radians().sin());
-    // The visibility at height TOP depends on mu = n . d alone: tabulated once over mu in
+    // The visibility at that height depends on mu = n . d alone: tabulated once over mu in
     // [-1, 1] (`MU_STEPS` intervals, the nearest node taken).
-    let occluder = model.occluder(Vec3::Z, TOP);
+    let occluder = model.occluder(Vec3::Z, top_height(model.inner_radius));
     let table: Vec<f32> = (0..=MU_STEPS)
         .map(|i| {
             let mu = -1.0 + 2.0 * i as f32 / MU_STEPS as f32;
@@ -126,7 +135,10 @@ pub fn grazing(whole: &LatLong, shaded: &LatLong, normals: &[(Vec3, f32)], model
         })
         .collect();
     let visibility = |mu: f32| table[(((mu.clamp(-1.0, 1.0) + 1.0) * 0.5 * MU_STEPS as f32).round() as usize).min(MU_STEPS)];
-    let sums = normals
+    // Per normal in parallel, then summed in the normals' order (a parallel reduction would add
+    // in an order that depends on the threads, and the claim would not be a function of its
+    // inputs to the bit).
+    let per_normal: Vec<[f64; 6]> = normals
         .par_iter()
         .filter(|(_, w)| *w > 0.0)
         .map(|&(n, w)| {
@@ -137,7 +149,8 @@ pub fn grazing(whole: &LatLong, shaded: &LatLong, normals: &[(Vec3, f32)], model
             }
             per.map(|s| s * f64::from(w))
         })
-        .reduce(|| [0.0; 6], |a, b| std::array::from_fn(|i| a[i] + b[i]));
+        .collect();
+    let sums = per_normal.iter().fold([0.0f64; 6], |a, b| std::array::from_fn(|i| a[i] + b[i]));
     let given: f64 = sums.iter().sum();
     if !(given > 0.0) {
         return None;
@@ -221,7 +234,7 @@ mod tests {
             let n = 20000;
             (0..n).map(|i| a + (b - a) * (i as f64 + 0.5) / n as f64).map(|mu| {
                 let l = Vec3::new((1.0 - mu * mu).max(0.0).sqrt() as f32, 0.0, mu as f32);
-                f64::from(occlusion::visibility(Vec3::Z, TOP, l, 3.0, 0.4)) * (b - a) / n as f64
+                f64::from(occlusion::visibility(Vec3::Z, top_height(0.4), l, 3.0, 0.4)) * (b - a) / n as f64
             }).sum::<f64>()
         };
         let all = given(-90.0, 90.0);
@@ -232,6 +245,10 @@ mod tests {
         // Light from below the horizon reaches the top of the fur through the whole sphere, so
         // it weighs less than its solid angle (0.41 of the sky).
         assert!(g.shares[0] < 0.2, "{:?}", g.shares);
+        // A thin layer (the inner sphere at 0.95): the top of the fur is still in it, so
+        // there is a claim.
+        let thin = grazing(&env, &env, &[(Vec3::Z, 1.0)], &occlusion::Params { rho: 3.0, inner_radius: 0.95 }).unwrap();
+        assert!(thin.claim > 0.0 && thin.claim.is_finite() && thin.shares[0] < 0.2, "{thin:?}");
         // No light: nothing to claim.
         let black = LatLong::constant(64, 32, Vec3::ZERO);
         assert_eq!(grazing(&black, &black, &[(Vec3::Z, 1.0)], &CLEAR), None);

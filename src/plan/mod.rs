@@ -232,7 +232,9 @@ pub struct Choice {
     /// Estimated seconds the decision costs (for the whole shot).
     pub cost_seconds: f64,
     /// For an approximation or a skip of something present: the largest relative RMS change of
-    /// the image it claims against the effect fully on (None: exact, or a correction).
+    /// the image it claims against the effect fully on (None: exact, or a correction); for the
+    /// sources and the light near the fur's horizon, which no setting removes, the relative
+    /// mean error over hair pixels it expects against the reference, an estimate.
     pub tolerance: Option<f64>,
 }
 
@@ -296,7 +298,7 @@ impl Plan {
     pub fn table(&self) -> String {
         let mut out = String::from("| effect | decision | reason | est. cost | claimed error |\n|---|---|---|---|---|\n");
         for c in &self.choices {
-            let tol = c.tolerance.map_or("exact".to_string(), |t| format!("{:.2} %", 100.0 * t));
+            let tol = c.tolerance.map_or_else(|| if c.decision == NOT_ESTIMATED { NOT_ESTIMATED.to_string() } else { "exact".to_string() }, |t| format!("{:.2} %", 100.0 * t));
             out.push_str(&format!("| {} | {} | {} | {} | {} |\n", c.effect, c.decision, c.reason, seconds(c.cost_seconds), tol));
         }
         out
@@ -957,6 +959,9 @@ pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cach
     (plan, env)
 }
 
+/// The decision of a claim the planner could not make (its table says so, not "exact").
+const NOT_ESTIMATED: &str = "not estimated";
+
 /// The claim for light near the horizon of the fur the camera sees (`grazing`): what the
 /// virtual sphere does not model, whatever the source. `residual`: the map it shades where the
 /// lights are shaded apart; `inner_radius` the planned one.
@@ -981,7 +986,7 @@ fn grazing_choice(scene: &Scene, skin_bvh: &SkinBvh, residual: Option<&LatLong>,
                 tolerance: Some(g.claim),
             }
         }
-        None => Choice { effect, decision: "not estimated".into(), reason: "no skin facing the camera under the hair, or no light reaching it: nothing to estimate".into(), cost_seconds: 0.0, tolerance: None },
+        None => Choice { effect, decision: NOT_ESTIMATED.into(), reason: "no skin facing the camera under the hair, or no light reaching it: nothing to estimate".into(), cost_seconds: 0.0, tolerance: None },
     }
 }
 

@@ -1,8 +1,8 @@
 //! Drawing a frame: tessellate the strands, rasterise them with the skin (`raster::cover`: the
 //! fragments that show in front of each pixel's opaque point), ask a `shading::Shader` for the
 //! colour of the skin vertices and of the tessellated points those fragments read (about half
-//! the hair points on the default frame, and a sixth of the skin vertices: the rest are behind
-//! the skin, under denser fur or facing away), and composite (`raster::resolve`). Which fragments show never depends on colour, so the frame is the one
+//! the hair points on the default frame, and under half of the skin vertices: the rest are
+//! behind the skin, under denser fur or facing away), and composite (`raster::resolve`). Which fragments show never depends on colour, so the frame is the one
 //! shading every point would give, bit for bit.
 //!
 //! Each span between two CPs is split into `tessellation` pieces along the Catmull-Rom curve;
@@ -226,8 +226,9 @@ pub fn draw(
     let covering = start.elapsed();
 
     let start = Instant::now();
-    // The skin vertices first, in index order (a stop skips the rest).
+    // The skin vertices first (a stop skips the rest).
     let wanted: Vec<usize> = (0..skin.len()).filter(|&i| coverage.needed_skin[i]).collect();
+    debug_assert_eq!(geometry.skin.normals.len(), geometry.skin.positions.len(), "a normal per skin vertex");
     let (n_skin, skin_done) = (wanted.len() as u64, AtomicU64::new(0));
     let mut skin_colours = vec![Vec3::ZERO; skin.len()];
     let shaded: Vec<Vec3> = wanted

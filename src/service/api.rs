@@ -692,7 +692,7 @@ const LADDER_DEFAULT_SAMPLES: u32 = 64;
 /// 4096-pixel frame at 1,024 samples (two days here) would stop every bake behind it.
 const LADDER_PIXEL_SAMPLES: u64 = 1024 * 768 * 64;
 /// At most this many CPs in a ladder's scene (twice the built-in groom): its ray-traced bakes
-/// trace every CP (`accuracy::Config::bake_rays`, 320 rays a CP in all: about two minutes for
+/// trace every CP (`accuracy::Config::bake_rays`, 320 rays a CP and more: minutes for
 /// the built-in groom here), and a groom of the ten million a bake may have would hold the
 /// worker for hours. A groom's count is checked here, a file's when the ladder starts
 /// (`ladder_cap`).
