@@ -105,10 +105,6 @@ fn band(sine: f32, upper: &[f32; 6]) -> usize {
 /// `shaded`'s light taken against `whole`'s. `None` without weight or without light reaching
 /// the fur.
 pub fn grazing(whole: &LatLong, shaded: &LatLong, normals: &[(Vec3, f32)], model: &occlusion::Params) -> Option<Grazing> {
-    let weight: f64 = normals.iter().map(|&(_, w)| f64::from(w.max(0.0))).sum();
-    if !(weight > 0.0) {
-        return None;
-    }
     let light = |map: &LatLong| -> Vec<(Vec3, f64)> {
         let small = downsample(map, WIDTH);
         (0..small.height)

@@ -2,8 +2,9 @@
 //! fragments that show in front of each pixel's opaque point), ask a `shading::Shader` for the
 //! colour of the skin vertices and of the tessellated points those fragments read (about half
 //! the hair points on the default frame, and under half of the skin vertices: the rest are
-//! behind the skin, under denser fur or facing away), and composite (`raster::resolve`). Which fragments show never depends on colour, so the frame is the one
-//! shading every point would give, bit for bit.
+//! behind the skin, under denser fur or facing away), and composite (`raster::resolve`). Which
+//! fragments show never depends on colour, so the frame is the one shading every point would
+//! give, bit for bit.
 //!
 //! Each span between two CPs is split into `tessellation` pieces along the Catmull-Rom curve;
 //! N_O and h_O are interpolated linearly between the span's CPs (N_O renormalised). Shading is per
@@ -227,13 +228,15 @@ pub fn draw(
 
     let start = Instant::now();
     // The skin vertices first (a stop skips the rest).
-    let wanted: Vec<usize> = (0..skin.len()).filter(|&i| coverage.needed_skin[i]).collect();
+    let needed_skin = &coverage.needed_skin;
     debug_assert_eq!(geometry.skin.normals.len(), geometry.skin.positions.len(), "a normal per skin vertex");
-    let (n_skin, skin_done) = (wanted.len() as u64, AtomicU64::new(0));
-    let mut skin_colours = vec![Vec3::ZERO; skin.len()];
-    let shaded: Vec<Vec3> = wanted
-        .par_iter()
-        .map(|&i| {
+    let (n_skin, skin_done) = (needed_skin.iter().filter(|&&n| n).count() as u64, AtomicU64::new(0));
+    let skin_colours: Vec<Vec3> = (0..skin.len())
+        .into_par_iter()
+        .map(|i| {
+            if !needed_skin[i] {
+                return Vec3::ZERO;
+            }
             let d = skin_done.fetch_add(1, Ordering::Relaxed) + 1;
             if d == 1 || d % SKIN_REPORT == 0 || d == n_skin {
                 reporter.report(Stage::Skin, d, n_skin);
@@ -246,9 +249,6 @@ pub fn draw(
         })
         .collect();
     reporter.finish();
-    for (&i, c) in wanted.iter().zip(shaded) {
-        skin_colours[i] = c;
-    }
     stats.shaded_skin_vertices = n_skin;
     let needed = &coverage.needed;
     let done = AtomicU64::new(0);

@@ -696,7 +696,7 @@ const LADDER_PIXEL_SAMPLES: u64 = 1024 * 768 * 64;
 /// the built-in groom here), and a groom of the ten million a bake may have would hold the
 /// worker for hours. A groom's count is checked here, a file's when the ladder starts
 /// (`ladder_cap`).
-pub(super) const LADDER_CONTROL_POINTS: u64 = 1_200_000;
+const LADDER_CONTROL_POINTS: u64 = 1_200_000;
 
 /// Why a scene of `cps` CPs may not be measured by a ladder (`LADDER_CONTROL_POINTS`).
 pub(super) fn ladder_cap(cps: u64) -> Result<(), String> {
