@@ -531,7 +531,7 @@ impl Session {
         if scene.lights != crate::scene::desc::LightsDesc::On {
             return (Vec::new(), None, Technique::Rays);
         }
-        let (found, residual, _, technique) = plan::lights(scene, 1.0, plan::shading_points(scene));
+        let (found, residual, _, technique) = plan::lights_as_written(scene, 1.0, plan::shading_points(scene));
         (found, residual, technique)
     }
 
@@ -698,7 +698,7 @@ impl Session {
             }
             let size = self.environment().params.diffuse_size;
             let env = &self.scene.environment;
-            let residual = if self.lights.is_empty() { None } else { crate::environment::lights::extract(env, &plan::LIGHTS).1 };
+            let residual = if self.lights.is_empty() { None } else { crate::environment::lights::extract(env, &self.scene.light_extraction).1 };
             Some(crate::environment::prefilter::slab_lobe(residual.as_ref().unwrap_or(env), size, *depth))
         })
         .as_ref()

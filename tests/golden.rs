@@ -80,11 +80,12 @@ fn the_calibrated_frames_are_the_recorded_frames() {
 }
 
 /// The default path under the built-in sky with its sun a shadowed light (issue 16), shadowed
-/// by the planner's deep shadow map and by traced rays; re-recorded when the maps came and the
-/// glint's quadrature was skipped away from it (`shading::lights::NO_GLINT`).
+/// by the planner's deep shadow map and by traced rays; re-recorded when the maps came, when the
+/// glint's quadrature was skipped away from it (`shading::lights::NO_GLINT`), and when the skin
+/// took each shadow ray's own cosine over the light's cone (`Shadows::skin_lit`).
 #[test]
 fn the_planned_frame_with_the_sun_as_a_light_is_the_recorded_frame() {
-    for (shadows, expect) in [(ShadowsDesc::Auto, "a7b893ac315d91ffc576fdd4acefb13717073e8023ac639b259d65e78734fca8"), (ShadowsDesc::Rays, "4298a60750b0a7d7fa8c2421d5a5aa26f6794115c57d52c55ae763989b473c25")] {
+    for (shadows, expect) in [(ShadowsDesc::Auto, "e932e6bd0f58836a98e9827f77e02d4e6ba5da272a79e08a23f59ba56b6aad12"), (ShadowsDesc::Rays, "d20d60c379b74a10bbef5955c58537d868a0ef184e12d6e5967d8967f98a5209")] {
         let scene = hairbake::scene::Scene { shadows, ..common::default_scene(3000, 128, 96) };
         let mut session = Session::new(scene, &Planning::Plan(Default::default()));
         assert_eq!(session.lights().len(), 1);

@@ -142,6 +142,29 @@ fn a_low_sun_across_the_torus_is_within_five_percent_of_the_reference() {
 }
 
 #[test]
+fn a_bright_wall_at_the_furs_horizon_is_shaded_apart_and_within_five_percent_of_the_reference() {
+    // A wall of light from 5 degrees below the horizon to 10 above, 60 degrees wide, on a dim
+    // sky: no compact region, and light the virtual sphere passes too easily (issue 11: Ennis
+    // and Wells were 8-14 % too bright). The planner shades it apart as broad lights.
+    let mut lit = sunlit(4000, 160, 120, (35.0, -120.0, 0.0, 0.0), LightsDesc::Auto);
+    lit.environment = hairbake::environment::LatLong::from_fn(256, 128, |d| {
+        let (e, a) = (d.z.clamp(-1.0, 1.0).asin().to_degrees(), d.y.atan2(d.x).to_degrees());
+        if (-5.0..10.0).contains(&e) && (a - 60.0).abs() < 30.0 { glam::Vec3::splat(20.0) } else { glam::Vec3::splat(0.5) }
+    });
+    let mask = hair_mask(&lit);
+    let truth = reference(&lit, 32);
+    let (_, alone) = default_path(hairbake::scene::Scene { lights: LightsDesc::Off, ..lit.clone() });
+    let e_alone = compare(&alone, &truth, &mask);
+    let (session, with_lights) = default_path(lit.clone());
+    let reason = &session.plan().unwrap().choices.iter().find(|c| c.effect == "lights").unwrap().reason;
+    assert!(!session.lights().is_empty() && reason.contains("broad regions"), "{reason}");
+    let e = compare(&with_lights, &truth, &mask);
+    eprintln!("horizon wall: broad lights {} rel. mean {:+.3}, RMSE {:.3}; seed alone {:+.3}, {:.3}", session.lights().len(), e.mean, e.rmse, e_alone.mean, e_alone.rmse);
+    assert!(e.mean.abs() <= 0.05 && e_alone.mean > 0.05, "broad lights {e:?}, the seed alone {e_alone:?}");
+    assert!(e.rmse < e_alone.rmse, "{e:?} against {e_alone:?}");
+}
+
+#[test]
 fn an_animated_frame_is_shadowed_by_its_own_pose() {
     // The shot's frame 23 against a still made of that frame's posed skin, strands and N_O: the
     // same image bit for bit only if the shot's shadows were traced through the posed strands;

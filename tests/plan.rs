@@ -299,7 +299,9 @@ fn light_near_the_furs_horizon_is_claimed_as_the_virtual_spheres_error() {
     // The torus's visible fur faces up and towards the camera: white light from just above the
     // horizon gives it its horizon, light from the zenith its zenith.
     let band = |lo: f32, hi: f32| {
-        let mut scene = small("");
+        // Lights off: the claim of the whole map (with lights on the band would be shaded apart,
+        // below).
+        let mut scene = small(NO_LIGHTS);
         scene.environment = hairbake::environment::LatLong::from_fn(256, 128, |d| {
             let e = d.z.clamp(-1.0, 1.0).asin().to_degrees();
             if e >= lo && e < hi { Vec3::ONE } else { Vec3::ZERO }
@@ -329,4 +331,52 @@ fn light_near_the_furs_horizon_is_claimed_as_the_virtual_spheres_error() {
     let c = choice(&p, "light near the fur's horizon");
     assert!(c.tolerance.is_none() && c.reason.contains("nothing to estimate"), "{c:?}");
     assert!(p.table().contains("| not estimated |"), "{}", p.table());
+}
+
+/// A sky of radiance `sky` and a wall of light of radiance 20 from elevations `lo` to `hi`
+/// degrees, 60 degrees wide.
+fn window(lo: f32, hi: f32, sky: f32) -> hairbake::environment::LatLong {
+    hairbake::environment::LatLong::from_fn(256, 128, |d| {
+        let (e, a) = (d.z.clamp(-1.0, 1.0).asin().to_degrees(), d.y.atan2(d.x).to_degrees());
+        if (lo..hi).contains(&e) && a.abs() < 30.0 { Vec3::splat(20.0) } else { Vec3::splat(sky) }
+    })
+}
+
+#[test]
+fn light_near_the_furs_horizon_over_the_target_is_shaded_apart_as_broad_lights() {
+    use hairbake::plan::HORIZON_TARGET;
+    let mut scene = small("");
+    scene.environment = window(0.0, 15.0, 0.5);
+    // Left to the virtual sphere, the window on a dim sky claims more than the target (and it is
+    // no compact region: 0.27 sr).
+    let mut off = scene.clone();
+    off.lights = hairbake::scene::desc::LightsDesc::Off;
+    let (alone, _) = plan(&off, &Request::default());
+    let before = choice(&alone, "light near the fur's horizon").tolerance.unwrap();
+    assert!(before > HORIZON_TARGET && choice(&alone, "lights").decision == "off", "{}", alone.table());
+    // Planned: broad lights take it, and what the virtual sphere is left claims under the target.
+    let (p, _) = plan(&scene, &Request::default());
+    let lights = choice(&p, "lights");
+    assert!(lights.decision.starts_with("on, ") && lights.reason.starts_with("the light near the fur's horizon calls for broad regions"), "{}", p.table());
+    assert!(lights.reason.contains(&format!("it claims {:.1} %", 100.0 * before)), "{}", lights.reason);
+    let after = choice(&p, "light near the fur's horizon").tolerance.unwrap();
+    assert!(after <= HORIZON_TARGET && after <= before - hairbake::plan::HORIZON_GAIN.1, "{after} from {before}\n{}", p.table());
+    // The window's light above the sky behind it (the sky's own stays in the residual).
+    assert!(!p.lights.is_empty() && p.light_share > 0.4, "{}", p.table());
+    for l in &p.lights {
+        let e = l.direction.z.asin().to_degrees();
+        assert!(l.solid_angle <= 0.5 && (-1.0..16.0).contains(&e), "{l:?}");
+    }
+    // Applied, a session of the planned scene as written shades the same lights.
+    let mut planned = scene.clone();
+    p.apply(&mut planned);
+    assert_eq!(Session::new(planned, &Planning::AsWritten).lights(), &p.lights[..]);
+    assert_eq!(Session::new(scene.clone(), &Planning::Plan(Request::default())).lights(), &p.lights[..]);
+    // The same wall high above a black ground and sky lights the fur from near its zenith: it
+    // claims little, and no broad lights are taken.
+    let mut high = small("");
+    high.environment = window(60.0, 80.0, 0.0);
+    let (p, _) = plan(&high, &Request::default());
+    assert!(choice(&p, "light near the fur's horizon").tolerance.unwrap() <= HORIZON_TARGET, "{}", p.table());
+    assert!(!choice(&p, "lights").reason.contains("broad"), "{}", p.table());
 }

@@ -14,7 +14,9 @@
 //!    facing it), so lights plus residual integrate to the original exactly.
 //! 4. A component becomes a light only if it is compact (solid angle at most `max_solid_angle`)
 //!    and carries a real share of the map's light (luminance of `P` at least `min_share` of
-//!    `sum Y_t Omega_t`); others stay in the residual as they are.
+//!    `sum Y_t Omega_t`); others stay in the residual as they are. With `split`, a larger
+//!    component is first cut into pieces that are compact (`median_cut`), each over the
+//!    component's fill.
 //!
 //! Each light is a cone: its direction the power-weighted mean of its texels' directions, its
 //! solid angle theirs summed, its radiance `P / Omega` (so an area light, not a delta: glints
@@ -36,13 +38,26 @@ pub struct ExtractOptions {
     pub min_share: f32,
     /// Most lights kept (the largest shares first).
     pub max_lights: usize,
+    /// A component larger than `max_solid_angle` is cut into pieces that are not (`median_cut`),
+    /// each a light over the component's fill, instead of left in the residual.
+    pub split: bool,
 }
 
 impl Default for ExtractOptions {
     fn default() -> Self {
-        ExtractOptions { contrast: 8.0, max_solid_angle: 0.05, min_share: 0.05, max_lights: 4 }
+        ExtractOptions { contrast: 8.0, max_solid_angle: 0.05, min_share: 0.05, max_lights: 4, split: false }
     }
 }
+
+/// Compact regions: at most 0.05 sr, 8x the mean luminance, 1 % of the light, the four largest
+/// (a sun, a window: what the seed's future work names).
+pub const COMPACT: ExtractOptions = ExtractOptions { contrast: 8.0, max_solid_angle: 0.05, min_share: 0.01, max_lights: 4, split: false };
+
+/// Broad regions as well: 3x the mean, larger ones cut into pieces of at most 0.5 sr (a cone of
+/// 23 degrees half-angle), 1 % of the light, the eight largest (a window wall, a bright sky;
+/// where the planner finds the virtual sphere cannot be left the light near the fur's horizon,
+/// `plan::grazing`).
+pub const BROAD: ExtractOptions = ExtractOptions { contrast: 3.0, max_solid_angle: 0.5, min_share: 0.01, max_lights: 8, split: true };
 
 /// An area light taken out of an environment.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -71,10 +86,96 @@ impl Light {
 /// The lights of `map` and the residual map (same size and rotation); `None` when there are no
 /// lights (the residual is then `map` itself).
 pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, Option<LatLong>) {
+    let found = find(map, options);
+    (found.lights(), found.residual(map, found.len()))
+}
+
+/// The regions `extract` makes lights of, the largest shares first, with what each leaves in the
+/// residual: the residual of any number of the first of them (`residual`) without a new search.
+#[derive(Clone, Debug, Default)]
+pub struct Extraction {
+    found: Vec<Found>,
+}
+
+#[derive(Clone, Debug)]
+struct Found {
+    members: Vec<usize>,
+    fill: Vec3,
+    light: Light,
+}
+
+impl Extraction {
+    pub fn len(&self) -> usize {
+        self.found.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.found.is_empty()
+    }
+
+    /// The lights, the largest shares first.
+    pub fn lights(&self) -> Vec<Light> {
+        self.found.iter().map(|f| f.light).collect()
+    }
+
+    /// The residual of `map` (the one searched) once its first `k` lights are taken out: each of
+    /// their texels keeps `min(L_t, F)`; `None` for `k = 0` (the residual is `map` itself).
+    pub fn residual(&self, map: &LatLong, k: usize) -> Option<LatLong> {
+        let taken = &self.found[..k.min(self.found.len())];
+        if taken.is_empty() {
+            return None;
+        }
+        let mut residual = map.clone();
+        for f in taken {
+            for &i in &f.members {
+                residual.texels[i] = map.texels[i].min(f.fill);
+            }
+        }
+        Some(residual)
+    }
+}
+
+/// `members` (texel indices of `map`, solid angle `omega` per row) cut in two until no piece
+/// is over `max_solid_angle` sr: each cut across the axis (x, y or z of the texels' directions)
+/// along which they spread most, at the median of their solid angle along it (Debevec's median
+/// cut, by area). Pieces in the order the cuts leave them; `members` itself if it is small enough.
+fn median_cut(map: &LatLong, omega: &[f64], members: Vec<usize>, max_solid_angle: f64) -> Vec<Vec<usize>> {
+    let w = map.width;
+    let mut pieces = Vec::new();
+    let mut todo = vec![members];
+    while let Some(mut part) = todo.pop() {
+        let area: f64 = part.iter().map(|&i| omega[i / w]).sum();
+        if area <= max_solid_angle || part.len() < 2 {
+            pieces.push(part);
+            continue;
+        }
+        let direction = |i: usize| map.texel_direction(i % w, i / w);
+        let (lo, hi) = part.iter().fold((Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)), |(lo, hi), &i| (lo.min(direction(i)), hi.max(direction(i))));
+        let spread = hi - lo;
+        let axis = if spread.x >= spread.y && spread.x >= spread.z { 0 } else if spread.y >= spread.z { 1 } else { 2 };
+        // Sorted along the axis (ties by index: the cut is a function of the texels alone).
+        part.sort_by(|&a, &b| direction(a)[axis].total_cmp(&direction(b)[axis]).then(a.cmp(&b)));
+        let (mut below, mut cut) = (0.0f64, part.len() - 1);
+        for (k, &i) in part.iter().enumerate() {
+            below += omega[i / w];
+            if below >= 0.5 * area {
+                cut = (k + 1).min(part.len() - 1);
+                break;
+            }
+        }
+        let upper = part.split_off(cut.max(1));
+        todo.push(upper);
+        todo.push(part);
+    }
+    pieces
+}
+
+/// The regions of `map` that `options` makes lights of (`extract`, module doc).
+pub fn find(map: &LatLong, options: &ExtractOptions) -> Extraction {
     let (w, h) = (map.width, map.height);
     // Labels are u32 (loaders bound a map far below 4 G texels; refuse rather than wrap).
     if w.checked_mul(h).is_none_or(|n| n >= u32::MAX as usize) {
-        return (Vec::new(), None);
+        return Extraction::default();
     }
     let omega: Vec<f64> = (0..h).map(|y| f64::from(map.texel_solid_angle(y))).collect();
     let lum = |i: usize| f64::from(luminance(map.texels[i]));
@@ -87,7 +188,7 @@ pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, Option<L
         area += omega[y] * w as f64;
     }
     if !(total > 0.0 && total.is_finite() && area > 0.0) {
-        return (Vec::new(), None);
+        return Extraction::default();
     }
     let threshold = f64::from(options.contrast) * total / area;
     let candidate: Vec<bool> = (0..w * h).map(|i| lum(i).is_finite() && lum(i) > threshold).collect();
@@ -138,15 +239,10 @@ pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, Option<L
     }
 
     // Each component's fill, power and shape; the compact ones with a real share become lights.
-    struct Found {
-        members: Vec<usize>,
-        fill: Vec3,
-        light: Light,
-    }
     let mut found: Vec<Found> = Vec::new();
     for members in components {
         let solid_angle: f64 = members.iter().map(|&i| omega[i / w]).sum();
-        if solid_angle > f64::from(options.max_solid_angle) {
+        if solid_angle > f64::from(options.max_solid_angle) && !options.split {
             continue;
         }
         // The ring: non-candidate neighbours, each once.
@@ -163,43 +259,38 @@ pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, Option<L
             weight += omega[j / w];
         }
         let fill = if weight > 0.0 { (sum / weight).as_vec3() } else { Vec3::ZERO };
-        let (mut power, mut centre) = (DVec3::ZERO, DVec3::ZERO);
-        for &i in &members {
-            let l = map.texels[i];
-            // In f64 from the two f32 values, so that what the light takes is exactly what the
-            // residual's texel (that f32 `min`) no longer holds.
-            let above = (l.as_dvec3() - l.min(fill).as_dvec3()) * omega[i / w];
-            power += above;
+        for members in median_cut(map, &omega, members, f64::from(options.max_solid_angle)) {
+            let solid_angle: f64 = members.iter().map(|&i| omega[i / w]).sum();
+            let (mut power, mut centre) = (DVec3::ZERO, DVec3::ZERO);
+            for &i in &members {
+                let l = map.texels[i];
+                // In f64 from the two f32 values, so that what the light takes is exactly what the
+                // residual's texel (that f32 `min`) no longer holds.
+                let above = (l.as_dvec3() - l.min(fill).as_dvec3()) * omega[i / w];
+                power += above;
+                let [r, g, b] = super::LUMINANCE_WEIGHTS;
+                centre += map.texel_direction(i % w, i / w).as_dvec3() * (r * above.x + g * above.y + b * above.z);
+            }
             let [r, g, b] = super::LUMINANCE_WEIGHTS;
-            centre += map.texel_direction(i % w, i / w).as_dvec3() * (r * above.x + g * above.y + b * above.z);
+            let share = (r * power.x + g * power.y + b * power.z) / total;
+            if !(share >= f64::from(options.min_share)) || centre.length_squared() == 0.0 {
+                continue;
+            }
+            let light = Light {
+                direction: centre.normalize().as_vec3(),
+                solid_angle: solid_angle as f32,
+                radiance: (power / solid_angle).as_vec3(),
+                power,
+                share: share as f32,
+                texels: members.len(),
+            };
+            found.push(Found { members, fill, light });
         }
-        let [r, g, b] = super::LUMINANCE_WEIGHTS;
-        let share = (r * power.x + g * power.y + b * power.z) / total;
-        if !(share >= f64::from(options.min_share)) || centre.length_squared() == 0.0 {
-            continue;
-        }
-        let light = Light {
-            direction: centre.normalize().as_vec3(),
-            solid_angle: solid_angle as f32,
-            radiance: (power / solid_angle).as_vec3(),
-            power,
-            share: share as f32,
-            texels: members.len(),
-        };
-        found.push(Found { members, fill, light });
     }
-    if found.is_empty() {
-        return (Vec::new(), None);
-    }
+    // Stable: equal shares keep the components' order, so a smaller `max_lights` keeps a prefix.
     found.sort_by(|a, b| b.light.share.total_cmp(&a.light.share));
     found.truncate(options.max_lights);
-    let mut residual = map.clone();
-    for f in &found {
-        for &i in &f.members {
-            residual.texels[i] = map.texels[i].min(f.fill);
-        }
-    }
-    (found.into_iter().map(|f| f.light).collect(), Some(residual))
+    Extraction { found }
 }
 
 #[cfg(test)]
@@ -298,6 +389,37 @@ mod tests {
             // No residual: the original itself, bit for bit, shaded as it is.
             assert!(residual.is_none(), "{name}");
         }
+    }
+
+    #[test]
+    fn a_broad_region_is_cut_into_pieces_within_the_bound_that_keep_its_light() {
+        // A bright cap of 40 degrees (1.47 sr) about +x on a dim sky: not compact, so no light;
+        // split, pieces of at most 0.5 sr that cover the cap, every piece over the same fill.
+        let axis = Vec3::X;
+        let cos_cap = 40f32.to_radians().cos();
+        let map = LatLong::from_fn(256, 128, |d| if d.dot(axis) >= cos_cap { Vec3::new(30.0, 25.0, 20.0) } else { Vec3::splat(0.5) });
+        assert!(extract(&map, &COMPACT).0.is_empty());
+        let options = ExtractOptions { max_lights: 64, ..BROAD };
+        let found = find(&map, &options);
+        let (lights, residual) = (found.lights(), found.residual(&map, found.len()).expect("lights"));
+        assert!(lights.len() >= 3, "{} pieces", lights.len());
+        for l in &lights {
+            assert!(l.solid_angle <= options.max_solid_angle, "{l:?}");
+            assert!(l.direction.dot(axis) >= cos_cap, "{l:?}");
+        }
+        let cap = std::f32::consts::TAU * (1.0 - cos_cap);
+        let covered: f32 = lights.iter().map(|l| l.solid_angle).sum();
+        assert!((covered / cap - 1.0).abs() < 0.05, "{covered} sr of the cap's {cap}");
+        assert_conserved(&map, &lights, &residual);
+        // The cap's texels keep the sky's fill (0.5) behind, the rest is untouched.
+        for (t, r) in map.texels.iter().zip(&residual.texels) {
+            assert!(*r == t.min(Vec3::splat(0.5)), "{t} -> {r}");
+        }
+        // A smaller `max_lights` keeps the same first lights, and its residual takes out those alone.
+        let two = find(&map, &ExtractOptions { max_lights: 2, ..options });
+        assert_eq!(two.lights(), lights[..2].to_vec());
+        assert_eq!(two.residual(&map, 2), found.residual(&map, 2));
+        assert!(found.residual(&map, 0).is_none());
     }
 
     #[test]

@@ -102,25 +102,121 @@ pub mod cost {
     pub const SHADOW_MAP_LOOKUP: f64 = 0.35e-6;
 }
 
-/// What counts as a light once lights are on: at most 0.05 sr, 8x the mean luminance, 1 % of
-/// the light, the four largest.
-pub const LIGHTS: ExtractOptions = ExtractOptions { contrast: 8.0, max_solid_angle: 0.05, min_share: 0.01, max_lights: 4 };
+/// What counts as a light once lights are on, unless the light near the fur's horizon calls
+/// for broad ones (`lights`).
+pub const LIGHTS: ExtractOptions = crate::environment::lights::COMPACT;
 
 /// The share of the light one region must carry for the planner to turn lights on.
 pub const TURN_ON_SHARE: f32 = 0.05;
 
-/// The lights decision: the lights (empty: off), the residual map the seed's method shades (when
-/// there are lights), the choice as the plan shows it and how their shadows are found (`shadows`). `frames` x `vertices` shading points.
-pub fn lights(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<LatLong>, Choice, Technique) {
+/// The claimed error of the light near the fur's horizon (`grazing`) above which the planner
+/// shades broad regions apart too (`environment::lights::BROAD`): issue 11's 5 % of the mean.
+pub const HORIZON_TARGET: f64 = 0.05;
+
+/// The claim the broad regions are taken to bring it under: half the target, as the claim is an
+/// estimate that has fallen short of the measured error by up to half (README, "Where the
+/// error falls").
+pub const HORIZON_AIM: f64 = 0.5 * HORIZON_TARGET;
+
+/// The least a broad light must lower the claim by to be worth its shadows (a tenth of a
+/// point), and the broad lights together (a point) to be taken at all.
+pub const HORIZON_GAIN: (f64, f64) = (0.001, 0.01);
+
+/// The lights decision (`lights`).
+pub struct Lights {
+    /// The lights (empty: off).
+    pub lights: Vec<Light>,
+    /// The map the seed's method shades, where there are lights.
+    pub residual: Option<LatLong>,
+    /// The choice as the plan shows it.
+    pub choice: Choice,
+    /// How their shadows are found (`shadows`).
+    pub technique: Technique,
+    /// What counted as a light (`Scene::light_extraction` once applied).
+    pub extraction: ExtractOptions,
+    /// The claim of the light near the fur's horizon left to the virtual sphere (`grazing`);
+    /// `None` where none could be made.
+    pub grazing: Option<grazing::Grazing>,
+}
+
+/// The lights decision for `frames` x `vertices` shading points, with `inner_radius` the planned
+/// inner sphere.
+///
+/// First the scene's own regions (`Scene::light_extraction`, compact ones unless a plan widened
+/// it; `lights_as_written`). Where the light the virtual sphere is then left would reach the fur
+/// the camera sees near its horizon enough to claim an error over `HORIZON_TARGET` (`grazing`),
+/// the broad regions of `environment::lights::BROAD` are taken instead, the fewest of them (the
+/// largest shares first) whose residual's claim is within `HORIZON_AIM`, each lowering it by
+/// `HORIZON_GAIN.0` at least and all together by `HORIZON_GAIN.1` (else none): their light then reaches the fur through its own strands, shadowed, not
+/// through the virtual sphere, whose error is in that light (`bench split`, README). Not where
+/// the scene turns lights off.
+pub fn lights(scene: &Scene, skin_bvh: &SkinBvh, inner_radius: f32, frames: f64, vertices: f64) -> Lights {
+    let (lights, residual, choice, technique) = lights_as_written(scene, frames, vertices);
+    let env = &scene.environment;
+    let normals = grazing::facing_normals(&scene.hair, &scene.skin, skin_bvh, scene.view.camera.eye);
+    let model = occlusion::Params { inner_radius, ..scene.occlusion };
+    let claim = |residual: Option<&LatLong>| grazing::grazing(env, residual.unwrap_or(env), &normals, &model);
+    let left = claim(residual.as_ref());
+    let as_written = |grazing| Lights { lights: lights.clone(), residual: residual.clone(), choice: choice.clone(), technique, extraction: scene.light_extraction, grazing };
+    let over = left.as_ref().map(|g| g.claim).filter(|&c| c > HORIZON_TARGET);
+    let Some(before) = over else { return as_written(left) };
+    if scene.lights == crate::scene::desc::LightsDesc::Off || scene.light_extraction != LIGHTS {
+        return as_written(left);
+    }
+    let broad = crate::environment::lights::find(env, &crate::environment::lights::BROAD);
+    let mut best: Option<(usize, grazing::Grazing, LatLong)> = None;
+    for k in 1..=broad.len() {
+        let Some(r) = broad.residual(env, k) else { continue };
+        // No claim on a residual with normals that weigh (`left` had one): no light left to
+        // the virtual sphere, so nothing it could get wrong.
+        let g = claim(Some(&r)).unwrap_or(grazing::Grazing { shares: [0.0; 6], shaded: 0.0, claim: 0.0 });
+        // The largest shares come first: a light that gains too little ends the search.
+        if g.claim > best.as_ref().map_or(before, |b| b.1.claim) - HORIZON_GAIN.0 {
+            break;
+        }
+        let met = g.claim <= HORIZON_AIM;
+        best = Some((k, g, r));
+        if met {
+            break;
+        }
+    }
+    let Some((k, g, r)) = best.filter(|b| b.1.claim <= before - HORIZON_GAIN.1) else { return as_written(left) };
+    let found = broad.lights()[..k].to_vec();
+    let share: f64 = found.iter().map(|l| f64::from(l.share)).sum();
+    let (technique, cost, why) = shadows(scene, &found, frames, vertices);
+    let choice = Choice {
+        effect: "lights".into(),
+        decision: format!("on, {} shadowed ({})", found.len(), technique.name()),
+        reason: format!(
+            "the light near the fur's horizon calls for broad regions (3x the mean, in pieces of at most 0.5 sr): left to the virtual sphere it claims {:.1} % (light near the fur's horizon, below), {:.1} % once {} {} {:.1} % of the light ({}): {why}, the seed's method on the residual",
+            100.0 * before,
+            100.0 * g.claim,
+            if k == 1 { "1 region".to_string() } else { format!("{k} regions") },
+            if k == 1 { "carrying" } else { "together carrying" },
+            100.0 * share,
+            listed(&found)
+        ),
+        cost_seconds: cost,
+        tolerance: None,
+    };
+    Lights { lights: found, residual: Some(r), choice, technique, extraction: ExtractOptions { max_lights: k, ..crate::environment::lights::BROAD }, grazing: Some(g) }
+}
+
+/// Each light's share and cone, for a reason.
+fn listed(found: &[Light]) -> String {
+    found.iter().map(|l| format!("{:.1} % in a {:.1}-degree cone", 100.0 * l.share, l.angular_radius().to_degrees())).collect::<Vec<_>>().join(", ")
+}
+
+/// The lights decision with the scene's own `Scene::light_extraction` alone: the lights (empty:
+/// off), the residual map the seed's method shades (when there are lights), the choice as the
+/// plan shows it and how their shadows are found (`shadows`). `frames` x `vertices` shading
+/// points.
+pub fn lights_as_written(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<LatLong>, Choice, Technique) {
     use crate::scene::desc::LightsDesc;
     let forced = scene.lights == LightsDesc::On;
-    let (found, residual) = extract(&scene.environment, &LIGHTS);
+    let (found, residual) = extract(&scene.environment, &scene.light_extraction);
     let share: f64 = found.iter().map(|l| f64::from(l.share)).sum();
-    let listed = found
-        .iter()
-        .map(|l| format!("{:.1} % in a {:.1}-degree cone", 100.0 * l.share, l.angular_radius().to_degrees()))
-        .collect::<Vec<_>>()
-        .join(", ");
+    let listed = listed(&found);
     let (technique, cost, why) = shadows(scene, &found, frames, vertices);
     // Off: nothing to shade apart, and the lights found (if any) claimed as the error.
     let off = |reason: String| {
@@ -263,6 +359,9 @@ pub struct Plan {
     /// prefilter is then the residual map's.
     #[serde(skip)]
     pub lights: Vec<Light>,
+    /// What counted as a light (`Scene::light_extraction` once applied).
+    #[serde(skip)]
+    pub extraction: ExtractOptions,
     /// Their share of the environment's light, in [0, 1].
     pub light_share: f64,
     /// How their shadows through the strands are found.
@@ -281,6 +380,7 @@ impl Plan {
         scene.prefilter.diffuse_size = self.diffuse_map_size;
         scene.prefilter.specular_size = self.specular_map_size;
         scene.lights = if self.lights.is_empty() { crate::scene::desc::LightsDesc::Off } else { crate::scene::desc::LightsDesc::On };
+        scene.light_extraction = self.extraction;
         if !self.lights.is_empty() {
             scene.shadows = match self.shadows {
                 Technique::Rays => crate::scene::desc::ShadowsDesc::Rays,
@@ -848,7 +948,7 @@ pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cach
     choices.extend(occ.choices.iter().cloned());
 
     let mut inputs = EnvironmentInputs::of(scene, inner_radius, request);
-    let (lights, residual, light_choice, shadows) = self::lights(scene, inputs.frames, inputs.vertices);
+    let Lights { lights, residual, choice: light_choice, technique: shadows, extraction, grazing: left } = self::lights(scene, skin_bvh, inner_radius, inputs.frames, inputs.vertices);
     if let Some(residual) = &residual {
         inputs.environment = residual;
         inputs.lights = true;
@@ -920,7 +1020,7 @@ pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cach
     });
 
     choices.push(light_choice);
-    choices.push(grazing_choice(scene, skin_bvh, residual.as_ref(), inner_radius));
+    choices.push(grazing_choice(left));
 
     // Rotation.
     let rotation = scene.motion.is_some();
@@ -954,6 +1054,7 @@ pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cach
         occlusion: occ,
         light_share: lights.iter().map(|l| f64::from(l.share)).sum(),
         lights,
+        extraction,
         shadows,
     };
     (plan, env)
@@ -962,12 +1063,10 @@ pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cach
 /// The decision of a claim the planner could not make (its table says so, not "exact").
 const NOT_ESTIMATED: &str = "not estimated";
 
-/// The claim for light near the horizon of the fur the camera sees (`grazing`): what the
-/// virtual sphere does not model, whatever the source. `residual`: the map it shades where the
-/// lights are shaded apart; `inner_radius` the planned one.
-fn grazing_choice(scene: &Scene, skin_bvh: &SkinBvh, residual: Option<&LatLong>, inner_radius: f32) -> Choice {
-    let normals = grazing::facing_normals(&scene.hair, &scene.skin, skin_bvh, scene.view.camera.eye);
-    let found = grazing::grazing(&scene.environment, residual.unwrap_or(&scene.environment), &normals, &occlusion::Params { inner_radius, ..scene.occlusion });
+/// The claim for light near the horizon of the fur the camera sees (`grazing`, as `lights`
+/// found it for the map the virtual sphere shades): what the virtual sphere does not model,
+/// whatever the source.
+fn grazing_choice(found: Option<grazing::Grazing>) -> Choice {
     let effect = "light near the fur's horizon".to_string();
     match found {
         Some(g) => {

@@ -329,6 +329,9 @@ pub struct Scene {
     pub lights: LightsDesc,
     /// How their shadows through the strands are found (`auto`: planned).
     pub shadows: crate::scene::desc::ShadowsDesc,
+    /// What counts as a light when lights are on: `COMPACT` regions unless a plan widened it
+    /// (`plan::lights`: broad regions where the light near the fur's horizon calls for them).
+    pub light_extraction: crate::environment::lights::ExtractOptions,
     /// What the build left out of the files it read.
     pub dropped: Dropped,
 }
@@ -569,6 +572,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         fixed: Fixed { normals: s.normals.is_some(), maps: s.diffuse_map_size.is_some() || s.specular_map_size.is_some() },
         lights: s.lights,
         shadows: s.shadows,
+        light_extraction: crate::environment::lights::COMPACT,
         bake_hash,
         motion,
         dropped,

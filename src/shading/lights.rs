@@ -4,7 +4,7 @@
 //!
 //! A light is a cone of half-angle `alpha` about unit `l` carrying `P` (per channel, the radiance
 //! above the residual times the solid angle, W/m^2). Its part of the reference integrals
-//! (`shading::reference`) with the visibility taken at the cone's centre:
+//! (`shading::reference`), each times its transmittance (`Shadows`, below):
 //!
 //! - hair diffuse: `(c_d / pi^2) P E[sin(T, w)]`, the mean over the cone approximated by
 //!   `sqrt(E[sin^2])`, exact in closed form: `E[(T.w)^2] = m (T.l)^2 + (1 - m)(1 - (T.l)^2) / 2`,
@@ -16,7 +16,8 @@
 //!   Gaussian averaged over the disc (`widened_exponent`, by quadrature once per light; the same
 //!   integral either way): glints as wide as the light, not a delta's, `p' -> 1 / (1/p + alpha^2
 //!   / 4)` for a light narrower than the lobe and `8 / (pi alpha^2)` for a wider one;
-//! - skin: `(c_skin / pi) P max(0, n.l)`.
+//! - skin: `(c_skin / pi) P E[max(0, n.w) V(w)]` over the cone, the cosine and the
+//!   transmittance taken along the same rays (`Shadows::skin_lit`).
 //!
 //! Each term is multiplied by the transmittance from the point towards the light (`Shadows`),
 //! through the current frame's strands and skin, by one of two `Technique`s:
@@ -124,9 +125,17 @@ fn light_hair_glint(light: &Light, material: &Material, widened: f32, t: Vec3, v
     material.specular * finite_power(light) * super::reference::cone_phong(t, v, light.direction, widened)
 }
 
-/// The unshadowed light `light` gives a Lambertian skin of albedo `albedo` and unit normal `n`.
-pub fn light_skin(light: &Light, albedo: Vec3, n: Vec3) -> Vec3 {
-    albedo * light.power.as_vec3().min(Vec3::splat(f32::MAX)) * (n.dot(light.direction).max(0.0) / PI)
+/// `(albedo / pi) P`: the light `light` gives a Lambertian skin of albedo `albedo`, per unit of
+/// `E[max(0, n.w) V(w)]` over its cone (`Shadows::skin_lit`; `max(0, n.l)` for a point light
+/// unshadowed).
+pub fn light_skin(light: &Light, albedo: Vec3) -> Vec3 {
+    albedo * light.power.as_vec3().min(Vec3::splat(f32::MAX)) / PI
+}
+
+/// Whether some of the cone of `light` lies above the horizon of the unit normal `n`: its axis
+/// within 90 degrees plus its half-angle of `n`.
+pub fn above_horizon(light: &Light, n: Vec3) -> bool {
+    n.dot(light.direction) > -light.angular_radius().sin()
 }
 
 /// How the lights' shadows through the strands are found (the skin's are always traced).
@@ -229,15 +238,24 @@ impl Shadows {
         }
     }
 
-    /// Mean transmittance from skin vertex `vertex` at `position` towards `light`, the
-    /// `index`th, over `SKIN_SHADOW_RAYS` rays stratified over its cone.
-    pub fn skin_to(&self, vertex: usize, position: Vec3, index: usize, light: &Light) -> f32 {
+    /// `E[max(0, n.w) V(w)]` over the cone of `light`, the `index`th (w uniform in solid angle,
+    /// V the transmittance from skin vertex `vertex` at `position`, unit normal `n`), from
+    /// `SKIN_SHADOW_RAYS` rays stratified over the cone: each ray's cosine times its
+    /// transmittance, so that a broad light across the skin's horizon gives the skin the part of
+    /// it above (its centre's cosine would give it nothing, or too little: the mean of a clamped
+    /// cosine is more than the cosine of the mean), and where the fur passes more light, at
+    /// higher elevations, the cosine is larger too. Rays below the horizon are not traced.
+    pub fn skin_lit(&self, vertex: usize, position: Vec3, n: Vec3, index: usize, light: &Light) -> f32 {
         let c = light.angular_radius().cos();
         let key = splitmix(vertex as u64 ^ 0x736B_696E_7368);
         let mut sum = 0.0;
         for j in 0..SKIN_SHADOW_RAYS {
             let r = uniforms(key, j);
-            sum += self.from_skin(position, index, in_cone(light.direction, c, r[0], r[1]));
+            let w = in_cone(light.direction, c, r[0], r[1]);
+            let cos = n.dot(w);
+            if cos > 0.0 {
+                sum += cos * self.from_skin(position, index, w);
+            }
         }
         sum / SKIN_SHADOW_RAYS as f32
     }
@@ -319,9 +337,9 @@ impl Shader for Lit<'_> {
     fn skin(&self, index: usize, position: Vec3, n: Vec3) -> Vec3 {
         let mut c = self.residual.skin(index, position, n);
         for (l, light) in self.lights.iter().enumerate() {
-            let lit = light_skin(light, self.residual.skin_colour, n);
-            if lit.max_element() > 0.0 {
-                let through = self.shadows.skin_to(index, position, l, light);
+            let lit = light_skin(light, self.residual.skin_colour);
+            if lit.max_element() > 0.0 && above_horizon(light, n) {
+                let through = self.shadows.skin_lit(index, position, n, l, light);
                 if through > 0.0 {
                     c += lit * through;
                 }
@@ -431,13 +449,30 @@ mod tests {
     }
 
     #[test]
-    fn skin_facing_away_gets_nothing_and_facing_gets_its_cosine() {
-        let light = cone(Vec3::Z, 1.0, Vec3::splat(1000.0));
-        assert_eq!(light_skin(&light, Vec3::ONE, -Vec3::Z), Vec3::ZERO);
-        let n = Vec3::new(0.0, 0.6, 0.8);
-        let got = light_skin(&light, Vec3::splat(0.5), n);
-        let expect = 0.5 * light.power.x as f32 * 0.8 / PI;
-        assert!((got.x - expect).abs() <= 1e-5 * expect);
+    fn skin_gets_the_mean_clamped_cosine_of_its_cone_even_across_its_horizon() {
+        // Nothing shadows a point 100 above a small torus, its strand far off: the mean of
+        // `skin_lit` over many vertices (each its own stratified rays) is `E[max(0, n.w)]` over
+        // the cone, against an f64 quadrature.
+        let hair = Hair::from_strands(&[vec![Vec3::new(50.0, 0.0, 0.0), Vec3::new(51.0, 0.0, 0.0)]], 0.01);
+        let skin = crate::skin::Mesh::torus(1.0, 0.3, 8, 6);
+        let shadows = Shadows::new(&hair, &skin, 0.85);
+        let (p, n) = (Vec3::new(0.0, 0.0, 100.0), Vec3::Z);
+        let below = 5f32.to_radians();
+        for (axis, alpha) in [(Vec3::new(below.cos(), 0.0, -below.sin()), 20.0), (Vec3::new(0.0, 0.6, 0.8), 10.0)] {
+            let light = cone(axis, alpha, Vec3::ONE);
+            assert!(above_horizon(&light, n));
+            let expect = over_cone(&light, |w| f64::from(n.dot(w).max(0.0))).x / light.power.x;
+            let vertices = 4000;
+            let got = (0..vertices).map(|v| f64::from(shadows.skin_lit(v, p, n, 0, &light))).sum::<f64>() / vertices as f64;
+            assert!((got / expect - 1.0).abs() < 0.03, "axis {axis:?}: {got} against {expect}");
+            assert_eq!(light_skin(&light, Vec3::splat(0.5)), Vec3::splat(0.5) * light.power.as_vec3() / PI);
+        }
+        // The first cone's axis is under the horizon: its cosine alone gave that skin nothing.
+        assert!(Vec3::new(below.cos(), 0.0, -below.sin()).dot(n) < 0.0);
+        // A cone wholly under the horizon gives nothing and traces nothing.
+        let under = cone(Vec3::new(0.0, 0.8, -0.6), 20.0, Vec3::ONE);
+        assert!(!above_horizon(&under, n));
+        assert_eq!(shadows.skin_lit(0, p, n, 0, &under), 0.0);
     }
 
     #[test]
