@@ -30,9 +30,14 @@
 //!   (the scene may choose: `shading.shadows`); the skin's shadow is traced either way. Regions of at most 0.05 sr
 //!   over 8x the mean luminance carrying 1 % of the map's light are lights (the four largest);
 //!   the planner turns them on where one of them carries 5 %, and claims their share as its error
-//!   where it leaves them to the virtual sphere, which cannot shadow them. The scene may force
-//!   it on or off; `Plan::apply` writes the decision into the scene (`on` or `off`), so a session
-//!   of the planned scene as written shades the same lights.
+//!   where it leaves them to the virtual sphere, which cannot shadow them. Where the light the
+//!   virtual sphere would still shade reaches the fur the camera sees near its horizon enough
+//!   for its claim (below) to exceed 5 % (`HORIZON_TARGET`), broad regions are shaded apart
+//!   too (`environment::lights::BROAD`: 3x the mean, cut into pieces of at most 0.5 sr), the
+//!   fewest that bring the claim to half that: their light then reaches the fur through its
+//!   own strands. The scene may force lights on or off; `Plan::apply` writes the decision into
+//!   the scene (`on` or `off`, and what counted as a light), so a session of the planned scene
+//!   as written shades the same lights.
 //! - **Light near the fur's horizon**: no decision, a claim (`grazing`): the calibrated virtual
 //!   sphere passes light within ten degrees of N_O's horizon more easily than fur does, so the
 //!   band errors `bench split --band` measured are weighted by where the light the sphere
@@ -147,9 +152,9 @@ pub struct Lights {
 /// the camera sees near its horizon enough to claim an error over `HORIZON_TARGET` (`grazing`),
 /// the broad regions of `environment::lights::BROAD` are taken instead, the fewest of them (the
 /// largest shares first) whose residual's claim is within `HORIZON_AIM`, each lowering it by
-/// `HORIZON_GAIN.0` at least and all together by `HORIZON_GAIN.1` (else none): their light then reaches the fur through its own strands, shadowed, not
-/// through the virtual sphere, whose error is in that light (`bench split`, README). Not where
-/// the scene turns lights off.
+/// `HORIZON_GAIN.0` at least and all together by `HORIZON_GAIN.1` (else none): their light then
+/// reaches the fur through its own strands, shadowed, not through the virtual sphere, whose
+/// error is in that light (`bench split`, README). Not where the scene turns lights off.
 pub fn lights(scene: &Scene, skin_bvh: &SkinBvh, inner_radius: f32, frames: f64, vertices: f64) -> Lights {
     let (lights, residual, choice, technique) = lights_as_written(scene, frames, vertices);
     let env = &scene.environment;
