@@ -698,7 +698,7 @@ impl Session {
             }
             let size = self.environment().params.diffuse_size;
             let env = &self.scene.environment;
-            let residual = if self.lights.is_empty() { None } else { crate::environment::lights::extract(env, &self.scene.light_extraction).1 };
+            let residual = if self.lights.is_empty() { None } else { crate::environment::lights::regions(env, self.scene.light_regions).1 };
             Some(crate::environment::prefilter::slab_lobe(residual.as_ref().unwrap_or(env), size, *depth))
         })
         .as_ref()

@@ -372,6 +372,20 @@ fn light_near_the_furs_horizon_over_the_target_is_shaded_apart_as_broad_lights()
     p.apply(&mut planned);
     assert_eq!(Session::new(planned, &Planning::AsWritten).lights(), &p.lights[..]);
     assert_eq!(Session::new(scene.clone(), &Planning::Plan(Request::default())).lights(), &p.lights[..]);
+    // With a sun too, the sun stays a compact light and the broad regions are taken from what
+    // it leaves.
+    let mut sunny = scene.clone();
+    let sun = Vec3::new(-0.5, -0.4, 0.75).normalize();
+    let wall = window(0.0, 15.0, 0.5);
+    sunny.environment = hairbake::environment::LatLong::from_fn(256, 128, |d| if d.dot(sun) > 2f32.to_radians().cos() { Vec3::splat(600.0) } else { wall.lookup(d) });
+    let (p, _) = plan(&sunny, &Request::default());
+    let lights = choice(&p, "lights");
+    assert!(lights.reason.contains("calls for broad regions") && lights.reason.contains("the 1 compact ones kept"), "{}", p.table());
+    assert!(p.lights.len() >= 2 && p.lights[0].direction.dot(sun) > 0.999, "{:?}", p.lights);
+    assert!(p.lights[1..].iter().all(|l| l.direction.z.asin().to_degrees() < 16.0), "{:?}", p.lights);
+    let mut planned = sunny.clone();
+    p.apply(&mut planned);
+    assert_eq!(Session::new(planned, &Planning::AsWritten).lights(), &p.lights[..]);
     // The same wall high above a black ground and sky lights the fur from near its zenith: it
     // claims little, and no broad lights are taken.
     let mut high = small("");

@@ -1,5 +1,6 @@
-//! Bright compact regions of an environment as area lights, and the residual environment they
-//! leave: the seed's future work ("extract the brightest areas of the IBL texture into
+//! Bright regions of an environment as area lights (compact ones, and broad ones cut into
+//! pieces where the planner asks), and the residual environment they leave: the seed's future
+//! work ("extract the brightest areas of the IBL texture into
 //! directional lights ... and apply our method to the residual texture"), so that a sun can be
 //! shadowed while the smooth rest is lit by the virtual-sphere model, where it is good.
 //!
@@ -83,6 +84,33 @@ impl Light {
     }
 }
 
+/// Which regions of a map are lights (`regions`): the compact ones (`COMPACT`) if `compact`,
+/// then the first `broad` of the broad ones (`BROAD`) of what those leave.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Regions {
+    pub compact: bool,
+    pub broad: usize,
+}
+
+impl Regions {
+    /// The compact regions alone (what the planner starts from).
+    pub const COMPACT: Regions = Regions { compact: true, broad: 0 };
+}
+
+/// The lights of `map` that `which` names, compact ones first, and the residual (`None`: no
+/// lights, the residual is `map` itself).
+pub fn regions(map: &LatLong, which: Regions) -> (Vec<Light>, Option<LatLong>) {
+    let (mut lights, residual) = if which.compact { extract(map, &COMPACT) } else { (Vec::new(), None) };
+    if which.broad == 0 {
+        return (lights, residual);
+    }
+    let base = residual.as_ref().unwrap_or(map);
+    let broad = find(base, &ExtractOptions { max_lights: which.broad, ..BROAD });
+    lights.extend(broad.lights());
+    let left = broad.residual(base, broad.len());
+    (lights, left.or(residual))
+}
+
 /// The lights of `map` and the residual map (same size and rotation); `None` when there are no
 /// lights (the residual is then `map` itself).
 pub fn extract(map: &LatLong, options: &ExtractOptions) -> (Vec<Light>, Option<LatLong>) {
@@ -141,24 +169,28 @@ impl Extraction {
 /// cut, by area). Pieces in the order the cuts leave them; `members` itself if it is small enough.
 fn median_cut(map: &LatLong, omega: &[f64], members: Vec<usize>, max_solid_angle: f64) -> Vec<Vec<usize>> {
     let w = map.width;
+    let area = |part: &[(usize, Vec3)]| part.iter().map(|&(i, _)| omega[i / w]).sum::<f64>();
+    if members.iter().map(|&i| omega[i / w]).sum::<f64>() <= max_solid_angle {
+        return vec![members];
+    }
+    // Each texel's direction once, not in every comparison.
     let mut pieces = Vec::new();
-    let mut todo = vec![members];
+    let mut todo = vec![members.into_iter().map(|i| (i, map.texel_direction(i % w, i / w))).collect::<Vec<_>>()];
     while let Some(mut part) = todo.pop() {
-        let area: f64 = part.iter().map(|&i| omega[i / w]).sum();
-        if area <= max_solid_angle || part.len() < 2 {
-            pieces.push(part);
+        let total = area(&part);
+        if total <= max_solid_angle || part.len() < 2 {
+            pieces.push(part.into_iter().map(|(i, _)| i).collect());
             continue;
         }
-        let direction = |i: usize| map.texel_direction(i % w, i / w);
-        let (lo, hi) = part.iter().fold((Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)), |(lo, hi), &i| (lo.min(direction(i)), hi.max(direction(i))));
+        let (lo, hi) = part.iter().fold((Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)), |(lo, hi), &(_, d)| (lo.min(d), hi.max(d)));
         let spread = hi - lo;
         let axis = if spread.x >= spread.y && spread.x >= spread.z { 0 } else if spread.y >= spread.z { 1 } else { 2 };
         // Sorted along the axis (ties by index: the cut is a function of the texels alone).
-        part.sort_by(|&a, &b| direction(a)[axis].total_cmp(&direction(b)[axis]).then(a.cmp(&b)));
+        part.sort_by(|a, b| a.1[axis].total_cmp(&b.1[axis]).then(a.0.cmp(&b.0)));
         let (mut below, mut cut) = (0.0f64, part.len() - 1);
-        for (k, &i) in part.iter().enumerate() {
+        for (k, &(i, _)) in part.iter().enumerate() {
             below += omega[i / w];
-            if below >= 0.5 * area {
+            if below >= 0.5 * total {
                 cut = (k + 1).min(part.len() - 1);
                 break;
             }

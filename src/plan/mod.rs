@@ -22,7 +22,7 @@
 //!   less than the sum of both). The target is about this discretisation only: the
 //!   virtual-sphere model's own error against the ray-traced reference is what
 //!   `bench accuracy` measures.
-//! - **Lights**: the environment's compact bright regions (`environment::lights::extract`: a
+//! - **Lights**: the environment's compact bright regions (`environment::lights::regions`: a
 //!   sun, a window) become area lights shadowed through the frame's own strands and skin, with
 //!   the seed's method on the residual map (the prefilter, K and specular are then planned on
 //!   the residual). Their shadows through the strands (`shadows`): a deep shadow map per light
@@ -51,7 +51,7 @@
 use crate::accel::SkinBvh;
 use crate::bake::Source;
 use crate::environment::LatLong;
-use crate::environment::lights::{ExtractOptions, Light, extract};
+use crate::environment::lights::{ExtractOptions, Light, Regions, regions};
 use crate::shading::lights::Technique;
 use crate::environment::prefilter::{self, Params, Prefiltered};
 use crate::occlusion;
@@ -137,8 +137,8 @@ pub struct Lights {
     pub choice: Choice,
     /// How their shadows are found (`shadows`).
     pub technique: Technique,
-    /// What counted as a light (`Scene::light_extraction` once applied).
-    pub extraction: ExtractOptions,
+    /// Which regions are lights (`Scene::light_regions` once applied).
+    pub regions: Regions,
     /// The claim of the light near the fur's horizon left to the virtual sphere (`grazing`);
     /// `None` where none could be made.
     pub grazing: Option<grazing::Grazing>,
@@ -147,14 +147,15 @@ pub struct Lights {
 /// The lights decision for `frames` x `vertices` shading points, with `inner_radius` the planned
 /// inner sphere.
 ///
-/// First the scene's own regions (`Scene::light_extraction`, compact ones unless a plan widened
-/// it; `lights_as_written`). Where the light the virtual sphere is then left would reach the fur
-/// the camera sees near its horizon enough to claim an error over `HORIZON_TARGET` (`grazing`),
-/// the broad regions of `environment::lights::BROAD` are taken instead, the fewest of them (the
-/// largest shares first) whose residual's claim is within `HORIZON_AIM`, each lowering it by
-/// `HORIZON_GAIN.0` at least and all together by `HORIZON_GAIN.1` (else none): their light then
-/// reaches the fur through its own strands, shadowed, not through the virtual sphere, whose
-/// error is in that light (`bench split`, README). Not where the scene turns lights off.
+/// First the scene's own regions (`Scene::light_regions`, the compact ones unless a plan said
+/// more; `lights_as_written`). Where the light the virtual sphere is then left would reach the
+/// fur the camera sees near its horizon enough to claim an error over `HORIZON_TARGET`
+/// (`grazing`), broad regions of what the compact lights leave (`environment::lights::BROAD`)
+/// are taken as well, the fewest of them (the largest shares first) whose residual's claim is
+/// within `HORIZON_AIM`, each lowering it by `HORIZON_GAIN.0` at least and all together by
+/// `HORIZON_GAIN.1` (else none): their light then reaches the fur through its own strands,
+/// shadowed, not through the virtual sphere, whose error is in that light (`bench split`,
+/// README). Not where the scene turns lights off.
 pub fn lights(scene: &Scene, skin_bvh: &SkinBvh, inner_radius: f32, frames: f64, vertices: f64) -> Lights {
     let (lights, residual, choice, technique) = lights_as_written(scene, frames, vertices);
     let env = &scene.environment;
@@ -162,16 +163,17 @@ pub fn lights(scene: &Scene, skin_bvh: &SkinBvh, inner_radius: f32, frames: f64,
     let model = occlusion::Params { inner_radius, ..scene.occlusion };
     let claim = |residual: Option<&LatLong>| grazing::grazing(env, residual.unwrap_or(env), &normals, &model);
     let left = claim(residual.as_ref());
-    let as_written = |grazing| Lights { lights: lights.clone(), residual: residual.clone(), choice: choice.clone(), technique, extraction: scene.light_extraction, grazing };
-    let over = left.as_ref().map(|g| g.claim).filter(|&c| c > HORIZON_TARGET);
-    let Some(before) = over else { return as_written(left) };
-    if scene.lights == crate::scene::desc::LightsDesc::Off || scene.light_extraction != LIGHTS {
-        return as_written(left);
-    }
-    let broad = crate::environment::lights::find(env, &crate::environment::lights::BROAD);
+    let before = left.as_ref().map(|g| g.claim).filter(|&c| c > HORIZON_TARGET);
+    let widen = before.is_some() && scene.lights != crate::scene::desc::LightsDesc::Off && scene.light_regions == Regions::COMPACT;
+    let (Some(before), true) = (before, widen) else {
+        return Lights { lights, residual, choice, technique, regions: scene.light_regions, grazing: left };
+    };
+    // Broad regions of what the compact lights leave (the whole map where they are off).
+    let base = residual.as_ref().unwrap_or(env);
+    let broad = crate::environment::lights::find(base, &crate::environment::lights::BROAD);
     let mut best: Option<(usize, grazing::Grazing, LatLong)> = None;
     for k in 1..=broad.len() {
-        let Some(r) = broad.residual(env, k) else { continue };
+        let Some(r) = broad.residual(base, k) else { continue };
         // No claim on a residual with normals that weigh (`left` had one): no light left to
         // the virtual sphere, so nothing it could get wrong.
         let g = claim(Some(&r)).unwrap_or(grazing::Grazing { shares: [0.0; 6], shaded: 0.0, claim: 0.0 });
@@ -185,26 +187,31 @@ pub fn lights(scene: &Scene, skin_bvh: &SkinBvh, inner_radius: f32, frames: f64,
             break;
         }
     }
-    let Some((k, g, r)) = best.filter(|b| b.1.claim <= before - HORIZON_GAIN.1) else { return as_written(left) };
-    let found = broad.lights()[..k].to_vec();
-    let share: f64 = found.iter().map(|l| f64::from(l.share)).sum();
+    let Some((k, g, r)) = best.filter(|b| b.1.claim <= before - HORIZON_GAIN.1) else {
+        return Lights { lights, residual, choice, technique, regions: scene.light_regions, grazing: left };
+    };
+    let added = &broad.lights()[..k];
+    let share: f64 = added.iter().map(|l| f64::from(l.share)).sum();
+    let found: Vec<Light> = lights.iter().chain(added).copied().collect();
     let (technique, cost, why) = shadows(scene, &found, frames, vertices);
+    let compact = if lights.is_empty() { String::new() } else { format!("; the {} compact ones kept ({})", lights.len(), listed(&lights)) };
     let choice = Choice {
         effect: "lights".into(),
         decision: format!("on, {} shadowed ({})", found.len(), technique.name()),
         reason: format!(
-            "the light near the fur's horizon calls for broad regions (3x the mean, in pieces of at most 0.5 sr): left to the virtual sphere it claims {:.1} % (light near the fur's horizon, below), {:.1} % once {} {} {:.1} % of the light ({}): {why}, the seed's method on the residual",
+            "{}the light near the fur's horizon calls for broad regions (3x the mean, in pieces of at most 0.5 sr): left to the virtual sphere it claims {:.1} % (light near the fur's horizon, below), {:.1} % once {} {} {:.1} % of the light ({}){compact}: {why}, the seed's method on the residual",
+            if scene.lights == crate::scene::desc::LightsDesc::On { "set by the scene; " } else { "" },
             100.0 * before,
             100.0 * g.claim,
-            if k == 1 { "1 region".to_string() } else { format!("{k} regions") },
+            if k == 1 { "1 broad region".to_string() } else { format!("{k} broad regions") },
             if k == 1 { "carrying" } else { "together carrying" },
             100.0 * share,
-            listed(&found)
+            listed(added)
         ),
         cost_seconds: cost,
         tolerance: None,
     };
-    Lights { lights: found, residual: Some(r), choice, technique, extraction: ExtractOptions { max_lights: k, ..crate::environment::lights::BROAD }, grazing: Some(g) }
+    Lights { lights: found, residual: Some(r), choice, technique, regions: Regions { compact: !lights.is_empty(), broad: k }, grazing: Some(g) }
 }
 
 /// Each light's share and cone, for a reason.
@@ -212,14 +219,14 @@ fn listed(found: &[Light]) -> String {
     found.iter().map(|l| format!("{:.1} % in a {:.1}-degree cone", 100.0 * l.share, l.angular_radius().to_degrees())).collect::<Vec<_>>().join(", ")
 }
 
-/// The lights decision with the scene's own `Scene::light_extraction` alone: the lights (empty:
+/// The lights decision with the scene's own `Scene::light_regions` alone: the lights (empty:
 /// off), the residual map the seed's method shades (when there are lights), the choice as the
 /// plan shows it and how their shadows are found (`shadows`). `frames` x `vertices` shading
 /// points.
 pub fn lights_as_written(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Light>, Option<LatLong>, Choice, Technique) {
     use crate::scene::desc::LightsDesc;
     let forced = scene.lights == LightsDesc::On;
-    let (found, residual) = extract(&scene.environment, &scene.light_extraction);
+    let (found, residual) = regions(&scene.environment, scene.light_regions);
     let share: f64 = found.iter().map(|l| f64::from(l.share)).sum();
     let listed = listed(&found);
     let (technique, cost, why) = shadows(scene, &found, frames, vertices);
@@ -247,7 +254,13 @@ pub fn lights_as_written(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Ligh
         reason: format!(
             "{}{} the virtual sphere cannot shadow {} {:.1} % of the light ({listed}): {why}, the seed's method on the residual",
             if forced { "set by the scene; " } else { "" },
-            if found.len() == 1 { "1 compact region".to_string() } else { format!("{} compact regions", found.len()) },
+            match (found.len(), scene.light_regions.broad) {
+                (n, 0) if n == 1 => "1 compact region".to_string(),
+                (n, 0) => format!("{n} compact regions"),
+                (1, 1) => "1 broad region".to_string(),
+                (n, b) if n == b => format!("{n} broad regions"),
+                (n, b) => format!("{} compact and {b} broad regions", n - b),
+            },
             if found.len() == 1 { "carries" } else { "carry" },
             100.0 * share
         ),
@@ -364,9 +377,9 @@ pub struct Plan {
     /// prefilter is then the residual map's.
     #[serde(skip)]
     pub lights: Vec<Light>,
-    /// What counted as a light (`Scene::light_extraction` once applied).
+    /// Which regions are lights (`Scene::light_regions` once applied).
     #[serde(skip)]
-    pub extraction: ExtractOptions,
+    pub regions: Regions,
     /// Their share of the environment's light, in [0, 1].
     pub light_share: f64,
     /// How their shadows through the strands are found.
@@ -385,7 +398,7 @@ impl Plan {
         scene.prefilter.diffuse_size = self.diffuse_map_size;
         scene.prefilter.specular_size = self.specular_map_size;
         scene.lights = if self.lights.is_empty() { crate::scene::desc::LightsDesc::Off } else { crate::scene::desc::LightsDesc::On };
-        scene.light_extraction = self.extraction;
+        scene.light_regions = self.regions;
         if !self.lights.is_empty() {
             scene.shadows = match self.shadows {
                 Technique::Rays => crate::scene::desc::ShadowsDesc::Rays,
@@ -953,7 +966,7 @@ pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cach
     choices.extend(occ.choices.iter().cloned());
 
     let mut inputs = EnvironmentInputs::of(scene, inner_radius, request);
-    let Lights { lights, residual, choice: light_choice, technique: shadows, extraction, grazing: left } = self::lights(scene, skin_bvh, inner_radius, inputs.frames, inputs.vertices);
+    let Lights { lights, residual, choice: light_choice, technique: shadows, regions, grazing: left } = self::lights(scene, skin_bvh, inner_radius, inputs.frames, inputs.vertices);
     if let Some(residual) = &residual {
         inputs.environment = residual;
         inputs.lights = true;
@@ -1059,7 +1072,7 @@ pub fn plan_with_skin(scene: &Scene, skin_bvh: &SkinBvh, request: &Request, cach
         occlusion: occ,
         light_share: lights.iter().map(|l| f64::from(l.share)).sum(),
         lights,
-        extraction,
+        regions,
         shadows,
     };
     (plan, env)

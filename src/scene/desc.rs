@@ -362,7 +362,8 @@ pub struct ShadingDesc {
     pub specular_map_size: Option<u32>,
     /// The environment's compact bright regions (a sun, a window) as shadowed area lights, the
     /// seed's method on the rest: `auto` (the planner's choice: on where such a light carries a
-    /// real share of the light), `on` or `off` (the seed's method on the whole environment).
+    /// real share of the light, and broad bright regions too where the light near the fur's
+    /// horizon calls for them), `on` or `off` (the seed's method on the whole environment).
     /// Not written when `auto`, so that a request's normalised form (and its id) reads as it
     /// did before the field existed.
     #[serde(skip_serializing_if = "LightsDesc::is_auto")]

@@ -325,13 +325,15 @@ pub struct Scene {
     pub motion: Option<crate::skin::deform::SkinMotion>,
     /// Settings the scene fixes (the planner leaves them as they are).
     pub fixed: Fixed,
-    /// Whether the environment's compact bright regions are shadowed lights (`auto`: planned).
+    /// Whether the environment's bright regions are shadowed lights (`auto`: planned;
+    /// `light_regions`: which).
     pub lights: LightsDesc,
     /// How their shadows through the strands are found (`auto`: planned).
     pub shadows: crate::scene::desc::ShadowsDesc,
-    /// What counts as a light when lights are on: `COMPACT` regions unless a plan widened it
-    /// (`plan::lights`: broad regions where the light near the fur's horizon calls for them).
-    pub light_extraction: crate::environment::lights::ExtractOptions,
+    /// Which regions are lights when lights are on: the compact ones unless a plan says more
+    /// (`plan::lights`: broad regions as well where the light near the fur's horizon calls for
+    /// them).
+    pub light_regions: crate::environment::lights::Regions,
     /// What the build left out of the files it read.
     pub dropped: Dropped,
 }
@@ -572,7 +574,7 @@ pub fn build(d: &SceneDesc, base: &Path, source_name: &str) -> Result<Scene, Sce
         fixed: Fixed { normals: s.normals.is_some(), maps: s.diffuse_map_size.is_some() || s.specular_map_size.is_some() },
         lights: s.lights,
         shadows: s.shadows,
-        light_extraction: crate::environment::lights::COMPACT,
+        light_regions: crate::environment::lights::Regions::COMPACT,
         bake_hash,
         motion,
         dropped,

@@ -1,6 +1,7 @@
 //! The lights taken out of the environment (`environment::lights`), each an area light shadowed
 //! by a traced ray, beside the seed's method on the residual map: the seed's future work, for the
-//! compact bright regions (a sun, a window) its virtual sphere cannot shadow.
+//! compact bright regions (a sun, a window) its virtual sphere cannot shadow, and the broad ones
+//! whose light it passes too easily near the fur's horizon.
 //!
 //! A light is a cone of half-angle `alpha` about unit `l` carrying `P` (per channel, the radiance
 //! above the residual times the solid angle, W/m^2). Its part of the reference integrals
