@@ -149,17 +149,23 @@ impl Extraction {
     /// The residual of `map` (the one searched) once its first `k` lights are taken out: each of
     /// their texels keeps `min(L_t, F)`; `None` for `k = 0` (the residual is `map` itself).
     pub fn residual(&self, map: &LatLong, k: usize) -> Option<LatLong> {
-        let taken = &self.found[..k.min(self.found.len())];
-        if taken.is_empty() {
+        let k = k.min(self.found.len());
+        if k == 0 {
             return None;
         }
         let mut residual = map.clone();
-        for f in taken {
-            for &i in &f.members {
-                residual.texels[i] = map.texels[i].min(f.fill);
-            }
-        }
+        (0..k).for_each(|j| self.take(&mut residual, j));
         Some(residual)
+    }
+
+    /// Takes the `j`th light out of `map` (the one searched, or a residual of it): each of its
+    /// texels keeps `min(L_t, F)`. Lights do not share texels, so taking them one at a time is
+    /// `residual`.
+    pub fn take(&self, map: &mut LatLong, j: usize) {
+        let f = &self.found[j];
+        for &i in &f.members {
+            map.texels[i] = map.texels[i].min(f.fill);
+        }
     }
 }
 

@@ -171,25 +171,30 @@ pub fn lights(scene: &Scene, skin_bvh: &SkinBvh, inner_radius: f32, frames: f64,
     // Broad regions of what the compact lights leave (the whole map where they are off).
     let base = residual.as_ref().unwrap_or(env);
     let broad = crate::environment::lights::find(base, &crate::environment::lights::BROAD);
-    let mut best: Option<(usize, grazing::Grazing, LatLong)> = None;
+    // One working copy, the lights taken out one at a time (the residual of the first k).
+    let mut best: Option<(usize, grazing::Grazing)> = None;
+    let (mut taken, mut held) = (base.clone(), 0);
     for k in 1..=broad.len() {
-        let Some(r) = broad.residual(base, k) else { continue };
+        broad.take(&mut taken, k - 1);
+        held = k;
         // No claim on a residual with normals that weigh (`left` had one): no light left to
         // the virtual sphere, so nothing it could get wrong.
-        let g = claim(Some(&r)).unwrap_or(grazing::Grazing { shares: [0.0; 6], shaded: 0.0, claim: 0.0 });
+        let g = claim(Some(&taken)).unwrap_or(grazing::Grazing { shares: [0.0; 6], shaded: 0.0, claim: 0.0 });
         // The largest shares come first: a light that gains too little ends the search.
         if g.claim > best.as_ref().map_or(before, |b| b.1.claim) - HORIZON_GAIN.0 {
             break;
         }
         let met = g.claim <= HORIZON_AIM;
-        best = Some((k, g, r));
+        best = Some((k, g));
         if met {
             break;
         }
     }
-    let Some((k, g, r)) = best.filter(|b| b.1.claim <= before - HORIZON_GAIN.1) else {
+    let Some((k, g)) = best.filter(|b| b.1.claim <= before - HORIZON_GAIN.1) else {
         return Lights { lights, residual, choice, technique, regions: scene.light_regions, grazing: left };
     };
+    // The copy went one light past the best where a light gained too little.
+    let r = if held == k { taken } else { broad.residual(base, k).unwrap_or(taken) };
     let added = &broad.lights()[..k];
     let share: f64 = added.iter().map(|l| f64::from(l.share)).sum();
     let found: Vec<Light> = lights.iter().chain(added).copied().collect();
@@ -255,7 +260,7 @@ pub fn lights_as_written(scene: &Scene, frames: f64, vertices: f64) -> (Vec<Ligh
             "{}{} the virtual sphere cannot shadow {} {:.1} % of the light ({listed}): {why}, the seed's method on the residual",
             if forced { "set by the scene; " } else { "" },
             match (found.len(), scene.light_regions.broad) {
-                (n, 0) if n == 1 => "1 compact region".to_string(),
+                (1, 0) => "1 compact region".to_string(),
                 (n, 0) => format!("{n} compact regions"),
                 (1, 1) => "1 broad region".to_string(),
                 (n, b) if n == b => format!("{n} broad regions"),
