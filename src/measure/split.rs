@@ -100,9 +100,13 @@ pub struct Cell {
 pub struct Case {
     pub strands: Option<u32>,
     pub lighting: String,
-    /// Noise of the truth: relative mean over the hair pixels, and relative RMSE there.
+    /// Noise of the truth: relative mean over the hair pixels, and relative RMSE there; its
+    /// relative mean over the skin pixels (0 where there are none).
     pub noise_mean: f64,
     pub noise_rmse: f64,
+    pub noise_skin: f64,
+    /// The truth's mean luminance over the hair, skin and covered pixels (0 where none).
+    pub truth_mean: [f64; 3],
     pub reference_seconds: f64,
     /// Per `METHODS`.
     pub cells: Vec<Cell>,
@@ -218,6 +222,7 @@ pub fn split(desc: &SceneDesc, base: &Path, name: &str, config: &Config, log: &d
             // Each half's error against the other is twice the average's noise (per pixel,
             // independent seeds): half the difference is the truth's own noise.
             let halves = compare(&a, &b, &hair);
+            let skin_halves = compare(&a, &b, &skin);
             let cells = bakes
                 .iter()
                 .map(|((bake, bake_seconds), request, lights_off)| {
@@ -233,7 +238,13 @@ pub fn split(desc: &SceneDesc, base: &Path, name: &str, config: &Config, log: &d
                     Cell { hair: compare(&image, &truth, &hair), skin: compare(&image, &truth, &skin), frame: compare(&image, &truth, &covered), bake_seconds: *bake_seconds, frame_seconds }
                 })
                 .collect();
-            cases.push(Case { strands, lighting, noise_mean: 0.5 * halves.mean.abs(), noise_rmse: 0.5 * halves.rmse, reference_seconds, cells });
+            let mean_of = |mask: &[bool]| {
+                let (sum, n) = truth.pixels.iter().zip(mask).filter(|(_, m)| **m).fold((0.0, 0usize), |(s, n), (p, _)| (s + crate::environment::luminance_f64(*p), n + 1));
+                if n > 0 { sum / n as f64 } else { 0.0 }
+            };
+            let truth_mean = [mean_of(&hair), mean_of(&skin), mean_of(&covered)];
+            let noise_skin = if skin_halves.pixels > 0 { 0.5 * skin_halves.mean.abs() } else { 0.0 };
+            cases.push(Case { strands, lighting, noise_mean: 0.5 * halves.mean.abs(), noise_rmse: 0.5 * halves.rmse, noise_skin, truth_mean, reference_seconds, cells });
         }
     }
     Ok(cases)
@@ -256,7 +267,7 @@ pub fn table(cases: &[Case]) -> String {
     for m in METHODS {
         out += &format!(" {m}: hair / skin / frame |");
     }
-    out += " hair RMSE (calibrated / uncalibrated / ray-traced / lights off) | truth's noise (mean / RMSE) |\n|---|---|";
+    out += " hair RMSE (calibrated / uncalibrated / ray-traced / lights off) | truth's noise (hair mean / hair RMSE / skin mean) |\n|---|---|";
     out += &"---|".repeat(METHODS.len() + 2);
     out += "\n";
     for c in cases {
@@ -267,7 +278,7 @@ pub fn table(cases: &[Case]) -> String {
             out += &format!(" {} / {} / {} |", pct(cell.hair.mean), skin, pct(cell.frame.mean));
         }
         let rmse: Vec<String> = c.cells.iter().map(|cell| format!("{:.1}", 100.0 * cell.hair.rmse)).collect();
-        out += &format!(" {} % | {:.2} / {:.1} % |\n", rmse.join(" / "), 100.0 * c.noise_mean, 100.0 * c.noise_rmse);
+        out += &format!(" {} % | {:.2} / {:.1} / {:.2} % |\n", rmse.join(" / "), 100.0 * c.noise_mean, 100.0 * c.noise_rmse, 100.0 * c.noise_skin);
     }
     out
 }
@@ -280,8 +291,8 @@ pub fn details(cases: &[Case]) -> String {
         let groom = c.strands.map_or_else(|| "scene's hair".to_string(), |n| format!("{n} strands"));
         let bakes: Vec<String> = c.cells.iter().map(|x| format!("{:.2}", x.bake_seconds)).collect();
         out += &format!(
-            "- {groom}, {}: {} hair / {} skin / {} frame pixels; reference {:.1} s; bakes {} s; frames {:.2} s\n",
-            c.lighting, cell.hair.pixels, cell.skin.pixels, cell.frame.pixels, c.reference_seconds, bakes.join(" / "), cell.frame_seconds
+            "- {groom}, {}: {} hair / {} skin / {} frame pixels; the truth's mean luminance {:.4} / {:.4} / {:.4}; reference {:.1} s; bakes {} s; frames {:.2} s\n",
+            c.lighting, cell.hair.pixels, cell.skin.pixels, cell.frame.pixels, c.truth_mean[0], c.truth_mean[1], c.truth_mean[2], c.reference_seconds, bakes.join(" / "), cell.frame_seconds
         );
     }
     out
@@ -340,5 +351,15 @@ mod tests {
         let t = table(&cases);
         assert_eq!(t.lines().count(), 4, "{t}");
         assert!(t.contains("| 3000 | sky, no sun |") && t.contains("| 3000 | scene's |"), "{t}");
+        // The truth's noise over the skin, and its means, are measured and shown.
+        for c in &cases {
+            assert!(c.noise_skin.is_finite() && c.noise_skin >= 0.0, "{c:?}");
+            assert!(c.truth_mean.iter().all(|m| m.is_finite() && *m > 0.0), "{:?}", c.truth_mean);
+            assert!(t.contains(&format!("{:.1} / {:.2} % |", 100.0 * c.noise_rmse, 100.0 * c.noise_skin)), "{t}");
+        }
+        // The sun lights the scene's sky: its hair is brighter than without.
+        assert!(cases[0].truth_mean[0] > cases[1].truth_mean[0], "{:?} / {:?}", cases[0].truth_mean, cases[1].truth_mean);
+        let d = details(&cases);
+        assert!(d.contains(&format!("the truth's mean luminance {:.4} / ", cases[1].truth_mean[0])), "{d}");
     }
 }
