@@ -321,6 +321,11 @@ pub struct BenchSplitArgs {
     /// Leave out the scene's sky without its sun (needed for a scene lit by a file).
     #[arg(long)]
     pub no_sunless: bool,
+    /// Also light with each lighting's residual alone, lights off: the map the planner leaves the
+    /// seed's method where it takes lights out (the error of that share by itself; with the
+    /// truth's means, the lights' part is the rest).
+    #[arg(long)]
+    pub residuals: bool,
     /// Image size of the compared frames.
     #[arg(long, default_value_t = 200)]
     pub width: u32,

@@ -508,10 +508,14 @@ fn split_report(a: &BenchSplitArgs) -> Result<String> {
     }
     lightings.extend(a.probe.iter().cloned().map(Lighting::Probe));
     lightings.extend(a.band.iter().map(|&(low_deg, high_deg)| Lighting::Band { low_deg, high_deg }));
+    if a.residuals {
+        let residuals: Vec<Lighting> = lightings.iter().filter(|l| !matches!(l, Lighting::Band { .. })).map(|l| Lighting::Residual(Box::new(l.clone()))).collect();
+        lightings.extend(residuals);
+    }
     let config = split::Config { strands: a.strands.clone(), lightings, samples: a.samples, rays: a.rays };
     let started = Instant::now();
     let cases = split::split(&desc, &base, &a.scene, &config, &|line| eprintln!("[{:>6.1} s] {line}", started.elapsed().as_secs_f64()))?;
-    let command = format!("hairbake bench split --strands {} --samples {} --rays {} --width {} --height {}{}", a.strands.iter().map(u32::to_string).collect::<Vec<_>>().join(","), a.samples, a.rays, a.width, a.height, a.probe.iter().map(|p| format!(" --probe {}", p.display())).collect::<String>() + &a.band.iter().map(|(l, h)| format!(" --band {l}:{h}")).collect::<String>() + if a.no_sunless { " --no-sunless" } else { "" });
+    let command = format!("hairbake bench split --strands {} --samples {} --rays {} --width {} --height {}{}", a.strands.iter().map(u32::to_string).collect::<Vec<_>>().join(","), a.samples, a.rays, a.width, a.height, a.probe.iter().map(|p| format!(" --probe {}", p.display())).collect::<String>() + &a.band.iter().map(|(l, h)| format!(" --band {l}:{h}")).collect::<String>() + if a.no_sunless { " --no-sunless" } else { "" } + if a.residuals { " --residuals" } else { "" } + &if a.scene != hairbake::scene::DEFAULT_SCENE { format!(" --scene {}", a.scene) } else { String::new() });
     let block = format!("{}\n{}\nMade by `{command}` ({:.0} s).\n", split::table(&cases), split::details(&cases), started.elapsed().as_secs_f64());
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let path = a.out.join("accuracy-split.md");
@@ -596,6 +600,7 @@ fn bench_docs(a: BenchDocsArgs) -> Result<()> {
         probe: vec![grace, pisa],
         band: Vec::new(),
         no_sunless: false,
+        residuals: false,
         width: if a.quick { 64 } else { 200 },
         height: if a.quick { 48 } else { 150 },
         samples: if a.quick { 2 } else { 16 },

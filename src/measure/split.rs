@@ -35,6 +35,10 @@ pub enum Lighting {
     /// White light (radiance 1) from the elevations `[low, high)` degrees above the horizon
     /// (world z up), black elsewhere: where a method's error comes from, band by band.
     Band { low_deg: f32, high_deg: f32 },
+    /// The residual map the planner leaves the seed's method under the inner lighting once it
+    /// takes the environment's lights out, lit alone with lights off (the map itself where it
+    /// takes none): that share's error by itself.
+    Residual(Box<Lighting>),
 }
 
 /// Elevations of a `Lighting::Band` given as `LOW:HIGH` degrees (`-90 <= LOW < HIGH <= 90`).
@@ -65,6 +69,7 @@ impl Lighting {
             Lighting::NoSun => "sky, no sun".into(),
             Lighting::Probe(p) => p.file_stem().map_or_else(|| p.display().to_string(), |s| s.to_string_lossy().into_owned()),
             Lighting::Band { low_deg, high_deg } => format!("band {low_deg}..{high_deg} deg"),
+            Lighting::Residual(inner) => format!("{}, residual", inner.name()),
         }
     }
 }
@@ -142,6 +147,7 @@ fn variant(desc: &SceneDesc, strands: Option<u32>, lighting: &Lighting) -> Resul
             EnvironmentDesc::Sky(sky) => sky.sun_radius_deg = 0.0,
             EnvironmentDesc::File(f) => return Err(SplitError::NoSky(f.path.clone())),
         },
+        Lighting::Residual(inner) => return variant(desc, strands, inner),
         Lighting::Probe(path) => {
             if !path.is_file() {
                 return Err(SplitError::MissingProbe(path.clone()));
@@ -151,6 +157,28 @@ fn variant(desc: &SceneDesc, strands: Option<u32>, lighting: &Lighting) -> Resul
         }
     }
     Ok(d)
+}
+
+/// `scene` under `lighting`'s environment where it is not the scene's file or sky: a band's, or
+/// the residual the planner leaves under the inner lighting, lights off.
+fn lit(mut scene: Scene, lighting: &Lighting) -> Scene {
+    match lighting {
+        Lighting::Band { low_deg, high_deg } => scene.environment = band_environment(*low_deg, *high_deg),
+        Lighting::Residual(inner) => {
+            let planned = Session::new(lit(scene.clone(), inner), &Planning::Plan(Default::default()));
+            let (planned_scene, lights) = (planned.scene(), planned.lights());
+            if !lights.is_empty() {
+                if let Some(residual) = crate::environment::lights::regions(&planned_scene.environment, planned_scene.light_regions).1 {
+                    scene.environment = residual;
+                }
+            } else {
+                scene.environment = planned_scene.environment.clone();
+            }
+            scene.lights = crate::scene::desc::LightsDesc::Off;
+        }
+        _ => {}
+    }
+    scene
 }
 
 /// The average of two frames of one size.
@@ -169,11 +197,8 @@ pub fn split(desc: &SceneDesc, base: &Path, name: &str, config: &Config, log: &d
         let mut row = Vec::new();
         for lighting in &config.lightings {
             let d = variant(desc, strands, lighting)?;
-            let mut scene = scene::build(&d, base, name)?;
-            if let Lighting::Band { low_deg, high_deg } = lighting {
-                scene.environment = band_environment(*low_deg, *high_deg);
-            }
-            row.push(scene);
+            let scene = scene::build(&d, base, name)?;
+            row.push(lit(scene, lighting));
         }
         let s = &row[0];
         if hair_pixels(&coverage(s)).iter().all(|&m| !m) {
@@ -342,14 +367,15 @@ mod tests {
         let (mut desc, base) = scene::load(scene::DEFAULT_SCENE).unwrap();
         desc.image.width = 64;
         desc.image.height = 48;
-        let config = Config { strands: vec![3000], lightings: vec![Lighting::Scene, Lighting::NoSun], samples: 2, rays: 8 };
+        let residual = Lighting::Residual(Box::new(Lighting::Scene));
+        let config = Config { strands: vec![3000], lightings: vec![Lighting::Scene, Lighting::NoSun, residual], samples: 2, rays: 8 };
         let cases = split(&desc, &base, "test", &config, &|_| {}).unwrap();
-        assert_eq!(cases.len(), 2);
+        assert_eq!(cases.len(), 3);
         assert!(cases.iter().all(|c| c.cells.len() == METHODS.len() && c.cells[0].hair.pixels > 0));
         // The uncalibrated default path is the darker one (the calibration's whole point).
         assert!(cases[0].cells[1].hair.mean < cases[0].cells[0].hair.mean, "{:?}", cases[0].cells);
         let t = table(&cases);
-        assert_eq!(t.lines().count(), 4, "{t}");
+        assert_eq!(t.lines().count(), 5, "{t}");
         assert!(t.contains("| 3000 | sky, no sun |") && t.contains("| 3000 | scene's |"), "{t}");
         // The truth's noise over the skin, and its means, are measured and shown.
         for c in &cases {
@@ -359,6 +385,11 @@ mod tests {
         }
         // The sun lights the scene's sky: its hair is brighter than without.
         assert!(cases[0].truth_mean[0] > cases[1].truth_mean[0], "{:?} / {:?}", cases[0].truth_mean, cases[1].truth_mean);
+        // The scene's residual is its sky with the sun taken out: darker than the scene's, and
+        // lit alone (lights off), so the default path is the same with lights off.
+        assert!(t.contains("| 3000 | scene's, residual |"), "{t}");
+        assert!(cases[2].truth_mean[0] < 0.9 * cases[0].truth_mean[0], "{:?} / {:?}", cases[2].truth_mean, cases[0].truth_mean);
+        assert_eq!(cases[2].cells[0].hair, cases[2].cells[3].hair);
         let d = details(&cases);
         assert!(d.contains(&format!("the truth's mean luminance {:.4} / ", cases[1].truth_mean[0])), "{d}");
     }
