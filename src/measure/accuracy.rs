@@ -32,6 +32,8 @@ pub struct ErrorStats {
     pub psnr_db: f64,
     pub worst_1pct: f64,
     pub pixels: usize,
+    /// The reference's mean luminance over the pixels compared (0 where there are none).
+    pub reference_mean: f64,
 }
 
 /// Per-pixel RGB error `e` (see the module doc).
@@ -47,8 +49,8 @@ pub fn compare(image: &Frame, reference: &Frame, mask: &[bool]) -> ErrorStats {
         return ErrorStats::default();
     }
     let n = idx.len() as f64;
-    let m = idx.iter().map(|&i| luminance(reference.pixels[i])).sum::<f64>() / n;
-    let m = m.max(1e-12);
+    let reference_mean = idx.iter().map(|&i| luminance(reference.pixels[i])).sum::<f64>() / n;
+    let m = reference_mean.max(1e-12);
     let mut errors: Vec<f64> = idx.iter().map(|&i| pixel_error(image.pixels[i], reference.pixels[i])).collect();
     let mse = errors.iter().map(|e| e * e).sum::<f64>() / n;
     let mean = (idx.iter().map(|&i| luminance(image.pixels[i])).sum::<f64>() / n - m) / m;
@@ -61,6 +63,7 @@ pub fn compare(image: &Frame, reference: &Frame, mask: &[bool]) -> ErrorStats {
         psnr_db: if mse > 0.0 { 20.0 * (f64::from(peak) / mse.sqrt()).log10() } else { f64::INFINITY },
         worst_1pct: p99 / m,
         pixels: idx.len(),
+        reference_mean,
     }
 }
 

@@ -165,14 +165,14 @@ fn lit(mut scene: Scene, lighting: &Lighting) -> Scene {
     match lighting {
         Lighting::Band { low_deg, high_deg } => scene.environment = band_environment(*low_deg, *high_deg),
         Lighting::Residual(inner) => {
-            let planned = Session::new(lit(scene.clone(), inner), &Planning::Plan(Default::default()));
-            let (planned_scene, lights) = (planned.scene(), planned.lights());
-            if !lights.is_empty() {
-                if let Some(residual) = crate::environment::lights::regions(&planned_scene.environment, planned_scene.light_regions).1 {
+            scene = lit(scene, inner);
+            let planned = Session::new(scene.clone(), &Planning::Plan(Default::default()));
+            // The regions the plan took, out of the map (`None`: it took none, the map stays).
+            let p = planned.scene();
+            if !planned.lights().is_empty() {
+                if let Some(residual) = crate::environment::lights::regions(&p.environment, p.light_regions).1 {
                     scene.environment = residual;
                 }
-            } else {
-                scene.environment = planned_scene.environment.clone();
             }
             scene.lights = crate::scene::desc::LightsDesc::Off;
         }
@@ -248,7 +248,7 @@ pub fn split(desc: &SceneDesc, base: &Path, name: &str, config: &Config, log: &d
             // independent seeds): half the difference is the truth's own noise.
             let halves = compare(&a, &b, &hair);
             let skin_halves = compare(&a, &b, &skin);
-            let cells = bakes
+            let cells: Vec<Cell> = bakes
                 .iter()
                 .map(|((bake, bake_seconds), request, lights_off)| {
                     let mut scene = scene.clone();
@@ -263,13 +263,11 @@ pub fn split(desc: &SceneDesc, base: &Path, name: &str, config: &Config, log: &d
                     Cell { hair: compare(&image, &truth, &hair), skin: compare(&image, &truth, &skin), frame: compare(&image, &truth, &covered), bake_seconds: *bake_seconds, frame_seconds }
                 })
                 .collect();
-            let mean_of = |mask: &[bool]| {
-                let (sum, n) = truth.pixels.iter().zip(mask).filter(|(_, m)| **m).fold((0.0, 0usize), |(s, n), (p, _)| (s + crate::environment::luminance_f64(*p), n + 1));
-                if n > 0 { sum / n as f64 } else { 0.0 }
-            };
-            let truth_mean = [mean_of(&hair), mean_of(&skin), mean_of(&covered)];
-            let noise_skin = if skin_halves.pixels > 0 { 0.5 * skin_halves.mean.abs() } else { 0.0 };
-            cases.push(Case { strands, lighting, noise_mean: 0.5 * halves.mean.abs(), noise_rmse: 0.5 * halves.rmse, noise_skin, truth_mean, reference_seconds, cells });
+            // Every cell is compared with the same truth (no skin pixels: a mean of 0).
+            let Cell { hair: h, skin: k, frame: f, .. } = &cells[0];
+            let truth_mean = [h.reference_mean, k.reference_mean, f.reference_mean];
+            let (noise_mean, noise_rmse, noise_skin) = (0.5 * halves.mean.abs(), 0.5 * halves.rmse, 0.5 * skin_halves.mean.abs());
+            cases.push(Case { strands, lighting, noise_mean, noise_rmse, noise_skin, truth_mean, reference_seconds, cells });
         }
     }
     Ok(cases)
